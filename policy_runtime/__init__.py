@@ -1,0 +1,1 @@
+"""Policy runtime: observation, action mapping, frozen actor, controllers, the 100 Hz loop."""

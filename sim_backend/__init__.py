@@ -1,0 +1,1 @@
+"""Robot stand-ins: the kinematic perfect tracker and the MuJoCo backend."""

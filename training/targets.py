@@ -1,0 +1,66 @@
+"""Target sampling (paper sec:target_sampling) and fixed target sets for evaluation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from arm import ArmModel
+
+#: Targets with ||p*|| <= this are redrawn [m] (sec:target_sampling).
+MIN_TARGET_NORM_M = 0.15
+#: Half-width of the initial-state band as a fraction of each joint range (sec:target_sampling).
+INIT_BAND_FRACTION = 0.15
+
+
+@dataclass(frozen=True)
+class TargetSet:
+    """N reaching problems.
+
+    Attributes:
+        q_goal_rad: joint configuration the target was sampled from [rad], (N, 7)
+            (the min-jerk oracle's goal; unknown to a Cartesian controller).
+        p_target_m: target EE position, pelvis frame [m], (N, 3).
+        R_target: target EE rotation (pelvis <- EE), (N, 3, 3).
+        q_init_rad: initial joint configuration [rad], (N, 7); initial velocity is 0.
+    """
+
+    q_goal_rad: np.ndarray
+    p_target_m: np.ndarray
+    R_target: np.ndarray
+    q_init_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return self.q_goal_rad.shape[0]
+
+    def subset(self, idx: np.ndarray) -> "TargetSet":
+        return TargetSet(self.q_goal_rad[idx], self.p_target_m[idx], self.R_target[idx], self.q_init_rad[idx])
+
+
+def sample_joint_targets(arm: ArmModel, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """q* ~ U(q_min, q_max), p*, R* = FK(q*), redrawn while ||p*|| <= 0.15 m."""
+    q = rng.uniform(arm.q_min_rad, arm.q_max_rad, size=(n, 7))
+    p, R = arm.fk_batch(q)
+    bad = np.linalg.norm(p, axis=1) <= MIN_TARGET_NORM_M
+    while np.any(bad):
+        idx = np.flatnonzero(bad)
+        q[idx] = rng.uniform(arm.q_min_rad, arm.q_max_rad, size=(len(idx), 7))
+        p[idx], R[idx] = arm.fk_batch(q[idx])
+        bad[idx] = np.linalg.norm(p[idx], axis=1) <= MIN_TARGET_NORM_M
+    return q, p, R
+
+
+def sample_initial_states(arm: ArmModel, n: int, rng: np.random.Generator) -> np.ndarray:
+    """q_0 ~ U(clip(q_c - 0.15 Dq, q_min), clip(q_c + 0.15 Dq, q_max)) [rad], (n, 7)."""
+    lo = np.maximum(arm.q_centre_rad - INIT_BAND_FRACTION * arm.q_range_rad, arm.q_min_rad)
+    hi = np.minimum(arm.q_centre_rad + INIT_BAND_FRACTION * arm.q_range_rad, arm.q_max_rad)
+    return rng.uniform(lo, hi, size=(n, 7))
+
+
+def sample_target_set(arm: ArmModel, n: int, seed: int) -> TargetSet:
+    """The paper's evaluation targets: n joint-space targets and initial states from ``seed``."""
+    rng = np.random.default_rng(seed)
+    q, p, R = sample_joint_targets(arm, n, rng)
+    q0 = sample_initial_states(arm, n, rng)
+    return TargetSet(q, p, R, q0)
