@@ -1,0 +1,163 @@
+"""``g1reach``: the command line of the product.
+
+Subcommands that belong to the training companion import it lazily, so the service
+itself never depends on SB3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _cmd_model_path(args: argparse.Namespace) -> int:
+    from arm import embedded_model_path
+
+    print(embedded_model_path())
+    return 0
+
+
+def _print_metrics(metrics: list[dict]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    t = Table(title=f"Kinematic evaluation, n = {metrics[0]['episodes']}, seed {metrics[0]['seed']}")
+    t.add_column("Metric")
+    for m in metrics:
+        t.add_column(m["controller"], justify="right")
+
+    def pm(d, scale=1.0, fmt="{:.3f}"):
+        if d is None or d.get("mean") is None:
+            return "-"
+        return f"{fmt.format(d['mean'] * scale)} ± {fmt.format(d['std'] * scale)}"
+
+    rows = [
+        ("Success rate (%)", lambda m: f"{100 * m['success_rate']:.1f}"),
+        ("Energy, all episodes (J)", lambda m: pm(m["energy_j"], fmt="{:.2f}")),
+        ("Energy, successes (J)", lambda m: f"{m['energy_success_j']['mean']:.2f} (n={m['energy_success_j']['n']})"
+         if m["energy_success_j"]["n"] else "-"),
+        ("Episode duration (s)", lambda m: pm(m["duration_s"])),
+        ("Planned duration (s)", lambda m: pm(m.get("planned_duration_s"))),
+        ("Final pos. error (cm)", lambda m: pm(m["final_position_error_m"], 100.0, "{:.2f}")),
+        ("Final ori. error (deg)", lambda m: pm(m["final_orientation_error_rad"], 57.29577951308232, "{:.2f}")),
+        ("MSJ (rad^2 s^-6)", lambda m: f"{m['msj_rad2_s6']:.3g}"),
+        ("Action saturation (% steps)", lambda m: f"{100 * m['saturation_fraction']:.1f}"),
+    ]
+    for name, fn in rows:
+        t.add_row(name, *[fn(m) for m in metrics])
+    for term in ("mechanical", "copper", "coulomb", "viscous", "interaction"):
+        t.add_row(f"Energy: {term} (J, %)", *[
+            f"{m['energy_terms_j'][term]:.2f} ({m['energy_terms_share_pct'][term]:.1f}%)" for m in metrics])
+    console.print(t)
+    for m in metrics:
+        pj = m["per_joint"]
+        jt = Table(title=f"Per joint: {m['controller']}")
+        for col in ("joint", "|dq| mean", "|dq| max", "sat %", "|tau| mean", "|tau| max", "energy J"):
+            jt.add_column(col, justify="right")
+        for i, j in enumerate(pj["joint"]):
+            jt.add_row(j.replace("left_", "").replace("_joint", ""), f"{pj['dq_abs_mean_rad_s'][i]:.2f}",
+                       f"{pj['dq_abs_max_rad_s'][i]:.2f}", f"{pj['saturation_pct'][i]:.1f}",
+                       f"{pj['tau_abs_mean_nm'][i]:.2f}", f"{pj['tau_abs_max_nm'][i]:.2f}",
+                       f"{pj['energy_mean_j'][i]:.2f}")
+        console.print(jt)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.backend == "kinematic":
+        from training.evaluation import evaluate, write_json
+
+        runs = [evaluate(args.controller, args.episodes, args.seed, args.policy, args.targets)]
+        if args.compare:
+            runs.append(evaluate(args.compare, args.episodes, args.seed, args.policy, args.targets))
+    else:
+        from training.dynamics_eval import evaluate_dynamics
+
+        runs = [evaluate_dynamics(args.controller, args.episodes, args.seed, args.policy, args.targets,
+                                  kp=args.kp, kd=args.kd)]
+        if args.compare:
+            runs.append(evaluate_dynamics(args.compare, args.episodes, args.seed, args.policy, args.targets,
+                                          kp=args.kp, kd=args.kd))
+    _print_metrics(runs)
+    if args.json:
+        from training.evaluation import write_json
+
+        write_json(runs[0] if len(runs) == 1 else {"runs": runs}, args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from training.config import load_config
+    from training.sac import train
+
+    cfg = load_config(args.config, total_steps=args.steps)
+    state = train(cfg, args.out if not args.resume else args.resume, seed=args.seed, resume=bool(args.resume))
+    print(json.dumps(state.__dict__, indent=2))
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from training.export import export_run
+
+    card = export_run(args.run_dir, args.out, name=args.name, checkpoint=args.checkpoint,
+                      eval_episodes=args.eval_episodes, eval_seed=args.eval_seed)
+    print(f"wrote {args.out} and its card (sha256 {card['weights_sha256'][:12]})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="g1reach", description="Energy-aware reaching for the Unitree G1 left arm")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    model = sub.add_parser("model", help="the embedded arm model")
+    msub = model.add_subparsers(dest="model_command", required=True)
+    msub.add_parser("path", help="print the absolute path of the embedded MJCF file").set_defaults(func=_cmd_model_path)
+
+    ev = sub.add_parser("eval", help="evaluate a controller (paper tab:sim_results metrics)")
+    ev.add_argument("--controller", choices=["minjerk", "policy"], default="policy")
+    ev.add_argument("--compare", choices=["minjerk", "policy"], default=None, help="second controller, same targets")
+    ev.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
+    ev.add_argument("--backend", choices=["kinematic", "mujoco"], default="kinematic")
+    ev.add_argument("--targets", choices=["joint", "envelope"], default="joint",
+                    help="joint: the paper's joint-space sampling; envelope: reachable apple-picking envelope")
+    ev.add_argument("--episodes", type=int, default=1000)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--kp", type=float, default=50.0, help="MuJoCo PD gain k_p [N m/rad] (paper: 50)")
+    ev.add_argument("--kd", type=float, default=1.5, help="MuJoCo PD gain k_d [N m s/rad] (paper: 1.5)")
+    ev.add_argument("--json", default=None, help="write the metrics as JSON here")
+    ev.set_defaults(func=_cmd_eval)
+
+    tr = sub.add_parser("train", help="train the SAC actor (training companion)")
+    tr.add_argument("--config", default=None, help="TOML overriding the paper's defaults")
+    tr.add_argument("--steps", type=int, default=None, help="total environment steps")
+    tr.add_argument("--seed", type=int, default=0)
+    g = tr.add_mutually_exclusive_group(required=True)
+    g.add_argument("--out", help="new run directory")
+    g.add_argument("--resume", help="continue the run in this directory (with its replay buffer)")
+    tr.set_defaults(func=_cmd_train)
+
+    ex = sub.add_parser("export", help="export a run's actor as a torch-only artifact with its card")
+    ex.add_argument("run_dir")
+    ex.add_argument("--out", required=True, help="artifact path, e.g. policy_runtime/models/NAME.pt")
+    ex.add_argument("--name", default=None)
+    ex.add_argument("--checkpoint", default="best", help="best, last, or a checkpoint .zip")
+    ex.add_argument("--eval-episodes", type=int, default=1000)
+    ex.add_argument("--eval-seed", type=int, default=2026, help="report seed (never a training/selection seed)")
+    ex.set_defaults(func=_cmd_export)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"g1reach: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Typed training configuration; defaults are the paper's tab:sac_hyperparams.
+
+A TOML file overrides fields: top-level keys for :class:`SACConfig`, an ``[env]``
+table for :class:`training.env.ReachEnvConfig`, ``[env.reward]`` for its weights.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from training.env import ReachEnvConfig, RewardWeights
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC and run settings (tab:sac_hyperparams unless noted)."""
+
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau_soft: float = 0.005
+    buffer_size: int = 500_000
+    batch_size: int = 256
+    learning_starts: int = 25_000
+    train_freq: int = 1
+    gradient_steps: int = 4
+    net_arch: tuple[int, ...] = (256, 256)
+    ent_coef: str = "auto"
+    n_envs: int = 8                          # sec:training: 8 parallel environments
+    total_steps: int = 5_000_000             # sec:lineage
+    checkpoint_every_steps: int = 100_000    # sec:lineage: CheckpointCallback every 1e5
+    eval_every_steps: int = 50_000           # ours: deterministic held-out evaluation period
+    eval_episodes: int = 200                 # ours: n >= 200 held-out targets
+    eval_seed: int = 1_000_003               # ours: held-out selection targets (never the report seed)
+    torch_threads: int = 1                   # ours: one torch thread per run on the 2-core machine
+    env: ReachEnvConfig = field(default_factory=ReachEnvConfig)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["net_arch"] = list(self.net_arch)
+        return d
+
+
+def _override(obj, values: dict, where: str):
+    names = {f.name for f in fields(obj)}
+    unknown = set(values) - names
+    if unknown:
+        raise ValueError(f"unknown keys in {where}: {sorted(unknown)}")
+    return replace(obj, **values)
+
+
+def load_config(path: str | Path | None = None, **overrides) -> SACConfig:
+    """Paper defaults, then the TOML file, then keyword overrides (None values ignored)."""
+    cfg = SACConfig()
+    if path is not None:
+        doc = tomllib.loads(Path(path).read_text())
+        env_doc = dict(doc.pop("env", {}))
+        reward_doc = env_doc.pop("reward", {})
+        env = _override(cfg.env, env_doc, "[env]")
+        env = replace(env, reward=_override(env.reward, reward_doc, "[env.reward]"))
+        if "net_arch" in doc:
+            doc["net_arch"] = tuple(doc["net_arch"])
+        cfg = _override(cfg, doc, "config")
+        cfg = replace(cfg, env=env)
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    return _override(cfg, clean, "overrides") if clean else cfg
+
+
+def config_from_dict(d: dict) -> SACConfig:
+    """Inverse of :meth:`SACConfig.to_dict`."""
+    d = dict(d)
+    env = dict(d.pop("env"))
+    reward = RewardWeights(**env.pop("reward"))
+    from policy_runtime.mdp import MDPConstants
+
+    mdp = MDPConstants(**env.pop("mdp"))
+    d["net_arch"] = tuple(d["net_arch"])
+    return SACConfig(**d, env=ReachEnvConfig(mdp=mdp, reward=reward, **env))

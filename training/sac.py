@@ -1,0 +1,177 @@
+"""SAC training on the batched kinematic environment (SB3), resumable with its replay buffer.
+
+Run directory layout:
+    config.json             the full SACConfig of the run
+    state.json              steps done, wall-clock, best evaluation so far
+    progress.csv            one row per held-out evaluation
+    tb/                     TensorBoard logs (SB3 logger)
+    checkpoints/last.zip    latest model (every checkpoint_every_steps)
+    checkpoints/last_replay_buffer.pkl
+    checkpoints/steps_<N>.zip  periodic snapshots (models only)
+    best/model.zip          best held-out evaluation (success rate, then energy)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from tqdm import tqdm
+
+from arm import load_arm_model
+from training.config import SACConfig, config_from_dict
+from training.evaluation import ActorBatchController, run_kinematic_episodes
+from training.targets import sample_target_set
+from training.vec_env import ReachVecEnv
+
+
+class SB3ActorAdapter:
+    """Deterministic actions (tanh of the Gaussian mean) of an SB3 SAC model, batched."""
+
+    def __init__(self, model: SAC) -> None:
+        self.model = model
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        action, _ = self.model.predict(obs, deterministic=True)
+        return np.asarray(action, dtype=float)
+
+
+@dataclass
+class RunState:
+    steps: int = 0
+    wall_clock_s: float = 0.0
+    best_success: float = -1.0
+    best_energy_success_j: float = float("inf")
+    best_steps: int = 0
+
+    @classmethod
+    def load(cls, path: Path) -> "RunState":
+        return cls(**json.loads(path.read_text())) if path.exists() else cls()
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.__dict__, indent=2))
+        tmp.replace(path)
+
+
+class TrainCallback(BaseCallback):
+    """Progress bar, periodic held-out evaluation keeping the best, periodic checkpoints."""
+
+    def __init__(self, cfg: SACConfig, run_dir: Path, state: RunState, total_steps: int) -> None:
+        super().__init__()
+        self.cfg, self.run_dir, self.state, self.total = cfg, run_dir, state, total_steps
+        self.arm = load_arm_model()
+        self.targets = sample_target_set(self.arm, cfg.eval_episodes, cfg.eval_seed)
+        self.t_start = time.time()
+        self.wall0 = state.wall_clock_s
+        self.next_eval = (state.steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps
+        self.next_ckpt = (state.steps // cfg.checkpoint_every_steps + 1) * cfg.checkpoint_every_steps
+        self.bar = tqdm(total=total_steps, initial=state.steps, unit="step", desc="train", smoothing=0.05)
+
+    def _wall(self) -> float:
+        return self.wall0 + time.time() - self.t_start
+
+    def _on_step(self) -> bool:
+        steps = self.model.num_timesteps
+        self.bar.update(steps - self.bar.n)
+        if steps >= self.next_eval:
+            self.next_eval += self.cfg.eval_every_steps
+            self.evaluate(steps)
+        if steps >= self.next_ckpt:
+            self.next_ckpt += self.cfg.checkpoint_every_steps
+            self.checkpoint(steps, snapshot=True)
+        return True
+
+    def evaluate(self, steps: int) -> dict:
+        m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(self.model)), self.targets, self.cfg.env, self.arm,
+                                      progress=False, seed=self.cfg.eval_seed)
+        succ, e_s = m["success_rate"], m["energy_success_j"]["mean"]
+        e_s = float("inf") if e_s is None else e_s
+        row = {"steps": steps, "wall_clock_s": round(self._wall(), 1), "success_rate": succ,
+               "energy_success_j": e_s, "energy_all_j": m["energy_j"]["mean"],
+               "final_position_error_m": m["final_position_error_m"]["mean"],
+               "final_orientation_error_rad": m["final_orientation_error_rad"]["mean"],
+               "duration_s": m["duration_s"]["mean"]}
+        path = self.run_dir / "progress.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        self.logger.record("eval/success_rate", succ)
+        self.logger.record("eval/energy_success_j", e_s)
+        better = succ > self.state.best_success + 1e-9 or (
+            abs(succ - self.state.best_success) <= 1e-9 and e_s < self.state.best_energy_success_j)
+        if better:
+            self.state.best_success, self.state.best_energy_success_j, self.state.best_steps = succ, e_s, steps
+            (self.run_dir / "best").mkdir(exist_ok=True)
+            self.model.save(self.run_dir / "best" / "model.zip")
+            (self.run_dir / "best" / "eval.json").write_text(json.dumps({**m, "steps": steps}, indent=2))
+        self.bar.write(f"[eval] steps={steps} success={succ:.3f} energy_success={e_s:.1f} J"
+                       f" best={self.state.best_success:.3f}@{self.state.best_steps}")
+        self.state.steps, self.state.wall_clock_s = steps, self._wall()
+        self.state.save(self.run_dir / "state.json")
+        return m
+
+    def checkpoint(self, steps: int, snapshot: bool) -> None:
+        ck = self.run_dir / "checkpoints"
+        ck.mkdir(exist_ok=True)
+        self.model.save(ck / "last.zip")
+        self.model.save_replay_buffer(ck / "last_replay_buffer.pkl")
+        if snapshot:
+            self.model.save(ck / f"steps_{steps}.zip")
+        self.state.steps, self.state.wall_clock_s = steps, self._wall()
+        self.state.save(self.run_dir / "state.json")
+
+    def _on_training_end(self) -> None:
+        self.checkpoint(self.model.num_timesteps, snapshot=False)
+        self.bar.close()
+
+
+def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = False) -> RunState:
+    """Train (or resume) a run in ``run_dir`` until ``cfg.total_steps`` environment steps."""
+    run_dir = Path(run_dir)
+    torch.set_num_threads(cfg.torch_threads)
+    if resume:
+        saved = json.loads((run_dir / "config.json").read_text())
+        seed = saved["seed"]
+        cfg_saved = config_from_dict(saved["config"])
+        # a resumed run may only extend its step budget
+        cfg = cfg_saved if cfg.total_steps == cfg_saved.total_steps else \
+            config_from_dict({**saved["config"], "total_steps": cfg.total_steps})
+    else:
+        if (run_dir / "checkpoints" / "last.zip").exists():
+            raise FileExistsError(f"{run_dir} already holds a run; use --resume")
+        run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps({"seed": seed, "config": cfg.to_dict()}, indent=2))
+    state = RunState.load(run_dir / "state.json") if resume else RunState()
+    env = ReachVecEnv(cfg.n_envs, cfg.env, seed=seed + 17 * (state.steps // 1000 + 1))
+    if resume:
+        model = SAC.load(run_dir / "checkpoints" / "last.zip", env=env, device="cpu")
+        model.load_replay_buffer(run_dir / "checkpoints" / "last_replay_buffer.pkl")
+        state.steps = model.num_timesteps
+    else:
+        model = SAC(
+            "MlpPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+            learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau_soft,
+            gamma=cfg.gamma, train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
+            ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)},
+            seed=seed, device="cpu", verbose=0,
+        )
+    model.set_logger(configure(str(run_dir / "tb"), ["csv", "tensorboard"]))
+    remaining = cfg.total_steps - model.num_timesteps
+    if remaining > 0:
+        cb = TrainCallback(cfg, run_dir, state, cfg.total_steps)
+        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, log_interval=10)
+    if not (run_dir / "best" / "model.zip").exists():
+        TrainCallback(cfg, run_dir, state, cfg.total_steps).evaluate(model.num_timesteps)
+    return RunState.load(run_dir / "state.json")
