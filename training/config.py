@@ -34,6 +34,7 @@ class SACConfig:
     eval_episodes: int = 200                 # ours: n >= 200 held-out targets
     eval_seed: int = 1_000_003               # ours: held-out selection targets (never the report seed)
     torch_threads: int = 1                   # ours: one torch thread per run on the 2-core machine
+    zero_init_actor_mean: bool = False       # ours: start a residual actor at a_policy = 0 (mean head zeroed)
     env: ReachEnvConfig = field(default_factory=ReachEnvConfig)
 
     def to_dict(self) -> dict:

@@ -210,7 +210,9 @@ def evaluate(
 
         actor = load_actor(policy_path)
         controller = ActorBatchController(actor)
-        config = actor.env_config()
+        from training.export import env_config_from_card
+
+        config = env_config_from_card(actor.card)
     else:
         raise ValueError(f"unknown controller {controller_name!r}; choose minjerk or policy")
     metrics, _ = run_kinematic_episodes(controller, targets, config, arm, progress, seed)

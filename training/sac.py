@@ -167,6 +167,10 @@ def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = Fal
             ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)},
             seed=seed, device="cpu", verbose=0,
         )
+        if cfg.zero_init_actor_mean:
+            with torch.no_grad():  # deterministic residual starts at exactly 0
+                model.policy.actor.mu.weight.zero_()
+                model.policy.actor.mu.bias.zero_()
     model.set_logger(configure(str(run_dir / "tb"), ["csv", "tensorboard"]))
     remaining = cfg.total_steps - model.num_timesteps
     if remaining > 0:

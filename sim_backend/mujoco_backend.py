@@ -1,0 +1,266 @@
+"""MuJoCo backend: the arm's rigid-body dynamics under the joint drivers' PD law.
+
+Each control period ``dt_s`` (0.01 s) is ``n_substeps`` physics steps of the model's
+timestep (0.002 s in the embedded MJCF, so 5 substeps). In every substep the driver law
+
+    tau = kp (q_target - q) + kd (dq_cmd - dq) + tau_ff            (reference README)
+
+is evaluated at the *current substep* state (q, dq), clipped per joint to the actuator
+limits read from the model, written to ``data.ctrl`` and integrated with ``mj_step``.
+This mimics the real driver, which closes the PD loop faster than the 100 Hz policy.
+
+Passive joint properties are those of the MJCF, not set here: damping 0.05 N m s/rad,
+friction loss 0.1 N m (plausible, not identified) and rotor armature 0.003609725 /
+0.00425 kg m^2 (Menagerie G1); see the docstring of ``scripts/build_arm_mjcf.py``.
+
+The class implements ``policy_runtime.backend.Backend`` structurally (it does not import
+``policy_runtime``). Real-time-factor measurement lives in ``benchmarks/bench_mujoco.py``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from arm.model import JOINT_NAMES, N_JOINTS, embedded_model_path
+from sim_backend.types import (
+    CONTROL_PERIOD_S,
+    BackendClosedError,
+    BackendError,
+    ControlPeriodError,
+    JointState,
+    command_arrays,
+    joint_array,
+    within_range,
+)
+
+#: Relative tolerance on dt_s / timestep being an integer [-] (float rounding of 0.01/0.002).
+_SUBSTEP_RTOL = 1e-9
+
+
+class MujocoModelError(BackendError):
+    """The MJCF cannot drive the seven arm joints (missing joint or actuator, unsupported
+    transmission, unlimited torque).
+
+    Attributes:
+        path: model file.
+        reason: what is wrong.
+    """
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        self.path, self.reason = str(path), reason
+        super().__init__(f"{path}: {reason}")
+
+
+def substeps_per_period(dt_s: float, timestep_s: float) -> int:
+    """n with dt_s = n * timestep_s (n >= 1), else :class:`ControlPeriodError`."""
+    if not (np.isfinite(dt_s) and np.isfinite(timestep_s) and dt_s > 0 and timestep_s > 0):
+        raise ControlPeriodError(dt_s, timestep_s)
+    ratio = dt_s / timestep_s
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > _SUBSTEP_RTOL * ratio:
+        raise ControlPeriodError(dt_s, timestep_s)
+    return n
+
+
+def _interval(a: float, b: float) -> tuple[float, float]:
+    return (min(a, b), max(a, b))
+
+
+def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, joint_ids: np.ndarray,
+                           path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per arm joint: (tau_min_nm, tau_max_nm, gear) of its actuator.
+
+    The joint-torque interval is the intersection of ctrlrange x gear (when
+    ``ctrllimited``), forcerange x gear (when ``forcelimited``) and the joint's
+    ``actuatorfrcrange`` (when ``actfrclimited``): the torque MuJoCo can actually apply.
+    """
+    lo = np.full(len(actuator_ids), -np.inf)
+    hi = np.full(len(actuator_ids), np.inf)
+    gear = model.actuator_gear[actuator_ids, 0].astype(float)
+    for k, (a, j) in enumerate(zip(actuator_ids, joint_ids)):
+        if gear[k] == 0.0:
+            raise MujocoModelError(path, f"actuator {a} has zero gear")
+        intervals = []
+        if model.actuator_ctrllimited[a]:
+            intervals.append(_interval(*(model.actuator_ctrlrange[a] * gear[k])))
+        if model.actuator_forcelimited[a]:
+            intervals.append(_interval(*(model.actuator_forcerange[a] * gear[k])))
+        if model.jnt_actfrclimited[j]:
+            intervals.append(tuple(model.jnt_actfrcrange[j]))
+        for a_lo, a_hi in intervals:
+            lo[k], hi[k] = max(lo[k], a_lo), min(hi[k], a_hi)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
+        raise MujocoModelError(path, f"actuator torque limits must be finite and non-empty, got {lo} .. {hi}")
+    return lo, hi, gear
+
+
+class MujocoBackend:
+    """Lock-step MuJoCo simulation of the left arm under the PD driver law.
+
+    Args:
+        model_path: MJCF file; default: the embedded ``arm/models/g1_left_arm.xml``.
+        dt_s: control period [s]; default 0.01 s (paper sec:mdp). Must be an integer
+            multiple of the model timestep, else :class:`ControlPeriodError`.
+        q0_rad: initial configuration [rad], (7,); default: zeros.
+
+    Attributes (after each ``write_command``):
+        last_saturated: bool (7,): joint's PD torque was clipped in at least one substep.
+        last_saturation_fraction: fraction of the period's substeps in which any joint's
+            PD torque was clipped [-].
+        last_tau_applied_nm: torque applied in the last substep [N m], (7,).
+        tau_min_nm, tau_max_nm: per-joint applied-torque limits read from the model [N m].
+
+    ``read_state().tau_nm`` is the applied torque (``qfrc_actuator``) averaged over the
+    substeps of the last control period; zeros after :meth:`reset`. ``power_w`` is nan.
+    """
+
+    name = "mujoco"
+
+    def __init__(self, model_path: str | Path | None = None, dt_s: float = CONTROL_PERIOD_S,
+                 q0_rad: np.ndarray | None = None) -> None:
+        path = Path(model_path) if model_path is not None else embedded_model_path()
+        if not path.is_file():
+            raise MujocoModelError(path, "model file not found")
+        try:
+            self.model = mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as exc:  # MuJoCo reports XML/compile errors as ValueError
+            raise MujocoModelError(path, f"cannot compile: {exc}") from exc
+        self.model_path = path.resolve()
+        self.data = mujoco.MjData(self.model)
+        self.timestep_s = float(self.model.opt.timestep)
+        self.n_substeps = substeps_per_period(dt_s, self.timestep_s)
+        self.dt_s = float(dt_s)
+        self._map_joints_and_actuators(path)
+        self.tau_min_nm, self.tau_max_nm, self._gear = joint_torque_limits_nm(
+            self.model, self._act_ids, self._jnt_ids, path)
+        self._closed = False
+        self._steps = 0  # control periods simulated since construction [-]
+        self._seq = 0
+        self._sat_substeps = 0  # substeps with any clipped joint since the last reset [-]
+        self._substeps = 0  # substeps since the last reset [-]
+        self.reset(np.zeros(N_JOINTS) if q0_rad is None else q0_rad)
+
+    # ------------------------------------------------------------------ set-up
+    def _map_joints_and_actuators(self, path: Path) -> None:
+        m = self.model
+        jnt_ids = []
+        for name in JOINT_NAMES:
+            j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if j < 0:
+                raise MujocoModelError(path, f"no joint {name!r}")
+            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise MujocoModelError(path, f"joint {name!r} is not a hinge")
+            jnt_ids.append(j)
+        act_for_joint: dict[int, int] = {}
+        for a in range(m.nu):
+            if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+                continue
+            j = int(m.actuator_trnid[a, 0])
+            if j in act_for_joint:
+                raise MujocoModelError(path, f"joint {j} is driven by actuators {act_for_joint[j]} and {a}")
+            act_for_joint[j] = a
+        missing = [JOINT_NAMES[k] for k, j in enumerate(jnt_ids) if j not in act_for_joint]
+        if missing:
+            raise MujocoModelError(path, f"no joint actuator for {missing}")
+        self._jnt_ids = np.array(jnt_ids)
+        self._act_ids = np.array([act_for_joint[j] for j in jnt_ids])
+        self._qadr = m.jnt_qposadr[self._jnt_ids].copy()
+        self._dofadr = m.jnt_dofadr[self._jnt_ids].copy()
+        limited = m.jnt_limited[self._jnt_ids].astype(bool)
+        rng = m.jnt_range[self._jnt_ids]
+        self.q_min_rad = np.where(limited, rng[:, 0], -np.inf)
+        self.q_max_rad = np.where(limited, rng[:, 1], np.inf)
+
+    # ------------------------------------------------------------------ Protocol
+    def read_state(self) -> JointState:
+        """The latest sample (never blocks)."""
+        self._require_open("read_state")
+        return self._state
+
+    def write_command(self, command: object) -> None:
+        """Simulate one control period under ``command`` (any object with the five
+        ``JointCommand`` arrays).
+
+        Raises:
+            InvalidCommandError: a command array is missing, mis-shaped or non-finite
+                (nothing is stepped).
+            BackendClosedError: after :meth:`close`.
+        """
+        self._require_open("write_command")
+        q_t, dq_c, kp, kd, tau_ff = command_arrays(command)
+        m, d = self.model, self.data
+        qadr, dofadr, act = self._qadr, self._dofadr, self._act_ids
+        lo, hi, gear = self.tau_min_nm, self.tau_max_nm, self._gear
+        tau_sum = np.zeros(N_JOINTS)
+        saturated = np.zeros(N_JOINTS, dtype=bool)
+        n_sat = 0
+        for _ in range(self.n_substeps):
+            tau_pd = kp * (q_t - d.qpos[qadr]) + kd * (dq_c - d.qvel[dofadr]) + tau_ff
+            clipped = (tau_pd < lo) | (tau_pd > hi)
+            d.ctrl[act] = np.clip(tau_pd, lo, hi) / gear
+            mujoco.mj_step(m, d)
+            # qfrc_actuator is computed in this step's forward pass from the ctrl above
+            tau_applied = d.qfrc_actuator[dofadr]
+            tau_sum += tau_applied
+            saturated |= clipped
+            n_sat += bool(clipped.any())
+        self._steps += 1
+        self._substeps += self.n_substeps
+        self._sat_substeps += n_sat
+        self.last_saturated = saturated
+        self.last_saturation_fraction = n_sat / self.n_substeps
+        self.last_tau_applied_nm = tau_applied.copy()
+        self._publish(tau_sum / self.n_substeps)
+
+    def reset(self, q_rad: np.ndarray) -> None:
+        """Place the arm at rest at ``q_rad`` (within the model's joint ranges): qpos = q,
+        qvel = 0, ctrl = 0, then ``mj_forward``. Saturation counters restart; the clock
+        is not rewound; ``seq`` advances (the reset state is a new sample)."""
+        self._require_open("reset")
+        q = within_range("q_rad", joint_array("q_rad", q_rad), self.q_min_rad, self.q_max_rad)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        self.last_saturated = np.zeros(N_JOINTS, dtype=bool)
+        self.last_saturation_fraction = 0.0
+        self.last_tau_applied_nm = np.zeros(N_JOINTS)
+        self._sat_substeps = self._substeps = 0
+        self._publish(np.zeros(N_JOINTS))
+
+    def close(self) -> None:
+        """Release the backend; later calls raise :class:`BackendClosedError`. Idempotent."""
+        self._closed = True
+
+    # ------------------------------------------------------------------ extras
+    @property
+    def saturation_fraction(self) -> float:
+        """Fraction of substeps since the last reset in which any joint's PD torque was
+        clipped [-] (0 before the first step)."""
+        return self._sat_substeps / self._substeps if self._substeps else 0.0
+
+    def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
+        """World (pelvis) pose of a body at the current state: (p [m], R), (3,), (3, 3).
+
+        Runs ``mj_kinematics`` first: after ``mj_step`` the stored poses belong to the
+        state before the last integration.
+        """
+        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if b < 0:
+            raise MujocoModelError(self.model_path, f"no body {body!r}")
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.xpos[b].copy(), self.data.xmat[b].reshape(3, 3).copy()
+
+    # ------------------------------------------------------------------ helpers
+    def _publish(self, tau_nm: np.ndarray) -> None:
+        self._seq += 1
+        self._state = JointState(self.data.qpos[self._qadr].copy(), self.data.qvel[self._dofadr].copy(),
+                                 tau_nm, stamp_s=self._steps * self.dt_s, seq=self._seq)
+
+    def _require_open(self, operation: str) -> None:
+        if self._closed:
+            raise BackendClosedError(self.name, operation)

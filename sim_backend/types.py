@@ -1,0 +1,168 @@
+"""Plain data types shared by every backend and the control loop above them.
+
+Import direction: ``arm``/``power`` at the bottom, then ``safety``/``sim_backend``, then
+``policy_runtime``. These types live here (the lowest layer that needs them) and
+``policy_runtime.backend`` re-exports them next to its ``Backend`` Protocol, so a backend
+never imports the loop. Arrays are in the paper's joint order (``arm.JOINT_NAMES``).
+
+Backends accept *any* command object that has the five attributes of
+:class:`JointCommand` (``q_target_rad``, ``dq_cmd_rad_s``, ``kp_nm_per_rad``,
+``kd_nm_s_per_rad``, ``tau_ff_nm``), e.g. ``safety.PdCommand``; :func:`command_arrays`
+reads and validates them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Control period Delta t of the 100 Hz loop [s] (paper sec:mdp; policy_runtime.mdp.dt_s).
+CONTROL_PERIOD_S = 0.01
+#: Number of arm joints [-] (paper tab:joint_limits).
+N_JOINTS = 7
+#: Attribute names a command object must carry, in the order :func:`command_arrays` returns.
+COMMAND_FIELDS: tuple[str, ...] = ("q_target_rad", "dq_cmd_rad_s", "kp_nm_per_rad", "kd_nm_s_per_rad", "tau_ff_nm")
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Latest joint state of the arm.
+
+    Attributes:
+        q_rad: joint positions [rad], (7,).
+        dq_rad_s: joint velocities [rad/s], (7,).
+        tau_nm: joint torques [N m], (7,): measured (robot), applied torque averaged over
+            the control period (MuJoCo) or RNEA of the realised motion (kinematic backend).
+        stamp_s: time of the sample on the backend's clock [s] (robot: tick / 1000).
+        seq: sample counter; increases by at least 1 with every new sample.
+        power_w: measured electrical power [W] when the backend provides it, else nan.
+    """
+
+    q_rad: np.ndarray
+    dq_rad_s: np.ndarray
+    tau_nm: np.ndarray
+    stamp_s: float
+    seq: int
+    power_w: float = float("nan")
+
+
+@dataclass(frozen=True)
+class JointCommand:
+    """One command to the joint drivers (the motor law of the reference README):
+    tau = kp (q_target - q) + kd (dq_cmd - dq) + tau_ff, clipped to the actuator limits.
+
+    Attributes:
+        q_target_rad: position targets [rad], (7,).
+        dq_cmd_rad_s: velocity commands [rad/s], (7,).
+        kp_nm_per_rad: position gains [N m/rad], (7,).
+        kd_nm_s_per_rad: velocity gains [N m s/rad], (7,).
+        tau_ff_nm: feed-forward torques [N m], (7,).
+    """
+
+    q_target_rad: np.ndarray
+    dq_cmd_rad_s: np.ndarray
+    kp_nm_per_rad: np.ndarray
+    kd_nm_s_per_rad: np.ndarray
+    tau_ff_nm: np.ndarray
+
+    def predicted_torque_nm(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> np.ndarray:
+        """Torque the driver law produces at state (q, dq), before actuator clipping [N m]."""
+        return (self.kp_nm_per_rad * (self.q_target_rad - q_rad)
+                + self.kd_nm_s_per_rad * (self.dq_cmd_rad_s - dq_rad_s) + self.tau_ff_nm)
+
+    @staticmethod
+    def hold(q_rad: np.ndarray, kp_nm_per_rad: np.ndarray, kd_nm_s_per_rad: np.ndarray) -> "JointCommand":
+        """Hold position q with the given gains, zero velocity and feed-forward."""
+        z = np.zeros(7)
+        return JointCommand(np.asarray(q_rad, float).copy(), z, np.asarray(kp_nm_per_rad, float),
+                            np.asarray(kd_nm_s_per_rad, float), z.copy())
+
+
+class BackendError(RuntimeError):
+    """A backend cannot serve a request (not connected, closed, bad command)."""
+
+
+class BackendClosedError(BackendError):
+    """A call on a backend after :meth:`close`.
+
+    Attributes:
+        backend: the backend's ``name``.
+        operation: the refused method (``read_state``, ``write_command``, ``reset``).
+    """
+
+    def __init__(self, backend: str, operation: str) -> None:
+        self.backend, self.operation = backend, operation
+        super().__init__(f"{backend} backend is closed: {operation} refused")
+
+
+class InvalidCommandError(BackendError):
+    """A command (or reset configuration) is malformed; the backend did not step.
+
+    Attributes:
+        field: offending attribute, e.g. ``"kp_nm_per_rad"`` or ``"q_rad"`` for reset.
+        problem: ``"missing"``, ``"shape"``, ``"non_finite"`` or ``"out_of_range"``.
+        shape: shape received (``None`` when missing).
+        index: first offending joint index, when one applies, else ``None``.
+        value: offending value at ``index``, else ``None``.
+    """
+
+    def __init__(self, field: str, problem: str, shape: tuple | None = None,
+                 index: int | None = None, value: float | None = None, detail: str = "") -> None:
+        self.field, self.problem, self.shape, self.index, self.value = field, problem, shape, index, value
+        where = f" at joint {index} (= {value!r})" if index is not None else ""
+        super().__init__(f"invalid {field}: {problem}{where}" + (f"; {detail}" if detail else ""))
+
+
+class ControlPeriodError(BackendError):
+    """The control period is not a positive integer multiple of the model timestep.
+
+    Attributes:
+        dt_s: requested control period [s].
+        timestep_s: the model's physics timestep [s].
+    """
+
+    def __init__(self, dt_s: float, timestep_s: float) -> None:
+        self.dt_s, self.timestep_s = dt_s, timestep_s
+        super().__init__(f"control period {dt_s!r} s is not a positive integer multiple of the "
+                         f"model timestep {timestep_s!r} s")
+
+
+def joint_array(name: str, value: object, n_joints: int = N_JOINTS) -> np.ndarray:
+    """``value`` as a finite float array of shape (n_joints,), or :class:`InvalidCommandError`."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidCommandError(name, "shape", detail=f"not numeric: {exc}") from exc
+    if arr.shape != (n_joints,):
+        raise InvalidCommandError(name, "shape", shape=arr.shape, detail=f"expected ({n_joints},)")
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        i = int(bad[0])
+        raise InvalidCommandError(name, "non_finite", shape=arr.shape, index=i, value=float(arr[i]))
+    return arr
+
+
+def command_arrays(command: object, n_joints: int = N_JOINTS) -> tuple[np.ndarray, ...]:
+    """Validated (q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad, tau_ff_nm) of any
+    object carrying the :data:`COMMAND_FIELDS` attributes; each a finite (n_joints,) array.
+
+    Raises:
+        InvalidCommandError: an attribute is missing, has the wrong shape or is not finite.
+    """
+    out = []
+    for name in COMMAND_FIELDS:
+        if not hasattr(command, name):
+            raise InvalidCommandError(name, "missing", detail=f"{type(command).__name__} has no {name}")
+        out.append(joint_array(name, getattr(command, name), n_joints))
+    return tuple(out)
+
+
+def within_range(name: str, q_rad: np.ndarray, q_min_rad: np.ndarray, q_max_rad: np.ndarray) -> np.ndarray:
+    """``q_rad`` unchanged if q_min <= q <= q_max per joint, else :class:`InvalidCommandError`."""
+    bad = np.flatnonzero((q_rad < q_min_rad) | (q_rad > q_max_rad))
+    if bad.size:
+        i = int(bad[0])
+        raise InvalidCommandError(name, "out_of_range", shape=q_rad.shape, index=i, value=float(q_rad[i]),
+                                  detail=f"limits [{q_min_rad[i]:.4f}, {q_max_rad[i]:.4f}] rad")
+    return q_rad

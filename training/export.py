@@ -1,0 +1,91 @@
+"""Export a run's SAC actor as a torch-only artifact plus its card, and evaluate it."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+
+from arm import JOINT_NAMES, load_arm_model
+from policy_runtime.actor import CARD_FORMAT, MLPActor, card_path_for, load_actor, sha256_file
+from training.config import config_from_dict
+from training.env import ReachEnvConfig, build_specs
+
+
+def actor_state_dict(model: SAC) -> dict[str, torch.Tensor]:
+    """SB3 actor weights renamed for :class:`MLPActor` (latent_pi.*, mu.*)."""
+    sd = model.policy.actor.state_dict()
+    return {k: v.detach().clone().cpu() for k, v in sd.items() if k.startswith(("latent_pi.", "mu."))}
+
+
+def env_config_from_card(card: dict) -> ReachEnvConfig:
+    """The environment configuration an actor was trained with (from its card)."""
+    return config_from_dict({"seed": 0, **{"config": card["training"]["config"]}}["config"]).env
+
+
+def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, checkpoint: str = "best",
+               eval_episodes: int = 1000, eval_seed: int = 2026) -> dict:
+    """Write ``out`` (.pt) and its card; evaluate on ``eval_episodes`` targets from ``eval_seed``."""
+    run_dir, out = Path(run_dir), Path(out)
+    saved = json.loads((run_dir / "config.json").read_text())
+    cfg = config_from_dict(saved["config"])
+    state = json.loads((run_dir / "state.json").read_text()) if (run_dir / "state.json").exists() else {}
+    ck = {"best": run_dir / "best" / "model.zip", "last": run_dir / "checkpoints" / "last.zip"}.get(checkpoint, Path(checkpoint))
+    if not ck.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {ck}")
+    model = SAC.load(ck, device="cpu")
+    arm = load_arm_model()
+    obs_spec, act_spec = build_specs(arm, cfg.env)
+    sd = actor_state_dict(model)
+    net = MLPActor(obs_spec.dim, list(cfg.net_arch))
+    net.load_state_dict(sd)  # refuses a shape mismatch
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(sd, out)
+    best_eval = json.loads((run_dir / "best" / "eval.json").read_text()) if (run_dir / "best" / "eval.json").exists() else {}
+    card = {
+        "format": CARD_FORMAT,
+        "name": name or out.stem,
+        "created_unix_s": time.time(),
+        "weights_sha256": sha256_file(out),
+        "network": {"kind": "mlp_relu_tanh", "net_arch": list(cfg.net_arch), "obs_dim": obs_spec.dim, "act_dim": 7},
+        "observation": obs_spec.to_card(),
+        "action": act_spec.to_card(),
+        "joint_order": list(JOINT_NAMES),
+        "limits": {"q_min_rad": arm.q_min_rad.tolist(), "q_max_rad": arm.q_max_rad.tolist(),
+                   "dq_max_rad_s": arm.dq_max_rad_s.tolist(), "torque_limit_nm": arm.torque_limit_nm.tolist()},
+        "model_file_sha256": arm.source_sha256,
+        "training": {
+            "algorithm": "SAC (stable-baselines3)",
+            "config": cfg.to_dict(),
+            "seed": saved["seed"],
+            "checkpoint": checkpoint,
+            "checkpoint_steps": int(model.num_timesteps),
+            "run_steps": state.get("steps"),
+            "wall_clock_s": state.get("wall_clock_s"),
+            "selection": {"criterion": "held-out success rate, then energy on successes",
+                          "eval_seed": cfg.eval_seed, "episodes": cfg.eval_episodes,
+                          "success_rate": best_eval.get("success_rate"),
+                          "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")},
+        },
+    }
+    card_path_for(out).write_text(json.dumps(card, indent=2))
+    if eval_episodes > 0:
+        from training.evaluation import evaluate
+
+        m = evaluate("policy", eval_episodes, eval_seed, policy_path=out, progress=True)
+        card["evaluation"] = {k: m[k] for k in ("episodes", "seed", "success_rate", "energy_j", "energy_success_j",
+                                                "duration_s", "final_position_error_m",
+                                                "final_orientation_error_rad", "saturation_fraction",
+                                                "energy_terms_j")}
+        card_path_for(out).write_text(json.dumps(card, indent=2))
+    # round trip: the artifact reproduces the SB3 deterministic actions
+    actor = load_actor(out, arm)
+    obs = np.random.default_rng(0).normal(size=(64, obs_spec.dim)).astype(np.float32)
+    a_sb3, _ = model.predict(obs, deterministic=True)
+    if not np.allclose(actor.act(obs), a_sb3, atol=1e-5):
+        raise RuntimeError("exported actor does not reproduce the SB3 policy's deterministic actions")
+    return card
