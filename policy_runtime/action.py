@@ -8,6 +8,13 @@ Action modes (an actor's card names the one it was trained with):
 ``residual_attractor``: a = clip(a_base + s * a_policy, -1, 1), then ``incremental``.
     a_base is a critically damped joint-space attractor to the admission IK solution
     q_ik: the next velocity dq + dt (w^2 (q_ik - q) - 2 w dq), over dq_max.
+    (Measured: an additive residual has the authority to move the attractor's
+    equilibrium by s dq_max / (dt w^2) = 0.5 rad for s = 0.05, and SAC's early actor
+    updates used it to destroy success; kept for the ablation.)
+``attractor_gain``: the policy sets each joint's attractor frequency,
+    w_i = w0 exp(s a_i) (s = ln 2: w in [w0/2, 2 w0]), then ``incremental`` with the
+    attractor's next velocity. Every action converges to q_ik; the policy shapes speed,
+    timing and energy, not the goal.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ACTION_MODES = ("incremental", "residual_attractor")
+ACTION_MODES = ("incremental", "residual_attractor", "attractor_gain")
 
 
 @dataclass(frozen=True)
@@ -59,14 +66,15 @@ class ActionSpec:
             "dq_max_rad_s": self.dq_max_rad_s,
             "dt_s": self.dt_s,
         }
-        if self.mode == "residual_attractor":
+        if self.mode in ("residual_attractor", "attractor_gain"):
             d.update(attractor_omega_rad_s=self.attractor_omega_rad_s, residual_scale=self.residual_scale)
         return d
 
 
-def attractor_action(spec: ActionSpec, q_rad: np.ndarray, dq_rad_s: np.ndarray, q_goal_rad: np.ndarray) -> np.ndarray:
-    """Base action of ``residual_attractor``: critically damped step towards q_goal, in [-1, 1]."""
-    w = spec.attractor_omega_rad_s
+def attractor_action(spec: ActionSpec, q_rad: np.ndarray, dq_rad_s: np.ndarray, q_goal_rad: np.ndarray,
+                     omega_rad_s: np.ndarray | float | None = None) -> np.ndarray:
+    """Critically damped step towards q_goal with frequency w [rad/s] (default the spec's), in [-1, 1]."""
+    w = spec.attractor_omega_rad_s if omega_rad_s is None else omega_rad_s
     dq_next = dq_rad_s + spec.dt_s * (w * w * (q_goal_rad - q_rad) - 2.0 * w * dq_rad_s)
     return np.clip(dq_next / spec.dq_max_rad_s, -1.0, 1.0)
 
@@ -79,7 +87,10 @@ def effective_action(
     if spec.mode == "incremental":
         return a
     if q_goal_rad is None:
-        raise ValueError("residual_attractor needs the IK goal q_goal_rad")
+        raise ValueError(f"{spec.mode} needs the IK goal q_goal_rad")
+    if spec.mode == "attractor_gain":
+        omega = spec.attractor_omega_rad_s * np.exp(spec.residual_scale * a)
+        return attractor_action(spec, q_rad, dq_rad_s, q_goal_rad, omega)
     return np.clip(attractor_action(spec, q_rad, dq_rad_s, q_goal_rad) + spec.residual_scale * a, -1.0, 1.0)
 
 

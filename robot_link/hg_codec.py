@@ -36,6 +36,9 @@ from typing import Callable, TypeVar
 import crcmod
 import numpy as np
 
+_T = TypeVar("_T")
+_M = TypeVar("_M")
+
 # --------------------------------------------------------------------------------------
 # Protocol constants (reference README, "unitree_hg low-level protocol (G1)")
 # --------------------------------------------------------------------------------------
@@ -570,6 +573,18 @@ class ArmState:
 # --------------------------------------------------------------------------------------
 
 
+def _trusted(cls: type[_M], **values: object) -> _M:
+    """Instance of dataclass ``cls`` built without ``__post_init__`` validation.
+
+    Only for decoders: the values come from the wire layout, so shapes, dtypes and
+    ranges hold by construction; arrays must already be owned copies.
+    """
+    obj = object.__new__(cls)
+    for name, value in values.items():
+        object.__setattr__(obj, name, value)
+    return obj
+
+
 def _body(payload: object, body_size: int, what: str) -> np.ndarray:
     """Validated uint8 view of the CDR body of ``payload``.
 
@@ -652,17 +667,18 @@ def decode_low_cmd(payload: bytes, *, verify_crc: bool = True) -> LowCmd:
     raw = _body(payload, LOW_CMD_CDR_BODY_SIZE, "LowCmd_")
     b = raw.view(LOW_CMD_CDR_DTYPE)[0]
     m = b["motor_cmd"]
-    cmd = LowCmd(
+    cmd = _trusted(
+        LowCmd,
         mode_pr=int(b["mode_pr"]),
         mode_machine=int(b["mode_machine"]),
-        motor_mode=raw[LOW_CMD_CDR_MODE_OFFSETS],
-        q_rad=m["q"],
-        dq_rad_s=m["dq"],
-        tau_nm=m["tau"],
-        kp_nm_per_rad=m["kp"],
-        kd_nm_s_per_rad=m["kd"],
-        motor_reserve=m["reserve"],
-        reserve=b["reserve"],
+        motor_mode=raw[LOW_CMD_CDR_MODE_OFFSETS],  # fancy indexing copies
+        q_rad=m["q"].copy(),
+        dq_rad_s=m["dq"].copy(),
+        tau_nm=m["tau"].copy(),
+        kp_nm_per_rad=m["kp"].copy(),
+        kd_nm_s_per_rad=m["kd"].copy(),
+        motor_reserve=m["reserve"].copy(),
+        reserve=b["reserve"].copy(),
         crc=int(b["crc"]),
     )
     if verify_crc:
@@ -720,30 +736,32 @@ def decode_low_state(payload: bytes) -> LowState:
     b = raw.view(LOW_STATE_CDR_DTYPE)[0]
     imu = b["imu_state"]
     m = b["motor_state"]
-    return LowState(
-        version=b["version"],
+    return _trusted(
+        LowState,
+        version=b["version"].copy(),
         mode_pr=int(b["mode_pr"]),
         mode_machine=int(b["mode_machine"]),
         tick_ms=int(b["tick"]),
-        imu=ImuState(
-            quaternion_wxyz=imu["quaternion"],
-            gyroscope_rad_s=imu["gyroscope"],
-            accelerometer_m_s2=imu["accelerometer"],
-            rpy_rad=imu["rpy"],
+        imu=_trusted(
+            ImuState,
+            quaternion_wxyz=imu["quaternion"].copy(),
+            gyroscope_rad_s=imu["gyroscope"].copy(),
+            accelerometer_m_s2=imu["accelerometer"].copy(),
+            rpy_rad=imu["rpy"].copy(),
             temperature_c=int(imu["temperature"]),
         ),
-        motor_mode=raw[LOW_STATE_CDR_MODE_OFFSETS],
-        q_rad=m["q"],
-        dq_rad_s=m["dq"],
-        ddq_rad_s2=m["ddq"],
-        tau_est_nm=m["tau_est"],
-        motor_temperature_c=m["temperature"],
-        vol_v=m["vol"],
-        sensor=m["sensor"],
-        motorstate=m["motorstate"],
-        motor_reserve=m["reserve"],
-        wireless_remote=b["wireless_remote"],
-        reserve=b["reserve"],
+        motor_mode=raw[LOW_STATE_CDR_MODE_OFFSETS],  # fancy indexing copies
+        q_rad=m["q"].copy(),
+        dq_rad_s=m["dq"].copy(),
+        ddq_rad_s2=m["ddq"].copy(),
+        tau_est_nm=m["tau_est"].copy(),
+        motor_temperature_c=m["temperature"].copy(),
+        vol_v=m["vol"].copy(),
+        sensor=m["sensor"].copy(),
+        motorstate=m["motorstate"].copy(),
+        motor_reserve=m["reserve"].copy(),
+        wireless_remote=b["wireless_remote"].copy(),
+        reserve=b["reserve"].copy(),
         crc=int(b["crc"]),
     )
 
@@ -805,7 +823,6 @@ class CodecStats:
         return {"received": self.received, "malformed": self.malformed, "crc_errors": self.crc_errors}
 
 
-_T = TypeVar("_T")
 
 
 def _safe(decode: Callable[[bytes], _T], payload: bytes, stats: CodecStats) -> _T | None:

@@ -71,7 +71,7 @@ class JointVelocityTrip(JointTrip):
 
 class TorqueLimitTrip(JointTrip):
     """The predicted PD torque exceeds the limit and the command cannot be shaped into
-    it (kp = kd = 0 on that joint, so only tau_ff sets the torque); [N m]."""
+    it (kp and kd ~ 0 on that joint, so tau_ff sets the torque); ``value`` is tau_ff [N m]."""
 
     reason = "torque_limit"
     unit = "N m"
@@ -146,18 +146,21 @@ class MalformedArrayTrip(SafetyTrip):
     Attributes:
         array: name of the array.
         shape: shape received (``None`` when not numeric).
-        expected: expected shape.
+        expected: expected shape (``None``: any shape, but numeric).
     """
 
     reason = "malformed_array"
 
-    def __init__(self, array: str, shape: tuple | None, expected: tuple) -> None:
-        self.array, self.shape, self.expected = str(array), shape, tuple(expected)
-        super().__init__(f"{self.reason}: {array} has shape {shape}, expected {self.expected}")
+    def __init__(self, array: str, shape: tuple | None, expected: tuple | None) -> None:
+        self.array, self.shape = str(array), shape
+        self.expected = None if expected is None else tuple(expected)
+        got = "is not numeric" if shape is None else f"has shape {shape}"
+        want = "a numeric array" if expected is None else f"shape {self.expected}"
+        super().__init__(f"{self.reason}: {array} {got}, expected {want}")
 
     def details(self) -> dict:
         return {"array": self.array, "shape": None if self.shape is None else list(self.shape),
-                "expected": list(self.expected)}
+                "expected": None if self.expected is None else list(self.expected)}
 
 
 class SafetyConfigError(ValueError):

@@ -38,6 +38,10 @@ from sim_backend.types import (
 
 #: Relative tolerance on dt_s / timestep being an integer [-] (float rounding of 0.01/0.002).
 _SUBSTEP_RTOL = 1e-9
+#: A PD torque beyond its limit by at most this much is not counted as saturated [N m]:
+#: such a clip is float rounding, e.g. of a target shaped exactly onto the limit by
+#: ``safety.TorqueClamp`` (the torque is still clipped).
+SATURATION_TOL_NM = 1e-9
 
 
 class MujocoModelError(BackendError):
@@ -107,7 +111,8 @@ class MujocoBackend:
         q0_rad: initial configuration [rad], (7,); default: zeros.
 
     Attributes (after each ``write_command``):
-        last_saturated: bool (7,): joint's PD torque was clipped in at least one substep.
+        last_saturated: bool (7,): joint's PD torque was clipped (by more than
+            :data:`SATURATION_TOL_NM`) in at least one substep.
         last_saturation_fraction: fraction of the period's substeps in which any joint's
             PD torque was clipped [-].
         last_tau_applied_nm: torque applied in the last substep [N m], (7,).
@@ -199,7 +204,7 @@ class MujocoBackend:
         n_sat = 0
         for _ in range(self.n_substeps):
             tau_pd = kp * (q_t - d.qpos[qadr]) + kd * (dq_c - d.qvel[dofadr]) + tau_ff
-            clipped = (tau_pd < lo) | (tau_pd > hi)
+            clipped = (tau_pd < lo - SATURATION_TOL_NM) | (tau_pd > hi + SATURATION_TOL_NM)
             d.ctrl[act] = np.clip(tau_pd, lo, hi) / gear
             mujoco.mj_step(m, d)
             # qfrc_actuator is computed in this step's forward pass from the ctrl above

@@ -111,7 +111,8 @@ class InvalidCommandError(BackendError):
                  index: int | None = None, value: float | None = None, detail: str = "") -> None:
         self.field, self.problem, self.shape, self.index, self.value = field, problem, shape, index, value
         where = f" at joint {index} (= {value!r})" if index is not None else ""
-        super().__init__(f"invalid {field}: {problem}{where}" + (f"; {detail}" if detail else ""))
+        got = f" {shape}" if shape is not None and problem == "shape" else ""
+        super().__init__(f"invalid {field}: {problem}{got}{where}" + (f"; {detail}" if detail else ""))
 
 
 class ControlPeriodError(BackendError):

@@ -35,6 +35,7 @@ class SACConfig:
     eval_seed: int = 1_000_003               # ours: held-out selection targets (never the report seed)
     torch_threads: int = 1                   # ours: one torch thread per run on the 2-core machine
     zero_init_actor_mean: bool = False       # ours: start a residual actor at a_policy = 0 (mean head zeroed)
+    actor_log_std_init: float | None = None  # ours: initial log std of the actor (log-std head zeroed, bias set)
     env: ReachEnvConfig = field(default_factory=ReachEnvConfig)
 
     def to_dict(self) -> dict:

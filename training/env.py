@@ -61,7 +61,7 @@ class ReachEnvConfig:
 
     @property
     def needs_ik(self) -> bool:
-        return self.observation_layout == "ik28" or self.action_mode == "residual_attractor"
+        return self.observation_layout == "ik28" or self.action_mode in ("residual_attractor", "attractor_gain")
 
 
 def build_specs(arm: ArmModel, config: ReachEnvConfig) -> tuple[ObservationSpec, ActionSpec]:

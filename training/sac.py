@@ -171,6 +171,10 @@ def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = Fal
             with torch.no_grad():  # deterministic residual starts at exactly 0
                 model.policy.actor.mu.weight.zero_()
                 model.policy.actor.mu.bias.zero_()
+        if cfg.actor_log_std_init is not None:
+            with torch.no_grad():  # exploration noise starts small and state-independent
+                model.policy.actor.log_std.weight.zero_()
+                model.policy.actor.log_std.bias.fill_(cfg.actor_log_std_init)
     model.set_logger(configure(str(run_dir / "tb"), ["csv", "tensorboard"]))
     remaining = cfg.total_steps - model.num_timesteps
     if remaining > 0:

@@ -7,6 +7,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from arm import ArmModel
+from arm.ik import IKMode, IKOptions, solve_ik
+from safety.envelope import WorkspaceBox
+
+#: IK residual below which an envelope point counts as reachable [m] (paper sec:workspace: 2 cm).
+REACHABLE_RESIDUAL_M = 0.02
 
 #: Targets with ||p*|| <= this are redrawn [m] (sec:target_sampling).
 MIN_TARGET_NORM_M = 0.15
@@ -64,3 +69,29 @@ def sample_target_set(arm: ArmModel, n: int, seed: int) -> TargetSet:
     q, p, R = sample_joint_targets(arm, n, rng)
     q0 = sample_initial_states(arm, n, rng)
     return TargetSet(q, p, R, q0)
+
+
+def sample_envelope_targets(arm: ArmModel, n: int, seed: int, box: WorkspaceBox = WorkspaceBox(),
+                            max_draws: int = 100_000) -> tuple[TargetSet, np.ndarray]:
+    """The restricted task envelope (sec:workspace, sec:hardware protocol).
+
+    A point p* is drawn in the box with x >= 0.1 m; position IK (30 restarts) is solved from
+    the initial state; the point is kept only if the residual is < 2 cm, and its target
+    rotation is that of the IK solution. Returns (targets with q_goal = the IK solution,
+    IK position residuals [m]).
+    """
+    rng = np.random.default_rng(seed)
+    q0_all = sample_initial_states(arm, n, rng)
+    q_goal, p_t, R_t, res = [], [], [], []
+    draws = 0
+    while len(q_goal) < n:
+        if draws >= max_draws:
+            raise RuntimeError(f"only {len(q_goal)} reachable envelope points in {draws} draws; check the box")
+        draws += 1
+        p = box.sample(rng, 1)[0]
+        sol = solve_ik(arm, p, None, IKMode.POSITION, q_init_rad=q0_all[len(q_goal)], seed=int(rng.integers(2**31)),
+                       options=IKOptions(restarts=30))
+        if sol.position_residual_m < REACHABLE_RESIDUAL_M:
+            _, R = arm.fk(sol.q_rad)
+            q_goal.append(sol.q_rad); p_t.append(p); R_t.append(R); res.append(sol.position_residual_m)
+    return TargetSet(np.array(q_goal), np.array(p_t), np.array(R_t), q0_all), np.array(res)

@@ -1,0 +1,133 @@
+"""Controllers with one contract: joint state + EE pose + target -> (q_target, dq_cmd).
+
+``PolicyController`` runs the frozen actor (observation -> action -> eq:q_target,
+eq:dq_cmd) with the observation built by :func:`policy_runtime.observation.build_observation`,
+the same code the kinematic environment uses. ``MinJerkController`` tracks the joint-space
+minimum-jerk trajectory (app:minjerk) to the admission IK solution. Both are tracked by
+the same PD law downstream, and both pass through the same safety pipeline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from policy_runtime.action import action_to_command, effective_action
+from policy_runtime.actor import FrozenActor
+from policy_runtime.minjerk import MinJerkPlan, plan_min_jerk
+from policy_runtime.observation import build_observation
+
+
+@dataclass(frozen=True)
+class ReachTarget:
+    """A target pose in the pelvis frame.
+
+    Attributes:
+        p_target_m: position [m], (3,).
+        R_target: rotation (pelvis <- EE), (3, 3).
+        q_ik_rad: admission IK solution for the pose [rad], (7,), or None.
+    """
+
+    p_target_m: np.ndarray
+    R_target: np.ndarray
+    q_ik_rad: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class TickInput:
+    """What a controller sees at one tick.
+
+    Attributes:
+        q_rad, dq_rad_s: measured joint state [rad], [rad/s], (7,).
+        p_ee_m, R_ee: EE pose from FK of q [m], (3,), (3, 3).
+        e_o_rad: orientation error Log(R* R^T) [rad], (3,).
+        step_index: ticks since the trial started (0 at the first tick).
+    """
+
+    q_rad: np.ndarray
+    dq_rad_s: np.ndarray
+    p_ee_m: np.ndarray
+    R_ee: np.ndarray
+    e_o_rad: np.ndarray
+    step_index: int
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """Attributes: q_target_rad, dq_cmd_rad_s (7,); observation and action when a policy ran."""
+
+    q_target_rad: np.ndarray
+    dq_cmd_rad_s: np.ndarray
+    observation: np.ndarray | None = None
+    action: np.ndarray | None = None
+
+
+class Controller(Protocol):
+    name: str
+
+    def start(self, tick: TickInput, target: ReachTarget) -> None: ...
+
+    def act(self, tick: TickInput) -> ControlOutput: ...
+
+
+class ControllerInputError(ValueError):
+    """A controller cannot run for this target (e.g. no IK solution where one is needed)."""
+
+
+class PolicyController:
+    """The frozen actor behind eq:q_target / eq:dq_cmd."""
+
+    name = "policy"
+
+    def __init__(self, actor: FrozenActor) -> None:
+        self.actor = actor
+        self.needs_ik = actor.obs_spec.layout == "ik28" or actor.act_spec.mode in ("residual_attractor", "attractor_gain")
+        self.target: ReachTarget | None = None
+
+    def start(self, tick: TickInput, target: ReachTarget) -> None:
+        if self.needs_ik and target.q_ik_rad is None:
+            raise ControllerInputError(f"actor {self.actor.name} needs the admission IK solution")
+        self.target = target
+
+    def act(self, tick: TickInput) -> ControlOutput:
+        t = self.target
+        q_ik = None if t.q_ik_rad is None else t.q_ik_rad[None]
+        obs = build_observation(self.actor.obs_spec, tick.q_rad[None], tick.dq_rad_s[None], tick.p_ee_m[None],
+                                tick.R_ee[None], t.p_target_m[None], t.R_target[None],
+                                np.array([tick.step_index]), q_ik, tick.e_o_rad[None])[0]
+        a = self.actor.act(obs)
+        spec = self.actor.act_spec
+        a_eff = effective_action(spec, a, tick.q_rad, tick.dq_rad_s, t.q_ik_rad)
+        q_tgt, dq_cmd = action_to_command(spec, a_eff, tick.q_rad, tick.dq_rad_s)
+        return ControlOutput(q_tgt, dq_cmd, obs, a)
+
+
+class MinJerkController:
+    """Tracks q(t) of the min-jerk plan from the start state to the IK solution.
+
+    At tick k it commands q_target = q((k+1) dt) and dq_cmd = dq/dt((k+1) dt).
+    """
+
+    name = "minjerk"
+
+    def __init__(self, dq_max_rad_s: float, dt_s: float) -> None:
+        self.dq_max_rad_s, self.dt_s = dq_max_rad_s, dt_s
+        self.plan: MinJerkPlan | None = None
+
+    def start(self, tick: TickInput, target: ReachTarget) -> None:
+        if target.q_ik_rad is None:
+            raise ControllerInputError("min-jerk needs the admission IK solution as its goal")
+        self.plan = plan_min_jerk(tick.q_rad, target.q_ik_rad, self.dq_max_rad_s)
+
+    @property
+    def planned_duration_s(self) -> float:
+        return float(self.plan.duration_s[0])
+
+    def act(self, tick: TickInput) -> ControlOutput:
+        t = (tick.step_index + 1) * self.dt_s
+        return ControlOutput(self.plan.position(t)[0], self.plan.velocity(t)[0])
+
+
+CONTROLLER_NAMES = ("policy", "minjerk")

@@ -1,0 +1,221 @@
+"""The safety pipeline run every tick on every backend, and the fault latch.
+
+Usage in a control loop (sketch)::
+
+    try:
+        safety.check_state(now_s, s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm)
+        safety.check_observation(obs); safety.check_action(action)
+        shaped = safety.shape_command(s.q_rad, s.dq_rad_s, q_t, dq_c, kp, kd, tau_ff)
+        backend.write_command(shaped.command)
+    except SafetyTrip as trip:
+        latch.latch_trip(trip, now_s)
+    if latch.active:
+        backend.write_command(safe_stop_command(s.q_rad, s.dq_rad_s))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from arm.model import ArmModel
+from safety.clamp import PdCommand, TorqueClamp
+from safety.events import MalformedArrayTrip, NegativeGainTrip, SafetyTrip
+from safety.guards import (
+    JOINT_LIMIT_MARGIN_RAD,
+    JOINT_VELOCITY_LIMIT_RAD_S,
+    STALE_STATE_MAX_AGE_S,
+    FiniteGuard,
+    JointLimitWatchdog,
+    JointVelocityWatchdog,
+    StaleStateWatchdog,
+    joint_vector,
+)
+
+
+class ShapedCommand(NamedTuple):
+    """Output of :meth:`SafetyPipeline.shape_command`.
+
+    Attributes:
+        command: the command to send (targets shaped, gains and feed-forward unchanged).
+        clamped: bool (n,): the joint's target was shaped by the torque clamp.
+    """
+
+    command: PdCommand
+    clamped: np.ndarray
+
+
+class SafetyPipeline:
+    """The guards in a fixed order; every check raises the first :class:`SafetyTrip`.
+
+    :meth:`check_state` order: array shapes (``malformed_array``), finite values
+    (``non_finite``), stale state (``stale_state``), joint limits (``joint_limit``), joint
+    speed (``joint_velocity``). Non-finite values are caught first because nan compares
+    false and would slip through the limit checks.
+
+    :meth:`shape_command` order: shapes, finite values of state and command, gains >= 0
+    (``negative_gain``), torque clamp; a joint the clamp cannot shape (kp, kd ~ 0 with
+    |tau_ff| above the limit) raises ``torque_limit``.
+
+    Args:
+        joint_limit, joint_velocity, stale, clamp: the configured guards.
+        finite: the finite-value guard; default a new :class:`FiniteGuard`.
+    """
+
+    def __init__(self, joint_limit: JointLimitWatchdog, joint_velocity: JointVelocityWatchdog,
+                 stale: StaleStateWatchdog, clamp: TorqueClamp, finite: FiniteGuard | None = None) -> None:
+        self.joint_limit, self.joint_velocity, self.stale, self.clamp = joint_limit, joint_velocity, stale, clamp
+        self.finite = finite if finite is not None else FiniteGuard()
+        self.joint_names = clamp.joint_names
+        self.n_joints = len(self.joint_names)
+
+    @classmethod
+    def for_arm(cls, arm: ArmModel, margin_rad: float = JOINT_LIMIT_MARGIN_RAD,
+                velocity_limit_rad_s: float | np.ndarray = JOINT_VELOCITY_LIMIT_RAD_S,
+                max_age_s: float = STALE_STATE_MAX_AGE_S, torque_limit_nm: np.ndarray | None = None) -> "SafetyPipeline":
+        """The pipeline with the arm's joint and torque limits and the documented defaults
+        (``safety.guards`` constants)."""
+        names = tuple(arm.joint_names)
+        return cls(
+            JointLimitWatchdog(arm.q_min_rad, arm.q_max_rad, margin_rad, names),
+            JointVelocityWatchdog(velocity_limit_rad_s, names),
+            StaleStateWatchdog(max_age_s),
+            TorqueClamp(arm.torque_limit_nm if torque_limit_nm is None else torque_limit_nm, names),
+        )
+
+    def reset(self) -> None:
+        """Forget per-run state (the stale watchdog's last sample), e.g. after a backend reset."""
+        self.stale.reset()
+
+    # ------------------------------------------------------------------ checks
+    def _vectors(self, named: Mapping[str, object]) -> dict[str, np.ndarray]:
+        out = {}
+        for name, value in named.items():
+            arr = joint_vector(name, value, self.n_joints)
+            if isinstance(arr, MalformedArrayTrip):
+                raise arr
+            out[name] = arr
+        trip = self.finite.check(out)
+        if trip is not None:
+            raise trip
+        return out
+
+    def check_state(self, now_s: float, q_rad: np.ndarray, dq_rad_s: np.ndarray, seq: int, stamp_s: float,
+                    tau_nm: np.ndarray | None = None) -> None:
+        """Check one state sample at loop time ``now_s`` [s]; raises the first trip.
+
+        Args:
+            now_s: loop clock [s] (monotonic).
+            q_rad, dq_rad_s: joint positions [rad] and velocities [rad/s], (n,).
+            seq, stamp_s: the sample's sequence number and backend stamp [s].
+            tau_nm: measured/applied torques [N m], (n,); only checked for finiteness.
+        """
+        named = {"q_rad": q_rad, "dq_rad_s": dq_rad_s}
+        if tau_nm is not None:
+            named["tau_nm"] = tau_nm
+        v = self._vectors(named)
+        for trip in (self.stale.check(now_s, seq, stamp_s), self.joint_limit.check(v["q_rad"]),
+                     self.joint_velocity.check(v["dq_rad_s"])):
+            if trip is not None:
+                raise trip
+
+    def check_observation(self, observation: np.ndarray) -> None:
+        """Raise :class:`NonFiniteTrip` (array ``"observation"``) on a nan/inf entry."""
+        self._raise(self.finite.check({"observation": observation}))
+
+    def check_action(self, action: np.ndarray) -> None:
+        """Raise :class:`NonFiniteTrip` (array ``"action"``) on a nan/inf entry."""
+        self._raise(self.finite.check({"action": action}))
+
+    def shape_command(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, q_target_rad: np.ndarray,
+                      dq_cmd_rad_s: np.ndarray, kp_nm_per_rad: np.ndarray, kd_nm_s_per_rad: np.ndarray,
+                      tau_ff_nm: np.ndarray) -> ShapedCommand:
+        """Validate a PD command at state (q, dq) and shape its targets so the predicted
+        torque is within the clamp's limits (see ``safety.clamp``); raises the first trip.
+
+        All arguments are (n,) arrays: q [rad], dq [rad/s], q_target [rad], dq_cmd [rad/s],
+        kp [N m/rad], kd [N m s/rad], tau_ff [N m].
+        """
+        v = self._vectors({"q_rad": q_rad, "dq_rad_s": dq_rad_s, "q_target_rad": q_target_rad,
+                           "dq_cmd_rad_s": dq_cmd_rad_s, "kp_nm_per_rad": kp_nm_per_rad,
+                           "kd_nm_s_per_rad": kd_nm_s_per_rad, "tau_ff_nm": tau_ff_nm})
+        for gain in ("kp_nm_per_rad", "kd_nm_s_per_rad"):
+            neg = np.flatnonzero(v[gain] < 0)
+            if neg.size:
+                i = int(neg[0])
+                raise NegativeGainTrip(i, self.joint_names[i], gain, v[gain][i])
+        result = self.clamp.shape(v["q_rad"], v["dq_rad_s"], v["q_target_rad"], v["dq_cmd_rad_s"],
+                                  v["kp_nm_per_rad"], v["kd_nm_s_per_rad"], v["tau_ff_nm"])
+        self._raise(self.clamp.trip_for(result, v["tau_ff_nm"]))
+        command = PdCommand(result.q_target_rad, result.dq_cmd_rad_s, v["kp_nm_per_rad"].copy(),
+                            v["kd_nm_s_per_rad"].copy(), v["tau_ff_nm"].copy())
+        return ShapedCommand(command, result.clamped)
+
+    @staticmethod
+    def _raise(trip: SafetyTrip | None) -> None:
+        if trip is not None:
+            raise trip
+
+
+@dataclass(frozen=True)
+class LatchedFault:
+    """A latched fault.
+
+    Attributes:
+        reason: snake_case reason (a trip's ``reason``, or e.g. ``"backend_error"``).
+        details: structured values (a trip's ``to_dict()``).
+        latched_at_s: loop time of the latch [s] (nan when not given).
+        trip: the trip object, when the fault is one.
+    """
+
+    reason: str
+    details: dict = field(default_factory=dict)
+    latched_at_s: float = float("nan")
+    trip: SafetyTrip | None = None
+
+
+class FaultLatch:
+    """Holds the *first* fault until an explicit :meth:`reset`; later faults while latched
+    are only counted (the first cause is what an operator needs)."""
+
+    def __init__(self) -> None:
+        self._fault: LatchedFault | None = None
+        self.count = 0  # faults reported since the latch was last clear [-]
+
+    @property
+    def active(self) -> bool:
+        return self._fault is not None
+
+    @property
+    def fault(self) -> LatchedFault | None:
+        return self._fault
+
+    @property
+    def reason(self) -> str | None:
+        return None if self._fault is None else self._fault.reason
+
+    @property
+    def details(self) -> dict | None:
+        return None if self._fault is None else dict(self._fault.details)
+
+    def latch(self, reason: str, details: Mapping | None = None, now_s: float = float("nan")) -> None:
+        """Latch a fault by reason and details (e.g. a backend error); no-op but counted
+        when already latched."""
+        self.count += 1
+        if self._fault is None:
+            self._fault = LatchedFault(str(reason), dict(details or {}), float(now_s))
+
+    def latch_trip(self, trip: SafetyTrip, now_s: float = float("nan")) -> None:
+        """Latch a :class:`SafetyTrip` (reason and ``to_dict()`` as details)."""
+        self.count += 1
+        if self._fault is None:
+            self._fault = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
+
+    def reset(self) -> LatchedFault | None:
+        """Clear the latch (operator action); returns the fault that was latched."""
+        fault, self._fault, self.count = self._fault, None, 0
+        return fault
+
