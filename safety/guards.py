@@ -30,11 +30,12 @@ from safety.events import (
 #: arm is really outside its commanded envelope (collision, lost control), not noise.
 JOINT_LIMIT_MARGIN_RAD = 0.05
 
-#: Joint-speed trip limit [rad/s] (chosen, not identified): 1.6 x the commanded speed limit
-#: DQ_MAX_RAD_S = 2.5 rad/s (paper tab:joint_limits). Commands are clipped to 2.5 rad/s;
-#: the extra 1.5 rad/s absorbs PD tracking overshoot and velocity-estimate noise, so a
-#: measured |dq| above 4.0 rad/s means the arm is not following its commands.
-JOINT_VELOCITY_LIMIT_RAD_S = 1.6 * DQ_MAX_RAD_S
+#: Joint-speed trip limit [rad/s] (chosen): commands are clipped to DQ_MAX_RAD_S = 2.5 rad/s
+#: (paper tab:joint_limits), but the soft deployment PD (k_p 50, k_d 1.5) lets measured
+#: speeds overshoot: the paper's 30 successful hardware trials peaked at 8.79 rad/s
+#: (tab:hw_perjoint, |dq| max) and our MuJoCo model reaches ~5 rad/s on the shoulder. A trip
+#: at 12 rad/s (4.8 x the command limit) means the arm is not following its commands.
+JOINT_VELOCITY_LIMIT_RAD_S = 12.0
 
 #: Stale-state limit [s]: 3 control periods of the 100 Hz loop (paper sec:mdp, dt 0.01 s).
 #: Missing one or two samples is tolerated (jitter); a third means the state link is gone.
@@ -126,7 +127,7 @@ class JointVelocityWatchdog:
 
     Args:
         limit_rad_s: trip speed [rad/s], scalar or (n,); default
-            :data:`JOINT_VELOCITY_LIMIT_RAD_S` (4.0 rad/s, see there why).
+            :data:`JOINT_VELOCITY_LIMIT_RAD_S` (12 rad/s, see there why).
         joint_names: names reported in the trip; default ``arm.JOINT_NAMES``.
 
     Of several joints too fast, the one with the largest |dq| / limit is reported.

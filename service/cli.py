@@ -108,6 +108,32 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep_gains(args: argparse.Namespace) -> int:
+    from training.validation import sweep_gains
+
+    r = sweep_gains(tuple(args.kp), args.episodes, args.seed, args.policy, args.out)
+    for row in r["rows"]:
+        print(f"kp={row['kp']:6.1f} kd={row['kd']:5.2f}  kin={row['kinematic_success_pct']:5.1f}%  "
+              f"dyn={row['dynamic_success_pct']:5.1f}%  sat(act)={row['action_saturation_pct']:5.1f}%  "
+              f"sat(motor)={row['actuator_saturation_pct']:5.1f}%  E={row['energy_j']:7.1f} J  "
+              f"ori={row['orientation_error_deg']:5.1f} deg")
+    print(f"wrote {args.out}/kp_sweep.json and kp_sweep.png")
+    return 0
+
+
+def _cmd_reachability(args: argparse.Namespace) -> int:
+    from training.validation import reachability
+
+    r = reachability(args.points, args.seed, tuple(args.screening), args.policy, out_dir=args.out)
+    print(f"reachable within 2 cm: {r['reachable']}/{r['n_points']} ({r['reachable_pct']:.1f} %); misses: "
+          f"median {r['miss_median_m']:.3f} m, p90 {r['miss_p90_m']:.3f} m, max {r['miss_max_m']:.3f} m")
+    for s in r["screening"]:
+        print(f"envelope screening n={s['n']}: success {s['success_pct']:.1f} %, pos err median "
+              f"{s['position_error_cm_median']:.2f} cm, ori err median {s['orientation_error_deg_median']:.2f} deg")
+    print(f"wrote {args.out}/reachability.json and reachability.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="g1reach", description="Energy-aware reaching for the Unitree G1 left arm")
     sub = p.add_subparsers(dest="command", required=True)
@@ -147,6 +173,21 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--eval-episodes", type=int, default=1000)
     ex.add_argument("--eval-seed", type=int, default=2026, help="report seed (never a training/selection seed)")
     ex.set_defaults(func=_cmd_export)
+    sg = sub.add_parser("sweep-gains", help="MuJoCo PD-gain sweep (paper tab:kp_sweep)")
+    sg.add_argument("--kp", type=float, nargs="+", default=[30.0, 50.0, 100.0, 400.0], help="k_p values [N m/rad]; k_d = k_p/20")
+    sg.add_argument("--episodes", type=int, default=100)
+    sg.add_argument("--seed", type=int, default=0)
+    sg.add_argument("--policy", default=None)
+    sg.add_argument("--out", default="results/kp_sweep")
+    sg.set_defaults(func=_cmd_sweep_gains)
+
+    rc = sub.add_parser("reachability", help="workspace reachability and envelope screening (paper tab:reachability)")
+    rc.add_argument("--points", type=int, default=80)
+    rc.add_argument("--screening", type=int, nargs="*", default=[20, 200], help="envelope screening sizes")
+    rc.add_argument("--seed", type=int, default=0)
+    rc.add_argument("--policy", default=None)
+    rc.add_argument("--out", default="results/reachability")
+    rc.set_defaults(func=_cmd_reachability)
     return p
 
 

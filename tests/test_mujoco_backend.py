@@ -236,7 +236,7 @@ def test_kinematic_backend_reproduces_perfect_tracker(arm):
 def test_same_safety_pipeline_runs_on_each_backend(make, arm):
     """A reach to centre + 0.3 rad, the target ramped at 1 rad/s. (Ramped at the full
     2.5 rad/s, kp 50 / kd 1.5 is under-damped on the shoulder in MuJoCo: it overshoots to
-    ~4.8 rad/s and the 4 rad/s velocity watchdog rightly trips.)"""
+    ~4.8 rad/s.)"""
     backend = make()
     safety = SafetyPipeline.for_arm(arm)
     goal = arm.q_centre_rad + 0.3

@@ -94,14 +94,14 @@ def test_joint_limit_watchdog_rejects_bad_config(arm):
 # ------------------------------------------------------------------- velocity
 def test_joint_velocity_watchdog(arm):
     wd = JointVelocityWatchdog()
-    assert np.all(wd.limit_rad_s == 4.0) and np.all(wd.limit_rad_s > DQ_MAX_RAD_S)
+    assert np.all(wd.limit_rad_s == 12.0) and np.all(wd.limit_rad_s > 8.79)  # paper tab:hw_perjoint max
     assert wd.check(np.full(N, DQ_MAX_RAD_S)) is None
-    assert wd.check(np.full(N, -4.0)) is None
+    assert wd.check(np.full(N, -12.0)) is None
     dq = np.zeros(N)
-    dq[5] = -4.5
+    dq[5] = -12.5
     trip = wd.check(dq)
     assert isinstance(trip, JointVelocityTrip) and trip.reason == "joint_velocity"
-    assert (trip.joint_index, trip.joint, trip.value, trip.limit) == (5, JOINT_NAMES[5], -4.5, 4.0)
+    assert (trip.joint_index, trip.joint, trip.value, trip.limit) == (5, JOINT_NAMES[5], -12.5, 12.0)
     json.dumps(trip.to_dict())
 
 
@@ -242,7 +242,7 @@ def test_pipeline_check_state_nominal_and_order(arm, pipeline):
     far = q.copy()
     far[2] = arm.q_max_rad[2] + 0.2
     fast = np.zeros(N)
-    fast[4] = 9.0
+    fast[4] = 13.0
     with pytest.raises(JointLimitTrip):  # limits before velocity
         pipeline.check_state(0.03, far, fast, 4, 0.03)
     with pytest.raises(JointVelocityTrip) as exc:
