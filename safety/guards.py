@@ -40,6 +40,8 @@ JOINT_VELOCITY_LIMIT_RAD_S = 12.0
 #: Stale-state limit [s]: 3 control periods of the 100 Hz loop (paper sec:mdp, dt 0.01 s).
 #: Missing one or two samples is tolerated (jitter); a third means the state link is gone.
 STALE_STATE_MAX_AGE_S = 0.030
+#: Float tolerance of the stale-state comparison [s] (1 ns, far below any loop period).
+STALE_AGE_TOLERANCE_S = 1e-9
 
 
 def joint_vector(name: str, value: object, n_joints: int) -> np.ndarray | MalformedArrayTrip:
@@ -181,6 +183,7 @@ class StaleStateWatchdog:
             self._last_seq, self._last_new_s = int(seq), float(now_s)
             return None
         age_s = float(now_s) - self._last_new_s
-        if age_s > self.max_age_s:
+        # "no new state within 30 ms" trips at 30 ms; 1 ns absorbs float error of k * dt sums
+        if age_s >= self.max_age_s - STALE_AGE_TOLERANCE_S:
             return StaleStateTrip(age_s, self.max_age_s, seq, stamp_s)
         return None

@@ -115,6 +115,10 @@ def test_stale_state_watchdog():
     assert wd.check(t0 + 0.010, 19, 0.19) is None
     assert wd.check(t0 + 0.029, 19, 0.19) is None
     trip = wd.check(t0 + 0.031, 19, 0.19)
+    assert StaleStateWatchdog().check(0.0, 1, 0.0) is None
+    edge = StaleStateWatchdog()
+    edge.check(0.0, 1, 0.0)
+    assert edge.check(0.01 + 0.01 + 0.01, 1, 0.0) is not None  # exactly 30 ms (float sum) trips
     assert isinstance(trip, StaleStateTrip) and trip.reason == "stale_state"
     assert trip.age_s == pytest.approx(0.031) and trip.limit_s == 0.030 and trip.seq == 19
     assert wd.check(t0 + 0.040, 20, 0.20) is None  # a new sample clears it

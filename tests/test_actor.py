@@ -1,0 +1,106 @@
+"""Training companion -> export -> torch-only runtime: the contract between them."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from policy_runtime.actor import PolicyCardError, load_actor
+from policy_runtime.backend import JointState
+from policy_runtime.controllers import PolicyController, ReachTarget, TickInput
+from training.config import load_config
+from training.env import BatchedReachEnv
+from training.export import env_config_from_card, export_run
+from training.sac import train
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A few hundred SAC steps in CI, exported: the real pipeline at toy scale."""
+    d = tmp_path_factory.mktemp("run")
+    cfg = load_config(None, total_steps=600, learning_starts=200, eval_every_steps=400,
+                      checkpoint_every_steps=400, eval_episodes=10, gradient_steps=1, batch_size=64)
+    state = train(cfg, d / "run", seed=3)
+    assert state.steps >= 600
+    out = d / "models" / "tiny.pt"
+    card = export_run(d / "run", out, eval_episodes=10, eval_seed=99)
+    return d / "run", out, card
+
+
+def test_training_writes_checkpoints_logs_and_resumes(exported):
+    run, _, _ = exported
+    for rel in ("config.json", "state.json", "progress.csv", "checkpoints/last.zip",
+                "checkpoints/last_replay_buffer.pkl", "best/model.zip"):
+        assert (run / rel).exists(), rel
+    cfg = load_config(None, total_steps=800, learning_starts=200, eval_every_steps=400,
+                      checkpoint_every_steps=400, eval_episodes=10, gradient_steps=1, batch_size=64)
+    state = train(cfg, run, resume=True)
+    assert state.steps >= 800
+    from stable_baselines3 import SAC
+
+    m = SAC.load(run / "checkpoints" / "last.zip")
+    m.load_replay_buffer(run / "checkpoints" / "last_replay_buffer.pkl")
+    assert m.replay_buffer.size() * m.replay_buffer.n_envs >= 800  # the buffer came back with the run
+
+
+def test_exported_actor_reproduces_sb3_actions(exported):
+    run, out, card = exported
+    from stable_baselines3 import SAC
+
+    model = SAC.load(run / "best" / "model.zip")
+    actor = load_actor(out)
+    obs = np.random.default_rng(1).normal(size=(100, actor.obs_spec.dim)).astype(np.float32)
+    expected, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(actor.act(obs), expected, atol=1e-6)
+    np.testing.assert_allclose(actor.act(obs[0]), expected[0], atol=1e-6)
+
+
+def test_card_contents(exported):
+    _, out, card = exported
+    for key in ("observation", "action", "joint_order", "limits", "training", "evaluation", "weights_sha256"):
+        assert key in card
+    assert card["action"]["dq_step_max_rad"] == pytest.approx(2.5 / 15.0)
+    assert card["training"]["config"]["learning_rate"] == 3e-4
+    assert card["evaluation"]["episodes"] == 10 and card["evaluation"]["seed"] == 99
+
+
+def _mutated(out, tmp_path, mutate):
+    pt = tmp_path / "m.pt"
+    shutil.copy(out, pt)
+    card = json.loads(out.with_suffix(".json").read_text())
+    mutate(card)
+    pt.with_suffix(".json").write_text(json.dumps(card))
+    return pt
+
+
+@pytest.mark.parametrize("field,mutate", [
+    ("limits.q_min_rad", lambda c: c["limits"]["q_min_rad"].__setitem__(0, -3.0)),
+    ("joint_order", lambda c: c["joint_order"].reverse()),
+    ("weights_sha256", lambda c: c.__setitem__("weights_sha256", "0" * 64)),
+    ("action.dq_step_max_rad", lambda c: c["action"].__setitem__("kp_per_s", 10.0)),
+    ("observation.q_range_rad", lambda c: c["observation"]["q_range_rad"].__setitem__(2, 1.0)),
+])
+def test_card_check_rejects_a_mismatch(exported, tmp_path, field, mutate):
+    _, out, _ = exported
+    with pytest.raises(PolicyCardError) as exc:
+        load_actor(_mutated(out, tmp_path, mutate))
+    assert exc.value.field == field
+
+
+def test_runtime_observation_is_the_environments(exported, arm):
+    """The loop's PolicyController builds exactly the env's observation (one implementation)."""
+    _, out, _ = exported
+    actor = load_actor(out)
+    env = BatchedReachEnv(1, env_config_from_card(actor.card), seed=5)
+    obs_env = env.reset()
+    ctrl = PolicyController(actor)
+    ctrl.start(None, ReachTarget(env.p_target[0], env.R_target[0], env.q_ik[0]))
+    for k in range(20):
+        p, R = arm.fk(env.q[0])
+        from arm.kinematics import orientation_error
+
+        tick = TickInput(env.q[0].copy(), env.dq[0].copy(), p, R, orientation_error(env.R_target[0], R), k)
+        out_rt = ctrl.act(tick)
+        np.testing.assert_allclose(out_rt.observation, obs_env[0], atol=1e-6)
+        obs_env = env.step(actor.act(obs_env)).obs
