@@ -14,7 +14,12 @@ Action modes (an actor's card names the one it was trained with):
 ``attractor_gain``: the policy sets each joint's attractor frequency,
     w_i = w0 exp(s a_i) (s = ln 2: w in [w0/2, 2 w0]), then ``incremental`` with the
     attractor's next velocity. Every action converges to q_ik; the policy shapes speed,
-    timing and energy, not the goal.
+    timing and energy, not the goal. On a real (tracking) robot the attractor integrates
+    its own reference state (:func:`attractor_reference_step`) and the drivers track it;
+    under the kinematic perfect tracker the reference *is* the measured state, so
+    training and deployment run the same function. (Feeding the measured velocity back
+    through q_tgt = q + a Dq_max instead gives the PD a torque k_p/15 dq along the motion:
+    negative damping, measured unstable in MuJoCo at k_p = 50.)
 """
 
 from __future__ import annotations
@@ -107,3 +112,16 @@ def action_to_command(spec: ActionSpec, a: np.ndarray, q_rad: np.ndarray, dq_rad
     dq_des = spec.kp_per_s * (q_tgt - q_rad) - spec.kd * dq_rad_s
     dq_cmd = np.clip(dq_des, -spec.dq_max_rad_s, spec.dq_max_rad_s)
     return q_tgt, dq_cmd
+
+
+def attractor_reference_step(spec: ActionSpec, q_ref_rad: np.ndarray, dq_ref_rad_s: np.ndarray,
+                             q_goal_rad: np.ndarray, a_policy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the ``attractor_gain`` reference: (q_ref, dq_ref) -> next (q_ref, dq_ref).
+
+    dq_next = clip(dq + dt (w^2 (q_goal - q) - 2 w dq), +-dq_max), w = w0 exp(s a);
+    q_next = clip(q + dq_next dt, q_min, q_max); dq_next is then the realised (q_next - q)/dt.
+    """
+    a = effective_action(spec, a_policy, q_ref_rad, dq_ref_rad_s, q_goal_rad)
+    _, dq_cmd = action_to_command(spec, a, q_ref_rad, dq_ref_rad_s)
+    q_next = np.clip(q_ref_rad + dq_cmd * spec.dt_s, spec.q_min_rad, spec.q_max_rad)
+    return q_next, (q_next - q_ref_rad) / spec.dt_s

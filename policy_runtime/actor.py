@@ -24,7 +24,7 @@ from policy_runtime.mdp import PAPER_MDP
 from policy_runtime.observation import ObservationSpec
 
 #: Artifact shipped as the default policy (the best on held-out targets, see its card).
-DEFAULT_POLICY_NAME = "g1reach_residual_ik"
+DEFAULT_POLICY_NAME = "g1reach_attractor_gain"
 #: The paper-faithful actor (21-dim observation of eq:state, incremental action).
 PAPER_POLICY_NAME = "paper21_sac"
 CARD_FORMAT = "g1reach.actor-card/1"

@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from policy_runtime.action import action_to_command, effective_action
+from policy_runtime.action import action_to_command, attractor_reference_step, effective_action
 from policy_runtime.actor import FrozenActor
 from policy_runtime.minjerk import MinJerkPlan, plan_min_jerk
 from policy_runtime.observation import build_observation
@@ -90,6 +90,8 @@ class PolicyController:
         if self.needs_ik and target.q_ik_rad is None:
             raise ControllerInputError(f"actor {self.actor.name} needs the admission IK solution")
         self.target = target
+        if tick is not None:  # the attractor reference starts at the measured state
+            self.q_ref, self.dq_ref = tick.q_rad.copy(), tick.dq_rad_s.copy()
 
     def act(self, tick: TickInput) -> ControlOutput:
         t = self.target
@@ -99,6 +101,9 @@ class PolicyController:
                                 np.array([tick.step_index]), q_ik, tick.e_o_rad[None])[0]
         a = self.actor.act(obs)
         spec = self.actor.act_spec
+        if spec.mode == "attractor_gain":
+            self.q_ref, self.dq_ref = attractor_reference_step(spec, self.q_ref, self.dq_ref, t.q_ik_rad, a)
+            return ControlOutput(self.q_ref.copy(), self.dq_ref.copy(), obs, a)
         a_eff = effective_action(spec, a, tick.q_rad, tick.dq_rad_s, t.q_ik_rad)
         q_tgt, dq_cmd = action_to_command(spec, a_eff, tick.q_rad, tick.dq_rad_s)
         return ControlOutput(q_tgt, dq_cmd, obs, a)

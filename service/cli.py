@@ -24,7 +24,8 @@ def _print_metrics(metrics: list[dict]) -> None:
     from rich.table import Table
 
     console = Console()
-    t = Table(title=f"Kinematic evaluation, n = {metrics[0]['episodes']}, seed {metrics[0]['seed']}")
+    t = Table(title=f"{metrics[0].get('backend', 'kinematic')} evaluation, n = {metrics[0]['episodes']}, "
+                    f"seed {metrics[0]['seed']}, targets {metrics[0].get('targets', 'joint')}")
     t.add_column("Metric")
     for m in metrics:
         t.add_column(m["controller"], justify="right")
@@ -45,6 +46,9 @@ def _print_metrics(metrics: list[dict]) -> None:
         ("Final ori. error (deg)", lambda m: pm(m["final_orientation_error_rad"], 57.29577951308232, "{:.2f}")),
         ("MSJ (rad^2 s^-6)", lambda m: f"{m['msj_rad2_s6']:.3g}"),
         ("Action saturation (% steps)", lambda m: f"{100 * m['saturation_fraction']:.1f}"),
+        ("Actuator saturation (% substeps)", lambda m: f"{100 * m['actuator_saturation_fraction']:.1f}"
+         if m.get("actuator_saturation_fraction") is not None else "-"),
+        ("Torque clamp (% ticks)", lambda m: f"{100 * m['clamp_fraction']:.1f}" if "clamp_fraction" in m else "-"),
     ]
     for name, fn in rows:
         t.add_row(name, *[fn(m) for m in metrics])
@@ -76,10 +80,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from training.dynamics_eval import evaluate_dynamics
 
         runs = [evaluate_dynamics(args.controller, args.episodes, args.seed, args.policy, args.targets,
-                                  kp=args.kp, kd=args.kd)]
+                                  kp=args.kp, kd=args.kd, gravity_feedforward=args.gravity_ff)]
         if args.compare:
             runs.append(evaluate_dynamics(args.compare, args.episodes, args.seed, args.policy, args.targets,
-                                          kp=args.kp, kd=args.kd))
+                                          kp=args.kp, kd=args.kd, gravity_feedforward=args.gravity_ff))
     _print_metrics(runs)
     if args.json:
         from training.evaluation import write_json
@@ -134,6 +138,12 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from service.server import serve
+
+    return serve(args.config, backend=args.backend, host=args.host, port=args.port)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="g1reach", description="Energy-aware reaching for the Unitree G1 left arm")
     sub = p.add_subparsers(dest="command", required=True)
@@ -153,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--kp", type=float, default=50.0, help="MuJoCo PD gain k_p [N m/rad] (paper: 50)")
     ev.add_argument("--kd", type=float, default=1.5, help="MuJoCo PD gain k_d [N m s/rad] (paper: 1.5)")
+    ev.add_argument("--gravity-ff", action="store_true", help="MuJoCo: add the model gravity torque as feed-forward")
     ev.add_argument("--json", default=None, help="write the metrics as JSON here")
     ev.set_defaults(func=_cmd_eval)
 
@@ -173,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--eval-episodes", type=int, default=1000)
     ex.add_argument("--eval-seed", type=int, default=2026, help="report seed (never a training/selection seed)")
     ex.set_defaults(func=_cmd_export)
+    sv = sub.add_parser("serve", help="run the reach service (HTTP API, trials, telemetry)")
+    sv.add_argument("--backend", choices=["mujoco", "kinematic", "zenoh"], default=None)
+    sv.add_argument("--host", default=None)
+    sv.add_argument("--port", type=int, default=None)
+    sv.add_argument("--config", default=None, help="TOML settings file (G1REACH_* environment variables override it)")
+    sv.set_defaults(func=_cmd_serve)
+
     sg = sub.add_parser("sweep-gains", help="MuJoCo PD-gain sweep (paper tab:kp_sweep)")
     sg.add_argument("--kp", type=float, nargs="+", default=[30.0, 50.0, 100.0, 400.0], help="k_p values [N m/rad]; k_d = k_p/20")
     sg.add_argument("--episodes", type=int, default=100)

@@ -17,6 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# BackendError is defined in the bottom layer so that robot_link's backend can raise it
+# (robot_link may not import sim_backend); re-exported here unchanged.
+from robot_link.errors import BackendError
+
 #: Control period Delta t of the 100 Hz loop [s] (paper sec:mdp; policy_runtime.mdp.dt_s).
 CONTROL_PERIOD_S = 0.01
 #: Number of arm joints [-] (paper tab:joint_limits).
@@ -77,10 +81,6 @@ class JointCommand:
         z = np.zeros(7)
         return JointCommand(np.asarray(q_rad, float).copy(), z, np.asarray(kp_nm_per_rad, float),
                             np.asarray(kd_nm_s_per_rad, float), z.copy())
-
-
-class BackendError(RuntimeError):
-    """A backend cannot serve a request (not connected, closed, bad command)."""
 
 
 class BackendClosedError(BackendError):

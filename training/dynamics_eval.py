@@ -46,7 +46,8 @@ def make_backend(name: str):
 
 def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: str = "mujoco",
                       policy_path: str | Path | None = None, kp: float = 50.0, kd: float = 1.5,
-                      arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True) -> dict:
+                      arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
+                      gravity_feedforward: bool = False) -> dict:
     """One loop trial per target; returns the metrics dict.
 
     ``oracle_goal``: for joint-space targets, min-jerk aims at the sampled q* (the paper's
@@ -55,7 +56,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     arm = arm or load_arm_model()
     backend = make_backend(backend_name)
     loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm),
-                       LoopConfig(kp_nm_per_rad=kp, kd_nm_s_per_rad=kd), SimulatedClock())
+                       LoopConfig(kp_nm_per_rad=kp, kd_nm_s_per_rad=kd, gravity_feedforward=gravity_feedforward),
+                       SimulatedClock())
     if controller_name == "policy":
         from policy_runtime.actor import load_actor
 
@@ -96,6 +98,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     total = sum(terms.values())
     metrics = {
         "controller": controller_name, "backend": backend_name, "episodes": n, "kp": kp, "kd": kd,
+        "gravity_feedforward": gravity_feedforward,
         "success_rate": float(succ.mean()),
         "energy_j": _stats(energy), "energy_success_j": _stats(energy[succ]),
         "duration_s": _stats(steps * dt), "steps": _stats(steps),
@@ -126,11 +129,12 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
 
 def evaluate_dynamics(controller_name: str, episodes: int, seed: int, policy_path: str | Path | None = None,
                       targets_kind: str = "joint", kp: float = 50.0, kd: float = 1.5, backend: str = "mujoco",
-                      progress: bool = True) -> dict:
+                      progress: bool = True, gravity_feedforward: bool = False) -> dict:
     """``g1reach eval --backend mujoco``: targets from ``seed``, PD gains kp [N m/rad], kd [N m s/rad]."""
     arm = load_arm_model()
     targets, ik_res = make_targets(arm, targets_kind, episodes, seed)
-    m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress)
+    m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress,
+                          gravity_feedforward=gravity_feedforward)
     m.update(seed=seed, targets=targets_kind)
     if ik_res is not None:
         m["ik_residual_m"] = _stats(ik_res)

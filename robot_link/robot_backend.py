@@ -1,0 +1,645 @@
+"""The G1 left arm over Zenoh (zenoh-bridge-dds): a backend for the 100 Hz control loop.
+
+:class:`ZenohRobotBackend` implements ``policy_runtime.backend.Backend`` structurally
+(``robot_link`` is the bottom layer and imports neither ``sim_backend`` nor
+``policy_runtime``; :class:`RobotJointState` has exactly the fields of
+``sim_backend.types.JointState`` and every error is a ``BackendError``, whose class
+lives in :mod:`robot_link.errors` and is re-exported by ``sim_backend.types``).
+
+State path: ``rt/lowstate`` (LowState_, ~500 Hz) is decoded in the Zenoh callback with
+the fast path :func:`hg_codec.decode_arm_state`; only the latest sample is kept.
+Freshness comes from the robot's ``tick`` [ms]: a sample whose tick differs from the
+previous one is a *new* sample and increments :attr:`RobotJointState.seq` (a counter of
+distinct ticks, monotonic across robot restarts, unlike the tick itself); a repeated
+tick is a duplicate and is ignored. ``stamp_s = tick / 1000``. Malformed payloads are
+counted and dropped; nothing raises into the Zenoh thread or the loop.
+
+Command path: :meth:`ZenohRobotBackend.write_command` encodes a LowCmd_ for motors
+15..21 (all other motors zero with kp = kd = 0), ``mode_machine`` copied from the latest
+state, and publishes it on ``rt/arm_sdk`` (blend weight in ``motor_cmd[29].q``) or on
+``rt/lowcmd`` (built-in controller released on the robot). Non-blocking (congestion
+control DROP). With ``stamp_command_seq`` the command's sequence number (1, 2, ...) is
+written to ``LowCmd_.reserve[0]`` (covered by the CRC, unused by the robot), so commands
+can be traced end to end (``benchmarks/bench_robot_link.py``).
+
+arm_sdk blend: the weight starts at 0. :meth:`ZenohRobotBackend.ramp_in` publishes hold
+commands every ``dt_s`` while the weight rises linearly 0 -> 1; :meth:`ramp_out` does
+1 -> 0. :meth:`write_command` then sends weight 1 and refuses (``ArmSdkNotEngagedError``)
+while the weight is below 1, so the loop cannot silently command a robot that ignores it.
+A state outage (a new sample arriving more than ``outage_s`` after the previous one,
+e.g. the robot or the bridge restarted) counts in ``outages`` and drops the weight
+to 0: the robot's built-in controller may have taken over, so the arm must be ramped in
+again rather than snatched back at full weight.
+
+Session: configured explicitly with :func:`robot_link.transport.build_config` (mode,
+listen/connect endpoints, multicast scouting off); defaults are loopback only, and a
+wildcard listen address (all interfaces) is refused.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from robot_link import hg_codec as hg
+from robot_link.errors import BackendError
+from robot_link.transport import BytesPublisher, LinkConfig, LinkConfigError, SessionOpenError, open_session
+
+# --------------------------------------------------------------------------------------
+# Constants
+# --------------------------------------------------------------------------------------
+
+#: Zenoh's default port is 7447 (zenoh docs); loopback: nothing leaves the machine.
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Command topics by short name (reference README: rt/arm_sdk blends into the built-in
+#: controller, rt/lowcmd needs it released).
+COMMAND_TOPICS: dict[str, str] = {"arm_sdk": hg.TOPIC_ARM_SDK, "lowcmd": hg.TOPIC_LOWCMD}
+#: MotorCmd_.mode of an enabled motor (Unitree SDK2 G1 examples: 1 = enable, 0 = disable).
+MOTOR_MODE_ENABLE = 1
+#: Control period of the 100 Hz loop [s] (paper sec:mdp).
+CONTROL_PERIOD_S = 0.01
+#: Age beyond which the latest sample counts as stale [s]: 3 control periods, the value of
+#: ``safety.guards.STALE_STATE_MAX_AGE_S`` (not imported: safety is a layer above).
+STALE_LIMIT_S = 0.030
+#: A gap in the state stream this long is an outage (robot, bridge or link restarted) after
+#: which the arm_sdk weight must be ramped in again [s] (chosen: 10 control periods, well
+#: above scheduling jitter, far below a restart).
+OUTAGE_S = 0.100
+#: arm_sdk weight ramp duration [s] (chosen: slow enough that the hand-over from the
+#: built-in controller is smooth, short enough not to delay a trial).
+ARM_SDK_RAMP_S = 1.0
+#: Hold gains used during the arm_sdk ramps: the paper's deployment gains
+#: (sec:mujoco_validation, k_p 50 N m/rad, k_d 1.5 N m s/rad; policy_runtime.loop).
+HOLD_KP_NM_PER_RAD = 50.0
+HOLD_KD_NM_S_PER_RAD = 1.5
+#: reset(q) accepts a measured q this close to the request, per joint [rad] (chosen: the
+#: joint-limit watchdog margin of safety.guards, 0.05 rad; larger gaps need a motion).
+RESET_TOLERANCE_RAD = 0.05
+#: Wildcard addresses that would listen on every interface (refused for the robot link).
+_WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
+
+_N_ARM = len(hg.LEFT_ARM_MOTOR_INDICES)
+_COMMAND_FIELDS = ("q_target_rad", "dq_cmd_rad_s", "kp_nm_per_rad", "kd_nm_s_per_rad", "tau_ff_nm")
+
+
+# --------------------------------------------------------------------------------------
+# Errors (all BackendError: the control loop catches them and latches backend_error)
+# --------------------------------------------------------------------------------------
+
+
+class RobotLinkError(BackendError):
+    """Base class of the robot backend's errors."""
+
+
+class LinkUnavailableError(RobotLinkError):
+    """The Zenoh session cannot be opened.
+
+    Attributes:
+        endpoints: the connect endpoints tried; cause: zenoh's error text.
+    """
+
+    def __init__(self, endpoints: tuple[str, ...], cause: str) -> None:
+        self.endpoints, self.cause = endpoints, cause
+        super().__init__(f"robot link unavailable (connect {list(endpoints)}): {cause}")
+
+
+class NoStateError(RobotLinkError):
+    """No (fresh) LowState has been received.
+
+    Attributes:
+        waited_s: how long was waited [s] (0 for a non-blocking read).
+        received: valid samples received so far; malformed: malformed payloads so far.
+        age_s: age of the latest sample [s], nan when none was ever received.
+    """
+
+    def __init__(self, waited_s: float, received: int, malformed: int, age_s: float = float("nan")) -> None:
+        self.waited_s, self.received, self.malformed, self.age_s = waited_s, received, malformed, age_s
+        what = "no lowstate ever received" if math.isnan(age_s) else f"latest lowstate is {age_s * 1e3:.1f} ms old"
+        super().__init__(f"{what} (waited {waited_s:.3f} s; {received} valid, {malformed} malformed payloads)")
+
+
+class StaleStateError(RobotLinkError):
+    """The latest state is older than the stale limit where a fresh one is required.
+
+    Attributes:
+        age_s: age of the latest sample [s]; limit_s: the stale limit [s].
+    """
+
+    def __init__(self, age_s: float, limit_s: float) -> None:
+        self.age_s, self.limit_s = age_s, limit_s
+        super().__init__(f"latest lowstate is {age_s * 1e3:.1f} ms old (limit {limit_s * 1e3:.1f} ms)")
+
+
+class RobotCommandError(RobotLinkError, ValueError):
+    """A command (or a reset configuration) is malformed; nothing was published.
+
+    Attributes:
+        field: offending attribute; problem: ``missing``, ``shape``, ``non_finite`` or
+        ``negative``; index, value: first offending joint and its value (or None).
+    """
+
+    def __init__(self, field: str, problem: str, index: int | None = None, value: object = None) -> None:
+        self.field, self.problem, self.index, self.value = field, problem, index, value
+        where = f" at joint {index} (= {value!r})" if index is not None else (f" ({value!r})" if value is not None else "")
+        super().__init__(f"invalid {field}: {problem}{where}")
+
+
+class ArmSdkNotEngagedError(RobotLinkError):
+    """``write_command`` on ``rt/arm_sdk`` while the blend weight is below 1 (before
+    :meth:`ZenohRobotBackend.ramp_in` or after :meth:`ZenohRobotBackend.ramp_out`).
+
+    Attributes:
+        weight: the current blend weight [1].
+    """
+
+    def __init__(self, weight: float) -> None:
+        self.weight = weight
+        super().__init__(f"arm_sdk blend weight is {weight:.3f}, not 1: call ramp_in() before write_command()")
+
+
+class ResetRefusedError(RobotLinkError):
+    """``reset(q)`` on the robot, whose measured q is not within the tolerance of q.
+
+    Attributes:
+        requested_rad, measured_rad: (7,) joint positions [rad].
+        joint: index of the joint with the largest gap; error_rad: that gap [rad];
+        tolerance_rad: the accepted gap [rad].
+    """
+
+    def __init__(self, requested_rad: np.ndarray, measured_rad: np.ndarray, joint: int, error_rad: float,
+                 tolerance_rad: float) -> None:
+        self.requested_rad, self.measured_rad = requested_rad, measured_rad
+        self.joint, self.error_rad, self.tolerance_rad = joint, error_rad, tolerance_rad
+        super().__init__(f"cannot teleport the robot: joint {joint} is {error_rad:.4f} rad from the requested "
+                         f"reset pose (tolerance {tolerance_rad:.4f} rad); move it there first")
+
+
+class RobotLinkClosedError(RobotLinkError):
+    """A call after :meth:`ZenohRobotBackend.close`.
+
+    Attributes:
+        operation: the refused method.
+    """
+
+    def __init__(self, operation: str) -> None:
+        self.operation = operation
+        super().__init__(f"robot backend is closed: {operation} refused")
+
+
+# --------------------------------------------------------------------------------------
+# Data types
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobotJointState:
+    """Latest joint state of the arm; the fields of ``sim_backend.types.JointState``.
+
+    Attributes:
+        q_rad, dq_rad_s: measured joint positions [rad] and velocities [rad/s], (7,).
+        tau_nm: estimated joint torques (MotorState_.tau_est) [N m], (7,).
+        stamp_s: robot time of the sample, tick / 1000 [s].
+        seq: number of distinct ticks received by this backend (+1 per new sample).
+        power_w: measured electrical power [W]; nan (LowState_ carries none).
+    """
+
+    q_rad: np.ndarray
+    dq_rad_s: np.ndarray
+    tau_nm: np.ndarray
+    stamp_s: float
+    seq: int
+    power_w: float = float("nan")
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise LinkConfigError(name, value, "must be a finite number > 0")
+
+
+@dataclass(frozen=True)
+class RobotLinkConfig:
+    """Settings of :class:`ZenohRobotBackend`.
+
+    Attributes:
+        mode: Zenoh session mode, "peer" or "client".
+        listen_endpoints: locators to listen on (a given interface address; wildcard
+            addresses such as 0.0.0.0 are refused); default none.
+        connect_endpoints: locators to connect to, e.g. the bridge on the robot PC;
+            default :data:`DEFAULT_ENDPOINT` (loopback).
+        key_prefix: zenoh-bridge-dds partition or ``--scope`` prefixed to every topic
+            (``P/rt/lowstate``), or None.
+        command_topic: "arm_sdk" (default, blended) or "lowcmd" (built-in released).
+        stale_limit_s: a sample older than this counts as stale [s] (stats, ramps,
+            :meth:`ZenohRobotBackend.wait_for_state`); default :data:`STALE_LIMIT_S`.
+        outage_s: a gap in the state stream this long resets the arm_sdk weight to 0 [s];
+            default :data:`OUTAGE_S`.
+        arm_sdk_ramp_s: default ramp duration [s]; default :data:`ARM_SDK_RAMP_S`.
+        motor_mode: MotorCmd_.mode of the arm motors; default :data:`MOTOR_MODE_ENABLE`.
+        dt_s: control period [s]; also the period of the ramp's hold commands.
+        hold_kp_nm_per_rad, hold_kd_nm_s_per_rad: gains of the ramp's hold commands.
+        reset_tolerance_rad: accepted gap of :meth:`ZenohRobotBackend.reset` [rad].
+        stamp_command_seq: write the command sequence number to LowCmd_.reserve[0].
+        connect_timeout_ms: per-attempt connect timeout (None: zenoh's default).
+    """
+
+    mode: str = "peer"
+    listen_endpoints: tuple[str, ...] = ()
+    connect_endpoints: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    key_prefix: str | None = None
+    command_topic: str = "arm_sdk"
+    stale_limit_s: float = STALE_LIMIT_S
+    outage_s: float = OUTAGE_S
+    arm_sdk_ramp_s: float = ARM_SDK_RAMP_S
+    motor_mode: int = MOTOR_MODE_ENABLE
+    dt_s: float = CONTROL_PERIOD_S
+    hold_kp_nm_per_rad: float = HOLD_KP_NM_PER_RAD
+    hold_kd_nm_s_per_rad: float = HOLD_KD_NM_S_PER_RAD
+    reset_tolerance_rad: float = RESET_TOLERANCE_RAD
+    stamp_command_seq: bool = True
+    connect_timeout_ms: int | None = None
+    _link: LinkConfig = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        link = LinkConfig(mode=self.mode, listen_endpoints=self.listen_endpoints,
+                          connect_endpoints=self.connect_endpoints, connect_timeout_ms=self.connect_timeout_ms)
+        object.__setattr__(self, "listen_endpoints", link.listen_endpoints)
+        object.__setattr__(self, "connect_endpoints", link.connect_endpoints)
+        object.__setattr__(self, "_link", link)
+        for locator in link.listen_endpoints:
+            host = locator.partition("/")[2].rpartition(":")[0]
+            if host in _WILDCARD_HOSTS:
+                raise LinkConfigError("listen_endpoints", locator, "listen on a given interface address, not all interfaces")
+        if self.command_topic not in COMMAND_TOPICS:
+            raise LinkConfigError("command_topic", self.command_topic, f"must be one of {tuple(COMMAND_TOPICS)}")
+        if self.key_prefix is not None:
+            try:
+                hg.key_expr(hg.TOPIC_LOWSTATE, scope=self.key_prefix)
+            except hg.KeyExprError as exc:
+                raise LinkConfigError("key_prefix", self.key_prefix, str(exc)) from exc
+        for name in ("stale_limit_s", "outage_s", "dt_s", "reset_tolerance_rad"):
+            _positive(name, getattr(self, name))
+        if not (math.isfinite(self.arm_sdk_ramp_s) and self.arm_sdk_ramp_s >= 0):
+            raise LinkConfigError("arm_sdk_ramp_s", self.arm_sdk_ramp_s, "must be a finite number >= 0")
+        for name in ("hold_kp_nm_per_rad", "hold_kd_nm_s_per_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise LinkConfigError(name, value, "must be a finite gain >= 0")
+        if not (isinstance(self.motor_mode, int) and 0 <= self.motor_mode <= 255):
+            raise LinkConfigError("motor_mode", self.motor_mode, "must be an integer in [0, 255] (uint8)")
+
+    @property
+    def link(self) -> LinkConfig:
+        """The transport settings (multicast and gossip scouting off)."""
+        return self._link
+
+    def key(self, topic: str) -> str:
+        """Zenoh key of DDS topic ``topic`` under :attr:`key_prefix`."""
+        return hg.key_expr(topic, scope=self.key_prefix)
+
+    @property
+    def command_key(self) -> str:
+        """Zenoh key the commands are published on."""
+        return self.key(COMMAND_TOPICS[self.command_topic])
+
+
+def _joint_array(name: str, value: object) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise RobotCommandError(name, "shape", value=type(value).__name__) from None
+    if arr.shape != (_N_ARM,):
+        raise RobotCommandError(name, "shape", value=arr.shape)
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        raise RobotCommandError(name, "non_finite", int(bad[0]), float(arr[bad[0]]))
+    return arr
+
+
+def command_arrays(command: object) -> tuple[np.ndarray, ...]:
+    """(q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad, tau_ff_nm) of any
+    object carrying these attributes, each a finite (7,) float array, gains >= 0.
+
+    Raises:
+        RobotCommandError: a missing, mis-shaped, non-finite or (gain) negative field.
+    """
+    out = []
+    for name in _COMMAND_FIELDS:
+        if not hasattr(command, name):
+            raise RobotCommandError(name, "missing", value=type(command).__name__)
+        out.append(_joint_array(name, getattr(command, name)))
+    for name, arr in zip(_COMMAND_FIELDS[2:4], out[2:4]):
+        neg = np.flatnonzero(arr < 0)
+        if neg.size:
+            raise RobotCommandError(name, "negative", int(neg[0]), float(arr[neg[0]]))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------------------
+# Backend
+# --------------------------------------------------------------------------------------
+
+
+class ZenohRobotBackend:
+    """The robot behind zenoh-bridge-dds as a control-loop backend.
+
+    Args:
+        config: link settings (default: peer, connect tcp/127.0.0.1:7447, arm_sdk).
+
+    Raises:
+        LinkUnavailableError: the Zenoh session cannot be opened.
+
+    ``read_state`` never blocks (latest sample); ``write_command`` returns at once (the
+    robot moves on its own clock). Thread-safety: the Zenoh callback runs on Zenoh's
+    thread; the other methods are meant for one caller thread (the loop), with
+    :meth:`stats` and :meth:`state_age_s` readable from any thread.
+    """
+
+    name = "robot"
+
+    def __init__(self, config: RobotLinkConfig = RobotLinkConfig()) -> None:
+        self.config = config
+        self.dt_s = float(config.dt_s)
+        self._cond = threading.Condition()
+        self._arm: hg.ArmState | None = None  # latest valid sample
+        self._recv_ns = 0  # time.monotonic_ns() at which the latest tick was first received
+        self._n_samples = 0  # distinct ticks received (= RobotJointState.seq of the latest)
+        self._n_read = 0  # _n_samples at the last read_state
+        self._state: RobotJointState | None = None  # cached result of the last read
+        self._counts = {"received": 0, "malformed": 0, "duplicates": 0, "dropped": 0, "reads": 0,
+                        "repeated_reads": 0, "stale_reads": 0, "outages": 0, "commands_sent": 0}
+        self._outages_seen = 0  # outages already applied to the weight
+        self.last_error: str | None = None  # text of the last malformed payload's rejection
+        self._weight = 0.0 if config.command_topic == "arm_sdk" else 1.0
+        self._closed = False
+        try:
+            self._session = open_session(config.link)
+        except SessionOpenError as exc:
+            raise LinkUnavailableError(config.connect_endpoints, exc.cause) from exc
+        try:
+            self._sub = self._session.declare_subscriber(config.key(hg.TOPIC_LOWSTATE), self._on_lowstate)
+            self._pub = BytesPublisher(self._session, config.command_key)
+        except zenoh.ZError as exc:
+            self._session.close()
+            raise LinkUnavailableError(config.connect_endpoints, str(exc)) from exc
+
+    # ------------------------------------------------------------ state path
+    def _on_lowstate(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: decode, count, keep the latest new tick. Never raises."""
+        now_ns = time.monotonic_ns()
+        try:
+            arm = hg.decode_arm_state(sample.payload.to_bytes())
+        except hg.CodecError as exc:
+            with self._cond:
+                self._counts["malformed"] += 1
+                self.last_error = str(exc)
+            return
+        with self._cond:
+            c = self._counts
+            c["received"] += 1
+            if self._arm is not None and arm.tick_ms == self._arm.tick_ms:
+                c["duplicates"] += 1
+                return
+            if self._n_samples > self._n_read:
+                c["dropped"] += 1  # the previous latest was replaced before anyone read it
+            if self._arm is not None and (now_ns - self._recv_ns) * 1e-9 > self.config.outage_s:
+                c["outages"] += 1
+            self._arm, self._recv_ns = arm, now_ns
+            self._n_samples += 1
+            self._cond.notify_all()
+
+    def read_state(self) -> RobotJointState:
+        """The latest sample (never blocks).
+
+        Raises:
+            NoStateError: no valid LowState has ever been received.
+            RobotLinkClosedError: after :meth:`close`.
+        """
+        self._require_open("read_state")
+        now_ns = time.monotonic_ns()
+        with self._cond:
+            arm, n, recv_ns = self._arm, self._n_samples, self._recv_ns
+            c = self._counts
+            if arm is None:
+                raise NoStateError(0.0, c["received"], c["malformed"])
+            c["reads"] += 1
+            if n == self._n_read:
+                c["repeated_reads"] += 1
+                new = False
+            else:
+                self._n_read, new = n, True
+            if (now_ns - recv_ns) * 1e-9 > self.config.stale_limit_s:
+                c["stale_reads"] += 1
+        if new or self._state is None:
+            self._state = RobotJointState(arm.q_rad, arm.dq_rad_s, arm.tau_est_nm, arm.tick_ms / 1000.0, n)
+        return self._state
+
+    def wait_for_state(self, timeout_s: float) -> RobotJointState:
+        """Block until a fresh sample (age <= ``stale_limit_s``) is there, then read it.
+
+        Raises:
+            NoStateError: none within ``timeout_s`` (carries the latest sample's age).
+            RobotLinkClosedError: after :meth:`close`.
+        """
+        self._require_open("wait_for_state")
+        t0 = time.monotonic()
+        limit_ns = self.config.stale_limit_s * 1e9
+        with self._cond:
+            while True:
+                now = time.monotonic()
+                if self._arm is not None and time.monotonic_ns() - self._recv_ns <= limit_ns:
+                    break
+                remaining = t0 + timeout_s - now
+                if remaining <= 0:
+                    raise NoStateError(now - t0, self._counts["received"], self._counts["malformed"],
+                                       self._age_locked())
+                self._cond.wait(min(remaining, self.config.stale_limit_s))
+        return self.read_state()
+
+    def state_age_s(self) -> float:
+        """Age of the latest sample [s] (time since its tick was first received); nan if none."""
+        with self._cond:
+            return self._age_locked()
+
+    def _age_locked(self) -> float:
+        return float("nan") if self._arm is None else (time.monotonic_ns() - self._recv_ns) * 1e-9
+
+    @property
+    def last_sample_monotonic_s(self) -> float:
+        """``time.monotonic()`` at which the latest tick was first received [s]; nan if none."""
+        with self._cond:
+            return float("nan") if self._arm is None else self._recv_ns * 1e-9
+
+    @property
+    def mode_machine(self) -> int | None:
+        """``mode_machine`` of the latest state (copied into every command), None before one."""
+        with self._cond:
+            return None if self._arm is None else self._arm.mode_machine
+
+    # ------------------------------------------------------------ command path
+    @property
+    def arm_sdk_weight(self) -> float:
+        """Blend weight of the commands [1]: that of the last published one, 0 after an
+        outage (see the module docstring); always 1.0 on rt/lowcmd."""
+        self._sync_outages()
+        return self._weight
+
+    def _sync_outages(self) -> None:
+        with self._cond:
+            outages = self._counts["outages"]
+        if outages != self._outages_seen:
+            self._outages_seen = outages
+            if self.config.command_topic == "arm_sdk":
+                self._weight = 0.0
+
+    def write_command(self, command: object) -> None:
+        """Publish one command (any object with the five ``JointCommand`` arrays).
+
+        Raises:
+            RobotCommandError: a malformed field (nothing published).
+            ArmSdkNotEngagedError: on rt/arm_sdk before :meth:`ramp_in`, after :meth:`ramp_out`
+                or after a state outage.
+            NoStateError: no state yet (``mode_machine`` unknown).
+            RobotLinkClosedError: after :meth:`close`.
+        """
+        self._require_open("write_command")
+        q, dq, kp, kd, tau = command_arrays(command)
+        self._sync_outages()
+        if self._weight < 1.0:
+            raise ArmSdkNotEngagedError(self._weight)
+        self._publish(q, dq, kp, kd, tau, 1.0)
+
+    def _publish(self, q: np.ndarray, dq: np.ndarray, kp: np.ndarray, kd: np.ndarray, tau: np.ndarray,
+                 weight: float) -> None:
+        with self._cond:
+            arm = self._arm
+            c = self._counts
+            if arm is None:
+                raise NoStateError(0.0, c["received"], c["malformed"])
+            seq = c["commands_sent"] + 1
+        cmd = hg.left_arm_command(q, dq, tau, kp, kd, motor_mode=self.config.motor_mode,
+                                  mode_machine=arm.mode_machine,
+                                  arm_sdk_weight=weight if self.config.command_topic == "arm_sdk" else None)
+        if self.config.stamp_command_seq:
+            cmd.reserve[0] = seq & 0xFFFFFFFF
+        self._pub.put(hg.encode_low_cmd(cmd))
+        with self._cond:
+            c["commands_sent"] = seq
+
+    def ramp_in(self, duration_s: float | None = None, q_hold_rad: np.ndarray | None = None,
+                tau_ff_nm: np.ndarray | None = None) -> int:
+        """Ramp the arm_sdk weight to 1 while holding the arm; see :meth:`_ramp`."""
+        return self._ramp(1.0, duration_s, q_hold_rad, tau_ff_nm)
+
+    def ramp_out(self, duration_s: float | None = None, q_hold_rad: np.ndarray | None = None,
+                 tau_ff_nm: np.ndarray | None = None) -> int:
+        """Ramp the arm_sdk weight to 0 while holding the arm; see :meth:`_ramp`."""
+        return self._ramp(0.0, duration_s, q_hold_rad, tau_ff_nm)
+
+    def _ramp(self, target: float, duration_s: float | None, q_hold_rad: np.ndarray | None,
+              tau_ff_nm: np.ndarray | None) -> int:
+        """Publish hold commands every ``dt_s`` while the weight moves linearly from its
+        current value to ``target`` over ``duration_s`` (default ``arm_sdk_ramp_s``).
+
+        Hold command: q_target = ``q_hold_rad`` (default: the latest measured q when the
+        ramp starts), dq = 0, the config's hold gains, tau_ff = ``tau_ff_nm`` (default 0).
+        Blocks for ``duration_s`` (absolute deadlines). Returns the number of commands
+        published; on rt/lowcmd (no blend) it publishes nothing and returns 0.
+
+        Raises:
+            NoStateError: no state yet. StaleStateError: the state is (or turns) stale,
+            the ramp stops there (the weight keeps its last published value).
+            RobotCommandError: a malformed ``q_hold_rad`` / ``tau_ff_nm``.
+        """
+        self._require_open("ramp_in" if target else "ramp_out")
+        if self.config.command_topic != "arm_sdk":
+            return 0
+        duration = self.config.arm_sdk_ramp_s if duration_s is None else float(duration_s)
+        if not (math.isfinite(duration) and duration >= 0):
+            raise RobotCommandError("duration_s", "non_finite" if not math.isfinite(duration) else "negative",
+                                    value=duration)
+        self._require_fresh()
+        self._sync_outages()
+        q_hold = self.read_state().q_rad.copy() if q_hold_rad is None else _joint_array("q_hold_rad", q_hold_rad)
+        tau_ff = np.zeros(_N_ARM) if tau_ff_nm is None else _joint_array("tau_ff_nm", tau_ff_nm)
+        kp = np.full(_N_ARM, self.config.hold_kp_nm_per_rad)
+        kd = np.full(_N_ARM, self.config.hold_kd_nm_s_per_rad)
+        dq = np.zeros(_N_ARM)
+        w0 = self._weight
+        n = max(1, math.ceil(duration / self.dt_s - 1e-9))
+        t0 = time.monotonic()
+        for k in range(1, n + 1):
+            if k > 1:
+                self._require_fresh()
+            w = w0 + (target - w0) * k / n if k < n else target
+            self._publish(q_hold, dq, kp, kd, tau_ff, w)
+            self._weight = w
+            if k < n:
+                remaining = t0 + k * self.dt_s - time.monotonic()
+                if remaining > 0:
+                    time.sleep(remaining)
+        return n
+
+    def _require_fresh(self) -> None:
+        with self._cond:
+            age = self._age_locked()
+            if math.isnan(age):
+                raise NoStateError(0.0, self._counts["received"], self._counts["malformed"])
+        if age > self.config.stale_limit_s:
+            raise StaleStateError(age, self.config.stale_limit_s)
+
+    # ------------------------------------------------------------ Protocol rest
+    def reset(self, q_rad: np.ndarray) -> None:
+        """A robot cannot be teleported: only *confirm* that it is at ``q_rad``.
+
+        Returns when every measured joint is within ``reset_tolerance_rad`` of
+        ``q_rad``; moving the arm there is the caller's job (e.g. a min-jerk trial).
+
+        Raises:
+            ResetRefusedError: a joint is further away (carries both poses and the gap).
+            RobotCommandError: ``q_rad`` is not a finite (7,) array.
+            NoStateError: no state yet. RobotLinkClosedError: after :meth:`close`.
+        """
+        self._require_open("reset")
+        q = _joint_array("q_rad", q_rad)
+        measured = self.read_state().q_rad
+        gap = np.abs(measured - q)
+        i = int(np.argmax(gap))
+        if gap[i] > self.config.reset_tolerance_rad:
+            raise ResetRefusedError(q, measured.copy(), i, float(gap[i]), self.config.reset_tolerance_rad)
+
+    def stats(self) -> dict[str, int]:
+        """Counters since construction (for /metrics): ``received`` (valid lowstate
+        samples), ``malformed``, ``duplicates`` (repeated tick), ``dropped`` (replaced
+        before a read), ``reads``, ``repeated_reads`` (no new sample since the previous
+        read: the state was late), ``stale_reads`` (latest sample older than
+        ``stale_limit_s``), ``outages`` (a new sample after a gap > ``outage_s``),
+        ``commands_sent`` (ramps included)."""
+        with self._cond:
+            return dict(self._counts)
+
+    def close(self) -> None:
+        """Undeclare the subscription and publisher and close the session. Idempotent;
+        later calls raise :class:`RobotLinkClosedError`."""
+        if self._closed:
+            return
+        self._closed = True
+        for closer in (self._sub.undeclare, self._pub.close, self._session.close):
+            try:
+                closer()
+            except zenoh.ZError:
+                pass  # already gone with the session; nothing left to release
+
+    def __enter__(self) -> "ZenohRobotBackend":
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _require_open(self, operation: str) -> None:
+        if self._closed:
+            raise RobotLinkClosedError(operation)

@@ -1,0 +1,197 @@
+"""HTTP API (FastAPI; OpenAPI at /docs): routers per resource, one exception handler.
+
+Endpoints that move the arm or change state need ``Authorization: Bearer <token>`` when
+a token is configured (constant-time comparison). Request bodies are size-limited.
+"""
+
+
+import asyncio
+import hmac
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, StreamingResponse
+from pydantic import BaseModel, Field, field_validator
+from starlette.middleware.base import BaseHTTPMiddleware
+
+from safety.admission import AdmissionError
+from service.metrics import render_metrics
+from service.trials import ReachRequest, ServiceError, TrialManager
+
+
+class ReachBody(BaseModel):
+    """A target end-effector pose."""
+
+    position: Annotated[list[float], Field(min_length=3, max_length=3, description="target position [m] in `frame`")]
+    orientation: Annotated[list[float], Field(min_length=4, max_length=4,
+                                              description="unit quaternion (w, x, y, z), EE frame -> `frame`")]
+    frame: str = Field("pelvis", max_length=64, description="frame of the pose (pelvis: x forward, y left, z up)")
+    controller: Literal["policy", "minjerk"] | None = Field(None, description="default: the service setting")
+    position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="success tolerance [m] (default 0.04)")
+    orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="success tolerance [rad] (default 0.15)")
+    timeout_s: float | None = Field(None, gt=0, le=30, description="trial timeout [s] (default 3)")
+    dry_run: bool = Field(False, description="admission only: no trial, no motion")
+
+    model_config = {"extra": "forbid"}
+
+    @field_validator("position", "orientation")
+    @classmethod
+    def _finite(cls, v: list[float]) -> list[float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("must be finite numbers")
+        return v
+
+
+class BodyLimit(BaseHTTPMiddleware):
+    def __init__(self, app, max_bytes: int) -> None:
+        super().__init__(app)
+        self.max_bytes = max_bytes
+
+    async def dispatch(self, request: Request, call_next):
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
+            return JSONResponse({"error": "body_too_large", "limit_bytes": self.max_bytes}, status_code=413)
+        if request.method in ("POST", "PUT", "PATCH"):
+            body = await request.body()
+            if len(body) > self.max_bytes:
+                return JSONResponse({"error": "body_too_large", "limit_bytes": self.max_bytes}, status_code=413)
+        return await call_next(request)
+
+
+def create_app(manager: TrialManager) -> FastAPI:
+    """The FastAPI application around a started :class:`TrialManager`."""
+    settings = manager.settings
+    app = FastAPI(title="g1reach", version="0.1.0",
+                  description="Energy-aware reaching for the Unitree G1 left arm: admission, trials, telemetry.")
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+
+    def get_manager() -> TrialManager:
+        return manager
+
+    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
+        if settings.token is None:
+            return
+        supplied = (authorization or "").removeprefix("Bearer ").strip()
+        if not hmac.compare_digest(supplied.encode(), settings.token.encode()):
+            raise ServiceError("unauthorized", "a valid bearer token is required")
+
+    Manager = Annotated[TrialManager, Depends(get_manager)]
+    Auth = [Depends(require_token)]
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        code = 401 if exc.error == "unauthorized" else exc.status_code
+        return JSONResponse(exc.to_dict(), status_code=code)
+
+    @app.exception_handler(AdmissionError)
+    async def _admission_error(request: Request, exc: AdmissionError):
+        return JSONResponse(exc.to_dict(), status_code=exc.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        errors = [{"loc": list(e.get("loc", [])), "msg": str(e.get("msg")), "type": e.get("type")} for e in exc.errors()]
+        return JSONResponse({"error": "malformed", "message": "request does not match the schema", "details": errors},
+                            status_code=422)
+
+    # ---------------------------------------------------------------- reach
+    reach = APIRouter(tags=["reach"])
+
+    @reach.post("/reach", status_code=202, dependencies=Auth)
+    def post_reach(body: ReachBody, m: Manager, wait: bool = Query(False, description="hold until the trial ends"),
+                   idempotency_key: Annotated[str | None, Header(max_length=128)] = None):
+        req = ReachRequest(body.position, body.orientation, body.frame, body.controller, body.position_tolerance_m,
+                           body.orientation_tolerance_rad, body.timeout_s, body.dry_run)
+        out, created = m.submit(req, idempotency_key)
+        if body.dry_run:
+            return JSONResponse(out, status_code=200)
+        if wait and out["status"] not in ("succeeded", "failed", "aborted", "rejected", "interrupted"):
+            rec = m.wait(out["trial_id"], (body.timeout_s or settings.default_timeout_s) + 30.0)
+            return JSONResponse(rec.to_dict(), status_code=200)
+        return JSONResponse(out, status_code=202 if created else 200)
+
+    # --------------------------------------------------------------- trials
+    trials = APIRouter(prefix="/trials", tags=["trials"])
+
+    @trials.get("")
+    def list_trials(m: Manager, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+                    status: Literal["queued", "running", "succeeded", "failed", "aborted", "rejected",
+                                    "interrupted"] | None = None):
+        return [r.to_dict() for r in m.store.list(limit, offset, status)]
+
+    @trials.get("/{trial_id}")
+    def get_trial(trial_id: Annotated[str, Field(max_length=64)], m: Manager):
+        return m.get(trial_id).to_dict()
+
+    @trials.post("/{trial_id}/cancel", dependencies=Auth)
+    def cancel_trial(trial_id: str, m: Manager):
+        return m.cancel(trial_id).to_dict()
+
+    @trials.get("/{trial_id}/archive")
+    def get_archive(trial_id: str, m: Manager):
+        rec = m.get(trial_id)
+        archives = (settings.runs_dir / "archives").resolve()
+        if not rec.archive_path:
+            raise ServiceError("no_archive", "this trial has no archive", trial_id=trial_id)
+        path = Path(rec.archive_path).resolve()
+        if archives not in path.parents or not path.is_file():  # never serve outside the archive folder
+            raise ServiceError("no_archive", "archive not available", trial_id=trial_id)
+        return FileResponse(path, media_type="application/octet-stream", filename=f"{trial_id}.mcap")
+
+    @trials.get("/{trial_id}/events")
+    async def trial_events(trial_id: str, m: Manager):
+        m.get(trial_id)
+
+        async def stream():
+            i = 0
+            while True:
+                new = m.events.since(trial_id, i)
+                for ev in new:
+                    yield f"event: {ev.get('event', 'message')}\ndata: {json.dumps(ev)}\n\n"
+                i += len(new)
+                if any(ev.get("event") == "end" for ev in new):
+                    return
+                rec = m.store.get(trial_id)
+                if rec is not None and rec.status in ("succeeded", "failed", "aborted", "rejected", "interrupted") \
+                        and not new and i == len(m.events.since(trial_id, 0)):
+                    yield f"event: end\ndata: {json.dumps({'event': 'end', 'status': rec.status})}\n\n"
+                    return
+                await asyncio.sleep(0.05)
+
+        return StreamingResponse(stream(), media_type="text/event-stream")
+
+    # -------------------------------------------------------------- control
+    control = APIRouter(tags=["control"])
+
+    @control.post("/stop", dependencies=Auth)
+    def stop(m: Manager):
+        return m.stop()
+
+    @control.post("/reset", dependencies=Auth)
+    def reset(m: Manager):
+        return m.reset()
+
+    @control.get("/state")
+    def state(m: Manager):
+        return m.state()
+
+    @control.get("/health")
+    def health():
+        return {"status": "ok"}
+
+    @control.get("/ready")
+    def ready(m: Manager):
+        r = m.readiness()
+        return JSONResponse(r, status_code=200 if r["ready"] else 503)
+
+    @control.get("/metrics", response_class=PlainTextResponse)
+    def metrics(m: Manager):
+        return PlainTextResponse(render_metrics(m), media_type="text/plain; version=0.0.4")
+
+    app.include_router(reach)
+    app.include_router(trials)
+    app.include_router(control)
+    return app

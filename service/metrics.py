@@ -1,0 +1,31 @@
+"""Prometheus exposition of the service's counters (a fresh registry per scrape)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Gauge, generate_latest
+
+
+def render_metrics(m) -> str:
+    reg = CollectorRegistry()
+    trials = Gauge("g1reach_trials", "trial records by status", ["status"], registry=reg)
+    for status, n in m.store.counts().items():
+        trials.labels(status).set(n)
+    Gauge("g1reach_trials_started_total", "trials started since start-up", registry=reg).set(m.counters["trials_started"])
+    Gauge("g1reach_loop_ticks_total", "control ticks run in trials", registry=reg).set(m.counters["ticks"])
+    Gauge("g1reach_idle_ticks_total", "hold ticks between trials", registry=reg).set(m.counters["idle_ticks"])
+    rej = Gauge("g1reach_admission_rejections", "rejected targets by failed check", ["error"], registry=reg)
+    for err, n in m.rejections_by_error.items():
+        rej.labels(err).set(n)
+    Gauge("g1reach_fault_latched", "1 when a fault is latched", registry=reg).set(1 if m.latch.active else 0)
+    Gauge("g1reach_queue_depth", "admitted trials waiting", registry=reg).set(m.queue.qsize())
+    Gauge("g1reach_last_trial_lateness_p99_seconds", "tick lateness p99 of the last trial [s]", registry=reg).set(m.last_lateness_p99_s)
+    Gauge("g1reach_last_trial_compute_p99_seconds", "tick compute time p99 of the last trial [s]", registry=reg).set(m.last_compute_p99_s)
+    Gauge("g1reach_telemetry_dropped_total", "telemetry records dropped (queue full)", registry=reg).set(
+        getattr(m.telemetry, "dropped", 0))
+    stats = getattr(m.backend, "stats", None)
+    if callable(stats):
+        link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)
+        for k, v in stats().items():
+            if isinstance(v, (int, float)):
+                link.labels(k).set(v)
+    return generate_latest(reg).decode()

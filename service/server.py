@@ -1,0 +1,48 @@
+"""``g1reach serve``: settings -> trial manager -> telemetry -> FastAPI under uvicorn."""
+
+from __future__ import annotations
+
+import sys
+
+from service.settings import UnsafeSettingsError, load_settings
+
+
+def build_telemetry(settings):
+    """MCAP archives (and the live rerun server) when enabled; None otherwise."""
+    if not settings.telemetry:
+        return None, None
+    from service.telemetry import TelemetryHub
+
+    hub = TelemetryHub(rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port)
+    return hub, getattr(hub, "rerun_url", None)
+
+
+def serve(config_file=None, **overrides) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    try:
+        settings = load_settings(config_file, **overrides)
+    except (ValidationError, UnsafeSettingsError) as exc:
+        print(f"g1reach serve: refusing to start: {exc}", file=sys.stderr)
+        return 2
+    from service.api import create_app
+    from service.trials import TrialManager
+
+    telemetry, rerun_url = build_telemetry(settings)
+    manager = TrialManager(settings, telemetry=telemetry)
+    manager.start()
+    app = create_app(manager)
+    base = f"http://{settings.host}:{settings.port}"
+    print(f"g1reach: backend {settings.backend}, policy {manager.actor.name if manager.actor else 'NONE'}, "
+          f"runs in {settings.runs_dir}")
+    print(f"  API      {base}\n  docs     {base}/docs")
+    if rerun_url:
+        print(f"  rerun    rerun --connect {rerun_url}")
+    if manager.interrupted_at_start:
+        print(f"  marked {manager.interrupted_at_start} trial(s) interrupted (left running by an earlier process)")
+    try:
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    finally:
+        manager.close()
+    return 0

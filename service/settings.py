@@ -1,0 +1,115 @@
+"""Service settings: a TOML file and ``G1REACH_*`` environment variables (pydantic-settings).
+
+Precedence: explicit overrides (CLI flags) > environment > TOML file > defaults.
+Every field carries its unit and default in its description; ``g1reach serve --help``
+and ``deploy/g1reach.example.toml`` list them.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
+
+
+class UnsafeSettingsError(ValueError):
+    """Settings that are refused outside local use (carries the setting and the reason)."""
+
+    def __init__(self, setting: str, reason: str) -> None:
+        self.setting, self.reason = setting, reason
+        super().__init__(f"refusing setting {setting}: {reason}")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class ServiceSettings(BaseSettings):
+    """Settings of ``g1reach serve``."""
+
+    model_config = SettingsConfigDict(env_prefix="G1REACH_", extra="forbid", validate_default=True)
+
+    # --- network and security
+    host: str = Field("127.0.0.1", description="bind address; loopback unless a token is set")
+    port: int = Field(8000, ge=1, le=65535, description="HTTP port")
+    token: str | None = Field(None, description="bearer token for every endpoint that moves the arm or changes state")
+    max_body_bytes: int = Field(16_384, ge=256, description="largest accepted request body [bytes]")
+    # --- robot / simulation
+    backend: Literal["mujoco", "kinematic", "zenoh"] = Field("mujoco", description="robot backend")
+    realtime: bool = Field(True, description="100 Hz wall-clock loop (false: lock-step simulation as fast as possible)")
+    model_path: Path | None = Field(None, description="arm model (MJCF/URDF); default: the embedded G1 left arm")
+    power_params_path: Path | None = Field(None, description="power-model parameter file; default: the paper's tab:energy_params")
+    zenoh_connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Zenoh endpoints to connect to")
+    zenoh_listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on")
+    zenoh_key_prefix: str = Field("", description="zenoh-bridge-dds partition/scope prefix of the rt/* keys")
+    zenoh_command_topic: Literal["arm_sdk", "lowcmd"] = Field("arm_sdk", description="rt/arm_sdk (blended) or rt/lowcmd")
+    # --- control
+    policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")
+    default_controller: Literal["policy", "minjerk"] = Field("policy", description="controller when a request names none")
+    kp_nm_per_rad: float = Field(50.0, ge=0, description="driver position gain [N m/rad] (paper: 50)")
+    kd_nm_s_per_rad: float = Field(1.5, ge=0, description="driver velocity gain [N m s/rad] (paper: 1.5)")
+    gravity_feedforward: bool = Field(True, description="add the model gravity torque as feed-forward (paper: no; ours: yes, removes the k_p = 50 sag)")
+    default_timeout_s: float = Field(3.0, gt=0, le=30, description="trial timeout [s] (paper: T = 300 steps = 3 s)")
+    default_position_tolerance_m: float = Field(0.04, gt=0, le=0.2, description="success position tolerance [m] (paper: 0.04)")
+    default_orientation_tolerance_rad: float = Field(0.15, gt=0, le=1.0, description="success orientation tolerance [rad] (paper: 0.15)")
+    # --- admission
+    envelope_lower_m: tuple[float, float, float] = Field((0.05, -0.15, -0.05), description="envelope box lower corner, pelvis frame [m]")
+    envelope_upper_m: tuple[float, float, float] = Field((0.55, 0.55, 0.55), description="envelope box upper corner, pelvis frame [m]")
+    envelope_min_x_m: float = Field(0.10, description="minimum forward distance x [m] (paper sec:workspace: 0.1)")
+    ik_position_limit_m: float = Field(0.02, gt=0, description="largest admitted full-pose IK position residual [m] (paper: 2 cm)")
+    ik_orientation_limit_rad: float = Field(0.10, gt=0, description="largest admitted full-pose IK orientation residual [rad]")
+    ik_restarts: int = Field(30, ge=0, le=200, description="IK random restarts (paper: 30)")
+    quaternion_norm_tolerance: float = Field(0.01, gt=0, le=0.2, description="accepted | ||q|| - 1 | before normalising [-]")
+    # --- trials and storage
+    runs_dir: Path = Field(Path("runs"), description="trial records (SQLite) and MCAP archives, under the working directory")
+    queue_size: int = Field(4, ge=0, le=64, description="admitted trials that may wait behind the running one")
+    telemetry: bool = Field(True, description="write an MCAP archive per trial")
+    rerun: bool = Field(True, description="serve live telemetry to a rerun viewer over gRPC")
+    rerun_grpc_port: int = Field(9876, ge=1, le=65535, description="rerun gRPC server port")
+
+    @field_validator("runs_dir")
+    @classmethod
+    def _runs_dir(cls, v: Path) -> Path:
+        return v if v.is_absolute() else Path(os.getcwd()) / v
+
+    @model_validator(mode="after")
+    def _refuse_unsafe(self) -> "ServiceSettings":
+        if not _is_loopback(self.host) and not self.token:
+            raise UnsafeSettingsError("host", f"binding to {self.host} (not loopback) needs a token")
+        if self.token is not None and len(self.token) < 16:
+            raise UnsafeSettingsError("token", "a bearer token must have at least 16 characters")
+        lo, hi = self.envelope_lower_m, self.envelope_upper_m
+        if not all(h > l for l, h in zip(lo, hi)):
+            raise UnsafeSettingsError("envelope", f"upper {hi} must exceed lower {lo} on every axis")
+        return self
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings):
+        toml = os.environ.get("G1REACH_CONFIG_FILE")
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if toml:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=Path(toml)))
+        return tuple(sources)
+
+
+def load_settings(config_file: str | Path | None = None, **overrides) -> ServiceSettings:
+    """Settings from defaults, an optional TOML file, the environment and explicit overrides."""
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    if config_file is not None:
+        if not Path(config_file).is_file():
+            raise FileNotFoundError(f"config file not found: {config_file}")
+        os.environ["G1REACH_CONFIG_FILE"] = str(config_file)
+    try:
+        return ServiceSettings(**clean)
+    finally:
+        if config_file is not None:
+            os.environ.pop("G1REACH_CONFIG_FILE", None)

@@ -1,0 +1,145 @@
+"""Trial records in a SQLite file under the runs directory (survive restarts).
+
+One row per trial: id, status, timestamps, the request, the admission report, the
+result, the archive path and the idempotency key. Writes are serialised by a lock; the
+database is in WAL mode so readers never wait on the control thread's writer.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+STATUSES = ("queued", "running", "succeeded", "failed", "aborted", "rejected", "interrupted")
+TERMINAL = ("succeeded", "failed", "aborted", "rejected", "interrupted")
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS trials (
+    id TEXT PRIMARY KEY,
+    created_unix_s REAL NOT NULL,
+    updated_unix_s REAL NOT NULL,
+    status TEXT NOT NULL,
+    controller TEXT,
+    idempotency_key TEXT UNIQUE,
+    request_json TEXT NOT NULL,
+    admission_json TEXT,
+    result_json TEXT,
+    archive_path TEXT,
+    reason TEXT
+);
+CREATE INDEX IF NOT EXISTS trials_created ON trials(created_unix_s);
+"""
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    id: str
+    created_unix_s: float
+    updated_unix_s: float
+    status: str
+    controller: str | None
+    idempotency_key: str | None
+    request: dict
+    admission: dict | None
+    result: dict | None
+    archive_path: str | None
+    reason: str | None
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d.pop("idempotency_key")
+        return d
+
+
+class TrialStore:
+    """SQLite-backed trial records. Thread-safe."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    @staticmethod
+    def _row(r) -> TrialRecord:
+        return TrialRecord(r[0], r[1], r[2], r[3], r[4], r[5], json.loads(r[6]),
+                           json.loads(r[7]) if r[7] else None, json.loads(r[8]) if r[8] else None, r[9], r[10])
+
+    _COLS = ("id, created_unix_s, updated_unix_s, status, controller, idempotency_key, request_json, "
+             "admission_json, result_json, archive_path, reason")
+
+    def create(self, status: str, request: dict, controller: str | None, idempotency_key: str | None = None,
+               admission: dict | None = None, reason: str | None = None) -> TrialRecord:
+        if status not in STATUSES:
+            raise ValueError(f"unknown status {status!r}")
+        now = time.time()
+        tid = uuid.uuid4().hex[:16]
+        with self._lock:
+            self._db.execute(
+                f"INSERT INTO trials ({self._COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                (tid, now, now, status, controller, idempotency_key, json.dumps(request),
+                 json.dumps(admission) if admission is not None else None, None, None, reason))
+        return self.get(tid)
+
+    def update(self, trial_id: str, **fields) -> TrialRecord:
+        allowed = {"status", "admission", "result", "archive_path", "reason"}
+        if set(fields) - allowed:
+            raise ValueError(f"cannot update {set(fields) - allowed}")
+        if "status" in fields and fields["status"] not in STATUSES:
+            raise ValueError(f"unknown status {fields['status']!r}")
+        cols, vals = [], []
+        for k, v in fields.items():
+            col = {"admission": "admission_json", "result": "result_json"}.get(k, k)
+            cols.append(f"{col} = ?")
+            vals.append(json.dumps(v) if k in ("admission", "result") and v is not None else v)
+        cols.append("updated_unix_s = ?")
+        vals.append(time.time())
+        with self._lock:
+            self._db.execute(f"UPDATE trials SET {', '.join(cols)} WHERE id = ?", (*vals, trial_id))
+        return self.get(trial_id)
+
+    def get(self, trial_id: str) -> TrialRecord | None:
+        with self._lock:
+            r = self._db.execute(f"SELECT {self._COLS} FROM trials WHERE id = ?", (trial_id,)).fetchone()
+        return self._row(r) if r else None
+
+    def by_idempotency_key(self, key: str) -> TrialRecord | None:
+        with self._lock:
+            r = self._db.execute(f"SELECT {self._COLS} FROM trials WHERE idempotency_key = ?", (key,)).fetchone()
+        return self._row(r) if r else None
+
+    def list(self, limit: int = 100, offset: int = 0, status: str | None = None) -> list[TrialRecord]:
+        q = f"SELECT {self._COLS} FROM trials"
+        args: tuple = ()
+        if status:
+            q += " WHERE status = ?"
+            args = (status,)
+        q += " ORDER BY created_unix_s DESC LIMIT ? OFFSET ?"
+        with self._lock:
+            rows = self._db.execute(q, (*args, limit, offset)).fetchall()
+        return [self._row(r) for r in rows]
+
+    def mark_interrupted(self) -> int:
+        """At start-up: trials left queued or running by a dead process become ``interrupted``."""
+        with self._lock:
+            cur = self._db.execute(
+                "UPDATE trials SET status = 'interrupted', reason = 'process_restarted', updated_unix_s = ? "
+                "WHERE status IN ('queued', 'running')", (time.time(),))
+            return cur.rowcount
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            rows = self._db.execute("SELECT status, COUNT(*) FROM trials GROUP BY status").fetchall()
+        return {s: 0 for s in STATUSES} | {s: n for s, n in rows}

@@ -1,0 +1,442 @@
+"""Trial lifecycle: admission, a bounded queue, one trial at a time on the control thread.
+
+The control loop runs in its own thread (the worker) and is never blocked by HTTP
+handling, telemetry or disk: HTTP handlers only enqueue, set events and read cached
+state; telemetry is a non-blocking hand-off; SQLite writes happen between trials.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from arm import ArmModel, load_arm_model
+from arm.ik import IKOptions
+from arm.kinematics import matrix_to_quat_wxyz
+from policy_runtime.backend import Backend, BackendError, JointState
+from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
+from policy_runtime.energy import build_power_model, predict_min_jerk
+from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock, TickRecord
+from safety.admission import AdmissionError, AdmissionLimits, admit
+from safety.envelope import WorkspaceBox
+from safety.events import SafetyTrip
+from safety.pipeline import FaultLatch, SafetyPipeline
+from service.settings import ServiceSettings
+from service.store import TERMINAL, TrialRecord, TrialStore
+
+VERSION = "0.1.0"
+
+
+class ServiceError(Exception):
+    """An error the API maps to an HTTP status with a structured body."""
+
+    status_code = 400
+
+    def __init__(self, error: str, message: str, **values) -> None:
+        self.error, self.message, self.values = error, message, values
+        super().__init__(f"{error}: {message}")
+
+    def to_dict(self) -> dict:
+        return {"error": self.error, "message": self.message, **self.values}
+
+
+class QueueFull(ServiceError):
+    status_code = 429
+
+
+class Conflict(ServiceError):
+    status_code = 409
+
+
+class NotFound(ServiceError):
+    status_code = 404
+
+
+class Unavailable(ServiceError):
+    status_code = 503
+
+
+@dataclass(frozen=True)
+class ReachRequest:
+    """A validated reach request (see ``service.api.ReachBody`` for the HTTP schema)."""
+
+    position_m: list[float]
+    orientation_wxyz: list[float]
+    frame: str = "pelvis"
+    controller: str | None = None
+    position_tolerance_m: float | None = None
+    orientation_tolerance_rad: float | None = None
+    timeout_s: float | None = None
+    dry_run: bool = False
+
+    def fingerprint(self) -> str:
+        d = dataclasses.asdict(self)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+class NullTelemetry:
+    """Telemetry that records nothing (``telemetry = false``)."""
+
+    dropped = 0
+
+    def begin_trial(self, meta) -> None: ...
+
+    def sink(self, record: TickRecord) -> None: ...
+
+    def end_trial(self, result: dict) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class _Job:
+    trial_id: str
+    request: ReachRequest
+    target: ReachTarget
+    controller: str
+    cancel: threading.Event = field(default_factory=threading.Event)
+
+
+class TrialEvents:
+    """Per-trial progress events for SSE: an append-only list and a condition."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._events: dict[str, list[dict]] = {}
+
+    def publish(self, trial_id: str, event: dict) -> None:
+        with self._cond:
+            self._events.setdefault(trial_id, []).append(event)
+            self._cond.notify_all()
+
+    def since(self, trial_id: str, index: int) -> list[dict]:
+        with self._cond:
+            return list(self._events.get(trial_id, [])[index:])
+
+    def forget(self, keep: int = 64) -> None:
+        with self._cond:
+            for k in list(self._events)[:-keep]:
+                del self._events[k]
+
+
+def build_backend(settings: ServiceSettings) -> Backend:
+    if settings.backend == "mujoco":
+        from sim_backend.mujoco_backend import MujocoBackend
+
+        return MujocoBackend(settings.model_path)
+    if settings.backend == "kinematic":
+        from sim_backend.kinematic import KinematicBackend
+
+        return KinematicBackend(load_arm_model(settings.model_path))
+    if settings.backend == "zenoh":
+        from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend
+
+        cfg = RobotLinkConfig(connect_endpoints=tuple(settings.zenoh_connect), listen_endpoints=tuple(settings.zenoh_listen),
+                              key_prefix=settings.zenoh_key_prefix, command_topic=settings.zenoh_command_topic)
+        return ZenohRobotBackend(cfg)
+    raise ValueError(f"unknown backend {settings.backend!r}")
+
+
+class TrialManager:
+    """Owns the backend, the loop, the worker thread, the store and telemetry."""
+
+    def __init__(self, settings: ServiceSettings, backend: Backend | None = None, telemetry=None) -> None:
+        self.settings = settings
+        self.arm = load_arm_model(settings.model_path)
+        self.power = build_power_model(self.arm, settings.power_params_path)
+        self.latch = FaultLatch()
+        self.safety = SafetyPipeline.for_arm(self.arm)
+        self.backend = backend if backend is not None else build_backend(settings)
+        clock = RealTimeClock() if settings.realtime else SimulatedClock()
+        self.base_config = LoopConfig(kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
+                                      gravity_feedforward=settings.gravity_feedforward)
+        self.loop = ControlLoop(self.backend, self.arm, self.safety, self.latch, self.power, self.base_config,
+                                clock, sink=self._sink)
+        self.limits = AdmissionLimits(
+            WorkspaceBox(tuple(settings.envelope_lower_m), tuple(settings.envelope_upper_m), settings.envelope_min_x_m),
+            settings.ik_position_limit_m, settings.ik_orientation_limit_rad, settings.quaternion_norm_tolerance,
+            IKOptions(restarts=settings.ik_restarts))
+        self.actor = None
+        self.actor_error: str | None = None
+        try:
+            from policy_runtime.actor import load_actor
+
+            self.actor = load_actor(settings.policy_path, self.arm)
+        except (FileNotFoundError, ValueError) as exc:
+            self.actor_error = str(exc)
+        settings.runs_dir.mkdir(parents=True, exist_ok=True)
+        (settings.runs_dir / "archives").mkdir(exist_ok=True)
+        self.store = TrialStore(settings.runs_dir / "trials.sqlite")
+        self.telemetry = telemetry if telemetry is not None else NullTelemetry()
+        self.events = TrialEvents()
+        self.queue: queue.Queue[_Job] = queue.Queue(maxsize=settings.queue_size + 1)
+        self._jobs: dict[str, _Job] = {}
+        self._jobs_lock = threading.Lock()
+        self._submit_lock = threading.Lock()
+        self.running: _Job | None = None
+        self._state: JointState | None = None
+        self._state_wall_s = float("nan")
+        self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self.counters = {"trials_started": 0, "ticks": 0, "idle_ticks": 0, "admission_rejections": 0}
+        self.rejections_by_error: dict[str, int] = {}
+        self.last_lateness_p99_s = 0.0
+        self.last_compute_p99_s = 0.0
+        self.interrupted_at_start = 0
+        self.worker_error: str | None = None
+
+    # ------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        self.interrupted_at_start = self.store.mark_interrupted()
+        try:
+            self._state = self.backend.read_state()
+            self._state_wall_s = time.monotonic()
+        except BackendError as exc:
+            self.latch.latch("backend_error", {"message": str(exc)})
+        self._worker = threading.Thread(target=self._work, name="g1reach-control", daemon=True)
+        self._worker.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.running is not None:
+            self.running.cancel.set()
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+        self.telemetry.close()
+        self.store.close()
+        self.backend.close()
+
+    # ------------------------------------------------------------- requests
+    def submit(self, req: ReachRequest, idempotency_key: str | None = None) -> tuple[dict, bool]:
+        """Admit and enqueue; returns (response body, created). Raises ServiceError/AdmissionError."""
+        with self._submit_lock:
+            if idempotency_key:
+                prev = self.store.by_idempotency_key(idempotency_key)
+                if prev is not None:
+                    if prev.request.get("fingerprint") != req.fingerprint():
+                        raise Conflict("idempotency_key_reused", "this Idempotency-Key was used for a different request",
+                                       trial_id=prev.id)
+                    return self._body(prev), False
+            controller = req.controller or self.settings.default_controller
+            if controller == "policy" and self.actor is None:
+                raise Unavailable("policy_unavailable", "no policy loaded", detail=self.actor_error)
+            request_doc = {**dataclasses.asdict(req), "controller": controller, "fingerprint": req.fingerprint()}
+            if not req.dry_run and self.latch.active:
+                raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
+            q_now = self._state.q_rad if self._state is not None else self.arm.q_centre_rad
+            try:
+                adm = admit(self.arm.copy(), req.position_m, req.orientation_wxyz, req.frame, q_now, self.limits)
+            except AdmissionError as exc:
+                self.counters["admission_rejections"] += 1
+                self.rejections_by_error[exc.error] = self.rejections_by_error.get(exc.error, 0) + 1
+                if not req.dry_run:
+                    rec = self.store.create("rejected", request_doc, controller, idempotency_key,
+                                            admission=exc.to_dict(), reason=exc.error)
+                    exc.values["trial_id"] = rec.id
+                raise
+            report = adm.to_dict()
+            report["predicted_minjerk"] = predict_min_jerk(self.arm.copy(), self.power, q_now, adm.ik.q_rad,
+                                                            self.base_config.dt_s)
+            if req.dry_run:
+                return {"dry_run": True, "admission": report}, True
+            if self.queue.full():
+                raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
+                                queue_size=self.settings.queue_size)
+            rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
+            job = _Job(rec.id, req, ReachTarget(adm.p_target_m, adm.R_target, adm.ik.q_rad), controller)
+            with self._jobs_lock:
+                self._jobs[rec.id] = job
+            self.queue.put_nowait(job)
+            self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
+            return self._body(rec), True
+
+    def _body(self, rec: TrialRecord) -> dict:
+        return {"trial_id": rec.id, "status": rec.status, "admission": rec.admission, "result": rec.result}
+
+    def get(self, trial_id: str) -> TrialRecord:
+        rec = self.store.get(trial_id)
+        if rec is None:
+            raise NotFound("trial_not_found", f"no trial {trial_id!r}", trial_id=trial_id)
+        return rec
+
+    def wait(self, trial_id: str, timeout_s: float) -> TrialRecord:
+        """Block until the trial is terminal or the timeout passes (for ``?wait=true``)."""
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            rec = self.get(trial_id)
+            if rec.status in TERMINAL:
+                return rec
+            time.sleep(0.01)
+        return self.get(trial_id)
+
+    def cancel(self, trial_id: str) -> TrialRecord:
+        rec = self.get(trial_id)
+        with self._jobs_lock:
+            job = self._jobs.get(trial_id)
+        if rec.status in TERMINAL or job is None:
+            raise Conflict("not_cancellable", f"trial is {rec.status}", trial_id=trial_id, status=rec.status)
+        job.cancel.set()
+        if rec.status == "queued":
+            rec = self.store.update(trial_id, status="aborted", reason="cancelled")
+            self.events.publish(trial_id, {"event": "end", "status": "aborted", "reason": "cancelled"})
+        return rec
+
+    def stop(self) -> dict:
+        """Stop now: the running trial safe-stops within a tick; the fault latches."""
+        self.loop.stop_event.set()
+        if self.running is None:
+            self.latch.latch("stopped", {"while": "idle"})
+        return {"fault": self.latch.reason or "stopped"}
+
+    def reset(self) -> dict:
+        if self.running is not None:
+            raise Conflict("trial_running", "cannot reset while a trial runs; stop it first")
+        fault = self.latch.reset()
+        self.loop.stop_event.clear()
+        self.safety.reset()
+        return {"cleared": None if fault is None else {"reason": fault.reason, "details": fault.details}}
+
+    # ------------------------------------------------------------- state
+    def state(self) -> dict:
+        s = self._state
+        out = {"fault": self.latch.reason, "fault_details": self.latch.details,
+               "running_trial": self.running.trial_id if self.running else None,
+               "queued": self.queue.qsize(), "backend": self.backend.name}
+        if s is not None:
+            p, R = self.arm.copy().fk(s.q_rad)
+            out.update(q_rad=s.q_rad.tolist(), dq_rad_s=s.dq_rad_s.tolist(), tau_nm=s.tau_nm.tolist(),
+                       stamp_s=s.stamp_s, seq=s.seq, ee_position_m=p.tolist(),
+                       ee_orientation_wxyz=matrix_to_quat_wxyz(R).tolist(),
+                       state_age_s=time.monotonic() - self._state_wall_s)
+        return out
+
+    def readiness(self) -> dict:
+        age = time.monotonic() - self._state_wall_s if self._state is not None else float("inf")
+        checks = {
+            "backend_connected": self._state is not None and self.worker_error is None,
+            "state_fresh": age < 0.1 or (not self.settings.realtime and self._state is not None),
+            "policy_loaded": self.actor is not None,
+            "no_fault": not self.latch.active,
+        }
+        return {"ready": all(checks.values()), "checks": checks, "fault": self.latch.reason}
+
+    # ------------------------------------------------------------- worker
+    def _sink(self, rec: TickRecord) -> None:
+        self.counters["ticks"] += 1
+        job = self.running
+        if job is not None and rec.tick % 10 == 0:
+            self.events.publish(job.trial_id, {"event": "progress", "tick": rec.tick,
+                                               "position_error_m": rec.position_error_m,
+                                               "orientation_error_rad": rec.orientation_error_rad,
+                                               "energy_j": rec.energy_j})
+        self.telemetry.sink(rec)
+
+    def _idle_tick(self) -> None:
+        """Hold the arm between trials (through the same safety pipeline)."""
+        if self.latch.active:
+            time.sleep(0.02)
+            return
+        try:
+            s = self.backend.read_state()
+            self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm)
+            self.loop.hold(s)
+            self._state, self._state_wall_s = self.backend.read_state(), time.monotonic()
+            self.counters["idle_ticks"] += 1
+        except SafetyTrip as trip:
+            self.latch.latch_trip(trip, self.loop.clock.now())
+            self.loop.safe_stop(self._state)
+        except BackendError as exc:
+            self.latch.latch("backend_error", {"message": str(exc)})
+
+    def _work(self) -> None:
+        next_idle = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                job = self.queue.get(timeout=0.0 if self.settings.realtime else 0.05)
+            except queue.Empty:
+                if self.settings.realtime:
+                    next_idle += self.base_config.dt_s
+                    delay = next_idle - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    else:
+                        next_idle = time.monotonic()
+                    self._idle_tick()
+                continue
+            if job.cancel.is_set():
+                continue
+            try:
+                self._run(job)
+            except Exception as exc:  # the worker must survive and record what happened
+                self.worker_error = repr(exc)
+                self.latch.latch("internal_error", {"message": repr(exc)})
+                self.store.update(job.trial_id, status="aborted", reason="internal_error",
+                                  result={"error": repr(exc)})
+                self.events.publish(job.trial_id, {"event": "end", "status": "aborted", "reason": "internal_error"})
+            finally:
+                self.running = None
+                with self._jobs_lock:
+                    self._jobs.pop(job.trial_id, None)
+                next_idle = time.monotonic()
+
+    def _run(self, job: _Job) -> None:
+        if self.latch.active:
+            self.store.update(job.trial_id, status="aborted", reason=f"fault_latched:{self.latch.reason}")
+            self.events.publish(job.trial_id, {"event": "end", "status": "aborted", "reason": "fault_latched"})
+            return
+        req, s = job.request, self.settings
+        dt = self.base_config.dt_s
+        self.loop.config = dataclasses.replace(
+            self.base_config,
+            max_ticks=int(round((req.timeout_s or s.default_timeout_s) / dt)),
+            success_position_m=req.position_tolerance_m or s.default_position_tolerance_m,
+            success_orientation_rad=req.orientation_tolerance_rad or s.default_orientation_tolerance_rad)
+        controller = PolicyController(self.actor) if job.controller == "policy" else \
+            MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
+        archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
+        self.running = job
+        self.counters["trials_started"] += 1
+        meta = self._trial_meta(job, archive)
+        self.telemetry.begin_trial(meta)
+
+        def on_start() -> None:
+            self.store.update(job.trial_id, status="running")
+            self.events.publish(job.trial_id, {"event": "running"})
+
+        out = self.loop.run_trial(controller, job.target, cancel=job.cancel, on_start=on_start)
+        try:
+            self._state, self._state_wall_s = self.backend.read_state(), time.monotonic()
+        except BackendError:
+            pass
+        result = out.to_dict()
+        result["archive_path"] = str(archive) if archive else None
+        self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
+        self.last_compute_p99_s = out.compute_s["p99"] or 0.0
+        self.telemetry.end_trial(result)
+        self.store.update(job.trial_id, status=out.status, reason=out.reason, result=result,
+                          archive_path=str(archive) if archive else None)
+        self.events.publish(job.trial_id, {"event": "end", "status": out.status, "reason": out.reason,
+                                           "energy_j": out.energy_j})
+
+    def _trial_meta(self, job: _Job, archive: Path | None) -> dict:
+        a = self.actor
+        return {
+            "trial_id": job.trial_id, "archive_path": str(archive) if archive else None,
+            "controller": job.controller, "target": {"position_m": job.target.p_target_m.tolist(),
+                                                      "orientation_wxyz": matrix_to_quat_wxyz(job.target.R_target).tolist(),
+                                                      "q_ik_rad": job.target.q_ik_rad.tolist()},
+            "policy_sha256": a.sha256 if a else None, "policy_card": a.card if a else None,
+            "policy_card_path": str(a.path.with_suffix(".json")) if a else None,
+            "model_path": str(self.arm.source_path), "model_sha256": self.arm.source_sha256,
+            "gains": {"kp_nm_per_rad": self.loop.config.kp_nm_per_rad, "kd_nm_s_per_rad": self.loop.config.kd_nm_s_per_rad},
+            "settings": json.loads(self.settings.model_dump_json(exclude={"token"})),
+            "version": VERSION, "backend": self.backend.name,
+        }

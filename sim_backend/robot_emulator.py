@@ -1,0 +1,401 @@
+"""A MuJoCo G1 left arm that speaks the robot's wire protocol (unitree_hg over Zenoh).
+
+Stand-in for the robot behind zenoh-bridge-dds, for end-to-end tests of
+``robot_link.robot_backend.ZenohRobotBackend`` and for ``g1reach sim``:
+
+* physics: the embedded arm MJCF (``sim_backend.mujoco_backend.MujocoBackend`` with one
+  2 ms substep per step), stepped in real time on absolute deadlines t0 + k * 2 ms;
+* ``rt/lowstate``: a LowState_ after every step (500 Hz, reference README: "about
+  500 Hz"), ``tick`` = simulated time in ms (2 per step, uint32), left-arm motors at
+  indices 15..21 (q, dq, tau_est = the torque applied in that step), ``mode_machine`` 5
+  (29-DOF), IMU at identity;
+* ``rt/arm_sdk`` and ``rt/lowcmd``: LowCmd_ payloads are decoded and their CRC checked;
+  bad CRCs and malformed payloads are dropped and counted. The latest accepted command
+  is used from the next step on and kept until another arrives (the drivers keep their
+  last set-point).
+
+Driver law per 2 ms step, at the step's measured (q, dq) (reference README)::
+
+    tau_cmd     = kp (q_cmd - q) + kd (dq_cmd - dq) + tau_ff      (0 for a motor with mode 0)
+    tau_builtin = kp_b (q_hold - q) - kd_b dq                     (the built-in controller)
+    tau         = clip(w tau_cmd + (1 - w) tau_builtin, actuator limits)
+
+``w`` is the arm_sdk blend weight ``motor_cmd[29].q`` (clipped to [0, 1]) of the latest
+command; 1 for a command from ``rt/lowcmd`` (built-in controller released); 0 before any
+command. The built-in controller is a stiff joint hold (:data:`BUILTIN_HOLD_KP_NM_PER_RAD`,
+:data:`BUILTIN_HOLD_KD_NM_S_PER_RAD`, no gravity compensation) of ``q_hold``: ``q0`` at
+start, re-latched to the measured pose each time the weight returns to 0 after having been
+above 0, i.e. the built-in controller keeps the arm where arm_sdk let go of it (its pose
+"when the weight was last 0"), and while 0 < w < 1 it keeps holding that pose.
+
+Counters (:meth:`RobotEmulator.stats`): ``received`` command payloads, ``bad_crc``,
+``malformed``, ``non_finite`` (a non-finite arm field or weight: dropped), ``applied``
+(accepted commands used by at least one step), ``replaced`` (accepted, superseded before
+any step used them), ``steps``, ``late_steps`` (a step started more than one period after
+its deadline), ``resyncs`` (deadlines reset after a lag of :data:`MAX_LAG_S`).
+
+For latency measurements (``benchmarks/bench_robot_link.py``), ``record_commands`` > 0
+keeps (``LowCmd_.reserve[0]``, receive time, apply time) of the last accepted commands;
+times are ``time.monotonic_ns()`` (system-wide CLOCK_MONOTONIC, comparable across
+processes on one machine). Apply time = start of the first step that uses the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from robot_link import hg_codec as hg
+from robot_link.transport import BytesPublisher, LinkConfig, open_session
+from sim_backend.mujoco_backend import MujocoBackend
+from sim_backend.types import BackendError, JointCommand
+
+#: Period of a physics step and of the LowState_ stream [s]: the MJCF timestep (0.002 s,
+#: arm/models/g1_left_arm.xml) = the robot's ~500 Hz state rate (reference README).
+STEP_PERIOD_S = 0.002
+#: ``tick`` advance per step [ms] (tick counts milliseconds, reference README).
+TICK_PER_STEP_MS = 2
+#: Stiff hold of the emulated built-in controller (chosen, not identified): 150 N m/rad
+#: gives < 0.03 rad of gravity sag on the shoulder; with 2 N m s/rad it is well damped and
+#: stable at the 2 ms step (k_d dt / I < 1 for the wrist's ~0.005 kg m^2).
+BUILTIN_HOLD_KP_NM_PER_RAD = 150.0
+BUILTIN_HOLD_KD_NM_S_PER_RAD = 2.0
+#: After falling this far behind its deadlines (CPU starvation) the emulator restarts its
+#: schedule instead of bursting steps to catch up [s] (chosen: 10 steps).
+MAX_LAG_S = 0.020
+#: Default listen locator: loopback, zenoh's default port 7447.
+DEFAULT_LISTEN_ENDPOINT = "tcp/127.0.0.1:7447"
+#: MotorState_.mode written for the arm motors (1 = enabled, as commanded by the SDK).
+_ARM_MOTOR_MODE = 1
+
+_ARM = list(hg.LEFT_ARM_MOTOR_INDICES)
+_N = len(_ARM)
+
+
+class EmulatorError(BackendError):
+    """Base class of the emulator's errors."""
+
+
+class EmulatorConfigError(EmulatorError, ValueError):
+    """An emulator setting is invalid.
+
+    Attributes:
+        setting: its name; value: the rejected value; reason: why.
+    """
+
+    def __init__(self, setting: str, value: object, reason: str) -> None:
+        self.setting, self.value, self.reason = setting, value, reason
+        super().__init__(f"{setting}={value!r}: {reason}")
+
+
+class StopEvent(Protocol):
+    """``threading.Event`` or ``multiprocessing.Event``."""
+
+    def is_set(self) -> bool: ...
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Settings of :class:`RobotEmulator`.
+
+    Attributes:
+        link: Zenoh session (default: peer listening on :data:`DEFAULT_LISTEN_ENDPOINT`).
+        key_prefix: zenoh-bridge-dds partition/scope prefixed to the topics, or None.
+        q0_rad: initial pose [rad], (7,); default zeros (arm hanging).
+        model_path: MJCF file; default the embedded arm model.
+        builtin_kp_nm_per_rad, builtin_kd_nm_s_per_rad: built-in hold gains.
+        mode_machine: LowState_.mode_machine (5 = 29-DOF, reference README).
+        record_commands: keep timing records of the last N accepted commands (0: none).
+    """
+
+    link: LinkConfig = field(default_factory=lambda: LinkConfig(mode="peer",
+                                                                 listen_endpoints=(DEFAULT_LISTEN_ENDPOINT,)))
+    key_prefix: str | None = None
+    q0_rad: tuple[float, ...] | None = None
+    model_path: str | None = None
+    builtin_kp_nm_per_rad: float = BUILTIN_HOLD_KP_NM_PER_RAD
+    builtin_kd_nm_s_per_rad: float = BUILTIN_HOLD_KD_NM_S_PER_RAD
+    mode_machine: int = hg.MODE_MACHINE_29DOF
+    record_commands: int = 0
+
+    def __post_init__(self) -> None:
+        if self.q0_rad is not None:
+            q0 = np.asarray(self.q0_rad, dtype=float)
+            if q0.shape != (_N,) or not np.all(np.isfinite(q0)):
+                raise EmulatorConfigError("q0_rad", self.q0_rad, f"need {_N} finite joint positions")
+            object.__setattr__(self, "q0_rad", tuple(float(v) for v in q0))
+        for name in ("builtin_kp_nm_per_rad", "builtin_kd_nm_s_per_rad"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise EmulatorConfigError(name, v, "need a finite gain >= 0")
+        if not (0 <= int(self.mode_machine) <= 255):
+            raise EmulatorConfigError("mode_machine", self.mode_machine, "uint8")
+        if self.record_commands < 0:
+            raise EmulatorConfigError("record_commands", self.record_commands, "need >= 0")
+        if self.key_prefix is not None:
+            try:
+                hg.key_expr(hg.TOPIC_LOWSTATE, scope=self.key_prefix)
+            except hg.KeyExprError as exc:
+                raise EmulatorConfigError("key_prefix", self.key_prefix, str(exc)) from exc
+
+    def key(self, topic: str) -> str:
+        return hg.key_expr(topic, scope=self.key_prefix)
+
+
+@dataclass(frozen=True)
+class _ArmCommand:
+    """Left-arm slice of an accepted LowCmd_ (float64 (7,) arrays) and its blend weight."""
+
+    q_rad: np.ndarray
+    dq_rad_s: np.ndarray
+    tau_nm: np.ndarray
+    kp_nm_per_rad: np.ndarray
+    kd_nm_s_per_rad: np.ndarray
+    enabled: np.ndarray  # bool (7,): motor mode != 0
+    weight: float
+    marker: int  # LowCmd_.reserve[0]
+    received_ns: int
+
+
+@dataclass(frozen=True)
+class CommandRecord:
+    """Timing of one accepted command (``time.monotonic_ns()`` values).
+
+    Attributes:
+        marker: ``LowCmd_.reserve[0]`` (the backend's command sequence number).
+        received_ns: in the subscriber callback, after decoding and the CRC check.
+        applied_ns: start of the first physics step that used it (0 if replaced unused).
+    """
+
+    marker: int
+    received_ns: int
+    applied_ns: int
+
+
+class RobotEmulator:
+    """The emulated robot; :meth:`run` serves it until a stop event is set.
+
+    :meth:`step` (one 2 ms physics step and the LowState_ payload) can also be driven
+    directly, without Zenoh.
+    """
+
+    def __init__(self, config: EmulatorConfig = EmulatorConfig()) -> None:
+        self.config = config
+        q0 = np.zeros(_N) if config.q0_rad is None else np.asarray(config.q0_rad, float)
+        self.sim = MujocoBackend(config.model_path, dt_s=STEP_PERIOD_S, q0_rad=q0)
+        self.kp_b = np.full(_N, config.builtin_kp_nm_per_rad)
+        self.kd_b = np.full(_N, config.builtin_kd_nm_s_per_rad)
+        self.q_hold_rad = self.sim.read_state().q_rad.copy()
+        self.ready = threading.Event()  # set once the subscriptions are declared
+        self._lock = threading.Lock()
+        self._pending: _ArmCommand | None = None
+        self._active: _ArmCommand | None = None
+        self._prev_weight = 0.0
+        self._steps = 0
+        self._counts = {"received": 0, "bad_crc": 0, "malformed": 0, "non_finite": 0, "applied": 0,
+                        "replaced": 0, "steps": 0, "late_steps": 0, "resyncs": 0}
+        self._records: collections.deque[CommandRecord] = collections.deque(maxlen=max(config.record_commands, 1))
+        self._recording = config.record_commands > 0
+        # LowState_ template: constant fields written once, per-step fields in place.
+        motor_mode = np.zeros(hg.NUM_MOTORS, np.uint8)
+        motor_mode[_ARM] = _ARM_MOTOR_MODE
+        self._payload = bytearray(hg.encode_low_state(hg.LowState(mode_machine=config.mode_machine,
+                                                                   motor_mode=motor_mode)))
+        body = np.frombuffer(self._payload, np.uint8)[hg.HEADER_SIZE_BYTES:].view(hg.LOW_STATE_CDR_DTYPE)
+        self._body = body  # shape (1,), a view of self._payload
+        self._motor = body["motor_state"][0]  # (35,) structured view
+
+    # ------------------------------------------------------------------ commands
+    def _on_command(self, topic: str, payload: bytes) -> None:
+        """Decode one LowCmd_ payload (never raises: failures are counted)."""
+        now_ns = time.monotonic_ns()
+        try:
+            cmd = hg.decode_low_cmd(payload, verify_crc=True)
+        except hg.CrcMismatch:
+            self._count("received", "bad_crc")
+            return
+        except hg.CodecError:
+            self._count("received", "malformed")
+            return
+        if topic == hg.TOPIC_ARM_SDK:
+            weight = float(cmd.q_rad[hg.ARM_SDK_WEIGHT_INDEX])
+        else:
+            weight = 1.0
+        arrays = [cmd.q_rad[_ARM], cmd.dq_rad_s[_ARM], cmd.tau_nm[_ARM], cmd.kp_nm_per_rad[_ARM],
+                  cmd.kd_nm_s_per_rad[_ARM]]
+        if not (np.isfinite(weight) and all(np.all(np.isfinite(a)) for a in arrays)):
+            self._count("received", "non_finite")
+            return
+        arm = _ArmCommand(*(a.astype(np.float64) for a in arrays), enabled=cmd.motor_mode[_ARM] != 0,
+                          weight=min(max(weight, 0.0), 1.0), marker=int(cmd.reserve[0]), received_ns=now_ns)
+        with self._lock:
+            self._counts["received"] += 1
+            if self._pending is not None:
+                self._counts["replaced"] += 1
+                self._record(self._pending, 0)
+            self._pending = arm
+
+    def _count(self, *names: str) -> None:
+        with self._lock:
+            for name in names:
+                self._counts[name] += 1
+
+    def _record(self, cmd: _ArmCommand, applied_ns: int) -> None:
+        if self._recording:
+            self._records.append(CommandRecord(cmd.marker, cmd.received_ns, applied_ns))
+
+    # ------------------------------------------------------------------ physics
+    def step(self) -> bytes:
+        """One 2 ms step under the latest command; returns the LowState_ payload after it."""
+        now_ns = time.monotonic_ns()
+        with self._lock:
+            pending, self._pending = self._pending, None
+            if pending is not None:
+                self._active = pending
+                self._counts["applied"] += 1
+                self._record(pending, now_ns)
+            self._counts["steps"] += 1
+        cmd = self._active
+        s = self.sim.read_state()
+        q, dq = s.q_rad, s.dq_rad_s
+        w = 0.0 if cmd is None else cmd.weight
+        if w == 0.0 and self._prev_weight > 0.0:
+            self.q_hold_rad = q.copy()  # the built-in controller takes over where arm_sdk let go
+        self._prev_weight = w
+        tau = (1.0 - w) * (self.kp_b * (self.q_hold_rad - q) - self.kd_b * dq)
+        if cmd is not None and w > 0.0:
+            tau_cmd = cmd.kp_nm_per_rad * (cmd.q_rad - q) + cmd.kd_nm_s_per_rad * (cmd.dq_rad_s - dq) + cmd.tau_nm
+            tau += w * np.where(cmd.enabled, tau_cmd, 0.0)
+        # Pure feed-forward command: MujocoBackend clips it to the actuator limits and
+        # integrates one substep (n_substeps = 1 at dt_s = STEP_PERIOD_S).
+        zero = np.zeros(_N)
+        self.sim.write_command(JointCommand(q, zero, zero, zero, tau))
+        self._steps += 1
+        return self._state_payload()
+
+    def _state_payload(self) -> bytes:
+        s = self.sim.read_state()
+        self._body["tick"] = (self._steps * TICK_PER_STEP_MS) & 0xFFFFFFFF
+        m = self._motor
+        m["q"][_ARM] = s.q_rad
+        m["dq"][_ARM] = s.dq_rad_s
+        m["tau_est"][_ARM] = self.sim.last_tau_applied_nm
+        return bytes(self._payload)
+
+    @property
+    def tick_ms(self) -> int:
+        """Tick of the latest published state [ms]."""
+        return (self._steps * TICK_PER_STEP_MS) & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------ serving
+    def run(self, stop_event: StopEvent, report_every_s: float | None = None,
+            report: Callable[[dict], None] | None = None) -> dict:
+        """Serve until ``stop_event.is_set()``: open the session, subscribe the command
+        topics, then step and publish on absolute deadlines. Returns the final counters.
+
+        ``report(stats)`` is called every ``report_every_s`` seconds when both are given.
+        """
+        session = open_session(self.config.link)
+        subs = []
+        pub = None
+        try:
+            for topic in (hg.TOPIC_ARM_SDK, hg.TOPIC_LOWCMD):
+                subs.append(session.declare_subscriber(
+                    self.config.key(topic), lambda sample, t=topic: self._on_command(t, sample.payload.to_bytes())))
+            pub = BytesPublisher(session, self.config.key(hg.TOPIC_LOWSTATE))
+            self.ready.set()
+            self._serve(stop_event, pub, report_every_s, report)
+        finally:
+            self.ready.clear()
+            for sub in subs:
+                sub.undeclare()
+            if pub is not None:
+                pub.close()
+            session.close()
+        return self.stats()
+
+    def _serve(self, stop_event: StopEvent, pub: BytesPublisher, report_every_s: float | None,
+               report: Callable[[dict], None] | None) -> None:
+        t_next = time.monotonic()
+        t_report = t_next + report_every_s if (report is not None and report_every_s) else float("inf")
+        while not stop_event.is_set():
+            remaining = t_next - time.monotonic()
+            if remaining > 0:
+                time.sleep(remaining)
+            now = time.monotonic()
+            lag = now - t_next
+            if lag > MAX_LAG_S:
+                self._count("late_steps", "resyncs")
+                t_next = now
+            elif lag > STEP_PERIOD_S:
+                self._count("late_steps")
+            pub.put(self.step())
+            t_next += STEP_PERIOD_S
+            if now >= t_report:
+                report(self.stats())
+                t_report += report_every_s
+
+    # ------------------------------------------------------------------ introspection
+    def stats(self) -> dict[str, int]:
+        """Copy of the counters (see the module docstring)."""
+        with self._lock:
+            return dict(self._counts)
+
+    def command_records(self) -> list[CommandRecord]:
+        """Timing records of the last ``record_commands`` accepted commands, oldest first."""
+        with self._lock:
+            return list(self._records) if self._recording else []
+
+
+# --------------------------------------------------------------------------------------
+# CLI: g1reach sim
+# --------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="g1reach sim",
+                                description="MuJoCo G1 left arm speaking unitree_hg over Zenoh (robot emulator)")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"locator to listen on (repeatable; default {DEFAULT_LISTEN_ENDPOINT})")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="locator to connect to (repeatable), e.g. a zenoh router")
+    p.add_argument("--key-prefix", default=None, help="bridge partition/scope prefixed to rt/... keys")
+    p.add_argument("--q0", type=float, nargs=_N, default=None, metavar="RAD", help="initial pose, 7 joint angles [rad]")
+    p.add_argument("--print-every", type=float, default=None, metavar="SECONDS", help="print the counters periodically")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS", help="stop after this long")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the emulator until SIGINT/SIGTERM (or ``--duration``); print the counters."""
+    args = build_parser().parse_args(argv)
+    listen = tuple(args.zenoh_listen) if args.zenoh_listen else (DEFAULT_LISTEN_ENDPOINT,)
+    config = EmulatorConfig(link=LinkConfig(mode="peer", listen_endpoints=listen,
+                                            connect_endpoints=tuple(args.zenoh_connect)),
+                            key_prefix=args.key_prefix, q0_rad=None if args.q0 is None else tuple(args.q0))
+    emulator = RobotEmulator(config)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    print(f"g1reach sim: listening on {list(listen)}, connecting to {list(args.zenoh_connect)}, "
+          f"key prefix {args.key_prefix!r}", flush=True)
+    final = emulator.run(stop, args.print_every, lambda s: print(json.dumps(s), flush=True))
+    print(json.dumps(final), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

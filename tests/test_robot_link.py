@@ -1,0 +1,239 @@
+"""End to end over loopback Zenoh: ZenohRobotBackend <-> the MuJoCo robot emulator.
+
+The emulator runs in a background thread on a free loopback port; the backend connects
+to it as a peer. Real time: the control loop runs with RealTimeClock.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from arm.ik import solve_ik  # noqa: E402
+from policy_runtime.backend import Backend, BackendError  # noqa: E402
+from policy_runtime.controllers import MinJerkController, ReachTarget  # noqa: E402
+from policy_runtime.energy import build_power_model  # noqa: E402
+from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock  # noqa: E402
+from robot_link import hg_codec as hg  # noqa: E402
+from robot_link import robot_backend as rb  # noqa: E402
+from robot_link import transport as tr  # noqa: E402
+from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
+from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
+from sim_backend.robot_emulator import EmulatorConfig, RobotEmulator  # noqa: E402
+from sim_backend.types import JointCommand, JointState  # noqa: E402
+
+#: Start pose of the emulated arm [rad]: elbow bent, inside every joint range.
+Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
+
+
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class EmulatorThread:
+    """The emulator served from a background thread until :meth:`stop`."""
+
+    def __init__(self, endpoint: str, q0_rad=Q0_RAD) -> None:
+        self.emulator = RobotEmulator(EmulatorConfig(link=tr.LinkConfig(mode="peer", listen_endpoints=(endpoint,)),
+                                                     q0_rad=q0_rad))
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self.emulator.run, args=(self._stop,), daemon=True)
+        self.thread.start()
+        if not self.emulator.ready.wait(10.0):
+            raise RuntimeError("emulator did not start")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(5.0)
+
+
+@pytest.fixture()
+def endpoint():
+    return f"tcp/127.0.0.1:{_free_tcp_port()}"
+
+
+@pytest.fixture()
+def emulator(endpoint):
+    emu = EmulatorThread(endpoint)
+    yield emu
+    emu.stop()
+
+
+@pytest.fixture()
+def backend(endpoint, emulator):
+    b = rb.ZenohRobotBackend(rb.RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2))
+    yield b
+    b.close()
+
+
+def _loop(backend, arm, max_ticks=300):
+    return ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm),
+                       LoopConfig(gravity_feedforward=True, max_ticks=max_ticks), RealTimeClock())
+
+
+def _target(arm, q_start, dq):
+    q_goal = np.clip(q_start + np.asarray(dq), arm.q_min_rad + 0.1, arm.q_max_rad - 0.1)
+    p, R = arm.fk(q_goal)
+    return ReachTarget(p, R, solve_ik(arm, p, R, q_init_rad=q_start, seed=0).q_rad)
+
+
+def test_config_validation():
+    with pytest.raises(tr.LinkConfigError):
+        rb.RobotLinkConfig(listen_endpoints=("tcp/0.0.0.0:7447",))
+    with pytest.raises(tr.LinkConfigError):
+        rb.RobotLinkConfig(command_topic="rt/arm_sdk")
+    with pytest.raises(tr.LinkConfigError):
+        rb.RobotLinkConfig(key_prefix="/bad")
+    with pytest.raises(tr.LinkConfigError):
+        rb.RobotLinkConfig(stale_limit_s=0.0)
+    assert rb.RobotLinkConfig(key_prefix="g1").key(hg.TOPIC_LOWSTATE) == "g1/rt/lowstate"
+    assert rb.RobotLinkConfig(command_topic="lowcmd").command_key == "rt/lowcmd"
+    assert issubclass(rb.RobotLinkError, BackendError)
+
+
+@pytest.mark.timeout(60)
+def test_reach_trial_through_control_loop(arm, backend, emulator):
+    assert isinstance(backend, Backend)
+    s = backend.wait_for_state(10.0)
+    assert set(vars(s)) == set(JointState.__dataclass_fields__)
+    np.testing.assert_allclose(s.q_rad, Q0_RAD, atol=0.05)
+    assert backend.mode_machine == hg.MODE_MACHINE_29DOF
+    backend.reset(s.q_rad)  # already there: accepted
+    with pytest.raises(rb.ResetRefusedError) as exc:
+        backend.reset(s.q_rad + 0.3)  # a robot cannot teleport
+    assert exc.value.error_rad == pytest.approx(0.3, abs=0.02)  # the arm settles meanwhile
+    hold = JointCommand.hold(s.q_rad, np.full(7, 50.0), np.full(7, 1.5))
+    with pytest.raises(rb.ArmSdkNotEngagedError):
+        backend.write_command(hold)  # weight 0 before ramp_in
+    with pytest.raises(rb.RobotCommandError) as bad:
+        backend.write_command(JointCommand.hold(np.full(7, np.nan), np.ones(7), np.ones(7)))
+    assert bad.value.problem == "non_finite" and bad.value.index == 0
+
+    assert backend.ramp_in() == 20  # 0.2 s at 10 ms
+    assert backend.arm_sdk_weight == 1.0
+    s = backend.read_state()
+    loop = _loop(backend, arm)
+    target = _target(arm, s.q_rad, [0.3, 0.2, -0.2, 0.3, 0.1, 0.1, 0.0])
+    out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
+    assert out.success, (out.reason, out.final_position_error_m, out.safety_events)
+    assert out.energy_j > 0.0
+    assert backend.ramp_out() == 20 and backend.arm_sdk_weight == 0.0
+
+    time.sleep(0.05)
+    es, bs = emulator.emulator.stats(), backend.stats()
+    assert es["bad_crc"] == es["malformed"] == es["non_finite"] == 0
+    assert es["applied"] >= out.ticks and bs["commands_sent"] >= out.ticks + 40
+    assert bs["malformed"] == 0 and bs["received"] > 0 and bs["dropped"] > 0  # 500 Hz read at 100 Hz
+
+
+@pytest.mark.timeout(60)
+def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend, emulator):
+    backend.wait_for_state(10.0)
+    backend.ramp_in()
+    s = backend.read_state()
+    loop = _loop(backend, arm)
+    target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
+    timer = threading.Timer(0.3, emulator.stop)
+    out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target, on_start=timer.start)
+    timer.join()
+    assert out.status == "aborted" and out.reason == "stale_state", out.reason
+    assert loop.latch.active and loop.latch.reason == "stale_state"
+    trip_latency_s = loop.latch.fault.latched_at_s - backend.last_sample_monotonic_s
+    print(f"stale-state trip {trip_latency_s * 1e3:.1f} ms after the last received sample")
+    # Trip at the first tick with age > 30 ms after the tick that first saw the last
+    # sample: 30..40 ms, plus up to one 10 ms period of phase, plus scheduling jitter.
+    assert STALE_STATE_MAX_AGE_S < trip_latency_s < STALE_STATE_MAX_AGE_S + 0.035
+    with pytest.raises(BackendError):
+        loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
+
+    seq_before = backend.read_state().seq
+    restarted = EmulatorThread(endpoint, q0_rad=tuple(s.q_rad))
+    try:
+        loop.latch.reset()
+        fresh = backend.wait_for_state(15.0)  # zenoh re-connects the peer (~1 s retry period)
+        assert fresh.seq > seq_before and backend.state_age_s() < rb.STALE_LIMIT_S + 0.05
+        assert backend.stats()["outages"] == 1
+        assert backend.arm_sdk_weight == 0.0  # the robot restarted: ramp in again
+        again = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
+        assert again.reason == "backend_error" and "ramp_in" in again.safety_events[0]["message"]
+        loop.latch.reset()
+        backend.ramp_in(0.05)
+        assert backend.arm_sdk_weight == 1.0
+    finally:
+        restarted.stop()
+
+
+@pytest.mark.timeout(60)
+def test_bad_crc_lowcmd_is_dropped_and_counted(endpoint, emulator):
+    session = tr.open_session(tr.LinkConfig(mode="peer", connect_endpoints=(endpoint,)))
+    try:
+        pub = tr.BytesPublisher(session, hg.TOPIC_LOWCMD)
+        cmd = hg.left_arm_command(np.full(7, 1.0), np.zeros(7), np.zeros(7), np.full(7, 100.0), np.ones(7),
+                                  motor_mode=1)
+        good = hg.encode_low_cmd(cmd)
+        bad = bytearray(good)
+        bad[-4:] = (int.from_bytes(good[-4:], "little") ^ 0xDEADBEEF).to_bytes(4, "little")
+        deadline = time.monotonic() + 10.0
+        while emulator.emulator.stats()["bad_crc"] == 0 and time.monotonic() < deadline:
+            pub.put(bytes(bad))
+            pub.put(good[:-1])  # truncated: malformed
+            time.sleep(0.01)
+        time.sleep(0.05)
+        st = emulator.emulator.stats()
+        assert st["bad_crc"] >= 1 and st["malformed"] >= 1
+        assert st["applied"] == 0 and st["received"] == st["bad_crc"] + st["malformed"]
+        q = emulator.emulator.sim.read_state().q_rad
+        np.testing.assert_allclose(q, Q0_RAD, atol=0.05)  # the bad command did not drive the arm to 1 rad
+        pub.close()
+    finally:
+        session.close()
+
+
+@pytest.mark.timeout(60)
+def test_malformed_lowstate_is_counted_and_harmless(endpoint, emulator):
+    # Peers do not route for each other (gossip scouting off): the backend connects to
+    # the emulator and to the test's own session, which publishes the bad payloads.
+    test_endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    session = tr.open_session(tr.LinkConfig(mode="peer", listen_endpoints=(test_endpoint,)))
+    backend = rb.ZenohRobotBackend(rb.RobotLinkConfig(connect_endpoints=(endpoint, test_endpoint)))
+    try:
+        backend.wait_for_state(10.0)
+        pub = tr.BytesPublisher(session, hg.TOPIC_LOWSTATE)
+        deadline = time.monotonic() + 10.0
+        while backend.stats()["malformed"] < 3 and time.monotonic() < deadline:
+            pub.put(b"\x00\x01\x00\x00garbage")  # too short
+            pub.put(b"\x01\x00" + bytes(hg.LOW_STATE_PAYLOAD_SIZE - 2))  # big-endian header
+            pub.put(b"")
+            time.sleep(0.01)
+        assert backend.stats()["malformed"] >= 3
+        assert backend.last_error is not None
+        seq = backend.read_state().seq
+        s = backend.wait_for_state(1.0)
+        time.sleep(0.02)
+        s = backend.read_state()
+        assert s.seq > seq and np.all(np.isfinite(s.q_rad))
+        np.testing.assert_allclose(s.q_rad, Q0_RAD, atol=0.05)
+        pub.close()
+    finally:
+        backend.close()
+        session.close()
+
+
+def test_no_state_raises_backend_error():
+    port = _free_tcp_port()  # nobody there: a peer session opens and retries in the background
+    with rb.ZenohRobotBackend(rb.RobotLinkConfig(connect_endpoints=(f"tcp/127.0.0.1:{port}",))) as b:
+        with pytest.raises(rb.NoStateError):
+            b.read_state()
+        with pytest.raises(rb.NoStateError) as exc:
+            b.wait_for_state(0.05)
+        assert isinstance(exc.value, BackendError) and exc.value.received == 0
+    with pytest.raises(rb.RobotLinkClosedError):
+        b.read_state()
