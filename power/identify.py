@@ -246,9 +246,10 @@ def window_average(t_s: np.ndarray, Phi: np.ndarray, t_power_s: np.ndarray, wind
     to it iff ``t_power_s[k] - window_s < t <= t_power_s[k]``.
 
     Windows with no rows are dropped.  With ``require_full`` (default) windows reaching
-    more than one sample period outside the recorded span ``[t_s[0], t_s[-1]]`` are dropped
-    too (a half-covered window would compare half a second of regressor with a full
-    second of power).
+    more than 1.5 row periods (median spacing of ``t_s``) outside the recorded span
+    ``[t_s[0], t_s[-1]]`` are dropped too, i.e. at most one row may be missing at either end
+    (a half-covered window would compare half a second of regressor with a full second of
+    power); the half period is slack against rounding of the timestamps.
 
     Args:
         t_s: row times [s], (T,), non-decreasing.
@@ -278,7 +279,7 @@ def window_average(t_s: np.ndarray, Phi: np.ndarray, t_power_s: np.ndarray, wind
     keep = count > 0
     if require_full:
         dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-        keep &= (tp - window_s >= t[0] - dt) & (tp <= t[-1] + dt)
+        keep &= (tp - window_s >= t[0] - 1.5 * dt) & (tp <= t[-1] + 1.5 * dt)
     sums = csum[hi[keep]] - csum[lo[keep]]
     return sums / count[keep, None], keep
 
@@ -788,8 +789,10 @@ def synthesize_trials(params: PowerParams, tau0_nm: np.ndarray, n_trials: int, r
         tmax = np.array(tau_max_nm if tau_max_nm is not None else np.full(n, 10.0), dtype=float)
     q_lim = np.full(n, 1.5)  # [rad] half range of the random reach targets (inside all G1 limits)
     window_s = 1.0 / power_rate_hz
-    t = np.arange(0.0, duration_s, 1.0 / sample_rate_hz)
-    t_power = np.arange(window_s, duration_s + 1e-9, window_s)
+    # rows at dt, 2 dt, ..., duration; power stamped at window_s, 2 window_s, ...: every
+    # window (t_k - window_s, t_k] holds whole samples
+    t = np.arange(1, int(round(duration_s * sample_rate_hz)) + 1) / sample_rate_hz
+    t_power = np.arange(1, int(math.floor(duration_s * power_rate_hz + 1e-9)) + 1) * window_s
     still = np.zeros(n, dtype=bool)
     still[list(still_joints)] = True
     trials = []

@@ -227,8 +227,9 @@ class RobotLinkConfig:
 
     Attributes:
         mode: Zenoh session mode, "peer" or "client".
-        listen_endpoints: locators to listen on (a given interface address; wildcard
-            addresses such as 0.0.0.0 are refused); default none.
+        listen_endpoints: locators to listen on (a given interface address, or a wildcard
+            address bound to one interface with ``#iface=NAME``; a bare wildcard such as
+            ``tcp/0.0.0.0:7447`` is refused); default none.
         connect_endpoints: locators to connect to, e.g. the bridge on the robot PC;
             default :data:`DEFAULT_ENDPOINT` (loopback).
         key_prefix: zenoh-bridge-dds partition or ``--scope`` prefixed to every topic
@@ -271,9 +272,10 @@ class RobotLinkConfig:
         object.__setattr__(self, "connect_endpoints", link.connect_endpoints)
         object.__setattr__(self, "_link", link)
         for locator in link.listen_endpoints:
-            host = locator.partition("/")[2].rpartition(":")[0]
-            if host in _WILDCARD_HOSTS:
-                raise LinkConfigError("listen_endpoints", locator, "listen on a given interface address, not all interfaces")
+            address, _, metadata = locator.partition("/")[2].partition("#")
+            if address.rpartition(":")[0] in _WILDCARD_HOSTS and "iface=" not in metadata:
+                raise LinkConfigError("listen_endpoints", locator,
+                                      "listen on a given interface address (or add #iface=NAME), not all interfaces")
         if self.command_topic not in COMMAND_TOPICS:
             raise LinkConfigError("command_topic", self.command_topic, f"must be one of {tuple(COMMAND_TOPICS)}")
         if self.key_prefix is not None:

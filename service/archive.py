@@ -162,6 +162,25 @@ def _scrub(o: Any) -> Any:
     return o
 
 
+def _vec(a: Any) -> list:
+    """1-D array -> list of floats, non-finite as None (fast path of :func:`_finite_list`)."""
+    x = np.asarray(a, dtype=float).ravel()
+    out = x.tolist()
+    if not np.isfinite(x).all():
+        out = [v if math.isfinite(v) else None for v in out]
+    return out
+
+
+def _f(x: Any) -> float | None:
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def _dumps_clean(o: Any) -> bytes:
+    """JSON of an object already made of finite floats/None, lists, dicts, str, int, bool."""
+    return json.dumps(o, allow_nan=False, separators=(",", ":")).encode()
+
+
 def dumps_json(o: Any) -> str:
     """Strict JSON (no NaN/Infinity: they become null), numpy-aware, compact."""
     return json.dumps(_scrub(o), default=_json_default, allow_nan=False, separators=(",", ":"))
@@ -417,25 +436,26 @@ class TrialArchive:
         return _fg().Timestamp(sec=ns // NS_PER_S, nsec=ns % NS_PER_S)
 
     @staticmethod
-    def _pose(fg, p: Any, q_wxyz: Any):
+    def _pose(fg, p: Any, q_xyzw: Any):
         return fg.Pose(position=fg.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                       orientation=fg.Quaternion(w=float(q_wxyz[0]), x=float(q_wxyz[1]), y=float(q_wxyz[2]),
-                                                 z=float(q_wxyz[3])))
+                       orientation=fg.Quaternion(x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]),
+                                                 w=float(q_xyzw[3])))
 
     @staticmethod
-    def _transform(fg, stamp, child: str, p: Any, q_wxyz: Any):
+    def _transform(fg, stamp, child: str, p: Any, q_xyzw: Any):
         return fg.FrameTransform(timestamp=stamp, parent_frame_id=PELVIS_FRAME, child_frame_id=child,
                                  translation=fg.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                                 rotation=fg.Quaternion(w=float(q_wxyz[0]), x=float(q_wxyz[1]),
-                                                        y=float(q_wxyz[2]), z=float(q_wxyz[3])))
+                                 rotation=fg.Quaternion(x=float(q_xyzw[0]), y=float(q_xyzw[1]),
+                                                        z=float(q_xyzw[2]), w=float(q_xyzw[3])))
 
     def _write_start(self) -> None:
         fg, m = _fg(), self.meta
         stamp = self._stamp(0.0)
+        w, x, y, z = m.target_quat_wxyz
         self._add("/ee/target", 0.0, fg.PoseInFrame(timestamp=stamp, frame_id=PELVIS_FRAME,
-                                                     pose=self._pose(fg, m.target_p_m, m.target_quat_wxyz)).encode())
+                                                     pose=self._pose(fg, m.target_p_m, (x, y, z, w))).encode())
         self._add("/tf_static", 0.0, fg.FrameTransforms(transforms=[
-            self._transform(fg, stamp, TARGET_FRAME, m.target_p_m, m.target_quat_wxyz)]).encode())
+            self._transform(fg, stamp, TARGET_FRAME, m.target_p_m, (x, y, z, w))]).encode())
         self.write_event(0.0, "info", f"trial {m.trial_id} started: controller {m.controller}, target "
                          f"p={list(m.target_p_m)} m", name="g1reach.trial")
 
@@ -447,38 +467,40 @@ class TrialArchive:
         self._unflushed = 0
 
     # ----------------------------------------------------------------- public
-    def write_tick(self, rec: "TickRecord", link_poses_wxyz: Mapping[str, tuple[Any, Any]] | None = None) -> None:
+    def write_tick(self, rec: "TickRecord", link_poses_xyzw: Mapping[str, tuple[Any, Any]] | None = None) -> None:
         """Write one tick's messages.
 
         Args:
             rec: the tick.
-            link_poses_wxyz: body name -> (p [m], quat (w, x, y, z)) in the pelvis frame, for ``/tf``.
+            link_poses_xyzw: body name -> (p [m], quat (x, y, z, w)) in the pelvis frame, for ``/tf``.
         """
         t, k = float(rec.t_s), int(rec.tick)
-        head = {"tick": k, "t_s": t}
-        self._add_json("/joint_state", t, {**head, "q_rad": rec.q_rad, "dq_rad_s": rec.dq_rad_s,
-                                           "tau_nm": rec.tau_nm}, k)
-        self._add_json("/command", t, {**head, "q_target_rad": rec.q_target_rad, "dq_cmd_rad_s": rec.dq_cmd_rad_s,
-                                       "kp_nm_per_rad": rec.kp_nm_per_rad, "kd_nm_s_per_rad": rec.kd_nm_s_per_rad,
-                                       "tau_ff_nm": rec.tau_ff_nm,
-                                       "clamped": [bool(c) for c in np.asarray(rec.clamped).ravel()]}, k)
+        add = self._add
+        add("/joint_state", t, _dumps_clean({"tick": k, "t_s": t, "q_rad": _vec(rec.q_rad),
+                                             "dq_rad_s": _vec(rec.dq_rad_s), "tau_nm": _vec(rec.tau_nm)}), k)
+        add("/command", t, _dumps_clean({
+            "tick": k, "t_s": t, "q_target_rad": _vec(rec.q_target_rad), "dq_cmd_rad_s": _vec(rec.dq_cmd_rad_s),
+            "kp_nm_per_rad": _vec(rec.kp_nm_per_rad), "kd_nm_s_per_rad": _vec(rec.kd_nm_s_per_rad),
+            "tau_ff_nm": _vec(rec.tau_ff_nm), "clamped": [bool(c) for c in np.asarray(rec.clamped).ravel()]}), k)
         if rec.observation is not None:
-            self._add_json("/policy/observation", t, {**head, "observation": rec.observation}, k)
+            add("/policy/observation", t, _dumps_clean({"tick": k, "t_s": t, "observation": _vec(rec.observation)}), k)
         if rec.action is not None:
-            self._add_json("/policy/action", t, {**head, "action": rec.action}, k)
-        self._add_json("/power", t, {**head, "terms_w": dict(rec.power_terms_w), "total_w": float(rec.power_w),
-                                     "measured_w": float(rec.measured_power_w), "energy_j": float(rec.energy_j)}, k)
-        self._add_json("/tracking", t, {**head, "position_error_m": float(rec.position_error_m),
-                                        "orientation_error_rad": float(rec.orientation_error_rad)}, k)
-        self._add_json("/loop_timing", t, {**head, "lateness_s": float(rec.lateness_s),
-                                           "compute_s": float(rec.compute_s)}, k)
+            add("/policy/action", t, _dumps_clean({"tick": k, "t_s": t, "action": _vec(rec.action)}), k)
+        add("/power", t, _dumps_clean({
+            "tick": k, "t_s": t, "terms_w": {str(n): _f(v) for n, v in rec.power_terms_w.items()},
+            "total_w": _f(rec.power_w), "measured_w": _f(rec.measured_power_w), "energy_j": _f(rec.energy_j)}), k)
+        add("/tracking", t, _dumps_clean({"tick": k, "t_s": t, "position_error_m": _f(rec.position_error_m),
+                                          "orientation_error_rad": _f(rec.orientation_error_rad)}), k)
+        add("/loop_timing", t, _dumps_clean({"tick": k, "t_s": t, "lateness_s": _f(rec.lateness_s),
+                                             "compute_s": _f(rec.compute_s)}), k)
         fg = _fg()
         stamp = self._stamp(t)
-        self._add("/ee/pose", t, fg.PoseInFrame(timestamp=stamp, frame_id=PELVIS_FRAME,
-                                                pose=self._pose(fg, rec.p_ee_m, rec.quat_ee_wxyz)).encode(), k)
-        if link_poses_wxyz:
-            self._add("/tf", t, fg.FrameTransforms(transforms=[
-                self._transform(fg, stamp, name, p, q) for name, (p, q) in link_poses_wxyz.items()
+        q = np.asarray(rec.quat_ee_wxyz, dtype=float)
+        add("/ee/pose", t, fg.PoseInFrame(timestamp=stamp, frame_id=PELVIS_FRAME,
+                                          pose=self._pose(fg, rec.p_ee_m, (q[1], q[2], q[3], q[0]))).encode(), k)
+        if link_poses_xyzw:
+            add("/tf", t, fg.FrameTransforms(transforms=[
+                self._transform(fg, stamp, name, p, qq) for name, (p, qq) in link_poses_xyzw.items()
                 if name != PELVIS_FRAME]).encode(), k)
         self._last_t_s = max(self._last_t_s, t)
 

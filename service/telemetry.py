@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
+import pinocchio as pin
 
 from arm.kinematics import constellation_points, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from arm.model import JOINT_NAMES
@@ -371,7 +372,7 @@ class RerunSink:
 
         Args:
             records: TickRecords.
-            link_quats: per record, body -> (p [m], quat (w, x, y, z)), or None.
+            link_quats: per record, body -> (p [m], quat (x, y, z, w)), or None.
         """
         if self._rec is None or not records:
             return
@@ -414,7 +415,7 @@ class RerunSink:
         if g is not None and link_quats is not None and all(lq is not None for lq in link_quats):
             for body in g.moving:
                 p = np.asarray([lq[body][0] for lq in link_quats])
-                q = np.asarray([lq[body][1] for lq in link_quats])[:, [1, 2, 3, 0]]
+                q = np.asarray([lq[body][1] for lq in link_quats])
                 rec.send_columns(f"world/arm/{body}", indexes=idx,
                                  columns=rr.Transform3D.columns(translation=p, quaternion=q))
             rec.send_columns("world/skeleton", indexes=idx, columns=rr.LineStrips3D.columns(
@@ -626,9 +627,10 @@ class TelemetryHub:
             self._tick(item)
 
     def _link_quats(self, q_rad: np.ndarray) -> dict | None:
+        """body -> (p [m], quat (x, y, z, w)) in the pelvis frame (pinocchio's quaternion: fast, C++)."""
         if self._arm is None:
             return None
-        return {n: (p, matrix_to_quat_wxyz(R)) for n, (p, R) in self._arm.link_poses(q_rad).items()}
+        return {n: (p, pin.Quaternion(R).coeffs()) for n, (p, R) in self._arm.link_poses(q_rad).items()}
 
     def _begin(self, meta: TrialMeta) -> None:
         if self._meta is not None:

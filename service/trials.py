@@ -103,6 +103,7 @@ class _Job:
     target: ReachTarget
     controller: str
     cancel: threading.Event = field(default_factory=threading.Event)
+    interrupt_requested_tick: int | None = None  # last tick handed to telemetry when cancel/stop came
 
 
 class TrialEvents:
@@ -177,7 +178,7 @@ class TrialManager:
         self.store = TrialStore(settings.runs_dir / "trials.sqlite")
         self.telemetry = telemetry if telemetry is not None else NullTelemetry()
         self.events = TrialEvents()
-        self.queue: queue.Queue[_Job] = queue.Queue(maxsize=settings.queue_size + 1)
+        self.queue: queue.Queue[_Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
         self._jobs: dict[str, _Job] = {}
         self._jobs_lock = threading.Lock()
         self._submit_lock = threading.Lock()
@@ -191,6 +192,7 @@ class TrialManager:
         self.last_lateness_p99_s = 0.0
         self.last_compute_p99_s = 0.0
         self.interrupted_at_start = 0
+        self._trial_tick = -1
         self.worker_error: str | None = None
 
     # ------------------------------------------------------------- lifecycle
@@ -247,7 +249,8 @@ class TrialManager:
                                                             self.base_config.dt_s)
             if req.dry_run:
                 return {"dry_run": True, "admission": report}, True
-            if self.queue.full():
+            waiting, busy = self.queue.qsize(), self.running is not None
+            if waiting >= self.settings.queue_size + (0 if busy else 1):
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size)
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
@@ -283,6 +286,7 @@ class TrialManager:
             job = self._jobs.get(trial_id)
         if rec.status in TERMINAL or job is None:
             raise Conflict("not_cancellable", f"trial is {rec.status}", trial_id=trial_id, status=rec.status)
+        job.interrupt_requested_tick = self._trial_tick if self.running is job else None
         job.cancel.set()
         if rec.status == "queued":
             rec = self.store.update(trial_id, status="aborted", reason="cancelled")
@@ -291,6 +295,9 @@ class TrialManager:
 
     def stop(self) -> dict:
         """Stop now: the running trial safe-stops within a tick; the fault latches."""
+        job = self.running
+        if job is not None:
+            job.interrupt_requested_tick = self._trial_tick
         self.loop.stop_event.set()
         if self.running is None:
             self.latch.latch("stopped", {"while": "idle"})
@@ -331,6 +338,7 @@ class TrialManager:
     # ------------------------------------------------------------- worker
     def _sink(self, rec: TickRecord) -> None:
         self.counters["ticks"] += 1
+        self._trial_tick = rec.tick
         job = self.running
         if job is not None and rec.tick % 10 == 0:
             self.events.publish(job.trial_id, {"event": "progress", "tick": rec.tick,
@@ -373,6 +381,7 @@ class TrialManager:
                 continue
             if job.cancel.is_set():
                 continue
+            self.running = job
             try:
                 self._run(job)
             except Exception as exc:  # the worker must survive and record what happened
@@ -402,6 +411,7 @@ class TrialManager:
         controller = PolicyController(self.actor) if job.controller == "policy" else \
             MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
         archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
+        self._trial_tick = -1
         self.running = job
         self.counters["trials_started"] += 1
         meta = self._trial_meta(job, archive)
@@ -418,6 +428,7 @@ class TrialManager:
             pass
         result = out.to_dict()
         result["archive_path"] = str(archive) if archive else None
+        result["interrupt_requested_tick"] = job.interrupt_requested_tick
         self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
         self.last_compute_p99_s = out.compute_s["p99"] or 0.0
         self.telemetry.end_trial(result)

@@ -55,7 +55,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from robot_link import hg_codec as hg
-from robot_link.transport import BytesPublisher, LinkConfig, open_session
+from robot_link.transport import BytesPublisher, LinkConfig, TransportError, open_session
 from sim_backend.mujoco_backend import MujocoBackend
 from sim_backend.types import BackendError, JointCommand
 
@@ -74,6 +74,8 @@ BUILTIN_HOLD_KD_NM_S_PER_RAD = 2.0
 MAX_LAG_S = 0.020
 #: Default listen locator: loopback, zenoh's default port 7447.
 DEFAULT_LISTEN_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Records kept for ``--record-out`` (chosen: 10 minutes of 100 Hz commands).
+CLI_RECORD_COMMANDS = 60_000
 #: MotorState_.mode written for the arm motors (1 = enabled, as commanded by the SDK).
 _ARM_MOTOR_MODE = 1
 
@@ -372,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--q0", type=float, nargs=_N, default=None, metavar="RAD", help="initial pose, 7 joint angles [rad]")
     p.add_argument("--print-every", type=float, default=None, metavar="SECONDS", help="print the counters periodically")
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS", help="stop after this long")
+    p.add_argument("--record-out", default=None, metavar="PATH",
+                   help="on exit, write the timing records of the accepted commands here (JSON lines: "
+                        "marker, received_ns, applied_ns; time.monotonic_ns)")
     return p
 
 
@@ -379,10 +384,15 @@ def main(argv: list[str] | None = None) -> int:
     """Run the emulator until SIGINT/SIGTERM (or ``--duration``); print the counters."""
     args = build_parser().parse_args(argv)
     listen = tuple(args.zenoh_listen) if args.zenoh_listen else (DEFAULT_LISTEN_ENDPOINT,)
-    config = EmulatorConfig(link=LinkConfig(mode="peer", listen_endpoints=listen,
-                                            connect_endpoints=tuple(args.zenoh_connect)),
-                            key_prefix=args.key_prefix, q0_rad=None if args.q0 is None else tuple(args.q0))
-    emulator = RobotEmulator(config)
+    try:
+        config = EmulatorConfig(link=LinkConfig(mode="peer", listen_endpoints=listen,
+                                                connect_endpoints=tuple(args.zenoh_connect)),
+                                key_prefix=args.key_prefix, q0_rad=None if args.q0 is None else tuple(args.q0),
+                                record_commands=CLI_RECORD_COMMANDS if args.record_out else 0)
+        emulator = RobotEmulator(config)
+    except (TransportError, BackendError) as exc:
+        print(f"g1reach sim: error: {exc}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -392,8 +402,16 @@ def main(argv: list[str] | None = None) -> int:
         timer.start()
     print(f"g1reach sim: listening on {list(listen)}, connecting to {list(args.zenoh_connect)}, "
           f"key prefix {args.key_prefix!r}", flush=True)
-    final = emulator.run(stop, args.print_every, lambda s: print(json.dumps(s), flush=True))
+    try:
+        final = emulator.run(stop, args.print_every, lambda s: print(json.dumps(s), flush=True))
+    except TransportError as exc:
+        print(f"g1reach sim: error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(final), flush=True)
+    if args.record_out:
+        with open(args.record_out, "w", encoding="utf-8") as f:
+            for r in emulator.command_records():
+                f.write(json.dumps({"marker": r.marker, "received_ns": r.received_ns, "applied_ns": r.applied_ns}) + "\n")
     return 0
 
 

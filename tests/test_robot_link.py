@@ -237,3 +237,30 @@ def test_no_state_raises_backend_error():
         assert isinstance(exc.value, BackendError) and exc.value.received == 0
     with pytest.raises(rb.RobotLinkClosedError):
         b.read_state()
+
+
+@pytest.mark.timeout(60)
+def test_lowcmd_topic_under_key_prefix():
+    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    emu = RobotEmulator(EmulatorConfig(link=tr.LinkConfig(mode="peer", listen_endpoints=(endpoint,)),
+                                       key_prefix="g1", q0_rad=Q0_RAD))
+    stop = threading.Event()
+    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        with rb.ZenohRobotBackend(rb.RobotLinkConfig(connect_endpoints=(endpoint,), key_prefix="g1",
+                                                     command_topic="lowcmd")) as b:
+            s = b.wait_for_state(10.0)
+            assert b.ramp_in() == 0 and b.arm_sdk_weight == 1.0  # no blend on rt/lowcmd
+            q_goal = s.q_rad + 0.1
+            cmd = JointCommand.hold(q_goal, np.full(7, 50.0), np.full(7, 1.5))
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:
+                b.write_command(cmd)
+                time.sleep(0.01)
+            q = b.read_state().q_rad
+            assert np.all(np.abs(q - q_goal) < np.abs(s.q_rad - q_goal))  # every joint moved towards it
+            assert emu.stats()["applied"] > 10
+    finally:
+        stop.set()
+        thread.join(5.0)

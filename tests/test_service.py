@@ -1,0 +1,227 @@
+"""End-to-end tests of the reach service against the in-process MuJoCo backend."""
+
+import threading
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+from fastapi.testclient import TestClient  # noqa: E402
+
+from arm import load_arm_model  # noqa: E402
+from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
+from service.api import create_app  # noqa: E402
+from service.settings import UnsafeSettingsError, load_settings  # noqa: E402
+from service.trials import TrialManager  # noqa: E402
+
+ARM = load_arm_model()
+Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
+Q_FAR = np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0])  # ~1 s of min-jerk from q = 0
+
+
+def reachable_body(q=Q_REACHABLE, **extra):
+    p, R = ARM.fk(q)
+    return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), **extra}
+
+
+@pytest.fixture()
+def service(tmp_path, request):
+    opts = dict(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False)
+    opts.update(getattr(request, "param", {}))
+    m = TrialManager(load_settings(**opts))
+    m.start()
+    client = TestClient(create_app(m))
+    yield m, client
+    m.close()
+
+
+def test_reachable_target_succeeds_with_energy(service):
+    m, c = service
+    r = c.post("/reach?wait=true", json=reachable_body())
+    assert r.status_code == 200, r.text
+    rec = r.json()
+    assert rec["status"] == "succeeded", rec
+    res = rec["result"]
+    assert res["success"] and res["energy_j"] > 0
+    assert set(res["energy_terms_j"]) == {"mechanical", "copper", "coulomb", "viscous", "interaction"}
+    assert res["final_position_error_m"] < 0.04 and len(res["peak_torque_nm"]) == 7
+    assert rec["admission"]["ik_position_residual_m"] < 0.02
+    assert rec["admission"]["predicted_minjerk"]["energy_j"] > 0
+    listed = c.get("/trials").json()
+    assert [t["id"] for t in listed] == [rec["id"]]
+    assert c.get(f"/trials/{rec['id']}").json()["status"] == "succeeded"
+
+
+def test_minjerk_controller_by_request(service):
+    m, c = service
+    r = c.post("/reach?wait=true", json=reachable_body(controller="minjerk"))
+    assert r.json()["status"] == "succeeded" and r.json()["controller"] == "minjerk"
+
+
+@pytest.mark.parametrize("body,code,error", [
+    ({"position": [0.5, 0.5, 0.5], "orientation": [1, 0, 0, 0]}, 422, "unreachable"),
+    ({"position": [0.3, 0.3, 0.2], "orientation": [0.9, 0, 0, 0]}, 422, "not_unit_quaternion"),
+    ({"position": [0.05, 0.3, 0.2], "orientation": [1, 0, 0, 0]}, 422, "outside_envelope"),
+    ({"position": [0.3, 0.3, 0.2], "orientation": [1, 0, 0, 0], "frame": "camera"}, 422, "unknown_frame"),
+    ({"position": [0.3, 0.3], "orientation": [1, 0, 0, 0]}, 422, "malformed"),
+    ({"position": [0.3, "x", 0.2], "orientation": [1, 0, 0, 0]}, 422, "malformed"),
+    ({"position": [0.3, 0.3, 0.2], "orientation": [1, 0, 0, 0], "speed": 3}, 422, "malformed"),
+])
+def test_bad_targets_are_rejected_and_nothing_moves(service, body, code, error):
+    m, c = service
+    before = m.backend.read_state()
+    r = c.post("/reach", json=body)
+    assert r.status_code == code, r.text
+    assert r.json()["error"] == error
+    after = m.backend.read_state()
+    assert after.seq == before.seq
+    np.testing.assert_array_equal(after.q_rad, before.q_rad)
+    assert all(t["status"] == "rejected" for t in c.get("/trials").json())
+    assert m.counters["trials_started"] == 0
+
+
+def test_unreachable_reports_values(service):
+    m, c = service
+    r = c.post("/reach", json={"position": [0.5, 0.5, 0.5], "orientation": [1, 0, 0, 0]})
+    j = r.json()
+    assert j["position_residual_m"] > 0.02 and j["limit_m"] == 0.02 and "trial_id" in j
+    assert c.get(f"/trials/{j['trial_id']}").json()["status"] == "rejected"
+
+
+def test_dry_run_admits_without_motion(service):
+    m, c = service
+    r = c.post("/reach", json=reachable_body(dry_run=True))
+    assert r.status_code == 200 and r.json()["dry_run"] is True
+    assert c.get("/trials").json() == []
+
+
+def test_idempotent_retries_return_the_same_trial(service):
+    m, c = service
+    h = {"Idempotency-Key": "pick-42"}
+    a = c.post("/reach", json=reachable_body(), headers=h)
+    b = c.post("/reach", json=reachable_body(), headers=h)
+    assert a.status_code == 202 and b.status_code == 200
+    assert a.json()["trial_id"] == b.json()["trial_id"]
+    other = c.post("/reach", json=reachable_body(q=Q_REACHABLE + 0.1), headers=h)
+    assert other.status_code == 409 and other.json()["error"] == "idempotency_key_reused"
+    m.wait(a.json()["trial_id"], 10)
+    assert len(c.get("/trials").json()) == 1
+
+
+@pytest.mark.parametrize("service", [{"realtime": True}], indirect=True)
+@pytest.mark.parametrize("how", ["cancel", "stop"])
+def test_cancel_and_stop_interrupt_within_one_tick_and_latch(service, how):
+    m, c = service
+    body = reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5)
+    tid = c.post("/reach", json=body).json()["trial_id"]
+    t_end = time.monotonic() + 5
+    while m.counters["ticks"] < 20 and time.monotonic() < t_end:
+        time.sleep(0.005)
+    ticks_at_request = m.counters["ticks"]
+    r = c.post(f"/trials/{tid}/cancel") if how == "cancel" else c.post("/stop")
+    assert r.status_code == 200
+    rec = m.wait(tid, 5)
+    assert rec.status == "aborted" and rec.reason == ("cancelled" if how == "cancel" else "stopped")
+    requested = rec.result["interrupt_requested_tick"]
+    assert requested is not None and requested >= 19
+    # the tick in flight when the request landed finishes; the next one does not run
+    assert rec.result["ticks"] <= requested + 2
+    assert c.get("/ready").status_code == 503 and c.get("/state").json()["fault"] in ("cancelled", "stopped")
+    assert c.post("/reach", json=reachable_body()).status_code == 409  # latched
+    assert c.post("/reset").status_code == 200
+    assert c.get("/ready").json()["checks"]["no_fault"]
+
+
+def test_state_health_ready_metrics(service):
+    m, c = service
+    assert c.get("/health").json() == {"status": "ok"}
+    assert c.get("/ready").status_code == 200
+    s = c.get("/state").json()
+    assert len(s["q_rad"]) == 7 and len(s["ee_orientation_wxyz"]) == 4 and s["fault"] is None
+    c.post("/reach", json={"position": [0.5, 0.5, 0.5], "orientation": [1, 0, 0, 0]})
+    text = c.get("/metrics").text
+    assert 'g1reach_admission_rejections{error="unreachable"} 1.0' in text
+    assert 'g1reach_trials{status="rejected"} 1.0' in text
+
+
+def test_unknown_trial_and_archive_path_traversal(service):
+    m, c = service
+    assert c.get("/trials/nope").status_code == 404
+    assert c.get("/trials/..%2F..%2Fetc%2Fpasswd/archive").status_code in (404, 400)
+
+
+@pytest.mark.parametrize("service", [{"token": "correct-horse-battery-staple"}], indirect=True)
+def test_token_protects_state_changing_endpoints(service):
+    m, c = service
+    assert c.post("/reach", json=reachable_body(dry_run=True)).status_code == 401
+    assert c.post("/stop").status_code == 401
+    assert c.post("/reset", headers={"Authorization": "Bearer wrong-token-wrong-token"}).status_code == 401
+    ok = c.post("/reach", json=reachable_body(dry_run=True),
+                headers={"Authorization": "Bearer correct-horse-battery-staple"})
+    assert ok.status_code == 200
+    assert c.get("/state").status_code == 200  # reading needs no token
+
+
+def test_body_size_limit(service):
+    m, c = service
+    r = c.post("/reach", content=b"{" + b" " * 20000 + b"}", headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_non_loopback_without_token_is_refused(tmp_path):
+    with pytest.raises(Exception) as exc:
+        load_settings(host="0.0.0.0", runs_dir=tmp_path)
+    assert "token" in str(exc.value)
+    assert load_settings(host="0.0.0.0", token="x" * 20, runs_dir=tmp_path).host == "0.0.0.0"
+
+
+def test_queue_bound(tmp_path):
+    m = TrialManager(load_settings(runs_dir=tmp_path / "r", realtime=True, telemetry=False, rerun=False, queue_size=0))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        body = reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5)
+        first = c.post("/reach", json=body)
+        assert first.status_code == 202
+        t_end = time.monotonic() + 5
+        while m.running is None and time.monotonic() < t_end:
+            time.sleep(0.005)
+        second = c.post("/reach", json=body)
+        assert second.status_code == 429 and second.json()["error"] == "queue_full"
+    finally:
+        m.close()
+
+
+def test_records_survive_a_restart_and_running_ones_are_interrupted(tmp_path):
+    from service.store import TrialStore
+
+    runs = tmp_path / "runs"
+    m = TrialManager(load_settings(runs_dir=runs, realtime=False, telemetry=False, rerun=False))
+    m.start()
+    c = TestClient(create_app(m))
+    done = c.post("/reach?wait=true", json=reachable_body()).json()["id"]
+    m.close()
+    # a process that died mid-trial leaves a 'running' row behind
+    s = TrialStore(runs / "trials.sqlite")
+    killed = s.create("running", {"position_m": [0, 0, 0]}, "policy").id
+    s.close()
+    m2 = TrialManager(load_settings(runs_dir=runs, realtime=False, telemetry=False, rerun=False))
+    m2.start()
+    try:
+        c2 = TestClient(create_app(m2))
+        by_id = {t["id"]: t for t in c2.get("/trials").json()}
+        assert by_id[done]["status"] == "succeeded"
+        assert by_id[killed]["status"] == "interrupted" and by_id[killed]["reason"] == "process_restarted"
+    finally:
+        m2.close()
+
+
+def test_sse_events_stream_until_the_end(service):
+    m, c = service
+    tid = c.post("/reach", json=reachable_body()).json()["trial_id"]
+    m.wait(tid, 10)
+    with c.stream("GET", f"/trials/{tid}/events") as r:
+        text = "".join(r.iter_text())
+    assert "event: queued" in text and "event: end" in text
