@@ -504,7 +504,7 @@ def _excitation(Phi: np.ndarray, names: Sequence[str]) -> list[str]:
             bad = float(np.sqrt(np.mean(col**2))) < v
         elif kind in "de":
             bad = float(np.sqrt(np.mean(col**2))) < v * v
-        else:  # a: tau dq [W]; a joint that does not move has ~0 mechanical power
+        else:  # a: tau dq [W]; threshold: MIN_EXCITATION_SPEED_RAD_S times 0.1 N m
             bad = float(np.sqrt(np.mean(col**2))) < v * 0.1
         if bad:
             low.append(name)
@@ -564,8 +564,10 @@ def identify(trials: Sequence[TrialData], tau0_nm: np.ndarray, pairs: str | Sequ
     """
     if not trials:
         raise TooFewTrials(0, 1, "identification")
+    for tr in trials:
+        tr.validate()
     tau0 = np.asarray(tau0_nm, dtype=float)
-    n = trials[0].n_joints if np.ndim(trials[0].tau_nm) == 2 else -1
+    n = trials[0].n_joints
     if tau0.shape != (n,) or not np.all(np.isfinite(tau0)):
         raise ValueError(f"tau0_nm must be {n} finite numbers [N m] (one per joint), got shape {tau0.shape}")
     if not (np.isfinite(ridge) and ridge >= 0):

@@ -124,10 +124,10 @@ class NoStateError(RobotLinkError):
 
 
 class StaleStateError(RobotLinkError):
-    """The latest state is older than the stale limit where a fresh one is required.
+    """The latest state is older than a limit where a live one is required (a ramp).
 
     Attributes:
-        age_s: age of the latest sample [s]; limit_s: the stale limit [s].
+        age_s: age of the latest sample [s]; limit_s: the limit it exceeds [s].
     """
 
     def __init__(self, age_s: float, limit_s: float) -> None:
@@ -235,10 +235,10 @@ class RobotLinkConfig:
         key_prefix: zenoh-bridge-dds partition or ``--scope`` prefixed to every topic
             (``P/rt/lowstate``), or None.
         command_topic: "arm_sdk" (default, blended) or "lowcmd" (built-in released).
-        stale_limit_s: a sample older than this counts as stale [s] (stats, ramps,
+        stale_limit_s: a sample older than this counts as stale [s] (stats,
             :meth:`ZenohRobotBackend.wait_for_state`); default :data:`STALE_LIMIT_S`.
-        outage_s: a gap in the state stream this long resets the arm_sdk weight to 0 [s];
-            default :data:`OUTAGE_S`.
+        outage_s: a gap in the state stream this long resets the arm_sdk weight to 0,
+            and a state this old stops a ramp [s]; default :data:`OUTAGE_S`.
         arm_sdk_ramp_s: default ramp duration [s]; default :data:`ARM_SDK_RAMP_S`.
         motor_mode: MotorCmd_.mode of the arm motors; default :data:`MOTOR_MODE_ENABLE`.
         dt_s: control period [s]; also the period of the ramp's hold commands.
@@ -553,8 +553,9 @@ class ZenohRobotBackend:
         published; on rt/lowcmd (no blend) it publishes nothing and returns 0.
 
         Raises:
-            NoStateError: no state yet. StaleStateError: the state is (or turns) stale,
-            the ramp stops there (the weight keeps its last published value).
+            NoStateError: no state yet. StaleStateError: the latest state is (or becomes)
+            older than ``outage_s``; the ramp stops there (the weight keeps its last
+            published value).
             RobotCommandError: a malformed ``q_hold_rad`` / ``tau_ff_nm``.
         """
         self._require_open("ramp_in" if target else "ramp_out")
@@ -564,7 +565,7 @@ class ZenohRobotBackend:
         if not (math.isfinite(duration) and duration >= 0):
             raise RobotCommandError("duration_s", "non_finite" if not math.isfinite(duration) else "negative",
                                     value=duration)
-        self._require_fresh()
+        self._require_live()
         self._sync_outages()
         q_hold = self.read_state().q_rad.copy() if q_hold_rad is None else _joint_array("q_hold_rad", q_hold_rad)
         tau_ff = np.zeros(_N_ARM) if tau_ff_nm is None else _joint_array("tau_ff_nm", tau_ff_nm)
@@ -576,7 +577,7 @@ class ZenohRobotBackend:
         t0 = time.monotonic()
         for k in range(1, n + 1):
             if k > 1:
-                self._require_fresh()
+                self._require_live()
             w = w0 + (target - w0) * k / n if k < n else target
             self._publish(q_hold, dq, kp, kd, tau_ff, w)
             self._weight = w
@@ -586,13 +587,15 @@ class ZenohRobotBackend:
                     time.sleep(remaining)
         return n
 
-    def _require_fresh(self) -> None:
+    def _require_live(self) -> None:
+        """The state stream is alive: a sample no older than ``outage_s`` (a ramp is a slow
+        hand-over, so scheduling jitter beyond ``stale_limit_s`` does not stop it)."""
         with self._cond:
             age = self._age_locked()
             if math.isnan(age):
                 raise NoStateError(0.0, self._counts["received"], self._counts["malformed"])
-        if age > self.config.stale_limit_s:
-            raise StaleStateError(age, self.config.stale_limit_s)
+        if age > self.config.outage_s:
+            raise StaleStateError(age, self.config.outage_s)
 
     # ------------------------------------------------------------ Protocol rest
     def reset(self, q_rad: np.ndarray) -> None:

@@ -35,7 +35,13 @@ class AdmissionError(ValueError):
         super().__init__(f"{error}: {message}")
 
     def to_dict(self) -> dict:
-        return {"error": self.error, "message": self.message, **self.values}
+        """JSON-safe body: non-finite numbers are reported as strings ("inf", "nan")."""
+        def safe(v):
+            if isinstance(v, float) and not np.isfinite(v):
+                return str(v)
+            return v
+
+        return {"error": self.error, "message": self.message, **{k: safe(v) for k, v in self.values.items()}}
 
 
 @dataclass(frozen=True)

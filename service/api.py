@@ -26,9 +26,10 @@ from service.trials import ReachRequest, ServiceError, TrialManager
 class ReachBody(BaseModel):
     """A target end-effector pose."""
 
-    position: Annotated[list[float], Field(min_length=3, max_length=3, description="target position [m] in `frame`")]
-    orientation: Annotated[list[float], Field(min_length=4, max_length=4,
-                                              description="unit quaternion (w, x, y, z), EE frame -> `frame`")]
+    position: Annotated[list[Annotated[float, Field(ge=-10.0, le=10.0)]],
+                        Field(min_length=3, max_length=3, description="target position [m] in `frame`, |x| <= 10 m")]
+    orientation: Annotated[list[Annotated[float, Field(ge=-2.0, le=2.0)]],
+                           Field(min_length=4, max_length=4, description="unit quaternion (w, x, y, z), EE frame -> `frame`")]
     frame: str = Field("pelvis", max_length=64, description="frame of the pose (pelvis: x forward, y left, z up)")
     controller: Literal["policy", "minjerk"] | None = Field(None, description="default: the service setting")
     position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="success tolerance [m] (default 0.04)")
@@ -117,7 +118,7 @@ def create_app(manager: TrialManager) -> FastAPI:
     trials = APIRouter(prefix="/trials", tags=["trials"])
 
     @trials.get("")
-    def list_trials(m: Manager, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0),
+    def list_trials(m: Manager, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=10**9),
                     status: Literal["queued", "running", "succeeded", "failed", "aborted", "rejected",
                                     "interrupted"] | None = None):
         return [r.to_dict() for r in m.store.list(limit, offset, status)]

@@ -21,7 +21,8 @@ Timestamps: ``log_time`` = ``publish_time`` = trial wall-clock start
 ``t_s``; the tick index is the MCAP ``sequence``.
 
 Crash safety: mcap's default chunk is 1 MiB, about 3 s of this archive, and a chunk is
-written only when it fills up, so a SIGKILL lost the whole (short) trial. The writer
+written only when it fills up (the chunk in progress lives in memory), so a SIGKILL lost
+the whole of a typical (< 3 s) trial. The writer
 here uses small chunks and closes the chunk in progress and flushes the file every
 :data:`ARCHIVE_FLUSH_PERIOD_S` of trial time (or of wall time when the loop stalls), so
 a killed process loses at most that much data plus the telemetry queue latency.
@@ -52,9 +53,10 @@ from arm.model import embedded_model_path, file_sha256
 if TYPE_CHECKING:  # the loop imports torch (via the actor); telemetry must not
     from policy_runtime.loop import TickRecord
 
-#: Upper bound of one MCAP chunk [bytes]. mcap's default, 1 MiB, holds ~3 s of this
-#: archive (~3 kB per 10 ms tick, measured); 128 KiB is ~0.4 s, so chunks are normally
-#: closed by the flush period below, this bound only caps bursts.
+#: Upper bound of one MCAP chunk, uncompressed [bytes]. mcap's default, 1 MiB, holds ~3 s
+#: of this archive (3.5 kB per 10 ms tick uncompressed, 1.2 kB zstd-compressed, measured
+#: with the link frames on); 128 KiB is ~0.37 s, so a chunk closes at whichever of this
+#: bound and the flush period below comes first.
 ARCHIVE_CHUNK_SIZE_BYTES = 128 * 1024
 #: Flush period [s]: the chunk in progress is closed and the file flushed once this much
 #: trial time (or wall time, if the loop stalls) has passed since the last flush. Chosen
@@ -192,7 +194,8 @@ class TrialMeta:
 
     Attributes:
         trial_id: unique id; also the rerun recording id (non-empty, no path separators).
-        archive_path: MCAP file to write, e.g. ``runs/archives/<trial_id>.mcap``.
+        archive_path: MCAP file to write, e.g. ``runs/archives/<trial_id>.mcap``; None: no
+            archive for this trial (rerun only).
         controller: controller name (``policy`` | ``minjerk`` | ...).
         target_p_m: target position in the pelvis frame [m], (3,).
         target_quat_wxyz: target orientation (pelvis <- EE), unit quaternion (w, x, y, z).
@@ -205,10 +208,11 @@ class TrialMeta:
         software_version: ``g1reach`` version.
         start_time_ns: wall-clock trial start [ns since the Unix epoch]; base of every
             message's log time.
+        extra: other JSON facts about the trial (e.g. backend name), metadata key ``extra``.
     """
 
     trial_id: str
-    archive_path: Path
+    archive_path: Path | None
     controller: str
     target_p_m: tuple[float, float, float]
     target_quat_wxyz: tuple[float, float, float, float]
@@ -221,11 +225,13 @@ class TrialMeta:
     settings: dict = field(default_factory=dict)
     software_version: str = field(default_factory=software_version)
     start_time_ns: int = field(default_factory=time.time_ns)
+    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.trial_id or any(c in self.trial_id for c in "/\\\0") or self.trial_id in (".", ".."):
             raise TrialMetaError("trial_id", self.trial_id, "non-empty, without path separators")
-        object.__setattr__(self, "archive_path", Path(self.archive_path))
+        if self.archive_path is not None:
+            object.__setattr__(self, "archive_path", Path(self.archive_path))
         object.__setattr__(self, "model_path", Path(self.model_path))
         p = np.asarray(self.target_p_m, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
@@ -256,6 +262,52 @@ class TrialMeta:
         return cls(trial_id, Path(archive_path), controller, tuple(np.asarray(target.p_target_m, float)),
                    tuple(q), float(kp_nm_per_rad), float(kd_nm_s_per_rad), settings=settings, **kwargs)
 
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any]) -> "TrialMeta":
+        """Build from a plain dict, as the trial manager writes it.
+
+        Keys: ``trial_id``, ``archive_path`` (None: no archive), ``controller``, ``target``
+        (``{"position_m": [3], "orientation_wxyz": [4], "q_ik_rad": [7]}``), ``gains``
+        (``{"kp_nm_per_rad", "kd_nm_s_per_rad"}``), and optionally ``policy_sha256``,
+        ``policy_card`` (object) or ``policy_card_path`` (JSON file), ``model_path``,
+        ``settings``, ``version``, ``dt_s``, ``start_time_ns``; other keys go to ``extra``.
+
+        Raises:
+            TrialMetaError: a required key is missing or invalid.
+        """
+        d = dict(d)
+        try:
+            target, gains = dict(d.pop("target")), dict(d.pop("gains"))
+            trial_id, controller = str(d.pop("trial_id")), str(d.pop("controller"))
+            p, q = target.pop("position_m"), target.pop("orientation_wxyz")
+            kp, kd = float(gains.pop("kp_nm_per_rad")), float(gains.pop("kd_nm_s_per_rad"))
+        except KeyError as exc:
+            raise TrialMetaError(str(exc.args[0]), None, "required key of the trial dict") from exc
+        archive = d.pop("archive_path", None)
+        card = d.pop("policy_card", None)
+        card_path = d.pop("policy_card_path", None)
+        if card is None and card_path and Path(card_path).is_file():
+            try:
+                card = json.loads(Path(card_path).read_text())
+            except ValueError as exc:
+                raise TrialMetaError("policy_card_path", card_path, f"a JSON file ({exc})") from exc
+        settings = dict(d.pop("settings", None) or {})
+        if target.get("q_ik_rad") is not None:
+            settings.setdefault("q_ik_rad", _scrub(target.pop("q_ik_rad")))
+        kw: dict[str, Any] = {}
+        if d.get("model_path"):
+            kw["model_path"] = Path(d.pop("model_path"))
+        if d.get("version"):
+            kw["software_version"] = str(d.pop("version"))
+        for key in ("dt_s", "start_time_ns"):
+            if d.get(key) is not None:
+                kw[key] = d.pop(key)
+        d.pop("model_sha256", None)  # recomputed from model_path
+        return cls(trial_id, Path(archive) if archive else None, controller, tuple(p), tuple(q), kp, kd,
+                   policy_sha256=d.pop("policy_sha256", None), policy_card=card, settings=settings,
+                   extra=_scrub({k: v for k, v in d.items() if k not in ("dt_s", "start_time_ns", "model_path",
+                                                                        "version")}), **kw)
+
     def metadata_record(self) -> dict[str, str]:
         """The ``trial`` metadata record (MCAP metadata values are strings; objects are JSON)."""
         return {
@@ -272,6 +324,7 @@ class TrialMeta:
             "settings": dumps_json(self.settings),
             "software_version": self.software_version,
             "start_time_ns": str(self.start_time_ns),
+            "extra": dumps_json(self.extra),
         }
 
 
@@ -376,6 +429,8 @@ class TrialArchive:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
         if comp is None:
             raise ValueError(f"compression {compression!r} not in zstd | lz4 | none")
+        if meta.archive_path is None:
+            raise TrialMetaError("archive_path", None, "a file path for a TrialArchive")
         self.meta = meta
         self.path = meta.archive_path
         self.flush_period_s = float(flush_period_s)
@@ -562,7 +617,8 @@ class RecoveryReport:
 
     Attributes:
         source, output: input and rewritten files.
-        complete: the input had its footer (it was not truncated).
+        complete: the input's data section was read to its end (DataEnd record): no
+            message was lost, though the summary section may have been cut.
         messages: messages rewritten; messages_by_topic: per topic.
         schemas, channels, attachments, metadata: records rewritten.
         first_log_time_ns, last_log_time_ns: range of rewritten messages [ns] (None if none).

@@ -174,7 +174,7 @@ def _cmd_power_identify(args: argparse.Namespace) -> int:
     for name, value, se, at_bound in r.table():
         idx = [int(v) for v in name[2:-1].split(",")]
         label = "/".join(short[i] for i in idx)
-        print(f"  {name:8s} {label:32s} {value:9.4f} ± {'at bound 0' if at_bound else f'{se:.4f}'}")
+        print(f"  {name:8s} {label:32s} {value:9.4f} " + ("(held at bound 0)" if at_bound else f"± {se:.4f}"))
     params = r.to_params(arm.joint_names, name=args.name or out.stem,
                          meta={"source": f"g1reach power identify {args.trials}"})
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -292,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     pi.add_argument("--nonneg", action="store_true", help="non-negative least squares")
     pi.add_argument("--holdout", type=float, default=0.3, help="share of trials held out (split by trial); 0: none")
     pi.add_argument("--fix-a", type=float, nargs="?", const=1.0, default=None, metavar="VALUE",
-                    help="hold every a_i at VALUE (default 1.0, as paper tab:energy_params) instead of fitting it")
+                    help="hold every a_i at VALUE (default 1.0, as paper tab:energy_params) instead of fitting "
+                         "it; give it after the trial directory")
     pi.add_argument("--ridge", type=float, default=0.0, help="ridge weight on the column-scaled problem")
     pi.add_argument("--seed", type=int, default=0, help="seed of the hold-out split")
     pi.add_argument("--name", default=None, help="parameter set name (default: the output file stem)")

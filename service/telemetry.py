@@ -18,10 +18,11 @@ Safety events are taken from ``result["safety_events"]`` at :meth:`end_trial` (e
 ``SafetyTrip.to_dict()`` plus ``tick``) and may also be sent as they happen with
 :meth:`TelemetryHub.event`.
 
-Caveat: the telemetry thread shares the GIL with the control loop; its work per tick
-(~0.2 ms measured: JSON, protobuf, one FK for the link frames) is small against the
-10 ms period, but a loop thread may wait up to one interpreter switch interval (5 ms)
-for the GIL while a batch is being written.
+Caveat: the telemetry thread shares the GIL with the control loop. Its work per tick,
+measured on a shared 2-core machine, is ~0.3 ms for the archive (JSON, protobuf, one FK
+for the link frames) and ~0.5 ms with rerun, small against the 10 ms period; but a loop
+thread may wait up to one interpreter switch interval (5 ms) for the GIL while a batch
+is being written.
 """
 
 from __future__ import annotations
@@ -175,7 +176,7 @@ class TelemetryStats:
         dropped_records: tick records dropped because the queue was full (or the hub closed).
         orphan_records: records that arrived with no trial open (not written).
         written_messages: MCAP messages written, all trials.
-        trials_started, trials_finished: archives opened / closed with a result.
+        trials_started, trials_finished: trials begun / ended with a result.
         rerun_rows: tick rows sent to rerun.
         write_errors: archive or rerun failures (details in :attr:`TelemetryHub.errors`).
         pending_items: items in the queue now.
@@ -450,8 +451,13 @@ class TelemetryHub:
     """Bounded queue + one background thread writing MCAP archives and feeding rerun.
 
     Args:
-        arm: arm model for the link frames (``/tf``, rerun arm geometry); None: EE only.
-        rerun: optional :class:`RerunSink` (None: no rerun, the default in tests).
+        arm: arm model for the link frames (``/tf``, rerun arm geometry); None: the
+            embedded model (:func:`arm.load_arm_model`). Pass the model the loop uses.
+        link_frames: write ``/tf`` link frames and the rerun arm (one FK per tick on the
+            telemetry thread); False: EE pose only.
+        rerun: a :class:`RerunSink`; True: a serving one on ``rerun_grpc_port``
+            (:attr:`rerun_url` is its connect string); None/False: no rerun (the default).
+        rerun_grpc_port: port of the rerun server when ``rerun`` is True [TCP port].
         queue_size: queue capacity [items] (:data:`TELEMETRY_QUEUE_SIZE`).
         flush_period_s: archive flush period [s] (:data:`service.archive.ARCHIVE_FLUSH_PERIOD_S`).
         chunk_size_bytes: archive chunk bound [bytes].
@@ -461,16 +467,26 @@ class TelemetryHub:
         control_timeout_s: how long begin/end/close wait for queue space [s].
     """
 
-    def __init__(self, arm: "ArmModel | None" = None, *, rerun: RerunSink | None = None,
+    def __init__(self, arm: "ArmModel | None" = None, *, link_frames: bool = True,
+                 rerun: RerunSink | bool | None = None, rerun_grpc_port: int = RERUN_GRPC_PORT,
                  queue_size: int = TELEMETRY_QUEUE_SIZE, flush_period_s: float = ARCHIVE_FLUSH_PERIOD_S,
                  chunk_size_bytes: int = ARCHIVE_CHUNK_SIZE_BYTES, compression: str = ARCHIVE_COMPRESSION,
                  fsync: bool = False, rerun_batch_period_s: float = RERUN_BATCH_PERIOD_S,
                  control_timeout_s: float = TELEMETRY_CONTROL_TIMEOUT_S) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size {queue_size} must be >= 1")
-        self._arm = arm.copy() if arm is not None else None  # own pin.Data: used on the thread only
+        if link_frames:
+            if arm is None:
+                from arm import load_arm_model
+
+                arm = load_arm_model()
+            self._arm: "ArmModel | None" = arm.copy()  # own pin.Data: used on the thread only
+        else:
+            self._arm = None
         self._geom = ArmGeometry.from_arm(self._arm) if self._arm is not None else None
-        self._rerun = rerun
+        if rerun is True:
+            rerun = RerunSink(serve=True, grpc_port=rerun_grpc_port)
+        self._rerun: RerunSink | None = rerun or None
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._archive_kw = dict(chunk_size_bytes=chunk_size_bytes, flush_period_s=flush_period_s,
                                 compression=compression, fsync=fsync)
@@ -519,8 +535,14 @@ class TelemetryHub:
         except queue.Full as exc:
             raise TelemetryBackpressureError(operation, self._q.maxsize, self._control_timeout_s) from exc
 
-    def begin_trial(self, meta: TrialMeta) -> None:
-        """Queue the start of a trial: the thread opens ``meta.archive_path`` (and a rerun recording)."""
+    def begin_trial(self, meta: TrialMeta | Mapping[str, Any]) -> None:
+        """Queue the start of a trial: the thread opens ``meta.archive_path`` (and a rerun recording).
+
+        ``meta`` may be a dict (see :meth:`TrialMeta.from_mapping`); it is validated here,
+        in the caller's thread (raises :class:`service.archive.TrialMetaError`).
+        """
+        if not isinstance(meta, TrialMeta):
+            meta = TrialMeta.from_mapping(meta)
         self._put_control(_Begin(meta), "begin_trial")
 
     def end_trial(self, result: Mapping[str, Any]) -> None:
@@ -571,6 +593,8 @@ class TelemetryHub:
     @property
     def dropped_records(self) -> int:
         return self._dropped
+
+    dropped = dropped_records  # the trial manager's NullTelemetry name
 
     @property
     def written_messages(self) -> int:
@@ -637,12 +661,13 @@ class TelemetryHub:
             self._error(TrialSequenceError(f"begin_trial {meta.trial_id}", self._meta.trial_id))
             self._close_trial(None, "superseded by trial " + meta.trial_id)
         self._meta = meta
-        try:
-            self._archive = TrialArchive(meta, **self._archive_kw)
-            self._started += 1
-        except (OSError, ArchiveError, ValueError, TypeError) as exc:
-            self._archive = None
-            self._error(TelemetryWriteError("archive", meta.trial_id, "open", exc))
+        self._archive = None
+        self._started += 1
+        if meta.archive_path is not None:
+            try:
+                self._archive = TrialArchive(meta, **self._archive_kw)
+            except (OSError, ArchiveError, ValueError, TypeError) as exc:
+                self._error(TelemetryWriteError("archive", meta.trial_id, "open", exc))
         if self._rerun is not None:
             try:
                 self._rerun.begin_trial(meta, self._geom)
@@ -698,11 +723,12 @@ class TelemetryHub:
             try:
                 a.write_event(a.last_t_s, "info" if result is not None else "warning", status, name="g1reach.trial")
                 a.close(result)
-                self._finished += 1
             except (OSError, ArchiveError, ValueError, TypeError) as exc:
                 self._error(TelemetryWriteError("archive", meta.trial_id, "close", exc))
                 a.abandon()
             self._written_done += a.messages_written
+        if result is not None:
+            self._finished += 1
         if self._rerun_open:
             self._send_rerun()
             self._rerun_call("log_event", a.last_t_s if a is not None else 0.0,

@@ -219,6 +219,9 @@ class TrialManager:
     # ------------------------------------------------------------- requests
     def submit(self, req: ReachRequest, idempotency_key: str | None = None) -> tuple[dict, bool]:
         """Admit and enqueue; returns (response body, created). Raises ServiceError/AdmissionError."""
+        if idempotency_key is not None and not (
+                0 < len(idempotency_key) <= 128 and idempotency_key.isascii() and idempotency_key.isprintable()):
+            raise ServiceError("malformed", "Idempotency-Key must be 1-128 printable ASCII characters")
         with self._submit_lock:
             if idempotency_key:
                 prev = self.store.by_idempotency_key(idempotency_key)

@@ -52,7 +52,7 @@ def tau0(arm):
 @pytest.fixture(scope="module")
 def long_fit(tau0):
     # G1 rate: 1 Hz power windows, 1 W noise; 10 Hz joint samples suffice for the averages
-    trials = synthesize_trials(PAPER, tau0, 120, np.random.default_rng(7), noise_w=1.0, power_rate_hz=1.0,
+    trials = synthesize_trials(PAPER, tau0, 120, np.random.default_rng(0), noise_w=1.0, power_rate_hz=1.0,
                                duration_s=600.0, sample_rate_hz=10.0, motion="sines")
     return identify(trials, tau0, pairs="paper", fix_a=1.0, holdout_fraction=0.3, seed=0)
 

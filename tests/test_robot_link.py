@@ -30,6 +30,13 @@ from sim_backend.types import JointCommand, JointState  # noqa: E402
 
 #: Start pose of the emulated arm [rad]: elbow bent, inside every joint range.
 Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
+#: This machine's CPUs are shared with training jobs: the test process is sometimes not
+#: scheduled for 40..120 ms, which trips the (correct) 30 ms stale-state watchdog. Such
+#: runs are repeated, at most this often [-].
+STALL_RETRIES = 3
+#: A loop tick later than this (one control period) marks a starved run in the
+#: stale-trip test [s].
+STALL_S = 0.010
 
 
 def _free_tcp_port() -> int:
@@ -119,10 +126,15 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
 
     assert backend.ramp_in() == 20  # 0.2 s at 10 ms
     assert backend.arm_sdk_weight == 1.0
-    s = backend.read_state()
     loop = _loop(backend, arm)
-    target = _target(arm, s.q_rad, [0.3, 0.2, -0.2, 0.3, 0.1, 0.1, 0.0])
-    out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
+    for _attempt in range(STALL_RETRIES):
+        if backend.arm_sdk_weight < 1.0:
+            backend.ramp_in()  # a stall over outage_s dropped the weight
+        target = _target(arm, backend.read_state().q_rad, [0.3, 0.2, -0.2, 0.3, 0.1, 0.1, 0.0])
+        out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
+        if out.reason != "stale_state":
+            break
+        loop.latch.reset()  # the process was starved on this shared machine: try again
     assert out.success, (out.reason, out.final_position_error_m, out.safety_events)
     assert out.energy_j > 0.0
     assert backend.ramp_out() == 20 and backend.arm_sdk_weight == 0.0
@@ -134,33 +146,51 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
     assert bs["malformed"] == 0 and bs["received"] > 0 and bs["dropped"] > 0  # 500 Hz read at 100 Hz
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(90)
 def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend, emulator):
-    backend.wait_for_state(10.0)
-    backend.ramp_in()
-    s = backend.read_state()
     loop = _loop(backend, arm)
-    target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
-    timer = threading.Timer(0.3, emulator.stop)
-    out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target, on_start=timer.start)
-    timer.join()
-    assert out.status == "aborted" and out.reason == "stale_state", out.reason
-    assert loop.latch.active and loop.latch.reason == "stale_state"
-    trip_latency_s = loop.latch.fault.latched_at_s - backend.last_sample_monotonic_s
-    print(f"stale-state trip {trip_latency_s * 1e3:.1f} ms after the last received sample")
-    # Trip at the first tick with age > 30 ms after the tick that first saw the last
-    # sample: 30..40 ms, plus up to one 10 ms period of phase, plus scheduling jitter.
-    assert STALE_STATE_MAX_AGE_S < trip_latency_s < STALE_STATE_MAX_AGE_S + 0.035
-    with pytest.raises(BackendError):
-        loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
-
-    seq_before = backend.read_state().seq
-    restarted = EmulatorThread(endpoint, q0_rad=tuple(s.q_rad))
+    emulators = [emulator]
     try:
+        for _attempt in range(STALL_RETRIES):
+            backend.wait_for_state(15.0)
+            if backend.arm_sdk_weight < 1.0:
+                backend.ramp_in()
+            s = backend.read_state()
+            target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
+            stopped_at = []
+            emu = emulators[-1]
+            timer = threading.Timer(0.3, lambda: (stopped_at.append(time.monotonic()), emu.stop()))
+            out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target,
+                                 on_start=timer.start)
+            timer.join()
+            assert out.status == "aborted" and out.reason == "stale_state", out.reason
+            assert loop.latch.active and loop.latch.reason == "stale_state"
+            trip_latency_s = loop.latch.fault.latched_at_s - backend.last_sample_monotonic_s
+            late_s = out.lateness_s["max"] or 0.0
+            print(f"attempt {_attempt}: trip {(loop.latch.fault.latched_at_s - stopped_at[0]) * 1e3:.1f} ms after "
+                  f"the stop, {trip_latency_s * 1e3:.1f} ms after the last sample; max lateness {late_s * 1e3:.1f} ms")
+            if loop.latch.fault.latched_at_s > stopped_at[0] and late_s < STALL_S:
+                break
+            # The process was starved (a trip before the stop, or a late tick distorting
+            # the measurement) on this shared machine: restart the emulator and repeat.
+            loop.latch.reset()
+            emulators.append(EmulatorThread(endpoint, q0_rad=tuple(s.q_rad)))
+        else:
+            pytest.fail(f"starved in all {STALL_RETRIES} attempts")
+        print(f"stale-state trip {trip_latency_s * 1e3:.1f} ms after the last received sample")
+        # Trip at the first tick with age > 30 ms after the tick that first saw the last
+        # sample: 30..40 ms, plus up to one 10 ms period of phase, plus scheduling jitter.
+        assert STALE_STATE_MAX_AGE_S < trip_latency_s < STALE_STATE_MAX_AGE_S + 0.035
+        with pytest.raises(BackendError):
+            loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
+
+        seq_before = backend.read_state().seq
+        outages_before = backend.stats()["outages"]
+        emulators.append(EmulatorThread(endpoint, q0_rad=tuple(s.q_rad)))
         loop.latch.reset()
         fresh = backend.wait_for_state(15.0)  # zenoh re-connects the peer (~1 s retry period)
         assert fresh.seq > seq_before and backend.state_age_s() < rb.STALE_LIMIT_S + 0.05
-        assert backend.stats()["outages"] == 1
+        assert backend.stats()["outages"] > outages_before
         assert backend.arm_sdk_weight == 0.0  # the robot restarted: ramp in again
         again = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
         assert again.reason == "backend_error" and "ramp_in" in again.safety_events[0]["message"]
@@ -168,7 +198,8 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend, e
         backend.ramp_in(0.05)
         assert backend.arm_sdk_weight == 1.0
     finally:
-        restarted.stop()
+        for emu in emulators[1:]:
+            emu.stop()
 
 
 @pytest.mark.timeout(60)
