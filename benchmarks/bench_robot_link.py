@@ -10,7 +10,9 @@ CRC-checked it (*receive*) and the start of the first 2 ms physics step that use
 ``reserve[0]``; this script records ``time.monotonic_ns()`` just before each
 ``write_command`` at ``--period-ms`` (100 Hz like the loop, absolute deadlines). Both
 processes read CLOCK_MONOTONIC, so the differences are one-way latencies. Apply latency
-includes the wait for the next step boundary (uniform in 0..2 ms on its own).
+includes the wait for the next step boundary (uniform in 0..2 ms on its own); a command
+superseded before any step used it (two arrived within one step, after a stall) has no
+apply time and is counted as ``replaced_unapplied`` instead.
 
 Prints one ``name value`` line per number (milliseconds, or a count).
 """
@@ -34,6 +36,10 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend  # noqa: E402
+
+
+#: Gap in the state stream tolerated by the benchmark's backend [s] (see main).
+BENCH_OUTAGE_S = 10.0
 
 
 class _Cmd:
@@ -74,8 +80,10 @@ def main(argv: list[str] | None = None) -> int:
             cwd=ROOT, stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(ROOT)})
         try:
             # A peer opens at once and retries the connect until the emulator listens.
+            # outage_s is raised: a scheduling stall on a loaded machine must not drop the
+            # arm_sdk weight mid-measurement (the stalls show in the percentiles instead).
             backend = ZenohRobotBackend(RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,),
-                                                        stamp_command_seq=True))
+                                                        stamp_command_seq=True, outage_s=BENCH_OUTAGE_S))
             try:
                 backend.wait_for_state(30.0)
                 backend.ramp_in(0.1)
@@ -93,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                     write_s.append((time.monotonic_ns() - t_ns) * 1e-9)
                     sent_ns[backend.stats()["commands_sent"]] = t_ns
                 time.sleep(0.05)
+                outages = backend.stats()["outages"]
             finally:
                 backend.close()
         finally:
@@ -107,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"robot_link_commands_sent {len(sent_ns)}")
     print(f"robot_link_commands_lost {len(sent_ns) - len(recv)}")
     print(f"robot_link_commands_replaced_unapplied {len(recv) - len(apply)}")
+    print(f"robot_link_state_outages {outages}")
     _pct(np.array(write_s) * 1e3, "robot_link_write_command_call")
     if recv.size:
         _pct(recv, "robot_link_write_to_receive")

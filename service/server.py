@@ -7,16 +7,6 @@ import sys
 from service.settings import UnsafeSettingsError, load_settings
 
 
-def build_telemetry(settings):
-    """MCAP archives (and the live rerun server) when enabled; None otherwise."""
-    if not settings.telemetry:
-        return None, None
-    from service.telemetry import TelemetryHub
-
-    hub = TelemetryHub(rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port)
-    return hub, getattr(hub, "rerun_url", None)
-
-
 def serve(config_file=None, **overrides) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -29,8 +19,8 @@ def serve(config_file=None, **overrides) -> int:
     from service.api import create_app
     from service.trials import TrialManager
 
-    telemetry, rerun_url = build_telemetry(settings)
-    manager = TrialManager(settings, telemetry=telemetry)
+    manager = TrialManager(settings)
+    rerun_url = getattr(manager.telemetry, "rerun_url", None)
     manager.start()
     app = create_app(manager)
     base = f"http://{settings.host}:{settings.port}"

@@ -176,7 +176,14 @@ class TrialManager:
         settings.runs_dir.mkdir(parents=True, exist_ok=True)
         (settings.runs_dir / "archives").mkdir(exist_ok=True)
         self.store = TrialStore(settings.runs_dir / "trials.sqlite")
-        self.telemetry = telemetry if telemetry is not None else NullTelemetry()
+        if telemetry is not None:
+            self.telemetry = telemetry
+        elif settings.telemetry:
+            from service.telemetry import TelemetryHub
+
+            self.telemetry = TelemetryHub(arm=self.arm, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port)
+        else:
+            self.telemetry = NullTelemetry()
         self.events = TrialEvents()
         self.queue: queue.Queue[_Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
         self._jobs: dict[str, _Job] = {}

@@ -1,4 +1,5 @@
-"""Robot stand-ins: the kinematic perfect tracker and the MuJoCo backend.
+"""Robot stand-ins: the kinematic perfect tracker, the MuJoCo backend and the MuJoCo
+robot emulator speaking the robot's wire protocol (``robot_emulator``, ``g1reach sim``).
 
 Both implement ``policy_runtime.backend.Backend`` structurally; the shared data types
 are in :mod:`sim_backend.types`. Import the backends from their modules

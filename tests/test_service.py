@@ -54,6 +54,35 @@ def test_reachable_target_succeeds_with_energy(service):
     assert c.get(f"/trials/{rec['id']}").json()["status"] == "succeeded"
 
 
+@pytest.mark.parametrize("service", [{"telemetry": True}], indirect=True)
+def test_archive_is_readable_with_every_channel(service, tmp_path):
+    from mcap.reader import make_reader
+
+    m, c = service
+    rec = c.post("/reach?wait=true", json=reachable_body()).json()
+    assert rec["status"] == "succeeded"
+    m.telemetry.wait_idle()
+    r = c.get(f"/trials/{rec['id']}/archive")
+    assert r.status_code == 200
+    path = tmp_path / "a.mcap"
+    path.write_bytes(r.content)
+    counts, meta, attachments = {}, {}, []
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        meta = {m_.name: m_.metadata for m_ in reader.iter_metadata()}
+        attachments = [a.name for a in reader.iter_attachments()]
+    ticks = rec["result"]["ticks"]
+    for topic in ("/joint_state", "/command", "/power", "/tracking", "/loop_timing", "/ee/pose", "/tf",
+                  "/policy/observation", "/policy/action"):
+        assert counts.get(topic) == ticks, (topic, counts)
+    for topic in ("/ee/target", "/result", "/events"):
+        assert counts.get(topic, 0) >= 1, topic
+    assert "trial" in meta and meta["trial"]["trial_id"] == rec["id"]
+    assert len(attachments) >= 2
+
+
 def test_minjerk_controller_by_request(service):
     m, c = service
     r = c.post("/reach?wait=true", json=reachable_body(controller="minjerk"))

@@ -1,0 +1,92 @@
+"""The service as a process: SIGKILL mid-trial, archive recovery, restart marks it interrupted."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from arm import load_arm_model
+from arm.kinematics import matrix_to_quat_wxyz
+from service.archive import recover_archive
+from service.settings import load_settings
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(cwd: Path, port: int) -> subprocess.Popen:
+    env = {**os.environ, "G1REACH_RERUN": "false", "G1REACH_PORT": str(port), "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--backend", "mujoco"], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"service exited: {proc.stdout.read().decode()[-2000:]}")
+        try:
+            if httpx.get(f"{url}/ready", timeout=1.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise TimeoutError("service did not become ready")
+
+
+def test_example_config_loads():
+    s = load_settings(REPO / "deploy" / "g1reach.example.toml")
+    assert s.backend == "zenoh" and s.kp_nm_per_rad == 50.0 and s.token is None
+
+
+def test_sigkill_mid_trial_then_restart(tmp_path):
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _start(tmp_path, port)
+    try:
+        _wait_ready(url, proc)
+        arm = load_arm_model()
+        p, R = arm.fk(np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0]))
+        body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "timeout_s": 8.0,
+                "orientation_tolerance_rad": 1e-4, "position_tolerance_m": 1e-4}  # runs to its timeout
+        tid = httpx.post(f"{url}/reach", json=body, timeout=30).json()["trial_id"]
+        t_end = time.monotonic() + 10
+        while httpx.get(f"{url}/trials/{tid}").json()["status"] != "running" and time.monotonic() < t_end:
+            time.sleep(0.02)
+        t_running = time.monotonic()
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGKILL)
+        elapsed_s = time.monotonic() - t_running
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    archive = tmp_path / "runs" / "archives" / f"{tid}.mcap"
+    assert archive.is_file()
+    report = recover_archive(archive, tmp_path / "recovered.mcap")
+    assert report.messages > 0 and not report.complete
+    assert report.last_t_s >= elapsed_s - 1.0, (report.last_t_s, elapsed_s)  # at most 1 s lost
+
+    proc2 = _start(tmp_path, port)
+    try:
+        _wait_ready(url, proc2)
+        rec = httpx.get(f"{url}/trials/{tid}").json()
+        assert rec["status"] == "interrupted" and rec["reason"] == "process_restarted"
+    finally:
+        proc2.send_signal(signal.SIGTERM)
+        try:
+            proc2.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc2.kill()
