@@ -146,7 +146,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 # Trial loaders for `g1reach power identify`: format -> "module:function" taking a path and
 # returning list[power.identify.TrialData]; add a loader here (e.g. MCAP archives).
-_POWER_TRIAL_LOADERS = {"npz": "power.identify:load_npz_trials"}
+_POWER_TRIAL_LOADERS = {"npz": "power.identify:load_npz_trials", "mcap": "service.reports:load_mcap_trials"}
 
 
 def _cmd_power_identify(args: argparse.Namespace) -> int:
@@ -220,6 +220,39 @@ def _cmd_archive_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from service.reports import campaign_report, trial_report
+
+    if bool(args.trial) == bool(args.campaign):
+        raise ValueError("give either TRIAL.mcap or --campaign DIR_OR_TRIALS_JSON")
+    if args.trial:
+        r = trial_report(args.trial, args.out)
+        print(f"wrote {r.trajectory_png}, {r.energy_png} and {r.summary_json}")
+        return 0
+    c = campaign_report(args.campaign, args.out, reference=args.reference, archives_dir=args.archives)
+    t = c.data["table"]
+    print(f"{c.data['n_trials']} trials ({c.data['status_counts']}): energy {t['energy_j']['mean']:.1f} ± "
+          f"{t['energy_j']['std']:.1f} J, position error {t['position_error_cm']['mean']:.2f} cm, orientation error "
+          f"{t['orientation_error_deg']['mean']:.2f} deg; {len(c.data['skipped'])} skipped")
+    print(f"wrote {c.report_html} and {c.campaign_json}")
+    return 0
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    import httpx
+
+    from service.reports import CampaignError, run_campaign
+
+    try:
+        c = run_campaign(args.url, args.batches, args.targets, args.seed, args.token, args.out,
+                         controller=args.controller, reference=args.reference)
+    except (CampaignError, httpx.HTTPError) as exc:
+        print(f"g1reach campaign: {exc}", file=sys.stderr)
+        return 1
+    print(f"{c.data['n_trials']} trials ({c.data['status_counts']}); wrote {c.report_html}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="g1reach", description="Energy-aware reaching for the Unitree G1 left arm")
     sub = p.add_subparsers(dest="command", required=True)
@@ -286,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     pw = sub.add_parser("power", help="identify the power model (eq:power) from measured trials")
     pwsub = pw.add_subparsers(dest="power_command", required=True)
     pi = pwsub.add_parser("identify", help="fit eq:power to trials; print the fit and write a parameter file")
-    pi.add_argument("trials", help="directory of .npz trial files (format: power.identify.load_npz_trial)")
+    pi.add_argument("trials", help="directory of trial files (.npz: power.identify.load_npz_trial; mcap: archives)")
     pi.add_argument("--format", choices=sorted(_POWER_TRIAL_LOADERS), default="npz", help="trial input format")
     pi.add_argument("--pairs", default="paper", help="pair terms e_ij: paper, all, none, or i-j,i-j (e.g. 0-3,1-3)")
     pi.add_argument("--nonneg", action="store_true", help="non-negative least squares")
@@ -323,6 +356,25 @@ def build_parser() -> argparse.ArgumentParser:
     arr.add_argument("file")
     arr.add_argument("--out", default=None, help="output MCAP; default FILE's stem + .recovered.mcap")
     arr.set_defaults(func=_cmd_archive_recover)
+
+    rp = sub.add_parser("report", help="trial report (fig:hw_trajectory) or campaign report (tab:hw_results, HTML)")
+    rp.add_argument("trial", nargs="?", default=None, help="one trial archive (.mcap)")
+    rp.add_argument("--campaign", default=None, help="directory of archives, campaign directory or GET /trials JSON")
+    rp.add_argument("--archives", default=None, help="campaign: directory of <trial id>.mcap for JSON records")
+    rp.add_argument("--reference", default=None, help="campaign: reference energy distribution (JSON)")
+    rp.add_argument("--out", required=True, help="output directory")
+    rp.set_defaults(func=_cmd_report)
+
+    cp = sub.add_parser("campaign", help="run the paper's hardware protocol against a service, then report it")
+    cp.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
+    cp.add_argument("--batches", type=int, default=3, help="batches (paper: 3)")
+    cp.add_argument("--targets", type=int, default=10, help="targets per batch (paper: 10)")
+    cp.add_argument("--seed", type=int, default=0)
+    cp.add_argument("--token", default=None, help="the service's bearer token")
+    cp.add_argument("--controller", choices=["policy", "minjerk"], default=None, help="default: the service's")
+    cp.add_argument("--reference", default=None, help="reference energy distribution (JSON) for the report")
+    cp.add_argument("--out", required=True, help="campaign directory (resumed when it exists)")
+    cp.set_defaults(func=_cmd_campaign)
     return p
 
 

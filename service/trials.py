@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import multiprocessing
 import json
 import queue
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +31,7 @@ from safety.admission import AdmissionError, AdmissionLimits, admit
 from safety.envelope import WorkspaceBox
 from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, SafetyPipeline
+from service.admission_worker import admission_init, admission_job
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
 
@@ -188,7 +191,7 @@ class TrialManager:
         self.queue: queue.Queue[_Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
         self._jobs: dict[str, _Job] = {}
         self._jobs_lock = threading.Lock()
-        self._submit_lock = threading.Lock()
+        self._submit_lock = threading.RLock()
         self.running: _Job | None = None
         self._state: JointState | None = None
         self._state_wall_s = float("nan")
@@ -201,9 +204,13 @@ class TrialManager:
         self.interrupted_at_start = 0
         self._trial_tick = -1
         self.worker_error: str | None = None
+        self._admission = ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
+            initargs=(settings.model_path, settings.power_params_path, self.limits, self.base_config.dt_s))
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
+        self._admission.submit(int).result(timeout=120.0)  # start (and import in) the admission worker now
         self.interrupted_at_start = self.store.mark_interrupted()
         try:
             self._state = self.backend.read_state()
@@ -220,6 +227,7 @@ class TrialManager:
         if self._worker is not None:
             self._worker.join(timeout=5.0)
         self.telemetry.close()
+        self._admission.shutdown(wait=False, cancel_futures=True)
         self.store.close()
         self.backend.close()
 
@@ -229,34 +237,33 @@ class TrialManager:
         if idempotency_key is not None and not (
                 0 < len(idempotency_key) <= 128 and idempotency_key.isascii() and idempotency_key.isprintable()):
             raise ServiceError("malformed", "Idempotency-Key must be 1-128 printable ASCII characters")
+        prev = self._idempotent(req, idempotency_key)
+        if prev is not None:
+            return self._body(prev), False
+        controller = req.controller or self.settings.default_controller
+        if controller == "policy" and self.actor is None:
+            raise Unavailable("policy_unavailable", "no policy loaded", detail=self.actor_error)
+        request_doc = {**dataclasses.asdict(req), "controller": controller, "fingerprint": req.fingerprint()}
+        if not req.dry_run and self.latch.active:
+            raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
+        q_now = self._state.q_rad if self._state is not None else self.arm.q_centre_rad
+        out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
+                                     np.asarray(q_now)).result(timeout=30.0)
         with self._submit_lock:
-            if idempotency_key:
-                prev = self.store.by_idempotency_key(idempotency_key)
-                if prev is not None:
-                    if prev.request.get("fingerprint") != req.fingerprint():
-                        raise Conflict("idempotency_key_reused", "this Idempotency-Key was used for a different request",
-                                       trial_id=prev.id)
-                    return self._body(prev), False
-            controller = req.controller or self.settings.default_controller
-            if controller == "policy" and self.actor is None:
-                raise Unavailable("policy_unavailable", "no policy loaded", detail=self.actor_error)
-            request_doc = {**dataclasses.asdict(req), "controller": controller, "fingerprint": req.fingerprint()}
-            if not req.dry_run and self.latch.active:
-                raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
-            q_now = self._state.q_rad if self._state is not None else self.arm.q_centre_rad
-            try:
-                adm = admit(self.arm.copy(), req.position_m, req.orientation_wxyz, req.frame, q_now, self.limits)
-            except AdmissionError as exc:
+            prev = self._idempotent(req, idempotency_key)  # a concurrent retry may have won the race
+            if prev is not None:
+                return self._body(prev), False
+            if out[0] == "rejected":
+                body = out[1]
                 self.counters["admission_rejections"] += 1
-                self.rejections_by_error[exc.error] = self.rejections_by_error.get(exc.error, 0) + 1
+                self.rejections_by_error[body["error"]] = self.rejections_by_error.get(body["error"], 0) + 1
+                values = {k: v for k, v in body.items() if k not in ("error", "message")}
                 if not req.dry_run:
                     rec = self.store.create("rejected", request_doc, controller, idempotency_key,
-                                            admission=exc.to_dict(), reason=exc.error)
-                    exc.values["trial_id"] = rec.id
-                raise
-            report = adm.to_dict()
-            report["predicted_minjerk"] = predict_min_jerk(self.arm.copy(), self.power, q_now, adm.ik.q_rad,
-                                                            self.base_config.dt_s)
+                                            admission=body, reason=body["error"])
+                    values["trial_id"] = rec.id
+                raise AdmissionError(body["error"], body["message"], **values)
+            _, report, p_t, R_t, q_ik = out
             if req.dry_run:
                 return {"dry_run": True, "admission": report}, True
             waiting, busy = self.queue.qsize(), self.running is not None
@@ -264,12 +271,22 @@ class TrialManager:
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size)
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
-            job = _Job(rec.id, req, ReachTarget(adm.p_target_m, adm.R_target, adm.ik.q_rad), controller)
+            job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik), controller)
             with self._jobs_lock:
                 self._jobs[rec.id] = job
             self.queue.put_nowait(job)
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
             return self._body(rec), True
+
+    def _idempotent(self, req: ReachRequest, key: str | None) -> TrialRecord | None:
+        if not key:
+            return None
+        with self._submit_lock:
+            prev = self.store.by_idempotency_key(key)
+        if prev is not None and prev.request.get("fingerprint") != req.fingerprint():
+            raise Conflict("idempotency_key_reused", "this Idempotency-Key was used for a different request",
+                           trial_id=prev.id)
+        return prev
 
     def _body(self, rec: TrialRecord) -> dict:
         return {"trial_id": rec.id, "status": rec.status, "admission": rec.admission, "result": rec.result}

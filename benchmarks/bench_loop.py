@@ -1,0 +1,44 @@
+"""The 100 Hz loop on MuJoCo: tick compute time, lateness over 1,000 real-time ticks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def run(max_ticks: int = 1000, realtime: bool = True, controller: str = "policy") -> dict:
+    from arm import load_arm_model
+    from arm.ik import solve_ik
+    from policy_runtime.actor import load_actor
+    from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
+    from policy_runtime.energy import build_power_model
+    from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
+    from safety.pipeline import FaultLatch, SafetyPipeline
+    from sim_backend.mujoco_backend import MujocoBackend
+
+    arm = load_arm_model()
+    be = MujocoBackend()
+    q0 = arm.q_centre_rad
+    be.reset(q0)
+    p, R = arm.fk(q0 + np.array([0.5, 0.3, -0.3, 0.4, 0.2, 0.1, -0.1]))
+    sol = solve_ik(arm, p, R, q_init_rad=q0)
+    # tolerance 0: the trial runs all max_ticks ticks (holding at the target once there)
+    cfg = LoopConfig(max_ticks=max_ticks, success_position_m=0.0, success_orientation_rad=0.0, gravity_feedforward=True)
+    loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), cfg,
+                       RealTimeClock() if realtime else SimulatedClock())
+    ctrl = PolicyController(load_actor(arm=arm)) if controller == "policy" else MinJerkController(2.5, 0.01)
+    out = loop.run_trial(ctrl, ReachTarget(p, R, sol.q_rad))
+    return {"ticks": out.ticks, "compute_ms": {k: v * 1e3 for k, v in out.compute_s.items()},
+            "lateness_ms": {k: v * 1e3 for k, v in out.lateness_s.items()}, "reason": out.reason}
+
+
+def main() -> None:
+    r = run()
+    c, l = r["compute_ms"], r["lateness_ms"]
+    print(f"loop_tick_compute_ms[mujoco, policy, 100 Hz, {r['ticks']} ticks] p50 = {c['p50']:.3f}  p99 = {c['p99']:.3f}"
+          f"  max = {c['max']:.3f}")
+    print(f"loop_lateness_ms[mujoco, policy, 100 Hz, {r['ticks']} ticks] p50 = {l['p50']:.3f}  p99 = {l['p99']:.3f}"
+          f"  max = {l['max']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
