@@ -246,8 +246,11 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     try:
         c = run_campaign(args.url, args.batches, args.targets, args.seed, args.token, args.out,
                          controller=args.controller, reference=args.reference)
-    except (CampaignError, httpx.HTTPError) as exc:
+    except CampaignError as exc:
         print(f"g1reach campaign: {exc}", file=sys.stderr)
+        return 1
+    except httpx.HTTPError as exc:
+        print(f"g1reach campaign: cannot talk to {args.url}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     print(f"{c.data['n_trials']} trials ({c.data['status_counts']}); wrote {c.report_html}")
     return 0

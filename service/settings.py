@@ -52,6 +52,7 @@ class ServiceSettings(BaseSettings):
     zenoh_listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on")
     zenoh_key_prefix: str = Field("", description="zenoh-bridge-dds partition/scope prefix of the rt/* keys")
     zenoh_command_topic: Literal["arm_sdk", "lowcmd"] = Field("arm_sdk", description="rt/arm_sdk (blended) or rt/lowcmd")
+    sim_power_sensor: bool = Field(False, description="MuJoCo: report a synthetic measured power (1 Hz, 1.07 W noise) as an identification test source")
     # --- control
     policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")
     default_controller: Literal["policy", "minjerk"] = Field("policy", description="controller when a request names none")

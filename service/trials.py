@@ -159,6 +159,10 @@ class TrialManager:
         self.latch = FaultLatch()
         self.safety = SafetyPipeline.for_arm(self.arm)
         self.backend = backend if backend is not None else build_backend(settings)
+        if settings.sim_power_sensor and hasattr(self.backend, "power_sensor"):
+            from sim_backend.mujoco_backend import SimulatedPowerSensor
+
+            self.backend.power_sensor = SimulatedPowerSensor(self.power)
         clock = RealTimeClock() if settings.realtime else SimulatedClock()
         self.base_config = LoopConfig(kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
                                       gravity_feedforward=settings.gravity_feedforward)

@@ -101,6 +101,38 @@ def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, join
     return lo, hi, gear
 
 
+class SimulatedPowerSensor:
+    """A test source of measured power, like the G1's main-board sensor (paper sec:robot: 1 Hz).
+
+    Integrates a ground-truth power model over each ``period_s`` window of simulated time and
+    reports the window mean plus Gaussian noise, held until the next window closes (nan
+    before the first). Used to exercise identification from archives end to end.
+
+    Args:
+        model: the ground-truth power model (any object with ``power_w(tau, dq)``).
+        period_s: sensor period [s] (default 1 s, the G1's main-board power rate).
+        noise_w: standard deviation of the noise [W] (default 1.07 W, the paper's RMSE).
+        seed: noise seed.
+    """
+
+    def __init__(self, model, period_s: float = 1.0, noise_w: float = 1.07, seed: int = 0) -> None:
+        if not (period_s > 0 and noise_w >= 0):
+            raise ValueError(f"need period_s > 0 and noise_w >= 0, got {period_s}, {noise_w}")
+        self.model, self.period_s, self.noise_w = model, period_s, noise_w
+        self.rng = np.random.default_rng(seed)
+        self._sum_w, self._n, self._window_end_s, self.value_w = 0.0, 0, period_s, float("nan")
+
+    def update(self, t_s: float, tau_nm: np.ndarray, dq_rad_s: np.ndarray) -> float:
+        """Add one control period's sample at simulated time ``t_s`` [s]; returns the held reading [W]."""
+        self._sum_w += float(self.model.power_w(tau_nm[None], dq_rad_s[None])[0])
+        self._n += 1
+        if t_s >= self._window_end_s - 1e-12:
+            self.value_w = self._sum_w / self._n + float(self.rng.normal(0.0, self.noise_w))
+            self._sum_w, self._n = 0.0, 0
+            self._window_end_s += self.period_s
+        return self.value_w
+
+
 class MujocoBackend:
     """Lock-step MuJoCo simulation of the left arm under the PD driver law.
 
@@ -146,6 +178,7 @@ class MujocoBackend:
         self._seq = 0
         self._sat_substeps = 0  # substeps with any clipped joint since the last reset [-]
         self._substeps = 0  # substeps since the last reset [-]
+        self.power_sensor: SimulatedPowerSensor | None = None  # attach one to report a measured power
         self.reset(np.zeros(N_JOINTS) if q0_rad is None else q0_rad)
 
     # ------------------------------------------------------------------ set-up
@@ -263,8 +296,11 @@ class MujocoBackend:
     # ------------------------------------------------------------------ helpers
     def _publish(self, tau_nm: np.ndarray) -> None:
         self._seq += 1
-        self._state = JointState(self.data.qpos[self._qadr].copy(), self.data.qvel[self._dofadr].copy(),
-                                 tau_nm, stamp_s=self._steps * self.dt_s, seq=self._seq)
+        q, dq = self.data.qpos[self._qadr].copy(), self.data.qvel[self._dofadr].copy()
+        power_w = float("nan")
+        if self.power_sensor is not None:
+            power_w = self.power_sensor.update(self._steps * self.dt_s, tau_nm, dq)
+        self._state = JointState(q, dq, tau_nm, stamp_s=self._steps * self.dt_s, seq=self._seq, power_w=power_w)
 
     def _require_open(self, operation: str) -> None:
         if self._closed:

@@ -277,3 +277,26 @@ def test_shaped_command_is_not_saturated_in_its_first_substep(arm):
         assert not fine.last_saturated.any()
         np.testing.assert_allclose(fine.last_tau_applied_nm, predicted, atol=1e-6)
     fine.close()
+
+
+def test_simulated_power_sensor_reports_window_means(arm):
+    from policy_runtime.energy import build_power_model
+    from sim_backend.mujoco_backend import MujocoBackend, SimulatedPowerSensor
+
+    pm = build_power_model(arm)
+    be = MujocoBackend()
+    be.reset(arm.q_centre_rad)
+    be.power_sensor = SimulatedPowerSensor(pm, period_s=0.1, noise_w=0.0)
+    readings, truth = [], []
+    kp, kd = np.full(7, 50.0), np.full(7, 1.5)
+    for k in range(30):
+        q_t = arm.q_centre_rad + 0.3 * np.sin(0.2 * k)
+        from sim_backend.types import JointCommand
+
+        be.write_command(JointCommand(q_t, np.zeros(7), kp, kd, np.zeros(7)))
+        s = be.read_state()
+        truth.append(float(pm.power_w(s.tau_nm[None], s.dq_rad_s[None])[0]))
+        readings.append(s.power_w)
+    assert np.isnan(readings[0])
+    assert readings[9] == pytest.approx(np.mean(truth[:10]), rel=1e-9)  # window (0, 0.1 s]
+    assert readings[15] == readings[10] and readings[19] == pytest.approx(np.mean(truth[10:20]), rel=1e-9)

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Re-run every evaluation reported in the README (results/ JSON + plots).
+# Usage: bash scripts/make_results.sh   (about 10-15 min on 2 free cores)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+G=.venv/bin/g1reach
+DEFAULT=policy_runtime/models/g1reach_attractor_gain.pt
+PAPER=policy_runtime/models/paper21_sac.pt
+mkdir -p results
+# kinematic simulation, n = 1000, report seed 2026 (never used for training or selection)
+$G eval --controller minjerk --backend kinematic --episodes 1000 --seed 0 --json results/minjerk_kinematic_seed0.json
+$G eval --controller policy --policy $DEFAULT --compare minjerk --episodes 1000 --seed 2026 --json results/policy_vs_minjerk_kinematic_seed2026.json
+$G eval --controller policy --policy $PAPER --episodes 1000 --seed 2026 --json results/paper21_kinematic_seed2026.json
+# MuJoCo, paper protocol (k_p 50, k_d 1.5, no feed-forward), joint-space targets n = 100
+$G eval --controller policy --policy $DEFAULT --backend mujoco --episodes 100 --seed 0 --json results/policy_mujoco_joint_n100.json
+$G eval --controller policy --policy $PAPER --backend mujoco --episodes 100 --seed 0 --json results/paper21_mujoco_joint_n100.json
+$G eval --controller minjerk --backend mujoco --episodes 100 --seed 0 --json results/minjerk_mujoco_joint_n100.json
+# MuJoCo with gravity feed-forward (the service default)
+$G eval --controller policy --policy $DEFAULT --backend mujoco --episodes 100 --seed 0 --gravity-ff --json results/policy_mujoco_joint_n100_gff.json
+# reachable envelope, n = 200
+$G eval --controller policy --policy $DEFAULT --backend mujoco --targets envelope --episodes 200 --seed 7 --json results/policy_mujoco_envelope_n200.json
+$G eval --controller policy --policy $DEFAULT --backend mujoco --targets envelope --episodes 200 --seed 7 --gravity-ff --json results/policy_mujoco_envelope_n200_gff.json
+$G eval --controller policy --policy $PAPER --backend mujoco --targets envelope --episodes 200 --seed 7 --json results/paper21_mujoco_envelope_n200.json
+# tab:kp_sweep and tab:reachability
+$G sweep-gains --policy $DEFAULT --episodes 100 --out results/kp_sweep
+$G sweep-gains --policy $PAPER --episodes 100 --out results/kp_sweep_paper21
+$G reachability --policy $DEFAULT --out results/reachability
