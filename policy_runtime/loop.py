@@ -37,7 +37,13 @@ class LoopClock(Protocol):
 
 
 class RealTimeClock:
-    """Monotonic wall clock; ``sleep_until`` sleeps to an absolute deadline."""
+    """Monotonic wall clock; ``sleep_until`` sleeps to an absolute deadline.
+
+    ``is_monotonic``: ``now()`` is ``time.monotonic()``, the clock of
+    ``JointState.received_s`` (a clock without this attribute counts as another clock).
+    """
+
+    is_monotonic = True
 
     def now(self) -> float:
         return time.monotonic()
@@ -50,6 +56,8 @@ class RealTimeClock:
 
 class SimulatedClock:
     """Loop time that jumps to each deadline (lock-step simulation as fast as possible)."""
+
+    is_monotonic = False
 
     def __init__(self, t0_s: float = 0.0) -> None:
         self.t_s = t0_s
@@ -192,6 +200,13 @@ class ControlLoop:
         p, R = self.arm.fk(s.q_rad)
         return TickInput(s.q_rad, s.dq_rad_s, p, R, orientation_error(target.R_target, R), k)
 
+    def received_s(self, state: JointState) -> float:
+        """``state.received_s`` when it is on this loop's clock (a monotonic loop clock and a
+        backend that reports it), else nan: the stale-state watchdog's receive time [s]."""
+        if not getattr(self.clock, "is_monotonic", False):
+            return float("nan")
+        return float(getattr(state, "received_s", float("nan")))
+
     def _tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
         return self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)
 
@@ -245,7 +260,8 @@ class ControlLoop:
                     status, reason = "aborted", "stopped"
                     break
                 state = self.backend.read_state()                                # read
-                self.safety.check_state(t_wake, state.q_rad, state.dq_rad_s, state.seq, state.stamp_s, state.tau_nm)
+                self.safety.check_state(t_wake, state.q_rad, state.dq_rad_s, state.seq, state.stamp_s, state.tau_nm,
+                                        self.received_s(state))
                 tick = self._observe(state, target, k)                           # observe
                 pos_err, ori_err = float(np.linalg.norm(target.p_target_m - tick.p_ee_m)), float(np.linalg.norm(tick.e_o_rad))
                 if pos_err < cfg.success_position_m and ori_err < cfg.success_orientation_rad:

@@ -206,6 +206,8 @@ class RobotJointState:
         stamp_s: robot time of the sample, tick / 1000 [s].
         seq: number of distinct ticks received by this backend (+1 per new sample).
         power_w: measured electrical power [W]; nan (LowState_ carries none).
+        received_s: ``time.monotonic()`` at which this tick was first received [s] (the
+            value of :attr:`ZenohRobotBackend.last_sample_monotonic_s` for it).
     """
 
     q_rad: np.ndarray
@@ -214,6 +216,7 @@ class RobotJointState:
     stamp_s: float
     seq: int
     power_w: float = float("nan")
+    received_s: float = float("nan")
 
 
 def _positive(name: str, value: float) -> None:
@@ -437,7 +440,8 @@ class ZenohRobotBackend:
             if (now_ns - recv_ns) * 1e-9 > self.config.stale_limit_s:
                 c["stale_reads"] += 1
         if new or self._state is None:
-            self._state = RobotJointState(arm.q_rad, arm.dq_rad_s, arm.tau_est_nm, arm.tick_ms / 1000.0, n)
+            self._state = RobotJointState(arm.q_rad, arm.dq_rad_s, arm.tau_est_nm, arm.tick_ms / 1000.0, n,
+                                          received_s=recv_ns * 1e-9)
         return self._state
 
     def wait_for_state(self, timeout_s: float) -> RobotJointState:

@@ -89,7 +89,9 @@ def shape_pd_target(q_rad: np.ndarray, dq_rad_s: np.ndarray, q_target_rad: np.nd
       (dq_cmd kept);
     - else, kd >= MIN_SHAPING_GAIN: dq_cmd' = dq + (tau* - kp (q_target - q) - tau_ff) / kd
       (q_target kept; with kp = 0 this is dq + (tau* - tau_ff) / kd);
-    - else nothing can be shaped (``unshapeable``; the torque is essentially tau_ff).
+    - else (both gains negligible) the targets are set to the state (q_target' = q,
+      dq_cmd' = dq) so the torque is exactly tau_ff; ``unshapeable`` when |tau_ff| itself
+      exceeds the limit.
     Joints within the limit are unchanged. Inputs: finite arrays of one shape (n,) (or
     broadcastable batches), gains >= 0; the predicted torque after shaping equals tau* up
     to floating-point rounding. Joint limits on q_target are not enforced here.
@@ -100,13 +102,16 @@ def shape_pd_target(q_rad: np.ndarray, dq_rad_s: np.ndarray, q_target_rad: np.nd
     clamped = np.abs(tau) > torque_limit_nm
     use_kp = clamped & (kp_nm_per_rad >= MIN_SHAPING_GAIN)
     use_kd = clamped & ~use_kp & (kd_nm_s_per_rad >= MIN_SHAPING_GAIN)
-    unshapeable = clamped & ~use_kp & ~use_kd
+    tiny = clamped & ~use_kp & ~use_kd
+    unshapeable = tiny & (np.abs(tau_ff_nm) > torque_limit_nm)
+    neutral = tiny & ~unshapeable
     kp_safe = np.where(use_kp, kp_nm_per_rad, 1.0)
     kd_safe = np.where(use_kd, kd_nm_s_per_rad, 1.0)
     q_new = q_rad + (tau_star - kd_nm_s_per_rad * (dq_cmd_rad_s - dq_rad_s) - tau_ff_nm) / kp_safe
     dq_new = dq_rad_s + (tau_star - kp_nm_per_rad * (q_target_rad - q_rad) - tau_ff_nm) / kd_safe
-    return ClampResult(np.where(use_kp, q_new, q_target_rad), np.where(use_kd, dq_new, dq_cmd_rad_s),
-                       clamped, unshapeable)
+    q_out = np.where(use_kp, q_new, np.where(neutral, q_rad, q_target_rad))
+    dq_out = np.where(use_kd, dq_new, np.where(neutral, dq_rad_s, dq_cmd_rad_s))
+    return ClampResult(q_out, dq_out, clamped, unshapeable)
 
 
 class TorqueClamp:

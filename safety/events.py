@@ -103,7 +103,8 @@ class StaleStateTrip(SafetyTrip):
     """No new state sample (sequence number unchanged) for longer than ``limit_s``.
 
     Attributes:
-        age_s: loop time since the last new sample [s].
+        age_s: age of the latest sample [s]: time since it was received when the backend
+            reports that, else loop time since the tick that first saw it.
         limit_s: the watchdog's maximum age [s].
         seq: the sequence number seen last.
         stamp_s: backend stamp of that sample [s].

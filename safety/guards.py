@@ -153,14 +153,21 @@ class JointVelocityWatchdog:
 
 
 class StaleStateWatchdog:
-    """Trips when the state's sequence number has not changed for more than ``max_age_s``
-    of loop time.
+    """Trips when the state is older than ``max_age_s``.
 
     Fed every loop tick with the loop clock ``now_s`` and the latest sample's ``seq`` and
-    ``stamp_s``. A sample is new when its ``seq`` differs from the previous one; the age is
-    ``now_s`` minus the loop time at which the last new sample was first seen (the backend
-    stamp is only reported: the backend clock need not match the loop clock). The first
-    call after construction or :meth:`reset` counts as a new sample.
+    ``stamp_s`` (and, optionally, its ``received_s``). Two ways to measure the age:
+
+    * ``received_s`` finite (a real-time backend that knows when it received the sample,
+      on the loop's clock, ``time.monotonic()``): age = ``now_s - received_s``. This is the
+      true age of the sample, independent of the loop's phase, so the watchdog trips at
+      the first tick at least ``max_age_s`` after the last sample *arrived*, and also when
+      the very first sample after a reset is already old.
+    * otherwise (simulators, lock-step clocks): a sample is new when its ``seq`` differs
+      from the previous one; the age is ``now_s`` minus the loop time at which the last new
+      sample was first seen (the backend stamp is only reported: the backend clock need not
+      match the loop clock). The first call after construction or :meth:`reset` counts as
+      a new sample.
 
     Args:
         max_age_s: maximum age [s]; default :data:`STALE_STATE_MAX_AGE_S` (30 ms).
@@ -177,12 +184,25 @@ class StaleStateWatchdog:
         self._last_seq: int | None = None
         self._last_new_s = float("nan")
 
-    def check(self, now_s: float, seq: int, stamp_s: float) -> StaleStateTrip | None:
-        """Record this tick's sample and return a trip when it is too old."""
-        if self._last_seq is None or seq != self._last_seq:
+    def check(self, now_s: float, seq: int, stamp_s: float,
+              received_s: float = float("nan")) -> StaleStateTrip | None:
+        """Record this tick's sample and return a trip when it is too old.
+
+        Args:
+            now_s: loop clock [s].
+            seq, stamp_s: the sample's sequence number and backend stamp [s].
+            received_s: receive time of the sample on the same clock as ``now_s`` [s], or
+                nan (unknown: the age counts from the tick that first saw ``seq``).
+        """
+        new = self._last_seq is None or seq != self._last_seq
+        if new:
             self._last_seq, self._last_new_s = int(seq), float(now_s)
+        if np.isfinite(received_s):
+            age_s = float(now_s) - float(received_s)
+        elif new:
             return None
-        age_s = float(now_s) - self._last_new_s
+        else:
+            age_s = float(now_s) - self._last_new_s
         # "no new state within 30 ms" trips at 30 ms; 1 ns absorbs float error of k * dt sums
         if age_s >= self.max_age_s - STALE_AGE_TOLERANCE_S:
             return StaleStateTrip(age_s, self.max_age_s, seq, stamp_s)

@@ -104,7 +104,7 @@ class SafetyPipeline:
         return out
 
     def check_state(self, now_s: float, q_rad: np.ndarray, dq_rad_s: np.ndarray, seq: int, stamp_s: float,
-                    tau_nm: np.ndarray | None = None) -> None:
+                    tau_nm: np.ndarray | None = None, received_s: float = float("nan")) -> None:
         """Check one state sample at loop time ``now_s`` [s]; raises the first trip.
 
         Args:
@@ -112,12 +112,15 @@ class SafetyPipeline:
             q_rad, dq_rad_s: joint positions [rad] and velocities [rad/s], (n,).
             seq, stamp_s: the sample's sequence number and backend stamp [s].
             tau_nm: measured/applied torques [N m], (n,); only checked for finiteness.
+            received_s: the sample's receive time on the clock of ``now_s`` [s], or nan;
+                when finite the stale-state age is ``now_s - received_s`` (see
+                :class:`safety.guards.StaleStateWatchdog`).
         """
         named = {"q_rad": q_rad, "dq_rad_s": dq_rad_s}
         if tau_nm is not None:
             named["tau_nm"] = tau_nm
         v = self._vectors(named)
-        for trip in (self.stale.check(now_s, seq, stamp_s), self.joint_limit.check(v["q_rad"]),
+        for trip in (self.stale.check(now_s, seq, stamp_s, received_s), self.joint_limit.check(v["q_rad"]),
                      self.joint_velocity.check(v["dq_rad_s"])):
             if trip is not None:
                 raise trip

@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import multiprocessing
 import json
+import math
 import queue
 import threading
 import time
@@ -36,6 +37,13 @@ from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
 
 VERSION = "0.1.0"
+#: How long :meth:`TrialManager.start` waits for the first sample of a backend that
+#: streams its state (the robot link's ``wait_for_state``) [s] (chosen: a Zenoh peer on
+#: the LAN or loopback connects well within a second; the admission worker's start-up
+#: usually gives it several more).
+FIRST_STATE_TIMEOUT_S = 5.0
+#: A state older than this is not fresh for ``/ready`` [s] (10 control periods).
+READY_STATE_MAX_AGE_S = 0.1
 
 
 class ServiceError(Exception):
@@ -144,7 +152,8 @@ def build_backend(settings: ServiceSettings) -> Backend:
         from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend
 
         cfg = RobotLinkConfig(connect_endpoints=tuple(settings.zenoh_connect), listen_endpoints=tuple(settings.zenoh_listen),
-                              key_prefix=settings.zenoh_key_prefix, command_topic=settings.zenoh_command_topic)
+                              key_prefix=settings.zenoh_key_prefix or None,  # "" (the default): no prefix
+                              command_topic=settings.zenoh_command_topic)
         return ZenohRobotBackend(cfg)
     raise ValueError(f"unknown backend {settings.backend!r}")
 
@@ -208,6 +217,8 @@ class TrialManager:
         self.interrupted_at_start = 0
         self._trial_tick = -1
         self.worker_error: str | None = None
+        self.arm_release_error: str | None = None  # last failed ramp-out (blend backends)
+        self._released_fault = None  # the latched fault after which the arm was ramped out
         self._admission = ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
             initargs=(settings.model_path, settings.power_params_path, self.limits, self.base_config.dt_s))
@@ -217,7 +228,9 @@ class TrialManager:
         self._admission.submit(int).result(timeout=120.0)  # start (and import in) the admission worker now
         self.interrupted_at_start = self.store.mark_interrupted()
         try:
-            self._state = self.backend.read_state()
+            wait_for_state = getattr(self.backend, "wait_for_state", None)  # a streaming backend (robot link)
+            self._state = wait_for_state(FIRST_STATE_TIMEOUT_S) if callable(wait_for_state) \
+                else self.backend.read_state()
             self._state_wall_s = time.monotonic()
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
@@ -230,6 +243,8 @@ class TrialManager:
             self.running.cancel.set()
         if self._worker is not None:
             self._worker.join(timeout=5.0)
+        if self._worker is None or not self._worker.is_alive():  # never two threads commanding
+            self._ramp_out("close")
         self.telemetry.close()
         self._admission.shutdown(wait=False, cancel_futures=True)
         self.store.close()
@@ -357,10 +372,15 @@ class TrialManager:
         return out
 
     def readiness(self) -> dict:
-        age = time.monotonic() - self._state_wall_s if self._state is not None else float("inf")
+        state_age_s = getattr(self.backend, "state_age_s", None)
+        if callable(state_age_s):  # a live backend: its own receive time, also while a fault is latched
+            age = state_age_s()
+            age = age if math.isfinite(age) else float("inf")
+        else:
+            age = time.monotonic() - self._state_wall_s if self._state is not None else float("inf")
         checks = {
             "backend_connected": self._state is not None and self.worker_error is None,
-            "state_fresh": age < 0.1 or (not self.settings.realtime and self._state is not None),
+            "state_fresh": age < READY_STATE_MAX_AGE_S or (not self.settings.realtime and self._state is not None),
             "policy_loaded": self.actor is not None,
             "no_fault": not self.latch.active,
         }
@@ -385,7 +405,8 @@ class TrialManager:
             return
         try:
             s = self.backend.read_state()
-            self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm)
+            self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
+                                    self.loop.received_s(s))
             self.loop.hold(s)
             self._state, self._state_wall_s = self.backend.read_state(), time.monotonic()
             self.counters["idle_ticks"] += 1
@@ -394,6 +415,52 @@ class TrialManager:
             self.loop.safe_stop(self._state)
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
+
+    # ------------------------------------------------ blend backends (robot arm_sdk)
+    def _hold_tau_ff_nm(self, q_rad: np.ndarray) -> np.ndarray:
+        """Feed-forward of the ramps' hold commands [N m]: gravity when the loop uses it."""
+        # the loop's own model copy: it is only used in the worker thread
+        return self.loop.arm.gravity_torque(q_rad) if self.base_config.gravity_feedforward else np.zeros(len(q_rad))
+
+    def _engage(self) -> None:
+        """Worker thread only: on a backend with a blend weight (the robot's rt/arm_sdk),
+        ramp the weight in when it is below 1 (at start, after a ramp-out, after a state
+        outage), holding the measured pose. Never while a fault is latched: after
+        ``POST /reset`` the next idle tick (or trial) re-engages. The state is checked
+        through the safety pipeline first; a trip or a failed ramp latches a fault."""
+        ramp_in = getattr(self.backend, "ramp_in", None)
+        if not callable(ramp_in) or self.latch.active or getattr(self.backend, "arm_sdk_weight", 1.0) >= 1.0:
+            return
+        try:
+            s = self.backend.read_state()
+            self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
+                                    self.loop.received_s(s))
+            ramp_in(q_hold_rad=s.q_rad, tau_ff_nm=self._hold_tau_ff_nm(s.q_rad))
+        except SafetyTrip as trip:
+            self.latch.latch_trip(trip, self.loop.clock.now())
+        except BackendError as exc:
+            self.latch.latch("backend_error", {"message": str(exc), "while": "ramp_in"})
+
+    def _disengage(self) -> None:
+        """Worker thread only: once per latched fault (after the safe stop), hand the arm
+        back to the robot's built-in controller (ramp the blend weight out)."""
+        fault = self.latch.fault
+        if fault is not None and fault is not self._released_fault:
+            self._released_fault = fault
+            self._ramp_out(f"fault:{fault.reason}")
+
+    def _ramp_out(self, why: str) -> None:
+        """Ramp a blend backend's weight to 0 holding the measured pose (best effort: with
+        the state link gone the ramp stops, and the robot link drops the weight to 0 at
+        the next outage anyway); a failure is kept in :attr:`arm_release_error`."""
+        ramp_out = getattr(self.backend, "ramp_out", None)
+        if not callable(ramp_out) or getattr(self.backend, "arm_sdk_weight", 0.0) <= 0.0:
+            return
+        try:
+            q = self.backend.read_state().q_rad
+            ramp_out(q_hold_rad=q, tau_ff_nm=self._hold_tau_ff_nm(q))
+        except BackendError as exc:
+            self.arm_release_error = f"ramp_out ({why}): {exc}"
 
     def _work(self) -> None:
         next_idle = time.monotonic()
@@ -408,12 +475,15 @@ class TrialManager:
                         time.sleep(delay)
                     else:
                         next_idle = time.monotonic()
+                    self._engage()
                     self._idle_tick()
+                    self._disengage()
                 continue
             if job.cancel.is_set():
                 continue
             self.running = job
             try:
+                self._engage()
                 self._run(job)
             except Exception as exc:  # the worker must survive and record what happened
                 self.worker_error = repr(exc)
@@ -426,6 +496,7 @@ class TrialManager:
                 with self._jobs_lock:
                     self._jobs.pop(job.trial_id, None)
                 next_idle = time.monotonic()
+            self._disengage()
 
     def _run(self, job: _Job) -> None:
         if self.latch.active:

@@ -41,6 +41,10 @@ class JointState:
         stamp_s: time of the sample on the backend's clock [s] (robot: tick / 1000).
         seq: sample counter; increases by at least 1 with every new sample.
         power_w: measured electrical power [W] when the backend provides it, else nan.
+        received_s: ``time.monotonic()`` at which the backend received the sample [s]
+            (the robot link); nan when the backend does not know it (simulators, whose
+            samples are produced on demand). The stale-state watchdog measures the age of
+            a real-time sample from it.
     """
 
     q_rad: np.ndarray
@@ -49,6 +53,7 @@ class JointState:
     stamp_s: float
     seq: int
     power_w: float = float("nan")
+    received_s: float = float("nan")
 
 
 @dataclass(frozen=True)

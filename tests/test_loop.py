@@ -127,6 +127,59 @@ def test_stale_backend_trips_within_30_ms_of_loop_time(arm, target):
     assert out.safety_events[0]["age_s"] == pytest.approx(0.030, abs=1e-6)
 
 
+class ReceivedStampBackend:
+    """A kinematic backend whose samples carry ``received_s`` = the loop clock at which the
+    sample was produced, and that stops producing samples from read ``at`` on."""
+
+    def __init__(self, clock, at: int) -> None:
+        self.inner, self.clock, self.at = KinematicBackend(), clock, at
+        self.name, self.dt_s = self.inner.name, self.inner.dt_s
+        self.reads = 0
+        self.frozen = None
+
+    def read_state(self):
+        self.reads += 1
+        if self.frozen is None:
+            s = self.inner.read_state()
+            # received 5 ms before the loop reads it (a 500 Hz stream read at 100 Hz)
+            s = JointState(s.q_rad, s.dq_rad_s, s.tau_nm, s.stamp_s, s.seq, received_s=self.clock.now() - 0.005)
+            if self.reads >= self.at:
+                self.frozen = s
+            return s
+        return self.frozen
+
+    def write_command(self, cmd):
+        self.inner.write_command(cmd)
+
+    def reset(self, q):
+        self.inner.reset(q)
+
+    def close(self):
+        self.inner.close()
+
+
+class MonotonicSimulatedClock(SimulatedClock):
+    """A lock-step clock that claims to be ``time.monotonic()`` (so received_s is used)."""
+
+    is_monotonic = True
+
+
+@pytest.mark.parametrize("clock_cls, ticks, age_s", [(MonotonicSimulatedClock, 13, 0.035),
+                                                     (SimulatedClock, 13, 0.030)])
+def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, clock_cls, ticks, age_s):
+    q0, tgt = target
+    clock = clock_cls()
+    be = ReceivedStampBackend(clock, at=11)  # last new sample read at tick 10 (t = 0.10 s)
+    be.reset(q0)
+    loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
+                       clock)
+    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    assert out.reason == "stale_state" and out.ticks == ticks
+    # monotonic: age from the receive time (0.095 s), so the trip at t = 0.13 s reports 35 ms;
+    # another clock: received_s is ignored and the age counts from the tick that saw it
+    assert out.safety_events[0]["age_s"] == pytest.approx(age_s, abs=1e-6)
+
+
 class NanController(MinJerkController):
     def act(self, tick):
         out = super().act(tick)

@@ -62,6 +62,38 @@ class EmulatorThread:
         self.thread.join(5.0)
 
 
+class EmulatorProcess:
+    """The emulator as its own process (``g1reach sim``), as deployed: no GIL shared with
+    the control loop, so the stale-state timing measures the link, not the test process."""
+
+    def __init__(self, endpoint: str, q0_rad=Q0_RAD) -> None:
+        import subprocess
+        import sys
+
+        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint,
+                                      "--q0", *[str(x) for x in q0_rad]],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def stop(self) -> None:
+        self.proc.kill()  # like a crashed robot PC process: no goodbye
+        self.proc.wait(10.0)
+
+
+@pytest.fixture()
+def emulator_proc(endpoint):
+    emu = EmulatorProcess(endpoint)
+    yield emu
+    if emu.proc.poll() is None:
+        emu.stop()
+
+
+@pytest.fixture()
+def backend_proc(endpoint, emulator_proc):
+    b = rb.ZenohRobotBackend(rb.RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2))
+    yield b
+    b.close()
+
+
 @pytest.fixture()
 def endpoint():
     return f"tcp/127.0.0.1:{_free_tcp_port()}"
@@ -147,7 +179,8 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
 
 
 @pytest.mark.timeout(90)
-def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend, emulator):
+def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_proc, emulator_proc):
+    backend, emulator = backend_proc, emulator_proc
     loop = _loop(backend, arm)
     emulators = [emulator]
     try:
@@ -174,7 +207,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend, e
             # The process was starved (a trip before the stop, or a late tick distorting
             # the measurement) on this shared machine: restart the emulator and repeat.
             loop.latch.reset()
-            emulators.append(EmulatorThread(endpoint, q0_rad=tuple(s.q_rad)))
+            emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
         else:
             pytest.fail(f"starved in all {STALL_RETRIES} attempts")
         print(f"stale-state trip {trip_latency_s * 1e3:.1f} ms after the last received sample")
@@ -186,7 +219,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend, e
 
         seq_before = backend.read_state().seq
         outages_before = backend.stats()["outages"]
-        emulators.append(EmulatorThread(endpoint, q0_rad=tuple(s.q_rad)))
+        emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
         loop.latch.reset()
         fresh = backend.wait_for_state(15.0)  # zenoh re-connects the peer (~1 s retry period)
         assert fresh.seq > seq_before and backend.state_age_s() < rb.STALE_LIMIT_S + 0.05

@@ -127,6 +127,26 @@ def test_stale_state_watchdog():
     json.dumps(trip.to_dict())
 
 
+def test_stale_state_watchdog_measures_age_from_the_receive_time():
+    wd = StaleStateWatchdog()
+    # the loop sees seq 1 at t = 1.000 s, but the backend received it at 0.995 s: the age
+    # counts from the receive time, not from the tick that first saw it
+    assert wd.check(1.000, 1, 0.0, received_s=0.995) is None
+    assert wd.check(1.020, 1, 0.0, received_s=0.995) is None  # 25 ms old
+    trip = wd.check(1.025, 1, 0.0, received_s=0.995)  # 30 ms old: trips (seq-based: only 25 ms)
+    assert isinstance(trip, StaleStateTrip) and trip.age_s == pytest.approx(0.030)
+    assert wd.check(1.030, 2, 0.002, received_s=1.029) is None  # a fresh sample clears it
+    # an old sample trips even when it is new to the watchdog (first call after a reset)
+    wd.reset()
+    trip = wd.check(2.0, 3, 0.004, received_s=1.9)
+    assert trip is not None and trip.age_s == pytest.approx(0.1) and trip.seq == 3
+    # nan (a simulator, or a loop clock that is not time.monotonic): the seq-based age
+    wd.reset()
+    assert wd.check(3.0, 4, 0.0, received_s=float("nan")) is None
+    assert wd.check(3.029, 4, 0.0) is None
+    assert wd.check(3.031, 4, 0.0, received_s=float("nan")).age_s == pytest.approx(0.031)
+
+
 # --------------------------------------------------------------------- finite
 def test_finite_guard():
     g = FiniteGuard()
@@ -254,6 +274,11 @@ def test_pipeline_check_state_nominal_and_order(arm, pipeline):
     assert exc.value.joint_index == 4
     with pytest.raises(StaleStateTrip):  # stale before limits
         pipeline.check_state(0.10, far, fast, 5, 0.04)
+    pipeline.reset()
+    pipeline.check_state(0.20, q, np.zeros(N), 6, 0.05, received_s=0.19)  # 10 ms old
+    with pytest.raises(StaleStateTrip) as exc:  # received_s reaches the stale-state watchdog
+        pipeline.check_state(0.23, q, np.zeros(N), 6, 0.05, np.zeros(N), received_s=0.19)
+    assert exc.value.age_s == pytest.approx(0.04)
 
 
 def test_pipeline_shape_command(arm, pipeline):
@@ -367,3 +392,15 @@ def test_import_direction(package, also_forbidden):
                 continue
             for name in names:
                 assert name.split(".")[0] not in forbidden, f"{path.name} imports {name}"
+
+
+def test_clamp_with_negligible_gains_neutralises_the_pd_term():
+    """Regression (found by hypothesis in CI): kp ~ 1e-7, kd = 0, tau_ff at the limit."""
+    q = np.array([-1.0, 0, 0, 0, 0, 0, 0])
+    kp = np.zeros(N)
+    kp[0] = 1.1920929e-07
+    ff = np.asarray(LIMIT_NM, dtype=float) * 1.0
+    res = shape_pd_target(q, np.zeros(N), np.zeros(N), np.zeros(N), kp, np.zeros(N), ff, LIMIT_NM)
+    assert not res.unshapeable.any()
+    tau = predicted_pd_torque_nm(q, np.zeros(N), res.q_target_rad, res.dq_cmd_rad_s, kp, np.zeros(N), ff)
+    assert np.all(np.abs(tau) <= np.asarray(LIMIT_NM) + 1e-9)

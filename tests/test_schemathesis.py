@@ -14,7 +14,7 @@ import hypothesis
 import pytest
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
-schemathesis = pytest.importorskip("schemathesis")
+import schemathesis  # noqa: E402  (a test dependency: missing means a broken install, not a skip)
 
 from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402

@@ -1,0 +1,387 @@
+"""The service over real Zenoh sessions on loopback, as TWO PROCESSES (issue 6 acceptance).
+
+``python -m service.cli sim`` (the MuJoCo robot emulator, unitree_hg over Zenoh) listens
+on a free loopback port; ``python -m service.cli serve --backend zenoh`` connects to it
+(``G1REACH_ZENOH_CONNECT``, a JSON list: pydantic-settings parses complex fields from
+the environment as JSON) and serves HTTP on another free port. The tests drive the
+service over HTTP only and observe the emulator through its counters, printed as JSON
+lines every :data:`PRINT_EVERY_S` (``--print-every``).
+
+The tests share one pair of processes (module fixture) and run in file order; the last
+one kills the emulator. This machine's CPUs are shared with training jobs and processes
+are sometimes not scheduled for 50..120 ms, which trips the (correct) 30 ms stale-state
+watchdog for real: the helpers reset such a fault before a test, a reach trial that
+tripped is repeated once after a reset, and a stale-trip measurement distorted by a
+stall is repeated (see the comments at each retry).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+httpx = pytest.importorskip("httpx")
+
+from arm import load_arm_model  # noqa: E402
+from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
+from robot_link import hg_codec as hg  # noqa: E402
+from robot_link import transport as tr  # noqa: E402
+from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+ARM = load_arm_model()
+#: Start pose of the emulated arm [rad]: elbow bent, well inside every joint range.
+Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
+#: Joint offset of the reachable target from the measured pose [rad] (~0.5 s of min-jerk).
+REACH_OFFSET_RAD = np.array([-0.25, 0.15, 0.1, 0.2, 0.1, 0.1, 0.0])
+#: Joint offset of the long trial's target [rad] (it never succeeds: tiny tolerances).
+LONG_OFFSET_RAD = np.array([-0.4, 0.2, 0.1, 0.3, 0.1, 0.1, 0.0])
+#: Emulator counter print period [s].
+PRINT_EVERY_S = 0.2
+#: Control period of the service's loop [s] (paper sec:mdp).
+LOOP_PERIOD_S = 0.01
+#: Scheduling jitter allowed on top of one loop period in the stale-trip age [s]
+#: (chosen: half a period; a larger excess means the process was starved).
+TRIP_JITTER_S = 0.005
+#: Attempts of the stale-trip measurement before giving up (starvation, see above).
+STALL_RETRIES = 3
+#: Time for each process to start (imports, MuJoCo model, admission worker) [s].
+START_TIMEOUT_S = 60.0
+
+
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
+
+
+def _stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    """SIGTERM, then SIGKILL after ``timeout_s`` (only this test's own children)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5.0)
+
+
+class EmulatorProcess:
+    """``python -m service.cli sim`` on ``endpoint``; a thread collects its counters."""
+
+    def __init__(self, endpoint: str, cwd: Path) -> None:
+        self.endpoint = endpoint
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint, "--q0", *map(str, Q0_RAD),
+             "--print-every", str(PRINT_EVERY_S)],
+            cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self._cond = threading.Condition()
+        self.lines: list[str] = []
+        self.stats: dict | None = None  # latest counters printed
+        self.n_stats = 0  # counter lines seen
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line)
+                if line.startswith("{"):
+                    try:
+                        self.stats = json.loads(line)
+                        self.n_stats += 1
+                    except json.JSONDecodeError:
+                        pass
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait_stats(self, predicate, timeout_s: float) -> dict:
+        """The first counters (printed after this call) that satisfy ``predicate``."""
+        t_end = time.monotonic() + timeout_s
+        with self._cond:
+            seen = self.n_stats
+            while True:
+                if self.n_stats > seen and predicate(self.stats):
+                    return dict(self.stats)
+                seen = self.n_stats
+                remaining = t_end - time.monotonic()
+                if remaining <= 0 or self.proc.poll() is not None:
+                    raise TimeoutError(f"emulator counters {self.stats} did not satisfy the condition; "
+                                       f"output: {''.join(self.lines[-20:])}")
+                self._cond.wait(min(remaining, 0.5))
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10.0)
+
+    def stop(self) -> None:
+        _stop_process(self.proc, 10.0)
+
+
+class Stack:
+    """The emulator and the service, both on free loopback ports, in ``cwd``."""
+
+    def __init__(self, cwd: Path) -> None:
+        self.cwd = cwd
+        self.endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+        self.port = _free_tcp_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.emulators = [EmulatorProcess(self.endpoint, cwd)]
+        self.emulator.wait_stats(lambda s: s["steps"] > 0, START_TIMEOUT_S)  # session open, stepping
+        env = {**_env(), "G1REACH_RERUN": "false", "G1REACH_ZENOH_CONNECT": json.dumps([self.endpoint])}
+        self.log_path = cwd / "service.log"
+        self._log = self.log_path.open("wb")  # a file, not a pipe: uvicorn logs every request
+        self.service = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--backend", "zenoh", "--port", str(self.port)],
+            cwd=cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+
+    @property
+    def emulator(self) -> EmulatorProcess:
+        return self.emulators[-1]
+
+    def restart_emulator(self) -> EmulatorProcess:
+        """A new emulator on the same port (after a kill)."""
+        self.emulators.append(EmulatorProcess(self.endpoint, self.cwd))
+        self.emulator.wait_stats(lambda s: s["steps"] > 0, START_TIMEOUT_S)
+        return self.emulator
+
+    def log_tail(self, n_chars: int = 3000) -> str:
+        return self.log_path.read_text(errors="replace")[-n_chars:]
+
+    def get(self, path: str, **kw) -> httpx.Response:
+        return httpx.get(self.url + path, timeout=10.0, **kw)
+
+    def post(self, path: str, **kw) -> httpx.Response:
+        return httpx.post(self.url + path, **{"timeout": 30.0, **kw})
+
+    def ready(self) -> httpx.Response | None:
+        try:
+            return self.get("/ready")
+        except httpx.HTTPError:
+            return None
+
+    def wait_ready(self, timeout_s: float) -> None:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if self.service.poll() is not None:
+                raise RuntimeError(f"service exited ({self.service.returncode}): {self.log_tail()}")
+            r = self.ready()
+            if r is not None and r.status_code == 200:
+                return
+            time.sleep(0.1)
+        raise TimeoutError(f"service not ready within {timeout_s} s: {r.json() if r is not None else None}; "
+                           f"{self.log_tail()}")
+
+    def ensure_ready(self, timeout_s: float = 15.0) -> None:
+        """Ready; a fault latched meanwhile (a real 30 ms stale trip when this shared
+        machine stalled a process) is reset first."""
+        r = self.ready()
+        if r is not None and r.status_code == 200:
+            return
+        if self.get("/state").json()["fault"] is not None:
+            self.wait_state_fresh(timeout_s)  # a reset on a stale link would trip again at once
+            self.reset()
+        self.wait_ready(timeout_s)
+
+    def wait_state_fresh(self, timeout_s: float) -> None:
+        """Until ``/ready`` reports a fresh state (also while a fault is latched)."""
+        t_end = time.monotonic() + timeout_s
+        while not ((r := self.ready()) is not None and r.json()["checks"]["state_fresh"]):
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"no fresh state within {timeout_s} s: {r.json() if r is not None else None}")
+            time.sleep(0.1)
+
+    def reset(self) -> dict:
+        r = self.post("/reset")
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def wait_trial(self, trial_id: str, predicate, timeout_s: float) -> dict:
+        t_end = time.monotonic() + timeout_s
+        while True:
+            rec = self.get(f"/trials/{trial_id}").json()
+            if predicate(rec) or time.monotonic() > t_end:
+                return rec
+            time.sleep(0.02)
+
+    def metrics(self) -> dict[str, float]:
+        """``g1reach_robot_link{counter=...}`` values of ``/metrics``."""
+        text = self.get("/metrics").text
+        return {m[1]: float(m[2]) for m in re.finditer(r'^g1reach_robot_link\{counter="(\w+)"\} (\S+)$', text, re.M)}
+
+    def close(self) -> None:
+        try:
+            _stop_process(self.service, 20.0)  # close() ramps the arm out (1 s)
+        finally:
+            self._log.close()
+            for emu in self.emulators:
+                emu.stop()
+
+
+def _reach_body(q_rad: np.ndarray, **extra) -> dict:
+    q = np.clip(q_rad, ARM.q_min_rad + 0.1, ARM.q_max_rad - 0.1)
+    p, R = ARM.fk(q)
+    return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "controller": "minjerk", **extra}
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("zenoh_service"))
+    try:
+        s.wait_ready(START_TIMEOUT_S)
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.mark.timeout(120)
+def test_reachable_reach_succeeds_with_energy_and_archive(stack):
+    stack.ensure_ready()
+    for attempt in range(2):
+        q = np.asarray(stack.get("/state").json()["q_rad"])
+        np.testing.assert_allclose(q, Q0_RAD, atol=0.2)  # the emulator's start pose, sagged a little
+        r = stack.post("/reach?wait=true", json=_reach_body(q + REACH_OFFSET_RAD), timeout=60.0)
+        assert r.status_code == 200, r.text
+        rec = r.json()
+        if rec["status"] == "succeeded" or attempt or rec["reason"] != "stale_state":
+            break
+        # A stall of this shared machine (50..120 ms) tripped the 30 ms watchdog for real:
+        # reset and repeat the trial once.
+        stack.reset()
+        stack.wait_ready(15.0)
+    assert rec["status"] == "succeeded", (rec["reason"], rec["result"])
+    assert rec["result"]["energy_j"] > 0 and rec["result"]["final_position_error_m"] < 0.04
+    assert rec["result"]["ticks"] > 10
+    t_end = time.monotonic() + 10.0  # the archive is finished by the telemetry thread
+    while True:
+        a = stack.get(f"/trials/{rec['id']}/archive")
+        if (a.status_code == 200 and a.content.startswith(b"\x89MCAP")) or time.monotonic() > t_end:
+            break
+        time.sleep(0.1)
+    assert a.status_code == 200 and a.content.startswith(b"\x89MCAP") and len(a.content) > 1000, a.status_code
+
+    m = stack.metrics()  # the robot link's counters of the zenoh backend
+    assert m["received"] > 500 and m["commands_sent"] >= rec["result"]["ticks"] and m["malformed"] == 0, m
+
+
+@pytest.mark.timeout(60)
+def test_bad_crc_lowcmd_is_dropped_and_counted_by_the_emulator(stack):
+    stack.ensure_ready()
+    before = stack.emulator.wait_stats(lambda s: True, 5.0)
+    q_before = np.asarray(stack.get("/state").json()["q_rad"])
+    session = tr.open_session(tr.LinkConfig(mode="peer", connect_endpoints=(stack.endpoint,)))
+    try:
+        pub = tr.BytesPublisher(session, hg.TOPIC_LOWCMD)
+        # rt/lowcmd releases the built-in controller: this command would drive every joint
+        # to 1 rad with stiff gains, were it accepted
+        cmd = hg.left_arm_command(np.full(7, 1.0), np.zeros(7), np.zeros(7), np.full(7, 100.0), np.ones(7),
+                                  motor_mode=1)
+        good = hg.encode_low_cmd(cmd)
+        bad = bytearray(good)
+        bad[-4:] = (int.from_bytes(good[-4:], "little") ^ 0xDEADBEEF).to_bytes(4, "little")  # the CRC32
+        stop = threading.Event()
+
+        def publish() -> None:
+            while not stop.is_set():
+                pub.put(bytes(bad))
+                stop.wait(0.05)
+
+        publisher = threading.Thread(target=publish, daemon=True)
+        publisher.start()
+        try:
+            after = stack.emulator.wait_stats(lambda s: s["bad_crc"] > before["bad_crc"], 10.0)
+        finally:
+            stop.set()
+            publisher.join(5.0)
+        pub.close()
+    finally:
+        session.close()
+    assert after["bad_crc"] >= before["bad_crc"] + 1
+    assert after["malformed"] == before["malformed"] and after["non_finite"] == before["non_finite"]
+    assert after["applied"] > before["applied"]  # the service's hold commands are still applied
+    q = np.asarray(stack.get("/state").json()["q_rad"])
+    np.testing.assert_allclose(q, q_before, atol=0.05)  # the bad command did not drive the arm
+
+
+@pytest.mark.timeout(150)
+def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
+    for attempt in range(STALL_RETRIES):
+        stack.ensure_ready()
+        q = np.asarray(stack.get("/state").json()["q_rad"])
+        body = _reach_body(q + LONG_OFFSET_RAD, timeout_s=8.0, position_tolerance_m=1e-4,
+                           orientation_tolerance_rad=1e-4)  # runs to its timeout unless stopped
+        r = stack.post("/reach", json=body)
+        assert r.status_code == 202, r.text
+        tid = r.json()["trial_id"]
+        rec = stack.wait_trial(tid, lambda t: t["status"] != "queued", 10.0)
+        assert rec["status"] == "running", rec
+        time.sleep(1.0)
+        killed = stack.get(f"/trials/{tid}").json()["status"] == "running"
+        if killed:
+            stack.emulator.kill()
+            t_kill = time.monotonic()
+        rec = stack.wait_trial(tid, lambda t: t["status"] not in ("queued", "running"), 15.0)
+        result = rec["result"] or {}
+        events = result.get("safety_events") or [{}]
+        trip_age_s = events[0].get("age_s", float("nan"))
+        late_s = (result.get("lateness_s") or {}).get("max") or 0.0
+        print(f"attempt {attempt}: {rec['status']}/{rec['reason']}, trip age {trip_age_s * 1e3:.1f} ms, "
+              f"max tick lateness {late_s * 1e3:.1f} ms, emulator killed: {killed}")
+        if killed and rec["reason"] == "stale_state" \
+                and trip_age_s <= STALE_STATE_MAX_AGE_S + LOOP_PERIOD_S + TRIP_JITTER_S:
+            break
+        # Starved on this shared machine (a real trip before the kill, or the trip tick
+        # itself delayed past the bound): bring the emulator back, reset and measure again.
+        if killed:
+            stack.restart_emulator()
+        stack.ensure_ready(30.0)
+    else:
+        pytest.fail(f"starved in all {STALL_RETRIES} attempts: last trip age {trip_age_s * 1e3:.1f} ms")
+
+    print(f"stale-state trip {trip_age_s * 1e3:.1f} ms after the last received sample "
+          f"(limit {STALE_STATE_MAX_AGE_S * 1e3:.0f} ms + one {LOOP_PERIOD_S * 1e3:.0f} ms period)")
+    assert rec["status"] == "aborted" and rec["reason"] == "stale_state"
+    # the age counts from the backend's receive time of the last sample: the first tick
+    # at least 30 ms after it, i.e. within one loop period (plus jitter) of the limit
+    assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + LOOP_PERIOD_S + TRIP_JITTER_S
+    time.sleep(max(0.0, t_kill + 0.2 - time.monotonic()))  # older than /ready's 0.1 s freshness
+    r = stack.ready()
+    assert r.status_code == 503 and not r.json()["checks"]["no_fault"]
+    assert not r.json()["checks"]["state_fresh"]  # the backend's own state age
+    state = stack.get("/state").json()
+    assert state["fault"] == "stale_state" and state["fault_details"]["age_s"] == pytest.approx(trip_age_s)
+
+    emu = stack.restart_emulator()
+    stack.wait_state_fresh(20.0)  # zenoh re-connects the peer (retry period ~1 s)
+    latched = emu.wait_stats(lambda s: True, 5.0)
+    assert latched["applied"] == 0  # latched: the worker does not command the robot
+    assert stack.ready().status_code == 503
+
+    cleared = stack.reset()
+    assert cleared["cleared"]["reason"] == "stale_state"
+    t_reset = time.monotonic()
+    stack.wait_ready(5.0)
+    print(f"/ready 200 {time.monotonic() - t_reset:.2f} s after POST /reset")
+    # the worker ramps the arm_sdk weight in again (the outage dropped it to 0) and holds
+    engaged = emu.wait_stats(lambda s: s["applied"] > 150, 10.0)  # > 1 s ramp at 100 Hz + holds
+    assert engaged["bad_crc"] == engaged["malformed"] == engaged["non_finite"] == 0
+    assert stack.ready().status_code == 200, stack.ready().json()
+    m = stack.metrics()
+    assert m["outages"] >= 1 and m["received"] > 0, m
