@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh  # noqa: E402  (a core dependency: missing means a broken install)
 
 from arm.ik import solve_ik  # noqa: E402
 from policy_runtime.backend import Backend, BackendError  # noqa: E402

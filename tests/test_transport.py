@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh  # noqa: E402  (a core dependency: missing means a broken install)
 
 from robot_link import hg_codec as h  # noqa: E402
 from robot_link import transport as t  # noqa: E402

@@ -219,7 +219,7 @@ class Stack:
             rec = self.get(f"/trials/{trial_id}").json()
             if predicate(rec) or time.monotonic() > t_end:
                 return rec
-            time.sleep(0.02)
+            time.sleep(0.05)  # gently: every request competes with the control thread for the GIL
 
     def metrics(self) -> dict[str, float]:
         """``g1reach_robot_link{counter=...}`` values of ``/metrics``."""

@@ -199,9 +199,16 @@ def evaluate(
 ) -> dict:
     """Evaluate a named controller on ``episodes`` targets sampled from ``seed`` (kinematic backend)."""
     arm = arm or load_arm_model()
-    if targets_kind != "joint":
-        raise ValueError(f"unknown target distribution {targets_kind!r} for the kinematic backend")
-    targets = sample_target_set(arm, episodes, seed)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if targets_kind == "joint":
+        targets = sample_target_set(arm, episodes, seed)
+    elif targets_kind == "envelope":
+        from training.targets import sample_envelope_targets
+
+        targets, _ = sample_envelope_targets(arm, episodes, seed)
+    else:
+        raise ValueError(f"unknown target distribution {targets_kind!r}; choose joint or envelope")
     if controller_name == "minjerk":
         controller: BatchController = MinJerkBatchController()
         config = ReachEnvConfig()
