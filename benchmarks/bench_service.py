@@ -9,7 +9,11 @@ IK, min-jerk prediction) at 50 requests/s; trials are real reaches.
 
 from __future__ import annotations
 
+import json
+import signal
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -44,27 +48,9 @@ def run(telemetry: bool, trials: int = 4, rate_hz: float = 50.0) -> dict:
         url = f"http://127.0.0.1:{port}"
         while not server.started:
             time.sleep(0.05)
-        stop = threading.Event()
-        lat: list[float] = []
-        codes: dict[int, int] = {}
-        rng = np.random.default_rng(0)
-
-        def load() -> None:
-            with httpx.Client(timeout=10) as c:
-                t_next = time.monotonic()
-                while not stop.is_set():
-                    q = rng.uniform(arm.q_min_rad * 0.5, arm.q_max_rad * 0.5)
-                    p, R = arm.fk(q)
-                    body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "dry_run": True}
-                    t = time.perf_counter()
-                    r = c.post(f"{url}/reach", json=body)
-                    lat.append(time.perf_counter() - t)
-                    codes[r.status_code] = codes.get(r.status_code, 0) + 1
-                    t_next += 1.0 / rate_hz
-                    time.sleep(max(0.0, t_next - time.monotonic()))
-
-        gen = threading.Thread(target=load, daemon=True)
-        gen.start()
+        # the load generator is another process, like the harvesting stack
+        gen = subprocess.Popen([sys.executable, __file__, "--load", url, str(rate_hz)], stdout=subprocess.PIPE)
+        time.sleep(1.0)
         results = []
         with httpx.Client(timeout=30) as c:
             for k in range(trials):
@@ -75,22 +61,54 @@ def run(telemetry: bool, trials: int = 4, rate_hz: float = 50.0) -> dict:
                 rec = r.json()
                 if rec.get("result"):
                     results.append(rec["result"])
-        stop.set()
-        gen.join(timeout=5)
+        gen.send_signal(signal.SIGINT)
+        load = json.loads(gen.communicate(timeout=30)[0].decode().strip().splitlines()[-1])
         server.should_exit = True
         th.join(timeout=5)
         m.close()
     comp = [r["compute_s"]["p99"] for r in results if r["compute_s"]["p99"] is not None]
     comp50 = [r["compute_s"]["p50"] for r in results if r["compute_s"]["p50"] is not None]
     late = [r["lateness_s"]["p99"] for r in results if r["lateness_s"]["p99"] is not None]
-    a = np.array(lat) * 1e3
+    a = np.array(load["latency_s"]) * 1e3
+    codes = load["codes"]
     return {"telemetry": telemetry, "trials": len(results), "compute_p50_ms": 1e3 * float(np.median(comp50)),
             "compute_p99_ms": 1e3 * float(np.max(comp)), "jitter_p99_ms": 1e3 * float(np.max(late)),
             "admission_p50_ms": float(np.percentile(a, 50)), "admission_p99_ms": float(np.percentile(a, 99)),
             "requests": int(a.size), "codes": codes}
 
 
+def load_generator(url: str, rate_hz: float) -> None:
+    """Post dry-run reaches at ``rate_hz`` until SIGINT; print latencies as JSON."""
+    import httpx
+
+    from arm import load_arm_model
+    from arm.kinematics import matrix_to_quat_wxyz
+
+    arm = load_arm_model()
+    rng = np.random.default_rng(0)
+    lat, codes = [], {}
+    try:
+        with httpx.Client(timeout=10) as c:
+            t_next = time.monotonic()
+            while True:
+                q = rng.uniform(arm.q_min_rad * 0.5, arm.q_max_rad * 0.5)
+                p, R = arm.fk(q)
+                body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "dry_run": True}
+                t = time.perf_counter()
+                r = c.post(f"{url}/reach", json=body)
+                lat.append(time.perf_counter() - t)
+                codes[str(r.status_code)] = codes.get(str(r.status_code), 0) + 1
+                t_next += 1.0 / rate_hz
+                time.sleep(max(0.0, t_next - time.monotonic()))
+    except KeyboardInterrupt:
+        pass
+    print(json.dumps({"latency_s": lat, "codes": codes}))
+
+
 def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--load":
+        load_generator(sys.argv[2], float(sys.argv[3]))
+        return
     off = run(False)
     on = run(True)
     print("# service under 50 req/s dry-run admission load, MuJoCo, 100 Hz real time")

@@ -31,7 +31,7 @@ from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, Simulate
 from safety.admission import AdmissionError, AdmissionLimits, admit
 from safety.envelope import WorkspaceBox
 from safety.events import SafetyTrip
-from safety.pipeline import FaultLatch, SafetyPipeline
+from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline
 from service.admission_worker import admission_init, admission_job
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
@@ -218,7 +218,7 @@ class TrialManager:
         self._trial_tick = -1
         self.worker_error: str | None = None
         self.arm_release_error: str | None = None  # last failed ramp-out (blend backends)
-        self._released_fault = None  # the latched fault after which the arm was ramped out
+        self._released_fault: LatchedFault | None = None  # the fault after which the arm was ramped out
         self._admission = ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
             initargs=(settings.model_path, settings.power_params_path, self.limits, self.base_config.dt_s))

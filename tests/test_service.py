@@ -14,7 +14,7 @@ from arm import load_arm_model  # noqa: E402
 from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import UnsafeSettingsError, load_settings  # noqa: E402
-from service.trials import TrialManager  # noqa: E402
+from service.trials import ReachRequest, TrialManager  # noqa: E402
 
 ARM = load_arm_model()
 Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
@@ -254,3 +254,102 @@ def test_sse_events_stream_until_the_end(service):
     with c.stream("GET", f"/trials/{tid}/events") as r:
         text = "".join(r.iter_text())
     assert "event: queued" in text and "event: end" in text
+
+
+class BlendBackend:
+    """A kinematic arm behind a blend weight like the robot's rt/arm_sdk: ``write_command``
+    refuses below weight 1; ``ramp_in``/``ramp_out`` record the calling thread."""
+
+    def __init__(self) -> None:
+        from sim_backend.kinematic import KinematicBackend
+
+        self.inner = KinematicBackend()
+        self.name, self.dt_s = "blend", self.inner.dt_s
+        self.arm_sdk_weight = 0.0
+        self.ramps: list[tuple[str, str]] = []  # (ramp_in | ramp_out, thread name)
+        self.hold_shapes: list[tuple] = []  # shapes of (q_hold_rad, tau_ff_nm) of each ramp
+        self.writes = 0
+        self.age_s = 0.0  # what state_age_s() reports
+
+    def read_state(self):
+        return self.inner.read_state()
+
+    def write_command(self, cmd) -> None:
+        from policy_runtime.backend import BackendError
+
+        if self.arm_sdk_weight < 1.0:
+            raise BackendError(f"weight {self.arm_sdk_weight}: not engaged")
+        self.writes += 1
+        self.inner.write_command(cmd)
+
+    def _ramp(self, kind: str, weight: float, q_hold_rad, tau_ff_nm) -> int:
+        self.hold_shapes.append((np.shape(q_hold_rad), np.shape(tau_ff_nm)))
+        self.ramps.append((kind, threading.current_thread().name))
+        self.arm_sdk_weight = weight
+        return 1
+
+    def ramp_in(self, duration_s=None, q_hold_rad=None, tau_ff_nm=None) -> int:
+        return self._ramp("ramp_in", 1.0, q_hold_rad, tau_ff_nm)
+
+    def ramp_out(self, duration_s=None, q_hold_rad=None, tau_ff_nm=None) -> int:
+        return self._ramp("ramp_out", 0.0, q_hold_rad, tau_ff_nm)
+
+    def state_age_s(self) -> float:
+        return self.age_s
+
+    def reset(self, q) -> None:
+        self.inner.reset(q)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _until(predicate, timeout_s: float = 5.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_blend_backend_is_engaged_by_the_worker_and_released_after_a_fault(tmp_path):
+    be = BlendBackend()
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=True, telemetry=False, rerun=False),
+                     backend=be)
+    m.start()
+    closed = False
+    try:
+        worker = "g1reach-control"
+        assert _until(lambda: be.writes > 5), be.ramps  # idle holds after the ramp-in
+        assert be.ramps == [("ramp_in", worker)]
+        assert m.readiness()["ready"]
+        be.age_s = 0.5  # a live backend's own state age decides /ready's state_fresh
+        assert not m.readiness()["checks"]["state_fresh"]
+        be.age_s = float("nan")  # never received
+        assert not m.readiness()["checks"]["state_fresh"]
+        be.age_s = 0.0
+
+        m.stop()  # fault latched while idle: ramped out once, then no command at all
+        assert _until(lambda: len(be.ramps) == 2) and be.ramps[1] == ("ramp_out", worker)
+        writes = be.writes
+        time.sleep(0.2)
+        assert be.writes == writes and len(be.ramps) == 2 and be.arm_sdk_weight == 0.0
+
+        m.reset()  # from this (the HTTP) thread: the worker ramps in at its next idle tick
+        assert _until(lambda: be.writes > writes + 5)
+        assert be.ramps[2] == ("ramp_in", worker) and be.arm_sdk_weight == 1.0
+
+        body = reachable_body()
+        out, _ = m.submit(ReachRequest(body["position"], body["orientation"], controller="minjerk"))
+        rec = m.wait(out["trial_id"], 30.0)
+        assert rec.status == "succeeded", (rec.reason, rec.result)
+        assert len(be.ramps) == 3  # engaged throughout: no ramp around a trial
+
+        m.close()
+        closed = True
+        assert be.ramps[3][0] == "ramp_out" and len(be.ramps) == 4  # released at close
+        assert be.hold_shapes == [((7,), (7,))] * 4  # the measured pose and its feed-forward
+    finally:
+        if not closed:
+            m.close()
