@@ -141,7 +141,8 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     from service.server import serve
 
-    return serve(args.config, backend=args.backend, host=args.host, port=args.port)
+    return serve(args.config, backend=args.backend, host=args.host, port=args.port,
+                 zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect)
 
 
 # Trial loaders for `g1reach power identify`: format -> "module:function" taking a path and
@@ -301,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--host", default=None)
     sv.add_argument("--port", type=int, default=None)
     sv.add_argument("--config", default=None, help="TOML settings file (G1REACH_* environment variables override it)")
+    sv.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                    help="zenoh backend: endpoint to listen on (repeatable)")
+    sv.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                    help="zenoh backend: endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
     sv.set_defaults(func=_cmd_serve)
 
     sg = sub.add_parser("sweep-gains", help="MuJoCo PD-gain sweep (paper tab:kp_sweep)")

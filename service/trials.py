@@ -37,6 +37,10 @@ from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
 
 VERSION = "0.1.0"
+#: GIL switch interval of the service process [s] (CPython default 5 ms): a thread holding
+#: the GIL (HTTP, telemetry) delays the control thread by up to this much; 0.5 ms bounds it
+#: at 5 % of the 10 ms control period.
+GIL_SWITCH_INTERVAL_S = 0.0005
 #: How long :meth:`TrialManager.start` waits for the first sample of a backend that
 #: streams its state (the robot link's ``wait_for_state``) [s] (chosen: a Zenoh peer on
 #: the LAN or loopback connects well within a second; the admission worker's start-up
@@ -225,6 +229,9 @@ class TrialManager:
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
+        import sys
+
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._admission.submit(int).result(timeout=120.0)  # start (and import in) the admission worker now
         self.interrupted_at_start = self.store.mark_interrupted()
         try:
