@@ -194,6 +194,7 @@ class ControlLoop:
         self.kp = np.full(n, config.kp_nm_per_rad)
         self.kd = np.full(n, config.kd_nm_s_per_rad)
         self.stop_event = threading.Event()  # POST /stop: trips every running trial
+        self.sink_errors = 0  # telemetry hand-offs that raised [-]
 
     # ------------------------------------------------------------ helpers
     def _observe(self, s: JointState, target: ReachTarget, k: int) -> TickInput:
@@ -226,6 +227,13 @@ class ControlLoop:
                                         self._tau_ff(state.q_rad)).command
         self.backend.write_command(cmd)
 
+    def _hand_off(self, record: TickRecord) -> None:
+        """Telemetry never stops the arm: a failing sink is counted, not raised."""
+        try:
+            self.sink(record)
+        except Exception:
+            self.sink_errors += 1
+
     # ---------------------------------------------------------------- run
     def run_trial(self, controller: Controller, target: ReachTarget, cancel: threading.Event | None = None,
                   on_start: Callable[[], None] | None = None) -> TrialOutcome:
@@ -242,11 +250,11 @@ class ControlLoop:
         events: list[dict] = []
         state: JointState | None = None
         status, reason = "failed", "timeout"
+        if on_start:
+            on_start()
         t0 = self.clock.now()
         tick = None
         k = 0
-        if on_start:
-            on_start()
         while k < cfg.max_ticks:
             deadline = t0 + k * dt
             self.clock.sleep_until(deadline)                                     # wait
@@ -286,6 +294,11 @@ class ControlLoop:
                 events.append({"tick": k, "reason": "backend_error", "message": str(exc)})
                 status, reason = "aborted", "backend_error"
                 break
+            except Exception as exc:  # a controller, actor or model bug: stop the arm, say why
+                self.latch.latch("internal_error", {"message": repr(exc)}, self.clock.now())
+                events.append({"tick": k, "reason": "internal_error", "message": repr(exc)})
+                status, reason = "aborted", "internal_error"
+                break
             terms = self.power.terms(state.tau_nm[None], state.dq_rad_s[None])     # account energy
             p_w = float(terms.total_w[0])
             energy_j += p_w * dt
@@ -300,7 +313,7 @@ class ControlLoop:
             rec["lateness"].append(lateness); rec["compute"].append(compute)
             rec["pos_err"].append(pos_err); rec["ori_err"].append(ori_err)
             if self.sink is not None:                                            # telemetry
-                self.sink(TickRecord(k, t_wake - t0, state.q_rad, state.dq_rad_s, state.tau_nm,
+                self._hand_off(TickRecord(k, t_wake - t0, state.q_rad, state.dq_rad_s, state.tau_nm,
                                      shaped.command.q_target_rad, shaped.command.dq_cmd_rad_s, self.kp, self.kd,
                                      shaped.command.tau_ff_nm, shaped.clamped, tick.p_ee_m,
                                      matrix_to_quat_wxyz(tick.R_ee), pos_err, ori_err,

@@ -14,6 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 
+#: IK residual below which an envelope point counts as reachable [m] (paper sec:workspace: 2 cm).
+REACHABLE_RESIDUAL_M = 0.02
+
+
 class EnvelopeError(ValueError):
     """A point lies outside the envelope; carries the axis, value and bound [m]."""
 

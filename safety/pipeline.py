@@ -15,6 +15,7 @@ Usage in a control loop (sketch)::
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -187,6 +188,7 @@ class FaultLatch:
     def __init__(self) -> None:
         self._fault: LatchedFault | None = None
         self.count = 0  # faults reported since the latch was last clear [-]
+        self._lock = threading.Lock()  # the control thread latches, an operator's thread resets
 
     @property
     def active(self) -> bool:
@@ -207,18 +209,21 @@ class FaultLatch:
     def latch(self, reason: str, details: Mapping | None = None, now_s: float = float("nan")) -> None:
         """Latch a fault by reason and details (e.g. a backend error); no-op but counted
         when already latched."""
-        self.count += 1
-        if self._fault is None:
-            self._fault = LatchedFault(str(reason), dict(details or {}), float(now_s))
+        with self._lock:
+            self.count += 1
+            if self._fault is None:
+                self._fault = LatchedFault(str(reason), dict(details or {}), float(now_s))
 
     def latch_trip(self, trip: SafetyTrip, now_s: float = float("nan")) -> None:
         """Latch a :class:`SafetyTrip` (reason and ``to_dict()`` as details)."""
-        self.count += 1
-        if self._fault is None:
-            self._fault = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
+        with self._lock:
+            self.count += 1
+            if self._fault is None:
+                self._fault = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
 
     def reset(self) -> LatchedFault | None:
         """Clear the latch (operator action); returns the fault that was latched."""
-        fault, self._fault, self.count = self._fault, None, 0
+        with self._lock:
+            fault, self._fault, self.count = self._fault, None, 0
         return fault
 

@@ -14,7 +14,7 @@ def render_metrics(m) -> str:
     Gauge("g1reach_loop_ticks_total", "control ticks run in trials", registry=reg).set(m.counters["ticks"])
     Gauge("g1reach_idle_ticks_total", "hold ticks between trials", registry=reg).set(m.counters["idle_ticks"])
     rej = Gauge("g1reach_admission_rejections", "rejected targets by failed check", ["error"], registry=reg)
-    for err, n in m.rejections_by_error.items():
+    for err, n in dict(m.rejections_by_error).items():  # a copy: submit threads insert
         rej.labels(err).set(n)
     Gauge("g1reach_fault_latched", "1 when a fault is latched", registry=reg).set(1 if m.latch.active else 0)
     Gauge("g1reach_queue_depth", "admitted trials waiting", registry=reg).set(m.queue.qsize())

@@ -1283,7 +1283,7 @@ class CampaignTarget:
 
 def draw_campaign_target(arm: ArmModel, seed: int, batch: int, index: int, attempt: int = 0,
                          box: WorkspaceBox | None = None) -> CampaignTarget:
-    """The paper's hardware-protocol draw (sec:hardware), as training.targets.sample_envelope_targets:
+    """The paper's hardware-protocol draw (sec:hardware), as the training companion's envelope sampler:
     a point in the envelope box with x >= min_x, position IK (30 restarts) from an initial
     state in the centre band; redrawn until the residual is < 2 cm. The target rotation is
     that of the IK solution (FK). Points the service would refuse as outside the training
@@ -1298,7 +1298,8 @@ def draw_campaign_target(arm: ArmModel, seed: int, batch: int, index: int, attem
     from arm.ik import IKMode, IKOptions, solve_ik
     from arm.kinematics import matrix_to_quat_wxyz
     from safety.admission import TRAINING_MIN_TARGET_NORM_M
-    from training.targets import REACHABLE_RESIDUAL_M, sample_initial_states
+    from arm.sampling import sample_initial_states
+    from safety.envelope import REACHABLE_RESIDUAL_M
 
     box = box or WorkspaceBox()
     rng = np.random.default_rng([int(seed), int(batch), int(index), int(attempt)])

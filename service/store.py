@@ -93,7 +93,9 @@ class TrialStore:
                  json.dumps(admission) if admission is not None else None, None, None, reason))
         return self.get(tid)
 
-    def update(self, trial_id: str, **fields) -> TrialRecord:
+    def update(self, trial_id: str, only_from: tuple[str, ...] | None = None, **fields) -> TrialRecord:
+        """Update a record; a status change never leaves a terminal status, and with
+        ``only_from`` it applies only when the current status is one of those."""
         allowed = {"status", "admission", "result", "archive_path", "reason"}
         if set(fields) - allowed:
             raise ValueError(f"cannot update {set(fields) - allowed}")
@@ -106,8 +108,15 @@ class TrialStore:
             vals.append(json.dumps(v) if k in ("admission", "result") and v is not None else v)
         cols.append("updated_unix_s = ?")
         vals.append(time.time())
+        where, args = "id = ?", [trial_id]
+        if only_from is not None:
+            where += f" AND status IN ({','.join('?' * len(only_from))})"
+            args += list(only_from)
+        if "status" in fields:
+            where += f" AND status NOT IN ({','.join('?' * len(TERMINAL))})"
+            args += list(TERMINAL)
         with self._lock:
-            self._db.execute(f"UPDATE trials SET {', '.join(cols)} WHERE id = ?", (*vals, trial_id))
+            self._db.execute(f"UPDATE trials SET {', '.join(cols)} WHERE {where}", (*vals, *args))
         return self.get(trial_id)
 
     def get(self, trial_id: str) -> TrialRecord | None:

@@ -16,19 +16,21 @@ import queue
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from arm import ArmModel, load_arm_model
+from arm import load_arm_model
 from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
 from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
-from policy_runtime.energy import build_power_model, predict_min_jerk
+from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock, TickRecord
-from safety.admission import AdmissionError, AdmissionLimits, admit
+from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
 from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline
@@ -41,6 +43,16 @@ VERSION = "0.1.0"
 #: the GIL (HTTP, telemetry) delays the control thread by up to this much; 0.5 ms bounds it
 #: at 5 % of the 10 ms control period.
 GIL_SWITCH_INTERVAL_S = 0.0005
+#: Longest admission (IK with 30 restarts: ~10 ms typical, ~0.3 s worst seen) before 503 [s].
+ADMISSION_TIMEOUT_S = 30.0
+#: Start-up of the admission worker process (imports Pinocchio) [s].
+ADMISSION_START_TIMEOUT_S = 120.0
+#: Progress events for SSE every this many ticks [ticks] (10 Hz at the 100 Hz loop).
+PROGRESS_EVERY_TICKS = 10
+#: Poll period of ``?wait=true`` [s].
+WAIT_POLL_S = 0.01
+#: Idle wait of the worker while a fault is latched [s].
+LATCHED_IDLE_S = 0.02
 #: How long :meth:`TrialManager.start` waits for the first sample of a backend that
 #: streams its state (the robot link's ``wait_for_state``) [s] (chosen: a Zenoh peer on
 #: the LAN or loopback connects well within a second; the admission worker's start-up
@@ -223,16 +235,19 @@ class TrialManager:
         self.worker_error: str | None = None
         self.arm_release_error: str | None = None  # last failed ramp-out (blend backends)
         self._released_fault: LatchedFault | None = None  # the fault after which the arm was ramped out
-        self._admission = ProcessPoolExecutor(
+        self._admission = self._new_admission_pool()
+
+    def _new_admission_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
-            initargs=(settings.model_path, settings.power_params_path, self.limits, self.base_config.dt_s))
+            initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s))
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
         import sys
 
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        self._admission.submit(int).result(timeout=120.0)  # start (and import in) the admission worker now
+        self._admission.submit(int).result(timeout=ADMISSION_START_TIMEOUT_S)  # start the worker (imports) now
         self.interrupted_at_start = self.store.mark_interrupted()
         try:
             wait_for_state = getattr(self.backend, "wait_for_state", None)  # a streaming backend (robot link)
@@ -273,8 +288,14 @@ class TrialManager:
         if not req.dry_run and self.latch.active:
             raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
         q_now = self._state.q_rad if self._state is not None else self.arm.q_centre_rad
-        out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
-                                     np.asarray(q_now)).result(timeout=30.0)
+        try:
+            out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
+                                         np.asarray(q_now)).result(timeout=ADMISSION_TIMEOUT_S)
+        except BrokenProcessPool as exc:
+            self._admission = self._new_admission_pool()
+            raise Unavailable("admission_unavailable", "the admission worker died; it was restarted, retry") from exc
+        except FutureTimeout as exc:
+            raise Unavailable("admission_timeout", "admission took too long", limit_s=ADMISSION_TIMEOUT_S) from exc
         with self._submit_lock:
             prev = self._idempotent(req, idempotency_key)  # a concurrent retry may have won the race
             if prev is not None:
@@ -292,7 +313,10 @@ class TrialManager:
             _, report, p_t, R_t, q_ik = out
             if req.dry_run:
                 return {"dry_run": True, "admission": report}, True
-            waiting, busy = self.queue.qsize(), self.running is not None
+            with self._jobs_lock:
+                running = self.running
+                waiting = sum(1 for j in self._jobs.values() if j is not running and not j.cancel.is_set())
+            busy = running is not None
             if waiting >= self.settings.queue_size + (0 if busy else 1):
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size)
@@ -330,7 +354,7 @@ class TrialManager:
             rec = self.get(trial_id)
             if rec.status in TERMINAL:
                 return rec
-            time.sleep(0.01)
+            time.sleep(WAIT_POLL_S)
         return self.get(trial_id)
 
     def cancel(self, trial_id: str) -> TrialRecord:
@@ -342,8 +366,10 @@ class TrialManager:
         job.interrupt_requested_tick = self._trial_tick if self.running is job else None
         job.cancel.set()
         if rec.status == "queued":
-            rec = self.store.update(trial_id, status="aborted", reason="cancelled")
-            self.events.publish(trial_id, {"event": "end", "status": "aborted", "reason": "cancelled"})
+            updated = self.store.update(trial_id, only_from=("queued",), status="aborted", reason="cancelled")
+            if updated.status == "aborted":
+                self.events.publish(trial_id, {"event": "end", "status": "aborted", "reason": "cancelled"})
+            rec = updated  # else it started meanwhile: the loop sees the cancel at its next tick
         return rec
 
     def stop(self) -> dict:
@@ -352,23 +378,22 @@ class TrialManager:
         if job is not None:
             job.interrupt_requested_tick = self._trial_tick
         self.loop.stop_event.set()
-        if self.running is None:
-            self.latch.latch("stopped", {"while": "idle"})
+        self.latch.latch("stopped", {"while": "idle" if job is None else f"trial {job.trial_id}"})
         return {"fault": self.latch.reason or "stopped"}
 
     def reset(self) -> dict:
         if self.running is not None:
             raise Conflict("trial_running", "cannot reset while a trial runs; stop it first")
-        fault = self.latch.reset()
-        self.loop.stop_event.clear()
         self.safety.reset()
+        self.loop.stop_event.clear()
+        fault = self.latch.reset()  # last: the worker resumes holding only once all else is clear
         return {"cleared": None if fault is None else {"reason": fault.reason, "details": fault.details}}
 
     # ------------------------------------------------------------- state
     def state(self) -> dict:
         s = self._state
         out = {"fault": self.latch.reason, "fault_details": self.latch.details,
-               "running_trial": self.running.trial_id if self.running else None,
+               "running_trial": job.trial_id if (job := self.running) is not None else None,
                "queued": self.queue.qsize(), "backend": self.backend.name}
         if s is not None:
             p, R = self.arm.copy().fk(s.q_rad)
@@ -398,7 +423,7 @@ class TrialManager:
         self.counters["ticks"] += 1
         self._trial_tick = rec.tick
         job = self.running
-        if job is not None and rec.tick % 10 == 0:
+        if job is not None and rec.tick % PROGRESS_EVERY_TICKS == 0:
             self.events.publish(job.trial_id, {"event": "progress", "tick": rec.tick,
                                                "position_error_m": rec.position_error_m,
                                                "orientation_error_rad": rec.orientation_error_rad,
@@ -408,18 +433,18 @@ class TrialManager:
     def _idle_tick(self) -> None:
         """Hold the arm between trials (through the same safety pipeline)."""
         if self.latch.active:
-            time.sleep(0.02)
+            time.sleep(LATCHED_IDLE_S)
             return
         try:
             s = self.backend.read_state()
             self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
                                     self.loop.received_s(s))
             self.loop.hold(s)
-            self._state, self._state_wall_s = self.backend.read_state(), time.monotonic()
+            self._state, self._state_wall_s = s, time.monotonic()
             self.counters["idle_ticks"] += 1
         except SafetyTrip as trip:
             self.latch.latch_trip(trip, self.loop.clock.now())
-            self.loop.safe_stop(self._state)
+            self.loop.safe_stop(s)
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
 
@@ -486,7 +511,9 @@ class TrialManager:
                     self._idle_tick()
                     self._disengage()
                 continue
-            if job.cancel.is_set():
+            if job.cancel.is_set():  # cancelled while queued: already recorded as aborted
+                with self._jobs_lock:
+                    self._jobs.pop(job.trial_id, None)
                 continue
             self.running = job
             try:
@@ -524,10 +551,14 @@ class TrialManager:
         self.running = job
         self.counters["trials_started"] += 1
         meta = self._trial_meta(job, archive)
-        self.telemetry.begin_trial(meta)
+        telemetry_errors: list[str] = []
+        try:
+            self.telemetry.begin_trial(meta)
+        except Exception as exc:  # telemetry never decides a trial's outcome
+            telemetry_errors.append(f"begin_trial: {exc!r}")
 
         def on_start() -> None:
-            self.store.update(job.trial_id, status="running")
+            self.store.update(job.trial_id, only_from=("queued",), status="running")
             self.events.publish(job.trial_id, {"event": "running"})
 
         out = self.loop.run_trial(controller, job.target, cancel=job.cancel, on_start=on_start)
@@ -540,11 +571,19 @@ class TrialManager:
         result["interrupt_requested_tick"] = job.interrupt_requested_tick
         self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
         self.last_compute_p99_s = out.compute_s["p99"] or 0.0
-        self.telemetry.end_trial(result)
         self.store.update(job.trial_id, status=out.status, reason=out.reason, result=result,
                           archive_path=str(archive) if archive else None)
+        try:
+            self.telemetry.end_trial(result)
+        except Exception as exc:
+            telemetry_errors.append(f"end_trial: {exc!r}")
+        if telemetry_errors:
+            self.counters["telemetry_errors"] = self.counters.get("telemetry_errors", 0) + len(telemetry_errors)
+            result["telemetry_errors"] = telemetry_errors
+            self.store.update(job.trial_id, result=result)
         self.events.publish(job.trial_id, {"event": "end", "status": out.status, "reason": out.reason,
                                            "energy_j": out.energy_j})
+        self.events.forget()
 
     def _trial_meta(self, job: _Job, archive: Path | None) -> dict:
         a = self.actor

@@ -137,7 +137,7 @@ def test_residual_attractor_with_ik_observation(arm):
 def test_gymnasium_env_api():
     env = G1ReachEnv()
     obs, info = env.reset(seed=3)
-    assert env.observation_space.contains(obs.astype(np.float32)) or obs.shape == (21,)
+    assert obs.shape == (21,) and env.observation_space.contains(obs.astype(np.float32))
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert isinstance(r, float) and "tau_nm" in info and info["tau_nm"].shape == (7,)
     assert set(info["power_terms_w"]) == {"mechanical", "copper", "coulomb", "viscous", "interaction"}

@@ -175,10 +175,52 @@ def test_state_health_ready_metrics(service):
     assert 'g1reach_trials{status="rejected"} 1.0' in text
 
 
-def test_unknown_trial_and_archive_path_traversal(service):
+def test_unknown_trial_and_archive_path_traversal(service, tmp_path):
     m, c = service
     assert c.get("/trials/nope").status_code == 404
     assert c.get("/trials/..%2F..%2Fetc%2Fpasswd/archive").status_code in (404, 400)
+    secret = tmp_path / "secret.mcap"
+    secret.write_bytes(b"not yours")
+    rec = m.store.create("succeeded", {"position_m": [0, 0, 0]}, "policy")
+    m.store.update(rec.id, archive_path=str(secret))  # a record pointing outside runs/archives
+    r = c.get(f"/trials/{rec.id}/archive")
+    assert r.status_code == 400 and r.json()["error"] == "no_archive" and b"not yours" not in r.content
+    inside = m.settings.runs_dir / "archives" / "ok.mcap"
+    inside.write_bytes(b"mcap bytes")
+    m.store.update(rec.id, archive_path=str(inside / ".." / ".." / ".." / secret.name))
+    assert c.get(f"/trials/{rec.id}/archive").status_code == 400
+
+
+def test_cancelled_queued_trial_frees_its_queue_slot(tmp_path):
+    m = TrialManager(load_settings(runs_dir=tmp_path / "r", realtime=True, telemetry=False, rerun=False, queue_size=1))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        body = reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5)
+        first = c.post("/reach", json=body).json()["trial_id"]
+        t_end = time.monotonic() + 5
+        while m.running is None and time.monotonic() < t_end:
+            time.sleep(0.005)
+        queued = c.post("/reach", json=body).json()["trial_id"]
+        assert c.post(f"/trials/{queued}/cancel").json()["status"] == "aborted"
+        third = c.post("/reach", json=body)  # the cancelled one no longer holds the slot
+        assert third.status_code == 202, third.text
+        c.post(f"/trials/{first}/cancel")
+        c.post("/reset")
+        assert m.get(queued).status == "aborted" and m.get(queued).reason == "cancelled"
+    finally:
+        m.close()
+
+
+def test_store_never_leaves_a_terminal_status(tmp_path):
+    from service.store import TrialStore
+
+    s = TrialStore(tmp_path / "t.sqlite")
+    r = s.create("queued", {"x": 1}, "policy")
+    assert s.update(r.id, only_from=("queued",), status="aborted", reason="cancelled").status == "aborted"
+    assert s.update(r.id, only_from=("queued",), status="running").status == "aborted"
+    assert s.update(r.id, status="running").status == "aborted"
+    s.close()
 
 
 @pytest.mark.parametrize("service", [{"token": "correct-horse-battery-staple"}], indirect=True)

@@ -7,16 +7,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from arm import ArmModel
+from arm.sampling import INIT_BAND_FRACTION, sample_initial_states  # noqa: F401  (re-exported)
 from arm.ik import IKMode, IKOptions, solve_ik
 from safety.envelope import WorkspaceBox
 
-#: IK residual below which an envelope point counts as reachable [m] (paper sec:workspace: 2 cm).
-REACHABLE_RESIDUAL_M = 0.02
+from safety.envelope import REACHABLE_RESIDUAL_M  # noqa: F401  (re-exported)
 
-#: Targets with ||p*|| <= this are redrawn [m] (sec:target_sampling).
-MIN_TARGET_NORM_M = 0.15
-#: Half-width of the initial-state band as a fraction of each joint range (sec:target_sampling).
-INIT_BAND_FRACTION = 0.15
+#: Targets with ||p*|| <= this are redrawn [m] (sec:target_sampling); admission refuses them too.
+from safety.admission import TRAINING_MIN_TARGET_NORM_M as MIN_TARGET_NORM_M  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -54,13 +52,6 @@ def sample_joint_targets(arm: ArmModel, n: int, rng: np.random.Generator) -> tup
         p[idx], R[idx] = arm.fk_batch(q[idx])
         bad[idx] = np.linalg.norm(p[idx], axis=1) <= MIN_TARGET_NORM_M
     return q, p, R
-
-
-def sample_initial_states(arm: ArmModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """q_0 ~ U(clip(q_c - 0.15 Dq, q_min), clip(q_c + 0.15 Dq, q_max)) [rad], (n, 7)."""
-    lo = np.maximum(arm.q_centre_rad - INIT_BAND_FRACTION * arm.q_range_rad, arm.q_min_rad)
-    hi = np.minimum(arm.q_centre_rad + INIT_BAND_FRACTION * arm.q_range_rad, arm.q_max_rad)
-    return rng.uniform(lo, hi, size=(n, 7))
 
 
 def sample_target_set(arm: ArmModel, n: int, seed: int) -> TargetSet:
