@@ -180,6 +180,9 @@ def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = Fal
     if remaining > 0:
         cb = TrainCallback(cfg, run_dir, state, cfg.total_steps)
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, log_interval=10)
-    if not (run_dir / "best" / "model.zip").exists():
-        TrainCallback(cfg, run_dir, state, cfg.total_steps).evaluate(model.num_timesteps)
+    if not (run_dir / "best" / "model.zip").exists():  # no periodic evaluation ran: evaluate once now
+        cb = TrainCallback(cfg, run_dir, state, cfg.total_steps)
+        cb.init_callback(model)
+        cb.evaluate(model.num_timesteps)
+        cb.bar.close()
     return RunState.load(run_dir / "state.json")

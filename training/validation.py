@@ -60,20 +60,31 @@ def sweep_gains(kps=PAPER_KP_SWEEP, episodes: int = 100, seed: int = 0, policy_p
     out_dir.mkdir(parents=True, exist_ok=True)
     result = {"episodes": episodes, "seed": seed, "policy": {"name": actor.name, "sha256": actor.sha256}, "rows": rows}
     (out_dir / "kp_sweep.json").write_text(json.dumps(result, indent=2))
+    plot_kp_sweep(result, out_dir / "kp_sweep.png")
+    return result
+
+
+def plot_kp_sweep(result: dict, path: str | Path) -> None:
+    """fig:kp_sweep from a ``sweep_gains`` result: (a) success vs k_p, (b) saturation and energy."""
     plt = _plt()
+    rows = result["rows"]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     k = [r["kp"] for r in rows]
     a1.plot(k, [r["dynamic_success_pct"] for r in rows], "o-", label="MuJoCo")
     a1.plot(k, [r["kinematic_success_pct"] for r in rows], "k--", label="kinematic (same targets)")
-    a1.set_xscale("log"); a1.set_xlabel("k_p [N m/rad]"); a1.set_ylabel("success [%]"); a1.legend()
-    a1.set_title("(a) success vs k_p")
     a2.plot(k, [r["actuator_saturation_pct"] for r in rows], "o-", label="actuator saturation [%]")
     a2.plot(k, [r["action_saturation_pct"] for r in rows], "s-", label="action saturation [%]")
-    a2.set_xscale("log"); a2.set_xlabel("k_p [N m/rad]"); a2.set_ylabel("[%]")
+    for ax in (a1, a2):
+        ax.set_xscale("log")
+        ax.set_xticks(k, [f"{x:g}" for x in k])
+        ax.minorticks_off()
+        ax.set_xlabel("k_p [N m/rad] (k_d = k_p/20)")
+    a1.set_ylabel("success [%]"); a1.legend(); a1.set_title("(a) success vs k_p")
+    a2.set_ylabel("[%]")
     ax = a2.twinx(); ax.plot(k, [r["energy_j"] for r in rows], "r^-", label="energy [J]"); ax.set_ylabel("energy [J]")
     a2.legend(loc="upper left"); ax.legend(loc="lower right"); a2.set_title("(b) saturation and energy")
-    fig.tight_layout(); fig.savefig(out_dir / "kp_sweep.png", dpi=120); plt.close(fig)
-    return result
+    fig.suptitle(f"policy {result['policy']['name']}, n = {result['episodes']}")
+    fig.tight_layout(); fig.savefig(path, dpi=120); plt.close(fig)
 
 
 def reachability(n_points: int = 80, seed: int = 0, screening=(20, 200), policy_path=None,
