@@ -14,13 +14,13 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, StreamingResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field, field_validator
 from starlette.middleware.base import BaseHTTPMiddleware
 
 from safety.admission import AdmissionError
 from service.metrics import render_metrics
-from service.trials import ReachRequest, ServiceError, TrialManager
+from service.trials import Conflict, ReachRequest, ServiceError, TrialManager
 
 
 class ReachBody(BaseModel):
@@ -140,7 +140,10 @@ def create_app(manager: TrialManager) -> FastAPI:
         path = Path(rec.archive_path).resolve()
         if archives not in path.parents or not path.is_file():  # never serve outside the archive folder
             raise ServiceError("no_archive", "archive not available", trial_id=trial_id)
-        return FileResponse(path, media_type="application/octet-stream", filename=f"{trial_id}.mcap")
+        if not (rec.result or {}).get("archive_complete"):
+            raise Conflict("archive_not_ready", "the archive is still being written; retry shortly", trial_id=trial_id)
+        return Response(path.read_bytes(), media_type="application/octet-stream",
+                        headers={"Content-Disposition": f'attachment; filename="{trial_id}.mcap"'})
 
     @trials.get("/{trial_id}/events")
     async def trial_events(trial_id: str, m: Manager):

@@ -49,6 +49,8 @@ ADMISSION_TIMEOUT_S = 30.0
 ADMISSION_START_TIMEOUT_S = 120.0
 #: Progress events for SSE every this many ticks [ticks] (10 Hz at the 100 Hz loop).
 PROGRESS_EVERY_TICKS = 10
+#: Longest wait for the telemetry thread to close a trial's MCAP file after the trial [s].
+ARCHIVE_CLOSE_TIMEOUT_S = 5.0
 #: Poll period of ``?wait=true`` [s].
 WAIT_POLL_S = 0.01
 #: Idle wait of the worker while a fault is latched [s].
@@ -352,7 +354,8 @@ class TrialManager:
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
             rec = self.get(trial_id)
-            if rec.status in TERMINAL:
+            archiving = rec.archive_path is not None and "archive_complete" not in (rec.result or {})
+            if rec.status in TERMINAL and not (archiving and rec.status != "interrupted"):
                 return rec
             time.sleep(WAIT_POLL_S)
         return self.get(trial_id)
@@ -575,8 +578,15 @@ class TrialManager:
                           archive_path=str(archive) if archive else None)
         try:
             self.telemetry.end_trial(result)
+            # the worker (not the control loop: the trial is over) waits for the archive to close
+            wait_idle = getattr(self.telemetry, "wait_idle", None)
+            closed = bool(wait_idle(ARCHIVE_CLOSE_TIMEOUT_S)) if wait_idle is not None and archive else False
         except Exception as exc:
             telemetry_errors.append(f"end_trial: {exc!r}")
+            closed = False
+        if archive is not None:
+            result["archive_complete"] = closed
+            self.store.update(job.trial_id, result=result)
         if telemetry_errors:
             self.counters["telemetry_errors"] = self.counters.get("telemetry_errors", 0) + len(telemetry_errors)
             result["telemetry_errors"] = telemetry_errors
