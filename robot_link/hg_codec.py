@@ -610,20 +610,26 @@ def _body(payload: object, body_size: int, what: str) -> np.ndarray:
     return raw[HEADER_SIZE_BYTES:]
 
 
-def pack_low_cmd_c_struct(cmd: LowCmd, crc: int = 0) -> np.ndarray:
-    """The C struct of ``cmd`` (:data:`LOW_CMD_C_DTYPE`, zero padding), with ``crc``."""
-    c = np.zeros((), dtype=LOW_CMD_C_DTYPE)
-    c["mode_pr"] = cmd.mode_pr
-    c["mode_machine"] = cmd.mode_machine
-    m = c["motor_cmd"]
-    m["mode"] = cmd.motor_mode
+def _fill_low_cmd(view, cmd: LowCmd) -> None:
+    """Write ``cmd``'s fields (all but the per-motor mode and the crc) into a structured
+    view of either layout (CDR or C struct): one list of fields for both."""
+    view["mode_pr"] = cmd.mode_pr
+    view["mode_machine"] = cmd.mode_machine
+    m = view["motor_cmd"]
     m["q"] = cmd.q_rad
     m["dq"] = cmd.dq_rad_s
     m["tau"] = cmd.tau_nm
     m["kp"] = cmd.kp_nm_per_rad
     m["kd"] = cmd.kd_nm_s_per_rad
     m["reserve"] = cmd.motor_reserve
-    c["reserve"] = cmd.reserve
+    view["reserve"] = cmd.reserve
+
+
+def pack_low_cmd_c_struct(cmd: LowCmd, crc: int = 0) -> np.ndarray:
+    """The C struct of ``cmd`` (:data:`LOW_CMD_C_DTYPE`, zero padding), with ``crc``."""
+    c = np.zeros((), dtype=LOW_CMD_C_DTYPE)
+    _fill_low_cmd(c, cmd)
+    c["motor_cmd"]["mode"] = cmd.motor_mode
     c["crc"] = crc
     return c
 
@@ -642,17 +648,8 @@ def encode_low_cmd(cmd: LowCmd) -> bytes:
     out[:HEADER_SIZE_BYTES] = np.frombuffer(ENCAPSULATION_HEADER_CDR_LE, np.uint8)
     raw = out[HEADER_SIZE_BYTES:]
     b = raw.view(LOW_CMD_CDR_DTYPE)[0]
-    b["mode_pr"] = cmd.mode_pr
-    b["mode_machine"] = cmd.mode_machine
-    m = b["motor_cmd"]
-    m["q"] = cmd.q_rad
-    m["dq"] = cmd.dq_rad_s
-    m["tau"] = cmd.tau_nm
-    m["kp"] = cmd.kp_nm_per_rad
-    m["kd"] = cmd.kd_nm_s_per_rad
-    m["reserve"] = cmd.motor_reserve
-    b["reserve"] = cmd.reserve
-    raw[LOW_CMD_CDR_MODE_OFFSETS] = cmd.motor_mode
+    _fill_low_cmd(b, cmd)
+    raw[LOW_CMD_CDR_MODE_OFFSETS] = cmd.motor_mode  # CDR mode bytes are not evenly spaced
     b["crc"] = compute_low_cmd_crc(cmd)
     return out.tobytes()
 
