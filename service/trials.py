@@ -270,7 +270,7 @@ class TrialManager:
         if self._worker is None or not self._worker.is_alive():  # never two threads commanding
             self._ramp_out("close")
         self.telemetry.close()
-        self._admission.shutdown(wait=False, cancel_futures=True)
+        self._admission.shutdown(wait=True, cancel_futures=True)
         self.store.close()
         self.backend.close()
 
