@@ -214,11 +214,6 @@ class BytesPublisher:
         """Publish ``payload`` (e.g. ``hg_codec.encode_low_cmd(cmd)``)."""
         self._publisher.put(payload)
 
-    @property
-    def has_subscribers(self) -> bool:
-        """Whether a matching subscriber is currently known."""
-        return bool(self._publisher.matching_status)
-
     def close(self) -> None:
         """Undeclare the publisher."""
         self._publisher.undeclare()

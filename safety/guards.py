@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from arm.model import DQ_MAX_RAD_S, JOINT_NAMES
+from arm.model import JOINT_NAMES
 from safety.events import (
     JointLimitTrip,
     JointVelocityTrip,

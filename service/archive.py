@@ -250,19 +250,6 @@ class TrialMeta:
             raise TrialMetaError("model_path", str(self.model_path), "an existing model file")
 
     @classmethod
-    def for_target(cls, trial_id: str, archive_path: str | Path, controller: str, target: Any,
-                   kp_nm_per_rad: float, kd_nm_s_per_rad: float, **kwargs: Any) -> "TrialMeta":
-        """Build from a :class:`policy_runtime.controllers.ReachTarget` (``p_target_m``, ``R_target``)."""
-        from arm.kinematics import matrix_to_quat_wxyz
-
-        q = matrix_to_quat_wxyz(np.asarray(target.R_target, dtype=float))
-        settings = dict(kwargs.pop("settings", {}) or {})
-        if getattr(target, "q_ik_rad", None) is not None:
-            settings.setdefault("q_ik_rad", _finite_list(target.q_ik_rad))
-        return cls(trial_id, Path(archive_path), controller, tuple(np.asarray(target.p_target_m, float)),
-                   tuple(q), float(kp_nm_per_rad), float(kd_nm_s_per_rad), settings=settings, **kwargs)
-
-    @classmethod
     def from_mapping(cls, d: Mapping[str, Any]) -> "TrialMeta":
         """Build from a plain dict, as the trial manager writes it.
 

@@ -326,10 +326,6 @@ class TrialSeries:
         """Normalised joint excursion (q - q_centre) / (range / 2) [-], (T, 7); +-1 at the limits."""
         return (self.q_rad - self.q_centre_rad) / (0.5 * (self.q_max_rad - self.q_min_rad))
 
-    @property
-    def has_measured_power(self) -> bool:
-        return self.measured_power_w is not None
-
     def _result_float(self, key: str) -> float | None:
         v = (self.result or {}).get(key)
         return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None

@@ -75,11 +75,6 @@ class JointCommand:
     kd_nm_s_per_rad: np.ndarray
     tau_ff_nm: np.ndarray
 
-    def predicted_torque_nm(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> np.ndarray:
-        """Torque the driver law produces at state (q, dq), before actuator clipping [N m]."""
-        return (self.kp_nm_per_rad * (self.q_target_rad - q_rad)
-                + self.kd_nm_s_per_rad * (self.dq_cmd_rad_s - dq_rad_s) + self.tau_ff_nm)
-
     @staticmethod
     def hold(q_rad: np.ndarray, kp_nm_per_rad: np.ndarray, kd_nm_s_per_rad: np.ndarray) -> "JointCommand":
         """Hold position q with the given gains, zero velocity and feed-forward."""
