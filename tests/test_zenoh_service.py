@@ -273,10 +273,12 @@ def test_reachable_reach_succeeds_with_energy_and_archive(stack):
         assert r.status_code == 200, r.text
         rec = r.json()
         print(f"attempt {attempt}: {rec['status']}/{rec['reason']}")
-        if rec["reason"] != "stale_state":
+        if not (rec["reason"] == "stale_state" or str(rec["reason"]).startswith("fault_latched")):
             break
         # A stall of a process on this shared machine (30..120 ms) tripped the 30 ms
-        # watchdog for real: ensure_ready resets the fault and the trial is repeated.
+        # watchdog for real, in the trial or in the idle hold just before it (the trial is
+        # then refused as "fault_latched:<reason>"): ensure_ready resets the fault and the
+        # trial is repeated.
     else:
         pytest.fail(f"stale-state trips in all {STALL_RETRIES} attempts")
     assert rec["status"] == "succeeded", (rec["reason"], rec["result"])
