@@ -19,8 +19,19 @@ from pydantic import BaseModel, Field, field_validator
 from starlette.middleware.base import BaseHTTPMiddleware
 
 from safety.admission import AdmissionError
+from service.archive import dumps_json
 from service.metrics import render_metrics
 from service.trials import Conflict, ReachRequest, ServiceError, TrialManager
+
+
+class StrictJSONResponse(JSONResponse):
+    """JSON response that never fails on a non-finite float: NaN/Infinity (no JSON
+    values) are sent as null, e.g. the final error of a trial aborted before its first
+    state. Every route and error handler of the app responds with it."""
+
+    def render(self, content) -> bytes:
+        return dumps_json(content).encode()
+
 
 
 class ReachBody(BaseModel):
@@ -55,18 +66,18 @@ class BodyLimit(BaseHTTPMiddleware):
     async def dispatch(self, request: Request, call_next):
         length = request.headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
-            return JSONResponse({"error": "body_too_large", "limit_bytes": self.max_bytes}, status_code=413)
+            return StrictJSONResponse({"error": "body_too_large", "limit_bytes": self.max_bytes}, status_code=413)
         if request.method in ("POST", "PUT", "PATCH"):
             body = await request.body()
             if len(body) > self.max_bytes:
-                return JSONResponse({"error": "body_too_large", "limit_bytes": self.max_bytes}, status_code=413)
+                return StrictJSONResponse({"error": "body_too_large", "limit_bytes": self.max_bytes}, status_code=413)
         return await call_next(request)
 
 
 def create_app(manager: TrialManager) -> FastAPI:
     """The FastAPI application around a started :class:`TrialManager`."""
     settings = manager.settings
-    app = FastAPI(title="g1reach", version="0.1.0",
+    app = FastAPI(title="g1reach", version="0.1.0", default_response_class=StrictJSONResponse,
                   description="Energy-aware reaching for the Unitree G1 left arm: admission, trials, telemetry.")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
@@ -86,16 +97,16 @@ def create_app(manager: TrialManager) -> FastAPI:
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
         code = 401 if exc.error == "unauthorized" else exc.status_code
-        return JSONResponse(exc.to_dict(), status_code=code)
+        return StrictJSONResponse(exc.to_dict(), status_code=code)
 
     @app.exception_handler(AdmissionError)
     async def _admission_error(request: Request, exc: AdmissionError):
-        return JSONResponse(exc.to_dict(), status_code=exc.status_code)
+        return StrictJSONResponse(exc.to_dict(), status_code=exc.status_code)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
         errors = [{"loc": list(e.get("loc", [])), "msg": str(e.get("msg")), "type": e.get("type")} for e in exc.errors()]
-        return JSONResponse({"error": "malformed", "message": "request does not match the schema", "details": errors},
+        return StrictJSONResponse({"error": "malformed", "message": "request does not match the schema", "details": errors},
                             status_code=422)
 
     # ---------------------------------------------------------------- reach
@@ -108,11 +119,11 @@ def create_app(manager: TrialManager) -> FastAPI:
                            body.orientation_tolerance_rad, body.timeout_s, body.dry_run)
         out, created = m.submit(req, idempotency_key)
         if body.dry_run:
-            return JSONResponse(out, status_code=200)
+            return StrictJSONResponse(out, status_code=200)
         if wait and out["status"] not in ("succeeded", "failed", "aborted", "rejected", "interrupted"):
             rec = m.wait(out["trial_id"], (body.timeout_s or settings.default_timeout_s) + 30.0)
-            return JSONResponse(rec.to_dict(), status_code=200)
-        return JSONResponse(out, status_code=202 if created else 200)
+            return StrictJSONResponse(rec.to_dict(), status_code=200)
+        return StrictJSONResponse(out, status_code=202 if created else 200)
 
     # --------------------------------------------------------------- trials
     trials = APIRouter(prefix="/trials", tags=["trials"])
@@ -154,7 +165,7 @@ def create_app(manager: TrialManager) -> FastAPI:
             while True:
                 new = m.events.since(trial_id, i)
                 for ev in new:
-                    yield f"event: {ev.get('event', 'message')}\ndata: {json.dumps(ev)}\n\n"
+                    yield f"event: {ev.get('event', 'message')}\ndata: {dumps_json(ev)}\n\n"
                 i += len(new)
                 if any(ev.get("event") == "end" for ev in new):
                     return
@@ -189,7 +200,7 @@ def create_app(manager: TrialManager) -> FastAPI:
     @control.get("/ready")
     def ready(m: Manager):
         r = m.readiness()
-        return JSONResponse(r, status_code=200 if r["ready"] else 503)
+        return StrictJSONResponse(r, status_code=200 if r["ready"] else 503)
 
     @control.get("/metrics", response_class=PlainTextResponse)
     def metrics(m: Manager):

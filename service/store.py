@@ -15,6 +15,16 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.archive import dumps_json
+
+
+
+def _loads(text: str):
+    """JSON of a stored column; a non-finite float (``NaN``/``Infinity``, written by
+    versions before strict JSON) reads as None, so every record renders as strict JSON."""
+    return json.loads(text, parse_constant=lambda _name: None)
+
+
 STATUSES = ("queued", "running", "succeeded", "failed", "aborted", "rejected", "interrupted")
 TERMINAL = ("succeeded", "failed", "aborted", "rejected", "interrupted")
 
@@ -74,8 +84,8 @@ class TrialStore:
 
     @staticmethod
     def _row(r) -> TrialRecord:
-        return TrialRecord(r[0], r[1], r[2], r[3], r[4], r[5], json.loads(r[6]),
-                           json.loads(r[7]) if r[7] else None, json.loads(r[8]) if r[8] else None, r[9], r[10])
+        return TrialRecord(r[0], r[1], r[2], r[3], r[4], r[5], _loads(r[6]),
+                           _loads(r[7]) if r[7] else None, _loads(r[8]) if r[8] else None, r[9], r[10])
 
     _COLS = ("id, created_unix_s, updated_unix_s, status, controller, idempotency_key, request_json, "
              "admission_json, result_json, archive_path, reason")
@@ -89,8 +99,8 @@ class TrialStore:
         with self._lock:
             self._db.execute(
                 f"INSERT INTO trials ({self._COLS}) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                (tid, now, now, status, controller, idempotency_key, json.dumps(request),
-                 json.dumps(admission) if admission is not None else None, None, None, reason))
+                (tid, now, now, status, controller, idempotency_key, dumps_json(request),
+                 dumps_json(admission) if admission is not None else None, None, None, reason))
         return self.get(tid)
 
     def update(self, trial_id: str, only_from: tuple[str, ...] | None = None, **fields) -> TrialRecord:
@@ -105,7 +115,7 @@ class TrialStore:
         for k, v in fields.items():
             col = {"admission": "admission_json", "result": "result_json"}.get(k, k)
             cols.append(f"{col} = ?")
-            vals.append(json.dumps(v) if k in ("admission", "result") and v is not None else v)
+            vals.append(dumps_json(v) if k in ("admission", "result") and v is not None else v)
         cols.append("updated_unix_s = ?")
         vals.append(time.time())
         where, args = "id = ?", [trial_id]

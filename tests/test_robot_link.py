@@ -30,13 +30,28 @@ from sim_backend.types import JointCommand, JointState  # noqa: E402
 
 #: Start pose of the emulated arm [rad]: elbow bent, inside every joint range.
 Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
-#: This machine's CPUs are shared with training jobs: the test process is sometimes not
-#: scheduled for 40..120 ms, which trips the (correct) 30 ms stale-state watchdog. Such
-#: runs are repeated, at most this often [-].
-STALL_RETRIES = 3
+#: This machine (a 2-core VM) pauses processes for real: a bare 1 ms sleep loop on an
+#: otherwise idle machine sees 13 gaps > 30 ms in 30 s (max 52 ms), a spinning loop the
+#: same (``benchmarks/bench_host_jitter.py``). Each pause trips the (correct) 30 ms
+#: stale-state watchdog. The stale-trip test therefore keeps its exposure short (the
+#: emulator is killed 0.1 s into the trial) and repeats an attempt spoiled by a pause,
+#: recognised by the measured tick lateness or a trip before the kill, at most this
+#: often [-] (~25 % of attempts are spoiled here: 0.25**10 ~ 1e-6 chance to fail).
+STALL_RETRIES = 10
 #: A loop tick later than this (one control period) marks a starved run in the
 #: stale-trip test [s].
 STALL_S = 0.010
+#: Time from the trial's start to the kill of the emulator in the stale-trip test [s].
+KILL_AFTER_S = 0.1
+#: Watchdog limit of the tests that exercise the command/state path and not the
+#: watchdog [s]: above this VM's longest pauses (see above), so that a pause does not
+#: abort a reach that tests something else. The 30 ms default is what the stale-trip
+#: test and ``test_zenoh_service`` (the service as deployed) run with.
+PATH_TEST_MAX_AGE_S = 0.25
+#: Steady stream before a stale-trip attempt: no sample older than this [s] ...
+STEADY_MAX_AGE_S = 0.012
+#: ... for this long [s] (the emulator's first second after start is bursty).
+STEADY_FOR_S = 0.3
 
 
 def _free_tcp_port() -> int:
@@ -113,9 +128,26 @@ def backend(endpoint, emulator):
     b.close()
 
 
-def _loop(backend, arm, max_ticks=300):
-    return ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm),
-                       LoopConfig(gravity_feedforward=True, max_ticks=max_ticks), RealTimeClock())
+def _loop(backend, arm, max_ticks=300, max_age_s=STALE_STATE_MAX_AGE_S):
+    return ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, max_age_s=max_age_s), FaultLatch(),
+                       build_power_model(arm), LoopConfig(gravity_feedforward=True, max_ticks=max_ticks),
+                       RealTimeClock())
+
+
+def _wait_steady_stream(backend, timeout_s=20.0):
+    """Until the state stream has been steady (every 1 ms poll sees a sample younger
+    than :data:`STEADY_MAX_AGE_S`) for :data:`STEADY_FOR_S`; returns the wait [s]."""
+    t0 = time.monotonic()
+    steady_since = t0
+    while True:
+        now = time.monotonic()
+        if not backend.state_age_s() < STEADY_MAX_AGE_S:  # nan before the first sample
+            steady_since = now
+        elif now - steady_since >= STEADY_FOR_S:
+            return now - t0
+        if now - t0 > timeout_s:
+            raise TimeoutError(f"state stream not steady within {timeout_s} s (age {backend.state_age_s()} s)")
+        time.sleep(0.001)
 
 
 def _target(arm, q_start, dq):
@@ -158,15 +190,9 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
 
     assert backend.ramp_in() == 20  # 0.2 s at 10 ms
     assert backend.arm_sdk_weight == 1.0
-    loop = _loop(backend, arm)
-    for _attempt in range(STALL_RETRIES):
-        if backend.arm_sdk_weight < 1.0:
-            backend.ramp_in()  # a stall over outage_s dropped the weight
-        target = _target(arm, backend.read_state().q_rad, [0.3, 0.2, -0.2, 0.3, 0.1, 0.1, 0.0])
-        out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
-        if out.reason != "stale_state":
-            break
-        loop.latch.reset()  # the process was starved on this shared machine: try again
+    loop = _loop(backend, arm, max_age_s=PATH_TEST_MAX_AGE_S)  # the path, not the watchdog, is tested
+    target = _target(arm, backend.read_state().q_rad, [0.3, 0.2, -0.2, 0.3, 0.1, 0.1, 0.0])
+    out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
     assert out.success, (out.reason, out.final_position_error_m, out.safety_events)
     assert out.energy_j > 0.0
     assert backend.ramp_out() == 20 and backend.arm_sdk_weight == 0.0
@@ -186,13 +212,14 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
     try:
         for _attempt in range(STALL_RETRIES):
             backend.wait_for_state(15.0)
+            _wait_steady_stream(backend)
             if backend.arm_sdk_weight < 1.0:
                 backend.ramp_in()
             s = backend.read_state()
             target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
             stopped_at = []
             emu = emulators[-1]
-            timer = threading.Timer(0.3, lambda: (stopped_at.append(time.monotonic()), emu.stop()))
+            timer = threading.Timer(KILL_AFTER_S, lambda: (stopped_at.append(time.monotonic()), emu.stop()))
             out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target,
                                  on_start=timer.start)
             timer.join()

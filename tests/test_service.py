@@ -223,6 +223,41 @@ def test_store_never_leaves_a_terminal_status(tmp_path):
     s.close()
 
 
+def test_non_finite_results_are_stored_as_strict_json_and_served(tmp_path):
+    # A trial aborted before its first state has no final error (nan in the loop's
+    # outcome): the record stores null, and an older row holding a bare NaN reads as None.
+    import sqlite3
+
+    from service.store import TrialStore
+
+    runs = tmp_path / "runs"
+    s = TrialStore(runs / "trials.sqlite")
+    r = s.create("running", {"position_m": [0.3, 0.2, 0.1]}, "policy")
+    s.update(r.id, status="aborted", reason="stale_state",
+             result={"final_position_error_m": float("nan"), "energy_j": 0.0, "peak": [1.0, float("inf")]})
+    legacy = s.create("aborted", {"position_m": [0.3, 0.2, 0.1]}, "policy", reason="stale_state").id
+    s.close()
+    db = sqlite3.connect(runs / "trials.sqlite")
+    raw = db.execute("SELECT result_json FROM trials WHERE id = ?", (r.id,)).fetchone()[0]
+    assert "NaN" not in raw and "Infinity" not in raw and '"final_position_error_m":null' in raw
+    with db:
+        db.execute("UPDATE trials SET result_json = ? WHERE id = ?", ('{"final_position_error_m": NaN}', legacy))
+    db.close()
+
+    m = TrialManager(load_settings(runs_dir=runs, realtime=False, telemetry=False, rerun=False))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        for tid in (r.id, legacy):
+            got = c.get(f"/trials/{tid}")
+            assert got.status_code == 200, got.text
+            assert got.json()["result"]["final_position_error_m"] is None
+        assert c.get(f"/trials/{r.id}").json()["result"]["peak"] == [1.0, None]
+        assert c.get("/trials").status_code == 200
+    finally:
+        m.close()
+
+
 @pytest.mark.parametrize("service", [{"token": "correct-horse-battery-staple"}], indirect=True)
 def test_token_protects_state_changing_endpoints(service):
     m, c = service

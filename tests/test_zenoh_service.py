@@ -8,12 +8,13 @@ service over HTTP only and observe the emulator through its counters, printed as
 lines every :data:`PRINT_EVERY_S` (``--print-every``).
 
 The tests share one pair of processes (module fixture) and run in file order; the last
-one kills the emulator. This machine's CPUs are shared with training jobs and processes
-are sometimes not scheduled for 50..120 ms, which trips the (correct) 30 ms stale-state
-watchdog for real (the emulator's state stream alone shows a gap > 30 ms every few
-seconds here): the helpers reset such a fault before each attempt, and a trial that
-tripped before the kill, or whose trip was delayed past the bound, is repeated, at most
-:data:`STALL_RETRIES` attempts (see the comments at each retry).
+one kills the emulator. This machine (a 2-core VM) pauses processes for real: a bare
+1 ms sleep loop on an otherwise idle machine sees a gap > 30 ms every ~2 s (max ~52 ms;
+``benchmarks/bench_host_jitter.py``), which trips the (correct) 30 ms stale-state
+watchdog of the service. The helpers reset such a fault before each attempt, and a trial
+that tripped before the kill, or whose trip was delayed past the bound, is repeated, at
+most :data:`STALL_RETRIES` attempts (see the comments at each retry); the emulator is
+killed soon after the trial starts to keep each attempt's exposure short.
 """
 
 from __future__ import annotations
@@ -54,11 +55,11 @@ LOOP_PERIOD_S = 0.01
 #: Scheduling jitter allowed on top of one loop period in the stale-trip age [s]
 #: (chosen: half a period; a larger excess means the process was starved).
 TRIP_JITTER_S = 0.005
-#: Attempts of a trial before giving up (starvation, see the module docstring): on this
-#: machine the emulator's 500 Hz state stream alone has a gap > 30 ms every ~7 s on
-#: average (measured with a bare subscriber, load ~3 on 2 cores); with the service
-#: running as well, about one attempt in three is spoiled [-].
-STALL_RETRIES = 6
+#: Attempts of a trial before giving up (pauses, see the module docstring): about one
+#: attempt in three is spoiled here, so 0.33**10 ~ 2e-5 is the chance to fail [-].
+STALL_RETRIES = 10
+#: Time the long trial runs before the emulator is killed [s] (short: less exposure).
+KILL_AFTER_S = 0.2
 #: Time for each process to start (imports, MuJoCo model, admission worker) [s].
 START_TIMEOUT_S = 60.0
 
@@ -349,7 +350,7 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
         tid = r.json()["trial_id"]
         rec = stack.wait_trial(tid, lambda t: t["status"] != "queued", 10.0)
         assert rec["status"] in ("running", "aborted"), rec  # aborted: a stall tripped it (retried)
-        time.sleep(1.0)
+        time.sleep(KILL_AFTER_S)
         killed = stack.get(f"/trials/{tid}").json()["status"] == "running"
         if killed:
             stack.emulator.kill()
