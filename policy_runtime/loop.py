@@ -208,6 +208,22 @@ class ControlLoop:
             return float("nan")
         return float(getattr(state, "received_s", float("nan")))
 
+    def _wait(self, deadline_s: float, state: JointState | None) -> None:
+        """Sleep until the tick's ``deadline_s``; when the latest sample goes stale before
+        it (its receive time + the watchdog's limit), wake at that moment, read again and
+        trip there if nothing newer came: a silent robot is caught at 30 ms after its last
+        state, not at the first tick after that. Only for states with a receive time on
+        this loop's clock (a robot link); raises :class:`StaleStateTrip` or
+        :class:`BackendError`."""
+        while state is not None:
+            stale_at_s = self.safety.stale.deadline_s(self.received_s(state))
+            if not stale_at_s < deadline_s:
+                break
+            self.clock.sleep_until(stale_at_s)
+            state = self.backend.read_state()
+            self.safety.check_freshness(self.clock.now(), state.seq, state.stamp_s, self.received_s(state))
+        self.clock.sleep_until(deadline_s)
+
     def _tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
         return self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)
 
@@ -257,10 +273,10 @@ class ControlLoop:
         k = 0
         while k < cfg.max_ticks:
             deadline = t0 + k * dt
-            self.clock.sleep_until(deadline)                                     # wait
-            t_wake = self.clock.now()
-            lateness = t_wake - deadline
             try:
+                self._wait(deadline, state)                                      # wait
+                t_wake = self.clock.now()
+                lateness = t_wake - deadline
                 if cancel is not None and cancel.is_set():
                     status, reason = "aborted", "cancelled"
                     break

@@ -184,6 +184,12 @@ class StaleStateWatchdog:
         self._last_seq: int | None = None
         self._last_new_s = float("nan")
 
+    def deadline_s(self, received_s: float) -> float:
+        """Time at which a sample received at ``received_s`` goes stale [s] (the clock of
+        ``received_s``); +inf when the receive time is unknown (nan): then only a tick can
+        tell a new sample from an old one."""
+        return float(received_s) + self.max_age_s if np.isfinite(received_s) else float("inf")
+
     def check(self, now_s: float, seq: int, stamp_s: float,
               received_s: float = float("nan")) -> StaleStateTrip | None:
         """Record this tick's sample and return a trip when it is too old.

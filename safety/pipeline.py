@@ -126,6 +126,13 @@ class SafetyPipeline:
             if trip is not None:
                 raise trip
 
+    def check_freshness(self, now_s: float, seq: int, stamp_s: float, received_s: float = float("nan")) -> None:
+        """Only the stale-state check of :meth:`check_state` (between ticks, at the moment
+        the latest sample goes stale); raises :class:`StaleStateTrip`."""
+        trip = self.stale.check(now_s, seq, stamp_s, received_s)
+        if trip is not None:
+            raise trip
+
     def check_observation(self, observation: np.ndarray) -> None:
         """Raise :class:`NonFiniteTrip` (array ``"observation"``) on a nan/inf entry."""
         self._raise(self.finite.check({"observation": observation}))

@@ -164,9 +164,10 @@ class MonotonicSimulatedClock(SimulatedClock):
     is_monotonic = True
 
 
-@pytest.mark.parametrize("clock_cls, ticks, age_s", [(MonotonicSimulatedClock, 13, 0.035),
-                                                     (SimulatedClock, 13, 0.030)])
-def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, clock_cls, ticks, age_s):
+@pytest.mark.parametrize("clock_cls, ticks, age_s, latched_at_s", [(MonotonicSimulatedClock, 13, 0.030, 0.125),
+                                                                   (SimulatedClock, 13, 0.030, 0.130)])
+def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, clock_cls, ticks, age_s,
+                                                                  latched_at_s):
     q0, tgt = target
     clock = clock_cls()
     be = ReceivedStampBackend(clock, at=11)  # last new sample read at tick 10 (t = 0.10 s)
@@ -175,9 +176,67 @@ def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, c
                        clock)
     out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
     assert out.reason == "stale_state" and out.ticks == ticks
-    # monotonic: age from the receive time (0.095 s), so the trip at t = 0.13 s reports 35 ms;
+    # monotonic: age from the receive time (0.095 s); the loop wakes when that sample goes
+    # stale (0.125 s, between ticks 12 and 13) and trips there, at exactly 30 ms;
     # another clock: received_s is ignored and the age counts from the tick that saw it
     assert out.safety_events[0]["age_s"] == pytest.approx(age_s, abs=1e-6)
+    assert loop.latch.fault.latched_at_s == pytest.approx(latched_at_s, abs=1e-9)
+
+
+class StreamBackend:
+    """A kinematic backend behind a state stream with period ``period_s`` on the loop's
+    (monotonic, simulated) clock: each read returns the latest sample, whose
+    ``received_s`` is the stream time at or before now; no sample after ``silent_from_s``."""
+
+    def __init__(self, clock, period_s: float, silent_from_s: float = float("inf")) -> None:
+        self.inner, self.clock, self.period_s, self.silent_from_s = KinematicBackend(), clock, period_s, silent_from_s
+        self.name, self.dt_s = self.inner.name, self.inner.dt_s
+        self.reads_s: list[float] = []
+
+    def read_state(self):
+        now = self.clock.now()
+        self.reads_s.append(now)
+        n = int(np.floor(min(now, self.silent_from_s) / self.period_s + 1e-9))
+        s = self.inner.read_state()
+        return JointState(s.q_rad, s.dq_rad_s, s.tau_nm, n * self.period_s, n, received_s=n * self.period_s)
+
+    def write_command(self, cmd):
+        self.inner.write_command(cmd)
+
+    def reset(self, q):
+        self.inner.reset(q)
+
+    def close(self):
+        self.inner.close()
+
+
+@pytest.mark.parametrize("period_s", [0.002, 0.025, 0.029])
+def test_a_slow_but_live_stream_never_trips(arm, target, period_s):
+    q0, tgt = target
+    clock = MonotonicSimulatedClock()
+    be = StreamBackend(clock, period_s)
+    be.reset(q0)
+    loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
+                       clock)
+    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    assert out.reason in ("success", "timeout") and not loop.latch.active, out.safety_events
+
+
+@pytest.mark.parametrize("silent_from_s", [0.1, 0.1234, 0.2071])
+def test_a_silent_stream_trips_at_30_ms_after_its_last_sample(arm, target, silent_from_s):
+    q0, tgt = target
+    clock = MonotonicSimulatedClock()
+    be = StreamBackend(clock, 0.002, silent_from_s)
+    be.reset(q0)
+    loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
+                       clock)
+    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    last_sample_s = np.floor(silent_from_s / 0.002 + 1e-9) * 0.002
+    assert out.reason == "stale_state"
+    # tripped at the sample's stale deadline, between ticks, not at the next 10 ms tick
+    assert loop.latch.fault.latched_at_s == pytest.approx(last_sample_s + 0.030, abs=1e-9)
+    assert out.safety_events[0]["age_s"] == pytest.approx(0.030, abs=1e-9)
+    assert be.reads_s[-1] == pytest.approx(last_sample_s + 0.030, abs=1e-9)  # the read that confirmed it
 
 
 class NanController(MinJerkController):

@@ -27,20 +27,22 @@ from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
 from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
 from sim_backend.robot_emulator import EmulatorConfig, RobotEmulator  # noqa: E402
 from sim_backend.types import JointCommand, JointState  # noqa: E402
+from tests.realtime_helpers import PauseWitness  # noqa: E402
 
 #: Start pose of the emulated arm [rad]: elbow bent, inside every joint range.
 Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
 #: This machine (a 2-core VM) pauses processes for real: a bare 1 ms sleep loop on an
 #: otherwise idle machine sees 13 gaps > 30 ms in 30 s (max 52 ms), a spinning loop the
 #: same (``benchmarks/bench_host_jitter.py``). Each pause trips the (correct) 30 ms
-#: stale-state watchdog. The stale-trip test therefore keeps its exposure short (the
-#: emulator is killed 0.1 s into the trial) and repeats an attempt spoiled by a pause,
-#: recognised by the measured tick lateness or a trip before the kill, at most this
-#: often [-] (~25 % of attempts are spoiled here: 0.25**10 ~ 1e-6 chance to fail).
-STALL_RETRIES = 10
-#: A loop tick later than this (one control period) marks a starved run in the
-#: stale-trip test [s].
-STALL_S = 0.010
+#: stale-state watchdog, or delays its trip. The stale-trip test therefore keeps its
+#: exposure short (the emulator is killed 0.1 s into the trial) and repeats an attempt
+#: spoiled by a pause (a trip before the kill, or a pause seen by
+#: :class:`tests.realtime_helpers.PauseWitness` between the last sample and the trip),
+#: at most this often [-] (up to ~40 % of attempts are spoiled here: 0.4**12 ~ 2e-5).
+STALL_RETRIES = 12
+#: Trip latency allowed beyond the 30 ms limit [s]: the wake-up of the loop's sleep
+#: (~0.1 ms), the GIL and one state read; a trip at the next 10 ms tick would exceed it.
+TRIP_JITTER_S = 0.004
 #: Time from the trial's start to the kill of the emulator in the stale-trip test [s].
 KILL_AFTER_S = 0.1
 #: Watchdog limit of the tests that exercise the command/state path and not the
@@ -209,6 +211,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
     backend, emulator = backend_proc, emulator_proc
     loop = _loop(backend, arm)
     emulators = [emulator]
+    witness = PauseWitness()
     try:
         for _attempt in range(STALL_RETRIES):
             backend.wait_for_state(15.0)
@@ -225,22 +228,25 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             timer.join()
             assert out.status == "aborted" and out.reason == "stale_state", out.reason
             assert loop.latch.active and loop.latch.reason == "stale_state"
-            trip_latency_s = loop.latch.fault.latched_at_s - backend.last_sample_monotonic_s
-            late_s = out.lateness_s["max"] or 0.0
-            print(f"attempt {_attempt}: trip {(loop.latch.fault.latched_at_s - stopped_at[0]) * 1e3:.1f} ms after "
-                  f"the stop, {trip_latency_s * 1e3:.1f} ms after the last sample; max lateness {late_s * 1e3:.1f} ms")
-            if loop.latch.fault.latched_at_s > stopped_at[0] and late_s < STALL_S:
+            latched_at_s, last_sample_s = loop.latch.fault.latched_at_s, backend.last_sample_monotonic_s
+            trip_latency_s = latched_at_s - last_sample_s
+            # a pause shorter than this cannot push a correct trip past the bound
+            pauses = witness.paused_between(last_sample_s, latched_at_s, min_s=TRIP_JITTER_S - 0.001)
+            print(f"attempt {_attempt}: trip {(latched_at_s - stopped_at[0]) * 1e3:.1f} ms after the stop, "
+                  f"{trip_latency_s * 1e3:.1f} ms after the last sample; pauses in between "
+                  f"{[round((b - a) * 1e3, 1) for a, b in pauses]} ms")
+            if latched_at_s > stopped_at[0] and not pauses:
                 break
-            # The process was starved (a trip before the stop, or a late tick distorting
-            # the measurement) on this shared machine: restart the emulator and repeat.
+            # A pause of this VM (a trip before the stop, or one between the last sample
+            # and the trip, which may have delayed it): restart the emulator and repeat.
             loop.latch.reset()
             emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
         else:
             pytest.fail(f"starved in all {STALL_RETRIES} attempts")
         print(f"stale-state trip {trip_latency_s * 1e3:.1f} ms after the last received sample")
-        # Trip at the first tick with age > 30 ms after the tick that first saw the last
-        # sample: 30..40 ms, plus up to one 10 ms period of phase, plus scheduling jitter.
-        assert STALE_STATE_MAX_AGE_S < trip_latency_s < STALE_STATE_MAX_AGE_S + 0.035
+        # The loop wakes when the last sample turns 30 ms old (between ticks) and trips
+        # there: at 30 ms plus the wake-up, not at the next 10 ms tick.
+        assert STALE_STATE_MAX_AGE_S <= trip_latency_s <= STALE_STATE_MAX_AGE_S + TRIP_JITTER_S
         with pytest.raises(BackendError):
             loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
 
@@ -258,6 +264,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         backend.ramp_in(0.05)
         assert backend.arm_sdk_weight == 1.0
     finally:
+        witness.close()
         for emu in emulators[1:]:
             emu.stop()
 

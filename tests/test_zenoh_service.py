@@ -39,6 +39,7 @@ from arm.kinematics import matrix_to_quat_wxyz
 from robot_link import hg_codec as hg  # zenoh is a core dependency: no skip when it is missing
 from robot_link import transport as tr
 from safety.guards import STALE_STATE_MAX_AGE_S
+from tests.realtime_helpers import PauseWitness
 
 REPO = Path(__file__).resolve().parents[1]
 ARM = load_arm_model()
@@ -50,11 +51,12 @@ REACH_OFFSET_RAD = np.array([-0.25, 0.15, 0.1, 0.2, 0.1, 0.1, 0.0])
 LONG_OFFSET_RAD = np.array([-0.4, 0.2, 0.1, 0.3, 0.1, 0.1, 0.0])
 #: Emulator counter print period [s].
 PRINT_EVERY_S = 0.2
-#: Control period of the service's loop [s] (paper sec:mdp).
-LOOP_PERIOD_S = 0.01
-#: Scheduling jitter allowed on top of one loop period in the stale-trip age [s]
-#: (chosen: half a period; a larger excess means the process was starved).
+#: Trip age allowed beyond the 30 ms limit [s]: the loop wakes when the last sample turns
+#: 30 ms old and trips there; this covers the wake-up, the GIL and one state read (a trip
+#: at the next 10 ms tick would exceed it).
 TRIP_JITTER_S = 0.005
+#: Window after the kill in which a pause of the machine spoils the trip measurement [s].
+TRIP_WINDOW_S = STALE_STATE_MAX_AGE_S + TRIP_JITTER_S + 0.005
 #: Attempts of a trial before giving up (pauses, see the module docstring): about one
 #: attempt in three is spoiled here, so 0.33**10 ~ 2e-5 is the chance to fail [-].
 STALL_RETRIES = 10
@@ -337,48 +339,50 @@ def test_bad_crc_lowcmd_is_dropped_and_counted_by_the_emulator(stack):
 
 @pytest.mark.timeout(150)
 def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
-    for attempt in range(STALL_RETRIES):
-        stack.ensure_ready()
-        q = np.asarray(stack.get("/state").json()["q_rad"])
-        body = _reach_body(q + LONG_OFFSET_RAD, timeout_s=8.0, position_tolerance_m=1e-4,
-                           orientation_tolerance_rad=1e-4)  # runs to its timeout unless stopped
-        r = stack.post("/reach", json=body)
-        if _tripped_while_idle(r):
-            print(f"attempt {attempt}: stale-state trip while idle")
-            continue
-        assert r.status_code == 202, r.text
-        tid = r.json()["trial_id"]
-        rec = stack.wait_trial(tid, lambda t: t["status"] != "queued", 10.0)
-        assert rec["status"] in ("running", "aborted"), rec  # aborted: a stall tripped it (retried)
-        time.sleep(KILL_AFTER_S)
-        killed = stack.get(f"/trials/{tid}").json()["status"] == "running"
-        if killed:
-            stack.emulator.kill()
-            t_kill = time.monotonic()
-        rec = stack.wait_trial(tid, lambda t: t["status"] not in ("queued", "running"), 15.0)
-        result = rec["result"] or {}
-        events = result.get("safety_events") or [{}]
-        trip_age_s = events[0].get("age_s", float("nan"))
-        late_s = (result.get("lateness_s") or {}).get("max") or 0.0
-        print(f"attempt {attempt}: {rec['status']}/{rec['reason']}, trip age {trip_age_s * 1e3:.1f} ms, "
-              f"max tick lateness {late_s * 1e3:.1f} ms, emulator killed: {killed}")
-        if killed and rec["reason"] == "stale_state" \
-                and trip_age_s <= STALE_STATE_MAX_AGE_S + LOOP_PERIOD_S + TRIP_JITTER_S:
-            break
-        # Starved on this shared machine (a real trip before the kill, or the trip tick
-        # itself delayed past the bound): bring the emulator back, reset and measure again.
-        if killed:
-            stack.restart_emulator()
-        stack.ensure_ready(30.0)
-    else:
-        pytest.fail(f"starved in all {STALL_RETRIES} attempts: last trip age {trip_age_s * 1e3:.1f} ms")
+    with PauseWitness() as witness:
+        for attempt in range(STALL_RETRIES):
+            stack.ensure_ready()
+            q = np.asarray(stack.get("/state").json()["q_rad"])
+            body = _reach_body(q + LONG_OFFSET_RAD, timeout_s=8.0, position_tolerance_m=1e-4,
+                               orientation_tolerance_rad=1e-4)  # runs to its timeout unless stopped
+            r = stack.post("/reach", json=body)
+            if _tripped_while_idle(r):
+                print(f"attempt {attempt}: stale-state trip while idle")
+                continue
+            assert r.status_code == 202, r.text
+            tid = r.json()["trial_id"]
+            rec = stack.wait_trial(tid, lambda t: t["status"] != "queued", 10.0)
+            assert rec["status"] in ("running", "aborted"), rec  # aborted: a stall tripped it (retried)
+            time.sleep(KILL_AFTER_S)
+            killed = stack.get(f"/trials/{tid}").json()["status"] == "running"
+            if killed:
+                stack.emulator.kill()
+                t_kill = time.monotonic()
+            rec = stack.wait_trial(tid, lambda t: t["status"] not in ("queued", "running"), 15.0)
+            result = rec["result"] or {}
+            events = result.get("safety_events") or [{}]
+            trip_age_s = events[0].get("age_s", float("nan"))
+            # the machine paused around the kill (this process sees the VM's pauses too)
+            pauses = witness.paused_between(t_kill - 0.005, t_kill + TRIP_WINDOW_S, min_s=TRIP_JITTER_S - 0.001) \
+                if killed else []
+            print(f"attempt {attempt}: {rec['status']}/{rec['reason']}, trip age {trip_age_s * 1e3:.1f} ms, "
+                  f"emulator killed: {killed}, pauses {[round((b - a) * 1e3, 1) for a, b in pauses]} ms")
+            if killed and rec["reason"] == "stale_state" and not pauses:
+                break
+            # A pause of this VM (a real trip before the kill, or one around the kill that
+            # may have delayed the trip): bring the emulator back, reset and measure again.
+            if killed:
+                stack.restart_emulator()
+            stack.ensure_ready(30.0)
+        else:
+            pytest.fail(f"starved in all {STALL_RETRIES} attempts: last trip age {trip_age_s * 1e3:.1f} ms")
 
     print(f"stale-state trip {trip_age_s * 1e3:.1f} ms after the last received sample "
-          f"(limit {STALE_STATE_MAX_AGE_S * 1e3:.0f} ms + one {LOOP_PERIOD_S * 1e3:.0f} ms period)")
+          f"(limit {STALE_STATE_MAX_AGE_S * 1e3:.0f} ms)")
     assert rec["status"] == "aborted" and rec["reason"] == "stale_state"
-    # the age counts from the backend's receive time of the last sample: the first tick
-    # at least 30 ms after it, i.e. within one loop period (plus jitter) of the limit
-    assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + LOOP_PERIOD_S + TRIP_JITTER_S
+    # the age counts from the backend's receive time of the last sample: the loop wakes
+    # when it turns 30 ms old and trips there (not at the next 10 ms tick)
+    assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + TRIP_JITTER_S
     time.sleep(max(0.0, t_kill + 0.2 - time.monotonic()))  # older than /ready's 0.1 s freshness
     r = stack.ready()
     assert r.status_code == 503 and not r.json()["checks"]["no_fault"]
