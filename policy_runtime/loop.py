@@ -208,7 +208,7 @@ class ControlLoop:
             return float("nan")
         return float(getattr(state, "received_s", float("nan")))
 
-    def _wait(self, deadline_s: float, state: JointState | None) -> None:
+    def wait_until(self, deadline_s: float, state: JointState | None) -> None:
         """Sleep until the tick's ``deadline_s``; when the latest sample goes stale before
         it (its receive time + the watchdog's limit), wake at that moment, read again and
         trip there if nothing newer came: a silent robot is caught at 30 ms after its last
@@ -274,7 +274,7 @@ class ControlLoop:
         while k < cfg.max_ticks:
             deadline = t0 + k * dt
             try:
-                self._wait(deadline, state)                                      # wait
+                self.wait_until(deadline, state)                                 # wait
                 t_wake = self.clock.now()
                 lateness = t_wake - deadline
                 if cancel is not None and cancel.is_set():

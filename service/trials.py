@@ -433,6 +433,19 @@ class TrialManager:
                                                "energy_j": rec.energy_j})
         self.telemetry.sink(rec)
 
+    def _idle_wait(self, t_s: float) -> None:
+        """Sleep to the next idle tick at ``t_s`` [s, ``time.monotonic()``]; as in a trial,
+        a held state that turns stale before it trips at that moment (the loop's
+        :meth:`~policy_runtime.loop.ControlLoop.wait_until`), not at the next tick."""
+        s = None if self.latch.active else self._state
+        try:
+            self.loop.wait_until(t_s, s)
+        except SafetyTrip as trip:
+            self.latch.latch_trip(trip, self.loop.clock.now())
+            self.loop.safe_stop(s)
+        except BackendError as exc:
+            self.latch.latch("backend_error", {"message": str(exc)})
+
     def _idle_tick(self) -> None:
         """Hold the arm between trials (through the same safety pipeline)."""
         if self.latch.active:
@@ -505,9 +518,8 @@ class TrialManager:
             except queue.Empty:
                 if self.settings.realtime:
                     next_idle += self.base_config.dt_s
-                    delay = next_idle - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
+                    if next_idle > time.monotonic():
+                        self._idle_wait(next_idle)
                     else:
                         next_idle = time.monotonic()
                     self._engage()

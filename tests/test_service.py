@@ -430,3 +430,93 @@ def test_blend_backend_is_engaged_by_the_worker_and_released_after_a_fault(tmp_p
     finally:
         if not closed:
             m.close()
+
+
+class StreamingBackend:
+    """A kinematic arm behind a 500 Hz state stream on ``time.monotonic()``: each read
+    returns the latest sample with its receive time (the robot link's ``received_s``);
+    after :meth:`silence` no sample comes any more (a robot that went quiet)."""
+
+    PERIOD_S = 0.002
+
+    def __init__(self) -> None:
+        from sim_backend.kinematic import KinematicBackend
+
+        self.inner = KinematicBackend()
+        self.name, self.dt_s = "stream", self.inner.dt_s
+        self.t0_s = time.monotonic()
+        self.silent_from_s = float("inf")
+        self.last_read_s = float("nan")
+        self.commands_after_silence = 0
+
+    def silence(self) -> float:
+        """Stop the stream; returns the receive time of the last sample [s]."""
+        self.silent_from_s = time.monotonic()
+        return self._last_sample_s(self.silent_from_s)
+
+    def _last_sample_s(self, now_s: float) -> float:
+        return self.t0_s + np.floor((min(now_s, self.silent_from_s) - self.t0_s) / self.PERIOD_S) * self.PERIOD_S
+
+    def read_state(self):
+        from policy_runtime.backend import JointState
+
+        s = self.inner.read_state()
+        self.last_read_s = now_s = time.monotonic()
+        rx = self._last_sample_s(now_s)
+        return JointState(s.q_rad, s.dq_rad_s, s.tau_nm, rx, int(round((rx - self.t0_s) / self.PERIOD_S)),
+                          received_s=rx)
+
+    def write_command(self, cmd) -> None:
+        if time.monotonic() > self.silent_from_s:
+            self.commands_after_silence += 1
+        self.inner.write_command(cmd)
+
+    def reset(self, q) -> None:
+        self.inner.reset(q)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_silent_stream_trips_the_idle_hold_30_ms_after_its_last_sample(tmp_path):
+    # Between trials the worker holds the arm; a state that turns stale trips at that
+    # moment (not at the next 10 ms idle tick), latches the fault and safe-stops.
+    from safety.guards import STALE_STATE_MAX_AGE_S
+    from tests.realtime_helpers import PauseWitness
+
+    trip_jitter_s = 0.004  # wake-up, GIL, one read: a trip at the next idle tick exceeds it
+    with PauseWitness() as witness:
+        for attempt in range(12):  # attempts spoiled by a pause of this VM are repeated
+            be = StreamingBackend()
+            m = TrialManager(load_settings(runs_dir=tmp_path / f"runs{attempt}", realtime=True, telemetry=False,
+                                           rerun=False), backend=be)
+            m.start()
+            try:
+                assert _until(lambda: m.counters["idle_ticks"] > 20)
+                assert m.readiness()["checks"]["no_fault"]
+                # silence 3 ms after an idle tick's read: a check at the idle ticks would
+                # trip only 37..39 ms after the last sample (its age is ~27 ms at the 3rd tick)
+                read_s = be.last_read_s
+                while be.last_read_s == read_s:
+                    time.sleep(0.0002)
+                time.sleep(max(0.0, be.last_read_s + 0.003 - time.monotonic()))
+                last_sample_s = be.silence()
+                assert _until(lambda: m.latch.active, 2.0)
+                fault = m.latch.fault
+                n_commands = be.commands_after_silence  # the holds until the trip, the safe stop
+                time.sleep(0.1)
+                assert n_commands >= 1 and be.commands_after_silence == n_commands  # latched: no command
+                pauses = witness.paused_between(last_sample_s, fault.latched_at_s, min_s=trip_jitter_s - 0.001)
+            finally:
+                m.close()
+            trip_age_s = fault.latched_at_s - last_sample_s
+            print(f"attempt {attempt}: trip {trip_age_s * 1e3:.2f} ms after the last sample; "
+                  f"pauses {[round((b - a) * 1e3, 1) for a, b in pauses]} ms")
+            if not pauses:
+                break
+        else:
+            pytest.fail("a pause of this machine in every attempt")
+    assert fault.reason == "stale_state"
+    assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + trip_jitter_s
+    assert fault.details["age_s"] == pytest.approx(trip_age_s, abs=1e-3)
