@@ -376,7 +376,7 @@ class ZenohRobotBackend:
         self._n_read = 0  # _n_samples at the last read_state
         self._state: RobotJointState | None = None  # cached result of the last read
         self._counts = {"received": 0, "malformed": 0, "duplicates": 0, "dropped": 0, "reads": 0,
-                        "repeated_reads": 0, "stale_reads": 0, "outages": 0, "commands_sent": 0}
+                        "repeated_reads": 0, "stale_reads": 0, "late": 0, "outages": 0, "commands_sent": 0}
         self._outages_seen = 0  # outages already applied to the weight
         self.last_error: str | None = None  # text of the last malformed payload's rejection
         self._weight = 0.0 if config.command_topic == "arm_sdk" else 1.0
@@ -411,7 +411,10 @@ class ZenohRobotBackend:
                 return
             if self._n_samples > self._n_read:
                 c["dropped"] += 1  # the previous latest was replaced before anyone read it
-            if self._arm is not None and (now_ns - self._recv_ns) * 1e-9 > self.config.outage_s:
+            gap_s = (now_ns - self._recv_ns) * 1e-9 if self._arm is not None else 0.0
+            if gap_s > self.config.stale_limit_s:
+                c["late"] += 1  # the stream itself went quiet for longer than the stale limit
+            if gap_s > self.config.outage_s:
                 c["outages"] += 1
             self._arm, self._recv_ns = arm, now_ns
             self._n_samples += 1
@@ -626,7 +629,9 @@ class ZenohRobotBackend:
         samples), ``malformed``, ``duplicates`` (repeated tick), ``dropped`` (replaced
         before a read), ``reads``, ``repeated_reads`` (no new sample since the previous
         read: the state was late), ``stale_reads`` (latest sample older than
-        ``stale_limit_s``), ``outages`` (a new sample after a gap > ``outage_s``),
+        ``stale_limit_s``), ``late`` (a new sample more than ``stale_limit_s`` after the
+        previous one, measured on arrival: the gaps of the stream that the stale-state
+        watchdog trips on), ``outages`` (a new sample after a gap > ``outage_s``),
         ``commands_sent`` (ramps included)."""
         with self._cond:
             return dict(self._counts)

@@ -6,6 +6,7 @@ a token is configured (constant-time comparison). Request bodies are size-limite
 
 
 import asyncio
+import contextlib
 import hmac
 import json
 import math
@@ -27,7 +28,8 @@ from service.trials import Conflict, ReachRequest, ServiceError, TrialManager
 class StrictJSONResponse(JSONResponse):
     """JSON response that never fails on a non-finite float: NaN/Infinity (no JSON
     values) are sent as null, e.g. the final error of a trial aborted before its first
-    state. Every route and error handler of the app responds with it."""
+    state. The app's default response class and that of its own error handlers
+    (Starlette's built-in 404/405 answers carry no numbers)."""
 
     def render(self, content) -> bytes:
         return dumps_json(content).encode()
@@ -74,10 +76,23 @@ class BodyLimit(BaseHTTPMiddleware):
         return await call_next(request)
 
 
-def create_app(manager: TrialManager) -> FastAPI:
-    """The FastAPI application around a started :class:`TrialManager`."""
+def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -> FastAPI:
+    """The FastAPI application around a started :class:`TrialManager`.
+
+    ``close_manager_on_shutdown``: the app owns the manager and closes it when the server
+    shuts down (``g1reach serve``): uvicorn re-raises SIGTERM/SIGINT once it has shut
+    down, so code after ``uvicorn.run`` never runs on ``systemctl stop``; the lifespan's
+    shutdown does, and that is where the arm is ramped out and archives are finished.
+    """
     settings = manager.settings
-    app = FastAPI(title="g1reach", version="0.1.0", default_response_class=StrictJSONResponse,
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        yield
+        if close_manager_on_shutdown:
+            await asyncio.to_thread(manager.close)
+
+    app = FastAPI(title="g1reach", version="0.1.0", default_response_class=StrictJSONResponse, lifespan=lifespan,
                   description="Energy-aware reaching for the Unitree G1 left arm: admission, trials, telemetry.")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 

@@ -22,7 +22,7 @@ def serve(config_file=None, **overrides) -> int:
     manager = TrialManager(settings)
     rerun_url = getattr(manager.telemetry, "rerun_url", None)
     manager.start()
-    app = create_app(manager)
+    app = create_app(manager, close_manager_on_shutdown=True)
     base = f"http://{settings.host}:{settings.port}"
     print(f"g1reach: backend {settings.backend}, policy {manager.actor.name if manager.actor else 'NONE'}, "
           f"runs in {settings.runs_dir}")
@@ -34,5 +34,5 @@ def serve(config_file=None, **overrides) -> int:
     try:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     finally:
-        manager.close()
+        manager.close()  # already closed by the app's shutdown, unless uvicorn failed to start
     return 0

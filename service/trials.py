@@ -12,6 +12,7 @@ import hashlib
 import multiprocessing
 import json
 import math
+import os
 import queue
 import threading
 import time
@@ -227,6 +228,7 @@ class TrialManager:
         self._state: JointState | None = None
         self._state_wall_s = float("nan")
         self._stop = threading.Event()
+        self._closed = False
         self._worker: threading.Thread | None = None
         self.counters = {"trials_started": 0, "ticks": 0, "idle_ticks": 0, "admission_rejections": 0}
         self.rejections_by_error: dict[str, int] = {}
@@ -242,7 +244,8 @@ class TrialManager:
     def _new_admission_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
-            initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s))
+            initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s,
+                      os.getpid()))
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -262,6 +265,12 @@ class TrialManager:
         self._worker.start()
 
     def close(self) -> None:
+        """Stop the worker (a running trial is cancelled and safe-stopped), ramp a blend
+        backend's arm out, finish telemetry and archives, stop the admission worker
+        process, close the store and the backend. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
         self._stop.set()
         if self.running is not None:
             self.running.cancel.set()
@@ -522,9 +531,13 @@ class TrialManager:
                         self._idle_wait(next_idle)
                     else:
                         next_idle = time.monotonic()
-                    self._engage()
-                    self._idle_tick()
-                    self._disengage()
+                    try:
+                        self._engage()
+                        self._idle_tick()
+                        self._disengage()
+                    except Exception as exc:  # a bug must not end the worker silently: latch it
+                        self.worker_error = repr(exc)
+                        self.latch.latch("internal_error", {"message": repr(exc), "while": "idle"})
                 continue
             if job.cancel.is_set():  # cancelled while queued: already recorded as aborted
                 with self._jobs_lock:

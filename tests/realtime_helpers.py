@@ -11,6 +11,7 @@ bound on every other attempt. The witness does not look at what the test measure
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -67,3 +68,18 @@ class PauseWitness:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: Scheduling priority of the real-time processes in the tests [nice], as deployed
+#: (``deploy/g1reach.service``: ``Nice=-5``): the emulator and the service compete with
+#: the test process (and anything else on this 2-core machine) for the CPUs.
+DEPLOY_NICE = -5
+
+
+def raise_priority() -> None:
+    """``preexec_fn`` of the emulator and service processes: the deployed priority, when
+    this user may raise it (root or CAP_SYS_NICE), else unchanged."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, DEPLOY_NICE)
+    except (PermissionError, OSError):
+        pass

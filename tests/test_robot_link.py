@@ -27,7 +27,7 @@ from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
 from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
 from sim_backend.robot_emulator import EmulatorConfig, RobotEmulator  # noqa: E402
 from sim_backend.types import JointCommand, JointState  # noqa: E402
-from tests.realtime_helpers import PauseWitness  # noqa: E402
+from tests.realtime_helpers import PauseWitness, raise_priority  # noqa: E402
 
 #: Start pose of the emulated arm [rad]: elbow bent, inside every joint range.
 Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
@@ -89,7 +89,7 @@ class EmulatorProcess:
 
         self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint,
                                       "--q0", *[str(x) for x in q0_rad]],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=raise_priority)
 
     def stop(self) -> None:
         self.proc.kill()  # like a crashed robot PC process: no goodbye
@@ -125,7 +125,10 @@ def emulator(endpoint):
 
 @pytest.fixture()
 def backend(endpoint, emulator):
-    b = rb.ZenohRobotBackend(rb.RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2))
+    # outage_s above this VM's pauses too (see PATH_TEST_MAX_AGE_S): a pause must not
+    # drop the arm_sdk weight in the tests of the command/state path
+    b = rb.ZenohRobotBackend(rb.RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2,
+                                                outage_s=PATH_TEST_MAX_AGE_S))
     yield b
     b.close()
 
@@ -134,6 +137,11 @@ def _loop(backend, arm, max_ticks=300, max_age_s=STALE_STATE_MAX_AGE_S):
     return ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, max_age_s=max_age_s), FaultLatch(),
                        build_power_model(arm), LoopConfig(gravity_feedforward=True, max_ticks=max_ticks),
                        RealTimeClock())
+
+
+def _ms(pauses):
+    """Durations of witnessed pauses [ms], for the log."""
+    return [round((b - a) * 1e3, 1) for a, b in pauses]
 
 
 def _wait_steady_stream(backend, timeout_s=20.0):
@@ -222,6 +230,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
             stopped_at = []
             emu = emulators[-1]
+            late_before = backend.stats()["late"]
             timer = threading.Timer(KILL_AFTER_S, lambda: (stopped_at.append(time.monotonic()), emu.stop()))
             out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target,
                                  on_start=timer.start)
@@ -230,15 +239,26 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             assert loop.latch.active and loop.latch.reason == "stale_state"
             latched_at_s, last_sample_s = loop.latch.fault.latched_at_s, backend.last_sample_monotonic_s
             trip_latency_s = latched_at_s - last_sample_s
-            # a pause shorter than this cannot push a correct trip past the bound
-            pauses = witness.paused_between(last_sample_s, latched_at_s, min_s=TRIP_JITTER_S - 0.001)
-            print(f"attempt {_attempt}: trip {(latched_at_s - stopped_at[0]) * 1e3:.1f} ms after the stop, "
-                  f"{trip_latency_s * 1e3:.1f} ms after the last sample; pauses in between "
-                  f"{[round((b - a) * 1e3, 1) for a, b in pauses]} ms")
-            if latched_at_s > stopped_at[0] and not pauses:
-                break
-            # A pause of this VM (a trip before the stop, or one between the last sample
-            # and the trip, which may have delayed it): restart the emulator and repeat.
+            if latched_at_s <= stopped_at[0]:
+                # A trip before the kill is only right when the stream really went quiet
+                # for 30 ms: the backend saw such a gap on arrival, or this process was
+                # paused for most of the limit just before the trip.
+                stream_gap = backend.stats()["late"] > late_before
+                paused = witness.paused_between(latched_at_s - STALE_STATE_MAX_AGE_S - 0.005, latched_at_s,
+                                                min_s=0.02)
+                print(f"attempt {_attempt}: trip {(stopped_at[0] - latched_at_s) * 1e3:.1f} ms before the kill; "
+                      f"gap > 30 ms in the stream: {stream_gap}; pauses {_ms(paused)} ms")
+                assert stream_gap or paused, "stale-state trip without a 30 ms gap in the stream: a false trip"
+            else:
+                # a pause in the 30 ms after the last sample may have delayed a correct trip;
+                # one shorter than this cannot push it past the bound
+                pauses = witness.paused_between(last_sample_s, last_sample_s + STALE_STATE_MAX_AGE_S + TRIP_JITTER_S,
+                                                min_s=TRIP_JITTER_S - 0.001)
+                print(f"attempt {_attempt}: trip {(latched_at_s - stopped_at[0]) * 1e3:.1f} ms after the kill, "
+                      f"{trip_latency_s * 1e3:.1f} ms after the last sample; pauses {_ms(pauses)} ms")
+                if not pauses:
+                    break
+            # A pause of this VM spoiled the attempt: restart the emulator and repeat.
             loop.latch.reset()
             emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
         else:

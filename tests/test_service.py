@@ -254,6 +254,11 @@ def test_non_finite_results_are_stored_as_strict_json_and_served(tmp_path):
             assert got.json()["result"]["final_position_error_m"] is None
         assert c.get(f"/trials/{r.id}").json()["result"]["peak"] == [1.0, None]
         assert c.get("/trials").status_code == 200
+        # not through the store: a latched fault's values straight from the safety pipeline
+        m.latch.latch("stale_state", {"age_s": float("inf"), "limit_s": 0.03})
+        st = c.get("/state")
+        assert st.status_code == 200, st.text
+        assert st.json()["fault_details"] == {"age_s": None, "limit_s": 0.03}
     finally:
         m.close()
 
@@ -504,6 +509,7 @@ def test_a_silent_stream_trips_the_idle_hold_30_ms_after_its_last_sample(tmp_pat
                 last_sample_s = be.silence()
                 assert _until(lambda: m.latch.active, 2.0)
                 fault = m.latch.fault
+                time.sleep(0.02)  # the safe stop follows the latch
                 n_commands = be.commands_after_silence  # the holds until the trip, the safe stop
                 time.sleep(0.1)
                 assert n_commands >= 1 and be.commands_after_silence == n_commands  # latched: no command

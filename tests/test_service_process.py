@@ -66,6 +66,7 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
         while httpx.get(f"{url}/trials/{tid}").json()["status"] != "running" and time.monotonic() < t_end:
             time.sleep(0.02)
         t_running = time.monotonic()
+        children = _children(proc.pid)
         time.sleep(3.0)
         proc.send_signal(signal.SIGKILL)
         elapsed_s = time.monotonic() - t_running
@@ -73,6 +74,10 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+    t_end = time.monotonic() + 5
+    while any(_alive(c) for c in children) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert children and not any(_alive(c) for c in children), "the admission worker outlived a killed service"
     archive = tmp_path / "runs" / "archives" / f"{tid}.mcap"
     assert archive.is_file()
     report = recover_archive(archive, tmp_path / "recovered.mcap")
@@ -90,3 +95,66 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
             proc2.wait(timeout=15)
         except subprocess.TimeoutExpired:
             proc2.kill()
+
+
+def _children(pid: int) -> list[int]:
+    """Pids of the direct children of ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # exited meanwhile
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}/stat").is_file() and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_sigterm_mid_trial_shuts_down_gracefully(tmp_path):
+    # systemctl stop: the running trial is cancelled and recorded, its archive finished,
+    # and the admission worker process stopped (uvicorn re-raises SIGTERM after its own
+    # shutdown, so this must happen in the app's shutdown, not after uvicorn.run).
+    from service.store import TrialStore
+
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _start(tmp_path, port)
+    try:
+        _wait_ready(url, proc)
+        children = _children(proc.pid)
+        assert children, "the admission worker process"
+        arm = load_arm_model()
+        p, R = arm.fk(np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0]))
+        body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "timeout_s": 8.0,
+                "orientation_tolerance_rad": 1e-4, "position_tolerance_m": 1e-4}  # runs to its timeout
+        tid = httpx.post(f"{url}/reach", json=body, timeout=30).json()["trial_id"]
+        t_end = time.monotonic() + 10
+        while httpx.get(f"{url}/trials/{tid}").json()["status"] != "running" and time.monotonic() < t_end:
+            time.sleep(0.02)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    t_end = time.monotonic() + 5
+    while any(_alive(c) for c in children) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert not any(_alive(c) for c in children), "child processes outlived the service"
+    store = TrialStore(tmp_path / "runs" / "trials.sqlite")
+    try:
+        rec = store.get(tid)
+    finally:
+        store.close()
+    assert rec.status == "aborted" and rec.reason == "cancelled", (rec.status, rec.reason)
+    assert rec.result["ticks"] > 10
+    report = recover_archive(tmp_path / "runs" / "archives" / f"{tid}.mcap", tmp_path / "copy.mcap")
+    assert report.complete and report.messages > 0  # finished (summary and footer), not cut off

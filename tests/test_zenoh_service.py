@@ -11,10 +11,12 @@ The tests share one pair of processes (module fixture) and run in file order; th
 one kills the emulator. This machine (a 2-core VM) pauses processes for real: a bare
 1 ms sleep loop on an otherwise idle machine sees a gap > 30 ms every ~2 s (max ~52 ms;
 ``benchmarks/bench_host_jitter.py``), which trips the (correct) 30 ms stale-state
-watchdog of the service. The helpers reset such a fault before each attempt, and a trial
-that tripped before the kill, or whose trip was delayed past the bound, is repeated, at
-most :data:`STALL_RETRIES` attempts (see the comments at each retry); the emulator is
-killed soon after the trial starts to keep each attempt's exposure short.
+watchdog of the service. Such a trip, while idle or in a trial before the kill, is
+accepted only when the robot link's own count of 30 ms gaps in the state stream
+(``late``, counted on arrival, independent of the watchdog) explains it, and the attempt
+is then repeated; a trip after the kill is measured unless a pause witnessed by
+:class:`tests.realtime_helpers.PauseWitness` overlaps it. At most :data:`STALL_RETRIES`
+attempts; the emulator is killed soon after the trial starts to keep exposure short.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from arm.kinematics import matrix_to_quat_wxyz
 from robot_link import hg_codec as hg  # zenoh is a core dependency: no skip when it is missing
 from robot_link import transport as tr
 from safety.guards import STALE_STATE_MAX_AGE_S
-from tests.realtime_helpers import PauseWitness
+from tests.realtime_helpers import PauseWitness, raise_priority
 
 REPO = Path(__file__).resolve().parents[1]
 ARM = load_arm_model()
@@ -95,7 +97,8 @@ class EmulatorProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint, "--q0", *map(str, Q0_RAD),
              "--print-every", str(PRINT_EVERY_S)],
-            cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+            cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+            preexec_fn=raise_priority)
         self._cond = threading.Condition()
         self.lines: list[str] = []
         self.stats: dict | None = None  # latest counters printed
@@ -148,6 +151,7 @@ class Stack:
         self.endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
         self.port = _free_tcp_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        self.seen = {"late": 0.0, "outages": 0.0}  # robot link counters when last explained
         self.emulators = [EmulatorProcess(self.endpoint, cwd)]
         self.emulator.wait_stats(lambda s: s["steps"] > 0, START_TIMEOUT_S)  # session open, stepping
         env = {**_env(), "G1REACH_RERUN": "false", "G1REACH_ZENOH_CONNECT": json.dumps([self.endpoint])}
@@ -155,7 +159,7 @@ class Stack:
         self._log = self.log_path.open("wb")  # a file, not a pipe: uvicorn logs every request
         self.service = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--backend", "zenoh", "--port", str(self.port)],
-            cwd=cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+            cwd=cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=raise_priority)
 
     @property
     def emulator(self) -> EmulatorProcess:
@@ -195,15 +199,49 @@ class Stack:
                            f"{self.log_tail()}")
 
     def ensure_ready(self, timeout_s: float = 15.0) -> None:
-        """Ready; a fault latched meanwhile (a real 30 ms stale trip when this shared
-        machine stalled a process) is reset first."""
+        """Ready; a stale-state fault latched meanwhile (a real 30 ms trip when this VM
+        paused a process) is reset first, after checking that the stream really had such
+        a gap (:meth:`expect_stream_gap`); any other fault fails the test."""
         r = self.ready()
         if r is not None and r.status_code == 200:
+            self._note_counters()
             return
-        if self.get("/state").json()["fault"] is not None:
-            self.wait_state_fresh(timeout_s)  # a reset on a stale link would trip again at once
-            self.reset()
+        state = self.get("/state").json()
+        if state["fault"] is not None:
+            if state["fault"] == "backend_error" and "ramp_in" in str(state["fault_details"]):
+                # a pause > outage_s (0.1 s) dropped the arm_sdk weight between the worker's
+                # ramp-in and its hold command: only right after a counted outage
+                self.reset_after_gap("a fault latched while idle", "outages", timeout_s)
+            else:
+                assert state["fault"] == "stale_state", f"unexpected fault: {state}"
+                self.reset_after_gap("a fault latched while idle", "late", timeout_s)
         self.wait_ready(timeout_s)
+        self._note_counters()
+
+    def reset_after_gap(self, what: str, counter: str = "late", timeout_s: float = 15.0) -> None:
+        """Check that a counted gap of the stream explains the latched fault
+        (:meth:`expect_stream_gap`), then reset it once the state is fresh again."""
+        self.expect_stream_gap(what, counter)
+        self.wait_state_fresh(timeout_s)  # a reset on a stale link would trip again at once
+        self.reset()
+        self.wait_ready(timeout_s)
+        self._note_counters()
+
+    def _note_counters(self) -> None:
+        m = self.metrics()
+        self.seen = {k: m[k] for k in ("late", "outages")}
+
+    def expect_stream_gap(self, what: str, counter: str = "late", timeout_s: float = 5.0) -> None:
+        """A stale-state trip is only right when the state stream went quiet for 30 ms:
+        the robot link counts each such gap on arrival (``late``; ``outages`` for gaps
+        over 0.1 s), independently of the watchdog, so a trip that no counted gap
+        explains is a false trip and fails the test."""
+        t_end = time.monotonic() + timeout_s  # the gap is counted when the next sample arrives
+        while (n := self.metrics()[counter]) <= self.seen[counter] and time.monotonic() < t_end:
+            time.sleep(0.05)
+        print(f"{what}: {counter} of the robot link {self.seen[counter]:.0f} -> {n:.0f}")
+        assert n > self.seen[counter], f"{what}: a trip without a gap in the state stream ({counter}): a false trip"
+        self._note_counters()
 
     def wait_state_fresh(self, timeout_s: float) -> None:
         """Until ``/ready`` reports a fresh state (also while a fault is latched)."""
@@ -246,6 +284,20 @@ def _tripped_while_idle(r: httpx.Response) -> bool:
     return r.status_code == 409 and r.json().get("fault") == "stale_state"
 
 
+def _pause_outcome(rec: dict) -> str | None:
+    """The robot link's counter that must explain an outcome this VM's pauses can cause:
+    ``late`` for a stale-state trip (in the trial, or latched while it was queued),
+    ``outages`` for an abort because a gap > outage_s (0.1 s) dropped the arm_sdk weight
+    (the link then refuses commands until the next ramp-in); None for any other outcome."""
+    events = (rec.get("result") or {}).get("safety_events") or [{}]
+    if rec["reason"] in ("stale_state", "fault_latched:stale_state"):
+        return "late"
+    if rec["reason"] == "fault_latched:backend_error" or (
+            rec["reason"] == "backend_error" and "ramp_in" in str(events[0].get("message", ""))):
+        return "outages"
+    return None
+
+
 def _reach_body(q_rad: np.ndarray, **extra) -> dict:
     q = np.clip(q_rad, ARM.q_min_rad + 0.1, ARM.q_max_rad - 0.1)
     p, R = ARM.fk(q)
@@ -272,16 +324,17 @@ def test_reachable_reach_succeeds_with_energy_and_archive(stack):
         r = stack.post("/reach?wait=true", json=_reach_body(q + REACH_OFFSET_RAD), timeout=60.0)
         if _tripped_while_idle(r):
             print(f"attempt {attempt}: stale-state trip while idle")
-            continue
+            continue  # ensure_ready checks the stream's gap, resets and the trial is repeated
         assert r.status_code == 200, r.text
         rec = r.json()
         print(f"attempt {attempt}: {rec['status']}/{rec['reason']}")
-        if not (rec["reason"] == "stale_state" or str(rec["reason"]).startswith("fault_latched")):
+        counter = _pause_outcome(rec)
+        if counter is None:
             break
-        # A stall of a process on this shared machine (30..120 ms) tripped the 30 ms
-        # watchdog for real, in the trial or in the idle hold just before it (the trial is
-        # then refused as "fault_latched:<reason>"): ensure_ready resets the fault and the
-        # trial is repeated.
+        # A pause of this VM tripped the 30 ms watchdog for real, in the trial or in the
+        # idle hold just before it (the trial is then refused as "fault_latched:..."):
+        # a trip the stream's own gaps do not explain fails here; else reset and repeat.
+        stack.reset_after_gap(f"attempt {attempt}", counter)
     else:
         pytest.fail(f"stale-state trips in all {STALL_RETRIES} attempts")
     assert rec["status"] == "succeeded", (rec["reason"], rec["result"])
@@ -348,7 +401,7 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
             r = stack.post("/reach", json=body)
             if _tripped_while_idle(r):
                 print(f"attempt {attempt}: stale-state trip while idle")
-                continue
+                continue  # ensure_ready checks the stream's gap, resets and repeats
             assert r.status_code == 202, r.text
             tid = r.json()["trial_id"]
             rec = stack.wait_trial(tid, lambda t: t["status"] != "queued", 10.0)
@@ -367,13 +420,21 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
                 if killed else []
             print(f"attempt {attempt}: {rec['status']}/{rec['reason']}, trip age {trip_age_s * 1e3:.1f} ms, "
                   f"emulator killed: {killed}, pauses {[round((b - a) * 1e3, 1) for a, b in pauses]} ms")
-            if killed and rec["reason"] == "stale_state" and not pauses:
-                break
-            # A pause of this VM (a real trip before the kill, or one around the kill that
-            # may have delayed the trip): bring the emulator back, reset and measure again.
             if killed:
+                assert rec["reason"] == "stale_state", (rec["reason"], result)
+                if not pauses:
+                    break
+                # a pause around the kill may have delayed a correct trip: measure again
                 stack.restart_emulator()
-            stack.ensure_ready(30.0)
+                stack.wait_state_fresh(30.0)
+                stack.reset()
+                stack.wait_ready(15.0)
+                stack._note_counters()
+            else:
+                # stopped before the kill: only right if a counted gap of the stream explains it
+                counter = _pause_outcome(rec)
+                assert counter is not None, (rec["reason"], result)
+                stack.reset_after_gap(f"attempt {attempt}", counter)
         else:
             pytest.fail(f"starved in all {STALL_RETRIES} attempts: last trip age {trip_age_s * 1e3:.1f} ms")
 
