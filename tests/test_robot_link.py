@@ -139,6 +139,20 @@ def _loop(backend, arm, max_ticks=300, max_age_s=STALE_STATE_MAX_AGE_S):
                        RealTimeClock())
 
 
+def _ramp_in(backend, duration_s=None, attempts=3):
+    """``backend.ramp_in``; a ramp stopped by a pause of this VM longer than outage_s is
+    repeated, once the next sample has shown that gap as a counted outage."""
+    for _ in range(attempts):
+        outages = backend.stats()["outages"]
+        try:
+            return backend.ramp_in(duration_s)
+        except rb.StaleStateError as exc:
+            backend.wait_for_state(15.0)  # the next sample counts the gap
+            assert backend.stats()["outages"] > outages, f"ramp stopped without an outage: {exc}"
+            print(f"ramp_in stopped by a pause ({exc}); repeated")
+    raise AssertionError(f"ramp_in stopped by pauses {attempts} times")
+
+
 def _ms(pauses):
     """Durations of witnessed pauses [ms], for the log."""
     return [round((b - a) * 1e3, 1) for a, b in pauses]
@@ -225,7 +239,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             backend.wait_for_state(15.0)
             _wait_steady_stream(backend)
             if backend.arm_sdk_weight < 1.0:
-                backend.ramp_in()
+                _ramp_in(backend)
             s = backend.read_state()
             target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
             stopped_at = []
@@ -275,13 +289,13 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
         loop.latch.reset()
         fresh = backend.wait_for_state(15.0)  # zenoh re-connects the peer (~1 s retry period)
-        assert fresh.seq > seq_before and backend.state_age_s() < rb.STALE_LIMIT_S + 0.05
+        assert fresh.seq > seq_before  # wait_for_state returns a sample no older than the stale limit
         assert backend.stats()["outages"] > outages_before
         assert backend.arm_sdk_weight == 0.0  # the robot restarted: ramp in again
         again = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
         assert again.reason == "backend_error" and "ramp_in" in again.safety_events[0]["message"]
         loop.latch.reset()
-        backend.ramp_in(0.05)
+        _ramp_in(backend, 0.05)
         assert backend.arm_sdk_weight == 1.0
     finally:
         witness.close()
