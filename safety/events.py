@@ -108,17 +108,21 @@ class StaleStateTrip(SafetyTrip):
         limit_s: the watchdog's maximum age [s].
         seq: the sequence number seen last.
         stamp_s: backend stamp of that sample [s].
+        trigger: what ran the check that tripped: ``"tick"`` (a loop tick's state check)
+            or ``"deadline"`` (the loop woke at the moment the sample turned stale).
     """
 
     reason = "stale_state"
 
-    def __init__(self, age_s: float, limit_s: float, seq: int, stamp_s: float) -> None:
+    def __init__(self, age_s: float, limit_s: float, seq: int, stamp_s: float, trigger: str = "tick") -> None:
         self.age_s, self.limit_s, self.seq, self.stamp_s = float(age_s), float(limit_s), int(seq), float(stamp_s)
+        self.trigger = trigger
         super().__init__(f"{self.reason}: no new sample for {self.age_s * 1e3:.1f} ms "
                          f"(limit {self.limit_s * 1e3:.1f} ms, last seq {self.seq})")
 
     def details(self) -> dict:
-        return {"age_s": self.age_s, "limit_s": self.limit_s, "seq": self.seq, "stamp_s": self.stamp_s}
+        return {"age_s": self.age_s, "limit_s": self.limit_s, "seq": self.seq, "stamp_s": self.stamp_s,
+                "trigger": self.trigger}
 
 
 class NonFiniteTrip(SafetyTrip):

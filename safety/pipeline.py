@@ -127,10 +127,12 @@ class SafetyPipeline:
                 raise trip
 
     def check_freshness(self, now_s: float, seq: int, stamp_s: float, received_s: float = float("nan")) -> None:
-        """Only the stale-state check of :meth:`check_state` (between ticks, at the moment
-        the latest sample goes stale); raises :class:`StaleStateTrip`."""
+        """Only the stale-state check of :meth:`check_state`, run between ticks at the
+        moment the latest sample goes stale; raises :class:`StaleStateTrip` with
+        ``trigger = "deadline"``."""
         trip = self.stale.check(now_s, seq, stamp_s, received_s)
         if trip is not None:
+            trip.trigger = "deadline"
             raise trip
 
     def check_observation(self, observation: np.ndarray) -> None:

@@ -181,6 +181,7 @@ def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, c
     # another clock: received_s is ignored and the age counts from the tick that saw it
     assert out.safety_events[0]["age_s"] == pytest.approx(age_s, abs=1e-6)
     assert loop.latch.fault.latched_at_s == pytest.approx(latched_at_s, abs=1e-9)
+    assert out.safety_events[0]["trigger"] == ("deadline" if clock_cls is MonotonicSimulatedClock else "tick")
 
 
 class StreamBackend:
@@ -236,6 +237,9 @@ def test_a_silent_stream_trips_at_30_ms_after_its_last_sample(arm, target, silen
     # tripped at the sample's stale deadline, between ticks, not at the next 10 ms tick
     assert loop.latch.fault.latched_at_s == pytest.approx(last_sample_s + 0.030, abs=1e-9)
     assert out.safety_events[0]["age_s"] == pytest.approx(0.030, abs=1e-9)
+    deadline_s = last_sample_s + 0.030
+    on_a_tick = abs(round(deadline_s / 0.01) * 0.01 - deadline_s) < 1e-9  # then that tick checks it
+    assert out.safety_events[0]["trigger"] == ("tick" if on_a_tick else "deadline")
     assert be.reads_s[-1] == pytest.approx(last_sample_s + 0.030, abs=1e-9)  # the read that confirmed it
 
 

@@ -281,6 +281,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         # The loop wakes when the last sample turns 30 ms old (between ticks) and trips
         # there: at 30 ms plus the wake-up, not at the next 10 ms tick.
         assert STALE_STATE_MAX_AGE_S <= trip_latency_s <= STALE_STATE_MAX_AGE_S + TRIP_JITTER_S
+        assert out.safety_events[0]["trigger"] == "deadline"
         with pytest.raises(BackendError):
             loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
 

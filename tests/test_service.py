@@ -526,3 +526,4 @@ def test_a_silent_stream_trips_the_idle_hold_30_ms_after_its_last_sample(tmp_pat
     assert fault.reason == "stale_state"
     assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + trip_jitter_s
     assert fault.details["age_s"] == pytest.approx(trip_age_s, abs=1e-3)
+    assert fault.details["trigger"] == "deadline"

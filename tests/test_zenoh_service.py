@@ -53,12 +53,16 @@ REACH_OFFSET_RAD = np.array([-0.25, 0.15, 0.1, 0.2, 0.1, 0.1, 0.0])
 LONG_OFFSET_RAD = np.array([-0.4, 0.2, 0.1, 0.3, 0.1, 0.1, 0.0])
 #: Emulator counter print period [s].
 PRINT_EVERY_S = 0.2
-#: Trip age allowed beyond the 30 ms limit [s]: the loop wakes when the last sample turns
-#: 30 ms old and trips there; this covers the wake-up, the GIL and one state read (a trip
-#: at the next 10 ms tick would exceed it).
-TRIP_JITTER_S = 0.005
-#: Window after the kill in which a pause of the machine spoils the trip measurement [s].
-TRIP_WINDOW_S = STALE_STATE_MAX_AGE_S + TRIP_JITTER_S + 0.005
+#: Trip age allowed beyond the 30 ms limit in the service [s]. The trip must come from
+#: the watchdog's deadline wake-up (its event says ``trigger: deadline``); how close to
+#: 30 ms that wake-up comes is asserted in ``test_robot_link`` (the loop in the test's own
+#: process, whose pauses the witness sees: 30.1-30.4 ms measured) and on simulated clocks
+#: in ``test_loop``. Here the service is a third process that this VM or the CPU load can
+#: starve on its own (a trip at 65 ms seen with no pause in the test process), so the
+#: bound is one that only a pause explains (the service measured 30.1-30.4 ms otherwise).
+TRIP_SLACK_S = 0.040
+#: Window after the kill in which a witnessed pause that long spoils the measurement [s].
+TRIP_WINDOW_S = STALE_STATE_MAX_AGE_S + TRIP_SLACK_S
 #: Attempts of a trial before giving up (pauses, see the module docstring): about one
 #: attempt in three is spoiled here, so 0.33**10 ~ 2e-5 is the chance to fail [-].
 STALL_RETRIES = 10
@@ -416,7 +420,7 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
             events = result.get("safety_events") or [{}]
             trip_age_s = events[0].get("age_s", float("nan"))
             # the machine paused around the kill (this process sees the VM's pauses too)
-            pauses = witness.paused_between(t_kill - 0.005, t_kill + TRIP_WINDOW_S, min_s=TRIP_JITTER_S - 0.001) \
+            pauses = witness.paused_between(t_kill - 0.005, t_kill + TRIP_WINDOW_S, min_s=TRIP_SLACK_S - 0.005) \
                 if killed else []
             print(f"attempt {attempt}: {rec['status']}/{rec['reason']}, trip age {trip_age_s * 1e3:.1f} ms, "
                   f"emulator killed: {killed}, pauses {[round((b - a) * 1e3, 1) for a, b in pauses]} ms")
@@ -443,7 +447,8 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
     assert rec["status"] == "aborted" and rec["reason"] == "stale_state"
     # the age counts from the backend's receive time of the last sample: the loop wakes
     # when it turns 30 ms old and trips there (not at the next 10 ms tick)
-    assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + TRIP_JITTER_S
+    assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + TRIP_SLACK_S
+    assert events[0]["trigger"] == "deadline"  # the deadline wake-up, not a loop tick
     time.sleep(max(0.0, t_kill + 0.2 - time.monotonic()))  # older than /ready's 0.1 s freshness
     r = stack.ready()
     assert r.status_code == 503 and not r.json()["checks"]["no_fault"]
