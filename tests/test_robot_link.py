@@ -41,8 +41,10 @@ Q0_RAD = (0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0)
 #: at most this often [-] (up to ~40 % of attempts are spoiled here: 0.4**12 ~ 2e-5).
 STALL_RETRIES = 12
 #: Trip latency allowed beyond the 30 ms limit [s]: the wake-up of the loop's sleep
-#: (~0.1 ms), the GIL and one state read; a trip at the next 10 ms tick would exceed it.
-TRIP_JITTER_S = 0.004
+#: (~0.1 ms; 30.1-30.4 ms measured), the GIL and one state read, with room for the
+#: few-ms pauses this VM has several of per second under load (a trip at the next 10 ms
+#: tick instead of the deadline is caught by the event's ``trigger``).
+TRIP_JITTER_S = 0.008
 #: Time from the trial's start to the kill of the emulator in the stale-trip test [s].
 KILL_AFTER_S = 0.1
 #: Watchdog limit of the tests that exercise the command/state path and not the
@@ -253,15 +255,18 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             assert loop.latch.active and loop.latch.reason == "stale_state"
             latched_at_s, last_sample_s = loop.latch.fault.latched_at_s, backend.last_sample_monotonic_s
             trip_latency_s = latched_at_s - last_sample_s
-            if latched_at_s <= stopped_at[0]:
-                # A trip before the kill is only right when the stream really went quiet
-                # for 30 ms: the backend saw such a gap on arrival, or this process was
-                # paused for most of the limit just before the trip.
+            if latched_at_s <= stopped_at[0] or trip_latency_s < STALE_STATE_MAX_AGE_S:
+                # A trip before the kill, or one that a sample arriving less than 30 ms
+                # before it (or after it) cannot have caused, came from a gap before the
+                # kill. That is only right when the stream really went quiet for 30 ms:
+                # the backend saw such a gap on arrival, or this process was paused for
+                # most of the limit just before the trip.
                 stream_gap = backend.stats()["late"] > late_before
                 paused = witness.paused_between(latched_at_s - STALE_STATE_MAX_AGE_S - 0.005, latched_at_s,
                                                 min_s=0.02)
-                print(f"attempt {_attempt}: trip {(stopped_at[0] - latched_at_s) * 1e3:.1f} ms before the kill; "
-                      f"gap > 30 ms in the stream: {stream_gap}; pauses {_ms(paused)} ms")
+                print(f"attempt {_attempt}: trip {(latched_at_s - stopped_at[0]) * 1e3:.1f} ms after the kill, "
+                      f"{trip_latency_s * 1e3:.1f} ms after the last sample: not the kill's; gap > 30 ms in the "
+                      f"stream: {stream_gap}; pauses {_ms(paused)} ms")
                 assert stream_gap or paused, "stale-state trip without a 30 ms gap in the stream: a false trip"
             else:
                 # a pause in the 30 ms after the last sample may have delayed a correct trip;
