@@ -212,17 +212,21 @@ class ControlLoop:
         """Sleep until the tick's ``deadline_s``; when the latest sample goes stale before
         it (its receive time + the watchdog's limit), wake at that moment, read again and
         trip there if nothing newer came: a silent robot is caught at 30 ms after its last
-        state, not at the first tick after that. Only for states with a receive time on
-        this loop's clock (a robot link); raises :class:`StaleStateTrip` or
-        :class:`BackendError`."""
+        state, not at the first tick after that. A wake-up that came late, past the
+        sample's stale moment, checks it at once too. Only for states with a receive time
+        on this loop's clock (a robot link); raises :class:`StaleStateTrip` (``trigger``
+        ``"deadline"``) or :class:`BackendError`."""
         while state is not None:
             stale_at_s = self.safety.stale.deadline_s(self.received_s(state))
-            if not stale_at_s < deadline_s:
+            if not stale_at_s <= deadline_s:
                 break
             self.clock.sleep_until(stale_at_s)
             state = self.backend.read_state()
             self.safety.check_freshness(self.clock.now(), state.seq, state.stamp_s, self.received_s(state))
         self.clock.sleep_until(deadline_s)
+        if state is not None and self.safety.stale.deadline_s(self.received_s(state)) <= self.clock.now():
+            state = self.backend.read_state()  # overslept past the stale moment: check it now
+            self.safety.check_freshness(self.clock.now(), state.seq, state.stamp_s, self.received_s(state))
 
     def _tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
         return self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)

@@ -237,9 +237,7 @@ def test_a_silent_stream_trips_at_30_ms_after_its_last_sample(arm, target, silen
     # tripped at the sample's stale deadline, between ticks, not at the next 10 ms tick
     assert loop.latch.fault.latched_at_s == pytest.approx(last_sample_s + 0.030, abs=1e-9)
     assert out.safety_events[0]["age_s"] == pytest.approx(0.030, abs=1e-9)
-    deadline_s = last_sample_s + 0.030
-    on_a_tick = abs(round(deadline_s / 0.01) * 0.01 - deadline_s) < 1e-9  # then that tick checks it
-    assert out.safety_events[0]["trigger"] == ("tick" if on_a_tick else "deadline")
+    assert out.safety_events[0]["trigger"] == "deadline"  # also when the moment falls on a tick (0.1 s)
     assert be.reads_s[-1] == pytest.approx(last_sample_s + 0.030, abs=1e-9)  # the read that confirmed it
 
 
@@ -318,3 +316,30 @@ def test_torque_clamp_holds_in_the_loop_on_mujoco(arm, target):
     assert out.clamp_fraction > 0
     tau = out.trace["tau"]
     assert np.all(np.abs(tau) <= arm.torque_limit_nm + 1e-9)
+
+
+class LateMonotonicClock(MonotonicSimulatedClock):
+    """Every sleep ends ``late_s`` after its deadline (a loaded machine)."""
+
+    def __init__(self, late_s: float) -> None:
+        super().__init__()
+        self.late_s = late_s
+
+    def sleep_until(self, t_s):
+        self.t_s = max(self.t_s, t_s + self.late_s)
+
+
+def test_a_late_wake_past_the_stale_moment_checks_it_at_once(arm, target):
+    # last sample 0.102 s, stale at 0.132 s; the tick at 0.13 s wakes 3 ms late (0.133 s),
+    # past that moment: the wait checks the sample there (the watchdog's deadline check,
+    # late by the machine, not by a tick)
+    q0, tgt = target
+    clock = LateMonotonicClock(0.003)
+    be = StreamBackend(clock, 0.002, silent_from_s=0.1034)
+    be.reset(q0)
+    loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
+                       clock)
+    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    assert out.reason == "stale_state" and out.ticks == 13
+    assert out.safety_events[0]["trigger"] == "deadline"
+    assert out.safety_events[0]["age_s"] == pytest.approx(0.031, abs=1e-9)

@@ -312,7 +312,8 @@ def _reach_body(q_rad: np.ndarray, **extra) -> dict:
 def stack(tmp_path_factory):
     s = Stack(tmp_path_factory.mktemp("zenoh_service"))
     try:
-        s.wait_ready(START_TIMEOUT_S)
+        s.wait_state_fresh(START_TIMEOUT_S)  # up and streaming (imports, model, admission worker)
+        s.ensure_ready(START_TIMEOUT_S)  # a first ramp-in stopped by a pause is explained, then reset
         yield s
     finally:
         s.close()
