@@ -46,6 +46,19 @@ def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> No
     raise TimeoutError("service did not become ready")
 
 
+def _start_long_trial(url: str) -> str:
+    """POST a reach that runs to its 8 s timeout (tiny tolerances); returns its id once running."""
+    arm = load_arm_model()
+    p, R = arm.fk(np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0]))
+    body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "timeout_s": 8.0,
+            "orientation_tolerance_rad": 1e-4, "position_tolerance_m": 1e-4}
+    tid = httpx.post(f"{url}/reach", json=body, timeout=30).json()["trial_id"]
+    t_end = time.monotonic() + 10
+    while httpx.get(f"{url}/trials/{tid}").json()["status"] != "running" and time.monotonic() < t_end:
+        time.sleep(0.02)
+    return tid
+
+
 def test_example_config_loads():
     s = load_settings(REPO / "deploy" / "g1reach.example.toml")
     assert s.backend == "zenoh" and s.kp_nm_per_rad == 50.0 and s.token is None
@@ -57,14 +70,7 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
     proc = _start(tmp_path, port)
     try:
         _wait_ready(url, proc)
-        arm = load_arm_model()
-        p, R = arm.fk(np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0]))
-        body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "timeout_s": 8.0,
-                "orientation_tolerance_rad": 1e-4, "position_tolerance_m": 1e-4}  # runs to its timeout
-        tid = httpx.post(f"{url}/reach", json=body, timeout=30).json()["trial_id"]
-        t_end = time.monotonic() + 10
-        while httpx.get(f"{url}/trials/{tid}").json()["status"] != "running" and time.monotonic() < t_end:
-            time.sleep(0.02)
+        tid = _start_long_trial(url)
         t_running = time.monotonic()
         children = _children(proc.pid)
         time.sleep(3.0)
@@ -131,14 +137,7 @@ def test_sigterm_mid_trial_shuts_down_gracefully(tmp_path):
         _wait_ready(url, proc)
         children = _children(proc.pid)
         assert children, "the admission worker process"
-        arm = load_arm_model()
-        p, R = arm.fk(np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0]))
-        body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "timeout_s": 8.0,
-                "orientation_tolerance_rad": 1e-4, "position_tolerance_m": 1e-4}  # runs to its timeout
-        tid = httpx.post(f"{url}/reach", json=body, timeout=30).json()["trial_id"]
-        t_end = time.monotonic() + 10
-        while httpx.get(f"{url}/trials/{tid}").json()["status"] != "running" and time.monotonic() < t_end:
-            time.sleep(0.02)
+        tid = _start_long_trial(url)
         time.sleep(0.5)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
