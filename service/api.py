@@ -35,7 +35,6 @@ class StrictJSONResponse(JSONResponse):
         return dumps_json(content).encode()
 
 
-
 class ReachBody(BaseModel):
     """A target end-effector pose."""
 
@@ -121,8 +120,8 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
         errors = [{"loc": list(e.get("loc", [])), "msg": str(e.get("msg")), "type": e.get("type")} for e in exc.errors()]
-        return StrictJSONResponse({"error": "malformed", "message": "request does not match the schema", "details": errors},
-                            status_code=422)
+        return StrictJSONResponse({"error": "malformed", "message": "request does not match the schema",
+                                   "details": errors}, status_code=422)
 
     # ---------------------------------------------------------------- reach
     reach = APIRouter(tags=["reach"])

@@ -18,7 +18,6 @@ from pathlib import Path
 from service.archive import dumps_json
 
 
-
 def _loads(text: str):
     """JSON of a stored column; a non-finite float (``NaN``/``Infinity``, written by
     versions before strict JSON) reads as None, so every record renders as strict JSON."""

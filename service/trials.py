@@ -527,11 +527,11 @@ class TrialManager:
             except queue.Empty:
                 if self.settings.realtime:
                     next_idle += self.base_config.dt_s
-                    if next_idle > time.monotonic():
-                        self._idle_wait(next_idle)
-                    else:
-                        next_idle = time.monotonic()
                     try:
+                        if next_idle > time.monotonic():
+                            self._idle_wait(next_idle)
+                        else:
+                            next_idle = time.monotonic()
                         self._engage()
                         self._idle_tick()
                         self._disengage()
