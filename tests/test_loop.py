@@ -127,7 +127,20 @@ def test_stale_backend_trips_within_30_ms_of_loop_time(arm, target):
     assert out.safety_events[0]["age_s"] == pytest.approx(0.030, abs=1e-6)
 
 
-class ReceivedStampBackend:
+class _OverKinematic:
+    """Commands, reset and close go to the wrapped kinematic backend ``self.inner``."""
+
+    def write_command(self, cmd):
+        self.inner.write_command(cmd)
+
+    def reset(self, q):
+        self.inner.reset(q)
+
+    def close(self):
+        self.inner.close()
+
+
+class ReceivedStampBackend(_OverKinematic):
     """A kinematic backend whose samples carry ``received_s`` = the loop clock at which the
     sample was produced, and that stops producing samples from read ``at`` on."""
 
@@ -147,15 +160,6 @@ class ReceivedStampBackend:
                 self.frozen = s
             return s
         return self.frozen
-
-    def write_command(self, cmd):
-        self.inner.write_command(cmd)
-
-    def reset(self, q):
-        self.inner.reset(q)
-
-    def close(self):
-        self.inner.close()
 
 
 class MonotonicSimulatedClock(SimulatedClock):
@@ -184,7 +188,7 @@ def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, c
     assert out.safety_events[0]["trigger"] == ("deadline" if clock_cls is MonotonicSimulatedClock else "tick")
 
 
-class StreamBackend:
+class StreamBackend(_OverKinematic):
     """A kinematic backend behind a state stream with period ``period_s`` on the loop's
     (monotonic, simulated) clock: each read returns the latest sample, whose
     ``received_s`` is the stream time at or before now; no sample after ``silent_from_s``."""
@@ -200,15 +204,6 @@ class StreamBackend:
         n = int(np.floor(min(now, self.silent_from_s) / self.period_s + 1e-9))
         s = self.inner.read_state()
         return JointState(s.q_rad, s.dq_rad_s, s.tau_nm, n * self.period_s, n, received_s=n * self.period_s)
-
-    def write_command(self, cmd):
-        self.inner.write_command(cmd)
-
-    def reset(self, q):
-        self.inner.reset(q)
-
-    def close(self):
-        self.inner.close()
 
 
 @pytest.mark.parametrize("period_s", [0.002, 0.025, 0.029])

@@ -80,10 +80,7 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    t_end = time.monotonic() + 5
-    while any(_alive(c) for c in children) and time.monotonic() < t_end:
-        time.sleep(0.05)
-    assert children and not any(_alive(c) for c in children), "the admission worker outlived a killed service"
+    assert children and not _still_alive(children), "the admission worker outlived a killed service"
     archive = tmp_path / "runs" / "archives" / f"{tid}.mcap"
     assert archive.is_file()
     report = recover_archive(archive, tmp_path / "recovered.mcap")
@@ -124,6 +121,14 @@ def _alive(pid: int) -> bool:
     return Path(f"/proc/{pid}/stat").is_file() and Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
 
 
+def _still_alive(pids: list[int], timeout_s: float = 5.0) -> list[int]:
+    """The processes of ``pids`` still alive after waiting up to ``timeout_s`` for them."""
+    t_end = time.monotonic() + timeout_s
+    while (alive := [p for p in pids if _alive(p)]) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    return alive
+
+
 def test_sigterm_mid_trial_shuts_down_gracefully(tmp_path):
     # systemctl stop: the running trial is cancelled and recorded, its archive finished,
     # and the admission worker process stopped (uvicorn re-raises SIGTERM after its own
@@ -144,10 +149,7 @@ def test_sigterm_mid_trial_shuts_down_gracefully(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    t_end = time.monotonic() + 5
-    while any(_alive(c) for c in children) and time.monotonic() < t_end:
-        time.sleep(0.05)
-    assert not any(_alive(c) for c in children), "child processes outlived the service"
+    assert not _still_alive(children), "child processes outlived the service"
     store = TrialStore(tmp_path / "runs" / "trials.sqlite")
     try:
         rec = store.get(tid)
