@@ -96,9 +96,11 @@ class PolicyController:
     def act(self, tick: TickInput) -> ControlOutput:
         t = self.target
         q_ik = None if t.q_ik_rad is None else t.q_ik_rad[None]
+        # past the trained horizon (settling after the first entry) the remaining time stays 0
+        k = min(tick.step_index, self.actor.obs_spec.horizon_steps)
         obs = build_observation(self.actor.obs_spec, tick.q_rad[None], tick.dq_rad_s[None], tick.p_ee_m[None],
                                 tick.R_ee[None], t.p_target_m[None], t.R_target[None],
-                                np.array([tick.step_index]), q_ik, tick.e_o_rad[None])[0]
+                                np.array([k]), q_ik, tick.e_o_rad[None])[0]
         a = self.actor.act(obs)
         spec = self.actor.act_spec
         if spec.mode == "attractor_gain":

@@ -1,5 +1,13 @@
 """The 100 Hz control loop: wait, read, observe, act, safety, write, account energy, telemetry.
 
+A reach *arrives and stays*: after the first entry into the success tolerance (the
+paper's metric, recorded as ``first_entry``) the controller goes on until the arm has
+settled (``policy_runtime.settle``: EE within 5 mm / 1.5 deg at rest) or the settle
+timeout, with bounded integral action removing the steady-state error an unknown payload
+or model error leaves. Between trials and after a reach the arm holds a *captured* pose
+(the reference it settled on, or the pose at a safe stop), never the measured pose of
+the same tick. ``SettleConfig(enabled=False)`` is the paper's stop at first entry.
+
 One loop for every backend; it never branches on which one it drives. The safety
 pipeline runs on every tick: a trip performs a safe stop (hold position with damping),
 ends the trial with the trip's reason and latches a fault that only an explicit reset
@@ -20,6 +28,7 @@ from arm import ArmModel
 from arm.kinematics import matrix_to_quat_wxyz, orientation_error
 from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget, TickInput
+from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig, SettleDetector
 from power import PowerModel
 from safety.clamp import safe_stop_command
 from safety.events import SafetyTrip
@@ -76,16 +85,29 @@ class LoopConfig:
     kp_nm_per_rad, kd_nm_s_per_rad: driver gains [N m/rad], [N m s/rad] (paper: 50, 1.5).
     gravity_feedforward: add the model's gravity torque as tau_ff (the paper does not).
     max_ticks: trial timeout [ticks] (paper: T = 300).
-    success_position_m, success_orientation_rad: success tolerances (eq:r_success).
+    success_position_m, success_orientation_rad: success tolerances (eq:r_success); the
+        first entry into them is the paper's success.
+    settle: settling after the first entry (``SettleConfig(enabled=False)``: the paper's
+        stop at first entry).
+    integral: integral action on the joint error to the reference (gain 0: off).
     """
 
     dt_s: float = 0.01
     kp_nm_per_rad: float = DEPLOY_KP_NM_PER_RAD
     kd_nm_s_per_rad: float = DEPLOY_KD_NM_S_PER_RAD
-    gravity_feedforward: bool = False
+    gravity_feedforward: bool = True
     max_ticks: int = 300
     success_position_m: float = 0.04
     success_orientation_rad: float = 0.15
+    settle: SettleConfig = SettleConfig()
+    integral: IntegralConfig = IntegralConfig()
+
+    @classmethod
+    def paper(cls, **overrides) -> "LoopConfig":
+        """The paper's loop (sec:mujoco_validation): no gravity feed-forward, no integral
+        action, the trial ends at the first entry into the success tolerance."""
+        return cls(**{"gravity_feedforward": False, "settle": SettleConfig(enabled=False),
+                      "integral": IntegralConfig(gain_nm_per_rad_s=0.0), **overrides})
 
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and self.kp_nm_per_rad >= 0 and self.kd_nm_s_per_rad >= 0 and self.max_ticks > 0):
@@ -125,8 +147,16 @@ class TickRecord:
 class TrialOutcome:
     """Result of :meth:`ControlLoop.run_trial`.
 
-    status: ``succeeded`` | ``failed`` (timeout) | ``aborted`` (safety, cancel, stop, error).
-    reason: ``success``, ``timeout``, ``cancelled``, ``stopped``, a trip reason, ``backend_error``.
+    status: ``succeeded`` (settled; with settling off: first entry) | ``failed`` (timeout,
+        not settled) | ``aborted`` (safety, cancel, stop, error).
+    reason: ``success``, ``timeout`` (no entry within ``max_ticks``), ``not_settled``
+        (entered, did not settle within the settle timeout), ``cancelled``, ``stopped``, a
+        trip reason, ``backend_error``.
+    first_entry: the paper's metrics at the first tick inside the success tolerance
+        (``tick``, ``duration_s``, ``energy_j``, ``energy_terms_j``, ``position_error_m``,
+        ``orientation_error_rad``), or None.
+    settled: the same at the tick the settle dwell completed, or None.
+    ticks, duration_s, energy_j, energy_terms_j: the whole trial (through settling).
     """
 
     status: str
@@ -147,6 +177,8 @@ class TrialOutcome:
     lateness_s: dict
     compute_s: dict
     safety_events: list = field(default_factory=list)
+    first_entry: dict | None = None
+    settled: dict | None = None
     trace: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -187,7 +219,7 @@ class ControlLoop:
                  power: PowerModel, config: LoopConfig = LoopConfig(), clock: LoopClock | None = None,
                  sink: Callable[[TickRecord], None] | None = None) -> None:
         self.backend, self.arm, self.safety, self.latch, self.power = backend, arm.copy(), safety, latch, power
-        self.config = config
+        self._config = config
         self.clock = clock or RealTimeClock()
         self.sink = sink
         n = len(arm.joint_names)
@@ -195,6 +227,21 @@ class ControlLoop:
         self.kd = np.full(n, config.kd_nm_s_per_rad)
         self.stop_event = threading.Event()  # POST /stop: trips every running trial
         self.sink_errors = 0  # telemetry hand-offs that raised [-]
+        self.integrator = JointIntegrator(config.integral, self.safety.clamp.torque_limit_nm)
+        self.q_hold_rad: np.ndarray | None = None  # the captured pose the hold holds [rad]
+        self._last_clamped = np.zeros(n, dtype=bool)
+
+    @property
+    def config(self) -> LoopConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: LoopConfig) -> None:
+        """A new configuration keeps the integral state (the arm carries the same payload)."""
+        self._config = config
+        if getattr(self, "integrator", None) is not None:
+            self.integrator.config = config.integral
+            self.integrator.limit_nm = config.integral.limit_fraction * self.safety.clamp.torque_limit_nm
 
     # ------------------------------------------------------------ helpers
     def _observe(self, s: JointState, target: ReachTarget, k: int) -> TickInput:
@@ -229,23 +276,49 @@ class ControlLoop:
             self.safety.check_freshness(self.clock.now(), state.seq, state.stamp_s, self.received_s(state))
 
     def _tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
-        return self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)
+        """Feed-forward [N m]: the model's gravity torque (when configured) plus the integral torque."""
+        g = self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)
+        return g + self.integrator.tau_nm
 
     def safe_stop(self, state: JointState | None) -> None:
-        """Hold the current position with damping (best effort if the backend failed)."""
+        """Hold the position at the stop with damping (best effort if the backend failed);
+        that pose becomes the captured hold pose. The feed-forward keeps the integral torque
+        (the best estimate of what holds the arm up)."""
         if state is None:
             return
+        self.q_hold_rad = state.q_rad.copy()
         try:
             self.backend.write_command(safe_stop_command(state.q_rad, state.dq_rad_s,
                                                          tau_ff_nm=self._tau_ff(state.q_rad)))
         except (BackendError, SafetyTrip, ValueError):
             pass
 
+    def capture_hold(self, q_rad: np.ndarray) -> None:
+        """Set the pose the hold holds [rad], (7,) (a copy)."""
+        self.q_hold_rad = np.array(q_rad, dtype=float)
+
     def hold(self, state: JointState) -> None:
-        """Hold the final position with the deployment gains after a trial."""
-        cmd = self.safety.shape_command(state.q_rad, state.dq_rad_s, state.q_rad, np.zeros(7), self.kp, self.kd,
-                                        self._tau_ff(state.q_rad)).command
-        self.backend.write_command(cmd)
+        """One hold tick with the deployment gains: the target is the captured pose
+        (:attr:`q_hold_rad`; captured from ``state`` when none is), with the integral action
+        removing the sag an unknown payload leaves. Through the safety pipeline."""
+        if self.q_hold_rad is None:
+            self.capture_hold(state.q_rad)
+        zero = np.zeros(7)
+        self.integrator.update(self.q_hold_rad, zero, state.q_rad, self.config.dt_s, self._last_clamped)
+        shaped = self.safety.shape_command(state.q_rad, state.dq_rad_s, self.q_hold_rad, zero, self.kp, self.kd,
+                                           self._tau_ff(state.q_rad))
+        self._last_clamped = shaped.clamped
+        self.backend.write_command(shaped.command)
+
+    def hold_tick(self, deadline_s: float | None = None) -> JointState:
+        """Wait for ``deadline_s`` (when given), read, check the state and hold (the
+        service's idle tick and the robustness harness's hold); raises a trip or a backend error."""
+        if deadline_s is not None:
+            self.wait_until(deadline_s, None)
+        s = self.backend.read_state()
+        self.safety.check_state(self.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm, self.received_s(s))
+        self.hold(s)
+        return s
 
     def _hand_off(self, record: TickRecord) -> None:
         """Telemetry never stops the arm: a failing sink is counted, not raised."""
@@ -270,12 +343,22 @@ class ControlLoop:
         events: list[dict] = []
         state: JointState | None = None
         status, reason = "failed", "timeout"
+        settle_cfg = cfg.settle
+        detector = SettleDetector(settle_cfg, dt)
+        first_entry: dict | None = None
+        settled: dict | None = None
+        q_ref = dq_ref = None  # the controller's last reference (before the clamp)
+
+        def snapshot(k_: int, pe: float, oe: float) -> dict:
+            return {"tick": k_, "duration_s": k_ * dt, "energy_j": energy_j, "energy_terms_j": dict(terms_j),
+                    "position_error_m": pe, "orientation_error_rad": oe}
+
         if on_start:
             on_start()
         t0 = self.clock.now()
         tick = None
         k = 0
-        while k < cfg.max_ticks:
+        while k < (cfg.max_ticks if first_entry is None else first_entry["tick"] + settle_cfg.timeout_ticks):
             deadline = t0 + k * dt
             try:
                 self.wait_until(deadline, state)                                 # wait
@@ -292,7 +375,17 @@ class ControlLoop:
                                         self.received_s(state))
                 tick = self._observe(state, target, k)                           # observe
                 pos_err, ori_err = float(np.linalg.norm(target.p_target_m - tick.p_ee_m)), float(np.linalg.norm(tick.e_o_rad))
-                if pos_err < cfg.success_position_m and ori_err < cfg.success_orientation_rad:
+                if k == 0:
+                    detector.reset(state.dq_rad_s)
+                at_rest = detector.update(pos_err, ori_err, state.dq_rad_s,
+                                          None if q_ref is None else q_ref - state.q_rad, dq_ref)
+                if first_entry is None and pos_err < cfg.success_position_m and ori_err < cfg.success_orientation_rad:
+                    first_entry = snapshot(k, pos_err, ori_err)
+                    if not settle_cfg.enabled:
+                        status, reason = "succeeded", "success"
+                        break
+                if first_entry is not None and at_rest:
+                    settled = snapshot(k, pos_err, ori_err)
                     status, reason = "succeeded", "success"
                     break
                 if k == 0:
@@ -301,8 +394,11 @@ class ControlLoop:
                 if out.observation is not None:
                     self.safety.check_observation(out.observation)
                     self.safety.check_action(out.action)
+                q_ref, dq_ref = out.q_target_rad, out.dq_cmd_rad_s
+                self.integrator.update(q_ref, dq_ref, state.q_rad, dt, self._last_clamped)
                 shaped = self.safety.shape_command(state.q_rad, state.dq_rad_s, out.q_target_rad,  # safety
                                                    out.dq_cmd_rad_s, self.kp, self.kd, self._tau_ff(state.q_rad))
+                self._last_clamped = shaped.clamped
                 self.backend.write_command(shaped.command)                       # write
             except SafetyTrip as trip:
                 self.latch.latch_trip(trip, self.clock.now())
@@ -322,7 +418,8 @@ class ControlLoop:
             terms = self.power.terms(state.tau_nm[None], state.dq_rad_s[None])     # account energy
             p_w = float(terms.total_w[0])
             energy_j += p_w * dt
-            for name, v in terms.by_term_w().items():
+            by_term = terms.by_term_w()
+            for name, v in by_term.items():
                 terms_j[name] += float(v[0]) * dt
             joint_j += terms.per_joint_w[0] * dt
             compute = self.clock.now() - t_wake
@@ -337,15 +434,19 @@ class ControlLoop:
                                      shaped.command.q_target_rad, shaped.command.dq_cmd_rad_s, self.kp, self.kd,
                                      shaped.command.tau_ff_nm, shaped.clamped, tick.p_ee_m,
                                      matrix_to_quat_wxyz(tick.R_ee), pos_err, ori_err,
-                                     {n: float(v[0]) for n, v in terms.by_term_w().items()}, p_w, energy_j,
+                                     {n: float(v[0]) for n, v in by_term.items()}, p_w, energy_j,
                                      lateness, compute, out.observation, out.action, state.power_w))
             k += 1
+        if status == "failed" and first_entry is not None:
+            reason = "not_settled"
         if status == "aborted":
             self.safe_stop(state)
             if reason in ("cancelled", "stopped"):
                 self.latch.latch(reason, {"tick": k}, self.clock.now())
                 events.append({"tick": k, "reason": reason})
         elif state is not None:
+            # hold where the reference came to rest (the settled goal), not where the arm is
+            self.capture_hold(q_ref if q_ref is not None else state.q_rad)
             try:
                 self.hold(state)
             except (BackendError, SafetyTrip) as exc:
@@ -368,5 +469,6 @@ class ControlLoop:
             peak_power_w=float(max(rec["power_w"])) if rec["power_w"] else 0.0,
             clamp_fraction=sum(rec["clamped"]) / n, action_saturation_fraction=sum(rec["saturated"]) / n,
             lateness_s=_percentiles(rec["lateness"]), compute_s=_percentiles(rec["compute"]),
-            safety_events=events, trace={k2: np.asarray(v) for k2, v in rec.items()},
+            safety_events=events, first_entry=first_entry, settled=settled,
+            trace={k2: np.asarray(v) for k2, v in rec.items()},
         )

@@ -46,7 +46,11 @@ class ReachBody(BaseModel):
     controller: Literal["policy", "minjerk"] | None = Field(None, description="default: the service setting")
     position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="success tolerance [m] (default 0.04)")
     orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="success tolerance [rad] (default 0.15)")
-    timeout_s: float | None = Field(None, gt=0, le=30, description="trial timeout [s] (default 3)")
+    timeout_s: float | None = Field(None, gt=0, le=30, description="timeout of the first entry into the tolerance [s] (default 3)")
+    settle: bool | None = Field(None, description="settle after the first entry (default: the service setting, true); false: the paper's stop at first entry")
+    settle_position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="settle position tolerance [m] (default 0.005)")
+    settle_orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="settle orientation tolerance [rad] (default 0.0262 = 1.5 deg)")
+    settle_timeout_s: float | None = Field(None, gt=0, le=30, description="longest settle after the first entry [s] (default 3)")
     dry_run: bool = Field(False, description="admission only: no trial, no motion")
 
     model_config = {"extra": "forbid"}
@@ -130,12 +134,15 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     def post_reach(body: ReachBody, m: Manager, wait: bool = Query(False, description="hold until the trial ends"),
                    idempotency_key: Annotated[str | None, Header(max_length=128)] = None):
         req = ReachRequest(body.position, body.orientation, body.frame, body.controller, body.position_tolerance_m,
-                           body.orientation_tolerance_rad, body.timeout_s, body.dry_run)
+                           body.orientation_tolerance_rad, body.timeout_s, body.dry_run, body.settle,
+                           body.settle_position_tolerance_m, body.settle_orientation_tolerance_rad,
+                           body.settle_timeout_s)
         out, created = m.submit(req, idempotency_key)
         if body.dry_run:
             return StrictJSONResponse(out, status_code=200)
         if wait and out["status"] not in ("succeeded", "failed", "aborted", "rejected", "interrupted"):
-            rec = m.wait(out["trial_id"], (body.timeout_s or settings.default_timeout_s) + 30.0)
+            rec = m.wait(out["trial_id"], (body.timeout_s or settings.default_timeout_s)
+                         + (body.settle_timeout_s or settings.settle_timeout_s) + 30.0)
             return StrictJSONResponse(rec.to_dict(), status_code=200)
         return StrictJSONResponse(out, status_code=202 if created else 200)
 

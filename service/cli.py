@@ -70,6 +70,8 @@ def _print_metrics(metrics: list[dict]) -> None:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.backend != "mujoco" and (args.plant or args.paper):
+        raise SystemExit("g1reach eval: --plant and --paper need --backend mujoco")
     if args.backend == "kinematic":
         from training.evaluation import evaluate, write_json
 
@@ -79,11 +81,19 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     else:
         from training.dynamics_eval import evaluate_dynamics
 
+        plant = None
+        if args.plant:
+            from sim_backend.plant import load_plant
+
+            plant = load_plant(args.plant)
+        backend = "kinematic" if args.backend == "kinematic-loop" else args.backend
         runs = [evaluate_dynamics(args.controller, args.episodes, args.seed, args.policy, args.targets,
-                                  kp=args.kp, kd=args.kd, gravity_feedforward=args.gravity_ff)]
+                                  kp=args.kp, kd=args.kd, backend=backend, gravity_feedforward=args.gravity_ff,
+                                  paper=args.paper, plant=plant)]
         if args.compare:
             runs.append(evaluate_dynamics(args.compare, args.episodes, args.seed, args.policy, args.targets,
-                                          kp=args.kp, kd=args.kd, gravity_feedforward=args.gravity_ff))
+                                          kp=args.kp, kd=args.kd, backend=backend,
+                                          gravity_feedforward=args.gravity_ff, paper=args.paper, plant=plant))
     _print_metrics(runs)
     if args.json:
         from training.evaluation import write_json
@@ -142,7 +152,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from service.server import serve
 
     return serve(args.config, backend=args.backend, host=args.host, port=args.port,
-                 zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect)
+                 zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect, plant_path=args.plant)
+
+
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from training.robustness import run_robustness
+
+    r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
+                       controller=args.controller, policy_path=args.policy, workers=args.workers)
+    for row in r["rows"]:
+        print(f"{row['condition']:16s} entry {row['entry_success_pct']:5.1f} %  settled {row['settled_success_pct']:5.1f} %  "
+              f"within 1 cm/3 deg {row['settled_within_acceptance_pct']:5.1f} %  drift p95 {row['hold_drift_p95_mm']:5.2f} mm  "
+              f"E entry {row['entry_energy_j']:6.2f} J  settled {row['settled_energy_j']:6.2f} J")
+    print(f"wrote {args.out}/robustness.json and robustness.png")
+    return 0
 
 
 # Trial loaders for `g1reach power identify`: format -> "module:function" taking a path and
@@ -269,14 +292,23 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--controller", choices=["minjerk", "policy"], default="policy")
     ev.add_argument("--compare", choices=["minjerk", "policy"], default=None, help="second controller, same targets")
     ev.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
-    ev.add_argument("--backend", choices=["kinematic", "mujoco"], default="kinematic")
+    ev.add_argument("--backend", choices=["kinematic", "mujoco", "kinematic-loop"], default="kinematic",
+                    help="kinematic: the training environment (batched, stops at the first entry); mujoco: the "
+                         "service's loop on MuJoCo; kinematic-loop: the service's loop (settle) on the perfect tracker")
     ev.add_argument("--targets", choices=["joint", "envelope"], default="joint",
                     help="joint: the paper's joint-space sampling; envelope: reachable apple-picking envelope")
     ev.add_argument("--episodes", type=int, default=1000)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--kp", type=float, default=50.0, help="MuJoCo PD gain k_p [N m/rad] (paper: 50)")
     ev.add_argument("--kd", type=float, default=1.5, help="MuJoCo PD gain k_d [N m s/rad] (paper: 1.5)")
-    ev.add_argument("--gravity-ff", action="store_true", help="MuJoCo: add the model gravity torque as feed-forward")
+    ev.add_argument("--gravity-ff", action=argparse.BooleanOptionalAction, default=None,
+                    help="MuJoCo: the model gravity torque as feed-forward (default: on, as the service; "
+                         "--paper turns it off)")
+    ev.add_argument("--paper", action="store_true",
+                    help="MuJoCo: the paper's loop (no gravity feed-forward, no integral action, stop at the first "
+                         "entry); default: the service's loop (settle and hold)")
+    ev.add_argument("--plant", default=None, metavar="FILE",
+                    help="MuJoCo: plant specification TOML (payload, model error, driver, delay, noise)")
     ev.add_argument("--json", default=None, help="write the metrics as JSON here")
     ev.set_defaults(func=_cmd_eval)
 
@@ -306,7 +338,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help="zenoh backend: endpoint to listen on (repeatable)")
     sv.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                     help="zenoh backend: endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
+    sv.add_argument("--plant", default=None, metavar="FILE",
+                    help="MuJoCo backend: plant specification TOML (the robot differs from the controller's model)")
     sv.set_defaults(func=_cmd_serve)
+
+    rb = sub.add_parser("robustness", help="settle-and-hold on plants that are not the model (one axis at a time "
+                                           "and the combined randomised plant)")
+    rb.add_argument("--episodes", type=int, default=200, help="reachable-envelope targets per condition")
+    rb.add_argument("--seed", type=int, default=2026, help="target and plant seed")
+    rb.add_argument("--hold-s", type=float, default=10.0, help="hold after each reach [s]")
+    rb.add_argument("--conditions", nargs="*", default=None, help="subset of the conditions (default: all)")
+    rb.add_argument("--controller", choices=["policy", "minjerk"], default="policy")
+    rb.add_argument("--policy", default=None)
+    rb.add_argument("--workers", type=int, default=2, help="processes")
+    rb.add_argument("--out", default="results/robustness")
+    rb.set_defaults(func=_cmd_robustness)
 
     sg = sub.add_parser("sweep-gains", help="MuJoCo PD-gain sweep (paper tab:kp_sweep)")
     sg.add_argument("--kp", type=float, nargs="+", default=[30.0, 50.0, 100.0, 400.0], help="k_p values [N m/rad]; k_d = k_p/20")

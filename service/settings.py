@@ -52,6 +52,7 @@ class ServiceSettings(BaseSettings):
     zenoh_listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on")
     zenoh_key_prefix: str = Field("", description="zenoh-bridge-dds partition/scope prefix of the rt/* keys")
     zenoh_command_topic: Literal["arm_sdk", "lowcmd"] = Field("arm_sdk", description="rt/arm_sdk (blended) or rt/lowcmd")
+    plant_path: Path | None = Field(None, description="MuJoCo backend: plant specification TOML (payload, model error, driver, delay, noise; sim_backend.plant); default: the nominal plant")
     sim_power_sensor: bool = Field(False, description="MuJoCo: report a synthetic measured power (1 Hz, 1.07 W noise) as an identification test source")
     # --- control
     policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")
@@ -62,6 +63,11 @@ class ServiceSettings(BaseSettings):
     default_timeout_s: float = Field(3.0, gt=0, le=30, description="trial timeout [s] (paper: T = 300 steps = 3 s)")
     default_position_tolerance_m: float = Field(0.04, gt=0, le=0.2, description="success position tolerance [m] (paper: 0.04)")
     default_orientation_tolerance_rad: float = Field(0.15, gt=0, le=1.0, description="success orientation tolerance [rad] (paper: 0.15)")
+    settle: bool = Field(True, description="a reach goes on after the first entry until the arm has settled (false: the paper's stop at first entry)")
+    settle_position_tolerance_m: float = Field(0.005, gt=0, le=0.2, description="settle position tolerance [m]")
+    settle_orientation_tolerance_rad: float = Field(0.02618, gt=0, le=1.0, description="settle orientation tolerance [rad] (1.5 deg)")
+    settle_timeout_s: float = Field(3.0, gt=0, le=30, description="longest settle after the first entry [s]")
+    integral_gain_nm_per_rad_s: float = Field(150.0, ge=0, le=1000, description="integral action on the joint error to the reference [N m/(rad s)] (0: off; paper: none)")
     # --- admission
     envelope_lower_m: tuple[float, float, float] = Field((0.05, -0.15, -0.05), description="envelope box lower corner, pelvis frame [m]")
     envelope_upper_m: tuple[float, float, float] = Field((0.55, 0.55, 0.55), description="envelope box upper corner, pelvis frame [m]")
@@ -77,6 +83,17 @@ class ServiceSettings(BaseSettings):
     rerun: bool = Field(True, description="serve live telemetry to a rerun viewer over gRPC")
     rerun_grpc_port: int = Field(9876, ge=1, le=65535, description="rerun gRPC server port")
 
+    @field_validator("plant_path")
+    @classmethod
+    def _plant(cls, v: Path | None) -> Path | None:
+        if v is not None:
+            from sim_backend.plant import load_plant
+
+            if not Path(v).is_file():
+                raise ValueError(f"plant file not found: {v}")
+            load_plant(v)  # a bad plant file refuses start-up with its key and reason (PlantSpecError)
+        return v
+
     @field_validator("runs_dir")
     @classmethod
     def _runs_dir(cls, v: Path) -> Path:
@@ -88,6 +105,8 @@ class ServiceSettings(BaseSettings):
             raise UnsafeSettingsError("host", f"binding to {self.host} (not loopback) needs a token")
         if self.token is not None and len(self.token) < 16:
             raise UnsafeSettingsError("token", "a bearer token must have at least 16 characters")
+        if self.plant_path is not None and self.backend != "mujoco":
+            raise UnsafeSettingsError("plant_path", f"a plant specification needs the mujoco backend, not {self.backend}")
         lo, hi = self.envelope_lower_m, self.envelope_upper_m
         if not all(h > l for l, h in zip(lo, hi)):
             raise UnsafeSettingsError("envelope", f"upper {hi} must exceed lower {lo} on every axis")

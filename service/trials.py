@@ -31,6 +31,7 @@ from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock, TickRecord
+from policy_runtime.settle import IntegralConfig, SettleConfig
 from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
 from safety.events import SafetyTrip
@@ -106,6 +107,10 @@ class ReachRequest:
     orientation_tolerance_rad: float | None = None
     timeout_s: float | None = None
     dry_run: bool = False
+    settle: bool | None = None
+    settle_position_tolerance_m: float | None = None
+    settle_orientation_tolerance_rad: float | None = None
+    settle_timeout_s: float | None = None
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)
@@ -162,7 +167,12 @@ def build_backend(settings: ServiceSettings) -> Backend:
     if settings.backend == "mujoco":
         from sim_backend.mujoco_backend import MujocoBackend
 
-        return MujocoBackend(settings.model_path)
+        plant = None
+        if settings.plant_path is not None:
+            from sim_backend.plant import load_plant
+
+            plant = load_plant(settings.plant_path)
+        return MujocoBackend(settings.model_path, plant=plant)
     if settings.backend == "kinematic":
         from sim_backend.kinematic import KinematicBackend
 
@@ -192,8 +202,10 @@ class TrialManager:
 
             self.backend.power_sensor = SimulatedPowerSensor(self.power)
         clock = RealTimeClock() if settings.realtime else SimulatedClock()
-        self.base_config = LoopConfig(kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
-                                      gravity_feedforward=settings.gravity_feedforward)
+        self.base_config = LoopConfig(
+            kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
+            gravity_feedforward=settings.gravity_feedforward,
+            integral=IntegralConfig(gain_nm_per_rad_s=settings.integral_gain_nm_per_rad_s))
         self.loop = ControlLoop(self.backend, self.arm, self.safety, self.latch, self.power, self.base_config,
                                 clock, sink=self._sink)
         self.limits = AdmissionLimits(
@@ -493,6 +505,7 @@ class TrialManager:
             self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
                                     self.loop.received_s(s))
             ramp_in(q_hold_rad=s.q_rad, tau_ff_nm=self._hold_tau_ff_nm(s.q_rad))
+            self.loop.capture_hold(s.q_rad)  # the idle hold goes on holding the engaged pose
         except SafetyTrip as trip:
             self.latch.latch_trip(trip, self.loop.clock.now())
         except BackendError as exc:
@@ -571,7 +584,12 @@ class TrialManager:
             self.base_config,
             max_ticks=int(round((req.timeout_s or s.default_timeout_s) / dt)),
             success_position_m=req.position_tolerance_m or s.default_position_tolerance_m,
-            success_orientation_rad=req.orientation_tolerance_rad or s.default_orientation_tolerance_rad)
+            success_orientation_rad=req.orientation_tolerance_rad or s.default_orientation_tolerance_rad,
+            settle=SettleConfig(
+                enabled=s.settle if req.settle is None else req.settle,
+                position_m=req.settle_position_tolerance_m or s.settle_position_tolerance_m,
+                orientation_rad=req.settle_orientation_tolerance_rad or s.settle_orientation_tolerance_rad,
+                timeout_ticks=int(round((req.settle_timeout_s or s.settle_timeout_s) / dt))))
         controller = PolicyController(self.actor) if job.controller == "policy" else \
             MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
         archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None

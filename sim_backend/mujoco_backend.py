@@ -13,6 +13,12 @@ Passive joint properties are those of the MJCF, not set here: damping 0.05 N m s
 friction loss 0.1 N m (plausible, not identified) and rotor armature 0.003609725 /
 0.00425 kg m^2 (Menagerie G1); see the docstring of ``scripts/build_arm_mjcf.py``.
 
+The plant may differ from the controller's model (``sim_backend.plant.PlantSpec``):
+payload, link masses, passive joint terms and armature change the compiled model; the
+realised driver gains, the torque the motor delivers, a command delay and measurement
+noise act in :meth:`MujocoBackend.write_command` and the published state. With a
+``[randomize]`` table every :meth:`MujocoBackend.reset` draws a new plant.
+
 The class implements ``policy_runtime.backend.Backend`` structurally (it does not import
 ``policy_runtime``). Real-time-factor measurement lives in ``benchmarks/bench_mujoco.py``.
 """
@@ -25,6 +31,7 @@ import mujoco
 import numpy as np
 
 from arm.model import JOINT_NAMES, N_JOINTS, embedded_model_path
+from sim_backend.plant import CommandDelay, PlantNoise, PlantSpec
 from sim_backend.types import (
     CONTROL_PERIOD_S,
     BackendClosedError,
@@ -133,6 +140,37 @@ class SimulatedPowerSensor:
         return self.value_w
 
 
+#: Name of the payload body the plant adds under the end-effector body [-].
+PAYLOAD_BODY = "plant_payload"
+#: The end-effector body of the embedded arm (its origin is the EE frame).
+EE_BODY = "left_wrist_yaw_link"
+
+
+def _plant_model(path: Path, plant: PlantSpec) -> mujoco.MjModel:
+    """The MJCF at ``path`` compiled with ``plant``'s changes (MjSpec edits):
+    every body's mass and inertia x ``link_mass_scale``, joint damping, friction loss and
+    armature x their scales, and a payload body (solid sphere inertia) welded to the
+    end-effector body at ``payload_com_m`` in the EE frame."""
+    spec = mujoco.MjSpec.from_file(str(path))
+    if plant.link_mass_scale != 1.0:
+        for body in spec.bodies:
+            if body.name != "world":
+                body.mass = body.mass * plant.link_mass_scale
+                body.inertia = np.asarray(body.inertia) * plant.link_mass_scale
+    for joint in spec.joints:
+        joint.damping = np.asarray(joint.damping) * plant.damping_scale
+        joint.frictionloss = joint.frictionloss * plant.frictionloss_scale
+        joint.armature = joint.armature * plant.armature_scale
+    if plant.payload_kg > 0:
+        ee = spec.body(EE_BODY)
+        if ee is None:
+            raise MujocoModelError(path, f"no body {EE_BODY!r} to carry the payload")
+        inertia = 0.4 * plant.payload_kg * plant.payload_radius_m ** 2  # solid sphere [kg m^2]
+        ee.add_body(name=PAYLOAD_BODY, pos=list(plant.payload_com_m), mass=plant.payload_kg,
+                    inertia=[inertia] * 3)
+    return spec.compile()
+
+
 class MujocoBackend:
     """Lock-step MuJoCo simulation of the left arm under the PD driver law.
 
@@ -157,22 +195,20 @@ class MujocoBackend:
     name = "mujoco"
 
     def __init__(self, model_path: str | Path | None = None, dt_s: float = CONTROL_PERIOD_S,
-                 q0_rad: np.ndarray | None = None) -> None:
+                 q0_rad: np.ndarray | None = None, plant: PlantSpec | None = None) -> None:
         path = Path(model_path) if model_path is not None else embedded_model_path()
         if not path.is_file():
             raise MujocoModelError(path, "model file not found")
-        try:
-            self.model = mujoco.MjModel.from_xml_path(str(path))
-        except ValueError as exc:  # MuJoCo reports XML/compile errors as ValueError
-            raise MujocoModelError(path, f"cannot compile: {exc}") from exc
         self.model_path = path.resolve()
-        self.data = mujoco.MjData(self.model)
+        self.plant_spec = plant if plant is not None else PlantSpec()
+        self.episode = 0  # index of the realised plant's episode (randomised plants)
+        self._seeked = False  # seek_episode() chose the next reset's plant
+        self.plant = self.plant_spec.sample_episode(0)  # the realised plant of this episode
+        self._noise_rng = self._episode_noise_rng(0)
+        self._build_model(self.plant)
         self.timestep_s = float(self.model.opt.timestep)
         self.n_substeps = substeps_per_period(dt_s, self.timestep_s)
         self.dt_s = float(dt_s)
-        self._map_joints_and_actuators(path)
-        self.tau_min_nm, self.tau_max_nm, self._gear = joint_torque_limits_nm(
-            self.model, self._act_ids, self._jnt_ids, path)
         self._closed = False
         self._steps = 0  # control periods simulated since construction [-]
         self._seq = 0
@@ -182,6 +218,25 @@ class MujocoBackend:
         self.reset(np.zeros(N_JOINTS) if q0_rad is None else q0_rad)
 
     # ------------------------------------------------------------------ set-up
+    def _build_model(self, plant: PlantSpec) -> None:
+        """Compile the MJCF with ``plant``'s payload, masses and passive joint terms (the
+        nominal file unchanged when none differs) and map joints and actuators."""
+        path = self.model_path
+        try:
+            if plant.changes_model:
+                self.model = _plant_model(path, plant)
+            else:
+                self.model = mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as exc:  # MuJoCo reports XML/compile errors as ValueError
+            raise MujocoModelError(path, f"cannot compile: {exc}") from exc
+        self.data = mujoco.MjData(self.model)
+        self._map_joints_and_actuators(path)
+        self.tau_min_nm, self.tau_max_nm, self._gear = joint_torque_limits_nm(
+            self.model, self._act_ids, self._jnt_ids, path)
+        self._delay = CommandDelay(plant.command_delay_ticks)
+        self._noise = PlantNoise(plant.q_noise_rad, plant.dq_noise_rad_s, self._noise_rng) \
+            if (plant.q_noise_rad > 0 or plant.dq_noise_rad_s > 0) else None
+
     def _map_joints_and_actuators(self, path: Path) -> None:
         m = self.model
         jnt_ids = []
@@ -228,7 +283,11 @@ class MujocoBackend:
             BackendClosedError: after :meth:`close`.
         """
         self._require_open("write_command")
-        q_t, dq_c, kp, kd, tau_ff = command_arrays(command)
+        q_t, dq_c, kp, kd, tau_ff = self._delay.push(command_arrays(command))
+        plant = self.plant
+        if plant.kp_scale != 1.0 or plant.kd_scale != 1.0:
+            kp, kd = kp * plant.kp_scale, kd * plant.kd_scale
+        torque_scale = plant.torque_scale
         m, d = self.model, self.data
         qadr, dofadr, act = self._qadr, self._dofadr, self._act_ids
         lo, hi, gear = self.tau_min_nm, self.tau_max_nm, self._gear
@@ -238,7 +297,7 @@ class MujocoBackend:
         for _ in range(self.n_substeps):
             tau_pd = kp * (q_t - d.qpos[qadr]) + kd * (dq_c - d.qvel[dofadr]) + tau_ff
             clipped = (tau_pd < lo - SATURATION_TOL_NM) | (tau_pd > hi + SATURATION_TOL_NM)
-            d.ctrl[act] = np.clip(tau_pd, lo, hi) / gear
+            d.ctrl[act] = torque_scale * np.clip(tau_pd, lo, hi) / gear
             mujoco.mj_step(m, d)
             # qfrc_actuator is computed in this step's forward pass from the ctrl above
             tau_applied = d.qfrc_actuator[dofadr]
@@ -256,9 +315,16 @@ class MujocoBackend:
     def reset(self, q_rad: np.ndarray) -> None:
         """Place the arm at rest at ``q_rad`` (within the model's joint ranges): qpos = q,
         qvel = 0, ctrl = 0, then ``mj_forward``. Saturation counters restart; the clock
-        is not rewound; ``seq`` advances (the reset state is a new sample)."""
+        is not rewound; ``seq`` advances (the reset state is a new sample). A randomised
+        plant draws its next realisation (:attr:`plant`) here; pending delayed commands
+        are dropped."""
         self._require_open("reset")
         q = within_range("q_rad", joint_array("q_rad", q_rad), self.q_min_rad, self.q_max_rad)
+        if self.plant_spec.randomize is not None and getattr(self, "_state", None) is not None \
+                and not self._seeked:
+            self.seek_episode(self.episode + 1)
+        self._seeked = False
+        self._delay.clear()
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._qadr] = q
         self.data.qvel[:] = 0.0
@@ -281,6 +347,31 @@ class MujocoBackend:
         clipped [-] (0 before the first step)."""
         return self._sat_substeps / self._substeps if self._substeps else 0.0
 
+    def seek_episode(self, episode: int) -> None:
+        """Realise the plant of ``episode`` (randomised plants; the next :meth:`reset` then
+        places the arm). Episode i's plant and noise are the same whichever process runs it."""
+        if self.plant_spec.randomize is None:
+            return
+        previous = self.plant
+        self._seeked = True
+        self.episode = int(episode)
+        self.plant = self.plant_spec.sample_episode(self.episode)
+        self._noise_rng = self._episode_noise_rng(self.episode)
+        if self.plant.changes_model or previous.changes_model:
+            self._build_model(self.plant)
+        else:
+            self._delay = CommandDelay(self.plant.command_delay_ticks)
+            self._noise = PlantNoise(self.plant.q_noise_rad, self.plant.dq_noise_rad_s, self._noise_rng) \
+                if (self.plant.q_noise_rad > 0 or self.plant.dq_noise_rad_s > 0) else None
+
+    def _episode_noise_rng(self, episode: int) -> np.random.Generator:
+        seed = self.plant_spec.randomize.seed if self.plant_spec.randomize is not None else 0
+        return np.random.default_rng([seed, int(episode), 1])
+
+    def true_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The plant's true (q [rad], dq [rad/s]), without measurement noise (copies)."""
+        return self.data.qpos[self._qadr].copy(), self.data.qvel[self._dofadr].copy()
+
     def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
         """World (pelvis) pose of a body at the current state: (p [m], R), (3,), (3, 3).
 
@@ -297,6 +388,8 @@ class MujocoBackend:
     def _publish(self, tau_nm: np.ndarray) -> None:
         self._seq += 1
         q, dq = self.data.qpos[self._qadr].copy(), self.data.qvel[self._dofadr].copy()
+        if self._noise is not None:
+            q, dq = self._noise.apply(q, dq)
         power_w = float("nan")
         if self.power_sensor is not None:
             power_w = self.power_sensor.update(self._steps * self.dt_s, tau_nm, dq)

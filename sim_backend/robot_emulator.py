@@ -57,11 +57,14 @@ import numpy as np
 from robot_link import hg_codec as hg
 from robot_link.transport import BytesPublisher, LinkConfig, TransportError, open_session
 from sim_backend.mujoco_backend import MujocoBackend
+from sim_backend.plant import PlantNoise, PlantSpec, load_plant
 from sim_backend.types import BackendError, JointCommand
 
 #: Period of a physics step and of the LowState_ stream [s]: the MJCF timestep (0.002 s,
 #: arm/models/g1_left_arm.xml) = the robot's ~500 Hz state rate (reference README).
 STEP_PERIOD_S = 0.002
+#: The service's control period in ns, the unit of a plant's ``command_delay_ticks`` (10 ms).
+CONTROL_PERIOD_NS = 10_000_000
 #: ``tick`` advance per step [ms] (tick counts milliseconds, reference README).
 TICK_PER_STEP_MS = 2
 #: Stiff hold of the emulated built-in controller (chosen, not identified): 150 N m/rad
@@ -117,6 +120,12 @@ class EmulatorConfig:
         builtin_kp_nm_per_rad, builtin_kd_nm_s_per_rad: built-in hold gains.
         mode_machine: LowState_.mode_machine (5 = 29-DOF, reference README).
         record_commands: keep timing records of the last N accepted commands (0: none).
+        plant: how the emulated robot differs from the controller's model
+            (``sim_backend.plant``); a randomised plant is realised once (episode 0).
+            Payload, masses, passive joint terms and the torque scale act in the physics;
+            the realised driver gains scale the commanded kp, kd; a command is applied
+            ``command_delay_ticks`` x 10 ms after it arrived; the noise is on the published
+            LowState_ q and dq (the drivers use the true state).
     """
 
     link: LinkConfig = field(default_factory=lambda: LinkConfig(mode="peer",
@@ -128,6 +137,7 @@ class EmulatorConfig:
     builtin_kd_nm_s_per_rad: float = BUILTIN_HOLD_KD_NM_S_PER_RAD
     mode_machine: int = hg.MODE_MACHINE_29DOF
     record_commands: int = 0
+    plant: PlantSpec | None = None
 
     def __post_init__(self) -> None:
         if self.q0_rad is not None:
@@ -193,7 +203,16 @@ class RobotEmulator:
     def __init__(self, config: EmulatorConfig = EmulatorConfig()) -> None:
         self.config = config
         q0 = np.zeros(_N) if config.q0_rad is None else np.asarray(config.q0_rad, float)
-        self.sim = MujocoBackend(config.model_path, dt_s=STEP_PERIOD_S, q0_rad=q0)
+        self.plant = (config.plant or PlantSpec()).sample_episode(0)
+        mechanical = PlantSpec(**{k: getattr(self.plant, k) for k in (
+            "payload_kg", "payload_com_m", "payload_radius_m", "link_mass_scale", "damping_scale",
+            "frictionloss_scale", "armature_scale", "torque_scale")})
+        self.sim = MujocoBackend(config.model_path, dt_s=STEP_PERIOD_S, q0_rad=q0, plant=mechanical)
+        self._delay_ns = int(round(self.plant.command_delay_ticks * CONTROL_PERIOD_NS))
+        self._delayed: collections.deque[_ArmCommand] = collections.deque()
+        self._noise = PlantNoise(self.plant.q_noise_rad, self.plant.dq_noise_rad_s, np.random.default_rng(
+            [config.plant.randomize.seed if config.plant and config.plant.randomize else 0, 0, 1])) \
+            if (self.plant.q_noise_rad > 0 or self.plant.dq_noise_rad_s > 0) else None
         self.kp_b = np.full(_N, config.builtin_kp_nm_per_rad)
         self.kd_b = np.full(_N, config.builtin_kd_nm_s_per_rad)
         self.q_hold_rad = self.sim.read_state().q_rad.copy()
@@ -241,10 +260,17 @@ class RobotEmulator:
                           weight=min(max(weight, 0.0), 1.0), marker=int(cmd.reserve[0]), received_ns=now_ns)
         with self._lock:
             self._counts["received"] += 1
-            if self._pending is not None:
-                self._counts["replaced"] += 1
-                self._record(self._pending, 0)
-            self._pending = arm
+            if self._delay_ns > 0:  # the plant's command delay: released in step()
+                self._delayed.append(arm)
+                return
+            self._promote(arm)
+
+    def _promote(self, arm: _ArmCommand) -> None:
+        """Make ``arm`` the command the next step applies (lock held)."""
+        if self._pending is not None:
+            self._counts["replaced"] += 1
+            self._record(self._pending, 0)
+        self._pending = arm
 
     def _count(self, *names: str) -> None:
         with self._lock:
@@ -260,6 +286,8 @@ class RobotEmulator:
         """One 2 ms step under the latest command; returns the LowState_ payload after it."""
         now_ns = time.monotonic_ns()
         with self._lock:
+            while self._delayed and self._delayed[0].received_ns + self._delay_ns <= now_ns:
+                self._promote(self._delayed.popleft())
             pending, self._pending = self._pending, None
             if pending is not None:
                 self._active = pending
@@ -275,7 +303,8 @@ class RobotEmulator:
         self._prev_weight = w
         tau = (1.0 - w) * (self.kp_b * (self.q_hold_rad - q) - self.kd_b * dq)
         if cmd is not None and w > 0.0:
-            tau_cmd = cmd.kp_nm_per_rad * (cmd.q_rad - q) + cmd.kd_nm_s_per_rad * (cmd.dq_rad_s - dq) + cmd.tau_nm
+            kp, kd = cmd.kp_nm_per_rad * self.plant.kp_scale, cmd.kd_nm_s_per_rad * self.plant.kd_scale
+            tau_cmd = kp * (cmd.q_rad - q) + kd * (cmd.dq_rad_s - dq) + cmd.tau_nm
             tau += w * np.where(cmd.enabled, tau_cmd, 0.0)
         # Pure feed-forward command: MujocoBackend clips it to the actuator limits and
         # integrates one substep (n_substeps = 1 at dt_s = STEP_PERIOD_S).
@@ -288,8 +317,9 @@ class RobotEmulator:
         s = self.sim.read_state()
         self._body["tick"] = (self._steps * TICK_PER_STEP_MS) & 0xFFFFFFFF
         m = self._motor
-        m["q"][_ARM] = s.q_rad
-        m["dq"][_ARM] = s.dq_rad_s
+        q, dq = (s.q_rad, s.dq_rad_s) if self._noise is None else self._noise.apply(s.q_rad, s.dq_rad_s)
+        m["q"][_ARM] = q
+        m["dq"][_ARM] = dq
         m["tau_est"][_ARM] = self.sim.last_tau_applied_nm
         return bytes(self._payload)
 
@@ -377,6 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-out", default=None, metavar="PATH",
                    help="on exit, write the timing records of the accepted commands here (JSON lines: "
                         "marker, received_ns, applied_ns; time.monotonic_ns)")
+    p.add_argument("--plant", default=None, metavar="FILE",
+                   help="plant specification TOML: how the emulated robot differs from the controller's model")
     return p
 
 
@@ -388,9 +420,10 @@ def main(argv: list[str] | None = None) -> int:
         config = EmulatorConfig(link=LinkConfig(mode="peer", listen_endpoints=listen,
                                                 connect_endpoints=tuple(args.zenoh_connect)),
                                 key_prefix=args.key_prefix, q0_rad=None if args.q0 is None else tuple(args.q0),
-                                record_commands=CLI_RECORD_COMMANDS if args.record_out else 0)
+                                record_commands=CLI_RECORD_COMMANDS if args.record_out else 0,
+                                plant=load_plant(args.plant) if args.plant else None)
         emulator = RobotEmulator(config)
-    except (TransportError, BackendError) as exc:
+    except (TransportError, BackendError, ValueError, FileNotFoundError) as exc:
         print(f"g1reach sim: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()

@@ -527,3 +527,44 @@ def test_a_silent_stream_trips_the_idle_hold_30_ms_after_its_last_sample(tmp_pat
     assert STALE_STATE_MAX_AGE_S <= trip_age_s <= STALE_STATE_MAX_AGE_S + trip_jitter_s
     assert fault.details["age_s"] == pytest.approx(trip_age_s, abs=1e-3)
     assert fault.details["trigger"] == "deadline"
+
+
+def test_reach_on_a_payload_plant_settles_and_reports_entry_and_settle(tmp_path):
+    """Through the service: a plant with an unknown 0.5 kg payload (settings.plant_path)."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text("payload_kg = 0.5\npayload_com_m = [0.05, 0.0, 0.0]\ncommand_delay_ticks = 1\n")
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False,
+                                   plant_path=plant))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        assert m.backend.plant.payload_kg == 0.5
+        rec = c.post("/reach?wait=true", json=reachable_body(controller="minjerk")).json()
+        assert rec["status"] == "succeeded", rec
+        res = rec["result"]
+        fe, st = res["first_entry"], res["settled"]
+        assert fe["tick"] < st["tick"] == res["ticks"] and fe["energy_j"] < st["energy_j"] == pytest.approx(res["energy_j"])
+        assert st["position_error_m"] < 0.005 and st["orientation_error_rad"] < 0.02618
+        state = c.get("/state").json()  # the measured pose, at the settled target
+        p_target = np.array(reachable_body()["position"])
+        assert np.linalg.norm(np.array(state["ee_position_m"]) - p_target) < 0.005
+        # the paper's stop at first entry is still selectable per request
+        rec2 = c.post("/reach?wait=true", json=reachable_body(Q_FAR, controller="minjerk", settle=False)).json()
+        assert rec2["status"] == "succeeded" and rec2["result"]["settled"] is None
+        assert rec2["result"]["first_entry"]["tick"] == rec2["result"]["ticks"]
+    finally:
+        m.close()
+
+
+def test_bad_plant_file_refuses_start_up(tmp_path):
+    from pydantic import ValidationError
+
+    plant = tmp_path / "plant.toml"
+    plant.write_text("payload_kilograms = 0.5\n")
+    with pytest.raises(ValidationError, match="payload_kilograms"):
+        load_settings(runs_dir=tmp_path / "runs", plant_path=plant)
+    with pytest.raises(ValidationError, match="not found"):
+        load_settings(runs_dir=tmp_path / "runs", plant_path=tmp_path / "missing.toml")
+    plant.write_text("payload_kg = 0.5\n")
+    with pytest.raises(ValidationError, match="needs the mujoco backend"):
+        load_settings(runs_dir=tmp_path / "runs", plant_path=plant, backend="kinematic")

@@ -9,6 +9,8 @@ torque-clamp fraction.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +20,11 @@ from arm import JOINT_NAMES, ArmModel, load_arm_model
 from arm.ik import IKOptions, solve_ik
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model
+from arm.kinematics import orientation_error
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock
+from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, SafetyPipeline
+from sim_backend.plant import PlantSpec
 from training.evaluation import _stats
 from training.targets import TargetSet, sample_envelope_targets, sample_target_set
 
@@ -32,31 +37,114 @@ def make_targets(arm: ArmModel, kind: str, episodes: int, seed: int) -> tuple[Ta
     raise ValueError(f"unknown target distribution {kind!r}; choose joint or envelope")
 
 
-def make_backend(name: str):
+def make_backend(name: str, plant: PlantSpec | None = None):
     if name == "mujoco":
         from sim_backend.mujoco_backend import MujocoBackend
 
-        return MujocoBackend()
+        return MujocoBackend(plant=plant)
     if name == "kinematic":
         from sim_backend.kinematic import KinematicBackend
 
+        if plant is not None and not plant.is_nominal:
+            raise ValueError("a plant specification needs the mujoco backend (the kinematic one is a perfect tracker)")
         return KinematicBackend()
     raise ValueError(f"unknown backend {name!r}")
+
+
+def loop_config(kp: float = 50.0, kd: float = 1.5, paper: bool = False, gravity_feedforward: bool | None = None,
+                **overrides) -> LoopConfig:
+    """The service's loop defaults (gravity feed-forward, integral action, settling), or with
+    ``paper`` the paper's loop (:meth:`LoopConfig.paper`); ``gravity_feedforward`` overrides either."""
+    base = LoopConfig.paper(kp_nm_per_rad=kp, kd_nm_s_per_rad=kd, **overrides) if paper else \
+        LoopConfig(kp_nm_per_rad=kp, kd_nm_s_per_rad=kd, **overrides)
+    if gravity_feedforward is not None:
+        base = dataclasses.replace(base, gravity_feedforward=gravity_feedforward)
+    return base
+
+
+@dataclass
+class HoldResult:
+    """The hold after a reach, on the plant's true state (no sensor noise).
+
+    Attributes:
+        drift_m: largest distance of the true EE from its pose at the start of the hold [m].
+        final_position_error_m, final_orientation_error_rad: true EE error to the target at
+            the end of the hold [m], [rad].
+        ticks: hold ticks run [-]; fewer than asked when the hold tripped (``trip``).
+    """
+
+    drift_m: float
+    final_position_error_m: float
+    final_orientation_error_rad: float
+    ticks: int
+    trip: str | None = None
+
+
+def true_ee_pose(backend, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
+    """The plant's true EE pose (FK of the noise-free joint state when the backend has one)."""
+    true_state = getattr(backend, "true_state", None)
+    q = true_state()[0] if callable(true_state) else backend.read_state().q_rad
+    return arm.fk(q)
+
+
+def run_hold(loop: ControlLoop, backend, arm: ArmModel, target: ReachTarget, ticks: int) -> HoldResult:
+    """``ticks`` hold ticks of the loop (the service's idle hold) after a trial; measures the
+    true EE drift from the pose at the start of the hold."""
+    p0, _ = true_ee_pose(backend, arm)
+    drift, n, trip = 0.0, 0, None
+    for _ in range(ticks):
+        try:
+            loop.hold_tick()
+        except SafetyTrip as exc:
+            trip = exc.reason
+            loop.latch.latch_trip(exc)
+            break
+        n += 1
+        p, _ = true_ee_pose(backend, arm)
+        drift = max(drift, float(np.linalg.norm(p - p0)))
+    p, R = true_ee_pose(backend, arm)
+    return HoldResult(drift, float(np.linalg.norm(target.p_target_m - p)),
+                      float(np.linalg.norm(orientation_error(target.R_target, R))), n, trip)
+
+
+def _row(o, hold: HoldResult | None, plant) -> dict:
+    fe, st = o.first_entry, o.settled
+    row = {"status": o.status, "reason": o.reason, "ticks": o.ticks, "energy_j": o.energy_j,
+           "final_position_error_m": o.final_position_error_m,
+           "final_orientation_error_rad": o.final_orientation_error_rad,
+           "entered": fe is not None, "settled": st is not None,
+           "entry_ticks": fe["tick"] if fe else None, "entry_energy_j": fe["energy_j"] if fe else None,
+           "settle_ticks": st["tick"] if st else None, "settle_energy_j": st["energy_j"] if st else None,
+           "settle_position_error_m": st["position_error_m"] if st else None,
+           "settle_orientation_error_rad": st["orientation_error_rad"] if st else None}
+    if hold is not None:
+        row.update(hold_drift_m=hold.drift_m, hold_final_position_error_m=hold.final_position_error_m,
+                   hold_final_orientation_error_rad=hold.final_orientation_error_rad, hold_trip=hold.trip)
+    if plant is not None:
+        row["plant"] = plant.to_dict()
+    return row
 
 
 def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: str = "mujoco",
                       policy_path: str | Path | None = None, kp: float = 50.0, kd: float = 1.5,
                       arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
-                      gravity_feedforward: bool = False) -> dict:
-    """One loop trial per target; returns the metrics dict.
+                      gravity_feedforward: bool | None = None, paper: bool = False, plant: PlantSpec | None = None,
+                      hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False) -> dict:
+    """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
+
+    The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
+    into the success tolerance; ``settled_*`` the settle (service default). ``paper``: the
+    paper's loop (no gravity feed-forward, no integral, stop at the first entry).
+    ``plant``: the simulated robot (default nominal = the controller's MJCF); a randomised
+    plant realises episode ``episode_offset + i`` for target i.
 
     ``oracle_goal``: for joint-space targets, min-jerk aims at the sampled q* (the paper's
     oracle); the policy always gets the admission IK solution, as in the service.
     """
     arm = arm or load_arm_model()
-    backend = make_backend(backend_name)
-    loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm),
-                       LoopConfig(kp_nm_per_rad=kp, kd_nm_s_per_rad=kd, gravity_feedforward=gravity_feedforward),
+    backend = make_backend(backend_name, plant)
+    cfg = loop_config(kp, kd, paper, gravity_feedforward)
+    loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), cfg,
                        SimulatedClock())
     if controller_name == "policy":
         from policy_runtime.actor import load_actor
@@ -70,71 +158,113 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         raise ValueError(f"unknown controller {controller_name!r}")
     n = len(targets)
     rows = []
+    outs = []
     sat = []
     for i in tqdm(range(n), desc=f"{backend_name} {controller_name}", disable=not progress, leave=False):
+        seek = getattr(backend, "seek_episode", None)
+        if callable(seek):
+            seek(episode_offset + i)
         backend.reset(targets.q_init_rad[i])
+        loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
+        loop.q_hold_rad = None
         if controller_name == "minjerk" and oracle_goal:
             q_goal = targets.q_goal_rad[i]
         else:
             q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
                               seed=i, options=IKOptions()).q_rad
-        o = loop.run_trial(controller, ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal))
+        target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal)
+        o = loop.run_trial(controller, target)
+        hold = run_hold(loop, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
         if loop.latch.active:
             loop.latch.reset()
-        rows.append(o)
+        outs.append(o)
+        rows.append(_row(o, hold, getattr(backend, "plant", None) if plant is not None else None))
         sat.append(float(getattr(backend, "saturation_fraction", float("nan"))))
     backend.close()
-    succ = np.array([o.success for o in rows])
-    energy = np.array([o.energy_j for o in rows])
-    steps = np.array([max(o.ticks, 1) for o in rows])
-    dt = loop.config.dt_s
-    msj = []
-    for o in rows:
-        dq = o.trace.get("dq")
-        if dq is not None and len(dq) >= 3:
-            jerk = np.diff(dq, 2, axis=0) / dt**2
-            msj.append(float(np.mean(jerk**2)))
-    terms = {k: float(np.mean([o.energy_terms_j[k] for o in rows])) for k in rows[0].energy_terms_j}
-    total = sum(terms.values())
-    metrics = {
-        "controller": controller_name, "backend": backend_name, "episodes": n, "kp": kp, "kd": kd,
-        "gravity_feedforward": gravity_feedforward,
-        "success_rate": float(succ.mean()),
-        "energy_j": _stats(energy), "energy_success_j": _stats(energy[succ]),
-        "duration_s": _stats(steps * dt), "steps": _stats(steps),
-        "final_position_error_m": _stats([o.final_position_error_m for o in rows]),
-        "final_orientation_error_rad": _stats([o.final_orientation_error_rad for o in rows]),
-        "msj_rad2_s6": float(np.mean(msj)) if msj else None,
-        "saturation_fraction": float(np.mean([o.action_saturation_fraction for o in rows])),
-        "actuator_saturation_fraction": float(np.nanmean(sat)) if np.any(np.isfinite(sat)) else None,
-        "clamp_fraction": float(np.mean([o.clamp_fraction for o in rows])),
-        "energy_terms_j": terms,
-        "energy_terms_share_pct": {k: (100.0 * v / total if total else 0.0) for k, v in terms.items()},
-        "reasons": {r: int(sum(o.reason == r for o in rows)) for r in sorted({o.reason for o in rows})},
-        "lateness_p99_s": float(np.max([o.lateness_s["p99"] or 0 for o in rows])),
-        "per_joint": {
-            "joint": list(JOINT_NAMES),
-            "dq_abs_mean_rad_s": np.mean([np.abs(o.trace["dq"]).mean(axis=0) for o in rows if len(o.trace["dq"])], axis=0).tolist(),
-            "dq_abs_max_rad_s": np.max([o.peak_velocity_rad_s for o in rows], axis=0).tolist(),
-            "saturation_pct": [float("nan")] * 7,
-            "tau_abs_mean_nm": np.mean([np.abs(o.trace["tau"]).mean(axis=0) for o in rows if len(o.trace["tau"])], axis=0).tolist(),
-            "tau_abs_max_nm": np.max([o.peak_torque_nm for o in rows], axis=0).tolist(),
-            "energy_mean_j": np.mean([o.energy_per_joint_j for o in rows], axis=0).tolist(),
-        },
-    }
+    metrics = _metrics(outs, rows, sat, loop.config.dt_s)
+    metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": kp, "kd": kd,
+                    "gravity_feedforward": loop.config.gravity_feedforward, "paper_loop": paper,
+                    "settle": dataclasses.asdict(loop.config.settle), "integral": dataclasses.asdict(loop.config.integral),
+                    "plant": plant.to_dict() if plant is not None else PlantSpec().to_dict()})
+    if keep_rows:
+        metrics["rows"] = rows
     if actor is not None:
         metrics["policy"] = {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
     return metrics
 
 
+def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float) -> dict:
+    """Paper metrics at the first entry (episodes that never entered: the whole trial) and
+    the settled metrics beside them."""
+    entered = np.array([r["entered"] for r in rows])
+    settled = np.array([r["settled"] for r in rows])
+    entry_energy = np.array([r["entry_energy_j"] if r["entered"] else r["energy_j"] for r in rows])
+    entry_steps = np.array([max(r["entry_ticks"] if r["entered"] else r["ticks"], 1) for r in rows])
+    entry_pos = [o.first_entry["position_error_m"] if o.first_entry else o.final_position_error_m for o in rows_out]
+    entry_ori = [o.first_entry["orientation_error_rad"] if o.first_entry else o.final_orientation_error_rad
+                 for o in rows_out]
+    msj = []
+    for o in rows_out:
+        dq = o.trace.get("dq")
+        stop = o.first_entry["tick"] if o.first_entry else len(dq) if dq is not None else 0
+        if dq is not None and stop >= 3:
+            jerk = np.diff(dq[:stop], 2, axis=0) / dt**2
+            msj.append(float(np.mean(jerk**2)))
+    term_rows = [o.first_entry["energy_terms_j"] if o.first_entry else o.energy_terms_j for o in rows_out]
+    terms = {k: float(np.mean([t[k] for t in term_rows])) for k in term_rows[0]}
+    total = sum(terms.values())
+    traces = [o for o in rows_out if len(o.trace["dq"])]
+    m = {
+        "success_rate": float(entered.mean()),
+        "energy_j": _stats(entry_energy), "energy_success_j": _stats(entry_energy[entered]),
+        "duration_s": _stats(entry_steps * dt), "steps": _stats(entry_steps),
+        "final_position_error_m": _stats(entry_pos),
+        "final_orientation_error_rad": _stats(entry_ori),
+        "msj_rad2_s6": float(np.mean(msj)) if msj else None,
+        "saturation_fraction": float(np.mean([o.action_saturation_fraction for o in rows_out])),
+        "actuator_saturation_fraction": float(np.nanmean(sat)) if np.any(np.isfinite(sat)) else None,
+        "clamp_fraction": float(np.mean([o.clamp_fraction for o in rows_out])),
+        "energy_terms_j": terms,
+        "energy_terms_share_pct": {k: (100.0 * v / total if total else 0.0) for k, v in terms.items()},
+        "reasons": {r: int(sum(o.reason == r for o in rows_out)) for r in sorted({o.reason for o in rows_out})},
+        "lateness_p99_s": float(np.max([o.lateness_s["p99"] or 0 for o in rows_out])),
+        "settled_success_rate": float(settled.mean()),
+        "settled_energy_j": _stats([r["settle_energy_j"] for r in rows if r["settled"]]),
+        "settled_duration_s": _stats([r["settle_ticks"] * dt for r in rows if r["settled"]]),
+        "settled_position_error_m": _stats([r["settle_position_error_m"] for r in rows if r["settled"]]),
+        "settled_orientation_error_rad": _stats([r["settle_orientation_error_rad"] for r in rows if r["settled"]]),
+        "trial_energy_j": _stats([r["energy_j"] for r in rows]),
+        "per_joint": {
+            "joint": list(JOINT_NAMES),
+            "dq_abs_mean_rad_s": np.mean([np.abs(o.trace["dq"]).mean(axis=0) for o in traces], axis=0).tolist(),
+            "dq_abs_max_rad_s": np.max([o.peak_velocity_rad_s for o in rows_out], axis=0).tolist(),
+            "saturation_pct": [float("nan")] * 7,
+            "tau_abs_mean_nm": np.mean([np.abs(o.trace["tau"]).mean(axis=0) for o in traces], axis=0).tolist(),
+            "tau_abs_max_nm": np.max([o.peak_torque_nm for o in rows_out], axis=0).tolist(),
+            "energy_mean_j": np.mean([o.energy_per_joint_j for o in rows_out], axis=0).tolist(),
+        },
+    }
+    if any("hold_drift_m" in r for r in rows):
+        held = [r for r in rows if r.get("hold_drift_m") is not None]
+        drift = np.array([r["hold_drift_m"] for r in held])
+        m["hold"] = {"n": len(held), "drift_m": _stats(drift),
+                     "drift_p95_m": float(np.percentile(drift, 95)) if len(drift) else None,
+                     "drift_max_m": float(drift.max()) if len(drift) else None,
+                     "final_position_error_m": _stats([r["hold_final_position_error_m"] for r in held]),
+                     "final_orientation_error_rad": _stats([r["hold_final_orientation_error_rad"] for r in held]),
+                     "trips": sum(r["hold_trip"] is not None for r in held)}
+    return m
+
+
 def evaluate_dynamics(controller_name: str, episodes: int, seed: int, policy_path: str | Path | None = None,
                       targets_kind: str = "joint", kp: float = 50.0, kd: float = 1.5, backend: str = "mujoco",
-                      progress: bool = True, gravity_feedforward: bool = False) -> dict:
+                      progress: bool = True, gravity_feedforward: bool | None = None, paper: bool = False,
+                      plant: PlantSpec | None = None) -> dict:
     """``g1reach eval --backend mujoco``: targets from ``seed``, PD gains kp [N m/rad], kd [N m s/rad]."""
     arm = load_arm_model()
     targets, ik_res = make_targets(arm, targets_kind, episodes, seed)
     m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress,
-                          gravity_feedforward=gravity_feedforward)
+                          gravity_feedforward=gravity_feedforward, paper=paper, plant=plant)
     m.update(seed=seed, targets=targets_kind)
     if ik_res is not None:
         m["ik_residual_m"] = _stats(ik_res)

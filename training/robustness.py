@@ -1,0 +1,219 @@
+"""``g1reach robustness``: settle-and-hold on plants that are not the controller's model.
+
+Every condition runs the service's own loop (gravity feed-forward, integral action,
+settling, the safety pipeline) on the MuJoCo backend with a plant that differs from the
+embedded MJCF along one axis, or along all of them at once (the combined randomised plant
+of issue 10), on the same n reachable-envelope targets: the target position is the FK of a
+reachable joint configuration (position IK residual < 2 cm, then the exact reachable
+pose), so a settle tolerance of a few mm is attainable. After each reach the loop holds
+for ``hold_s`` (the service's idle hold) and the *true* EE motion (plant state, no sensor
+noise) is measured.
+
+Reported per condition: first-entry success (the paper's metric) and energy, settled
+success and energy, settled within the acceptance bound (1 cm / 3 deg), settled errors,
+the EE drift over the hold (95th percentile, max), energy vs the nominal plant. One JSON
+per condition in ``out_dir/conditions/`` (a finished condition is not run again: the run
+resumes), then ``robustness.json`` and ``robustness.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from arm import load_arm_model
+from sim_backend.plant import PlantSpec, Randomization
+from training.dynamics_eval import run_loop_episodes
+from training.targets import TargetSet, sample_envelope_targets
+
+#: Acceptance bound of a settled reach (issue 10): 1 cm, 3 deg.
+ACCEPT_POSITION_M = 0.01
+ACCEPT_ORIENTATION_RAD = math.radians(3.0)
+
+#: The combined randomised plant (issue 10 acceptance).
+COMBINED_RANGES = {
+    "payload_kg": (0.0, 0.5), "payload_com_radius_m": (0.0, 0.05), "link_mass_scale": (0.85, 1.15),
+    "damping_scale": (0.5, 3.0), "frictionloss_scale": (0.5, 3.0), "torque_scale": (0.9, 1.0),
+    "kp_scale": (0.8, 1.2), "kd_scale": (0.8, 1.2), "command_delay_ticks": (0, 2),
+    "q_noise_rad": (0.001, 0.001), "dq_noise_rad_s": (0.05, 0.05),
+}
+
+
+def conditions(seed: int) -> dict[str, PlantSpec]:
+    """One perturbation axis at a time (at the combined plant's worst end) plus the combined plant."""
+    return {
+        "nominal": PlantSpec(),
+        "payload": PlantSpec(payload_kg=0.5, payload_com_m=(0.05, 0.0, 0.0)),
+        "link_mass": PlantSpec(link_mass_scale=1.15),
+        "friction": PlantSpec(damping_scale=3.0, frictionloss_scale=3.0),
+        "weak_motors": PlantSpec(torque_scale=0.9),
+        "driver_gains": PlantSpec(kp_scale=0.8, kd_scale=0.8),
+        "delay": PlantSpec(command_delay_ticks=2),
+        "noise": PlantSpec(q_noise_rad=0.001, dq_noise_rad_s=0.05),
+        "combined": PlantSpec(randomize=Randomization(COMBINED_RANGES, seed)),
+    }
+
+
+def reachable_targets(n: int, seed: int) -> TargetSet:
+    """n reachable-envelope targets: envelope points whose position IK converged, with the
+    target position moved onto the reachable FK of the IK solution (a pose the arm can reach)."""
+    arm = load_arm_model()
+    t, _ = sample_envelope_targets(arm, n, seed)
+    t.p_target_m[:] = np.array([arm.fk(q)[0] for q in t.q_goal_rad])
+    return t
+
+
+@dataclass(frozen=True)
+class _Job:
+    condition: str
+    plant: PlantSpec
+    targets: TargetSet
+    start: int
+    hold_ticks: int
+    controller: str
+    policy_path: str | None
+
+
+def _run_chunk(job: _Job) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    m = run_loop_episodes(job.controller, job.targets, "mujoco", job.policy_path, plant=job.plant, hold_ticks=job.hold_ticks,
+                          progress=False, episode_offset=job.start, keep_rows=True)
+    return {"condition": job.condition, "start": job.start, "rows": m["rows"], "reasons": m["reasons"]}
+
+
+def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None = None) -> dict:
+    """The table row of one condition from its per-episode rows."""
+    n = len(rows)
+    entered = [r for r in rows if r["entered"]]
+    settled = [r for r in rows if r["settled"]]
+    within = [r for r in settled if r["settle_position_error_m"] < ACCEPT_POSITION_M
+              and r["settle_orientation_error_rad"] < ACCEPT_ORIENTATION_RAD]
+    drift = np.array([r["hold_drift_m"] for r in rows if r.get("hold_drift_m") is not None])
+    e_entry = float(np.mean([r["entry_energy_j"] for r in entered])) if entered else float("nan")
+    e_settled = float(np.mean([r["settle_energy_j"] for r in settled])) if settled else float("nan")
+    pct = lambda x: 100.0 * len(x) / n if n else float("nan")  # noqa: E731
+    row = {
+        "condition": condition, "n": n,
+        "entry_success_pct": pct(entered), "settled_success_pct": pct(settled),
+        "settled_within_acceptance_pct": pct(within),
+        "settled_position_error_mm_median": 1e3 * float(np.median([r["settle_position_error_m"] for r in settled]))
+        if settled else float("nan"),
+        "settled_position_error_mm_p95": 1e3 * float(np.percentile([r["settle_position_error_m"] for r in settled], 95))
+        if settled else float("nan"),
+        "settled_orientation_error_deg_p95": math.degrees(float(np.percentile(
+            [r["settle_orientation_error_rad"] for r in settled], 95))) if settled else float("nan"),
+        "settle_time_s_median": 0.01 * float(np.median([r["settle_ticks"] for r in settled])) if settled else float("nan"),
+        "hold_drift_p95_mm": 1e3 * float(np.percentile(drift, 95)) if drift.size else float("nan"),
+        "hold_drift_max_mm": 1e3 * float(drift.max()) if drift.size else float("nan"),
+        "hold_final_position_error_mm_p95": 1e3 * float(np.percentile(
+            [r["hold_final_position_error_m"] for r in rows if r.get("hold_final_position_error_m") is not None], 95))
+        if drift.size else float("nan"),
+        "hold_trips": sum(1 for r in rows if r.get("hold_trip")),
+        "entry_energy_j": e_entry, "settled_energy_j": e_settled,
+        "reasons": {k: sum(1 for r in rows if r["reason"] == k) for k in sorted({r["reason"] for r in rows})},
+    }
+    if nominal_energy_j:
+        row["entry_energy_vs_nominal"] = e_entry / nominal_energy_j
+    return row
+
+
+def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, hold_s: float = 10.0,
+                   conditions: list[str] | None = None, controller: str = "policy", policy_path: str | None = None,
+                   workers: int = 2, progress: bool = True) -> dict:
+    """Run (or resume) every condition; writes JSON per condition, the summary and the plot."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    (out / "conditions").mkdir(parents=True, exist_ok=True)
+    all_conditions = globals()["conditions"](seed)
+    names = list(all_conditions) if not conditions else conditions
+    unknown = [c for c in names if c not in all_conditions]
+    if unknown:
+        raise ValueError(f"unknown conditions {unknown}; known: {list(all_conditions)}")
+    hold_ticks = int(round(hold_s / 0.01))
+    chunk = max(1, math.ceil(episodes / max(1, 4 * workers)))
+    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller)]
+    targets = reachable_targets(episodes, seed) if todo else None
+    jobs = [_Job(c, all_conditions[c], targets.subset(np.arange(s, min(s + chunk, episodes))), s, hold_ticks,
+                 controller, policy_path)
+            for c in todo for s in range(0, episodes, chunk)]
+    rows: dict[str, dict[int, list]] = {}
+    if jobs:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(max(1, workers)) as pool:
+            for r in tqdm(pool.imap_unordered(_run_chunk, jobs), total=len(jobs), desc="robustness",
+                          disable=not progress):
+                rows.setdefault(r["condition"], {})[r["start"]] = r["rows"]
+                got = rows[r["condition"]]
+                if sum(len(v) for v in got.values()) == episodes:
+                    ordered = [row for s in sorted(got) for row in got[s]]
+                    doc = {"condition": r["condition"], "episodes": episodes, "seed": seed, "hold_ticks": hold_ticks,
+                           "controller": controller, "plant": all_conditions[r["condition"]].to_dict(),
+                           "rows": ordered}
+                    (out / "conditions" / f"{r['condition']}.json").write_text(json.dumps(doc))
+    table = []
+    nominal = None
+    for c in names:
+        doc = json.loads((out / "conditions" / f"{c}.json").read_text())
+        if c == "nominal":
+            nominal = summarise(c, doc["rows"])["entry_energy_j"]
+    for c in names:
+        doc = json.loads((out / "conditions" / f"{c}.json").read_text())
+        row = summarise(c, doc["rows"], nominal)
+        row["plant"] = doc["plant"]
+        table.append(row)
+    result = {"episodes": episodes, "seed": seed, "hold_s": hold_s, "controller": controller,
+              "acceptance": {"position_m": ACCEPT_POSITION_M, "orientation_rad": ACCEPT_ORIENTATION_RAD},
+              "rows": table}
+    (out / "robustness.json").write_text(json.dumps(result, indent=2))
+    plot_robustness(result, out / "robustness.png")
+    return result
+
+
+def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller: str) -> bool:
+    p = out / "conditions" / f"{condition}.json"
+    if not p.is_file():
+        return False
+    doc = json.loads(p.read_text())
+    return doc.get("episodes") == episodes and doc.get("hold_ticks") == hold_ticks and doc.get("controller") == controller
+
+
+def plot_robustness(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    names = [r["condition"] for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax[0].bar(x - 0.2, [r["entry_success_pct"] for r in rows], 0.4, label="first entry (4 cm / 8.6°)")
+    ax[0].bar(x + 0.2, [r["settled_within_acceptance_pct"] for r in rows], 0.4, label="settled within 1 cm / 3°")
+    ax[0].set_ylim(min(90, min(r["settled_within_acceptance_pct"] for r in rows) - 5), 100.5)
+    ax[0].set_ylabel("success [%]")
+    ax[0].legend(loc="lower left", fontsize=8)
+    ax[1].bar(x - 0.2, [r["hold_drift_p95_mm"] for r in rows], 0.4, label="p95")
+    ax[1].bar(x + 0.2, [r["hold_drift_max_mm"] for r in rows], 0.4, label="max")
+    ax[1].axhline(3.0, color="k", lw=0.8, ls="--", label="3 mm")
+    ax[1].set_ylabel(f"EE drift over a {result['hold_s']:g} s hold [mm]")
+    ax[1].legend(fontsize=8)
+    ax[2].bar(x - 0.2, [r["entry_energy_j"] for r in rows], 0.4, label="to first entry")
+    ax[2].bar(x + 0.2, [r["settled_energy_j"] for r in rows], 0.4, label="to settled")
+    ax[2].set_ylabel("energy per reach [J] (paper eq:power)")
+    ax[2].legend(fontsize=8)
+    for a in ax:
+        a.set_xticks(x, names, rotation=35, ha="right", fontsize=8)
+        a.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"Settle and hold on foreign plants, n = {result['episodes']} reachable-envelope targets per "
+                 f"condition, seed {result['seed']} ({result['controller']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
