@@ -17,6 +17,7 @@ tick and reported.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -156,6 +157,8 @@ class TrialOutcome:
         (``tick``, ``duration_s``, ``energy_j``, ``energy_terms_j``, ``position_error_m``,
         ``orientation_error_rad``), or None.
     settled: the same at the tick the settle dwell completed, or None.
+    settle_tolerance: the settle tolerances applied (``position_m``, ``orientation_rad``):
+        the configured ones plus the IK residual of the admitted goal.
     ticks, duration_s, energy_j, energy_terms_j: the whole trial (through settling).
     """
 
@@ -179,6 +182,7 @@ class TrialOutcome:
     safety_events: list = field(default_factory=list)
     first_entry: dict | None = None
     settled: dict | None = None
+    settle_tolerance: dict | None = None
     trace: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -344,6 +348,14 @@ class ControlLoop:
         state: JointState | None = None
         status, reason = "failed", "timeout"
         settle_cfg = cfg.settle
+        if target.q_ik_rad is not None:
+            # a target admitted with an IK residual cannot be reached closer than that: settle
+            # within the tolerance *beyond* the residual (both are in the record)
+            p_ik, R_ik = self.arm.fk(target.q_ik_rad)
+            settle_cfg = dataclasses.replace(
+                settle_cfg, position_m=settle_cfg.position_m + float(np.linalg.norm(target.p_target_m - p_ik)),
+                orientation_rad=settle_cfg.orientation_rad
+                + float(np.linalg.norm(orientation_error(target.R_target, R_ik))))
         detector = SettleDetector(settle_cfg, dt)
         first_entry: dict | None = None
         settled: dict | None = None
@@ -470,5 +482,7 @@ class ControlLoop:
             clamp_fraction=sum(rec["clamped"]) / n, action_saturation_fraction=sum(rec["saturated"]) / n,
             lateness_s=_percentiles(rec["lateness"]), compute_s=_percentiles(rec["compute"]),
             safety_events=events, first_entry=first_entry, settled=settled,
+            settle_tolerance={"position_m": settle_cfg.position_m, "orientation_rad": settle_cfg.orientation_rad,
+                              "enabled": settle_cfg.enabled},
             trace={k2: np.asarray(v) for k2, v in rec.items()},
         )

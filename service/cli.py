@@ -49,6 +49,11 @@ def _print_metrics(metrics: list[dict]) -> None:
         ("Actuator saturation (% substeps)", lambda m: f"{100 * m['actuator_saturation_fraction']:.1f}"
          if m.get("actuator_saturation_fraction") is not None else "-"),
         ("Torque clamp (% ticks)", lambda m: f"{100 * m['clamp_fraction']:.1f}" if "clamp_fraction" in m else "-"),
+        ("Settled (%)", lambda m: f"{100 * m['settled_success_rate']:.1f}" if "settled_success_rate" in m else "-"),
+        ("Energy to settled (J)", lambda m: pm(m.get("settled_energy_j"), fmt="{:.2f}")),
+        ("Time to settled (s)", lambda m: pm(m.get("settled_duration_s"))),
+        ("Settled pos. error (mm)", lambda m: pm(m.get("settled_position_error_m"), 1000.0, "{:.2f}")),
+        ("Settled ori. error (deg)", lambda m: pm(m.get("settled_orientation_error_rad"), 57.29577951308232, "{:.2f}")),
     ]
     for name, fn in rows:
         t.add_row(name, *[fn(m) for m in metrics])

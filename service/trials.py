@@ -488,8 +488,10 @@ class TrialManager:
     # ------------------------------------------------ blend backends (robot arm_sdk)
     def _hold_tau_ff_nm(self, q_rad: np.ndarray) -> np.ndarray:
         """Feed-forward of the ramps' hold commands [N m]: gravity when the loop uses it."""
-        # the loop's own model copy: it is only used in the worker thread
-        return self.loop.arm.gravity_torque(q_rad) if self.base_config.gravity_feedforward else np.zeros(len(q_rad))
+        # the loop's own model copy: it is only used in the worker thread; the integral torque
+        # carries the load the model does not know (no step when a ramp takes over)
+        g = self.loop.arm.gravity_torque(q_rad) if self.base_config.gravity_feedforward else np.zeros(len(q_rad))
+        return g + self.loop.integrator.tau_nm
 
     def _engage(self) -> None:
         """Worker thread only: on a backend with a blend weight (the robot's rt/arm_sdk),
