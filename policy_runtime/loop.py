@@ -149,7 +149,8 @@ class TrialOutcome:
     """Result of :meth:`ControlLoop.run_trial`.
 
     status: ``succeeded`` (settled; with settling off: first entry) | ``failed`` (timeout,
-        not settled) | ``aborted`` (safety, cancel, stop, error).
+        not settled) | ``aborted`` (safety, cancel, stop, error). A cancel holds the pose
+        where it came (no fault); ``stopped`` and trips latch a fault.
     reason: ``success``, ``timeout`` (no entry within ``max_ticks``), ``not_settled``
         (entered, did not settle within the settle timeout), ``cancelled``, ``stopped``, a
         trip reason, ``backend_error``.
@@ -451,9 +452,18 @@ class ControlLoop:
             k += 1
         if status == "failed" and first_entry is not None:
             reason = "not_settled"
-        if status == "aborted":
+        if status == "aborted" and reason == "cancelled":
+            # a cancel is not a fault: brake and hold where the arm is, the next reach may follow
+            events.append({"tick": k, "reason": reason})
+            if state is not None:
+                self.capture_hold(state.q_rad)
+                try:
+                    self.hold(state)
+                except (BackendError, SafetyTrip) as exc:
+                    events.append({"tick": k, "reason": "hold_failed", "message": str(exc)})
+        elif status == "aborted":
             self.safe_stop(state)
-            if reason in ("cancelled", "stopped"):
+            if reason == "stopped":
                 self.latch.latch(reason, {"tick": k}, self.clock.now())
                 events.append({"tick": k, "reason": reason})
         elif state is not None:

@@ -153,10 +153,29 @@ def ablation_table():
     return "\n".join(out)
 
 
+def robustness_table():
+    r = load("robustness/robustness.json")
+    if not r:
+        return ""
+    head = ("| plant (n = {n} each) | first entry (%) | settled (%) | settled within 1 cm / 3° (%) | settled pos. err "
+            "median / p95 (mm) | settled ori. err p95 (°) | time to settled, median (s) | drift over {h:g} s hold "
+            "p95 / max (mm) | energy to first entry (J) | vs nominal | energy to settled (J) |").format(
+        n=r["episodes"], h=r["hold_s"])
+    out = [head, "|" + "---|" * 11]
+    for row in r["rows"]:
+        out.append(f"| {row['condition']} | {row['entry_success_pct']:.1f} | {row['settled_success_pct']:.1f} | "
+                   f"{row['settled_within_acceptance_pct']:.1f} | {row['settled_position_error_mm_median']:.2f} / "
+                   f"{row['settled_position_error_mm_p95']:.2f} | {row['settled_orientation_error_deg_p95']:.2f} | "
+                   f"{row['settle_time_s_median']:.2f} | {row['hold_drift_p95_mm']:.2f} / {row['hold_drift_max_mm']:.2f} | "
+                   f"{row['entry_energy_j']:.2f} | {row.get('entry_energy_vs_nominal', 1.0):.2f} | "
+                   f"{row['settled_energy_j']:.2f} |")
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
     which = sys.argv[1] if len(sys.argv) > 1 else "all"
     for name, fn in (("sim", sim_table), ("mujoco", mujoco_table), ("sweep", sweep_table), ("reach", reach_table),
-                     ("ablation", ablation_table)):
+                     ("ablation", ablation_table), ("robustness", robustness_table)):
         if which in ("all", name):
             print(f"<!-- {name} -->\n{fn()}\n")
 

@@ -51,6 +51,7 @@ class ReachBody(BaseModel):
     settle_position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="settle position tolerance [m] (default 0.005)")
     settle_orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="settle orientation tolerance [rad] (default 0.0262 = 1.5 deg)")
     settle_timeout_s: float | None = Field(None, gt=0, le=30, description="longest settle after the first entry [s] (default 3)")
+    preempt: bool = Field(False, description="replace the running reach now: it stops where it is (no fault) and this one starts from there")
     dry_run: bool = Field(False, description="admission only: no trial, no motion")
 
     model_config = {"extra": "forbid"}
@@ -102,7 +103,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     def get_manager() -> TrialManager:
         return manager
 
-    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
+    async def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
         if settings.token is None:
             return
         supplied = (authorization or "").removeprefix("Bearer ").strip()
@@ -115,7 +116,8 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
         code = 401 if exc.error == "unauthorized" else exc.status_code
-        return StrictJSONResponse(exc.to_dict(), status_code=code)
+        headers = {"Retry-After": str(exc.values["retry_after_s"])} if "retry_after_s" in exc.values else None
+        return StrictJSONResponse(exc.to_dict(), status_code=code, headers=headers)
 
     @app.exception_handler(AdmissionError)
     async def _admission_error(request: Request, exc: AdmissionError):
@@ -136,7 +138,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         req = ReachRequest(body.position, body.orientation, body.frame, body.controller, body.position_tolerance_m,
                            body.orientation_tolerance_rad, body.timeout_s, body.dry_run, body.settle,
                            body.settle_position_tolerance_m, body.settle_orientation_tolerance_rad,
-                           body.settle_timeout_s)
+                           body.settle_timeout_s, body.preempt)
         out, created = m.submit(req, idempotency_key)
         if body.dry_run:
             return StrictJSONResponse(out, status_code=200)
@@ -203,7 +205,9 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     control = APIRouter(tags=["control"])
 
     @control.post("/stop", dependencies=Auth)
-    def stop(m: Manager):
+    async def stop(m: Manager):
+        # on the event loop, not the thread pool: answered at once however many ?wait=true
+        # requests hold the pool's threads (m.stop only sets events and the latch)
         return m.stop()
 
     @control.post("/reset", dependencies=Auth)

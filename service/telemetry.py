@@ -567,11 +567,16 @@ class TelemetryHub:
                 self._dropped += 1
             return False
 
+    def barrier(self) -> threading.Event:
+        """Queue a barrier without waiting: the event is set once everything queued before
+        it is processed (e.g. the trial's archive closed). For a thread that must not block."""
+        done = threading.Event()
+        self._put_control(_Barrier(done), "barrier")
+        return done
+
     def wait_idle(self, timeout_s: float = 5.0) -> bool:
         """Block until everything queued so far is processed; False on timeout."""
-        done = threading.Event()
-        self._put_control(_Barrier(done), "wait_idle")
-        return done.wait(timeout_s)
+        return self.barrier().wait(timeout_s)
 
     def close(self, timeout_s: float = 10.0) -> TelemetryStats:
         """Process everything queued, close an open trial (without result), stop the thread."""

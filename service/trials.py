@@ -8,9 +8,11 @@ state; telemetry is a non-blocking hand-off; SQLite writes happen between trials
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import multiprocessing
 import json
+import logging
 import math
 import os
 import queue
@@ -39,6 +41,8 @@ from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline
 from service.admission_worker import admission_init, admission_job
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
+
+log = logging.getLogger("g1reach.trials")
 
 VERSION = "0.1.0"
 #: GIL switch interval of the service process [s] (CPython default 5 ms): a thread holding
@@ -111,6 +115,7 @@ class ReachRequest:
     settle_position_tolerance_m: float | None = None
     settle_orientation_tolerance_rad: float | None = None
     settle_timeout_s: float | None = None
+    preempt: bool = False
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)
@@ -139,6 +144,7 @@ class _Job:
     controller: str
     cancel: threading.Event = field(default_factory=threading.Event)
     interrupt_requested_tick: int | None = None  # last tick handed to telemetry when cancel/stop came
+    preempted_by: str | None = None  # the trial that replaced this one (POST /reach with preempt)
 
 
 class TrialEvents:
@@ -161,6 +167,47 @@ class TrialEvents:
         with self._cond:
             for k in list(self._events)[:-keep]:
                 del self._events[k]
+
+
+class Recorder:
+    """Record keeping off the control thread: SQLite writes, archive-close waits and events
+    run here, in posting order, so nothing the worker records can delay a tick.
+
+    ``post(fn)`` never blocks (an unbounded queue of small closures, a few per trial);
+    a failing closure is counted in :attr:`errors` and logged, the thread goes on.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.errors = 0
+        self.last_error: str | None = None
+        self._thread = threading.Thread(target=self._run, name="g1reach-records", daemon=True)
+        self._thread.start()
+
+    def post(self, fn) -> None:
+        self._q.put(fn)
+
+    def _run(self) -> None:
+        while True:
+            fn = self._q.get()
+            if fn is None:
+                return
+            try:
+                fn()
+            except Exception as exc:  # a record that failed must not stop the others
+                self.errors += 1
+                self.last_error = repr(exc)
+                log.error("record_failed", extra={"error": repr(exc)})
+
+    def flush(self, timeout_s: float = 30.0) -> bool:
+        """Wait until everything posted so far has run; False on timeout."""
+        done = threading.Event()
+        self.post(done.set)
+        return done.wait(timeout_s)
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        self.post(None)
+        self._thread.join(timeout_s)
 
 
 def build_backend(settings: ServiceSettings) -> Backend:
@@ -232,6 +279,7 @@ class TrialManager:
         else:
             self.telemetry = NullTelemetry()
         self.events = TrialEvents()
+        self.records = Recorder()
         self.queue: queue.Queue[_Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
         self._jobs: dict[str, _Job] = {}
         self._jobs_lock = threading.Lock()
@@ -239,11 +287,13 @@ class TrialManager:
         self.running: _Job | None = None
         self._state: JointState | None = None
         self._state_wall_s = float("nan")
+        self._live: tuple[TickRecord, float] | None = None  # the running trial's latest tick, its wall time
         self._stop = threading.Event()
         self._closed = False
         self._worker: threading.Thread | None = None
         self.counters = {"trials_started": 0, "ticks": 0, "idle_ticks": 0, "admission_rejections": 0}
         self.rejections_by_error: dict[str, int] = {}
+        self.trips_by_reason: dict[str, int] = {}
         self.last_lateness_p99_s = 0.0
         self.last_compute_p99_s = 0.0
         self.interrupted_at_start = 0
@@ -290,6 +340,7 @@ class TrialManager:
             self._worker.join(timeout=5.0)
         if self._worker is None or not self._worker.is_alive():  # never two threads commanding
             self._ramp_out("close")
+        self.records.close(timeout_s=ARCHIVE_CLOSE_TIMEOUT_S + 5.0)  # the last trial's records
         self.telemetry.close()
         self._admission.shutdown(wait=True, cancel_futures=True)
         self.store.close()
@@ -340,16 +391,35 @@ class TrialManager:
                 running = self.running
                 waiting = sum(1 for j in self._jobs.values() if j is not running and not j.cancel.is_set())
             busy = running is not None
-            if waiting >= self.settings.queue_size + (0 if busy else 1):
+            if not req.preempt and waiting >= self.settings.queue_size + (0 if busy else 1):
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
-                                queue_size=self.settings.queue_size)
+                                queue_size=self.settings.queue_size, retry_after_s=self._retry_after_s())
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
             job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik), controller)
             with self._jobs_lock:
                 self._jobs[rec.id] = job
-            self.queue.put_nowait(job)
+            if req.preempt:
+                # the new reach goes first; the running one stops where it is (a cancel, not a
+                # fault) and the new one starts from the measured state: no torque step
+                with self.queue.mutex:
+                    self.queue.queue.appendleft(job)
+                    self.queue.unfinished_tasks += 1
+                    self.queue.not_empty.notify()
+                if running is not None:
+                    running.preempted_by = rec.id
+                    running.interrupt_requested_tick = self._trial_tick
+                    running.cancel.set()
+                log.info("trial_preempting", extra={"trial_id": rec.id,
+                                                    "preempted": running.trial_id if running else None})
+            else:
+                self.queue.put_nowait(job)
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
             return self._body(rec), True
+
+    def _retry_after_s(self) -> int:
+        """A client's wait before retrying a full queue [s]: one trial's worst case."""
+        s = self.settings
+        return int(math.ceil(s.default_timeout_s + (s.settle_timeout_s if s.settle else 0.0)))
 
     def _idempotent(self, req: ReachRequest, key: str | None) -> TrialRecord | None:
         if not key:
@@ -414,17 +484,30 @@ class TrialManager:
         return {"cleared": None if fault is None else {"reason": fault.reason, "details": fault.details}}
 
     # ------------------------------------------------------------- state
+    def _latest_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int, float] | None:
+        """(q, dq, tau, stamp_s, seq, wall_s) of the newest known state: the running trial's
+        latest tick when it is newer than the idle hold's sample."""
+        s, live = self._state, self._live
+        if live is not None and (s is None or live[1] > self._state_wall_s):
+            rec, wall = live
+            seq = s.seq if s is not None else -1
+            return rec.q_rad, rec.dq_rad_s, rec.tau_nm, float("nan"), seq, wall
+        if s is None:
+            return None
+        return s.q_rad, s.dq_rad_s, s.tau_nm, s.stamp_s, s.seq, self._state_wall_s
+
     def state(self) -> dict:
-        s = self._state
+        """The measured state (live during a trial), EE pose from FK of the measured q."""
+        latest = self._latest_state()
         out = {"fault": self.latch.reason, "fault_details": self.latch.details,
                "running_trial": job.trial_id if (job := self.running) is not None else None,
                "queued": self.queue.qsize(), "backend": self.backend.name}
-        if s is not None:
-            p, R = self.arm.copy().fk(s.q_rad)
-            out.update(q_rad=s.q_rad.tolist(), dq_rad_s=s.dq_rad_s.tolist(), tau_nm=s.tau_nm.tolist(),
-                       stamp_s=s.stamp_s, seq=s.seq, ee_position_m=p.tolist(),
-                       ee_orientation_wxyz=matrix_to_quat_wxyz(R).tolist(),
-                       state_age_s=time.monotonic() - self._state_wall_s)
+        if latest is not None:
+            q, dq, tau, stamp_s, seq, wall = latest
+            p, R = self.arm.copy().fk(q)
+            out.update(q_rad=np.asarray(q).tolist(), dq_rad_s=np.asarray(dq).tolist(), tau_nm=np.asarray(tau).tolist(),
+                       stamp_s=stamp_s, seq=seq, ee_position_m=p.tolist(),
+                       ee_orientation_wxyz=matrix_to_quat_wxyz(R).tolist(), state_age_s=time.monotonic() - wall)
         return out
 
     def readiness(self) -> dict:
@@ -433,7 +516,8 @@ class TrialManager:
             age = state_age_s()
             age = age if math.isfinite(age) else float("inf")
         else:
-            age = time.monotonic() - self._state_wall_s if self._state is not None else float("inf")
+            latest = self._latest_state()  # a trial's ticks keep the state fresh while it runs
+            age = time.monotonic() - latest[5] if latest is not None else float("inf")
         checks = {
             "backend_connected": self._state is not None and self.worker_error is None,
             "state_fresh": age < READY_STATE_MAX_AGE_S or (not self.settings.realtime and self._state is not None),
@@ -446,12 +530,13 @@ class TrialManager:
     def _sink(self, rec: TickRecord) -> None:
         self.counters["ticks"] += 1
         self._trial_tick = rec.tick
+        self._live = (rec, time.monotonic())  # /state and /ready during a trial
         job = self.running
         if job is not None and rec.tick % PROGRESS_EVERY_TICKS == 0:
-            self.events.publish(job.trial_id, {"event": "progress", "tick": rec.tick,
-                                               "position_error_m": rec.position_error_m,
-                                               "orientation_error_rad": rec.orientation_error_rad,
-                                               "energy_j": rec.energy_j})
+            self.records.post(functools.partial(
+                self.events.publish, job.trial_id,
+                {"event": "progress", "tick": rec.tick, "position_error_m": rec.position_error_m,
+                 "orientation_error_rad": rec.orientation_error_rad, "energy_j": rec.energy_j}))
         self.telemetry.sink(rec)
 
     def _idle_wait(self, t_s: float) -> None:
@@ -565,9 +650,11 @@ class TrialManager:
             except Exception as exc:  # the worker must survive and record what happened
                 self.worker_error = repr(exc)
                 self.latch.latch("internal_error", {"message": repr(exc)})
-                self.store.update(job.trial_id, status="aborted", reason="internal_error",
-                                  result={"error": repr(exc)})
-                self.events.publish(job.trial_id, {"event": "end", "status": "aborted", "reason": "internal_error"})
+                log.error("trial_internal_error", extra={"trial_id": job.trial_id, "error": repr(exc)})
+                tid = job.trial_id
+                self.records.post(lambda: (
+                    self.store.update(tid, status="aborted", reason="internal_error", result={"error": repr(exc)}),
+                    self.events.publish(tid, {"event": "end", "status": "aborted", "reason": "internal_error"})))
             finally:
                 self.running = None
                 with self._jobs_lock:
@@ -576,9 +663,13 @@ class TrialManager:
             self._disengage()
 
     def _run(self, job: _Job) -> None:
+        """Run one trial on the control thread; every record of it is posted to the recorder."""
+        tid = job.trial_id
         if self.latch.active:
-            self.store.update(job.trial_id, status="aborted", reason=f"fault_latched:{self.latch.reason}")
-            self.events.publish(job.trial_id, {"event": "end", "status": "aborted", "reason": "fault_latched"})
+            reason = f"fault_latched:{self.latch.reason}"
+            self.records.post(lambda: (self.store.update(tid, status="aborted", reason=reason),
+                                       self.events.publish(tid, {"event": "end", "status": "aborted",
+                                                                 "reason": "fault_latched"})))
             return
         req, s = job.request, self.settings
         dt = self.base_config.dt_s
@@ -594,50 +685,69 @@ class TrialManager:
                 timeout_ticks=int(round((req.settle_timeout_s or s.settle_timeout_s) / dt))))
         controller = PolicyController(self.actor) if job.controller == "policy" else \
             MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
-        archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
+        archive = s.runs_dir / "archives" / f"{tid}.mcap" if s.telemetry else None
         self._trial_tick = -1
         self.running = job
         self.counters["trials_started"] += 1
         meta = self._trial_meta(job, archive)
         telemetry_errors: list[str] = []
         try:
-            self.telemetry.begin_trial(meta)
+            self.telemetry.begin_trial(meta)  # before the first tick (the telemetry queue is ordered)
         except Exception as exc:  # telemetry never decides a trial's outcome
             telemetry_errors.append(f"begin_trial: {exc!r}")
 
         def on_start() -> None:
-            self.store.update(job.trial_id, only_from=("queued",), status="running")
-            self.events.publish(job.trial_id, {"event": "running"})
+            self.records.post(lambda: (self.store.update(tid, only_from=("queued",), status="running"),
+                                       self.events.publish(tid, {"event": "running"})))
+            log.info("trial_started", extra={"trial_id": tid, "controller": job.controller,
+                                             "target_m": job.target.p_target_m.tolist()})
 
         out = self.loop.run_trial(controller, job.target, cancel=job.cancel, on_start=on_start)
         try:
             self._state, self._state_wall_s = self.backend.read_state(), time.monotonic()
         except BackendError:
             pass
+        reason = out.reason
+        if reason == "cancelled" and job.preempted_by is not None:
+            reason = "preempted"
         result = out.to_dict()
+        result["reason"] = reason
         result["archive_path"] = str(archive) if archive else None
         result["interrupt_requested_tick"] = job.interrupt_requested_tick
+        if job.preempted_by is not None:
+            result["preempted_by"] = job.preempted_by
         self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
         self.last_compute_p99_s = out.compute_s["p99"] or 0.0
-        self.store.update(job.trial_id, status=out.status, reason=out.reason, result=result,
-                          archive_path=str(archive) if archive else None)
+        for ev in out.safety_events:
+            if ev.get("reason") not in ("cancelled",):
+                self.trips_by_reason[ev["reason"]] = self.trips_by_reason.get(ev["reason"], 0) + 1
+        closed_event = None
         try:
             self.telemetry.end_trial(result)
-            # the worker (not the control loop: the trial is over) waits for the archive to close
-            wait_idle = getattr(self.telemetry, "wait_idle", None)
-            closed = bool(wait_idle(ARCHIVE_CLOSE_TIMEOUT_S)) if wait_idle is not None and archive else False
+            barrier = getattr(self.telemetry, "barrier", None)  # never waited for on this thread
+            closed_event = barrier() if barrier is not None and archive else None
         except Exception as exc:
             telemetry_errors.append(f"end_trial: {exc!r}")
-            closed = False
+        log.log(logging.INFO if out.status == "succeeded" else logging.WARNING, "trial_ended",
+                extra={"trial_id": tid, "status": out.status, "reason": reason, "ticks": out.ticks,
+                       "energy_j": out.energy_j, "events": out.safety_events,
+                       "final_position_error_m": out.final_position_error_m})
+        self.records.post(functools.partial(self._record_end, tid, out.status, reason, out.energy_j, result,
+                                            archive, closed_event, telemetry_errors))
+
+    def _record_end(self, tid: str, status: str, reason: str, energy_j: float, result: dict, archive: Path | None,
+                    closed_event: threading.Event | None, telemetry_errors: list[str]) -> None:
+        """Recorder thread: store the outcome, wait for the archive to close, publish the end."""
+        self.store.update(tid, status=status, reason=reason, result=result,
+                          archive_path=str(archive) if archive else None)
         if archive is not None:
-            result["archive_complete"] = closed
-            self.store.update(job.trial_id, result=result)
+            result["archive_complete"] = bool(closed_event.wait(ARCHIVE_CLOSE_TIMEOUT_S)) if closed_event else False
         if telemetry_errors:
             self.counters["telemetry_errors"] = self.counters.get("telemetry_errors", 0) + len(telemetry_errors)
             result["telemetry_errors"] = telemetry_errors
-            self.store.update(job.trial_id, result=result)
-        self.events.publish(job.trial_id, {"event": "end", "status": out.status, "reason": out.reason,
-                                           "energy_j": out.energy_j})
+        if archive is not None or telemetry_errors:
+            self.store.update(tid, result=result)
+        self.events.publish(tid, {"event": "end", "status": status, "reason": reason, "energy_j": energy_j})
         self.events.forget()
 
     def _trial_meta(self, job: _Job, archive: Path | None) -> dict:

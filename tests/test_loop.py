@@ -270,7 +270,8 @@ def test_cancel_interrupts_within_one_tick(arm, target):
                        SimulatedClock(), sink)
     out = loop.run_trial(MinJerkController(2.5, 0.01), tgt, cancel=cancel)
     assert out.reason == "cancelled" and out.ticks == 11 and ticks[-1] == 10
-    assert loop.latch.active and loop.latch.reason == "cancelled"
+    assert not loop.latch.active  # a cancel is not a fault: the arm holds where it came
+    np.testing.assert_array_equal(loop.q_hold_rad, out.trace["q"][-1])  # the pose of the last tick it ran
 
 
 class RecordingClock(SimulatedClock):

@@ -141,14 +141,15 @@ def test_idempotent_retries_return_the_same_trial(service):
 
 @pytest.mark.parametrize("service", [{"realtime": True}], indirect=True)
 @pytest.mark.parametrize("how", ["cancel", "stop"])
-def test_cancel_and_stop_interrupt_within_one_tick_and_latch(service, how):
+def test_cancel_and_stop_interrupt_within_one_tick(service, how):
+    """Both interrupt within a tick; /stop is the emergency path (latched fault), a cancel
+    holds the arm where it came and the next reach is accepted without /reset."""
     m, c = service
     body = reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5)
     tid = c.post("/reach", json=body).json()["trial_id"]
     t_end = time.monotonic() + 5
     while m.counters["ticks"] < 20 and time.monotonic() < t_end:
         time.sleep(0.005)
-    ticks_at_request = m.counters["ticks"]
     r = c.post(f"/trials/{tid}/cancel") if how == "cancel" else c.post("/stop")
     assert r.status_code == 200
     rec = m.wait(tid, 5)
@@ -157,10 +158,15 @@ def test_cancel_and_stop_interrupt_within_one_tick_and_latch(service, how):
     assert requested is not None and requested >= 19
     # the tick in flight when the request landed finishes; the next one does not run
     assert rec.result["ticks"] <= requested + 2
-    assert c.get("/ready").status_code == 503 and c.get("/state").json()["fault"] in ("cancelled", "stopped")
-    assert c.post("/reach", json=reachable_body()).status_code == 409  # latched
-    assert c.post("/reset").status_code == 200
-    assert c.get("/ready").json()["checks"]["no_fault"]
+    if how == "stop":
+        assert c.get("/ready").status_code == 503 and c.get("/state").json()["fault"] == "stopped"
+        assert c.post("/reach", json=reachable_body()).status_code == 409  # latched
+        assert c.post("/reset").status_code == 200
+        assert c.get("/ready").json()["checks"]["no_fault"]
+    else:
+        assert c.get("/state").json()["fault"] is None
+        nxt = c.post("/reach?wait=true", json=reachable_body(controller="minjerk")).json()
+        assert nxt["status"] == "succeeded", nxt
 
 
 def test_state_health_ready_metrics(service):
