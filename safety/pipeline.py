@@ -198,6 +198,21 @@ class FaultLatch:
         self._fault: LatchedFault | None = None
         self.count = 0  # faults reported since the latch was last clear [-]
         self._lock = threading.Lock()  # the control thread latches, an operator's thread resets
+        self._listeners: list = []
+
+    def add_listener(self, fn) -> None:
+        """Call ``fn(fault)`` (outside the lock, in the latching thread) whenever a new fault
+        latches, e.g. to persist or log it. ``fn`` must not block: it runs on the control thread."""
+        self._listeners.append(fn)
+
+    def _notify(self, fault: LatchedFault | None) -> None:
+        if fault is None:
+            return
+        for fn in self._listeners:
+            try:
+                fn(fault)
+            except Exception:  # a listener never stops the latch
+                pass
 
     @property
     def active(self) -> bool:
@@ -218,17 +233,21 @@ class FaultLatch:
     def latch(self, reason: str, details: Mapping | None = None, now_s: float = float("nan")) -> None:
         """Latch a fault by reason and details (e.g. a backend error); no-op but counted
         when already latched."""
+        new = None
         with self._lock:
             self.count += 1
             if self._fault is None:
-                self._fault = LatchedFault(str(reason), dict(details or {}), float(now_s))
+                self._fault = new = LatchedFault(str(reason), dict(details or {}), float(now_s))
+        self._notify(new)
 
     def latch_trip(self, trip: SafetyTrip, now_s: float = float("nan")) -> None:
         """Latch a :class:`SafetyTrip` (reason and ``to_dict()`` as details)."""
+        new = None
         with self._lock:
             self.count += 1
             if self._fault is None:
-                self._fault = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
+                self._fault = new = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
+        self._notify(new)
 
     def reset(self) -> LatchedFault | None:
         """Clear the latch (operator action); returns the fault that was latched."""

@@ -22,7 +22,8 @@ from starlette.middleware.base import BaseHTTPMiddleware
 from safety.admission import AdmissionError
 from service.archive import dumps_json
 from service.metrics import render_metrics
-from service.trials import Conflict, ReachRequest, ServiceError, TrialManager
+from service.settings import _is_loopback
+from service.trials import Conflict, Forbidden, ReachRequest, ServiceError, TrialManager
 
 
 class StrictJSONResponse(JSONResponse):
@@ -100,7 +101,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
                   description="Energy-aware reaching for the Unitree G1 left arm: admission, trials, telemetry.")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
-    def get_manager() -> TrialManager:
+    async def get_manager() -> TrialManager:  # async: no thread-pool hop (/stop must not wait for one)
         return manager
 
     async def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
@@ -110,8 +111,28 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         if not hmac.compare_digest(supplied.encode(), settings.token.encode()):
             raise ServiceError("unauthorized", "a valid bearer token is required")
 
+    async def require_operator(authorization: Annotated[str | None, Header()] = None) -> None:
+        if settings.operator_token is None:  # only possible with no client token either (settings)
+            return
+        supplied = (authorization or "").removeprefix("Bearer ").strip()
+        if not hmac.compare_digest(supplied.encode(), settings.operator_token.encode()):
+            raise Forbidden("operator_token_required", "this endpoint needs the operator token")
+
+    off_loopback = not _is_loopback(settings.host)
+
+    async def require_reader(authorization: Annotated[str | None, Header()] = None) -> None:
+        """Off loopback the read endpoints need the client or the operator token."""
+        if not off_loopback:
+            return
+        supplied = (authorization or "").removeprefix("Bearer ").strip().encode()
+        if not any(t is not None and hmac.compare_digest(supplied, t.encode())
+                   for t in (settings.token, settings.operator_token)):
+            raise ServiceError("unauthorized", "a valid bearer token is required")
+
     Manager = Annotated[TrialManager, Depends(get_manager)]
     Auth = [Depends(require_token)]
+    Operator = [Depends(require_operator)]
+    Reader = [Depends(require_reader)]
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
@@ -151,13 +172,13 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     # --------------------------------------------------------------- trials
     trials = APIRouter(prefix="/trials", tags=["trials"])
 
-    @trials.get("")
+    @trials.get("", dependencies=Reader)
     def list_trials(m: Manager, limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=10**9),
                     status: Literal["queued", "running", "succeeded", "failed", "aborted", "rejected",
                                     "interrupted"] | None = None):
         return [r.to_dict() for r in m.store.list(limit, offset, status)]
 
-    @trials.get("/{trial_id}")
+    @trials.get("/{trial_id}", dependencies=Reader)
     def get_trial(trial_id: Annotated[str, Field(max_length=64)], m: Manager):
         return m.get(trial_id).to_dict()
 
@@ -165,7 +186,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     def cancel_trial(trial_id: str, m: Manager):
         return m.cancel(trial_id).to_dict()
 
-    @trials.get("/{trial_id}/archive")
+    @trials.get("/{trial_id}/archive", dependencies=Reader)
     def get_archive(trial_id: str, m: Manager):
         rec = m.get(trial_id)
         archives = (settings.runs_dir / "archives").resolve()
@@ -179,7 +200,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         return Response(path.read_bytes(), media_type="application/octet-stream",
                         headers={"Content-Disposition": f'attachment; filename="{trial_id}.mcap"'})
 
-    @trials.get("/{trial_id}/events")
+    @trials.get("/{trial_id}/events", dependencies=Reader)
     async def trial_events(trial_id: str, m: Manager):
         m.get(trial_id)
 
@@ -210,24 +231,24 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         # requests hold the pool's threads (m.stop only sets events and the latch)
         return m.stop()
 
-    @control.post("/reset", dependencies=Auth)
+    @control.post("/reset", dependencies=Operator)
     def reset(m: Manager):
-        return m.reset()
+        return m.reset(by="operator")
 
-    @control.get("/state")
+    @control.get("/state", dependencies=Reader)
     def state(m: Manager):
         return m.state()
 
     @control.get("/health")
-    def health():
+    async def health():
         return {"status": "ok"}
 
-    @control.get("/ready")
+    @control.get("/ready", dependencies=Reader)
     def ready(m: Manager):
         r = m.readiness()
         return StrictJSONResponse(r, status_code=200 if r["ready"] else 503)
 
-    @control.get("/metrics", response_class=PlainTextResponse)
+    @control.get("/metrics", response_class=PlainTextResponse, dependencies=Reader)
     def metrics(m: Manager):
         return PlainTextResponse(render_metrics(m), media_type="text/plain; version=0.0.4")
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Gauge, generate_latest
 
+#: What ``TrialManager.controller_state()`` can answer.
+CONTROLLER_STATES = ("released", "holding", "reaching", "faulted")
+
 
 def render_metrics(m) -> str:
     reg = CollectorRegistry()
@@ -22,6 +25,24 @@ def render_metrics(m) -> str:
     Gauge("g1reach_last_trial_compute_p99_seconds", "tick compute time p99 of the last trial [s]", registry=reg).set(m.last_compute_p99_s)
     Gauge("g1reach_telemetry_dropped_total", "telemetry records dropped (queue full)", registry=reg).set(
         getattr(m.telemetry, "dropped", 0))
+    trips = Gauge("g1reach_faults_total", "faults latched since start-up, by reason (trips, stops, errors)",
+                  ["reason"], registry=reg)
+    for reason, n in dict(m.trips_by_reason).items():
+        trips.labels(reason).set(n)
+    state = Gauge("g1reach_controller_state", "1 for the controller's current state", ["state"], registry=reg)
+    current = m.controller_state()
+    for name in CONTROLLER_STATES:
+        state.labels(name).set(1 if name == current else 0)
+    buckets = Gauge("g1reach_tick_lateness_seconds_bucket", "trial ticks whose wake-up was at most le late "
+                    "(cumulative, since start-up)", ["le"], registry=reg)
+    counts = m.lateness_histogram.cumulative()
+    for le, n in zip(m.lateness_histogram.edges_s, counts):
+        buckets.labels(f"{le:g}").set(n)
+    buckets.labels("+Inf").set(m.lateness_histogram.count)
+    Gauge("g1reach_tick_lateness_seconds_count", "trial ticks measured", registry=reg).set(m.lateness_histogram.count)
+    Gauge("g1reach_tick_lateness_seconds_sum", "sum of the trial ticks' lateness [s]", registry=reg).set(
+        m.lateness_histogram.sum_s)
+    Gauge("g1reach_record_errors_total", "record-keeping closures that failed", registry=reg).set(m.records.errors)
     stats = getattr(m.backend, "stats", None)
     if callable(stats):
         link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)

@@ -17,7 +17,10 @@ def serve(config_file=None, **overrides) -> int:
         print(f"g1reach serve: refusing to start: {exc}", file=sys.stderr)
         return 2
     from service.api import create_app
+    from service.logs import configure_logging
     from service.trials import TrialManager
+
+    listener = configure_logging()
 
     manager = TrialManager(settings)
     rerun_url = getattr(manager.telemetry, "rerun_url", None)
@@ -31,8 +34,12 @@ def serve(config_file=None, **overrides) -> int:
         print(f"  rerun    rerun --connect {rerun_url}")
     if manager.interrupted_at_start:
         print(f"  marked {manager.interrupted_at_start} trial(s) interrupted (left running by an earlier process)")
+    if manager.latch.active:
+        print(f"  FAULT latched: {manager.latch.reason} {manager.latch.details}; the arm is not engaged until an "
+              f"operator resets (POST /reset with the operator token)")
     try:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     finally:
         manager.close()  # already closed by the app's shutdown, unless uvicorn failed to start
+        listener.stop()
     return 0

@@ -41,7 +41,8 @@ class ServiceSettings(BaseSettings):
     # --- network and security
     host: str = Field("127.0.0.1", description="bind address; loopback unless a token is set")
     port: int = Field(8000, ge=1, le=65535, description="HTTP port")
-    token: str | None = Field(None, description="bearer token for every endpoint that moves the arm or changes state")
+    token: str | None = Field(None, description="client bearer token for every endpoint that moves the arm or changes state (and, off loopback, the read endpoints)")
+    operator_token: str | None = Field(None, description="operator bearer token, needed for /reset (a client cannot clear its own trips); required when token is set")
     max_body_bytes: int = Field(16_384, ge=256, description="largest accepted request body [bytes]")
     # --- robot / simulation
     backend: Literal["mujoco", "kinematic", "zenoh"] = Field("mujoco", description="robot backend")
@@ -105,6 +106,10 @@ class ServiceSettings(BaseSettings):
             raise UnsafeSettingsError("host", f"binding to {self.host} (not loopback) needs a token")
         if self.token is not None and len(self.token) < 16:
             raise UnsafeSettingsError("token", "a bearer token must have at least 16 characters")
+        if self.token is not None and self.operator_token is None:
+            raise UnsafeSettingsError("operator_token", "a client token needs a separate operator token for /reset")
+        if self.operator_token is not None and (len(self.operator_token) < 16 or self.operator_token == self.token):
+            raise UnsafeSettingsError("operator_token", "need at least 16 characters, different from the client token")
         if self.plant_path is not None and self.backend != "mujoco":
             raise UnsafeSettingsError("plant_path", f"a plant specification needs the mujoco backend, not {self.backend}")
         lo, hi = self.envelope_lower_m, self.envelope_upper_m

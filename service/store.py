@@ -42,6 +42,14 @@ CREATE TABLE IF NOT EXISTS trials (
     reason TEXT
 );
 CREATE INDEX IF NOT EXISTS trials_created ON trials(created_unix_s);
+CREATE TABLE IF NOT EXISTS faults (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    latched_unix_s REAL NOT NULL,
+    reason TEXT NOT NULL,
+    details_json TEXT NOT NULL,
+    cleared_unix_s REAL,
+    cleared_by TEXT
+);
 """
 
 
@@ -151,11 +159,38 @@ class TrialStore:
 
     def mark_interrupted(self) -> int:
         """At start-up: trials left queued or running by a dead process become ``interrupted``."""
+        return sum(self.mark_interrupted_by_status().values())
+
+    def mark_interrupted_by_status(self) -> dict[str, int]:
+        """As :meth:`mark_interrupted`; returns how many were ``queued`` and ``running``
+        (a running one means the process died with the arm under its command)."""
         with self._lock:
-            cur = self._db.execute(
+            counts = dict(self._db.execute(
+                "SELECT status, COUNT(*) FROM trials WHERE status IN ('queued', 'running') GROUP BY status").fetchall())
+            self._db.execute(
                 "UPDATE trials SET status = 'interrupted', reason = 'process_restarted', updated_unix_s = ? "
                 "WHERE status IN ('queued', 'running')", (time.time(),))
-            return cur.rowcount
+        return {"queued": counts.get("queued", 0), "running": counts.get("running", 0)}
+
+    # ------------------------------------------------------------------ faults
+    def persist_fault(self, reason: str, details: dict) -> None:
+        """Record a latched fault; it stays active (survives restarts) until :meth:`clear_faults`."""
+        with self._lock:
+            self._db.execute("INSERT INTO faults (latched_unix_s, reason, details_json) VALUES (?, ?, ?)",
+                             (time.time(), reason, dumps_json(details)))
+
+    def active_fault(self) -> dict | None:
+        """The oldest fault not cleared: ``{"reason", "details", "latched_unix_s"}``, or None."""
+        with self._lock:
+            r = self._db.execute("SELECT reason, details_json, latched_unix_s FROM faults WHERE cleared_unix_s IS NULL "
+                                 "ORDER BY id LIMIT 1").fetchone()
+        return None if r is None else {"reason": r[0], "details": _loads(r[1]), "latched_unix_s": r[2]}
+
+    def clear_faults(self, by: str) -> int:
+        """Mark every active fault cleared (an operator's reset); returns how many."""
+        with self._lock:
+            return self._db.execute("UPDATE faults SET cleared_unix_s = ?, cleared_by = ? WHERE cleared_unix_s IS NULL",
+                                    (time.time(), by)).rowcount
 
     def counts(self) -> dict[str, int]:
         with self._lock:

@@ -57,8 +57,9 @@ ADMISSION_START_TIMEOUT_S = 120.0
 PROGRESS_EVERY_TICKS = 10
 #: Longest wait for the telemetry thread to close a trial's MCAP file after the trial [s].
 ARCHIVE_CLOSE_TIMEOUT_S = 5.0
-#: Poll period of ``?wait=true`` [s].
-WAIT_POLL_S = 0.01
+#: Longest sleep of a ``?wait=true`` waiter between two reads of the store [s] (it wakes at
+#: once on the trial's end event; 40 waiters polling SQLite at 100 Hz starved the event loop).
+WAIT_POLL_S = 0.25
 #: Idle wait of the worker while a fault is latched [s].
 LATCHED_IDLE_S = 0.02
 #: How long :meth:`TrialManager.start` waits for the first sample of a backend that
@@ -97,6 +98,10 @@ class NotFound(ServiceError):
 
 class Unavailable(ServiceError):
     status_code = 503
+
+
+class Forbidden(ServiceError):
+    status_code = 403
 
 
 @dataclass(frozen=True)
@@ -163,10 +168,40 @@ class TrialEvents:
         with self._cond:
             return list(self._events.get(trial_id, [])[index:])
 
+    def wait_end(self, trial_id: str, timeout_s: float) -> bool:
+        """Block until the trial's ``end`` event is published or ``timeout_s`` passes."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: any(e.get("event") == "end" for e in self._events.get(trial_id, ())), timeout_s)
+
     def forget(self, keep: int = 64) -> None:
         with self._cond:
             for k in list(self._events)[:-keep]:
                 del self._events[k]
+
+
+class LatenessHistogram:
+    """Cumulative histogram of trial ticks' lateness [s] (fixed buckets, since start-up).
+
+    Bucket edges [s]: 0.5, 1, 2, 5, 10, 20, 30 (the stale-state limit), 50, 100 ms.
+    """
+
+    edges_s = np.array([0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1])
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(len(self.edges_s) + 1, dtype=np.int64)
+        self.count = 0
+        self.sum_s = 0.0
+
+    def add(self, lateness_s: np.ndarray) -> None:
+        x = np.asarray(lateness_s, float)
+        if x.size:
+            self.counts += np.bincount(np.searchsorted(self.edges_s, x, side="left"), minlength=len(self.counts))
+            self.count += int(x.size)
+            self.sum_s += float(x.sum())
+
+    def cumulative(self) -> np.ndarray:
+        return np.cumsum(self.counts)[:-1]
 
 
 class Recorder:
@@ -294,6 +329,7 @@ class TrialManager:
         self.counters = {"trials_started": 0, "ticks": 0, "idle_ticks": 0, "admission_rejections": 0}
         self.rejections_by_error: dict[str, int] = {}
         self.trips_by_reason: dict[str, int] = {}
+        self.lateness_histogram = LatenessHistogram()
         self.last_lateness_p99_s = 0.0
         self.last_compute_p99_s = 0.0
         self.interrupted_at_start = 0
@@ -315,7 +351,17 @@ class TrialManager:
 
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._admission.submit(int).result(timeout=ADMISSION_START_TIMEOUT_S)  # start the worker (imports) now
-        self.interrupted_at_start = self.store.mark_interrupted()
+        interrupted = self.store.mark_interrupted_by_status()
+        self.interrupted_at_start = sum(interrupted.values())
+        restored = self.store.active_fault()
+        if restored is not None:  # a fault survives restarts until an operator resets it
+            self.latch.latch(restored["reason"], {**(restored["details"] or {}), "restored": True,
+                                                  "latched_unix_s": restored["latched_unix_s"]})
+            log.error("fault_restored", extra={"reason": restored["reason"], "details": restored["details"]})
+        self.latch.add_listener(self._on_fault)
+        if interrupted["running"] and not self.latch.active:
+            # the last process died with the arm under its command: nothing moves until an operator looks
+            self.latch.latch("died_mid_trial", {"interrupted_running_trials": interrupted["running"]})
         try:
             wait_for_state = getattr(self.backend, "wait_for_state", None)  # a streaming backend (robot link)
             self._state = wait_for_state(FIRST_STATE_TIMEOUT_S) if callable(wait_for_state) \
@@ -376,6 +422,8 @@ class TrialManager:
                 return self._body(prev), False
             if out[0] == "rejected":
                 body = out[1]
+                log.info("reach_rejected", extra={"error": body["error"], "values": body,
+                                                  "position_m": list(req.position_m)})
                 self.counters["admission_rejections"] += 1
                 self.rejections_by_error[body["error"]] = self.rejections_by_error.get(body["error"], 0) + 1
                 values = {k: v for k, v in body.items() if k not in ("error", "message")}
@@ -443,13 +491,17 @@ class TrialManager:
     def wait(self, trial_id: str, timeout_s: float) -> TrialRecord:
         """Block until the trial is terminal or the timeout passes (for ``?wait=true``)."""
         t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
+        while True:
             rec = self.get(trial_id)
             archiving = rec.archive_path is not None and "archive_complete" not in (rec.result or {})
             if rec.status in TERMINAL and not (archiving and rec.status != "interrupted"):
                 return rec
-            time.sleep(WAIT_POLL_S)
-        return self.get(trial_id)
+            left = t_end - time.monotonic()
+            if left <= 0:
+                return rec
+            # sleep on the events (the recorder publishes "end" after the final record), with
+            # a store re-check every WAIT_POLL_S in case the end event was already forgotten
+            self.events.wait_end(trial_id, min(left, WAIT_POLL_S))
 
     def cancel(self, trial_id: str) -> TrialRecord:
         rec = self.get(trial_id)
@@ -473,15 +525,27 @@ class TrialManager:
             job.interrupt_requested_tick = self._trial_tick
         self.loop.stop_event.set()
         self.latch.latch("stopped", {"while": "idle" if job is None else f"trial {job.trial_id}"})
+        log.warning("stop_requested", extra={"trial_id": job.trial_id if job is not None else None})
         return {"fault": self.latch.reason or "stopped"}
 
-    def reset(self) -> dict:
+    def reset(self, by: str = "operator") -> dict:
         if self.running is not None:
             raise Conflict("trial_running", "cannot reset while a trial runs; stop it first")
         self.safety.reset()
         self.loop.stop_event.clear()
+        self.store.clear_faults(by)
         fault = self.latch.reset()  # last: the worker resumes holding only once all else is clear
+        log.warning("fault_reset", extra={"by": by, "reason": None if fault is None else fault.reason})
         return {"cleared": None if fault is None else {"reason": fault.reason, "details": fault.details}}
+
+    def _on_fault(self, fault: LatchedFault) -> None:
+        """Latch listener (any thread, often the control thread): persist and log, never block."""
+        self.trips_by_reason[fault.reason] = self.trips_by_reason.get(fault.reason, 0) + 1
+        reason, details = fault.reason, dict(fault.details)
+        self.records.post(lambda: self.store.persist_fault(reason, details))
+        job = self.running
+        log.error("fault_latched", extra={"reason": reason, "details": details,
+                                          "trial_id": job.trial_id if job is not None else None})
 
     # ------------------------------------------------------------- state
     def _latest_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int, float] | None:
@@ -509,6 +573,17 @@ class TrialManager:
                        stamp_s=stamp_s, seq=seq, ee_position_m=p.tolist(),
                        ee_orientation_wxyz=matrix_to_quat_wxyz(R).tolist(), state_age_s=time.monotonic() - wall)
         return out
+
+    def controller_state(self) -> str:
+        """``faulted`` (a fault latched), ``reaching`` (a trial runs), ``released`` (a blend
+        backend's arm_sdk weight is not 1: the robot's own controller has the arm) or ``holding``."""
+        if self.latch.active:
+            return "faulted"
+        if self.running is not None:
+            return "reaching"
+        if getattr(self.backend, "arm_sdk_weight", 1.0) < 1.0:
+            return "released"
+        return "holding"
 
     def readiness(self) -> dict:
         state_age_s = getattr(self.backend, "state_age_s", None)
@@ -591,6 +666,7 @@ class TrialManager:
             s = self.backend.read_state()
             self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
                                     self.loop.received_s(s))
+            log.info("engage_ramp_in", extra={"q_rad": s.q_rad.tolist()})
             ramp_in(q_hold_rad=s.q_rad, tau_ff_nm=self._hold_tau_ff_nm(s.q_rad))
             self.loop.capture_hold(s.q_rad)  # the idle hold goes on holding the engaged pose
         except SafetyTrip as trip:
@@ -615,6 +691,7 @@ class TrialManager:
             return
         try:
             q = self.backend.read_state().q_rad
+            log.warning("release_ramp_out", extra={"why": why})
             ramp_out(q_hold_rad=q, tau_ff_nm=self._hold_tau_ff_nm(q))
         except BackendError as exc:
             self.arm_release_error = f"ramp_out ({why}): {exc}"
@@ -717,10 +794,10 @@ class TrialManager:
         if job.preempted_by is not None:
             result["preempted_by"] = job.preempted_by
         self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
+        lateness = out.trace.get("lateness")
+        if lateness is not None:
+            self.records.post(functools.partial(self.lateness_histogram.add, lateness))
         self.last_compute_p99_s = out.compute_s["p99"] or 0.0
-        for ev in out.safety_events:
-            if ev.get("reason") not in ("cancelled",):
-                self.trips_by_reason[ev["reason"]] = self.trips_by_reason.get(ev["reason"], 0) + 1
         closed_event = None
         try:
             self.telemetry.end_trial(result)

@@ -269,16 +269,42 @@ def test_non_finite_results_are_stored_as_strict_json_and_served(tmp_path):
         m.close()
 
 
-@pytest.mark.parametrize("service", [{"token": "correct-horse-battery-staple"}], indirect=True)
+CLIENT, OPERATOR = "correct-horse-battery-staple", "operator-only-token-0123456789"
+
+
+@pytest.mark.parametrize("service", [{"token": CLIENT, "operator_token": OPERATOR}], indirect=True)
 def test_token_protects_state_changing_endpoints(service):
     m, c = service
     assert c.post("/reach", json=reachable_body(dry_run=True)).status_code == 401
     assert c.post("/stop").status_code == 401
-    assert c.post("/reset", headers={"Authorization": "Bearer wrong-token-wrong-token"}).status_code == 401
-    ok = c.post("/reach", json=reachable_body(dry_run=True),
-                headers={"Authorization": "Bearer correct-horse-battery-staple"})
+    ok = c.post("/reach", json=reachable_body(dry_run=True), headers={"Authorization": f"Bearer {CLIENT}"})
     assert ok.status_code == 200
-    assert c.get("/state").status_code == 200  # reading needs no token
+    assert c.get("/state").status_code == 200  # on loopback, reading needs no token
+    # a client cannot clear its own trips: /reset needs the operator token
+    assert c.post("/stop", headers={"Authorization": f"Bearer {CLIENT}"}).status_code == 200
+    r = c.post("/reset", headers={"Authorization": f"Bearer {CLIENT}"})
+    assert r.status_code == 403 and r.json()["error"] == "operator_token_required"
+    assert c.get("/state").json()["fault"] == "stopped"
+    assert c.post("/reset", headers={"Authorization": f"Bearer {OPERATOR}"}).status_code == 200
+    assert c.get("/state").json()["fault"] is None
+
+
+def test_client_token_needs_an_operator_token_and_off_loopback_reads_need_a_token(tmp_path):
+    with pytest.raises(Exception, match="operator"):
+        load_settings(token=CLIENT, runs_dir=tmp_path)
+    with pytest.raises(Exception, match="different"):
+        load_settings(token=CLIENT, operator_token=CLIENT, runs_dir=tmp_path)
+    m = TrialManager(load_settings(host="0.0.0.0", token=CLIENT, operator_token=OPERATOR, runs_dir=tmp_path / "r",
+                                   realtime=False, telemetry=False, rerun=False))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        for path in ("/state", "/trials", "/metrics", "/ready"):
+            assert c.get(path).status_code == 401, path
+            assert c.get(path, headers={"Authorization": f"Bearer {CLIENT}"}).status_code in (200, 503), path
+        assert c.get("/health").status_code == 200  # liveness stays open
+    finally:
+        m.close()
 
 
 def test_body_size_limit(service):
@@ -291,7 +317,7 @@ def test_non_loopback_without_token_is_refused(tmp_path):
     with pytest.raises(Exception) as exc:
         load_settings(host="0.0.0.0", runs_dir=tmp_path)
     assert "token" in str(exc.value)
-    assert load_settings(host="0.0.0.0", token="x" * 20, runs_dir=tmp_path).host == "0.0.0.0"
+    assert load_settings(host="0.0.0.0", token="x" * 20, operator_token="y" * 20, runs_dir=tmp_path).host == "0.0.0.0"
 
 
 def test_queue_bound(tmp_path):
@@ -574,3 +600,101 @@ def test_bad_plant_file_refuses_start_up(tmp_path):
     plant.write_text("payload_kg = 0.5\n")
     with pytest.raises(ValidationError, match="needs the mujoco backend"):
         load_settings(runs_dir=tmp_path / "runs", plant_path=plant, backend="kinematic")
+
+
+def test_faults_survive_restarts_and_a_death_mid_trial_starts_faulted(tmp_path):
+    opts = dict(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False)
+    m = TrialManager(load_settings(**opts))
+    m.start()
+    try:
+        TestClient(create_app(m)).post("/stop")
+        m.records.flush()
+    finally:
+        m.close()
+    m = TrialManager(load_settings(**opts))  # a restart (systemd Restart=on-failure)
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        st = c.get("/state").json()
+        assert st["fault"] == "stopped" and st["fault_details"]["restored"] is True
+        assert c.get("/ready").status_code == 503
+        assert c.post("/reach", json=reachable_body()).status_code == 409
+        assert c.post("/reset").status_code == 200
+    finally:
+        m.close()
+    m = TrialManager(load_settings(**opts))  # cleared stays cleared
+    m.start()
+    try:
+        assert not m.latch.active
+        rec = m.store.create("running", {"position_m": [0, 0, 0]}, "policy")  # as a SIGKILL mid-trial leaves it
+    finally:
+        m.close()
+    m = TrialManager(load_settings(**opts))
+    m.start()
+    try:
+        assert m.latch.reason == "died_mid_trial" and m.get(rec.id).status == "interrupted"
+        text = TestClient(create_app(m)).get("/metrics").text
+        assert 'g1reach_controller_state{state="faulted"} 1.0' in text
+        assert 'g1reach_faults_total{reason="died_mid_trial"} 1.0' in text
+    finally:
+        m.close()
+
+
+def test_preempt_replaces_the_running_reach_without_a_fault(tmp_path):
+    m = TrialManager(load_settings(runs_dir=tmp_path / "r", realtime=True, telemetry=False, rerun=False, queue_size=0))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        first = c.post("/reach", json=reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5)).json()["trial_id"]
+        t_end = time.monotonic() + 5
+        while m.counters["ticks"] < 20 and time.monotonic() < t_end:
+            time.sleep(0.005)
+        live = c.get("/state").json()  # live during the trial, and ready
+        assert live["running_trial"] == first and live["state_age_s"] < 0.1
+        assert c.get("/ready").status_code == 200
+        full = c.post("/reach", json=reachable_body(controller="minjerk"))
+        assert full.status_code == 429 and int(full.headers["Retry-After"]) >= 1
+        second = c.post("/reach?wait=true", json=reachable_body(controller="minjerk", preempt=True)).json()
+        assert second["status"] == "succeeded", second
+        rec = m.get(first)
+        assert rec.status == "aborted" and rec.reason == "preempted" and rec.result["preempted_by"] == second["id"]
+        assert c.get("/state").json()["fault"] is None
+    finally:
+        m.close()
+
+
+def test_stop_answers_at_once_with_40_waiters_open(tmp_path):
+    """/stop runs on the event loop: 40 ?wait=true requests hold the thread pool's 40 threads."""
+    import httpx
+    import uvicorn
+
+    m = TrialManager(load_settings(runs_dir=tmp_path / "r", realtime=True, telemetry=False, rerun=False,
+                                   queue_size=64))
+    m.start()
+    server = uvicorn.Server(uvicorn.Config(create_app(m), host="127.0.0.1", port=0, log_level="error"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    try:
+        t_end = time.monotonic() + 10
+        while not server.started and time.monotonic() < t_end:
+            time.sleep(0.01)
+        port = server.servers[0].sockets[0].getsockname()[1]
+        url = f"http://127.0.0.1:{port}"
+        body = reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5)
+        waiters = [threading.Thread(target=lambda: httpx.post(f"{url}/reach?wait=true", json=body, timeout=60),
+                                    daemon=True) for _ in range(40)]
+        for w in waiters:
+            w.start()
+        t_end = time.monotonic() + 20
+        while m.queue.qsize() + (m.running is not None) < 30 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        with httpx.Client(timeout=5) as client:  # connect first: the answer is what is timed
+            assert client.get(f"{url}/health").status_code == 200
+            t0 = time.monotonic()
+            r = client.post(f"{url}/stop")
+            elapsed_s = time.monotonic() - t0
+        assert r.status_code == 200 and elapsed_s < 0.1, elapsed_s
+    finally:
+        server.should_exit = True
+        th.join(10)
+        m.close()
