@@ -46,6 +46,26 @@ def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> No
     raise TimeoutError("service did not become ready")
 
 
+def _wait_up(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
+    """Until the service answers /health (ready or not)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"service exited: {proc.stdout.read().decode()[-2000:]}")
+        try:
+            if httpx.get(f"{url}/health", timeout=1.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise TimeoutError("service did not come up")
+
+
+def _reach_body() -> dict:
+    p, R = load_arm_model().fk(np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0]))
+    return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist()}
+
+
 def _start_long_trial(url: str) -> str:
     """POST a reach that runs to its 8 s timeout (tiny tolerances); returns its id once running."""
     arm = load_arm_model()
@@ -89,9 +109,16 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
 
     proc2 = _start(tmp_path, port)
     try:
-        _wait_ready(url, proc2)
+        _wait_up(url, proc2)
         rec = httpx.get(f"{url}/trials/{tid}").json()
         assert rec["status"] == "interrupted" and rec["reason"] == "process_restarted"
+        # it died with the arm under its command: it starts faulted and moves nothing until a reset
+        state = httpx.get(f"{url}/state").json()
+        assert state["fault"] == "died_mid_trial", state
+        assert httpx.get(f"{url}/ready").status_code == 503
+        assert httpx.post(f"{url}/reach", json=_reach_body()).status_code == 409
+        assert httpx.post(f"{url}/reset").status_code == 200
+        _wait_ready(url, proc2)
     finally:
         proc2.send_signal(signal.SIGTERM)
         try:
