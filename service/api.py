@@ -23,7 +23,7 @@ from safety.admission import AdmissionError
 from service.archive import dumps_json
 from service.metrics import render_metrics
 from service.settings import _is_loopback
-from service.trials import Conflict, Forbidden, ReachRequest, ServiceError, TrialManager
+from service.trials import Conflict, Forbidden, Gone, ReachRequest, ServiceError, TrialManager
 
 
 class StrictJSONResponse(JSONResponse):
@@ -193,6 +193,9 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         if not rec.archive_path:
             raise ServiceError("no_archive", "this trial has no archive", trial_id=trial_id)
         path = Path(rec.archive_path).resolve()
+        if (rec.result or {}).get("archive_pruned"):
+            raise Gone("archive_pruned", "the archive was deleted by the retention policy", trial_id=trial_id,
+                       **rec.result["archive_pruned"])
         if archives not in path.parents or not path.is_file():  # never serve outside the archive folder
             raise ServiceError("no_archive", "archive not available", trial_id=trial_id)
         if not (rec.result or {}).get("archive_complete"):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Gauge, generate_latest
 
+from service.retention import disk_status
+
 #: What ``TrialManager.controller_state()`` can answer.
 CONTROLLER_STATES = ("released", "holding", "reaching", "faulted")
 
@@ -43,6 +45,13 @@ def render_metrics(m) -> str:
     Gauge("g1reach_tick_lateness_seconds_sum", "sum of the trial ticks' lateness [s]", registry=reg).set(
         m.lateness_histogram.sum_s)
     Gauge("g1reach_record_errors_total", "record-keeping closures that failed", registry=reg).set(m.records.errors)
+    disk = disk_status(m.settings.runs_dir)
+    g = Gauge("g1reach_disk_bytes", "disk: archive directory, SQLite store, free and total of the runs file system",
+              ["what"], registry=reg)
+    for what in ("archives", "store", "free", "total"):
+        g.labels(what).set(getattr(disk, what))
+    Gauge("g1reach_archives_pruned_total", "archives deleted by the retention policy", registry=reg).set(
+        m.counters.get("archives_pruned", 0))
     stats = getattr(m.backend, "stats", None)
     if callable(stats):
         link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)

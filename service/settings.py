@@ -81,6 +81,10 @@ class ServiceSettings(BaseSettings):
     runs_dir: Path = Field(Path("runs"), description="trial records (SQLite) and MCAP archives, under the working directory")
     queue_size: int = Field(4, ge=0, le=64, description="admitted trials that may wait behind the running one")
     telemetry: bool = Field(True, description="write an MCAP archive per trial")
+    archive_max_mb: float | None = Field(2000.0, gt=0, description="largest total size of the archive directory [MB]; the oldest archives are pruned (None: unbounded)")
+    archive_max_age_days: float | None = Field(30.0, gt=0, description="archives older than this are pruned [days] (None: unbounded)")
+    trials_max_rows: int | None = Field(100_000, ge=100, description="most trial records kept in SQLite; the oldest finished ones are deleted (None: unbounded)")
+    disk_min_free_mb: float = Field(500.0, ge=0, description="admission refuses a reach while the runs directory's file system has less free space [MB]")
     rerun: bool = Field(True, description="serve live telemetry to a rerun viewer over gRPC")
     rerun_grpc_port: int = Field(9876, ge=1, le=65535, description="rerun gRPC server port")
 

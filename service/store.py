@@ -172,6 +172,26 @@ class TrialStore:
                 "WHERE status IN ('queued', 'running')", (time.time(),))
         return {"queued": counts.get("queued", 0), "running": counts.get("running", 0)}
 
+    # ------------------------------------------------------------------ retention
+    def mark_archive_pruned(self, trial_id: str, reason: str) -> None:
+        """Record in the trial's result that its archive was deleted (``archive_pruned``)."""
+        doc = dumps_json({"reason": reason, "at_unix_s": time.time()})
+        with self._lock:
+            self._db.execute("UPDATE trials SET result_json = json_set(COALESCE(result_json, '{}'), "
+                             "'$.archive_pruned', json(?)) WHERE id = ?", (doc, trial_id))
+
+    def prune_rows(self, max_rows: int) -> int:
+        """Delete the oldest terminal records beyond ``max_rows`` rows in all; returns how many."""
+        with self._lock:
+            n = self._db.execute("SELECT COUNT(*) FROM trials").fetchone()[0]
+            excess = n - max_rows
+            if excess <= 0:
+                return 0
+            marks = ",".join("?" * len(TERMINAL))
+            return self._db.execute(
+                f"DELETE FROM trials WHERE id IN (SELECT id FROM trials WHERE status IN ({marks}) "
+                f"ORDER BY created_unix_s LIMIT ?)", (*TERMINAL, excess)).rowcount
+
     # ------------------------------------------------------------------ faults
     def persist_fault(self, reason: str, details: dict) -> None:
         """Record a latched fault; it stays active (survives restarts) until :meth:`clear_faults`."""

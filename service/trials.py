@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import queue
+import shutil
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -39,6 +40,7 @@ from safety.envelope import WorkspaceBox
 from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline
 from service.admission_worker import admission_init, admission_job
+from service.retention import RetentionPolicy, prune_archives
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
 
@@ -98,6 +100,14 @@ class NotFound(ServiceError):
 
 class Unavailable(ServiceError):
     status_code = 503
+
+
+class Gone(ServiceError):
+    status_code = 410
+
+
+class InsufficientStorage(ServiceError):
+    status_code = 507
 
 
 class Forbidden(ServiceError):
@@ -407,6 +417,11 @@ class TrialManager:
         request_doc = {**dataclasses.asdict(req), "controller": controller, "fingerprint": req.fingerprint()}
         if not req.dry_run and self.latch.active:
             raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
+        if not req.dry_run:
+            free_mb = shutil.disk_usage(self.settings.runs_dir).free / 1e6
+            if free_mb < self.settings.disk_min_free_mb:
+                raise InsufficientStorage("disk_full", "too little free disk for the trial's records",
+                                          free_mb=free_mb, limit_mb=self.settings.disk_min_free_mb)
         q_now = self._state.q_rad if self._state is not None else self.arm.q_centre_rad
         try:
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
@@ -826,6 +841,22 @@ class TrialManager:
             self.store.update(tid, result=result)
         self.events.publish(tid, {"event": "end", "status": status, "reason": reason, "energy_j": energy_j})
         self.events.forget()
+        self._retain()
+
+    def _retain(self) -> None:
+        """Recorder thread, after each trial: prune archives and records (``service.retention``)."""
+        s = self.settings
+        job = self.running
+        keep = {job.trial_id} if job is not None else set()
+        for p in prune_archives(s.runs_dir / "archives", RetentionPolicy(s.archive_max_mb, s.archive_max_age_days),
+                                keep):
+            self.store.mark_archive_pruned(p.trial_id, p.reason)
+            self.counters["archives_pruned"] = self.counters.get("archives_pruned", 0) + 1
+            log.info("archive_pruned", extra={"trial_id": p.trial_id, "reason": p.reason, "size_bytes": p.size_bytes})
+        if s.trials_max_rows is not None:
+            n = self.store.prune_rows(s.trials_max_rows)
+            if n:
+                log.info("records_pruned", extra={"rows": n})
 
     def _trial_meta(self, job: _Job, archive: Path | None) -> dict:
         a = self.actor

@@ -1,0 +1,113 @@
+"""Retention of what the service writes, for a robot PC with a fixed disk.
+
+Runs on the recorder thread after each trial (never on the control thread):
+
+* **archives**: MCAP files under ``runs/archives/`` beyond ``archive_max_age_days`` or,
+  oldest first, beyond ``archive_max_mb`` in total are deleted, never the archive of a
+  trial that is running (or still being written); the trial's record keeps its
+  ``archive_path`` and gains ``result.archive_pruned`` (why and when), and
+  ``GET /trials/{id}/archive`` answers 410 ``archive_pruned``.
+* **trial records**: beyond ``trials_max_rows`` the oldest terminal rows are deleted
+  (SQLite reuses their pages; the file stops growing).
+* **logs** go to stderr / journald, whose own limits (``SystemMaxUse``) bound them.
+
+``disk_status`` feeds ``/metrics`` and the admission check that refuses a reach while the
+free space is below ``disk_min_free_mb``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+#: Seconds per day.
+DAY_S = 86_400.0
+
+
+@dataclass(frozen=True)
+class RetentionPolicy:
+    """Attributes:
+    archive_max_mb: largest total size of the archive directory [MB = 1e6 bytes]; None: unbounded.
+    archive_max_age_days: oldest archive kept [days]; None: unbounded.
+    trials_max_rows: most trial records kept [rows]; None: unbounded.
+    """
+
+    archive_max_mb: float | None = None
+    archive_max_age_days: float | None = None
+    trials_max_rows: int | None = None
+
+
+@dataclass(frozen=True)
+class Pruned:
+    """One deleted archive: its trial id (file stem), path, size [bytes] and why (``size``, ``age``)."""
+
+    trial_id: str
+    path: Path
+    size_bytes: int
+    reason: str
+
+
+def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], now_s: float | None = None) -> list[Pruned]:
+    """Delete archives past the age limit, then the oldest until the total fits the size
+    limit. ``keep``: trial ids whose archives are never deleted (the running trial's)."""
+    if policy.archive_max_mb is None and policy.archive_max_age_days is None:
+        return []
+    now_s = time.time() if now_s is None else now_s
+    files = []
+    for p in archive_dir.glob("*.mcap"):
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            continue
+        files.append((st.st_mtime, st.st_size, p))
+    files.sort()  # oldest first
+    total = sum(f[1] for f in files)
+    out: list[Pruned] = []
+    for mtime, size, p in files:
+        if p.stem in keep:
+            continue
+        reason = None
+        if policy.archive_max_age_days is not None and now_s - mtime > policy.archive_max_age_days * DAY_S:
+            reason = "age"
+        elif policy.archive_max_mb is not None and total > policy.archive_max_mb * 1e6:
+            reason = "size"
+        if reason is None:
+            continue
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            continue
+        total -= size
+        out.append(Pruned(p.stem, p, size, reason))
+    return out
+
+
+def directory_size_bytes(path: Path) -> int:
+    """Total size of the files under ``path`` [bytes]."""
+    total = 0
+    for p in path.rglob("*"):
+        try:
+            if p.is_file():
+                total += p.stat().st_size
+        except FileNotFoundError:
+            continue
+    return total
+
+
+@dataclass(frozen=True)
+class DiskStatus:
+    """Attributes (bytes): ``archives`` (archive directory), ``store`` (SQLite incl. WAL),
+    ``free`` and ``total`` of the file system holding the runs directory."""
+
+    archives: int
+    store: int
+    free: int
+    total: int
+
+
+def disk_status(runs_dir: Path) -> DiskStatus:
+    usage = shutil.disk_usage(runs_dir)
+    store = sum(p.stat().st_size for p in runs_dir.glob("trials.sqlite*") if p.is_file())
+    return DiskStatus(directory_size_bytes(runs_dir / "archives"), store, usage.free, usage.total)
