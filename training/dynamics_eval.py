@@ -129,21 +129,23 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       policy_path: str | Path | None = None, kp: float = 50.0, kd: float = 1.5,
                       arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
                       gravity_feedforward: bool | None = None, paper: bool = False, plant: PlantSpec | None = None,
-                      hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False) -> dict:
+                      hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
+                      loop_overrides: dict | None = None) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
     into the success tolerance; ``settled_*`` the settle (service default). ``paper``: the
     paper's loop (no gravity feed-forward, no integral, stop at the first entry).
     ``plant``: the simulated robot (default nominal = the controller's MJCF); a randomised
-    plant realises episode ``episode_offset + i`` for target i.
+    plant realises episode ``episode_offset + i`` for target i. ``loop_overrides``: fields of
+    :class:`LoopConfig` to replace (e.g. ``integral`` for an ablation).
 
     ``oracle_goal``: for joint-space targets, min-jerk aims at the sampled q* (the paper's
     oracle); the policy always gets the admission IK solution, as in the service.
     """
     arm = arm or load_arm_model()
     backend = make_backend(backend_name, plant)
-    cfg = loop_config(kp, kd, paper, gravity_feedforward)
+    cfg = loop_config(kp, kd, paper, gravity_feedforward, **(loop_overrides or {}))
     loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), cfg,
                        SimulatedClock())
     if controller_name == "policy":

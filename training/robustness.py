@@ -18,6 +18,7 @@ resumes), then ``robustness.json`` and ``robustness.png``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from arm import load_arm_model
+from policy_runtime.settle import IntegralConfig
 from sim_backend.plant import PlantSpec, Randomization
 from training.dynamics_eval import run_loop_episodes
 from training.targets import TargetSet, sample_envelope_targets
@@ -59,6 +61,17 @@ def conditions(seed: int) -> dict[str, PlantSpec]:
     }
 
 
+#: Ablations: a condition's plant with a loop setting changed (not run by default).
+ABLATIONS = {"combined_no_integral": ("combined", {"integral": IntegralConfig(gain_nm_per_rad_s=0.0)})}
+
+
+def _condition(name: str, seed: int) -> tuple[PlantSpec, dict]:
+    if name in ABLATIONS:
+        base, overrides = ABLATIONS[name]
+        return conditions(seed)[base], overrides
+    return conditions(seed)[name], {}
+
+
 def reachable_targets(n: int, seed: int) -> TargetSet:
     """n reachable-envelope targets: envelope points whose position IK converged, with the
     target position moved onto the reachable FK of the IK solution (a pose the arm can reach)."""
@@ -77,6 +90,7 @@ class _Job:
     hold_ticks: int
     controller: str
     policy_path: str | None
+    loop_overrides: dict
 
 
 def _run_chunk(job: _Job) -> dict:
@@ -84,7 +98,7 @@ def _run_chunk(job: _Job) -> dict:
 
     torch.set_num_threads(1)
     m = run_loop_episodes(job.controller, job.targets, "mujoco", job.policy_path, plant=job.plant, hold_ticks=job.hold_ticks,
-                          progress=False, episode_offset=job.start, keep_rows=True)
+                          progress=False, episode_offset=job.start, keep_rows=True, loop_overrides=job.loop_overrides)
     return {"condition": job.condition, "start": job.start, "rows": m["rows"], "reasons": m["reasons"]}
 
 
@@ -132,17 +146,18 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
 
     out = Path(out_dir)
     (out / "conditions").mkdir(parents=True, exist_ok=True)
-    all_conditions = globals()["conditions"](seed)
-    names = list(all_conditions) if not conditions else conditions
-    unknown = [c for c in names if c not in all_conditions]
+    defaults = list(globals()["conditions"](seed))
+    names = defaults if not conditions else conditions
+    unknown = [c for c in names if c not in defaults and c not in ABLATIONS]
     if unknown:
-        raise ValueError(f"unknown conditions {unknown}; known: {list(all_conditions)}")
+        raise ValueError(f"unknown conditions {unknown}; known: {defaults + list(ABLATIONS)}")
+    all_conditions = {c: _condition(c, seed) for c in names}
     hold_ticks = int(round(hold_s / 0.01))
     chunk = max(1, math.ceil(episodes / max(1, 4 * workers)))
     todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller)]
     targets = reachable_targets(episodes, seed) if todo else None
-    jobs = [_Job(c, all_conditions[c], targets.subset(np.arange(s, min(s + chunk, episodes))), s, hold_ticks,
-                 controller, policy_path)
+    jobs = [_Job(c, all_conditions[c][0], targets.subset(np.arange(s, min(s + chunk, episodes))), s, hold_ticks,
+                 controller, policy_path, all_conditions[c][1])
             for c in todo for s in range(0, episodes, chunk)]
     rows: dict[str, dict[int, list]] = {}
     if jobs:
@@ -155,15 +170,17 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
                 if sum(len(v) for v in got.values()) == episodes:
                     ordered = [row for s in sorted(got) for row in got[s]]
                     doc = {"condition": r["condition"], "episodes": episodes, "seed": seed, "hold_ticks": hold_ticks,
-                           "controller": controller, "plant": all_conditions[r["condition"]].to_dict(),
+                           "controller": controller, "plant": all_conditions[r["condition"]][0].to_dict(),
+                           "loop_overrides": {k: dataclasses.asdict(v) for k, v in
+                                              all_conditions[r["condition"]][1].items()},
                            "rows": ordered}
                     (out / "conditions" / f"{r['condition']}.json").write_text(json.dumps(doc))
     table = []
     nominal = None
-    for c in names:
-        doc = json.loads((out / "conditions" / f"{c}.json").read_text())
-        if c == "nominal":
-            nominal = summarise(c, doc["rows"])["entry_energy_j"]
+    names = [c for c in defaults + list(ABLATIONS) if (out / "conditions" / f"{c}.json").is_file()]
+    if (out / "conditions" / "nominal.json").is_file():
+        nominal = summarise("nominal", json.loads((out / "conditions" / "nominal.json").read_text())["rows"])[
+            "entry_energy_j"]
     for c in names:
         doc = json.loads((out / "conditions" / f"{c}.json").read_text())
         row = summarise(c, doc["rows"], nominal)
