@@ -298,6 +298,15 @@ class ControlLoop:
         except (BackendError, SafetyTrip, ValueError):
             pass
 
+    def fault_hold(self) -> None:
+        """With a fault latched: the safe stop's damped hold of the captured pose (kp 20, kd 2,
+        the model gravity plus the integral torque at that pose), independent of the measured
+        state, which may be what faulted. Nothing when no pose was captured."""
+        if self.q_hold_rad is None:
+            return
+        q = self.q_hold_rad
+        self.backend.write_command(safe_stop_command(q, np.zeros(len(q)), tau_ff_nm=self._tau_ff(q)))
+
     def capture_hold(self, q_rad: np.ndarray) -> None:
         """Set the pose the hold holds [rad], (7,) (a copy)."""
         self.q_hold_rad = np.array(q_rad, dtype=float)

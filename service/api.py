@@ -238,6 +238,14 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     def reset(m: Manager):
         return m.reset(by="operator")
 
+    @control.post("/engage", dependencies=Auth)
+    def engage(m: Manager):
+        return m.request_engage()
+
+    @control.post("/release", dependencies=Operator)
+    def release(m: Manager):
+        return m.request_release()
+
     @control.get("/state", dependencies=Reader)
     def state(m: Manager):
         return m.state()

@@ -54,6 +54,7 @@ class ServiceSettings(BaseSettings):
     zenoh_key_prefix: str = Field("", description="zenoh-bridge-dds partition/scope prefix of the rt/* keys")
     zenoh_command_topic: Literal["arm_sdk", "lowcmd"] = Field("arm_sdk", description="rt/arm_sdk (blended) or rt/lowcmd")
     plant_path: Path | None = Field(None, description="MuJoCo backend: plant specification TOML (payload, model error, driver, delay, noise; sim_backend.plant); default: the nominal plant")
+    auto_engage: bool | None = Field(None, description="engage the arm without POST /engage (default: true on the simulation backends, false on the robot)")
     sim_power_sensor: bool = Field(False, description="MuJoCo: report a synthetic measured power (1 Hz, 1.07 W noise) as an identification test source")
     # --- control
     policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")

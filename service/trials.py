@@ -346,7 +346,12 @@ class TrialManager:
         self._trial_tick = -1
         self.worker_error: str | None = None
         self.arm_release_error: str | None = None  # last failed ramp-out (blend backends)
-        self._released_fault: LatchedFault | None = None  # the fault after which the arm was ramped out
+        # engagement: sim backends engage by themselves, the robot only on POST /engage (auto_engage)
+        # (a lock-step simulation without a blend steps only when commanded: always engaged)
+        blend = callable(getattr(self.backend, "ramp_in", None))
+        auto = settings.auto_engage if settings.auto_engage is not None else not blend
+        self.engage_wanted = bool(auto) or not blend
+        self._release_pending = False
         self._admission = self._new_admission_pool()
 
     def _new_admission_pool(self) -> ProcessPoolExecutor:
@@ -417,6 +422,8 @@ class TrialManager:
         request_doc = {**dataclasses.asdict(req), "controller": controller, "fingerprint": req.fingerprint()}
         if not req.dry_run and self.latch.active:
             raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
+        if not req.dry_run and not self.engage_wanted:
+            raise Conflict("not_engaged", "the arm is released; POST /engage first")
         if not req.dry_run:
             free_mb = shutil.disk_usage(self.settings.runs_dir).free / 1e6
             if free_mb < self.settings.disk_min_free_mb:
@@ -580,7 +587,8 @@ class TrialManager:
         latest = self._latest_state()
         out = {"fault": self.latch.reason, "fault_details": self.latch.details,
                "running_trial": job.trial_id if (job := self.running) is not None else None,
-               "queued": self.queue.qsize(), "backend": self.backend.name}
+               "queued": self.queue.qsize(), "backend": self.backend.name,
+               "controller_state": self.controller_state()}
         if latest is not None:
             q, dq, tau, stamp_s, seq, wall = latest
             p, R = self.arm.copy().fk(q)
@@ -596,7 +604,7 @@ class TrialManager:
             return "faulted"
         if self.running is not None:
             return "reaching"
-        if getattr(self.backend, "arm_sdk_weight", 1.0) < 1.0:
+        if not self._engaged():
             return "released"
         return "holding"
 
@@ -642,23 +650,61 @@ class TrialManager:
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
 
+    def _engaged(self) -> bool:
+        """The service commands the arm: wanted, and on a blend backend the weight is 1."""
+        return self.engage_wanted and getattr(self.backend, "arm_sdk_weight", 1.0) >= 1.0
+
     def _idle_tick(self) -> None:
-        """Hold the arm between trials (through the same safety pipeline)."""
+        """Hold the arm between trials (through the same safety pipeline). With a fault
+        latched the arm stays engaged in a damped hold of the captured pose (releasing is
+        never implicit); released, nothing is commanded and the state is only watched."""
         if self.latch.active:
-            time.sleep(LATCHED_IDLE_S)
+            if self._engaged():
+                try:
+                    self.loop.fault_hold()
+                    self.counters["fault_hold_ticks"] = self.counters.get("fault_hold_ticks", 0) + 1
+                except (BackendError, SafetyTrip):
+                    pass  # e.g. the link is gone: nothing to hold with
             return
+        if self._release_pending:
+            self._release_pending = False
+            self._ramp_out("release")
         try:
             s = self.backend.read_state()
             self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
                                     self.loop.received_s(s))
-            self.loop.hold(s)
+            if self._engaged():
+                self.loop.hold(s)
+                self.counters["idle_ticks"] += 1
             self._state, self._state_wall_s = s, time.monotonic()
-            self.counters["idle_ticks"] += 1
         except SafetyTrip as trip:
             self.latch.latch_trip(trip, self.loop.clock.now())
-            self.loop.safe_stop(s)
+            if self._engaged():
+                self.loop.safe_stop(s)
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
+
+    # ------------------------------------------------ engagement
+    def request_engage(self) -> dict:
+        """``POST /engage``: the worker engages (ramps a blend backend in) at its next idle tick."""
+        if self.latch.active:
+            raise Conflict("fault_latched", "a fault is latched; an operator resets first", fault=self.latch.reason)
+        self.engage_wanted = True
+        log.info("engage_requested")
+        return {"controller_state": self.controller_state()}
+
+    def request_release(self) -> dict:
+        """``POST /release`` (operator): ramp a blend backend out; nothing is commanded until
+        ``POST /engage``. Refused while a trial runs (stop or cancel it first)."""
+        if not callable(getattr(self.backend, "ramp_out", None)):
+            raise Conflict("release_unsupported", f"the {self.backend.name} backend has no built-in controller to "
+                           "hand the arm to (only the robot's arm_sdk blend can release)")
+        if self.running is not None:
+            raise Conflict("trial_running", "a trial runs; cancel or stop it first", trial_id=self.running.trial_id)
+        self.engage_wanted = False
+        self._release_pending = True
+        log.warning("release_requested")
+        return {"controller_state": "released"}
 
     # ------------------------------------------------ blend backends (robot arm_sdk)
     def _hold_tau_ff_nm(self, q_rad: np.ndarray) -> np.ndarray:
@@ -675,7 +721,8 @@ class TrialManager:
         ``POST /reset`` the next idle tick (or trial) re-engages. The state is checked
         through the safety pipeline first; a trip or a failed ramp latches a fault."""
         ramp_in = getattr(self.backend, "ramp_in", None)
-        if not callable(ramp_in) or self.latch.active or getattr(self.backend, "arm_sdk_weight", 1.0) >= 1.0:
+        if not callable(ramp_in) or self.latch.active or not self.engage_wanted \
+                or getattr(self.backend, "arm_sdk_weight", 1.0) >= 1.0:
             return
         try:
             s = self.backend.read_state()
@@ -688,14 +735,6 @@ class TrialManager:
             self.latch.latch_trip(trip, self.loop.clock.now())
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc), "while": "ramp_in"})
-
-    def _disengage(self) -> None:
-        """Worker thread only: once per latched fault (after the safe stop), hand the arm
-        back to the robot's built-in controller (ramp the blend weight out)."""
-        fault = self.latch.fault
-        if fault is not None and fault is not self._released_fault:
-            self._released_fault = fault
-            self._ramp_out(f"fault:{fault.reason}")
 
     def _ramp_out(self, why: str) -> None:
         """Ramp a blend backend's weight to 0 holding the measured pose (best effort: with
@@ -726,7 +765,6 @@ class TrialManager:
                             next_idle = time.monotonic()
                         self._engage()
                         self._idle_tick()
-                        self._disengage()
                     except Exception as exc:  # a bug must not end the worker silently: latch it
                         self.worker_error = repr(exc)
                         self.latch.latch("internal_error", {"message": repr(exc), "while": "idle"})
@@ -752,7 +790,6 @@ class TrialManager:
                 with self._jobs_lock:
                     self._jobs.pop(job.trial_id, None)
                 next_idle = time.monotonic()
-            self._disengage()
 
     def _run(self, job: _Job) -> None:
         """Run one trial on the control thread; every record of it is posted to the recorder."""

@@ -698,3 +698,28 @@ def test_stop_answers_at_once_with_40_waiters_open(tmp_path):
         server.should_exit = True
         th.join(10)
         m.close()
+
+
+def test_a_fault_keeps_holding_and_release_needs_a_blend_backend(tmp_path):
+    m = TrialManager(load_settings(runs_dir=tmp_path / "r", realtime=True, telemetry=False, rerun=False))
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        assert c.get("/state").json()["controller_state"] == "holding"  # sim backends engage by themselves
+        r = c.post("/release")  # MuJoCo has no built-in controller to hand the arm to
+        assert r.status_code == 409 and r.json()["error"] == "release_unsupported"
+        assert c.post("/reach?wait=true", json=reachable_body(controller="minjerk")).json()["status"] == "succeeded"
+        # a fault safe-stops and keeps the arm in a damped hold of the captured pose: never released
+        assert c.post("/stop").status_code == 200
+        t_end = time.monotonic() + 2
+        while m.counters.get("fault_hold_ticks", 0) < 5 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        held = m.counters.get("fault_hold_ticks", 0)
+        time.sleep(0.2)
+        assert m.counters.get("fault_hold_ticks", 0) > held + 5
+        assert c.get("/state").json()["controller_state"] == "faulted"
+        assert c.post("/engage").status_code == 409  # an operator resets first
+        assert c.post("/reset").status_code == 200
+        assert c.get("/state").json()["controller_state"] == "holding"
+    finally:
+        m.close()

@@ -158,7 +158,9 @@ class Stack:
         self.seen = {"late": 0.0, "outages": 0.0}  # robot link counters when last explained
         self.emulators = [EmulatorProcess(self.endpoint, cwd)]
         self.emulator.wait_stats(lambda s: s["steps"] > 0, START_TIMEOUT_S)  # session open, stepping
-        env = {**_env(), "G1REACH_RERUN": "false", "G1REACH_ZENOH_CONNECT": json.dumps([self.endpoint])}
+        # auto_engage: these tests exercise the link, not the operator's POST /engage
+        env = {**_env(), "G1REACH_RERUN": "false", "G1REACH_ZENOH_CONNECT": json.dumps([self.endpoint]),
+               "G1REACH_AUTO_ENGAGE": "true"}
         self.log_path = cwd / "service.log"
         self._log = self.log_path.open("wb")  # a file, not a pipe: uvicorn logs every request
         self.service = subprocess.Popen(
@@ -474,3 +476,35 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
     assert engaged["bad_crc"] == engaged["malformed"] == engaged["non_finite"] == 0
     m = stack.metrics()
     assert m["outages"] >= 1 and m["received"] > 0, m
+
+
+@pytest.mark.timeout(120)
+def test_release_hands_the_arm_over_and_engage_takes_it_back(stack):
+    """POST /release ramps arm_sdk out (the robot's own controller holds the arm) and
+    nothing is admitted; POST /engage ramps it in again and reaches run."""
+    for attempt in range(STALL_RETRIES):
+        stack.ensure_ready()
+        r = stack.post("/release")
+        assert r.status_code == 200, r.text
+        t_end = time.monotonic() + 10
+        while stack.get("/state").json()["controller_state"] != "released" and time.monotonic() < t_end:
+            time.sleep(0.05)
+        state = stack.get("/state").json()
+        if state["fault"] is not None:  # a pause of this VM tripped the link meanwhile: explained, repeated
+            counter = "outages" if state["fault"] == "backend_error" else "late"
+            stack.reset_after_gap(f"attempt {attempt}", counter)
+            stack.post("/engage")
+            continue
+        assert state["controller_state"] == "released"
+        refused = stack.post("/reach", json=_reach_body(np.asarray(state["q_rad"]) + REACH_OFFSET_RAD))
+        assert refused.status_code == 409 and refused.json()["error"] == "not_engaged"
+        assert stack.post("/engage").status_code == 200
+        t_end = time.monotonic() + 10
+        while stack.get("/state").json()["controller_state"] != "holding" and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert stack.get("/state").json()["controller_state"] in ("holding", "faulted")
+        if stack.get("/state").json()["fault"] is None:
+            break
+        stack.reset_after_gap(f"attempt {attempt} (engage)", "outages")
+    else:
+        pytest.fail(f"starved in all {STALL_RETRIES} attempts")
