@@ -800,6 +800,11 @@ class TrialManager:
                                        self.events.publish(tid, {"event": "end", "status": "aborted",
                                                                  "reason": "fault_latched"})))
             return
+        if not self.engage_wanted:  # released after it was queued
+            self.records.post(lambda: (self.store.update(tid, status="aborted", reason="not_engaged"),
+                                       self.events.publish(tid, {"event": "end", "status": "aborted",
+                                                                 "reason": "not_engaged"})))
+            return
         req, s = job.request, self.settings
         dt = self.base_config.dt_s
         self.loop.config = dataclasses.replace(
