@@ -659,7 +659,10 @@ class TrialManager:
         latched the arm stays engaged in a damped hold of the captured pose (releasing is
         never implicit); released, nothing is commanded and the state is only watched."""
         if self.latch.active:
-            if self._engaged():
+            age = getattr(self.backend, "state_age_s", None)
+            link_alive = not callable(age) or age() <= self.safety.stale.max_age_s
+            # a silent robot gets nothing: a restarted one must not receive an old hold at weight 1
+            if self._engaged() and link_alive:
                 try:
                     self.loop.fault_hold()
                     self.counters["fault_hold_ticks"] = self.counters.get("fault_hold_ticks", 0) + 1
