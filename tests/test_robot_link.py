@@ -226,7 +226,8 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
     time.sleep(0.05)
     es, bs = emulator.emulator.stats(), backend.stats()
     assert es["bad_crc"] == es["malformed"] == es["non_finite"] == 0
-    assert es["applied"] >= out.ticks and bs["commands_sent"] >= out.ticks + 40
+    # every command arrived (applied, or replaced by a newer one within the same 2 ms physics step)
+    assert es["applied"] + es["replaced"] >= out.ticks and bs["commands_sent"] >= out.ticks + 40
     assert bs["malformed"] == 0 and bs["received"] > 0 and bs["dropped"] > 0  # 500 Hz read at 100 Hz
 
 
