@@ -404,3 +404,17 @@ def test_clamp_with_negligible_gains_neutralises_the_pd_term():
     assert not res.unshapeable.any()
     tau = predicted_pd_torque_nm(q, np.zeros(N), res.q_target_rad, res.dq_cmd_rad_s, kp, np.zeros(N), ff)
     assert np.all(np.abs(tau) <= np.asarray(LIMIT_NM) + 1e-9)
+
+
+def test_fault_latch_notifies_listeners_of_the_first_fault_only():
+    from safety.pipeline import FaultLatch
+
+    latch, seen = FaultLatch(), []
+    latch.add_listener(seen.append)
+    latch.add_listener(lambda f: 1 / 0)  # a failing listener never stops the latch
+    latch.latch("stopped", {"while": "idle"})
+    latch.latch("joint_limit", {})
+    assert [f.reason for f in seen] == ["stopped"] and latch.reason == "stopped" and latch.count == 2
+    latch.reset()
+    latch.latch("joint_limit", {})
+    assert [f.reason for f in seen] == ["stopped", "joint_limit"]
