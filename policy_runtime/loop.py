@@ -399,8 +399,11 @@ class ControlLoop:
                 pos_err, ori_err = float(np.linalg.norm(target.p_target_m - tick.p_ee_m)), float(np.linalg.norm(tick.e_o_rad))
                 if k == 0:
                     detector.reset(state.dq_rad_s)
-                at_rest = detector.update(pos_err, ori_err, state.dq_rad_s,
-                                          None if q_ref is None else q_ref - state.q_rad, dq_ref)
+                near = pos_err < settle_cfg.position_m and ori_err < settle_cfg.orientation_rad
+                # the joint error to the reference, seen at the hand (only near the pose: a Jacobian)
+                e_ee = None if q_ref is None else \
+                    (self.arm.jacobian(state.q_rad) @ (q_ref - state.q_rad) if near else np.full(6, np.inf))
+                at_rest = detector.update(pos_err, ori_err, state.dq_rad_s, e_ee, dq_ref)
                 if first_entry is None and pos_err < cfg.success_position_m and ori_err < cfg.success_orientation_rad:
                     first_entry = snapshot(k, pos_err, ori_err)
                     if not settle_cfg.enabled:

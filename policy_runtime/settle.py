@@ -15,8 +15,8 @@ Two small parts used by :class:`policy_runtime.loop.ControlLoop`:
 * :class:`SettleDetector`: a reach has *settled* when, for a dwell time, the EE is within
   the settle tolerances of the target, the low-pass filtered joint speeds are below a
   threshold, the controller's reference has come to rest, and the arm sits on that
-  reference (filtered joint error): only then has the integral action nothing left to
-  move, so the arm stays where it settled. The filters keep sensor noise (0.001 rad,
+  reference (filtered joint error, seen at the hand through the EE Jacobian): only then has
+  the integral action nothing left to move, so the arm stays where it settled. The filters keep sensor noise (0.001 rad,
   0.05 rad/s white) from resetting the dwell.
 
 Gains and bounds are chosen by measurement (``g1reach robustness``, README).
@@ -53,9 +53,13 @@ SETTLE_SPEED_FILTER_S = 0.05
 #: Largest reference speed of a settled reach [rad/s] (chosen: the attractor's tail; 0.02
 #: rad/s is < 1 cm/s at the EE).
 SETTLE_REFERENCE_SPEED_RAD_S = 0.02
-#: Largest filtered joint error to the reference of a settled arm [rad] (chosen: 0.002 rad
-#: is ~1 mm at a 0.5 m lever; the filtered 0.001 rad noise is ~0.0003 rad).
-SETTLE_TRACKING_ERROR_RAD = 0.002
+#: Largest filtered joint error to the reference of a settled arm, seen at the hand:
+#: |J_p (q_ref - q)| [m] and |J_w (q_ref - q)| [rad], J the EE Jacobian. Chosen: 2 mm and
+#: 0.5 deg, what the integral action could still move the hand; per joint in rad (0.002)
+#: this refused 4/200 combined-plant reaches whose hands sat within 1.3 mm / 0.16 deg while
+#: the shoulders hunted ~0.002 rad on 2.6-2.9x dry friction (measured, README).
+SETTLE_TRACKING_ERROR_M = 0.002
+SETTLE_TRACKING_ERROR_RAD = math.radians(0.5)
 #: How long the arm must stay inside before it counts as settled [ticks] (0.2 s).
 SETTLE_DWELL_TICKS = 20
 #: Longest settle after the first entry into the success tolerance [s] (chosen: 3 s, the
@@ -125,7 +129,8 @@ class SettleConfig:
     speed_rad_s: largest filtered joint speed [rad/s].
     speed_filter_s: low-pass time constant of the joint speeds and errors [s].
     reference_speed_rad_s: largest reference speed [rad/s].
-    tracking_error_rad: largest filtered joint error to the reference [rad].
+    tracking_error_m, tracking_error_rad: largest filtered joint error to the reference seen
+        at the hand, position [m] and rotation [rad].
     dwell_ticks: consecutive ticks inside [ticks].
     timeout_ticks: longest settle after the first entry [ticks].
     """
@@ -136,6 +141,7 @@ class SettleConfig:
     speed_rad_s: float = SETTLE_SPEED_RAD_S
     speed_filter_s: float = SETTLE_SPEED_FILTER_S
     reference_speed_rad_s: float = SETTLE_REFERENCE_SPEED_RAD_S
+    tracking_error_m: float = SETTLE_TRACKING_ERROR_M
     tracking_error_rad: float = SETTLE_TRACKING_ERROR_RAD
     dwell_ticks: int = SETTLE_DWELL_TICKS
     timeout_ticks: int = int(round(SETTLE_TIMEOUT_S / 0.01))
@@ -153,7 +159,7 @@ class SettleDetector:
         self.config = config
         self.alpha = 1.0 if config.speed_filter_s == 0 else 1.0 - math.exp(-dt_s / config.speed_filter_s)
         self.dq_filtered = np.zeros(n_joints)
-        self.error_filtered = np.full(n_joints, np.inf)
+        self.error_filtered = np.full(6, np.inf)  # J (q_ref - q): hand position [m], rotation [rad]
         self.dwell = 0
 
     def reset(self, dq_rad_s: np.ndarray) -> None:
@@ -162,28 +168,30 @@ class SettleDetector:
         self.dwell = 0
 
     def update(self, position_error_m: float, orientation_error_rad: float, dq_rad_s: np.ndarray,
-               tracking_error_rad: np.ndarray | None = None, dq_ref_rad_s: np.ndarray | None = None) -> bool:
+               tracking_error_ee: np.ndarray | None = None, dq_ref_rad_s: np.ndarray | None = None) -> bool:
         """Feed one tick; True once the dwell is complete.
 
         Args:
             position_error_m, orientation_error_rad: EE error to the target [m], [rad].
             dq_rad_s: measured joint speeds [rad/s].
-            tracking_error_rad: q_ref - q of the previous command [rad] (None before the first).
+            tracking_error_ee: J (q_ref - q) of the previous command, (6,): hand position [m]
+                and rotation [rad] (None before the first command).
             dq_ref_rad_s: the previous command's reference speed [rad/s] (None before the first).
         """
         a = self.alpha
         self.dq_filtered += a * (dq_rad_s - self.dq_filtered)
-        if tracking_error_rad is None:
+        if tracking_error_ee is None:
             return False
         if not np.all(np.isfinite(self.error_filtered)):
-            self.error_filtered[:] = tracking_error_rad
+            self.error_filtered[:] = tracking_error_ee
         else:
-            self.error_filtered += a * (tracking_error_rad - self.error_filtered)
+            self.error_filtered += a * (tracking_error_ee - self.error_filtered)
         c = self.config
         inside = (position_error_m < c.position_m and orientation_error_rad < c.orientation_rad
                   and float(np.max(np.abs(self.dq_filtered))) < c.speed_rad_s
                   and float(np.max(np.abs(dq_ref_rad_s))) < c.reference_speed_rad_s
-                  and float(np.max(np.abs(self.error_filtered))) < c.tracking_error_rad)
+                  and float(np.linalg.norm(self.error_filtered[:3])) < c.tracking_error_m
+                  and float(np.linalg.norm(self.error_filtered[3:])) < c.tracking_error_rad)
         self.dwell = self.dwell + 1 if inside else 0
         return self.dwell >= c.dwell_ticks
 

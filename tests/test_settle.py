@@ -179,15 +179,16 @@ def test_settle_detector_tolerates_noise_but_not_motion():
     rng = np.random.default_rng(0)
     quiet = SettleDetector(cfg, 0.01)
     quiet.reset(np.zeros(7))
-    done = [quiet.update(0.001, 0.005, rng.normal(0, 0.05, 7), rng.normal(0, 0.001, 7), np.zeros(7))
+    done = [quiet.update(0.001, 0.005, rng.normal(0, 0.05, 7), rng.normal(0, 0.0005, 6), np.zeros(7))
             for _ in range(100)]
     assert any(done)
     moving = SettleDetector(cfg, 0.01)
     moving.reset(np.zeros(7))
-    assert not any(moving.update(0.001, 0.005, np.full(7, 0.2), np.zeros(7), np.zeros(7)) for _ in range(100))
+    assert not any(moving.update(0.001, 0.005, np.full(7, 0.2), np.zeros(6), np.zeros(7)) for _ in range(100))
     lagging = SettleDetector(cfg, 0.01)  # at the pose but still off the reference: the integral will move it
     lagging.reset(np.zeros(7))
-    assert not any(lagging.update(0.001, 0.005, np.zeros(7), np.full(7, 0.01), np.zeros(7)) for _ in range(100))
+    lag = np.array([0.004, 0, 0, 0, 0, 0])  # 4 mm of joint error seen at the hand
+    assert not any(lagging.update(0.001, 0.005, np.zeros(7), lag, np.zeros(7)) for _ in range(100))
     far = SettleDetector(cfg, 0.01)
     far.reset(np.zeros(7))
-    assert not any(far.update(0.02, 0.005, np.zeros(7), np.zeros(7), np.zeros(7)) for _ in range(100))
+    assert not any(far.update(0.02, 0.005, np.zeros(7), np.zeros(6), np.zeros(7)) for _ in range(100))

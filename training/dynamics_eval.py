@@ -173,7 +173,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
             q_goal = targets.q_goal_rad[i]
         else:
             q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
-                              seed=i, options=IKOptions()).q_rad
+                              seed=episode_offset + i, options=IKOptions()).q_rad
         target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal)
         o = loop.run_trial(controller, target)
         hold = run_hold(loop, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
