@@ -659,10 +659,8 @@ class TrialManager:
         latched the arm stays engaged in a damped hold of the captured pose (releasing is
         never implicit); released, nothing is commanded and the state is only watched."""
         if self.latch.active:
-            age = getattr(self.backend, "state_age_s", None)
-            link_alive = not callable(age) or age() <= self.safety.stale.max_age_s
             # a silent robot gets nothing: a restarted one must not receive an old hold at weight 1
-            if self._engaged() and link_alive:
+            if self._engaged() and self._link_alive():
                 try:
                     self.loop.fault_hold()
                     self.counters["fault_hold_ticks"] = self.counters.get("fault_hold_ticks", 0) + 1
@@ -686,6 +684,19 @@ class TrialManager:
                 self.loop.safe_stop(s)
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
+
+    def _link_alive(self) -> bool:
+        """The robot is talking: its latest sample is younger than the stale-state limit (a
+        backend's own ``state_age_s``, else the sample's receive time; simulators: always)."""
+        limit_s = self.safety.stale.max_age_s
+        age = getattr(self.backend, "state_age_s", None)
+        if callable(age) and not age() <= limit_s:
+            return False
+        try:
+            received_s = self.loop.received_s(self.backend.read_state())
+        except BackendError:
+            return False
+        return not math.isfinite(received_s) or self.loop.clock.now() - received_s <= limit_s
 
     # ------------------------------------------------ engagement
     def request_engage(self) -> dict:

@@ -427,10 +427,10 @@ def _until(predicate, timeout_s: float = 5.0) -> bool:
     return True
 
 
-def test_blend_backend_is_engaged_by_the_worker_and_released_after_a_fault(tmp_path):
+def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_fault(tmp_path):
     be = BlendBackend()
-    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=True, telemetry=False, rerun=False),
-                     backend=be)
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=True, telemetry=False, rerun=False,
+                                   auto_engage=True), backend=be)
     m.start()
     closed = False
     try:
@@ -444,26 +444,34 @@ def test_blend_backend_is_engaged_by_the_worker_and_released_after_a_fault(tmp_p
         assert not m.readiness()["checks"]["state_fresh"]
         be.age_s = 0.0
 
-        m.stop()  # fault latched while idle: ramped out once, then no command at all
-        assert _until(lambda: len(be.ramps) == 2) and be.ramps[1] == ("ramp_out", worker)
+        m.stop()  # a fault never releases: the damped hold of the captured pose goes on
+        writes = be.writes
+        assert _until(lambda: be.writes > writes + 5)
+        assert len(be.ramps) == 1 and be.arm_sdk_weight == 1.0
+        be.age_s = 1.0  # the robot went quiet: nothing is sent into the silence
+        time.sleep(0.05)
         writes = be.writes
         time.sleep(0.2)
-        assert be.writes == writes and len(be.ramps) == 2 and be.arm_sdk_weight == 0.0
+        assert be.writes == writes
+        be.age_s = 0.0
 
-        m.reset()  # from this (the HTTP) thread: the worker ramps in at its next idle tick
+        m.reset()  # from this (the HTTP) thread: the worker holds again at its next idle tick
         assert _until(lambda: be.writes > writes + 5)
-        assert be.ramps[2] == ("ramp_in", worker) and be.arm_sdk_weight == 1.0
+        assert len(be.ramps) == 1 and be.arm_sdk_weight == 1.0
 
         body = reachable_body()
         out, _ = m.submit(ReachRequest(body["position"], body["orientation"], controller="minjerk"))
         rec = m.wait(out["trial_id"], 30.0)
         assert rec.status == "succeeded", (rec.reason, rec.result)
-        assert len(be.ramps) == 3  # engaged throughout: no ramp around a trial
+        assert len(be.ramps) == 1  # engaged throughout: no ramp around a trial
 
+        assert m.request_release()["controller_state"] == "released"  # explicit, by an operator
+        assert _until(lambda: len(be.ramps) == 2) and be.ramps[1] == ("ramp_out", worker)
+        assert m.controller_state() == "released"
         m.close()
         closed = True
-        assert be.ramps[3][0] == "ramp_out" and len(be.ramps) == 4  # released at close
-        assert be.hold_shapes == [((7,), (7,))] * 4  # the measured pose and its feed-forward
+        assert len(be.ramps) == 2  # already released: nothing to ramp out at close
+        assert be.hold_shapes == [((7,), (7,))] * 2  # the measured pose and its feed-forward
     finally:
         if not closed:
             m.close()
@@ -721,5 +729,22 @@ def test_a_fault_keeps_holding_and_release_needs_a_blend_backend(tmp_path):
         assert c.post("/engage").status_code == 409  # an operator resets first
         assert c.post("/reset").status_code == 200
         assert c.get("/state").json()["controller_state"] == "holding"
+    finally:
+        m.close()
+
+
+def test_the_robot_starts_released_and_engages_only_when_asked(tmp_path):
+    be = BlendBackend()
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False),
+                     backend=be)  # auto_engage default: off on a blend backend (the robot)
+    m.start()
+    try:
+        c = TestClient(create_app(m))
+        assert c.get("/state").json()["controller_state"] == "released" and be.ramps == []
+        r = c.post("/reach", json=reachable_body(controller="minjerk"))
+        assert r.status_code == 409 and r.json()["error"] == "not_engaged" and be.ramps == []
+        assert c.post("/engage").status_code == 200
+        rec = c.post("/reach?wait=true", json=reachable_body(controller="minjerk")).json()
+        assert rec["status"] == "succeeded" and [k for k, _ in be.ramps] == ["ramp_in"]
     finally:
         m.close()
