@@ -32,33 +32,28 @@ def _start(cwd: Path, port: int) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
-def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
+def _wait_for(url: str, proc: subprocess.Popen, path: str, what: str, timeout_s: float = 90.0) -> None:
+    """Until ``GET path`` answers 200; raises if the service exits or ``timeout_s`` passes."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if proc.poll() is not None:
             raise RuntimeError(f"service exited: {proc.stdout.read().decode()[-2000:]}")
         try:
-            if httpx.get(f"{url}/ready", timeout=1.0).status_code == 200:
+            if httpx.get(f"{url}{path}", timeout=1.0).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
         time.sleep(0.2)
-    raise TimeoutError("service did not become ready")
+    raise TimeoutError(f"service did not {what}")
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
+    _wait_for(url, proc, "/ready", "become ready", timeout_s)
 
 
 def _wait_up(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
     """Until the service answers /health (ready or not)."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if proc.poll() is not None:
-            raise RuntimeError(f"service exited: {proc.stdout.read().decode()[-2000:]}")
-        try:
-            if httpx.get(f"{url}/health", timeout=1.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise TimeoutError("service did not come up")
+    _wait_for(url, proc, "/health", "come up", timeout_s)
 
 
 def _reach_body() -> dict:
