@@ -17,23 +17,25 @@ tick and reported.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
 
 from arm import ArmModel
-from arm.kinematics import matrix_to_quat_wxyz, orientation_error
+from arm.kinematics import orientation_error
 from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget, TickInput
-from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig, SettleDetector
+from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig
+from policy_runtime.trial import TickRecord, TrialOutcome, TrialRun
 from power import PowerModel
 from safety.clamp import safe_stop_command
 from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, SafetyPipeline
+
+__all__ = ["ControlLoop", "LoopConfig", "RealTimeClock", "SimulatedClock", "TickRecord", "TrialOutcome", "TrialRun"]
 
 #: Deployment PD gains of the paper (sec:mujoco_validation): k_p 50 N m/rad, k_d 1.5 N m s/rad.
 DEPLOY_KP_NM_PER_RAD = 50.0
@@ -113,95 +115,6 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and self.kp_nm_per_rad >= 0 and self.kd_nm_s_per_rad >= 0 and self.max_ticks > 0):
             raise ValueError(f"invalid loop configuration {self}")
-
-
-@dataclass(frozen=True)
-class TickRecord:
-    """Everything one tick did, handed to telemetry (arrays (7,) unless noted)."""
-
-    tick: int
-    t_s: float
-    q_rad: np.ndarray
-    dq_rad_s: np.ndarray
-    tau_nm: np.ndarray
-    q_target_rad: np.ndarray
-    dq_cmd_rad_s: np.ndarray
-    kp_nm_per_rad: np.ndarray
-    kd_nm_s_per_rad: np.ndarray
-    tau_ff_nm: np.ndarray
-    clamped: np.ndarray
-    p_ee_m: np.ndarray
-    quat_ee_wxyz: np.ndarray
-    position_error_m: float
-    orientation_error_rad: float
-    power_terms_w: dict
-    power_w: float
-    energy_j: float
-    lateness_s: float
-    compute_s: float
-    observation: np.ndarray | None = None
-    action: np.ndarray | None = None
-    measured_power_w: float = float("nan")
-
-
-@dataclass
-class TrialOutcome:
-    """Result of :meth:`ControlLoop.run_trial`.
-
-    status: ``succeeded`` (settled; with settling off: first entry) | ``failed`` (timeout,
-        not settled) | ``aborted`` (safety, cancel, stop, error). A cancel holds the pose
-        where it came (no fault); ``stopped`` and trips latch a fault.
-    reason: ``success``, ``timeout`` (no entry within ``max_ticks``), ``not_settled``
-        (entered, did not settle within the settle timeout), ``cancelled``, ``stopped``, a
-        trip reason, ``backend_error``.
-    first_entry: the paper's metrics at the first tick inside the success tolerance
-        (``tick``, ``duration_s``, ``energy_j``, ``energy_terms_j``, ``position_error_m``,
-        ``orientation_error_rad``), or None.
-    settled: the same at the tick the settle dwell completed, or None.
-    settle_tolerance: the settle tolerances applied (``position_m``, ``orientation_rad``):
-        the configured ones plus the IK residual of the admitted goal.
-    ticks, duration_s, energy_j, energy_terms_j: the whole trial (through settling).
-    """
-
-    status: str
-    reason: str
-    ticks: int
-    duration_s: float
-    final_position_error_m: float
-    final_orientation_error_rad: float
-    energy_j: float
-    energy_terms_j: dict
-    energy_per_joint_j: list
-    peak_torque_nm: list
-    peak_velocity_rad_s: list
-    mean_power_w: float
-    peak_power_w: float
-    clamp_fraction: float
-    action_saturation_fraction: float
-    lateness_s: dict
-    compute_s: dict
-    safety_events: list = field(default_factory=list)
-    first_entry: dict | None = None
-    settled: dict | None = None
-    settle_tolerance: dict | None = None
-    trace: dict = field(default_factory=dict, repr=False)
-
-    @property
-    def success(self) -> bool:
-        return self.status == "succeeded"
-
-    def to_dict(self) -> dict:
-        d = {k: v for k, v in self.__dict__.items() if k != "trace"}
-        d["success"] = self.success
-        return d
-
-
-def _percentiles(x: list[float]) -> dict:
-    if not x:
-        return {"p50": None, "p99": None, "max": None, "mean": None}
-    a = np.asarray(x)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "mean": float(a.mean())}
 
 
 class ControlLoop:
@@ -311,10 +224,11 @@ class ControlLoop:
         """Set the pose the hold holds [rad], (7,) (a copy)."""
         self.q_hold_rad = np.array(q_rad, dtype=float)
 
-    def hold(self, state: JointState) -> None:
-        """One hold tick with the deployment gains: the target is the captured pose
-        (:attr:`q_hold_rad`; captured from ``state`` when none is), with the integral action
-        removing the sag an unknown payload leaves. Through the safety pipeline."""
+    def hold_command(self, state: JointState):
+        """One hold tick's command with the deployment gains: the target is the captured
+        pose (:attr:`q_hold_rad`; captured from ``state`` when none is), with the integral
+        action removing the sag an unknown payload leaves. Through the safety pipeline
+        (raises its trips); not written."""
         if self.q_hold_rad is None:
             self.capture_hold(state.q_rad)
         zero = np.zeros(7)
@@ -322,7 +236,11 @@ class ControlLoop:
         shaped = self.safety.shape_command(state.q_rad, state.dq_rad_s, self.q_hold_rad, zero, self.kp, self.kd,
                                            self._tau_ff(state.q_rad))
         self._last_clamped = shaped.clamped
-        self.backend.write_command(shaped.command)
+        return shaped.command
+
+    def hold(self, state: JointState) -> None:
+        """Write one :meth:`hold_command`."""
+        self.backend.write_command(self.hold_command(state))
 
     def hold_tick(self, deadline_s: float | None = None) -> JointState:
         """Wait for ``deadline_s`` (when given), read, check the state and hold (the
@@ -342,169 +260,51 @@ class ControlLoop:
             self.sink_errors += 1
 
     # ---------------------------------------------------------------- run
+    def end_command(self, run: TrialRun, state: JointState | None) -> None:
+        """Write what a finished run decided (:attr:`TrialRun.end`) with ``state``: the safe
+        stop of an aborted run, else the hold of its captured pose (a failed hold is an
+        event of the run, not a new fault)."""
+        if state is None:
+            return
+        if run.end == "safe_stop":
+            self.safe_stop(state)
+            return
+        try:
+            self.hold(state)
+        except (BackendError, SafetyTrip) as exc:
+            run.events.append({"tick": run.k, "reason": "hold_failed", "message": str(exc)})
+
     def run_trial(self, controller: Controller, target: ReachTarget, cancel: threading.Event | None = None,
                   on_start: Callable[[], None] | None = None) -> TrialOutcome:
-        """Drive ``controller`` towards ``target`` until success, timeout, trip or cancel."""
-        cfg, dt = self.config, self.config.dt_s
+        """Drive ``controller`` towards ``target`` until success, timeout, trip or cancel,
+        blocking (evaluation, tests; the service's controller manager ticks a
+        :class:`TrialRun` itself)."""
         if self.latch.active:
             raise BackendError(f"fault latched ({self.latch.reason}); reset before a new trial")
-        self.safety.reset()
-        rec: dict[str, list] = {k: [] for k in ("q", "dq", "tau", "q_target", "dq_cmd", "power_w", "clamped",
-                                                "saturated", "lateness", "compute", "pos_err", "ori_err")}
-        terms_j = {k: 0.0 for k in ("mechanical", "copper", "coulomb", "viscous", "interaction")}
-        joint_j = np.zeros(7)
-        energy_j = 0.0
-        events: list[dict] = []
-        state: JointState | None = None
-        status, reason = "failed", "timeout"
-        settle_cfg = cfg.settle
-        if target.q_ik_rad is not None:
-            # a target admitted with an IK residual cannot be reached closer than that: settle
-            # within the tolerance *beyond* the residual (both are in the record)
-            p_ik, R_ik = self.arm.fk(target.q_ik_rad)
-            settle_cfg = dataclasses.replace(
-                settle_cfg, position_m=settle_cfg.position_m + float(np.linalg.norm(target.p_target_m - p_ik)),
-                orientation_rad=settle_cfg.orientation_rad
-                + float(np.linalg.norm(orientation_error(target.R_target, R_ik))))
-        detector = SettleDetector(settle_cfg, dt)
-        first_entry: dict | None = None
-        settled: dict | None = None
-        q_ref = dq_ref = None  # the controller's last reference (before the clamp)
-
-        def snapshot(k_: int, pe: float, oe: float) -> dict:
-            return {"tick": k_, "duration_s": k_ * dt, "energy_j": energy_j, "energy_terms_j": dict(terms_j),
-                    "position_error_m": pe, "orientation_error_rad": oe}
-
         if on_start:
             on_start()
-        t0 = self.clock.now()
-        tick = None
-        k = 0
-        while k < (cfg.max_ticks if first_entry is None else first_entry["tick"] + settle_cfg.timeout_ticks):
-            deadline = t0 + k * dt
+        run = TrialRun(self, controller, target, self.clock.now())
+        while not run.done:
+            if run.expired:
+                run.expire()
+                break
+            state = None
             try:
-                self.wait_until(deadline, state)                                 # wait
+                self.wait_until(run.deadline_s, run.state)                          # wait
                 t_wake = self.clock.now()
-                lateness = t_wake - deadline
+                lateness = t_wake - run.deadline_s
                 if cancel is not None and cancel.is_set():
-                    status, reason = "aborted", "cancelled"
+                    run.interrupt("cancelled")
                     break
                 if self.stop_event.is_set():
-                    status, reason = "aborted", "stopped"
+                    run.interrupt("stopped")
                     break
                 state = self.backend.read_state()                                # read
                 self.safety.check_state(t_wake, state.q_rad, state.dq_rad_s, state.seq, state.stamp_s, state.tau_nm,
                                         self.received_s(state))
-                tick = self._observe(state, target, k)                           # observe
-                pos_err, ori_err = float(np.linalg.norm(target.p_target_m - tick.p_ee_m)), float(np.linalg.norm(tick.e_o_rad))
-                if k == 0:
-                    detector.reset(state.dq_rad_s)
-                near = pos_err < settle_cfg.position_m and ori_err < settle_cfg.orientation_rad
-                # the joint error to the reference, seen at the hand (only near the pose: a Jacobian)
-                e_ee = None if q_ref is None else \
-                    (self.arm.jacobian(state.q_rad) @ (q_ref - state.q_rad) if near else np.full(6, np.inf))
-                at_rest = detector.update(pos_err, ori_err, state.dq_rad_s, e_ee, dq_ref)
-                if first_entry is None and pos_err < cfg.success_position_m and ori_err < cfg.success_orientation_rad:
-                    first_entry = snapshot(k, pos_err, ori_err)
-                    if not settle_cfg.enabled:
-                        status, reason = "succeeded", "success"
-                        break
-                if first_entry is not None and at_rest:
-                    settled = snapshot(k, pos_err, ori_err)
-                    status, reason = "succeeded", "success"
-                    break
-                if k == 0:
-                    controller.start(tick, target)
-                out = controller.act(tick)                                       # act
-                if out.observation is not None:
-                    self.safety.check_observation(out.observation)
-                    self.safety.check_action(out.action)
-                q_ref, dq_ref = out.q_target_rad, out.dq_cmd_rad_s
-                self.integrator.update(q_ref, dq_ref, state.q_rad, dt, self._last_clamped)
-                shaped = self.safety.shape_command(state.q_rad, state.dq_rad_s, out.q_target_rad,  # safety
-                                                   out.dq_cmd_rad_s, self.kp, self.kd, self._tau_ff(state.q_rad))
-                self._last_clamped = shaped.clamped
-                self.backend.write_command(shaped.command)                       # write
-            except SafetyTrip as trip:
-                self.latch.latch_trip(trip, self.clock.now())
-                events.append({"tick": k, **trip.to_dict()})
-                status, reason = "aborted", trip.reason
+            except Exception as exc:  # noqa: BLE001 - TrialRun.fail tells a trip, an error and a bug apart
+                run.fail(exc, state)
                 break
-            except BackendError as exc:
-                self.latch.latch("backend_error", {"message": str(exc)}, self.clock.now())
-                events.append({"tick": k, "reason": "backend_error", "message": str(exc)})
-                status, reason = "aborted", "backend_error"
-                break
-            except Exception as exc:  # a controller, actor or model bug: stop the arm, say why
-                self.latch.latch("internal_error", {"message": repr(exc)}, self.clock.now())
-                events.append({"tick": k, "reason": "internal_error", "message": repr(exc)})
-                status, reason = "aborted", "internal_error"
-                break
-            terms = self.power.terms(state.tau_nm[None], state.dq_rad_s[None])     # account energy
-            p_w = float(terms.total_w[0])
-            energy_j += p_w * dt
-            by_term = terms.by_term_w()
-            for name, v in by_term.items():
-                terms_j[name] += float(v[0]) * dt
-            joint_j += terms.per_joint_w[0] * dt
-            compute = self.clock.now() - t_wake
-            rec["q"].append(state.q_rad); rec["dq"].append(state.dq_rad_s); rec["tau"].append(state.tau_nm)
-            rec["q_target"].append(shaped.command.q_target_rad); rec["dq_cmd"].append(shaped.command.dq_cmd_rad_s)
-            rec["power_w"].append(p_w); rec["clamped"].append(bool(shaped.clamped.any()))
-            rec["saturated"].append(bool(out.action is not None and np.any(np.abs(out.action) >= 0.98)))
-            rec["lateness"].append(lateness); rec["compute"].append(compute)
-            rec["pos_err"].append(pos_err); rec["ori_err"].append(ori_err)
-            if self.sink is not None:                                            # telemetry
-                self._hand_off(TickRecord(k, t_wake - t0, state.q_rad, state.dq_rad_s, state.tau_nm,
-                                     shaped.command.q_target_rad, shaped.command.dq_cmd_rad_s, self.kp, self.kd,
-                                     shaped.command.tau_ff_nm, shaped.clamped, tick.p_ee_m,
-                                     matrix_to_quat_wxyz(tick.R_ee), pos_err, ori_err,
-                                     {n: float(v[0]) for n, v in by_term.items()}, p_w, energy_j,
-                                     lateness, compute, out.observation, out.action, state.power_w))
-            k += 1
-        if status == "failed" and first_entry is not None:
-            reason = "not_settled"
-        if status == "aborted" and reason == "cancelled":
-            # a cancel is not a fault: brake and hold where the arm is, the next reach may follow
-            events.append({"tick": k, "reason": reason})
-            if state is not None:
-                self.capture_hold(state.q_rad)
-                try:
-                    self.hold(state)
-                except (BackendError, SafetyTrip) as exc:
-                    events.append({"tick": k, "reason": "hold_failed", "message": str(exc)})
-        elif status == "aborted":
-            self.safe_stop(state)
-            if reason == "stopped":
-                self.latch.latch(reason, {"tick": k}, self.clock.now())
-                events.append({"tick": k, "reason": reason})
-        elif state is not None:
-            # hold where the reference came to rest (the settled goal), not where the arm is
-            self.capture_hold(q_ref if q_ref is not None else state.q_rad)
-            try:
-                self.hold(state)
-            except (BackendError, SafetyTrip) as exc:
-                events.append({"tick": k, "reason": "hold_failed", "message": str(exc)})
-        if tick is not None and state is not None:
-            final_tick = self._observe(state, target, k)
-            fpe = float(np.linalg.norm(target.p_target_m - final_tick.p_ee_m))
-            foe = float(np.linalg.norm(final_tick.e_o_rad))
-        else:
-            fpe = foe = float("nan")
-        n = max(len(rec["power_w"]), 1)
-        tau = np.array(rec["tau"]) if rec["tau"] else np.zeros((1, 7))
-        dq = np.array(rec["dq"]) if rec["dq"] else np.zeros((1, 7))
-        return TrialOutcome(
-            status=status, reason=reason, ticks=k, duration_s=k * dt, final_position_error_m=fpe,
-            final_orientation_error_rad=foe, energy_j=energy_j, energy_terms_j=terms_j,
-            energy_per_joint_j=joint_j.tolist(), peak_torque_nm=np.abs(tau).max(axis=0).tolist(),
-            peak_velocity_rad_s=np.abs(dq).max(axis=0).tolist(),
-            mean_power_w=energy_j / (k * dt) if k else 0.0,
-            peak_power_w=float(max(rec["power_w"])) if rec["power_w"] else 0.0,
-            clamp_fraction=sum(rec["clamped"]) / n, action_saturation_fraction=sum(rec["saturated"]) / n,
-            lateness_s=_percentiles(rec["lateness"]), compute_s=_percentiles(rec["compute"]),
-            safety_events=events, first_entry=first_entry, settled=settled,
-            settle_tolerance={"position_m": settle_cfg.position_m, "orientation_rad": settle_cfg.orientation_rad,
-                              "enabled": settle_cfg.enabled},
-            trace={k2: np.asarray(v) for k2, v in rec.items()},
-        )
+            run.step(state, t_wake, lateness)                                    # observe .. write
+        self.end_command(run, run.state)
+        return run.outcome()

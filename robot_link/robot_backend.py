@@ -22,14 +22,18 @@ control DROP). With ``stamp_command_seq`` the command's sequence number (1, 2, .
 written to ``LowCmd_.reserve[0]`` (covered by the CRC, unused by the robot), so commands
 can be traced end to end (``benchmarks/bench_robot_link.py``).
 
-arm_sdk blend: the weight starts at 0. :meth:`ZenohRobotBackend.ramp_in` publishes hold
-commands every ``dt_s`` while the weight rises linearly 0 -> 1; :meth:`ramp_out` does
-1 -> 0. :meth:`write_command` then sends weight 1 and refuses (``ArmSdkNotEngagedError``)
-while the weight is below 1, so the loop cannot silently command a robot that ignores it.
-A state outage (a new sample arriving more than ``outage_s`` after the previous one,
-e.g. the robot or the bridge restarted) counts in ``outages`` and drops the weight
-to 0: the robot's built-in controller may have taken over, so the arm must be ramped in
-again rather than snatched back at full weight.
+arm_sdk blend: the weight starts at 0 and is always the weight of the last published
+command (what the robot last received, as far as this side can know). The controller
+manager ramps it one tick at a time with :meth:`ZenohRobotBackend.write_blend` (a command
+with an explicit weight); :meth:`write_command` sends weight 1 and refuses
+(``ArmSdkNotEngagedError``) while the weight is below 1, so the loop cannot silently
+command a robot that ignores it. A state outage (a new sample arriving more than
+``outage_s`` after the previous one) is counted in ``outages`` but does not change the
+weight: the robot keeps the last weight it received, so re-engaging ramps from there, not
+from 0 (a step). A robot *restart* (its ``tick`` counter going backwards: a rebooted
+robot counts from 0) is different: that robot received nothing, its built-in controller
+has the arm, and the weight is 0 again (counted in ``robot_restarts``). :meth:`ramp_in` / :meth:`ramp_out` are blocking ramps for scripts and
+link tests, built on :meth:`write_blend`.
 
 Session: configured explicitly with :func:`robot_link.transport.build_config` (mode,
 listen/connect endpoints, multicast scouting off); defaults are loopback only, and a
@@ -376,8 +380,9 @@ class ZenohRobotBackend:
         self._n_read = 0  # _n_samples at the last read_state
         self._state: RobotJointState | None = None  # cached result of the last read
         self._counts = {"received": 0, "malformed": 0, "duplicates": 0, "dropped": 0, "reads": 0,
-                        "repeated_reads": 0, "stale_reads": 0, "late": 0, "outages": 0, "commands_sent": 0}
-        self._outages_seen = 0  # outages already applied to the weight
+                        "repeated_reads": 0, "stale_reads": 0, "late": 0, "outages": 0, "robot_restarts": 0,
+                        "commands_sent": 0}
+        self._restarts_seen = 0  # robot restarts already applied to the weight
         self.last_error: str | None = None  # text of the last malformed payload's rejection
         self._weight = 0.0 if config.command_topic == "arm_sdk" else 1.0
         self._closed = False
@@ -416,6 +421,8 @@ class ZenohRobotBackend:
                 c["late"] += 1  # the stream itself went quiet for longer than the stale limit
             if gap_s > self.config.outage_s:
                 c["outages"] += 1
+            if self._arm is not None and arm.tick_ms < self._arm.tick_ms:
+                c["robot_restarts"] += 1  # a rebooted robot counts from 0: it holds no arm_sdk weight
             self._arm, self._recv_ns = arm, now_ns
             self._n_samples += 1
             self._cond.notify_all()
@@ -491,33 +498,56 @@ class ZenohRobotBackend:
 
     # ------------------------------------------------------------ command path
     @property
+    def has_blend(self) -> bool:
+        """Commands blend into the robot's built-in controller (rt/arm_sdk)."""
+        return self.config.command_topic == "arm_sdk"
+
+    @property
     def arm_sdk_weight(self) -> float:
-        """Blend weight of the commands [1]: that of the last published one, 0 after an
-        outage (see the module docstring); always 1.0 on rt/lowcmd."""
-        self._sync_outages()
+        """Blend weight of the last published command [1] (0 before any; an outage does
+        not change it; a robot restart resets it to 0, see the module docstring); always
+        1.0 on rt/lowcmd."""
+        self._sync_restarts()
         return self._weight
 
-    def _sync_outages(self) -> None:
+    def _sync_restarts(self) -> None:
         with self._cond:
-            outages = self._counts["outages"]
-        if outages != self._outages_seen:
-            self._outages_seen = outages
-            if self.config.command_topic == "arm_sdk":
+            restarts = self._counts["robot_restarts"]
+        if restarts != self._restarts_seen:
+            self._restarts_seen = restarts
+            if self.has_blend:
                 self._weight = 0.0
+
+    def write_blend(self, command: object, weight: float) -> None:
+        """Publish one command at blend weight ``weight`` in [0, 1] (rt/arm_sdk; on
+        rt/lowcmd, where nothing blends, only weight 1 is accepted). The weight becomes
+        :attr:`arm_sdk_weight`.
+
+        Raises:
+            RobotCommandError: a malformed field or a weight outside [0, 1] (nothing published).
+            NoStateError, RobotLinkClosedError: as :meth:`write_command`.
+        """
+        self._require_open("write_blend")
+        w = float(weight)
+        if not (math.isfinite(w) and 0.0 <= w <= 1.0) or (not self.has_blend and w != 1.0):
+            raise RobotCommandError("weight", "not in [0, 1]" if self.has_blend else "not 1 on rt/lowcmd", value=w)
+        q, dq, kp, kd, tau = command_arrays(command)
+        self._publish(q, dq, kp, kd, tau, w)
+        self._weight = w
 
     def write_command(self, command: object) -> None:
         """Publish one command (any object with the five ``JointCommand`` arrays).
 
         Raises:
             RobotCommandError: a malformed field (nothing published).
-            ArmSdkNotEngagedError: on rt/arm_sdk before :meth:`ramp_in`, after :meth:`ramp_out`
-                or after a state outage.
+            ArmSdkNotEngagedError: on rt/arm_sdk while the weight is below 1 (before a ramp
+                in, after a ramp out).
             NoStateError: no state yet (``mode_machine`` unknown).
             RobotLinkClosedError: after :meth:`close`.
         """
         self._require_open("write_command")
         q, dq, kp, kd, tau = command_arrays(command)
-        self._sync_outages()
+        self._sync_restarts()
         if self._weight < 1.0:
             raise ArmSdkNotEngagedError(self._weight)
         self._publish(q, dq, kp, kd, tau, 1.0)
@@ -573,7 +603,7 @@ class ZenohRobotBackend:
             raise RobotCommandError("duration_s", "non_finite" if not math.isfinite(duration) else "negative",
                                     value=duration)
         self._require_live()
-        self._sync_outages()
+        self._sync_restarts()
         q_hold = self.read_state().q_rad.copy() if q_hold_rad is None else _joint_array("q_hold_rad", q_hold_rad)
         tau_ff = np.zeros(_N_ARM) if tau_ff_nm is None else _joint_array("tau_ff_nm", tau_ff_nm)
         kp = np.full(_N_ARM, self.config.hold_kp_nm_per_rad)
@@ -632,6 +662,7 @@ class ZenohRobotBackend:
         ``stale_limit_s``), ``late`` (a new sample more than ``stale_limit_s`` after the
         previous one, measured on arrival: the gaps of the stream that the stale-state
         watchdog trips on), ``outages`` (a new sample after a gap > ``outage_s``),
+        ``robot_restarts`` (the robot's tick went backwards),
         ``commands_sent`` (ramps included)."""
         with self._cond:
             return dict(self._counts)

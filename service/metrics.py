@@ -7,7 +7,7 @@ from prometheus_client import CollectorRegistry, Gauge, generate_latest
 from service.retention import disk_status
 
 #: What ``TrialManager.controller_state()`` can answer.
-CONTROLLER_STATES = ("released", "holding", "reaching", "faulted")
+CONTROLLER_STATES = ("released", "engaging", "holding", "reaching", "settling", "stopping", "faulted", "releasing")
 
 
 def render_metrics(m) -> str:
@@ -17,7 +17,14 @@ def render_metrics(m) -> str:
         trials.labels(status).set(n)
     Gauge("g1reach_trials_started_total", "trials started since start-up", registry=reg).set(m.counters["trials_started"])
     Gauge("g1reach_loop_ticks_total", "control ticks run in trials", registry=reg).set(m.counters["ticks"])
-    Gauge("g1reach_idle_ticks_total", "hold ticks between trials", registry=reg).set(m.counters["idle_ticks"])
+    counters = m.counters
+    Gauge("g1reach_idle_ticks_total", "hold ticks between trials", registry=reg).set(counters["idle_ticks"])
+    ticks = Gauge("g1reach_control_ticks_total", "control-thread ticks since start-up, by controller state",
+                  ["state"], registry=reg)
+    for name, n in dict(m.controller.ticks_by_state).items():
+        ticks.labels(name).set(n)
+    Gauge("g1reach_control_overruns_total", "control ticks that started more than one period late (the idle "
+          "schedule skipped ahead)", registry=reg).set(counters["control_overruns"])
     rej = Gauge("g1reach_admission_rejections", "rejected targets by failed check", ["error"], registry=reg)
     for err, n in dict(m.rejections_by_error).items():  # a copy: submit threads insert
         rej.labels(err).set(n)

@@ -1,8 +1,11 @@
 """Trial lifecycle: admission, a bounded queue, one trial at a time on the control thread.
 
-The control loop runs in its own thread (the worker) and is never blocked by HTTP
-handling, telemetry or disk: HTTP handlers only enqueue, set events and read cached
-state; telemetry is a non-blocking hand-off; SQLite writes happen between trials.
+The arm belongs to one thread, the controller manager's
+(:class:`policy_runtime.manager.ControllerManager`): it ticks at 100 Hz in every state
+(released, engaging, holding, reaching, settling, stopping, faulted, releasing) and is
+never blocked by HTTP handling, telemetry or disk. HTTP handlers only enqueue, set flags
+and read cached state; telemetry is a non-blocking hand-off; SQLite writes, archive-close
+waits and events run on the recorder thread (:class:`service.recording.Recorder`).
 """
 
 from __future__ import annotations
@@ -30,16 +33,20 @@ import numpy as np
 from arm import load_arm_model
 from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
-from policy_runtime.backend import Backend, BackendError, JointState
+from policy_runtime.backend import Backend, BackendError
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock, TickRecord
+from policy_runtime.manager import BRAKE_TIMEOUT_S, RAMP_S, ControllerManager, Reach, Transition
 from policy_runtime.settle import IntegralConfig, SettleConfig
+from policy_runtime.trial import TrialRun
 from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
-from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline
 from service.admission_worker import admission_init, admission_job
+from service.errors import (  # noqa: F401 - re-exported for the API
+    Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
+from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialEvents
 from service.retention import RetentionPolicy, prune_archives
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
@@ -62,8 +69,10 @@ ARCHIVE_CLOSE_TIMEOUT_S = 5.0
 #: Longest sleep of a ``?wait=true`` waiter between two reads of the store [s] (it wakes at
 #: once on the trial's end event; 40 waiters polling SQLite at 100 Hz starved the event loop).
 WAIT_POLL_S = 0.25
-#: Idle wait of the worker while a fault is latched [s].
-LATCHED_IDLE_S = 0.02
+#: Longest wait at shutdown for the control thread [s]: its worst case after the stop
+#: (a running reach brakes, ``BRAKE_TIMEOUT_S``, then the blend ramps out, ``RAMP_S``)
+#: plus 1 s for the end-of-trial tick and scheduling.
+SHUTDOWN_JOIN_S = BRAKE_TIMEOUT_S + RAMP_S + 1.0
 #: How long :meth:`TrialManager.start` waits for the first sample of a backend that
 #: streams its state (the robot link's ``wait_for_state``) [s] (chosen: a Zenoh peer on
 #: the LAN or loopback connects well within a second; the admission worker's start-up
@@ -71,47 +80,6 @@ LATCHED_IDLE_S = 0.02
 FIRST_STATE_TIMEOUT_S = 5.0
 #: A state older than this is not fresh for ``/ready`` [s] (10 control periods).
 READY_STATE_MAX_AGE_S = 0.1
-
-
-class ServiceError(Exception):
-    """An error the API maps to an HTTP status with a structured body."""
-
-    status_code = 400
-
-    def __init__(self, error: str, message: str, **values) -> None:
-        self.error, self.message, self.values = error, message, values
-        super().__init__(f"{error}: {message}")
-
-    def to_dict(self) -> dict:
-        return {"error": self.error, "message": self.message, **self.values}
-
-
-class QueueFull(ServiceError):
-    status_code = 429
-
-
-class Conflict(ServiceError):
-    status_code = 409
-
-
-class NotFound(ServiceError):
-    status_code = 404
-
-
-class Unavailable(ServiceError):
-    status_code = 503
-
-
-class Gone(ServiceError):
-    status_code = 410
-
-
-class InsufficientStorage(ServiceError):
-    status_code = 507
-
-
-class Forbidden(ServiceError):
-    status_code = 403
 
 
 @dataclass(frozen=True)
@@ -137,20 +105,6 @@ class ReachRequest:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
-class NullTelemetry:
-    """Telemetry that records nothing (``telemetry = false``)."""
-
-    dropped = 0
-
-    def begin_trial(self, meta) -> None: ...
-
-    def sink(self, record: TickRecord) -> None: ...
-
-    def end_trial(self, result: dict) -> None: ...
-
-    def close(self) -> None: ...
-
-
 @dataclass
 class _Job:
     trial_id: str
@@ -160,99 +114,8 @@ class _Job:
     cancel: threading.Event = field(default_factory=threading.Event)
     interrupt_requested_tick: int | None = None  # last tick handed to telemetry when cancel/stop came
     preempted_by: str | None = None  # the trial that replaced this one (POST /reach with preempt)
-
-
-class TrialEvents:
-    """Per-trial progress events for SSE: an append-only list and a condition."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._events: dict[str, list[dict]] = {}
-
-    def publish(self, trial_id: str, event: dict) -> None:
-        with self._cond:
-            self._events.setdefault(trial_id, []).append(event)
-            self._cond.notify_all()
-
-    def since(self, trial_id: str, index: int) -> list[dict]:
-        with self._cond:
-            return list(self._events.get(trial_id, [])[index:])
-
-    def wait_end(self, trial_id: str, timeout_s: float) -> bool:
-        """Block until the trial's ``end`` event is published or ``timeout_s`` passes."""
-        with self._cond:
-            return self._cond.wait_for(
-                lambda: any(e.get("event") == "end" for e in self._events.get(trial_id, ())), timeout_s)
-
-    def forget(self, keep: int = 64) -> None:
-        with self._cond:
-            for k in list(self._events)[:-keep]:
-                del self._events[k]
-
-
-class LatenessHistogram:
-    """Cumulative histogram of trial ticks' lateness [s] (fixed buckets, since start-up).
-
-    Bucket edges [s]: 0.5, 1, 2, 5, 10, 20, 30 (the stale-state limit), 50, 100 ms.
-    """
-
-    edges_s = np.array([0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1])
-
-    def __init__(self) -> None:
-        self.counts = np.zeros(len(self.edges_s) + 1, dtype=np.int64)
-        self.count = 0
-        self.sum_s = 0.0
-
-    def add(self, lateness_s: np.ndarray) -> None:
-        x = np.asarray(lateness_s, float)
-        if x.size:
-            self.counts += np.bincount(np.searchsorted(self.edges_s, x, side="left"), minlength=len(self.counts))
-            self.count += int(x.size)
-            self.sum_s += float(x.sum())
-
-    def cumulative(self) -> np.ndarray:
-        return np.cumsum(self.counts)[:-1]
-
-
-class Recorder:
-    """Record keeping off the control thread: SQLite writes, archive-close waits and events
-    run here, in posting order, so nothing the worker records can delay a tick.
-
-    ``post(fn)`` never blocks (an unbounded queue of small closures, a few per trial);
-    a failing closure is counted in :attr:`errors` and logged, the thread goes on.
-    """
-
-    def __init__(self) -> None:
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self.errors = 0
-        self.last_error: str | None = None
-        self._thread = threading.Thread(target=self._run, name="g1reach-records", daemon=True)
-        self._thread.start()
-
-    def post(self, fn) -> None:
-        self._q.put(fn)
-
-    def _run(self) -> None:
-        while True:
-            fn = self._q.get()
-            if fn is None:
-                return
-            try:
-                fn()
-            except Exception as exc:  # a record that failed must not stop the others
-                self.errors += 1
-                self.last_error = repr(exc)
-                log.error("record_failed", extra={"error": repr(exc)})
-
-    def flush(self, timeout_s: float = 30.0) -> bool:
-        """Wait until everything posted so far has run; False on timeout."""
-        done = threading.Event()
-        self.post(done.set)
-        return done.wait(timeout_s)
-
-    def close(self, timeout_s: float = 30.0) -> None:
-        self.post(None)
-        self._thread.join(timeout_s)
+    archive: Path | None = None  # its MCAP file, set when it starts
+    telemetry_errors: list = field(default_factory=list)
 
 
 def build_backend(settings: ServiceSettings) -> Backend:
@@ -330,13 +193,10 @@ class TrialManager:
         self._jobs_lock = threading.Lock()
         self._submit_lock = threading.RLock()
         self.running: _Job | None = None
-        self._state: JointState | None = None
-        self._state_wall_s = float("nan")
-        self._live: tuple[TickRecord, float] | None = None  # the running trial's latest tick, its wall time
         self._stop = threading.Event()
         self._closed = False
         self._worker: threading.Thread | None = None
-        self.counters = {"trials_started": 0, "ticks": 0, "idle_ticks": 0, "admission_rejections": 0}
+        self._counters = {"trials_started": 0, "ticks": 0, "admission_rejections": 0}
         self.rejections_by_error: dict[str, int] = {}
         self.trips_by_reason: dict[str, int] = {}
         self.lateness_histogram = LatenessHistogram()
@@ -345,14 +205,28 @@ class TrialManager:
         self.interrupted_at_start = 0
         self._trial_tick = -1
         self.worker_error: str | None = None
-        self.arm_release_error: str | None = None  # last failed ramp-out (blend backends)
-        # engagement: sim backends engage by themselves, the robot only on POST /engage (auto_engage)
-        # (a lock-step simulation without a blend steps only when commanded: always engaged)
-        blend = callable(getattr(self.backend, "ramp_in", None))
+        # engagement: a simulator is engaged at once; the robot (a blend backend) ramps in on
+        # POST /engage, or at start-up with auto_engage (default: off on a blend backend)
+        blend = bool(getattr(self.backend, "has_blend", False))
         auto = settings.auto_engage if settings.auto_engage is not None else not blend
-        self.engage_wanted = bool(auto) or not blend
-        self._release_pending = False
+        self.controller = ControllerManager(self.loop, self._next_reach, on_reach_start=self._on_reach_start,
+                                            on_reach_end=self._on_reach_end, on_transition=self._on_transition,
+                                            engage=bool(auto))
         self._admission = self._new_admission_pool()
+
+    @property
+    def counters(self) -> dict:
+        """Counters since start-up (a copy): trials, trial ticks, rejections, and the
+        controller manager's ticks per state (``idle_ticks``: holding; ``fault_hold_ticks``:
+        faulted)."""
+        by_state = self.controller.ticks_by_state
+        return {**self._counters, "idle_ticks": by_state["holding"], "fault_hold_ticks": by_state["faulted"],
+                "control_ticks": self.controller.ticks, "control_overruns": self.controller.overruns,
+                "transitions": self.controller.transitions}
+
+    @property
+    def engage_wanted(self) -> bool:
+        return self.controller.engage_wanted
 
     def _new_admission_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
@@ -379,33 +253,59 @@ class TrialManager:
             self.latch.latch("died_mid_trial", {"interrupted_running_trials": interrupted["running"]})
         try:
             wait_for_state = getattr(self.backend, "wait_for_state", None)  # a streaming backend (robot link)
-            self._state = wait_for_state(FIRST_STATE_TIMEOUT_S) if callable(wait_for_state) \
+            self.controller.latest = wait_for_state(FIRST_STATE_TIMEOUT_S) if callable(wait_for_state) \
                 else self.backend.read_state()
-            self._state_wall_s = time.monotonic()
+            self.controller.latest_wall_s = time.monotonic()
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
         self._worker = threading.Thread(target=self._work, name="g1reach-control", daemon=True)
         self._worker.start()
 
+    def _work(self) -> None:
+        """The control thread: the controller manager's ticks until :meth:`close`."""
+        def on_error(exc: BaseException) -> None:
+            self.worker_error = repr(exc)
+            log.error("control_internal_error", extra={"error": repr(exc), "state": self.controller.state.value})
+
+        try:
+            self._raise_priority()
+            self.controller.run(self._stop, on_error=on_error)
+        finally:
+            log.info("control_thread_ended", extra={"state": self.controller.state.value,
+                                                    "weight": self.controller.weight})
+
+    def _raise_priority(self) -> None:
+        """Ask for SCHED_FIFO (``realtime_priority``) for the control thread; refused (no
+        ``LimitRTPRIO``/CAP_SYS_NICE) is logged and the thread goes on at normal priority."""
+        prio = getattr(self.settings, "realtime_priority", None)
+        if not prio or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
+            log.info("realtime_priority", extra={"policy": "SCHED_FIFO", "priority": int(prio)})
+        except (PermissionError, OSError) as exc:
+            log.warning("realtime_priority_refused", extra={"priority": int(prio), "error": repr(exc)})
+
     def close(self) -> None:
-        """Stop the worker (a running trial is cancelled and safe-stopped), ramp a blend
-        backend's arm out, finish telemetry and archives, stop the admission worker
-        process, close the store and the backend. Idempotent."""
+        """Stop the control thread (a running trial is cancelled and held, a blend
+        backend's arm is ramped out while the robot talks), finish telemetry and archives,
+        stop the admission worker process, close the store and the backend. Idempotent."""
         if self._closed:
             return
         self._closed = True
         self._stop.set()
-        if self.running is not None:
-            self.running.cancel.set()
+        self.controller.wake()
         if self._worker is not None:
-            self._worker.join(timeout=5.0)
-        if self._worker is None or not self._worker.is_alive():  # never two threads commanding
-            self._ramp_out("close")
+            self._worker.join(timeout=SHUTDOWN_JOIN_S)
+            if self._worker.is_alive():
+                log.error("control_thread_join_timeout", extra={"waited_s": SHUTDOWN_JOIN_S,
+                                                                "state": self.controller.state.value})
         self.records.close(timeout_s=ARCHIVE_CLOSE_TIMEOUT_S + 5.0)  # the last trial's records
         self.telemetry.close()
         self._admission.shutdown(wait=True, cancel_futures=True)
         self.store.close()
-        self.backend.close()
+        if self._worker is None or not self._worker.is_alive():  # never close under a commanding thread
+            self.backend.close()
 
     # ------------------------------------------------------------- requests
     def submit(self, req: ReachRequest, idempotency_key: str | None = None) -> tuple[dict, bool]:
@@ -429,7 +329,8 @@ class TrialManager:
             if free_mb < self.settings.disk_min_free_mb:
                 raise InsufficientStorage("disk_full", "too little free disk for the trial's records",
                                           free_mb=free_mb, limit_mb=self.settings.disk_min_free_mb)
-        q_now = self._state.q_rad if self._state is not None else self.arm.q_centre_rad
+        latest = self.controller.latest
+        q_now = latest.q_rad if latest is not None else self.arm.q_centre_rad
         try:
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
                                          np.asarray(q_now)).result(timeout=ADMISSION_TIMEOUT_S)
@@ -446,7 +347,7 @@ class TrialManager:
                 body = out[1]
                 log.info("reach_rejected", extra={"error": body["error"], "values": body,
                                                   "position_m": list(req.position_m)})
-                self.counters["admission_rejections"] += 1
+                self._counters["admission_rejections"] += 1
                 self.rejections_by_error[body["error"]] = self.rejections_by_error.get(body["error"], 0) + 1
                 values = {k: v for k, v in body.items() if k not in ("error", "message")}
                 if not req.dry_run:
@@ -483,6 +384,7 @@ class TrialManager:
                                                     "preempted": running.trial_id if running else None})
             else:
                 self.queue.put_nowait(job)
+            self.controller.wake()
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
             return self._body(rec), True
 
@@ -541,12 +443,15 @@ class TrialManager:
         return rec
 
     def stop(self) -> dict:
-        """Stop now: the running trial safe-stops within a tick; the fault latches."""
+        """Stop now (the emergency path): the fault latches here, and at the next tick the
+        controller manager safe-stops the arm (a running trial ends ``stopped``) and keeps
+        its damped hold of the pose at the stop. Answered without waiting for the thread."""
         job = self.running
         if job is not None:
             job.interrupt_requested_tick = self._trial_tick
         self.loop.stop_event.set()
-        self.latch.latch("stopped", {"while": "idle" if job is None else f"trial {job.trial_id}"})
+        self.latch.latch("stopped", {"while": self.controller.state.value if job is None else f"trial {job.trial_id}"})
+        self.controller.wake()
         log.warning("stop_requested", extra={"trial_id": job.trial_id if job is not None else None})
         return {"fault": self.latch.reason or "stopped"}
 
@@ -556,79 +461,85 @@ class TrialManager:
         self.safety.reset()
         self.loop.stop_event.clear()
         self.store.clear_faults(by)
-        fault = self.latch.reset()  # last: the worker resumes holding only once all else is clear
+        fault = self.latch.reset()  # last: the manager leaves faulted only once all else is clear
+        self.controller.wake()
         log.warning("fault_reset", extra={"by": by, "reason": None if fault is None else fault.reason})
         return {"cleared": None if fault is None else {"reason": fault.reason, "details": fault.details}}
 
     def _on_fault(self, fault: LatchedFault) -> None:
-        """Latch listener (any thread, often the control thread): persist and log, never block."""
+        """Latch listener (any thread, often the control thread): persist and log, abort the
+        queue (a reach admitted before a fault never runs after the reset); never blocks."""
         self.trips_by_reason[fault.reason] = self.trips_by_reason.get(fault.reason, 0) + 1
         reason, details = fault.reason, dict(fault.details)
         self.records.post(lambda: self.store.persist_fault(reason, details))
         job = self.running
         log.error("fault_latched", extra={"reason": reason, "details": details,
                                           "trial_id": job.trial_id if job is not None else None})
+        self._abort_queued(f"fault_latched:{reason}", "fault_latched")
+
+    def _abort_queued(self, reason: str, event_reason: str) -> None:
+        """Abort every queued (not running) job: records go to the recorder thread."""
+        while True:
+            try:
+                job = self.queue.get_nowait()
+            except queue.Empty:
+                return
+            with self._jobs_lock:
+                self._jobs.pop(job.trial_id, None)
+            if job.cancel.is_set():
+                continue  # cancelled while queued: already recorded as aborted
+            job.cancel.set()
+            tid = job.trial_id
+            self.records.post(lambda tid=tid: (
+                self.store.update(tid, only_from=("queued",), status="aborted", reason=reason),
+                self.events.publish(tid, {"event": "end", "status": "aborted", "reason": event_reason})))
 
     # ------------------------------------------------------------- state
-    def _latest_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int, float] | None:
-        """(q, dq, tau, stamp_s, seq, wall_s) of the newest known state: the running trial's
-        latest tick when it is newer than the idle hold's sample."""
-        s, live = self._state, self._live
-        if live is not None and (s is None or live[1] > self._state_wall_s):
-            rec, wall = live
-            seq = s.seq if s is not None else -1
-            return rec.q_rad, rec.dq_rad_s, rec.tau_nm, float("nan"), seq, wall
-        if s is None:
-            return None
-        return s.q_rad, s.dq_rad_s, s.tau_nm, s.stamp_s, s.seq, self._state_wall_s
-
     def state(self) -> dict:
-        """The measured state (live during a trial), EE pose from FK of the measured q."""
-        latest = self._latest_state()
+        """The measured state (the control thread's latest tick, live during a trial), EE
+        pose from FK of the measured q."""
+        c = self.controller
+        s, wall = c.latest, c.latest_wall_s
         out = {"fault": self.latch.reason, "fault_details": self.latch.details,
                "running_trial": job.trial_id if (job := self.running) is not None else None,
                "queued": self.queue.qsize(), "backend": self.backend.name,
-               "controller_state": self.controller_state()}
-        if latest is not None:
-            q, dq, tau, stamp_s, seq, wall = latest
-            p, R = self.arm.copy().fk(q)
-            out.update(q_rad=np.asarray(q).tolist(), dq_rad_s=np.asarray(dq).tolist(), tau_nm=np.asarray(tau).tolist(),
-                       stamp_s=stamp_s, seq=seq, ee_position_m=p.tolist(),
+               "controller_state": self.controller_state(), "arm_state": c.state.value,
+               "arm_sdk_weight": c.weight if c.blend else None}
+        if s is not None:
+            p, R = self.arm.copy().fk(s.q_rad)
+            out.update(q_rad=np.asarray(s.q_rad).tolist(), dq_rad_s=np.asarray(s.dq_rad_s).tolist(),
+                       tau_nm=np.asarray(s.tau_nm).tolist(), stamp_s=s.stamp_s, seq=s.seq, ee_position_m=p.tolist(),
                        ee_orientation_wxyz=matrix_to_quat_wxyz(R).tolist(), state_age_s=time.monotonic() - wall)
         return out
 
     def controller_state(self) -> str:
-        """``faulted`` (a fault latched), ``reaching`` (a trial runs), ``released`` (a blend
-        backend's arm_sdk weight is not 1: the robot's own controller has the arm) or ``holding``."""
+        """``faulted`` while a fault is latched, else the controller manager's state
+        (``released``, ``engaging``, ``holding``, ``reaching``, ``settling``, ``stopping``,
+        ``releasing``)."""
         if self.latch.active:
             return "faulted"
-        if self.running is not None:
-            return "reaching"
-        if not self._engaged():
-            return "released"
-        return "holding"
+        return self.controller.state.value
 
     def readiness(self) -> dict:
         state_age_s = getattr(self.backend, "state_age_s", None)
+        c = self.controller
         if callable(state_age_s):  # a live backend: its own receive time, also while a fault is latched
             age = state_age_s()
             age = age if math.isfinite(age) else float("inf")
-        else:
-            latest = self._latest_state()  # a trial's ticks keep the state fresh while it runs
-            age = time.monotonic() - latest[5] if latest is not None else float("inf")
+        else:  # the control thread's ticks (a trial's too) keep the state fresh
+            age = time.monotonic() - c.latest_wall_s if c.latest is not None else float("inf")
         checks = {
-            "backend_connected": self._state is not None and self.worker_error is None,
-            "state_fresh": age < READY_STATE_MAX_AGE_S or (not self.settings.realtime and self._state is not None),
+            "backend_connected": c.latest is not None and self.worker_error is None,
+            "state_fresh": age < READY_STATE_MAX_AGE_S or (not self.settings.realtime and c.latest is not None),
             "policy_loaded": self.actor is not None,
             "no_fault": not self.latch.active,
         }
         return {"ready": all(checks.values()), "checks": checks, "fault": self.latch.reason}
 
-    # ------------------------------------------------------------- worker
+    # ------------------------------------------------------------- control thread
     def _sink(self, rec: TickRecord) -> None:
-        self.counters["ticks"] += 1
+        self._counters["ticks"] += 1
         self._trial_tick = rec.tick
-        self._live = (rec, time.monotonic())  # /state and /ready during a trial
         job = self.running
         if job is not None and rec.tick % PROGRESS_EVERY_TICKS == 0:
             self.records.post(functools.partial(
@@ -637,191 +548,50 @@ class TrialManager:
                  "orientation_error_rad": rec.orientation_error_rad, "energy_j": rec.energy_j}))
         self.telemetry.sink(rec)
 
-    def _idle_wait(self, t_s: float) -> None:
-        """Sleep to the next idle tick at ``t_s`` [s, ``time.monotonic()``]; as in a trial,
-        a held state that turns stale before it trips at that moment (the loop's
-        :meth:`~policy_runtime.loop.ControlLoop.wait_until`), not at the next tick."""
-        s = None if self.latch.active else self._state
-        try:
-            self.loop.wait_until(t_s, s)
-        except SafetyTrip as trip:
-            self.latch.latch_trip(trip, self.loop.clock.now())
-            self.loop.safe_stop(s)
-        except BackendError as exc:
-            self.latch.latch("backend_error", {"message": str(exc)})
-
-    def _engaged(self) -> bool:
-        """The service commands the arm: wanted, and on a blend backend the weight is 1."""
-        return self.engage_wanted and getattr(self.backend, "arm_sdk_weight", 1.0) >= 1.0
-
-    def _idle_tick(self) -> None:
-        """Hold the arm between trials (through the same safety pipeline). With a fault
-        latched the arm stays engaged in a damped hold of the captured pose (releasing is
-        never implicit); released, nothing is commanded and the state is only watched."""
-        if self.latch.active:
-            # a silent robot gets nothing: a restarted one must not receive an old hold at weight 1
-            if self._engaged() and self._link_alive():
-                try:
-                    self.loop.fault_hold()
-                    self.counters["fault_hold_ticks"] = self.counters.get("fault_hold_ticks", 0) + 1
-                except (BackendError, SafetyTrip):
-                    pass  # e.g. the link is gone: nothing to hold with
-            return
-        if self._release_pending:
-            self._release_pending = False
-            self._ramp_out("release")
-        try:
-            s = self.backend.read_state()
-            self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
-                                    self.loop.received_s(s))
-            if self._engaged():
-                self.loop.hold(s)
-                self.counters["idle_ticks"] += 1
-            self._state, self._state_wall_s = s, time.monotonic()
-        except SafetyTrip as trip:
-            self.latch.latch_trip(trip, self.loop.clock.now())
-            if self._engaged():
-                self.loop.safe_stop(s)
-        except BackendError as exc:
-            self.latch.latch("backend_error", {"message": str(exc)})
-
-    def _link_alive(self) -> bool:
-        """The robot is talking: its latest sample is younger than the stale-state limit (a
-        backend's own ``state_age_s``, else the sample's receive time; simulators: always)."""
-        limit_s = self.safety.stale.max_age_s
-        age = getattr(self.backend, "state_age_s", None)
-        if callable(age) and not age() <= limit_s:
-            return False
-        try:
-            received_s = self.loop.received_s(self.backend.read_state())
-        except BackendError:
-            return False
-        return not math.isfinite(received_s) or self.loop.clock.now() - received_s <= limit_s
+    def _on_transition(self, t: Transition) -> None:
+        """Every controller state change, logged (control thread: only a queue hand-off)."""
+        level = logging.WARNING if t.new.value in ("faulted", "releasing", "released") else logging.INFO
+        log.log(level, "controller_transition", extra={"from": t.old.value, "to": t.new.value, "why": t.why,
+                                                       "weight": t.weight, "trial_id": t.trial_id})
 
     # ------------------------------------------------ engagement
     def request_engage(self) -> dict:
-        """``POST /engage``: the worker engages (ramps a blend backend in) at its next idle tick."""
+        """``POST /engage``: the controller engages (ramps a blend backend in) from its next tick."""
         if self.latch.active:
             raise Conflict("fault_latched", "a fault is latched; an operator resets first", fault=self.latch.reason)
-        self.engage_wanted = True
+        self.controller.request_engage()
         log.info("engage_requested")
         return {"controller_state": self.controller_state()}
 
     def request_release(self) -> dict:
         """``POST /release`` (operator): ramp a blend backend out; nothing is commanded until
-        ``POST /engage``. Refused while a trial runs (stop or cancel it first)."""
-        if not callable(getattr(self.backend, "ramp_out", None)):
+        ``POST /engage``. Refused while a trial runs (stop or cancel it first); allowed
+        while faulted (the operator hands the arm to the robot's own controller)."""
+        if not self.controller.blend:
             raise Conflict("release_unsupported", f"the {self.backend.name} backend has no built-in controller to "
                            "hand the arm to (only the robot's arm_sdk blend can release)")
         if self.running is not None:
             raise Conflict("trial_running", "a trial runs; cancel or stop it first", trial_id=self.running.trial_id)
-        self.engage_wanted = False
-        self._release_pending = True
+        self.controller.request_release()
+        self._abort_queued("not_engaged", "not_engaged")
         log.warning("release_requested")
-        return {"controller_state": "released"}
+        return {"controller_state": "releasing" if self.controller.weight > 0 else "released"}
 
-    # ------------------------------------------------ blend backends (robot arm_sdk)
-    def _hold_tau_ff_nm(self, q_rad: np.ndarray) -> np.ndarray:
-        """Feed-forward of the ramps' hold commands [N m]: gravity when the loop uses it."""
-        # the loop's own model copy: it is only used in the worker thread; the integral torque
-        # carries the load the model does not know (no step when a ramp takes over)
-        g = self.loop.arm.gravity_torque(q_rad) if self.base_config.gravity_feedforward else np.zeros(len(q_rad))
-        return g + self.loop.integrator.tau_nm
-
-    def _engage(self) -> None:
-        """Worker thread only: on a backend with a blend weight (the robot's rt/arm_sdk),
-        ramp the weight in when it is below 1 (at start, after a ramp-out, after a state
-        outage), holding the measured pose. Never while a fault is latched: after
-        ``POST /reset`` the next idle tick (or trial) re-engages. The state is checked
-        through the safety pipeline first; a trip or a failed ramp latches a fault."""
-        ramp_in = getattr(self.backend, "ramp_in", None)
-        if not callable(ramp_in) or self.latch.active or not self.engage_wanted \
-                or getattr(self.backend, "arm_sdk_weight", 1.0) >= 1.0:
-            return
-        try:
-            s = self.backend.read_state()
-            self.safety.check_state(self.loop.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,
-                                    self.loop.received_s(s))
-            log.info("engage_ramp_in", extra={"q_rad": s.q_rad.tolist()})
-            ramp_in(q_hold_rad=s.q_rad, tau_ff_nm=self._hold_tau_ff_nm(s.q_rad))
-            self.loop.capture_hold(s.q_rad)  # the idle hold goes on holding the engaged pose
-        except SafetyTrip as trip:
-            self.latch.latch_trip(trip, self.loop.clock.now())
-        except BackendError as exc:
-            self.latch.latch("backend_error", {"message": str(exc), "while": "ramp_in"})
-
-    def _ramp_out(self, why: str) -> None:
-        """Ramp a blend backend's weight to 0 holding the measured pose (best effort: with
-        the state link gone the ramp stops, and the robot link drops the weight to 0 at
-        the next outage anyway); a failure is kept in :attr:`arm_release_error`."""
-        ramp_out = getattr(self.backend, "ramp_out", None)
-        if not callable(ramp_out) or getattr(self.backend, "arm_sdk_weight", 0.0) <= 0.0:
-            return
-        try:
-            q = self.backend.read_state().q_rad
-            log.warning("release_ramp_out", extra={"why": why})
-            ramp_out(q_hold_rad=q, tau_ff_nm=self._hold_tau_ff_nm(q))
-        except BackendError as exc:
-            self.arm_release_error = f"ramp_out ({why}): {exc}"
-
-    def _work(self) -> None:
-        next_idle = time.monotonic()
-        while not self._stop.is_set():
+    # ------------------------------------------------ trials on the control thread
+    def _next_reach(self) -> Reach | None:
+        """Control thread, at a holding tick: the next queued job as a :class:`Reach`."""
+        while True:
             try:
-                job = self.queue.get(timeout=0.0 if self.settings.realtime else 0.05)
+                job = self.queue.get_nowait()
             except queue.Empty:
-                if self.settings.realtime:
-                    next_idle += self.base_config.dt_s
-                    try:
-                        if next_idle > time.monotonic():
-                            self._idle_wait(next_idle)
-                        else:
-                            next_idle = time.monotonic()
-                        self._engage()
-                        self._idle_tick()
-                    except Exception as exc:  # a bug must not end the worker silently: latch it
-                        self.worker_error = repr(exc)
-                        self.latch.latch("internal_error", {"message": repr(exc), "while": "idle"})
-                continue
-            if job.cancel.is_set():  # cancelled while queued: already recorded as aborted
-                with self._jobs_lock:
-                    self._jobs.pop(job.trial_id, None)
-                continue
-            self.running = job
-            try:
-                self._engage()
-                self._run(job)
-            except Exception as exc:  # the worker must survive and record what happened
-                self.worker_error = repr(exc)
-                self.latch.latch("internal_error", {"message": repr(exc)})
-                log.error("trial_internal_error", extra={"trial_id": job.trial_id, "error": repr(exc)})
-                tid = job.trial_id
-                self.records.post(lambda: (
-                    self.store.update(tid, status="aborted", reason="internal_error", result={"error": repr(exc)}),
-                    self.events.publish(tid, {"event": "end", "status": "aborted", "reason": "internal_error"})))
-            finally:
-                self.running = None
-                with self._jobs_lock:
-                    self._jobs.pop(job.trial_id, None)
-                next_idle = time.monotonic()
-
-    def _run(self, job: _Job) -> None:
-        """Run one trial on the control thread; every record of it is posted to the recorder."""
-        tid = job.trial_id
-        if self.latch.active:
-            reason = f"fault_latched:{self.latch.reason}"
-            self.records.post(lambda: (self.store.update(tid, status="aborted", reason=reason),
-                                       self.events.publish(tid, {"event": "end", "status": "aborted",
-                                                                 "reason": "fault_latched"})))
-            return
-        if not self.engage_wanted:  # released after it was queued
-            self.records.post(lambda: (self.store.update(tid, status="aborted", reason="not_engaged"),
-                                       self.events.publish(tid, {"event": "end", "status": "aborted",
-                                                                 "reason": "not_engaged"})))
-            return
+                return None
+            if not job.cancel.is_set():
+                break
+            with self._jobs_lock:  # cancelled while queued: already recorded as aborted
+                self._jobs.pop(job.trial_id, None)
         req, s = job.request, self.settings
         dt = self.base_config.dt_s
-        self.loop.config = dataclasses.replace(
+        config = dataclasses.replace(
             self.base_config,
             max_ticks=int(round((req.timeout_s or s.default_timeout_s) / dt)),
             success_position_m=req.position_tolerance_m or s.default_position_tolerance_m,
@@ -833,55 +603,61 @@ class TrialManager:
                 timeout_ticks=int(round((req.settle_timeout_s or s.settle_timeout_s) / dt))))
         controller = PolicyController(self.actor) if job.controller == "policy" else \
             MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
-        archive = s.runs_dir / "archives" / f"{tid}.mcap" if s.telemetry else None
+        job.archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
         self._trial_tick = -1
         self.running = job
-        self.counters["trials_started"] += 1
-        meta = self._trial_meta(job, archive)
-        telemetry_errors: list[str] = []
+        self._counters["trials_started"] += 1
         try:
-            self.telemetry.begin_trial(meta)  # before the first tick (the telemetry queue is ordered)
+            self.telemetry.begin_trial(self._trial_meta(job, job.archive))  # before the first tick (ordered queue)
         except Exception as exc:  # telemetry never decides a trial's outcome
-            telemetry_errors.append(f"begin_trial: {exc!r}")
+            job.telemetry_errors.append(f"begin_trial: {exc!r}")
+        return Reach(job.trial_id, controller, job.target, config, job.cancel, payload=job)
 
-        def on_start() -> None:
-            self.records.post(lambda: (self.store.update(tid, only_from=("queued",), status="running"),
-                                       self.events.publish(tid, {"event": "running"})))
-            log.info("trial_started", extra={"trial_id": tid, "controller": job.controller,
-                                             "target_m": job.target.p_target_m.tolist()})
+    def _on_reach_start(self, reach: Reach) -> None:
+        job, tid = reach.payload, reach.trial_id
+        self.records.post(lambda: (self.store.update(tid, only_from=("queued",), status="running"),
+                                   self.events.publish(tid, {"event": "running"})))
+        log.info("trial_started", extra={"trial_id": tid, "controller": job.controller,
+                                         "target_m": job.target.p_target_m.tolist()})
 
-        out = self.loop.run_trial(controller, job.target, cancel=job.cancel, on_start=on_start)
+    def _on_reach_end(self, reach: Reach, run: TrialRun) -> None:
+        """Control thread, at the trial's last tick (after its command): the outcome to
+        telemetry (ordered before the next trial) and everything else to the recorder."""
+        job: _Job = reach.payload
+        tid, archive = job.trial_id, job.archive
         try:
-            self._state, self._state_wall_s = self.backend.read_state(), time.monotonic()
-        except BackendError:
-            pass
-        reason = out.reason
-        if reason == "cancelled" and job.preempted_by is not None:
-            reason = "preempted"
-        result = out.to_dict()
-        result["reason"] = reason
-        result["archive_path"] = str(archive) if archive else None
-        result["interrupt_requested_tick"] = job.interrupt_requested_tick
-        if job.preempted_by is not None:
-            result["preempted_by"] = job.preempted_by
-        self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
-        lateness = out.trace.get("lateness")
-        if lateness is not None:
-            self.records.post(functools.partial(self.lateness_histogram.add, lateness))
-        self.last_compute_p99_s = out.compute_s["p99"] or 0.0
-        closed_event = None
-        try:
-            self.telemetry.end_trial(result)
-            barrier = getattr(self.telemetry, "barrier", None)  # never waited for on this thread
-            closed_event = barrier() if barrier is not None and archive else None
-        except Exception as exc:
-            telemetry_errors.append(f"end_trial: {exc!r}")
-        log.log(logging.INFO if out.status == "succeeded" else logging.WARNING, "trial_ended",
-                extra={"trial_id": tid, "status": out.status, "reason": reason, "ticks": out.ticks,
-                       "energy_j": out.energy_j, "events": out.safety_events,
-                       "final_position_error_m": out.final_position_error_m})
-        self.records.post(functools.partial(self._record_end, tid, out.status, reason, out.energy_j, result,
-                                            archive, closed_event, telemetry_errors))
+            out = run.outcome()
+            reason = out.reason
+            if reason == "cancelled" and job.preempted_by is not None:
+                reason = "preempted"
+            result = out.to_dict()
+            result["reason"] = reason
+            result["archive_path"] = str(archive) if archive else None
+            result["interrupt_requested_tick"] = job.interrupt_requested_tick
+            if job.preempted_by is not None:
+                result["preempted_by"] = job.preempted_by
+            self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
+            self.last_compute_p99_s = out.compute_s["p99"] or 0.0
+            lateness = out.trace.get("lateness")
+            if lateness is not None:
+                self.records.post(functools.partial(self.lateness_histogram.add, lateness))
+            closed_event = None
+            try:
+                self.telemetry.end_trial(result)
+                barrier = getattr(self.telemetry, "barrier", None)  # never waited for on this thread
+                closed_event = barrier() if barrier is not None and archive else None
+            except Exception as exc:
+                job.telemetry_errors.append(f"end_trial: {exc!r}")
+            log.log(logging.INFO if out.status == "succeeded" else logging.WARNING, "trial_ended",
+                    extra={"trial_id": tid, "status": out.status, "reason": reason, "ticks": out.ticks,
+                           "energy_j": out.energy_j, "events": out.safety_events,
+                           "final_position_error_m": out.final_position_error_m})
+            self.records.post(functools.partial(self._record_end, tid, out.status, reason, out.energy_j, result,
+                                                archive, closed_event, job.telemetry_errors))
+        finally:
+            self.running = None
+            with self._jobs_lock:
+                self._jobs.pop(tid, None)
 
     def _record_end(self, tid: str, status: str, reason: str, energy_j: float, result: dict, archive: Path | None,
                     closed_event: threading.Event | None, telemetry_errors: list[str]) -> None:
@@ -891,7 +667,7 @@ class TrialManager:
         if archive is not None:
             result["archive_complete"] = bool(closed_event.wait(ARCHIVE_CLOSE_TIMEOUT_S)) if closed_event else False
         if telemetry_errors:
-            self.counters["telemetry_errors"] = self.counters.get("telemetry_errors", 0) + len(telemetry_errors)
+            self._counters["telemetry_errors"] = self._counters.get("telemetry_errors", 0) + len(telemetry_errors)
             result["telemetry_errors"] = telemetry_errors
         if archive is not None or telemetry_errors:
             self.store.update(tid, result=result)
@@ -907,7 +683,7 @@ class TrialManager:
         for p in prune_archives(s.runs_dir / "archives", RetentionPolicy(s.archive_max_mb, s.archive_max_age_days),
                                 keep):
             self.store.mark_archive_pruned(p.trial_id, p.reason)
-            self.counters["archives_pruned"] = self.counters.get("archives_pruned", 0) + 1
+            self._counters["archives_pruned"] = self._counters.get("archives_pruned", 0) + 1
             log.info("archive_pruned", extra={"trial_id": p.trial_id, "reason": p.reason, "size_bytes": p.size_bytes})
         if s.trials_max_rows is not None:
             n = self.store.prune_rows(s.trials_max_rows)

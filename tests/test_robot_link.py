@@ -247,19 +247,11 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             target = _target(arm, s.q_rad, [-1.0, 0.8, 0.6, -0.6, 0.5, 0.5, 0.5])  # ~1.5 s reach
             stopped_at = []
             emu = emulators[-1]
-            late_before, outages_before = backend.stats()["late"], backend.stats()["outages"]
+            late_before = backend.stats()["late"]
             timer = threading.Timer(KILL_AFTER_S, lambda: (stopped_at.append(time.monotonic()), emu.stop()))
             out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target,
                                  on_start=timer.start)
             timer.join()
-            if out.reason == "backend_error" and "ramp_in" in out.safety_events[0]["message"]:
-                # a gap > outage_s (0.1 s) before the kill dropped the arm_sdk weight: only
-                # right when the backend counted that outage
-                assert backend.stats()["outages"] > outages_before, out.safety_events
-                print(f"attempt {_attempt}: weight dropped by an outage before the kill; repeated")
-                loop.latch.reset()
-                emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
-                continue
             assert out.status == "aborted" and out.reason == "stale_state", out.reason
             assert loop.latch.active and loop.latch.reason == "stale_state"
             latched_at_s, last_sample_s = loop.latch.fault.latched_at_s, backend.last_sample_monotonic_s
@@ -306,7 +298,8 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         fresh = backend.wait_for_state(15.0)  # zenoh re-connects the peer (~1 s retry period)
         assert fresh.seq > seq_before  # wait_for_state returns a sample no older than the stale limit
         assert backend.stats()["outages"] > outages_before
-        assert backend.arm_sdk_weight == 0.0  # the robot restarted: ramp in again
+        assert backend.stats()["robot_restarts"] == 1  # its tick counts from 0 again
+        assert backend.arm_sdk_weight == 0.0  # a restarted robot holds no arm_sdk weight: ramp in again
         again = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
         assert again.reason == "backend_error" and "ramp_in" in again.safety_events[0]["message"]
         loop.latch.reset()

@@ -372,7 +372,10 @@ def test_sse_events_stream_until_the_end(service):
 
 class BlendBackend:
     """A kinematic arm behind a blend weight like the robot's rt/arm_sdk: ``write_command``
-    refuses below weight 1; ``ramp_in``/``ramp_out`` record the calling thread."""
+    refuses below weight 1; ``write_blend`` records each ramp command's weight and the
+    calling thread."""
+
+    has_blend = True
 
     def __init__(self) -> None:
         from sim_backend.kinematic import KinematicBackend
@@ -380,8 +383,7 @@ class BlendBackend:
         self.inner = KinematicBackend()
         self.name, self.dt_s = "blend", self.inner.dt_s
         self.arm_sdk_weight = 0.0
-        self.ramps: list[tuple[str, str]] = []  # (ramp_in | ramp_out, thread name)
-        self.hold_shapes: list[tuple] = []  # shapes of (q_hold_rad, tau_ff_nm) of each ramp
+        self.blends: list[tuple[float, str]] = []  # (weight, thread name) of each write_blend
         self.writes = 0
         self.age_s = 0.0  # what state_age_s() reports
 
@@ -396,17 +398,25 @@ class BlendBackend:
         self.writes += 1
         self.inner.write_command(cmd)
 
-    def _ramp(self, kind: str, weight: float, q_hold_rad, tau_ff_nm) -> int:
-        self.hold_shapes.append((np.shape(q_hold_rad), np.shape(tau_ff_nm)))
-        self.ramps.append((kind, threading.current_thread().name))
-        self.arm_sdk_weight = weight
-        return 1
+    def write_blend(self, cmd, weight: float) -> None:
+        assert np.shape(cmd.q_target_rad) == (7,) and np.shape(cmd.tau_ff_nm) == (7,)
+        self.blends.append((float(weight), threading.current_thread().name))
+        self.arm_sdk_weight = float(weight)
+        self.writes += 1
+        self.inner.write_command(cmd)
 
-    def ramp_in(self, duration_s=None, q_hold_rad=None, tau_ff_nm=None) -> int:
-        return self._ramp("ramp_in", 1.0, q_hold_rad, tau_ff_nm)
-
-    def ramp_out(self, duration_s=None, q_hold_rad=None, tau_ff_nm=None) -> int:
-        return self._ramp("ramp_out", 0.0, q_hold_rad, tau_ff_nm)
+    def ramps(self) -> list[str]:
+        """The ramps seen: runs of rising (``in``) or falling (``out``) weights."""
+        out, prev = [], None
+        for w, _ in self.blends:
+            if prev is not None and w != prev:
+                kind = "in" if w > prev else "out"
+                if not out or out[-1] != kind:
+                    out.append(kind)
+            elif prev is None:
+                out.append("in" if w > 0 else "out")
+            prev = w
+        return out
 
     def state_age_s(self) -> float:
         return self.age_s
@@ -435,8 +445,12 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
     closed = False
     try:
         worker = "g1reach-control"
-        assert _until(lambda: be.writes > 5), be.ramps  # idle holds after the ramp-in
-        assert be.ramps == [("ramp_in", worker)]
+        assert _until(lambda: m.controller_state() == "holding", 5.0), m.state()
+        # the ramp was ticks of the control thread: 100 commands over 1 s, weight rising by 0.01
+        weights = [w for w, _ in be.blends]
+        assert {t for _, t in be.blends} == {worker} and be.ramps() == ["in"]
+        assert len(weights) == 100 and np.allclose(np.diff(weights), 0.01) and weights[-1] == 1.0
+        assert _until(lambda: be.writes > 110)  # idle holds after the ramp-in, at weight 1
         assert m.readiness()["ready"]
         be.age_s = 0.5  # a live backend's own state age decides /ready's state_fresh
         assert not m.readiness()["checks"]["state_fresh"]
@@ -447,7 +461,7 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
         m.stop()  # a fault never releases: the damped hold of the captured pose goes on
         writes = be.writes
         assert _until(lambda: be.writes > writes + 5)
-        assert len(be.ramps) == 1 and be.arm_sdk_weight == 1.0
+        assert be.ramps() == ["in"] and be.arm_sdk_weight == 1.0 and m.controller.state.value == "faulted"
         be.age_s = 1.0  # the robot went quiet: nothing is sent into the silence
         time.sleep(0.05)
         writes = be.writes
@@ -455,26 +469,52 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
         assert be.writes == writes
         be.age_s = 0.0
 
-        m.reset()  # from this (the HTTP) thread: the worker holds again at its next idle tick
+        m.reset()  # from this (the HTTP) thread: the worker holds again at its next tick
         assert _until(lambda: be.writes > writes + 5)
-        assert len(be.ramps) == 1 and be.arm_sdk_weight == 1.0
+        assert be.ramps() == ["in"] and be.arm_sdk_weight == 1.0 and m.controller_state() == "holding"
 
         body = reachable_body()
         out, _ = m.submit(ReachRequest(body["position"], body["orientation"], controller="minjerk"))
         rec = m.wait(out["trial_id"], 30.0)
         assert rec.status == "succeeded", (rec.reason, rec.result)
-        assert len(be.ramps) == 1  # engaged throughout: no ramp around a trial
+        assert be.ramps() == ["in"]  # engaged throughout: no ramp around a trial
 
-        assert m.request_release()["controller_state"] == "released"  # explicit, by an operator
-        assert _until(lambda: len(be.ramps) == 2) and be.ramps[1] == ("ramp_out", worker)
-        assert m.controller_state() == "released"
+        assert m.request_release()["controller_state"] == "releasing"  # explicit, by an operator
+        assert _until(lambda: m.controller_state() == "released")
+        assert be.ramps() == ["in", "out"] and be.arm_sdk_weight == 0.0
+        assert {t for _, t in be.blends} == {worker}
+        n = len(be.blends)
         m.close()
         closed = True
-        assert len(be.ramps) == 2  # already released: nothing to ramp out at close
-        assert be.hold_shapes == [((7,), (7,))] * 2  # the measured pose and its feed-forward
+        assert len(be.blends) == n  # already released: nothing to ramp out at close
     finally:
         if not closed:
             m.close()
+
+
+def test_blend_fault_during_the_ramp_holds_at_the_weight_sent_and_reset_ramps_on_from_there(tmp_path):
+    """A trip halfway through the engage ramp: the fault hold goes on at the weight last
+    sent (no step to 0 or 1); after the reset the ramp continues from that weight."""
+    be = BlendBackend()
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=True, telemetry=False, rerun=False,
+                                   auto_engage=True), backend=be)
+    m.start()
+    try:
+        assert _until(lambda: be.arm_sdk_weight >= 0.3)
+        m.stop()
+        assert _until(lambda: m.controller.state.value == "faulted")
+        w_fault = be.arm_sdk_weight
+        assert 0.3 <= w_fault < 1.0
+        n = len(be.blends)
+        assert _until(lambda: len(be.blends) > n + 10)  # the fault hold goes on, at that weight
+        assert {w for w, _ in be.blends[n:]} == {w_fault}
+        m.reset()
+        assert _until(lambda: m.controller_state() == "holding")
+        resumed = [w for w, _ in be.blends[n:] if w != w_fault]
+        assert resumed and abs(resumed[0] - (w_fault + 0.01)) < 1e-9  # one ramp step on, not from 0
+        assert be.ramps() == ["in"]
+    finally:
+        m.close()
 
 
 class StreamingBackend:
@@ -740,11 +780,11 @@ def test_the_robot_starts_released_and_engages_only_when_asked(tmp_path):
     m.start()
     try:
         c = TestClient(create_app(m))
-        assert c.get("/state").json()["controller_state"] == "released" and be.ramps == []
+        assert c.get("/state").json()["controller_state"] == "released" and be.blends == [] and be.writes == 0
         r = c.post("/reach", json=reachable_body(controller="minjerk"))
-        assert r.status_code == 409 and r.json()["error"] == "not_engaged" and be.ramps == []
+        assert r.status_code == 409 and r.json()["error"] == "not_engaged" and be.blends == []
         assert c.post("/engage").status_code == 200
         rec = c.post("/reach?wait=true", json=reachable_body(controller="minjerk")).json()
-        assert rec["status"] == "succeeded" and [k for k, _ in be.ramps] == ["ramp_in"]
+        assert rec["status"] == "succeeded" and be.ramps() == ["in"]
     finally:
         m.close()
