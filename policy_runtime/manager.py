@@ -153,6 +153,7 @@ class ControllerManager:
         self.errors = 0  # exceptions inside a tick that were not trips (latched as internal_error) [-]
         self.lateness_s = 0.0  # of the latest tick [s]
         self._release_wanted = False
+        self._commanded = False  # this manager has sent a command (shutdown only releases what it engaged)
         self._shutdown = False
         self._wake = threading.Event()
         self._link_was_alive = True
@@ -229,7 +230,7 @@ class ControllerManager:
                           ArmState.RELEASING) or self._shutdown:
             return False
         if self.state is ArmState.RELEASED:
-            return not (self.engage_wanted and not self.latch.active)
+            return not self._release_wanted and not (self.engage_wanted and not self.latch.active)
         if self.state is ArmState.FAULTED:
             return self.latch.active and not self._release_wanted
         return not self._release_wanted  # holding: a reach wakes it (wake())
@@ -239,8 +240,8 @@ class ControllerManager:
         the robot does not talk)."""
         if not self.idle:
             return False
-        if not self.blend or self.weight <= 0.0:
-            return True
+        if not self.blend or self.weight <= 0.0 or not self._commanded:
+            return True  # nothing to hand back, or not ours to (never commanded by this process)
         if not self._link_alive():
             return True
         self._release_wanted = True
@@ -315,20 +316,28 @@ class ControllerManager:
 
     def _write(self, command) -> None:
         """Write at the current blend weight (``write_command`` at weight 1)."""
+        self._commanded = True
         if self.blend and self.weight < 1.0:
             self.backend.write_blend(command, self.weight)
         else:
             self.backend.write_command(command)
 
     def _released(self, s: JointState | None) -> None:
-        self._release_wanted = False
-        if self.blend and self.weight > 0.0:  # e.g. a shutdown ramp stopped by a silent robot, then it talked
-            self._go(ArmState.RELEASING, "weight_above_zero")
+        """Nothing is commanded (the robot keeps whatever it last received: a weight above 0
+        here is one a previous process left, see ``robot_link.weight_file``). An explicit
+        release ramps such a weight out; an engage ramps on from it (weight 1: holds at once)."""
+        if self._release_wanted:
+            self._release_wanted = self.blend and self.weight > 0.0 and s is not None
+            if self._release_wanted:
+                if self.loop.q_hold_rad is None:
+                    self.loop.capture_hold(s.q_rad)
+                self._go(ArmState.RELEASING, "release")
+                self._ramp(s, -1)
             return
         if not self.engage_wanted or self.latch.active or self._shutdown or s is None:
             return  # nothing is commanded; the guards above keep watching
         self.loop.capture_hold(s.q_rad)
-        if self.blend:
+        if self.blend and self.weight < 1.0:
             self._go(ArmState.ENGAGING, "engage")
             self._ramp(s, +1)
         else:
@@ -357,6 +366,7 @@ class ControllerManager:
         if w < 1e-9:
             w = 0.0
         cmd = self._fault_hold_command() if self.latch.active else self.loop.hold_command(s)
+        self._commanded = True
         self.backend.write_blend(cmd, w)
         if w >= 1.0:
             self._go(ArmState.HOLDING, "engaged")

@@ -30,7 +30,8 @@ with an explicit weight); :meth:`write_command` sends weight 1 and refuses
 command a robot that ignores it. A state outage (a new sample arriving more than
 ``outage_s`` after the previous one) is counted in ``outages`` but does not change the
 weight: the robot keeps the last weight it received, so re-engaging ramps from there, not
-from 0 (a step). A robot *restart* (its ``tick`` counter going backwards: a rebooted
+from 0 (a step). With ``weight_path`` the weight also survives a restart of this process
+(:mod:`robot_link.weight_file`; believed only if the robot did not reboot meanwhile). A robot *restart* (its ``tick`` counter going backwards: a rebooted
 robot counts from 0) is different: that robot received nothing, its built-in controller
 has the arm, and the weight is 0 again (counted in ``robot_restarts``). :meth:`ramp_in` / :meth:`ramp_out` are blocking ramps for scripts and
 link tests, built on :meth:`write_blend`.
@@ -53,6 +54,7 @@ import zenoh
 from robot_link import hg_codec as hg
 from robot_link.errors import BackendError
 from robot_link.transport import BytesPublisher, LinkConfig, LinkConfigError, SessionOpenError, open_session
+from robot_link.weight_file import SavedWeight, WeightFile, same_boot
 
 # --------------------------------------------------------------------------------------
 # Constants
@@ -244,8 +246,8 @@ class RobotLinkConfig:
         command_topic: "arm_sdk" (default, blended) or "lowcmd" (built-in released).
         stale_limit_s: a sample older than this counts as stale [s] (stats,
             :meth:`ZenohRobotBackend.wait_for_state`); default :data:`STALE_LIMIT_S`.
-        outage_s: a gap in the state stream this long resets the arm_sdk weight to 0,
-            and a state this old stops a ramp [s]; default :data:`OUTAGE_S`.
+        outage_s: a gap in the state stream this long is counted as an outage, and a
+            state this old stops a blocking ramp [s]; default :data:`OUTAGE_S`.
         arm_sdk_ramp_s: default ramp duration [s]; default :data:`ARM_SDK_RAMP_S`.
         motor_mode: MotorCmd_.mode of the arm motors; default :data:`MOTOR_MODE_ENABLE`.
         dt_s: control period [s]; also the period of the ramp's hold commands.
@@ -253,6 +255,8 @@ class RobotLinkConfig:
         reset_tolerance_rad: accepted gap of :meth:`ZenohRobotBackend.reset` [rad].
         stamp_command_seq: write the command sequence number to LowCmd_.reserve[0].
         connect_timeout_ms: per-attempt connect timeout (None: zenoh's default).
+        weight_path: file that keeps the last sent blend weight across restarts of this
+            process (:mod:`robot_link.weight_file`); None: the weight starts at 0.
     """
 
     mode: str = "peer"
@@ -270,6 +274,7 @@ class RobotLinkConfig:
     reset_tolerance_rad: float = RESET_TOLERANCE_RAD
     stamp_command_seq: bool = True
     connect_timeout_ms: int | None = None
+    weight_path: str | None = None
     _link: LinkConfig = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -385,6 +390,10 @@ class ZenohRobotBackend:
         self._restarts_seen = 0  # robot restarts already applied to the weight
         self.last_error: str | None = None  # text of the last malformed payload's rejection
         self._weight = 0.0 if config.command_topic == "arm_sdk" else 1.0
+        self._weight_file = WeightFile(config.weight_path) if config.weight_path and self.has_blend else None
+        self._saved_weight: SavedWeight | None = self._weight_file.read() if self._weight_file else None
+        #: how the start-up weight was decided, once the first state came (for /state, logs)
+        self.weight_restored: dict | None = None
         self._closed = False
         try:
             self._session = open_session(config.link)
@@ -507,12 +516,22 @@ class ZenohRobotBackend:
         """Blend weight of the last published command [1] (0 before any; an outage does
         not change it; a robot restart resets it to 0, see the module docstring); always
         1.0 on rt/lowcmd."""
-        self._sync_restarts()
+        self._sync_weight()
         return self._weight
 
-    def _sync_restarts(self) -> None:
+    def _sync_weight(self) -> None:
+        """Apply what the state stream says about the weight: at the first state, the weight
+        a previous process saved (only when the robot did not reboot since); after a robot
+        restart, 0."""
         with self._cond:
             restarts = self._counts["robot_restarts"]
+            arm = self._arm
+        if self._saved_weight is not None and arm is not None:
+            saved, self._saved_weight = self._saved_weight, None
+            same = same_boot(saved, arm.tick_ms)
+            self._weight = saved.weight if same else 0.0
+            self.weight_restored = {"saved_weight": saved.weight, "saved_tick_ms": saved.tick_ms,
+                                    "tick_ms": arm.tick_ms, "same_boot": same, "weight": self._weight}
         if restarts != self._restarts_seen:
             self._restarts_seen = restarts
             if self.has_blend:
@@ -547,7 +566,7 @@ class ZenohRobotBackend:
         """
         self._require_open("write_command")
         q, dq, kp, kd, tau = command_arrays(command)
-        self._sync_restarts()
+        self._sync_weight()
         if self._weight < 1.0:
             raise ArmSdkNotEngagedError(self._weight)
         self._publish(q, dq, kp, kd, tau, 1.0)
@@ -566,6 +585,8 @@ class ZenohRobotBackend:
         if self.config.stamp_command_seq:
             cmd.reserve[0] = seq & 0xFFFFFFFF
         self._pub.put(hg.encode_low_cmd(cmd))
+        if self._weight_file is not None:
+            self._weight_file.write(weight, arm.tick_ms)
         with self._cond:
             c["commands_sent"] = seq
 
@@ -603,7 +624,7 @@ class ZenohRobotBackend:
             raise RobotCommandError("duration_s", "non_finite" if not math.isfinite(duration) else "negative",
                                     value=duration)
         self._require_live()
-        self._sync_restarts()
+        self._sync_weight()
         q_hold = self.read_state().q_rad.copy() if q_hold_rad is None else _joint_array("q_hold_rad", q_hold_rad)
         tau_ff = np.zeros(_N_ARM) if tau_ff_nm is None else _joint_array("tau_ff_nm", tau_ff_nm)
         kp = np.full(_N_ARM, self.config.hold_kp_nm_per_rad)
@@ -673,6 +694,8 @@ class ZenohRobotBackend:
         if self._closed:
             return
         self._closed = True
+        if self._weight_file is not None:
+            self._weight_file.close()
         for closer in (self._sub.undeclare, self._pub.close, self._session.close):
             try:
                 closer()

@@ -137,7 +137,8 @@ def build_backend(settings: ServiceSettings) -> Backend:
 
         cfg = RobotLinkConfig(connect_endpoints=tuple(settings.zenoh_connect), listen_endpoints=tuple(settings.zenoh_listen),
                               key_prefix=settings.zenoh_key_prefix or None,  # "" (the default): no prefix
-                              command_topic=settings.zenoh_command_topic)
+                              command_topic=settings.zenoh_command_topic,
+                              weight_path=str(settings.runs_dir / "arm_sdk_weight.bin"))
         return ZenohRobotBackend(cfg)
     raise ValueError(f"unknown backend {settings.backend!r}")
 
@@ -533,6 +534,8 @@ class TrialManager:
             "state_fresh": age < READY_STATE_MAX_AGE_S or (not self.settings.realtime and c.latest is not None),
             "policy_loaded": self.actor is not None,
             "no_fault": not self.latch.active,
+            # engaged or engaging (a queued reach waits for the ramp); released: POST /engage
+            "engaged": c.engage_wanted,
         }
         return {"ready": all(checks.values()), "checks": checks, "fault": self.latch.reason}
 

@@ -21,6 +21,7 @@ attempts; the emulator is killed soon after the trial starts to keep exposure sh
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import re
@@ -147,8 +148,38 @@ class EmulatorProcess:
         _stop_process(self.proc, 10.0)
 
 
+class CommandTap:
+    """An independent Zenoh subscriber on the service's ``rt/arm_sdk`` stream: a session
+    of this process listening on its own endpoint, to which the service also connects.
+    Records the arrival time of every command (``time.monotonic()``, bounded)."""
+
+    def __init__(self) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+        self.arrivals_s: collections.deque[float] = collections.deque(maxlen=200_000)
+        self.payloads: collections.deque[tuple[float, bytes]] = collections.deque(maxlen=2_000)  # the latest
+        self.session = tr.open_session(tr.LinkConfig(mode="peer", listen_endpoints=(self.endpoint,)))
+        self.sub = self.session.declare_subscriber(hg.TOPIC_ARM_SDK, self._on_command)
+
+    def _on_command(self, sample) -> None:
+        t = time.monotonic()
+        self.arrivals_s.append(t)
+        self.payloads.append((t, sample.payload.to_bytes()))
+
+    def between(self, t0_s: float, t1_s: float) -> np.ndarray:
+        return np.array([t for t in list(self.arrivals_s) if t0_s <= t <= t1_s])
+
+    def commands_since(self, t0_s: float) -> list[hg.LowCmd]:
+        """The commands received since ``t0_s`` (of the latest 2000), decoded."""
+        return [hg.decode_low_cmd(p) for t, p in list(self.payloads) if t >= t0_s]
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
 class Stack:
-    """The emulator and the service, both on free loopback ports, in ``cwd``."""
+    """The emulator and the service, both on free loopback ports, in ``cwd``, and a tap
+    on the service's command stream."""
 
     def __init__(self, cwd: Path) -> None:
         self.cwd = cwd
@@ -158,14 +189,25 @@ class Stack:
         self.seen = {"late": 0.0, "outages": 0.0}  # robot link counters when last explained
         self.emulators = [EmulatorProcess(self.endpoint, cwd)]
         self.emulator.wait_stats(lambda s: s["steps"] > 0, START_TIMEOUT_S)  # session open, stepping
+        self.tap = CommandTap()
         # auto_engage: these tests exercise the link, not the operator's POST /engage
-        env = {**_env(), "G1REACH_RERUN": "false", "G1REACH_ZENOH_CONNECT": json.dumps([self.endpoint]),
+        env = {**_env(), "G1REACH_RERUN": "false",
+               "G1REACH_ZENOH_CONNECT": json.dumps([self.endpoint, self.tap.endpoint]),
                "G1REACH_AUTO_ENGAGE": "true"}
         self.log_path = cwd / "service.log"
         self._log = self.log_path.open("wb")  # a file, not a pipe: uvicorn logs every request
-        self.service = subprocess.Popen(
+        self.env = env
+        self.service = self._serve(env)
+
+    def _serve(self, env: dict[str, str]) -> subprocess.Popen:
+        return subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--backend", "zenoh", "--port", str(self.port)],
-            cwd=cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=raise_priority)
+            cwd=self.cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=raise_priority)
+
+    def restart_service(self, **env: str) -> None:
+        """A new service process in the same directory (its store, its weight file), with
+        ``env`` on top of the stack's environment (after a kill)."""
+        self.service = self._serve({**self.env, **env})
 
     @property
     def emulator(self) -> EmulatorProcess:
@@ -214,13 +256,8 @@ class Stack:
             return
         state = self.get("/state").json()
         if state["fault"] is not None:
-            if state["fault"] == "backend_error" and "ramp_in" in str(state["fault_details"]):
-                # a pause > outage_s (0.1 s) dropped the arm_sdk weight between the worker's
-                # ramp-in and its hold command: only right after a counted outage
-                self.reset_after_gap("a fault latched while idle", "outages", timeout_s)
-            else:
-                assert state["fault"] == "stale_state", f"unexpected fault: {state}"
-                self.reset_after_gap("a fault latched while idle", "late", timeout_s)
+            assert state["fault"] == "stale_state", f"unexpected fault: {state}"
+            self.reset_after_gap("a fault latched while idle", "late", timeout_s)
         self.wait_ready(timeout_s)
         self._note_counters()
 
@@ -280,6 +317,7 @@ class Stack:
             _stop_process(self.service, 20.0)  # close() ramps the arm out (1 s)
         finally:
             self._log.close()
+            self.tap.close()
             for emu in self.emulators:
                 emu.stop()
 
@@ -292,15 +330,10 @@ def _tripped_while_idle(r: httpx.Response) -> bool:
 
 def _pause_outcome(rec: dict) -> str | None:
     """The robot link's counter that must explain an outcome this VM's pauses can cause:
-    ``late`` for a stale-state trip (in the trial, or latched while it was queued),
-    ``outages`` for an abort because a gap > outage_s (0.1 s) dropped the arm_sdk weight
-    (the link then refuses commands until the next ramp-in); None for any other outcome."""
-    events = (rec.get("result") or {}).get("safety_events") or [{}]
+    ``late`` for a stale-state trip (in the trial, or latched while it was queued); None
+    for any other outcome (an outage no longer changes the arm_sdk weight)."""
     if rec["reason"] in ("stale_state", "fault_latched:stale_state"):
         return "late"
-    if rec["reason"] == "fault_latched:backend_error" or (
-            rec["reason"] == "backend_error" and "ramp_in" in str(events[0].get("message", ""))):
-        return "outages"
     return None
 
 
@@ -357,6 +390,62 @@ def test_reachable_reach_succeeds_with_energy_and_archive(stack):
 
     m = stack.metrics()  # the robot link's counters of the zenoh backend
     assert m["received"] > 500 and m["commands_sent"] >= rec["result"]["ticks"] and m["malformed"] == 0, m
+
+
+#: Largest gap allowed in the service's command stream [s] (issue 11 acceptance: 50 ms, five
+#: control periods; the stale-state budget of the robot side is 30 ms).
+COMMAND_GAP_MAX_S = 0.050
+#: A pause of this process at least this long overlapping a gap explains it [s]: the VM's
+#: pauses stop every process (the gap is then the pause plus up to two periods).
+GAP_PAUSE_MIN_S = COMMAND_GAP_MAX_S - 0.020
+
+
+@pytest.mark.timeout(240)
+def test_the_command_stream_never_pauses_around_reaches(stack):
+    """Six reaches (out and back) and the idle time around them: the tap on rt/arm_sdk sees
+    a command at least every 50 ms, trial ends and starts included, except where this VM
+    paused (the witness tells those apart); a stale-state trip is explained and repeated."""
+    with PauseWitness() as witness:
+        for attempt in range(STALL_RETRIES):
+            stack.ensure_ready()
+            q0 = np.asarray(stack.get("/state").json()["q_rad"])
+            t0 = time.monotonic()
+            time.sleep(1.0)  # idle hold before
+            outcomes = []
+            for i in range(6):
+                body = _reach_body(q0 + (REACH_OFFSET_RAD if i % 2 == 0 else 0.0))
+                r = stack.post("/reach?wait=true", json=body, timeout=60.0)
+                if _tripped_while_idle(r):
+                    outcomes.append("late")
+                    break
+                assert r.status_code == 200, r.text
+                rec = r.json()
+                if _pause_outcome(rec) is not None:
+                    outcomes.append(_pause_outcome(rec))
+                    break
+                assert rec["status"] == "succeeded", (rec["reason"], rec["result"])
+                outcomes.append(None)
+                time.sleep(0.3)  # idle hold between
+            time.sleep(1.0)  # and after
+            t1 = time.monotonic()
+            if any(o is not None for o in outcomes):
+                print(f"attempt {attempt}: a stale-state trip ({outcomes}); explained and repeated")
+                stack.reset_after_gap(f"attempt {attempt}", "late")
+                continue
+            t = stack.tap.between(t0, t1)
+            gaps = np.diff(t)
+            big = [(float(t[i]), float(t[i + 1])) for i in np.flatnonzero(gaps > COMMAND_GAP_MAX_S)]
+            unexplained = [(a, b) for a, b in big if not witness.paused_between(a, b, min_s=GAP_PAUSE_MIN_S)]
+            rate_hz = len(t) / (t1 - t0)
+            print(f"attempt {attempt}: {len(t)} commands in {t1 - t0:.1f} s ({rate_hz:.1f} Hz), "
+                  f"max gap {gaps.max() * 1e3:.1f} ms, p99 {np.percentile(gaps, 99) * 1e3:.1f} ms, "
+                  f"> 50 ms: {[round((b - a) * 1e3, 1) for a, b in big]} ms, unexplained "
+                  f"{[round((b - a) * 1e3, 1) for a, b in unexplained]} ms")
+            assert rate_hz > 90.0, "the service does not command the arm at 100 Hz"
+            assert not unexplained, f"gaps in the command stream no pause explains: {unexplained}"
+            break
+        else:
+            pytest.fail(f"stale-state trips in all {STALL_RETRIES} attempts")
 
 
 @pytest.mark.timeout(60)
@@ -470,8 +559,8 @@ def test_emulator_sigkill_trips_stale_state_then_reset_recovers(stack):
     t_reset = time.monotonic()
     stack.wait_ready(5.0)
     print(f"/ready 200 {time.monotonic() - t_reset:.2f} s after POST /reset")
-    # the worker ramps the arm_sdk weight in again (the outage dropped it to 0) and holds:
-    # 100 ramp commands (1 s at 100 Hz), then hold commands, which need the weight at 1
+    # the controller ramps the arm_sdk weight in again (the restarted robot counts its tick
+    # from 0: it holds no weight) and holds: 100 ramp commands (1 s at 100 Hz), then holds
     engaged = emu.wait_stats(lambda s: s["applied"] + s["replaced"] > 130, 10.0)
     assert engaged["bad_crc"] == engaged["malformed"] == engaged["non_finite"] == 0
     m = stack.metrics()
@@ -491,8 +580,7 @@ def test_release_hands_the_arm_over_and_engage_takes_it_back(stack):
             time.sleep(0.05)
         state = stack.get("/state").json()
         if state["fault"] is not None:  # a pause of this VM tripped the link meanwhile: explained, repeated
-            counter = "outages" if state["fault"] == "backend_error" else "late"
-            stack.reset_after_gap(f"attempt {attempt}", counter)
+            stack.reset_after_gap(f"attempt {attempt}", "late")
             stack.post("/engage")
             continue
         assert state["controller_state"] == "released"
@@ -505,6 +593,75 @@ def test_release_hands_the_arm_over_and_engage_takes_it_back(stack):
         assert stack.get("/state").json()["controller_state"] in ("holding", "faulted")
         if stack.get("/state").json()["fault"] is None:
             break
-        stack.reset_after_gap(f"attempt {attempt} (engage)", "outages")
+        stack.reset_after_gap(f"attempt {attempt} (engage)", "late")
     else:
         pytest.fail(f"starved in all {STALL_RETRIES} attempts")
+
+
+#: Tokens of the restarted service in the SIGKILL test.
+CLIENT_TOKEN, OPERATOR_TOKEN = "client-secret-0123456789", "operator-secret-0123456789"
+
+
+@pytest.mark.timeout(240)
+def test_zz_sigkill_mid_trial_restarts_faulted_and_sends_nothing_until_reset_and_engage(stack):
+    """Issue 11 acceptance (the last test of the module: it replaces the service). SIGKILL
+    in a trial; the restarted service (auto_engage off, tokens on) reports the fault, is
+    not ready and sends no command until an operator resets and a client engages; the
+    client token cannot reset. The robot kept the dead process's weight (1): the engage
+    continues from it (no ramp from 0.01, a step to the built-in controller)."""
+    stack.ensure_ready()
+    q = np.asarray(stack.get("/state").json()["q_rad"])
+    body = _reach_body(q + LONG_OFFSET_RAD, timeout_s=8.0, position_tolerance_m=1e-4,
+                       orientation_tolerance_rad=1e-4)
+    tid = stack.post("/reach", json=body).json()["trial_id"]
+    stack.wait_trial(tid, lambda r: r["status"] != "queued", 10.0)
+    time.sleep(0.3)
+    stack.service.send_signal(signal.SIGKILL)
+    stack.service.wait(10.0)
+    t_kill = time.monotonic()
+    stack.restart_service(G1REACH_AUTO_ENGAGE="false", G1REACH_TOKEN=CLIENT_TOKEN,
+                          G1REACH_OPERATOR_TOKEN=OPERATOR_TOKEN)
+    client = {"Authorization": f"Bearer {CLIENT_TOKEN}"}
+    operator = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+    t_end = time.monotonic() + START_TIMEOUT_S
+    while True:
+        try:
+            if stack.get("/health").status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        assert time.monotonic() < t_end and stack.service.poll() is None, stack.log_tail()
+        time.sleep(0.2)
+    stack.wait_state_fresh(20.0)
+    time.sleep(1.0)
+    state = stack.get("/state").json()
+    assert state["fault"] == "died_mid_trial" and state["controller_state"] == "faulted", state
+    assert stack.get(f"/trials/{tid}").json()["status"] == "interrupted"
+    assert stack.ready().status_code == 503
+    assert stack.post("/reset", headers=client).status_code == 403  # a client cannot clear the trip
+    assert stack.post("/engage", headers=client).status_code == 409  # nor engage while faulted
+    assert len(stack.tap.between(t_kill + 0.1, time.monotonic())) == 0, "a restarted, faulted service commanded"
+
+    assert stack.post("/reset", headers=operator).status_code == 200
+    time.sleep(0.5)
+    state = stack.get("/state").json()
+    assert state["fault"] is None and state["controller_state"] == "released"
+    assert state["arm_sdk_weight"] == 1.0  # what the robot still holds, from the dead process
+    assert stack.ready().status_code == 503  # released: nothing would run
+    assert len(stack.tap.between(t_kill + 0.1, time.monotonic())) == 0, "a reset alone commanded the arm"
+
+    t_engage = time.monotonic()
+    assert stack.post("/engage", headers=client).status_code == 200
+    stack.wait_ready(10.0)
+    time.sleep(0.2)
+    cmds = stack.tap.commands_since(t_engage)
+    assert cmds, "no command after the engage"
+    weights = [float(c.q_rad[hg.ARM_SDK_WEIGHT_INDEX]) for c in cmds]
+    assert weights[0] == 1.0 and set(weights) == {1.0}, weights[:5]  # continued from the robot's weight
+    q_held = np.asarray(cmds[0].q_rad)[list(hg.LEFT_ARM_MOTOR_INDICES)]
+    q_now = np.asarray(stack.get("/state").json()["q_rad"])
+    np.testing.assert_allclose(q_held, q_now, atol=0.05)  # it holds where the arm is
+    r = stack.post("/reach?wait=true", json=_reach_body(q_now + REACH_OFFSET_RAD), headers=client, timeout=60.0)
+    assert r.status_code == 200 and r.json()["status"] in ("succeeded", "aborted"), r.text
+    if r.json()["status"] == "aborted":  # only a pause of this VM (a counted stream gap) may explain it
+        assert _pause_outcome(r.json()) == "late", r.json()
