@@ -132,6 +132,20 @@ class ArmModel:
                 out[frame.name] = (M.translation.copy(), M.rotation.copy())
         return out
 
+    def link_poses_xyzw(self, q_rad: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Pose (p [m], quaternion (x, y, z, w)) in the pelvis frame of every body frame, by
+        body name (``pin.SE3ToXYZQUAT``: constructing ``pin.Quaternion`` from a rotation
+        matrix leaks ~80 bytes per call in eigenpy, measured: 30 MB per 400k calls, the
+        telemetry thread's 190 kB per trial of issue 16)."""
+        pin.forwardKinematics(self.model, self.data, np.asarray(q_rad, dtype=float))
+        pin.updateFramePlacements(self.model, self.data)
+        out = {}
+        for fid, frame in enumerate(self.model.frames):
+            if frame.type == pin.FrameType.BODY:
+                xyzq = pin.SE3ToXYZQUAT(self.data.oMf[fid])
+                out[frame.name] = (np.array(xyzq[:3]), np.array(xyzq[3:]))
+        return out
+
     def jacobian(self, q_rad: np.ndarray) -> np.ndarray:
         """End-effector frame Jacobian, shape (6, 7).
 

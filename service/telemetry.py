@@ -37,7 +37,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
-import pinocchio as pin
 
 from arm.kinematics import constellation_points, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from arm.model import JOINT_NAMES
@@ -75,6 +74,10 @@ RERUN_BATCH_PERIOD_S = 0.1
 RERUN_APP_ID = "g1reach"
 #: Rerun's default gRPC port (rerun docs: ``rerun+http://127.0.0.1:9876/proxy``).
 RERUN_GRPC_PORT = 9876
+#: Buffer of the live rerun server for a viewer that connects late (rerun syntax) (chosen:
+#: ~100 recent reaches at ~0.4 MB each, measured; the process RSS with rerun on then stays
+#: flat, see ``RerunSink``). Setting ``rerun_memory_limit_mb``.
+RERUN_SERVER_MEMORY_LIMIT = "64MiB"
 #: Capsule radius of the arm's primitive geometry [m] (G1 upper-arm links are ~5 cm thick).
 ARM_CAPSULE_RADIUS_M = 0.025
 #: Frame axes lengths drawn in rerun [m].
@@ -279,21 +282,36 @@ _JOINT_SHORT = tuple(n.replace("left_", "").replace("_joint", "") for n in JOINT
 
 
 class RerunSink:
-    """Live rerun output: one rerun recording per trial (recording id = trial id).
+    """Live rerun output with bounded memory, and optional per-trial ``.rrd`` files.
+
+    Live (``serve``): the service hosts a rerun gRPC server and streams every trial into
+    *one* long-lived recording (``<app_id>-live``), on the timelines ``time`` (wall clock),
+    ``tick`` (counted across trials) and ``trial_time`` (since the trial's start). Its
+    static data (arm geometry, series names, blueprint) is sent once; everything per trial
+    (target, constellation, events, series) is temporal, so the server's buffer for a late
+    viewer is a window of the most recent trials bounded by ``server_memory_limit``: once
+    reached the server drops the oldest data, whether a viewer watches or not. (A
+    recording per trial, as before, grew without bound: rerun never drops static data,
+    and each recording kept its own: +120 MB per minute of reaching, issue 16; a synthetic
+    test of 400 recordings of 300 ticks grew 1.5 MB per recording, one recording with a
+    64 MiB limit stayed flat after ~150 trials.)
+
+    Files (``rrd_dir``): ``<rrd_dir>/<trial_id>.rrd`` per trial, recording id = trial id.
 
     Args:
         app_id: rerun application id.
         serve: host a rerun gRPC server (``serve_grpc``); :attr:`url` is the connect
-            string for ``rerun <url>``. Each trial's recording streams to it.
+            string for ``rerun <url>``.
         grpc_port: server port [TCP port].
-        rrd_dir: also write ``<rrd_dir>/<trial_id>.rrd`` per trial.
-        server_memory_limit: rerun server buffer for late viewers (rerun syntax, e.g. ``1GiB``).
+        rrd_dir: also write one ``.rrd`` per trial.
+        server_memory_limit: the server's buffer for late viewers (rerun syntax, e.g.
+            ``64MiB``; default :data:`RERUN_SERVER_MEMORY_LIMIT`).
 
     Only the telemetry thread calls the logging methods.
     """
 
     def __init__(self, app_id: str = RERUN_APP_ID, *, serve: bool = False, grpc_port: int = RERUN_GRPC_PORT,
-                 rrd_dir: str | Path | None = None, server_memory_limit: str = "1GiB") -> None:
+                 rrd_dir: str | Path | None = None, server_memory_limit: str = "") -> None:
         import rerun as rr
 
         self._rr = rr
@@ -302,38 +320,67 @@ class RerunSink:
         if not serve and self.rrd_dir is None:
             raise RerunConfigError(serve, self.rrd_dir)
         self.url: str | None = None
-        self._host = None
+        self._live = None
+        self._live_static_sent = False
+        self._live_tick_base = 0  # ticks of the live recording before this trial [ticks]
         if serve:
-            # The server lives as long as this host recording (rerun 0.41: dropping or
-            # disconnecting the recording shuts its server down).
-            self._host = rr.RecordingStream(app_id, recording_id=f"{app_id}-service")
-            self.url = self._host.serve_grpc(grpc_port=grpc_port, default_blueprint=rerun_blueprint(),
-                                             server_memory_limit=server_memory_limit)
-        self._rec = None
+            # The server lives as long as this recording (rerun 0.41: dropping or
+            # disconnecting the recording shuts its server down); it is also the live stream.
+            self._live = rr.RecordingStream(app_id, recording_id=f"{app_id}-live")
+            self.url = self._live.serve_grpc(grpc_port=grpc_port, default_blueprint=rerun_blueprint(),
+                                             server_memory_limit=server_memory_limit or RERUN_SERVER_MEMORY_LIMIT)
+            self._live.send_recording_name(f"{app_id} live (recent trials)")
+        self._file = None  # this trial's .rrd recording
+        self._active = False  # between begin_trial and end_trial
         self._geom: ArmGeometry | None = None
         self._dt_s = 0.01
+        self._t0_unix_s = 0.0
+        self._trial_ticks = 0
         self.rrd_path: Path | None = None
         self.rows_sent = 0
+
+    # ---------------------------------------------------------------- recordings
+    def _recs(self) -> list:
+        """(recording, tick offset) of the trial's destinations."""
+        out = []
+        if self._live is not None and self._active:
+            out.append((self._live, self._live_tick_base))
+        if self._file is not None:
+            out.append((self._file, 0))
+        return out
+
+    def _idx(self, ticks, t_s, base: int) -> list:
+        rr = self._rr
+        t = np.asarray(t_s, dtype=float)
+        return [rr.TimeColumn("tick", sequence=np.asarray(ticks, dtype=np.int64) + base),
+                rr.TimeColumn("trial_time", duration=t),
+                rr.TimeColumn("time", timestamp=self._t0_unix_s + t)]
 
     # ---------------------------------------------------------------- trial
     def begin_trial(self, meta: TrialMeta, geometry: ArmGeometry | None) -> None:
         rr = self._rr
-        rec = rr.RecordingStream(self.app_id, recording_id=meta.trial_id)
-        sinks: list = []
-        if self.url is not None:
-            sinks.append(rr.GrpcSink(self.url))
+        self._geom, self._dt_s = geometry, meta.dt_s
+        self._t0_unix_s = time.time()
+        self._trial_ticks = 0
         self.rrd_path = None
         if self.rrd_dir is not None:
             self.rrd_dir.mkdir(parents=True, exist_ok=True)
             self.rrd_path = self.rrd_dir / f"{meta.trial_id}.rrd"
-            sinks.append(rr.FileSink(self.rrd_path))
-        rec.set_sinks(*sinks, default_blueprint=rerun_blueprint())
-        rec.send_recording_name(f"trial {meta.trial_id} ({meta.controller})")
-        self._rec, self._geom, self._dt_s = rec, geometry, meta.dt_s
-        self._static(meta)
+            rec = rr.RecordingStream(self.app_id, recording_id=meta.trial_id)
+            rec.set_sinks(rr.FileSink(self.rrd_path), default_blueprint=rerun_blueprint())
+            rec.send_recording_name(f"trial {meta.trial_id} ({meta.controller})")
+            self._static(rec)
+            self._file = rec
+        if self._live is not None:
+            if not self._live_static_sent:
+                self._static(self._live)
+                self._live_static_sent = True
+        self._active = True
+        self._trial_start(meta)
 
-    def _static(self, meta: TrialMeta) -> None:
-        rr, rec, g = self._rr, self._rec, self._geom
+    def _static(self, rec) -> None:
+        """What never changes: coordinates, arm geometry, series names (sent once per recording)."""
+        rr, g = self._rr, self._geom
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if g is not None:
             for body in g.bodies:
@@ -347,12 +394,7 @@ class RerunSink:
                     rec.log(f"{path}/geometry", rr.Capsules3D(lengths=[length], radii=[ARM_CAPSULE_RADIUS_M],
                                                                quaternions=[q], colors=[(160, 170, 185)]),
                             static=True)
-        p_t = np.asarray(meta.target_p_m)
-        q_t = np.asarray(meta.target_quat_wxyz)
-        rec.log("world/target", rr.Transform3D(translation=p_t, quaternion=_xyzw(q_t)), static=True)
         rec.log("world/target", rr.TransformAxes3D(EE_AXIS_LENGTH_M), static=True)
-        rec.log("world/constellation/target", rr.Points3D(
-            constellation_points(p_t, quat_wxyz_to_matrix(q_t)), radii=0.008, colors=[(40, 200, 80)]), static=True)
         rec.log("world/ee", rr.TransformAxes3D(EE_AXIS_LENGTH_M), static=True)
         names = list(_JOINT_SHORT)
         for path in ("joints/q", "joints/dq", "joints/tau", "commands/q_target", "commands/dq_cmd",
@@ -363,87 +405,105 @@ class RerunSink:
         rec.log("energy/cumulative", rr.SeriesLines(names=["energy [J]"]), static=True)
         rec.log("tracking", rr.SeriesLines(names=["position error [m]", "orientation error [rad]"]), static=True)
         rec.log("timing", rr.SeriesLines(names=["lateness [s]", "compute [s]"]), static=True)
-        rec.send_columns("events", indexes=[rr.TimeColumn("tick", sequence=[0]),
-                                            rr.TimeColumn("trial_time", duration=[0.0])],
-                         columns=rr.TextLog.columns(text=[f"trial {meta.trial_id} started: {meta.controller}"],
-                                                    level=["INFO"]))
+
+    def _trial_start(self, meta: TrialMeta) -> None:
+        """The trial's target and its start event, at tick 0 (temporal: dropped with the window)."""
+        rr = self._rr
+        p_t = np.asarray(meta.target_p_m)
+        q_t = np.asarray(meta.target_quat_wxyz)
+        pts = constellation_points(p_t, quat_wxyz_to_matrix(q_t))
+        for rec, base in self._recs():
+            idx = self._idx([0], [0.0], base)
+            rec.send_columns("world/target", indexes=idx, columns=rr.Transform3D.columns(
+                translation=p_t[None], quaternion=_xyzw(q_t)[None]))
+            rec.send_columns("world/constellation/target", indexes=idx, columns=rr.Points3D.columns(
+                positions=pts, radii=np.full(len(pts), 0.008), colors=np.tile([40, 200, 80], (len(pts), 1))).partition(
+                [len(pts)]))
+            rec.send_columns("events", indexes=idx, columns=rr.TextLog.columns(
+                text=[f"trial {meta.trial_id} started: {meta.controller}"], level=["INFO"]))
 
     def log_ticks(self, records: list, link_quats: list | None) -> None:
-        """Send a batch of ticks, one ``send_columns`` per entity.
+        """Send a batch of ticks, one ``send_columns`` per entity and destination.
 
         Args:
             records: TickRecords.
             link_quats: per record, body -> (p [m], quat (x, y, z, w)), or None.
         """
-        if self._rec is None or not records:
+        recs = self._recs()
+        if not recs or not records:
             return
-        rr, rec = self._rr, self._rec
+        rr = self._rr
         n = len(records)
-        idx = [rr.TimeColumn("tick", sequence=[r.tick for r in records]),
-               rr.TimeColumn("trial_time", duration=[float(r.t_s) for r in records])]
+        ticks = [r.tick for r in records]
+        t_s = [float(r.t_s) for r in records]
+        self._trial_ticks = max(self._trial_ticks, ticks[-1] + 1)
 
         def stack(attr: str) -> np.ndarray:
             return np.asarray([np.asarray(getattr(r, attr), dtype=float) for r in records])
 
-        def scalars(path: str, values: np.ndarray) -> None:
-            rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
-
+        columns: list[tuple[str, object, list | None]] = []  # (path, columns, (ticks, t_s) or None: all)
         for path, attr in (("joints/q", "q_rad"), ("joints/dq", "dq_rad_s"), ("joints/tau", "tau_nm"),
                            ("commands/q_target", "q_target_rad"), ("commands/dq_cmd", "dq_cmd_rad_s"),
                            ("commands/tau_ff", "tau_ff_nm"), ("commands/clamped", "clamped"),
                            ("commands/kp", "kp_nm_per_rad"), ("commands/kd", "kd_nm_s_per_rad")):
-            scalars(path, stack(attr))
-        scalars("power/terms", np.asarray([[float(r.power_terms_w.get(k, math.nan)) for k in POWER_TERMS]
-                                           for r in records]))
-        scalars("power/total", np.asarray([[r.power_w, r.measured_power_w] for r in records], dtype=float))
-        scalars("energy/cumulative", np.asarray([[r.energy_j] for r in records], dtype=float))
-        scalars("tracking", np.asarray([[r.position_error_m, r.orientation_error_rad] for r in records], dtype=float))
-        scalars("timing", np.asarray([[r.lateness_s, r.compute_s] for r in records], dtype=float))
-        if any(r.action is not None for r in records):
-            acts = [r for r in records if r.action is not None]
-            rec.send_columns("policy/action", indexes=[rr.TimeColumn("tick", sequence=[r.tick for r in acts]),
-                                                       rr.TimeColumn("trial_time", duration=[r.t_s for r in acts])],
-                             columns=rr.Scalars.columns(scalars=np.asarray([r.action for r in acts], dtype=float)))
+            columns.append((path, rr.Scalars.columns(scalars=stack(attr)), None))
+        columns.append(("power/terms", rr.Scalars.columns(scalars=np.asarray(
+            [[float(r.power_terms_w.get(k, math.nan)) for k in POWER_TERMS] for r in records])), None))
+        columns.append(("power/total", rr.Scalars.columns(scalars=np.asarray(
+            [[r.power_w, r.measured_power_w] for r in records], dtype=float)), None))
+        columns.append(("energy/cumulative", rr.Scalars.columns(scalars=np.asarray(
+            [[r.energy_j] for r in records], dtype=float)), None))
+        columns.append(("tracking", rr.Scalars.columns(scalars=np.asarray(
+            [[r.position_error_m, r.orientation_error_rad] for r in records], dtype=float)), None))
+        columns.append(("timing", rr.Scalars.columns(scalars=np.asarray(
+            [[r.lateness_s, r.compute_s] for r in records], dtype=float)), None))
+        acts = [r for r in records if r.action is not None]
+        if acts:
+            columns.append(("policy/action", rr.Scalars.columns(scalars=np.asarray([r.action for r in acts], dtype=float)),
+                            [[r.tick for r in acts], [float(r.t_s) for r in acts]]))
         p_ee, q_ee = stack("p_ee_m"), stack("quat_ee_wxyz")
-        rec.send_columns("world/ee", indexes=idx, columns=rr.Transform3D.columns(
-            translation=p_ee, quaternion=q_ee[:, [1, 2, 3, 0]]))
-        R_ee = quat_wxyz_to_matrix(q_ee)
-        pts = constellation_points(p_ee, R_ee)  # (n, N_c, 3)
-        rec.send_columns("world/constellation/current", indexes=idx, columns=rr.Points3D.columns(
+        columns.append(("world/ee", rr.Transform3D.columns(translation=p_ee, quaternion=q_ee[:, [1, 2, 3, 0]]), None))
+        pts = constellation_points(p_ee, quat_wxyz_to_matrix(q_ee))  # (n, N_c, 3)
+        columns.append(("world/constellation/current", rr.Points3D.columns(
             positions=pts.reshape(-1, 3), radii=np.full(pts.shape[0] * pts.shape[1], 0.008)).partition(
-            [pts.shape[1]] * n))
+            [pts.shape[1]] * n), None))
         g = self._geom
         if g is not None and link_quats is not None and all(lq is not None for lq in link_quats):
             for body in g.moving:
                 p = np.asarray([lq[body][0] for lq in link_quats])
                 q = np.asarray([lq[body][1] for lq in link_quats])
-                rec.send_columns(f"world/arm/{body}", indexes=idx,
-                                 columns=rr.Transform3D.columns(translation=p, quaternion=q))
-            rec.send_columns("world/skeleton", indexes=idx, columns=rr.LineStrips3D.columns(
-                strips=[np.asarray([lq[b][0] for b in g.bodies]) for lq in link_quats]))
+                columns.append((f"world/arm/{body}", rr.Transform3D.columns(translation=p, quaternion=q), None))
+            columns.append(("world/skeleton", rr.LineStrips3D.columns(
+                strips=[np.asarray([lq[b][0] for b in g.bodies]) for lq in link_quats]), None))
+        for rec, base in recs:
+            idx = self._idx(ticks, t_s, base)
+            for path, cols, own in columns:
+                rec.send_columns(path, indexes=idx if own is None else self._idx(own[0], own[1], base), columns=cols)
         self.rows_sent += n
 
     def log_event(self, t_s: float, level: str, text: str) -> None:
-        if self._rec is None:
-            return
         rr = self._rr
         tick = int(round(t_s / self._dt_s))
-        self._rec.send_columns("events", indexes=[rr.TimeColumn("tick", sequence=[tick]),
-                                                  rr.TimeColumn("trial_time", duration=[float(t_s)])],
-                               columns=rr.TextLog.columns(text=[text], level=[_RERUN_LEVEL.get(level, "INFO")]))
+        for rec, base in self._recs():
+            rec.send_columns("events", indexes=self._idx([tick], [float(t_s)], base),
+                             columns=rr.TextLog.columns(text=[text], level=[_RERUN_LEVEL.get(level, "INFO")]))
 
     def end_trial(self, flush_timeout_s: float = 5.0) -> None:
-        """Flush and close the trial's recording (writes the .rrd footer)."""
-        rec, self._rec = self._rec, None
+        """Close the trial: its ``.rrd`` file is flushed and closed (footer written); the
+        live recording goes on (its tick counter moves past this trial)."""
+        if self._active:
+            self._live_tick_base += self._trial_ticks + 1
+        self._active = False
+        rec, self._file = self._file, None
         if rec is not None:
             rec.flush(timeout_sec=flush_timeout_s)
             rec.disconnect()
 
     def close(self) -> None:
         self.end_trial()
-        if self._host is not None:
-            self._host.disconnect()
-            self._host = None
+        if self._live is not None:
+            self._live.disconnect()
+            self._live = None
 
 
 # -------------------------------------------------------------------------- hub
@@ -458,6 +518,7 @@ class TelemetryHub:
         rerun: a :class:`RerunSink`; True: a serving one on ``rerun_grpc_port``
             (:attr:`rerun_url` is its connect string); None/False: no rerun (the default).
         rerun_grpc_port: port of the rerun server when ``rerun`` is True [TCP port].
+        rerun_memory_limit: the live server's buffer when ``rerun`` is True (rerun syntax).
         queue_size: queue capacity [items] (:data:`TELEMETRY_QUEUE_SIZE`).
         flush_period_s: archive flush period [s] (:data:`service.archive.ARCHIVE_FLUSH_PERIOD_S`).
         chunk_size_bytes: archive chunk bound [bytes].
@@ -469,6 +530,7 @@ class TelemetryHub:
 
     def __init__(self, arm: "ArmModel | None" = None, *, link_frames: bool = True,
                  rerun: RerunSink | bool | None = None, rerun_grpc_port: int = RERUN_GRPC_PORT,
+                 rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT,
                  queue_size: int = TELEMETRY_QUEUE_SIZE, flush_period_s: float = ARCHIVE_FLUSH_PERIOD_S,
                  chunk_size_bytes: int = ARCHIVE_CHUNK_SIZE_BYTES, compression: str = ARCHIVE_COMPRESSION,
                  fsync: bool = False, rerun_batch_period_s: float = RERUN_BATCH_PERIOD_S,
@@ -485,7 +547,7 @@ class TelemetryHub:
             self._arm = None
         self._geom = ArmGeometry.from_arm(self._arm) if self._arm is not None else None
         if rerun is True:
-            rerun = RerunSink(serve=True, grpc_port=rerun_grpc_port)
+            rerun = RerunSink(serve=True, grpc_port=rerun_grpc_port, server_memory_limit=rerun_memory_limit)
         self._rerun: RerunSink | None = rerun or None
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._archive_kw = dict(chunk_size_bytes=chunk_size_bytes, flush_period_s=flush_period_s,
@@ -656,10 +718,10 @@ class TelemetryHub:
             self._tick(item)
 
     def _link_quats(self, q_rad: np.ndarray) -> dict | None:
-        """body -> (p [m], quat (x, y, z, w)) in the pelvis frame (pinocchio's quaternion: fast, C++)."""
+        """body -> (p [m], quat (x, y, z, w)) in the pelvis frame (``ArmModel.link_poses_xyzw``)."""
         if self._arm is None:
             return None
-        return {n: (p, pin.Quaternion(R).coeffs()) for n, (p, R) in self._arm.link_poses(q_rad).items()}
+        return self._arm.link_poses_xyzw(q_rad)
 
     def _begin(self, meta: TrialMeta) -> None:
         if self._meta is not None:

@@ -184,7 +184,8 @@ class TrialManager:
         elif settings.telemetry:
             from service.telemetry import TelemetryHub
 
-            self.telemetry = TelemetryHub(arm=self.arm, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port)
+            self.telemetry = TelemetryHub(arm=self.arm, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port,
+                                          rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
         else:
             self.telemetry = NullTelemetry()
         self.events = TrialEvents()

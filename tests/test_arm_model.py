@@ -197,3 +197,18 @@ def test_loader_errors(tmp_path):
     bad.write_text("<mujoco><worldbody><body name='x'><joint name='j'/></body></worldbody></mujoco>")
     with pytest.raises(ArmModelError):
         load_arm_model(bad)
+
+
+def test_link_poses_xyzw_are_the_link_poses_as_quaternions(arm, rng):
+    """The telemetry's leak-free form (pin.SE3ToXYZQUAT) is the same pose as link_poses."""
+    from arm.kinematics import quat_wxyz_to_matrix
+
+    for _ in range(20):
+        q = rng.uniform(arm.q_min_rad, arm.q_max_rad)
+        full, xyzw = arm.link_poses(q), arm.link_poses_xyzw(q)
+        assert full.keys() == xyzw.keys()
+        for name, (p, R) in full.items():
+            p2, quat = xyzw[name]
+            np.testing.assert_allclose(p2, p, atol=1e-12)
+            assert abs(np.linalg.norm(quat) - 1.0) < 1e-12
+            np.testing.assert_allclose(quat_wxyz_to_matrix(np.r_[quat[3], quat[:3]]), R, atol=1e-12)

@@ -350,3 +350,32 @@ def test_rerun_rrd_output(arm, records, tmp_path):
                  "/world/ee", "/world/constellation/current", "/world/arm/left_elbow_link", "/world/skeleton"):
         assert rows.get(path) == 60, path
     assert rows["/events"] == 3  # start, safety event, end
+
+
+def test_live_rerun_streams_every_trial_into_one_recording_with_a_tick_count_across_trials(arm, records, tmp_path):
+    """The live server gets one long-lived recording (bounded memory: rerun never drops
+    static data, so a recording per trial grew without bound); the .rrd files stay per trial."""
+    import socket
+
+    from rerun.chunk import RrdReader
+
+    from service.telemetry import RerunSink
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sink = RerunSink(serve=True, grpc_port=port, rrd_dir=tmp_path / "rrd", server_memory_limit="8MiB")
+    hub = TelemetryHub(arm, rerun=sink)
+    assert hub.rerun_url is not None and str(port) in hub.rerun_url
+    for i in range(3):
+        hub.begin_trial(synthetic_meta(f"live-{i}", tmp_path / f"live-{i}.mcap"))
+        for r in records[:40]:
+            hub.sink(r)
+        hub.end_trial({"status": "succeeded", "reason": "success", "safety_events": []})
+    assert hub.wait_idle(10.0)
+    assert sink._live_tick_base == 3 * 41  # the live tick timeline runs on across trials
+    stats = hub.close()
+    assert stats.write_errors == 0 and stats.rerun_rows == 120
+    for i in range(3):
+        reader = RrdReader(tmp_path / "rrd" / f"live-{i}.rrd")
+        assert [r.recording_id for r in reader.recordings()] == [f"live-{i}"]
