@@ -49,9 +49,15 @@ class Pruned:
     reason: str
 
 
-def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], now_s: float | None = None) -> list[Pruned]:
+def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], now_s: float | None = None,
+                   headroom: bool = True) -> list[Pruned]:
     """Delete archives past the age limit, then the oldest until the total fits the size
-    limit. ``keep``: trial ids whose archives are never deleted (the running trial's)."""
+    limit. ``keep``: trial ids whose archives are never deleted (the running trial's).
+
+    ``headroom``: leave room within the limit for the next trial's archive (as large as
+    the largest one there), so the directory stays under the limit while it is written
+    (pruning runs between trials; without it the 60-minute soak peaked 0.17 MB over a
+    200 MB budget)."""
     if policy.archive_max_mb is None and policy.archive_max_age_days is None:
         return []
     now_s = time.time() if now_s is None else now_s
@@ -64,6 +70,7 @@ def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], n
         files.append((st.st_mtime, st.st_size, p))
     files.sort()  # oldest first
     total = sum(f[1] for f in files)
+    reserve = max((f[1] for f in files), default=0) if headroom else 0
     out: list[Pruned] = []
     for mtime, size, p in files:
         if p.stem in keep:
@@ -71,7 +78,7 @@ def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], n
         reason = None
         if policy.archive_max_age_days is not None and now_s - mtime > policy.archive_max_age_days * DAY_S:
             reason = "age"
-        elif policy.archive_max_mb is not None and total > policy.archive_max_mb * 1e6:
+        elif policy.archive_max_mb is not None and total + reserve > policy.archive_max_mb * 1e6:
             reason = "size"
         if reason is None:
             continue

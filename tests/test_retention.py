@@ -32,10 +32,22 @@ def test_size_limit_prunes_oldest_first_and_never_the_running_trial(tmp_path):
     d.mkdir()
     for i, name in enumerate(["a", "b", "c", "d"]):  # a oldest
         _archive(d, name, 400_000, age_s=100 - i)
-    pruned = prune_archives(d, RetentionPolicy(archive_max_mb=1.0), keep={"a"})
+    pruned = prune_archives(d, RetentionPolicy(archive_max_mb=1.0), keep={"a"}, headroom=False)
     assert [p.trial_id for p in pruned] == ["b", "c"] and all(p.reason == "size" for p in pruned)
     assert sorted(p.stem for p in d.glob("*.mcap")) == ["a", "d"]
     assert sum(p.stat().st_size for p in d.glob("*.mcap")) <= 1e6
+
+
+def test_size_limit_leaves_room_for_the_next_trial_archive(tmp_path):
+    """Pruning runs between trials: it leaves room for one more archive as large as the
+    largest there, so the directory stays within the limit while the next one is written."""
+    d = tmp_path / "archives"
+    d.mkdir()
+    for i, name in enumerate(["a", "b", "c", "d"]):
+        _archive(d, name, 400_000, age_s=100 - i)
+    pruned = prune_archives(d, RetentionPolicy(archive_max_mb=1.0), keep=set())
+    assert [p.trial_id for p in pruned] == ["a", "b", "c"]
+    assert sum(p.stat().st_size for p in d.glob("*.mcap")) + 400_000 <= 1e6
 
 
 def test_age_limit(tmp_path):
