@@ -430,11 +430,8 @@ class ZenohRobotBackend:
                 c["late"] += 1  # the stream itself went quiet for longer than the stale limit
             if gap_s > self.config.outage_s:
                 c["outages"] += 1
-            if self._arm is not None and (arm.tick_ms < self._arm.tick_ms or (
-                    gap_s > self.config.outage_s and arm.tick_ms - self._arm.tick_ms < 0.8 * gap_s * 1e3 - 50.0)):
-                # a rebooted robot counts from 0 (its tick went back, or did not run through the
-                # outage: < 80 % of the wall-clock gap): it holds no arm_sdk weight
-                c["robot_restarts"] += 1
+            if self._arm is not None and arm.tick_ms < self._arm.tick_ms:
+                c["robot_restarts"] += 1  # a rebooted robot counts from 0: it holds no arm_sdk weight
             self._arm, self._recv_ns = arm, now_ns
             self._n_samples += 1
             self._cond.notify_all()
