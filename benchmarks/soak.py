@@ -115,15 +115,10 @@ def process_name(pid: int) -> str:
 
 
 def dir_mb(path: Path) -> float:
-    total = 0
-    if path.is_dir():
-        for f in path.rglob("*"):
-            try:
-                if f.is_file():
-                    total += f.stat().st_size
-            except OSError:
-                pass
-    return total / 1e6
+    """Total size of the files under ``path`` [MB = 1e6 bytes] (0 when missing)."""
+    from service.retention import directory_size_bytes
+
+    return directory_size_bytes(path) / 1e6 if path.is_dir() else 0.0
 
 
 # ------------------------------------------------------------------ the run

@@ -211,14 +211,15 @@ class ControlLoop:
         except (BackendError, SafetyTrip, ValueError):
             pass
 
-    def fault_hold(self) -> None:
+    def fault_hold_command(self, q_fallback_rad: np.ndarray | None = None):
         """With a fault latched: the safe stop's damped hold of the captured pose (kp 20, kd 2,
         the model gravity plus the integral torque at that pose), independent of the measured
-        state, which may be what faulted. Nothing when no pose was captured."""
-        if self.q_hold_rad is None:
-            return
-        q = self.q_hold_rad
-        self.backend.write_command(safe_stop_command(q, np.zeros(len(q)), tau_ff_nm=self._tau_ff(q)))
+        state, which may be what faulted; ``q_fallback_rad`` when no pose was captured.
+        Raises :class:`BackendError` when there is neither."""
+        q = self.q_hold_rad if self.q_hold_rad is not None else q_fallback_rad
+        if q is None:
+            raise BackendError("no pose to hold yet")
+        return safe_stop_command(q, np.zeros(len(q)), tau_ff_nm=self._tau_ff(q))
 
     def capture_hold(self, q_rad: np.ndarray) -> None:
         """Set the pose the hold holds [rad], (7,) (a copy)."""

@@ -508,13 +508,8 @@ class ControllerManager:
 
     # ------------------------------------------------------------ helpers
     def _fault_hold_command(self):
-        """The safe stop's damped hold of the captured pose (independent of the measured
-        state, which may be what faulted)."""
-        q = self.loop.q_hold_rad if self.loop.q_hold_rad is not None else (
-            self.latest.q_rad if self.latest is not None else None)
-        if q is None:
-            raise BackendError("no pose to hold yet")
-        return safe_stop_command(q, np.zeros(len(q)), tau_ff_nm=self.loop._tau_ff(q))
+        """The loop's fault hold of the captured pose (the latest measured pose when none was)."""
+        return self.loop.fault_hold_command(self.latest.q_rad if self.latest is not None else None)
 
     def _link_alive(self) -> bool:
         """The robot is talking: its latest sample is younger than the stale-state limit
