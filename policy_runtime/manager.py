@@ -267,6 +267,10 @@ class ControllerManager:
         try:
             s = self.backend.read_state()                                         # read
             self.latest, self.latest_wall_s = s, time.monotonic()
+            if self.state is ArmState.RELEASED and not math.isfinite(loop.received_s(s)):
+                # a simulator steps only when commanded: a released one's sample does not age
+                # (a robot's has a receive time, and its stream is watched in every state)
+                loop.safety.stale.reset()
             loop.safety.check_state(t_wake, s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,  # guards
                                     loop.received_s(s))
         except (SafetyTrip, BackendError) as exc:

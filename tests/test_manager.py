@@ -172,6 +172,25 @@ def test_a_stop_while_idle_safe_stops_and_keeps_holding_the_captured_pose(arm):
     assert m.state is ArmState.HOLDING and not m.loop.stop_event.is_set()
 
 
+def test_a_simulator_latched_before_start_engages_after_a_slow_reset(arm):
+    """A simulator steps only when commanded, so a released one's state never gets a new
+    ``seq``: that is not a stale robot. Found in CI: a service restarted faulted
+    (``died_mid_trial``) re-latched ``stale_state`` after ``/reset`` when the reset's
+    SQLite write took more than 30 ms between the guards' reset and the latch's."""
+    be = KinematicBackend()
+    be.reset(arm.q_centre_rad)
+    m = _manager(arm, be)
+    m.latch.latch("died_mid_trial")
+    _ticks(m, 10)  # 100 ms released and latched: nothing written, the same sample each tick
+    assert m.state is ArmState.RELEASED
+    m.loop.safety.reset()
+    _ticks(m, 5)  # the operator's reset is slow between its steps
+    m.latch.reset()
+    _ticks(m, 3)
+    assert not m.latch.active, m.latch.reason
+    assert m.state is ArmState.HOLDING
+
+
 def test_faulted_sends_nothing_to_a_silent_robot_and_recaptures_when_it_talks_again(arm):
     be = Blend(weight=1.0)
     q0 = arm.q_centre_rad

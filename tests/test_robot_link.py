@@ -293,6 +293,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
 
         seq_before = backend.read_state().seq
         outages_before = backend.stats()["outages"]
+        restarts_before = backend.stats()["robot_restarts"]  # a retry above may have restarted one already
         emulators.append(EmulatorProcess(endpoint, q0_rad=tuple(s.q_rad)))
         loop.latch.reset()
         fresh = backend.wait_for_state(15.0)  # zenoh re-connects the peer (~1 s retry period)
@@ -300,7 +301,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         assert backend.stats()["outages"] > outages_before
         # a restarted robot counts its tick from 0: seen as a restart when the new tick is
         # below the last one (the killed emulator had run longer than the new one so far)
-        restarted = backend.stats()["robot_restarts"] == 1
+        restarted = backend.stats()["robot_restarts"] == restarts_before + 1
         assert backend.arm_sdk_weight == (0.0 if restarted else 1.0)  # restart: no weight; else the last sent
         if restarted:
             again = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)

@@ -35,16 +35,23 @@ def _start(cwd: Path, port: int) -> subprocess.Popen:
 def _wait_for(url: str, proc: subprocess.Popen, path: str, what: str, timeout_s: float = 90.0) -> None:
     """Until ``GET path`` answers 200; raises if the service exits or ``timeout_s`` passes."""
     t_end = time.monotonic() + timeout_s
+    last = "no answer"
     while time.monotonic() < t_end:
         if proc.poll() is not None:
             raise RuntimeError(f"service exited: {proc.stdout.read().decode()[-2000:]}")
         try:
-            if httpx.get(f"{url}{path}", timeout=1.0).status_code == 200:
+            r = httpx.get(f"{url}{path}", timeout=1.0)
+            if r.status_code == 200:
                 return
-        except httpx.HTTPError:
-            pass
+            last = f"{r.status_code} {r.text[:1000]}"
+        except httpx.HTTPError as exc:
+            last = repr(exc)
         time.sleep(0.2)
-    raise TimeoutError(f"service did not {what}")
+    try:  # what the service says about itself, for the failure message
+        state = httpx.get(f"{url}/state", timeout=1.0).text[:1500]
+    except httpx.HTTPError as exc:
+        state = repr(exc)
+    raise TimeoutError(f"service did not {what} in {timeout_s} s; last {path}: {last}; /state: {state}")
 
 
 def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 90.0) -> None:
