@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Callable
 
 import numpy as np
 
@@ -109,6 +110,7 @@ def solve_ik(
     q_init_rad: np.ndarray | None = None,
     seed: int = 0,
     options: IKOptions = IKOptions(),
+    accept: Callable[[np.ndarray], bool] | None = None,
 ) -> IKSolution:
     """Solve IK for the EE frame.
 
@@ -121,6 +123,9 @@ def solve_ik(
         q_init_rad: first initial guess [rad]; default the joint-range centre.
         seed: seed of the random restarts.
         options: solver settings.
+        accept: q [rad] -> whether a converged solution is acceptable (e.g. clear of the
+            body); restarts go on past a converged one it refuses, and the best accepted
+            converged solution is preferred to any refused one.
     Raises:
         IKInputError: malformed target.
     """
@@ -138,6 +143,7 @@ def solve_ik(
     best: tuple[float, np.ndarray, float, float] = (np.inf, starts[0], np.inf, np.inf)
     total_iters = 0
     n_starts = 0
+    refused: tuple[float, np.ndarray, float, float] | None = None
     for s in range(options.restarts + 1):
         q = starts[0] if s == 0 else rng.uniform(lo, hi)
         n_starts += 1
@@ -159,10 +165,21 @@ def solve_ik(
             q = np.clip(q + dq, lo, hi)
         pe, oe, _, _ = _residuals(arm, q, p_t, R_t)
         cost = pe + (w * oe if use_rot else 0.0)
+        converged = pe < options.position_tolerance_m and (not use_rot or oe < options.orientation_tolerance_rad)
+        if converged and accept is not None:
+            if accept(q):
+                best = (cost, q.copy(), pe, oe)
+                break
+            if refused is None:
+                refused = (cost, q.copy(), pe, oe)  # kept only if no accepted one is found
+            continue
         if cost < best[0]:
             best = (cost, q.copy(), pe, oe)
-        if pe < options.position_tolerance_m and (not use_rot or oe < options.orientation_tolerance_rad):
+        if converged:
             break
+    if refused is not None and not (best[2] < options.position_tolerance_m
+                                    and (not use_rot or best[3] < options.orientation_tolerance_rad)):
+        best = refused
     _, q_best, pe, oe = best
     converged = pe < options.position_tolerance_m and (not use_rot or oe < options.orientation_tolerance_rad)
     return IKSolution(q_best, pe, oe, converged, n_starts, total_iters, mode)

@@ -10,14 +10,16 @@ the same PD law downstream, and both pass through the same safety pipeline.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from policy_runtime.action import action_to_command, attractor_reference_step, effective_action
-from policy_runtime.actor import FrozenActor
 from policy_runtime.minjerk import MinJerkPlan, plan_min_jerk
 from policy_runtime.observation import build_observation
+
+if TYPE_CHECKING:  # torch stays out of processes that only roll out (policy_runtime.numpy_actor)
+    from policy_runtime.actor import FrozenActor
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from arm.collision import CollisionModel
 from arm.model import ArmModel
 from safety.clamp import PdCommand, TorqueClamp
 from safety.events import MalformedArrayTrip, NegativeGainTrip, SafetyTrip
+from safety.proximity import GUARD_LOOKAHEAD_S, GUARD_MARGIN_M, ProximityGuard
 from safety.guards import (
     JOINT_LIMIT_MARGIN_RAD,
     JOINT_VELOCITY_LIMIT_RAD_S,
@@ -54,7 +56,7 @@ class SafetyPipeline:
 
     :meth:`check_state` order: array shapes (``malformed_array``), finite values
     (``non_finite``), stale state (``stale_state``), joint limits (``joint_limit``), joint
-    speed (``joint_velocity``). Non-finite values are caught first because nan compares
+    speed (``joint_velocity``), proximity to the body and the scene (``collision_imminent``). Non-finite values are caught first because nan compares
     false and would slip through the limit checks.
 
     :meth:`shape_command` order: shapes, finite values of state and command, gains >= 0
@@ -67,24 +69,36 @@ class SafetyPipeline:
     """
 
     def __init__(self, joint_limit: JointLimitWatchdog, joint_velocity: JointVelocityWatchdog,
-                 stale: StaleStateWatchdog, clamp: TorqueClamp, finite: FiniteGuard | None = None) -> None:
+                 stale: StaleStateWatchdog, clamp: TorqueClamp, finite: FiniteGuard | None = None,
+                 proximity: ProximityGuard | None = None) -> None:
         self.joint_limit, self.joint_velocity, self.stale, self.clamp = joint_limit, joint_velocity, stale, clamp
         self.finite = finite if finite is not None else FiniteGuard()
+        self.proximity = proximity
         self.joint_names = clamp.joint_names
         self.n_joints = len(self.joint_names)
 
     @classmethod
     def for_arm(cls, arm: ArmModel, margin_rad: float = JOINT_LIMIT_MARGIN_RAD,
                 velocity_limit_rad_s: float | np.ndarray = JOINT_VELOCITY_LIMIT_RAD_S,
-                max_age_s: float = STALE_STATE_MAX_AGE_S, torque_limit_nm: np.ndarray | None = None) -> "SafetyPipeline":
+                max_age_s: float = STALE_STATE_MAX_AGE_S, torque_limit_nm: np.ndarray | None = None,
+                collision: CollisionModel | None = None, collision_margin_m: float = GUARD_MARGIN_M,
+                collision_lookahead_s: float = GUARD_LOOKAHEAD_S,
+                proximity: bool = True) -> "SafetyPipeline":
         """The pipeline with the arm's joint and torque limits and the documented defaults
-        (``safety.guards`` constants)."""
+        (``safety.guards`` and ``safety.proximity`` constants). The proximity guard uses
+        ``collision`` (default: the G1 body without a scene); ``proximity=False`` leaves it
+        out (only for tests that isolate another guard, and for arms that are not the G1's)."""
         names = tuple(arm.joint_names)
+        guard = None
+        if proximity:
+            guard = ProximityGuard(collision if collision is not None else CollisionModel(arm),
+                                   collision_margin_m, collision_lookahead_s)
         return cls(
             JointLimitWatchdog(arm.q_min_rad, arm.q_max_rad, margin_rad, names),
             JointVelocityWatchdog(velocity_limit_rad_s, names),
             StaleStateWatchdog(max_age_s),
             TorqueClamp(arm.torque_limit_nm if torque_limit_nm is None else torque_limit_nm, names),
+            proximity=guard,
         )
 
     def reset(self) -> None:
@@ -123,6 +137,10 @@ class SafetyPipeline:
         v = self._vectors(named)
         for trip in (self.stale.check(now_s, seq, stamp_s, received_s), self.joint_limit.check(v["q_rad"]),
                      self.joint_velocity.check(v["dq_rad_s"])):
+            if trip is not None:
+                raise trip
+        if self.proximity is not None:
+            trip = self.proximity.check(v["q_rad"], v["dq_rad_s"])
             if trip is not None:
                 raise trip
 

@@ -1,11 +1,14 @@
-"""Admission in a worker process (imports only arm, safety and the energy model: no torch).
+"""Admission in a worker process (imports arm, safety, the energy model and the numpy
+actor: no torch).
 
-Admission (30-restart IK, min-jerk prediction) costs ~10 ms of numpy/Pinocchio per
-request; in the service process it would hold the GIL against the 100 Hz control thread.
+Admission (30-restart IK, collision checks, the rollout of the chosen controller in the
+kinematic model, min-jerk prediction) costs ~20-100 ms of numpy/Pinocchio per request;
+in the service process it would hold the GIL against the 100 Hz control thread.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -13,7 +16,11 @@ import sys
 import numpy as np
 
 from arm import load_arm_model
+from arm.collision import CollisionModel, CollisionModelError, primitive_from_dict
+from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model, predict_min_jerk
+from policy_runtime.loop import LoopConfig
+from policy_runtime.rollout import planned_path
 from safety.admission import AdmissionError, AdmissionLimits, admit
 
 _W: dict = {}
@@ -38,22 +45,63 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s: float,
-                   parent_pid: int | None = None) -> None:
+                   parent_pid: int | None = None, actor=None, hand: dict | None = None) -> None:
     """Worker initialiser: tie the worker's life to the service process (``parent_pid``),
-    then load the arm and power models once."""
+    then load the arm, power and collision models once. ``actor``: the policy as a
+    :class:`policy_runtime.numpy_actor.NumpyActor` (None: no policy rollouts);
+    ``hand``: the configured hand volume (a primitive's JSON) or None."""
     if parent_pid is not None:
         _die_with_parent(parent_pid)
     arm = load_arm_model(model_path)
-    _W.update(arm=arm, power=build_power_model(arm, power_params_path), limits=limits, dt_s=dt_s)
+    hand_prim = primitive_from_dict(hand) if hand is not None else None
+    _W.update(arm=arm, power=build_power_model(arm, power_params_path), limits=limits, dt_s=dt_s, actor=actor,
+              collision=CollisionModel(arm, hand=hand_prim), scene_key="[]")
 
 
-def admission_job(position_m, orientation_wxyz, frame, q_now_rad) -> tuple:
-    """('ok', report, p, R, q_ik) or ('rejected', error dict): plain data, picklable."""
+def _collision_for(obstacles: list[dict]) -> CollisionModel:
+    """The collision model with this scene (the last one is kept: scenes change rarely)."""
+    key = json.dumps(obstacles, sort_keys=True)
+    if key != _W["scene_key"]:
+        _W["collision"] = _W["collision"].with_obstacles([primitive_from_dict(o) for o in obstacles])
+        _W["scene_key"] = key
+    return _W["collision"]
+
+
+def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: str | None = None,
+                  config: LoopConfig | None = None, obstacles: list[dict] | None = None) -> tuple:
+    """('ok', report, p, R, q_ik) or ('rejected', error dict): plain data, picklable.
+
+    ``controller`` (``policy`` or ``minjerk``) and ``config``: the reach's; its rollout in
+    the kinematic model is the path checked for collisions (None: only the target).
+    ``obstacles``: the scene (primitives' JSON)."""
     arm = _W["arm"]
     try:
-        adm = admit(arm, position_m, orientation_wxyz, frame, np.asarray(q_now_rad), _W["limits"])
+        collision = _collision_for(list(obstacles or []))
+    except CollisionModelError as exc:
+        return ("rejected", {"error": "malformed", "message": str(exc), "field": exc.field})
+    q_now = np.asarray(q_now_rad, dtype=float)
+    path = None
+    if controller is not None and config is not None:
+        def path(q_ik, p=np.asarray(position_m, float), quat=orientation_wxyz):
+            from arm.kinematics import quat_wxyz_to_matrix
+
+            R = quat_wxyz_to_matrix(np.asarray(quat, float) / np.linalg.norm(quat))
+            if controller == "policy" and _W["actor"] is None:
+                raise RuntimeError("a policy reach, but the worker has no actor")
+            ctl = PolicyController(_W["actor"]) if controller == "policy" else \
+                MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
+            plan = planned_path(arm, _W["power"], ctl, ReachTarget(p, R, q_ik), config, q_now)
+            _W["last_plan"] = plan
+            return plan.q_rad, plan.dt_s
+    try:
+        adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision, path=path)
     except AdmissionError as exc:
         return ("rejected", exc.to_dict())
     report = adm.to_dict()
+    plan = _W.pop("last_plan", None)
+    if plan is not None:
+        report["planned_path"] = {"controller": controller, "steps": int(len(plan.q_rad)), "duration_s":
+                                  (len(plan.q_rad) - 1) * plan.dt_s, "status": plan.status,
+                                  "min_clearance_m": min(collision.clearance(q).distance_m for q in plan.q_rad[::5])}
     report["predicted_minjerk"] = predict_min_jerk(arm, _W["power"], q_now_rad, adm.ik.q_rad, _W["dt_s"])
     return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad)

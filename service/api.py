@@ -11,7 +11,7 @@ import hmac
 import json
 import math
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Union
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
@@ -22,8 +22,64 @@ from starlette.middleware.base import BaseHTTPMiddleware
 from safety.admission import AdmissionError
 from service.archive import dumps_json
 from service.metrics import render_metrics
+from arm.collision import CollisionModelError
+from service.scene import MAX_OBSTACLES, SceneError, parse_obstacles
 from service.settings import _is_loopback
-from service.trials import Conflict, Forbidden, Gone, ReachRequest, ServiceError, TrialManager
+from service.trials import Conflict, Forbidden, Gone, NotFound, ReachRequest, ServiceError, TrialManager
+
+Coordinate = Annotated[float, Field(ge=-10.0, le=10.0)]
+Point = Annotated[list[Coordinate], Field(min_length=3, max_length=3, description="[m], pelvis frame")]
+Length = Annotated[float, Field(gt=0.0, le=5.0)]
+
+
+class _ObstacleBody(BaseModel):
+    name: str = Field(..., min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$", description="unique in the scene")
+    ttl_s: float | None = Field(None, gt=0, le=86_400, description="the obstacle lapses after this long [s] (default: never)")
+    model_config = {"extra": "forbid"}
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _finite(cls, v):
+        values = v if isinstance(v, list) else [v]
+        if any(isinstance(x, float) and not math.isfinite(x) for x in values):
+            raise ValueError("must be finite numbers")
+        return v
+
+
+class BoxBody(_ObstacleBody):
+    type: Literal["box"]
+    center_m: Point
+    half_extents_m: Annotated[list[Length], Field(min_length=3, max_length=3, description="[m], > 0")]
+    orientation_wxyz: Annotated[list[Annotated[float, Field(ge=-2.0, le=2.0)]],
+                                Field(min_length=4, max_length=4)] | None = Field(
+        None, description="unit quaternion (w, x, y, z) of the box axes in the pelvis frame (default: aligned)")
+
+
+class SphereBody(_ObstacleBody):
+    type: Literal["sphere"]
+    center_m: Point
+    radius_m: Length
+
+
+class CapsuleBody(_ObstacleBody):
+    type: Literal["capsule"]
+    from_m: Point
+    to_m: Point
+    radius_m: Length
+
+
+ObstacleBody = Annotated[Union[BoxBody, SphereBody, CapsuleBody], Field(discriminator="type")]
+
+
+class SceneBody(BaseModel):
+    """The whole scene: named obstacles in the pelvis frame."""
+
+    obstacles: Annotated[list[ObstacleBody], Field(max_length=MAX_OBSTACLES)]
+    model_config = {"extra": "forbid"}
+
+
+def _obstacle_dicts(items) -> list[dict]:
+    return [o.model_dump(exclude_none=True) for o in items]
 
 
 class StrictJSONResponse(JSONResponse):
@@ -53,6 +109,8 @@ class ReachBody(BaseModel):
     settle_orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="settle orientation tolerance [rad] (default 0.0262 = 1.5 deg)")
     settle_timeout_s: float | None = Field(None, gt=0, le=30, description="longest settle after the first entry [s] (default 3)")
     preempt: bool = Field(False, description="replace the running reach now: it stops where it is (no fault) and this one starts from there")
+    obstacles: Annotated[list[ObstacleBody], Field(max_length=MAX_OBSTACLES)] | None = Field(
+        None, description="obstacles (as PUT /scene's) that admission checks with the scene; put into the scene by name once admitted")
     dry_run: bool = Field(False, description="admission only: no trial, no motion")
 
     model_config = {"extra": "forbid"}
@@ -159,7 +217,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         req = ReachRequest(body.position, body.orientation, body.frame, body.controller, body.position_tolerance_m,
                            body.orientation_tolerance_rad, body.timeout_s, body.dry_run, body.settle,
                            body.settle_position_tolerance_m, body.settle_orientation_tolerance_rad,
-                           body.settle_timeout_s, body.preempt)
+                           body.settle_timeout_s, body.preempt, tuple(_obstacle_dicts(body.obstacles or [])))
         out, created = m.submit(req, idempotency_key)
         if body.dry_run:
             return StrictJSONResponse(out, status_code=200)
@@ -263,7 +321,34 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     def metrics(m: Manager):
         return PlainTextResponse(render_metrics(m), media_type="text/plain; version=0.0.4")
 
+    # ---------------------------------------------------------------- scene
+    scene = APIRouter(prefix="/scene", tags=["scene"])
+
+    def _scene_call(fn):
+        try:
+            return fn()
+        except (CollisionModelError, SceneError) as exc:
+            error = getattr(exc, "error", "malformed")
+            raise ServiceError(error, str(exc), **getattr(exc, "values", {})) from exc
+
+    @scene.get("", dependencies=Reader)
+    def get_scene(m: Manager):
+        return m.scene.to_dict()
+
+    @scene.put("", dependencies=Auth)
+    def put_scene(body: SceneBody, m: Manager):
+        obstacles = _scene_call(lambda: parse_obstacles(_obstacle_dicts(body.obstacles)))
+        _scene_call(lambda: m.scene.replace(obstacles))
+        return m.scene.to_dict()
+
+    @scene.delete("/{name}", dependencies=Auth)
+    def delete_obstacle(name: Annotated[str, Field(max_length=64)], m: Manager):
+        if not m.scene.delete(name):
+            raise NotFound("no_such_obstacle", f"the scene has no obstacle {name!r}", name=name)
+        return m.scene.to_dict()
+
     app.include_router(reach)
+    app.include_router(scene)
     app.include_router(trials)
     app.include_router(control)
     return app

@@ -79,6 +79,11 @@ class ServiceSettings(BaseSettings):
     ik_orientation_limit_rad: float = Field(0.10, gt=0, description="largest admitted full-pose IK orientation residual [rad]")
     ik_restarts: int = Field(30, ge=0, le=200, description="IK random restarts (paper: 30)")
     quaternion_norm_tolerance: float = Field(0.01, gt=0, le=0.2, description="accepted | ||q|| - 1 | before normalising [-]")
+    # --- collisions (arm.collision, safety.proximity)
+    collision_margin_m: float = Field(0.015, ge=0, le=0.2, description="admission: clearance of the IK solution and of every step of the planned path from the body and the scene [m] (guard margin + 10 mm of tracking error)")
+    guard_margin_m: float = Field(0.005, ge=0, le=0.2, description="runtime proximity guard: safe stop when the arm closes in below this distance [m]")
+    guard_lookahead_s: float = Field(0.1, ge=0, le=1.0, description="runtime proximity guard: prediction horizon at the measured joint speeds [s] (the safe stop's braking time)")
+    hand_volume: dict | None = Field(None, description="hand/gripper volume on left_wrist_yaw_link, in its frame, as a scene primitive's JSON (e.g. {\"name\": \"gripper\", \"type\": \"capsule\", \"from_m\": [0.07, 0, 0], \"to_m\": [0.2, 0, 0], \"radius_m\": 0.05}); default: the G1 rubber hand's capsule")
     # --- trials and storage
     runs_dir: Path = Field(Path("runs"), description="trial records (SQLite) and MCAP archives, under the working directory")
     queue_size: int = Field(4, ge=0, le=64, description="admitted trials that may wait behind the running one")
@@ -100,6 +105,15 @@ class ServiceSettings(BaseSettings):
             if not Path(v).is_file():
                 raise ValueError(f"plant file not found: {v}")
             load_plant(v)  # a bad plant file refuses start-up with its key and reason (PlantSpecError)
+        return v
+
+    @field_validator("hand_volume")
+    @classmethod
+    def _hand(cls, v: dict | None) -> dict | None:
+        if v is not None:
+            from arm.collision import primitive_from_dict
+
+            primitive_from_dict(v)  # a bad volume refuses start-up with its field and reason
         return v
 
     @field_validator("runs_dir")

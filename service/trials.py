@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from arm import load_arm_model
+from arm.collision import CollisionModel, CollisionModelError, primitive_from_dict
 from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
 from policy_runtime.backend import Backend, BackendError
@@ -48,6 +49,7 @@ from service.errors import (  # noqa: F401 - re-exported for the API
     Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
 from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialEvents
 from service.retention import RetentionPolicy, prune_archives
+from service.scene import Scene, SceneError, SceneObstacle, parse_obstacles
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
 
@@ -99,6 +101,7 @@ class ReachRequest:
     settle_orientation_tolerance_rad: float | None = None
     settle_timeout_s: float | None = None
     preempt: bool = False
+    obstacles: tuple = ()  # scene primitives' JSON (with optional ttl_s), put into the scene when admitted
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)
@@ -151,7 +154,12 @@ class TrialManager:
         self.arm = load_arm_model(settings.model_path)
         self.power = build_power_model(self.arm, settings.power_params_path)
         self.latch = FaultLatch()
-        self.safety = SafetyPipeline.for_arm(self.arm)
+        self.hand = primitive_from_dict(settings.hand_volume) if settings.hand_volume is not None else None
+        self.collision = CollisionModel(self.arm, hand=self.hand)
+        self.safety = SafetyPipeline.for_arm(self.arm, collision=self.collision.copy(),
+                                             collision_margin_m=settings.guard_margin_m,
+                                             collision_lookahead_s=settings.guard_lookahead_s)
+        self.scene = Scene(on_change=self._scene_changed)
         self.backend = backend if backend is not None else build_backend(settings)
         if settings.sim_power_sensor and hasattr(self.backend, "power_sensor"):
             from sim_backend.mujoco_backend import SimulatedPowerSensor
@@ -167,7 +175,8 @@ class TrialManager:
         self.limits = AdmissionLimits(
             WorkspaceBox(tuple(settings.envelope_lower_m), tuple(settings.envelope_upper_m), settings.envelope_min_x_m),
             settings.ik_position_limit_m, settings.ik_orientation_limit_rad, settings.quaternion_norm_tolerance,
-            IKOptions(restarts=settings.ik_restarts))
+            IKOptions(restarts=settings.ik_restarts), settings.collision_margin_m, settings.guard_margin_m,
+            settings.guard_lookahead_s)
         self.actor = None
         self.actor_error: str | None = None
         try:
@@ -176,6 +185,11 @@ class TrialManager:
             self.actor = load_actor(settings.policy_path, self.arm)
         except (FileNotFoundError, ValueError) as exc:
             self.actor_error = str(exc)
+        self.numpy_actor = None  # the admission worker's copy (no torch there)
+        if self.actor is not None:
+            from policy_runtime.numpy_actor import NumpyActor
+
+            self.numpy_actor = NumpyActor.from_frozen(self.actor)
         settings.runs_dir.mkdir(parents=True, exist_ok=True)
         (settings.runs_dir / "archives").mkdir(exist_ok=True)
         self.store = TrialStore(settings.runs_dir / "trials.sqlite")
@@ -234,7 +248,7 @@ class TrialManager:
         return ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
             initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s,
-                      os.getpid()))
+                      os.getpid(), self.numpy_actor, self.settings.hand_volume))
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -304,6 +318,7 @@ class TrialManager:
                                                                 "state": self.controller.state.value})
         self.records.close(timeout_s=ARCHIVE_CLOSE_TIMEOUT_S + 5.0)  # the last trial's records
         self.telemetry.close()
+        self.scene.close()
         self._admission.shutdown(wait=True, cancel_futures=True)
         self.store.close()
         if self._worker is None or not self._worker.is_alive():  # never close under a commanding thread
@@ -331,11 +346,17 @@ class TrialManager:
             if free_mb < self.settings.disk_min_free_mb:
                 raise InsufficientStorage("disk_full", "too little free disk for the trial's records",
                                           free_mb=free_mb, limit_mb=self.settings.disk_min_free_mb)
+        try:
+            extra = parse_obstacles(req.obstacles)
+            obstacles = [p.to_dict() for p in self.scene.primitives(extra)]
+        except (CollisionModelError, SceneError) as exc:
+            raise ServiceError("malformed", f"obstacles: {exc}") from exc
         latest = self.controller.latest
         q_now = latest.q_rad if latest is not None else self.arm.q_centre_rad
         try:
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
-                                         np.asarray(q_now)).result(timeout=ADMISSION_TIMEOUT_S)
+                                         np.asarray(q_now), controller, self._reach_config(req),
+                                         obstacles).result(timeout=ADMISSION_TIMEOUT_S)
         except BrokenProcessPool as exc:
             self._admission = self._new_admission_pool()
             raise Unavailable("admission_unavailable", "the admission worker died; it was restarted, retry") from exc
@@ -360,6 +381,10 @@ class TrialManager:
             _, report, p_t, R_t, q_ik = out
             if req.dry_run:
                 return {"dry_run": True, "admission": report}, True
+            try:
+                self.scene.upsert(extra)  # the reach's obstacles join the scene (and the guard) once admitted
+            except SceneError as exc:
+                raise ServiceError(exc.error, exc.message, **exc.values) from exc
             with self._jobs_lock:
                 running = self.running
                 waiting = sum(1 for j in self._jobs.values() if j is not running and not j.cancel.is_set())
@@ -593,18 +618,9 @@ class TrialManager:
                 break
             with self._jobs_lock:  # cancelled while queued: already recorded as aborted
                 self._jobs.pop(job.trial_id, None)
-        req, s = job.request, self.settings
+        s = self.settings
         dt = self.base_config.dt_s
-        config = dataclasses.replace(
-            self.base_config,
-            max_ticks=int(round((req.timeout_s or s.default_timeout_s) / dt)),
-            success_position_m=req.position_tolerance_m or s.default_position_tolerance_m,
-            success_orientation_rad=req.orientation_tolerance_rad or s.default_orientation_tolerance_rad,
-            settle=SettleConfig(
-                enabled=s.settle if req.settle is None else req.settle,
-                position_m=req.settle_position_tolerance_m or s.settle_position_tolerance_m,
-                orientation_rad=req.settle_orientation_tolerance_rad or s.settle_orientation_tolerance_rad,
-                timeout_ticks=int(round((req.settle_timeout_s or s.settle_timeout_s) / dt))))
+        config = self._reach_config(job.request)
         controller = PolicyController(self.actor) if job.controller == "policy" else \
             MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
         job.archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
@@ -616,6 +632,27 @@ class TrialManager:
         except Exception as exc:  # telemetry never decides a trial's outcome
             job.telemetry_errors.append(f"begin_trial: {exc!r}")
         return Reach(job.trial_id, controller, job.target, config, job.cancel, payload=job)
+
+    def _reach_config(self, req: ReachRequest) -> LoopConfig:
+        """The loop configuration of a reach: the service's, with the request's tolerances,
+        timeouts and settling."""
+        s, dt = self.settings, self.base_config.dt_s
+        return dataclasses.replace(
+            self.base_config,
+            max_ticks=int(round((req.timeout_s or s.default_timeout_s) / dt)),
+            success_position_m=req.position_tolerance_m or s.default_position_tolerance_m,
+            success_orientation_rad=req.orientation_tolerance_rad or s.default_orientation_tolerance_rad,
+            settle=SettleConfig(
+                enabled=s.settle if req.settle is None else req.settle,
+                position_m=req.settle_position_tolerance_m or s.settle_position_tolerance_m,
+                orientation_rad=req.settle_orientation_tolerance_rad or s.settle_orientation_tolerance_rad,
+                timeout_ticks=int(round((req.settle_timeout_s or s.settle_timeout_s) / dt))))
+
+    def _scene_changed(self, primitives: tuple) -> None:
+        """A new scene: a new collision model for the runtime guard, built here (the
+        caller's thread) and handed over in one assignment (the control thread reads it
+        once per tick)."""
+        self.safety.proximity.set_model(self.collision.with_obstacles(primitives))
 
     def _on_reach_start(self, reach: Reach) -> None:
         job, tid = reach.payload, reach.trial_id

@@ -146,12 +146,66 @@ PAYLOAD_BODY = "plant_payload"
 EE_BODY = "left_wrist_yaw_link"
 
 
-def _plant_model(path: Path, plant: PlantSpec) -> mujoco.MjModel:
+#: Contact bits: left-arm collision geoms collide with the body's (and not with each other
+#: except the explicit pairs of ``arm.collision.LEFT_SELF_PAIRS``).
+ARM_CONTYPE, ARM_CONAFFINITY = 1, 2
+BODY_CONTYPE, BODY_CONAFFINITY = 2, 1
+#: Prefix of the collision geoms the backend adds (visual geoms keep their names).
+COLLISION_PREFIX = "collision/"
+
+
+def _add_geom(body, name: str, prim, contype: int, conaffinity: int, placement=None) -> None:
+    """A primitive of ``arm.collision`` as a MuJoCo geom on ``body`` (its frame; or at
+    ``placement``, a pin.SE3 in that frame, for one posed elsewhere)."""
+    shape, local = prim.shape()
+    M = local if placement is None else placement
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(M.rotation).ravel())
+    kind = type(shape).__name__
+    if kind == "Sphere":
+        gtype, size = mujoco.mjtGeom.mjGEOM_SPHERE, [shape.radius, 0, 0]
+    elif kind == "Capsule":
+        gtype, size = mujoco.mjtGeom.mjGEOM_CAPSULE, [shape.radius, shape.halfLength, 0]
+    else:
+        gtype, size = mujoco.mjtGeom.mjGEOM_BOX, list(shape.halfSide)
+    body.add_geom(name=COLLISION_PREFIX + name, type=gtype, size=size, pos=list(M.translation), quat=list(quat),
+                  contype=contype, conaffinity=conaffinity, density=0.0, group=3, rgba=[0.2, 0.6, 0.2, 0.3])
+
+
+def _add_body_collision(spec, path: Path) -> None:
+    """The G1's collision primitives (``arm.collision``): the body and the right arm (at
+    its default pose) static on the pelvis, the left arm's on its links, the left arm's
+    own pairs explicit. A contact in the plant is then physical and counted."""
+    from arm import load_arm_model
+    from arm.collision import LEFT_SELF_PAIRS, CollisionModel
+
+    cm = CollisionModel(load_arm_model(path))
+    pelvis = spec.body("pelvis")
+    if pelvis is None:
+        raise MujocoModelError(path, "no body 'pelvis' to carry the body collision geoms")
+    for prim in cm.body.body:
+        _add_geom(pelvis, prim.name, prim, BODY_CONTYPE, BODY_CONAFFINITY)
+    placed = dict(cm.placements(np.zeros(N_JOINTS)))
+    for _, prim in cm.body.right_arm:
+        _add_geom(pelvis, prim.name, prim, BODY_CONTYPE, BODY_CONAFFINITY, placement=placed[prim.name])
+    for link, prim in cm.body.left_arm:
+        body = spec.body(link)
+        if body is None:
+            raise MujocoModelError(path, f"no body {link!r} for {prim.name}")
+        _add_geom(body, prim.name, prim, ARM_CONTYPE, ARM_CONAFFINITY)
+    for a, b in LEFT_SELF_PAIRS:
+        spec.add_pair(geomname1=COLLISION_PREFIX + a, geomname2=COLLISION_PREFIX + b)
+
+
+def _plant_model(path: Path, plant: PlantSpec, body_collision: bool = False) -> mujoco.MjModel:
     """The MJCF at ``path`` compiled with ``plant``'s changes (MjSpec edits):
     every body's mass and inertia x ``link_mass_scale``, joint damping, friction loss and
     armature x their scales, and a payload body (solid sphere inertia) welded to the
-    end-effector body at ``payload_com_m`` in the EE frame."""
+    end-effector body at ``payload_com_m`` in the EE frame; with ``body_collision`` the
+    G1's collision geoms (:func:`_add_body_collision`)."""
     spec = mujoco.MjSpec.from_file(str(path))
+    if body_collision:
+        _add_body_collision(spec, path)
     if plant.link_mass_scale != 1.0:
         for body in spec.bodies:
             if body.name != "world":
@@ -195,11 +249,13 @@ class MujocoBackend:
     name = "mujoco"
 
     def __init__(self, model_path: str | Path | None = None, dt_s: float = CONTROL_PERIOD_S,
-                 q0_rad: np.ndarray | None = None, plant: PlantSpec | None = None) -> None:
+                 q0_rad: np.ndarray | None = None, plant: PlantSpec | None = None,
+                 body_collision: bool = True) -> None:
         path = Path(model_path) if model_path is not None else embedded_model_path()
         if not path.is_file():
             raise MujocoModelError(path, "model file not found")
         self.model_path = path.resolve()
+        self.body_collision = bool(body_collision)
         self.plant_spec = plant if plant is not None else PlantSpec()
         self.episode = 0  # index of the realised plant's episode (randomised plants)
         self._seeked = False  # seek_episode() chose the next reset's plant
@@ -223,14 +279,15 @@ class MujocoBackend:
         nominal file unchanged when none differs) and map joints and actuators."""
         path = self.model_path
         try:
-            if plant.changes_model:
-                self.model = _plant_model(path, plant)
+            if plant.changes_model or self.body_collision:
+                self.model = _plant_model(path, plant, self.body_collision)
             else:
                 self.model = mujoco.MjModel.from_xml_path(str(path))
         except ValueError as exc:  # MuJoCo reports XML/compile errors as ValueError
             raise MujocoModelError(path, f"cannot compile: {exc}") from exc
         self.data = mujoco.MjData(self.model)
         self._map_joints_and_actuators(path)
+        self._map_contacts()
         self.tau_min_nm, self.tau_max_nm, self._gear = joint_torque_limits_nm(
             self.model, self._act_ids, self._jnt_ids, path)
         self._delay = CommandDelay(plant.command_delay_ticks)
@@ -267,6 +324,34 @@ class MujocoBackend:
         self.q_min_rad = np.where(limited, rng[:, 0], -np.inf)
         self.q_max_rad = np.where(limited, rng[:, 1], np.inf)
 
+    def _map_contacts(self) -> None:
+        """Names of the collision geoms; which are the left arm's (the contact counters)."""
+        m = self.model
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
+        self._geom_names = [n[len(COLLISION_PREFIX):] if n.startswith(COLLISION_PREFIX) else n for n in names]
+        self._arm_geom = np.array([n.startswith(COLLISION_PREFIX) and m.geom_contype[g] == ARM_CONTYPE
+                                   for g, n in enumerate(names)], dtype=bool)
+
+    def _count_contacts(self) -> None:
+        """After a substep with contacts: count the left arm's, by pair."""
+        d, arm = self.data, self._arm_geom
+        touching = False
+        for c in d.contact[:d.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if not (arm[g1] or arm[g2]):
+                continue
+            touching = True
+            pair = (self._geom_names[g1], self._geom_names[g2]) if arm[g1] else (self._geom_names[g2], self._geom_names[g1])
+            self.contact_pairs[pair] = self.contact_pairs.get(pair, 0) + 1
+        self.contact_substeps += touching
+
+    @property
+    def contacts(self) -> dict:
+        """Contacts of the left arm since the last :meth:`reset`: substeps with any
+        contact [-] and substeps per (left-arm geom, other geom) pair [-]."""
+        return {"substeps": self.contact_substeps,
+                "pairs": {f"{a}|{b}": n for (a, b), n in sorted(self.contact_pairs.items())}}
+
     # ------------------------------------------------------------------ Protocol
     def read_state(self) -> JointState:
         """The latest sample (never blocks)."""
@@ -299,6 +384,8 @@ class MujocoBackend:
             clipped = (tau_pd < lo - SATURATION_TOL_NM) | (tau_pd > hi + SATURATION_TOL_NM)
             d.ctrl[act] = torque_scale * np.clip(tau_pd, lo, hi) / gear
             mujoco.mj_step(m, d)
+            if d.ncon:
+                self._count_contacts()
             # qfrc_actuator is computed in this step's forward pass from the ctrl above
             tau_applied = d.qfrc_actuator[dofadr]
             tau_sum += tau_applied
@@ -334,6 +421,8 @@ class MujocoBackend:
         self.last_saturation_fraction = 0.0
         self.last_tau_applied_nm = np.zeros(N_JOINTS)
         self._sat_substeps = self._substeps = 0
+        self.contact_substeps = 0
+        self.contact_pairs: dict[tuple[str, str], int] = {}
         self._publish(np.zeros(N_JOINTS))
 
     def close(self) -> None:

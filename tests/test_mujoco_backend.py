@@ -33,10 +33,21 @@ def mj():
     backend.close()
 
 
-def _random_q(arm, rng, shrink=0.15):
+_CLEAR = {}
+
+
+def _random_q(arm, rng, shrink=0.15, clearance_m=0.03):
+    """A random configuration at least ``clearance_m`` from the G1's body (the plant has
+    its collision geoms: a configuration inside the torso is not where a PD test holds)."""
+    from arm.collision import CollisionModel
+
+    cm = _CLEAR.setdefault("model", CollisionModel(arm))
     lo = arm.q_min_rad + shrink * arm.q_range_rad
     hi = arm.q_max_rad - shrink * arm.q_range_rad
-    return rng.uniform(lo, hi)
+    while True:
+        q = rng.uniform(lo, hi)
+        if cm.clearance(q).distance_m >= clearance_m:
+            return q
 
 
 def _pd(q_t, kp, kd, tau_ff, dq_cmd=None):

@@ -1,0 +1,111 @@
+"""The runtime proximity guard: the measured arm must not close in on the body or the scene.
+
+Every tick, on every backend, in every state of the controller manager: the signed
+distance (``arm.collision``) of every pair at the measured configuration, d, and at the
+configuration one tick ahead at the measured joint speeds (q + dq dt), d1. Per pair, the
+difference is the closing speed v = (d - d1) / dt [m/s] and the distance predicted
+``lookahead_s`` ahead is d - v lookahead (a distance extrapolated, not a configuration, so
+a small obstacle cannot be jumped over; per pair, so an obstacle approached fast is seen
+while another pair is still the closest). It trips (``collision_imminent``) when a pair is
+closing in (v > 0) and the smaller of its d and predicted distance is below ``margin_m``. An arm held still next
+to an obstacle that appeared beside it, or one moving away from it, is not stopped, so an
+operator can reset and retreat.
+
+Defaults:
+- ``margin_m`` = 5 mm: admission plans every step of a path at least
+  :data:`safety.admission.COLLISION_MARGIN_M` (15 mm) clear, so the guard only acts on
+  what the plan did not foresee (an obstacle that appeared, a plant that strays from the
+  plan by more than 10 mm);
+- ``lookahead_s`` = 0.1 s: twice the safe stop's braking, measured on the MuJoCo plant
+  (``tests/test_collision.py``: a hand at 0.51 m/s stops within 23 mm, i.e. v x 0.045 s).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from arm.collision import Clearance, CollisionModel
+from safety.events import SafetyTrip
+
+#: Trip below this signed distance while closing in [m] (see the module docstring).
+GUARD_MARGIN_M = 0.005
+#: Prediction horizon at the measured joint speeds [s] (the safe stop's braking time).
+GUARD_LOOKAHEAD_S = 0.1
+
+
+class CollisionImminentTrip(SafetyTrip):
+    """The arm is closing in on the body or the scene.
+
+    Attributes: pair (left-arm primitive, other), distance_m (measured configuration) [m],
+    closing_speed_m_s [m/s], predicted_distance_m (``lookahead_s`` ahead) [m], margin_m [m],
+    kind (``self`` or ``obstacle``).
+    """
+
+    reason = "collision_imminent"
+
+    def __init__(self, now: Clearance, next_tick: Clearance, predicted_m: float, closing_m_s: float,
+                 margin_m: float, lookahead_s: float) -> None:
+        closest = next_tick if next_tick.distance_m < now.distance_m else now
+        self.pair, self.kind = closest.pair, closest.kind
+        self.distance_m, self.predicted_distance_m = float(now.distance_m), float(predicted_m)
+        self.closing_speed_m_s = float(closing_m_s)
+        self.margin_m, self.lookahead_s = float(margin_m), float(lookahead_s)
+        super().__init__(f"{self.reason}: {self.pair[0]} - {self.pair[1]} at {self.distance_m * 1e3:.1f} mm, "
+                         f"closing at {self.closing_speed_m_s:.2f} m/s: {self.predicted_distance_m * 1e3:.1f} mm in "
+                         f"{self.lookahead_s:.2f} s "
+                         f"(margin {self.margin_m * 1e3:.1f} mm)")
+
+    def details(self) -> dict:
+        return {"pair": list(self.pair), "kind": self.kind, "distance_m": self.distance_m,
+                "predicted_distance_m": self.predicted_distance_m, "closing_speed_m_s": self.closing_speed_m_s,
+                "margin_m": self.margin_m,
+                "lookahead_s": self.lookahead_s}
+
+
+class ProximityGuard:
+    """Args:
+        model: the collision model (its own copy: the guard runs on the control thread).
+        margin_m: trip distance [m] (:data:`GUARD_MARGIN_M`).
+        lookahead_s: prediction horizon [s] (:data:`GUARD_LOOKAHEAD_S`).
+        dt_s: the tick period, the one-tick prediction's step [s] (paper: 0.01 s).
+
+    A new scene is a new model handed over with :meth:`set_model` (any thread: one
+    reference assignment, read once per check).
+    """
+
+    def __init__(self, model: CollisionModel, margin_m: float = GUARD_MARGIN_M,
+                 lookahead_s: float = GUARD_LOOKAHEAD_S, dt_s: float = 0.01) -> None:
+        if not (math.isfinite(margin_m) and margin_m >= 0.0):
+            raise ValueError(f"margin_m must be finite and >= 0 m, got {margin_m!r}")
+        if not (math.isfinite(lookahead_s) and lookahead_s >= 0.0):
+            raise ValueError(f"lookahead_s must be finite and >= 0 s, got {lookahead_s!r}")
+        self.model = model
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"dt_s must be finite and > 0 s, got {dt_s!r}")
+        self.margin_m, self.lookahead_s, self.dt_s = float(margin_m), float(lookahead_s), float(dt_s)
+        self.last: Clearance | None = None  # the measured configuration's, of the latest check
+        self._q_pred = np.zeros(7)
+
+    def set_model(self, model: CollisionModel) -> None:
+        self.model = model
+
+    def check(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> CollisionImminentTrip | None:
+        """Measured q [rad] and dq [rad/s], (7,) -> a trip, or None."""
+        model = self.model
+        d_now = model.distances(q_rad)
+        if not len(d_now):
+            return None
+        k_min = int(np.argmin(d_now))
+        self.last = model.clearance_of(k_min, float(d_now[k_min]))
+        np.multiply(dq_rad_s, self.dt_s, out=self._q_pred)
+        self._q_pred += q_rad
+        closing = (d_now - model.distances(self._q_pred)) / self.dt_s  # per pair [m/s]
+        predicted = d_now - np.maximum(closing, 0.0) * self.lookahead_s
+        bad = (closing > 0.0) & (np.minimum(d_now, predicted) < self.margin_m)
+        if not bad.any():
+            return None
+        k = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])
+        now = model.clearance_of(k, float(d_now[k]))
+        return CollisionImminentTrip(now, now, float(predicted[k]), float(closing[k]), self.margin_m, self.lookahead_s)
