@@ -351,12 +351,16 @@ class TrialManager:
             obstacles = [p.to_dict() for p in self.scene.primitives(extra)]
         except (CollisionModelError, SceneError) as exc:
             raise ServiceError("malformed", f"obstacles: {exc}") from exc
+        try:
+            config = self._reach_config(req)
+        except ValueError as exc:  # e.g. a timeout shorter than one tick
+            raise ServiceError("malformed", "the reach's timeouts or tolerances give no valid loop configuration "
+                               f"(each timeout at least one tick, {self.base_config.dt_s} s): {exc}") from exc
         latest = self.controller.latest
         q_now = latest.q_rad if latest is not None else self.arm.q_centre_rad
         try:
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
-                                         np.asarray(q_now), controller, self._reach_config(req),
-                                         obstacles).result(timeout=ADMISSION_TIMEOUT_S)
+                                         np.asarray(q_now), controller, config, obstacles).result(timeout=ADMISSION_TIMEOUT_S)
         except BrokenProcessPool as exc:
             self._admission = self._new_admission_pool()
             raise Unavailable("admission_unavailable", "the admission worker died; it was restarted, retry") from exc

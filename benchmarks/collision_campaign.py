@@ -1,0 +1,218 @@
+"""Collision campaign (issue 12): random envelope targets through the service's admission,
+every admitted one executed in the MuJoCo plant with the G1's body geoms.
+
+For each target (``training.robustness.reachable_targets``: envelope points the arm can
+reach, with their orientation) the service's own admission job runs
+(``service.admission_worker``: target point, IK clear of the body, the chosen controller's
+rollout in the kinematic model checked at every step), from where the arm is. An admitted
+target is then reached in the MuJoCo plant (``sim_backend.mujoco_backend``, body collision
+geoms on, optionally a foreign ``--plant``) by the same loop, controller, safety pipeline
+(proximity guard included) and loop configuration as ``g1reach serve``'s defaults; the next
+target starts where this one ended. Recorded per target: the admission decision and its
+reason (pair, distance, where), the trial's outcome, the plant's contact substeps between
+the left arm and anything, and the smallest clearance of the measured arm (collision model).
+
+Acceptance (issue 12): zero contacts over every admitted target; every refusal for a
+collision carries a pair and a distance.
+
+Resumable: ``OUT/targets.jsonl`` is appended one line per target; a rerun with the same
+``--out`` continues after the last line. Progress every 25 targets.
+
+    .venv/bin/python benchmarks/collision_campaign.py --n 1000 --out results/collision/nominal
+    .venv/bin/python benchmarks/collision_campaign.py --analyse results/collision/nominal
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _loop_config(settings):
+    """The loop configuration of a default reach of ``g1reach serve`` (TrialManager's)."""
+    from policy_runtime.loop import LoopConfig
+    from policy_runtime.settle import IntegralConfig, SettleConfig
+
+    dt = 0.01
+    return LoopConfig(kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
+                      gravity_feedforward=settings.gravity_feedforward,
+                      integral=IntegralConfig(gain_nm_per_rad_s=settings.integral_gain_nm_per_rad_s),
+                      max_ticks=int(round(settings.default_timeout_s / dt)),
+                      success_position_m=settings.default_position_tolerance_m,
+                      success_orientation_rad=settings.default_orientation_tolerance_rad,
+                      settle=SettleConfig(enabled=settings.settle, position_m=settings.settle_position_tolerance_m,
+                                          orientation_rad=settings.settle_orientation_tolerance_rad,
+                                          timeout_ticks=int(round(settings.settle_timeout_s / dt))))
+
+
+def run(args: argparse.Namespace) -> Path:
+    from arm import load_arm_model
+    from arm.collision import CollisionModel
+    from arm.kinematics import matrix_to_quat_wxyz
+    from policy_runtime.actor import load_actor
+    from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
+    from policy_runtime.energy import build_power_model
+    from policy_runtime.loop import ControlLoop, SimulatedClock
+    from policy_runtime.numpy_actor import NumpyActor
+    from safety.admission import AdmissionLimits
+    from safety.pipeline import FaultLatch, SafetyPipeline
+    from service import admission_worker as aw
+    from service.settings import ServiceSettings
+    from sim_backend.mujoco_backend import MujocoBackend
+    from sim_backend.plant import load_plant
+    from training.robustness import reachable_targets
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "targets.jsonl"
+    done = log.read_text().count("\n") if log.exists() else 0
+    (out / "config.json").write_text(json.dumps({"n": args.n, "seed": args.seed, "controller": args.controller,
+                                                 "plant": args.plant}, indent=1))
+    settings = ServiceSettings()
+    arm = load_arm_model()
+    power = build_power_model(arm)
+    actor = load_actor(None, arm)
+    limits = AdmissionLimits(collision_margin_m=settings.collision_margin_m, guard_margin_m=settings.guard_margin_m,
+                             guard_lookahead_s=settings.guard_lookahead_s)
+    aw.admission_init(None, None, limits, 0.01, None, NumpyActor.from_frozen(actor), settings.hand_volume)
+    config = _loop_config(settings)
+    cm = CollisionModel(arm)
+    plant = load_plant(args.plant) if args.plant else None
+    be = MujocoBackend(plant=plant)
+    q_now = np.zeros(7)
+    if done:  # resume where the last executed target left the arm
+        for line in log.read_text().splitlines():
+            rec = json.loads(line)
+            if rec.get("q_end_rad") is not None:
+                q_now = np.array(rec["q_end_rad"])
+    be.reset(q_now)
+    targets = reachable_targets(args.n, args.seed)
+    t0 = time.monotonic()
+    with log.open("a") as f:
+        for i in range(done, args.n):
+            p, R = targets.p_target_m[i], targets.R_target[i]
+            quat = matrix_to_quat_wxyz(R)
+            q_now = be.read_state().q_rad.copy()
+            t_adm = time.perf_counter()
+            res = aw.admission_job(p.tolist(), quat.tolist(), "pelvis", q_now, args.controller, config, [])
+            rec = {"i": i, "position_m": p.tolist(), "admission_s": time.perf_counter() - t_adm,
+                   "q_start_rad": q_now.tolist(), "q_end_rad": None}
+            if res[0] == "rejected":
+                err = res[1]
+                rec.update(admitted=False, error=err["error"], pair=err.get("pair"), distance_m=err.get("distance_m"),
+                           where=err.get("where"), rule=err.get("rule"))
+            else:
+                _, report, p_t, R_t, q_ik = res
+                latch = FaultLatch()
+                safety = SafetyPipeline.for_arm(arm, collision=cm.copy(), collision_margin_m=settings.guard_margin_m,
+                                                collision_lookahead_s=settings.guard_lookahead_s)
+                clear = []
+                loop = ControlLoop(be, arm, safety, latch, power, config, SimulatedClock(),
+                                   sink=lambda r: clear.append(cm.clearance(r.q_rad).distance_m))
+                before_sub, before_pairs = be.contact_substeps, dict(be.contact_pairs)
+                ctl = PolicyController(actor) if args.controller == "policy" else \
+                    MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
+                outcome = loop.run_trial(ctl, ReachTarget(p_t, R_t, q_ik))
+                for _ in range(20):  # hold 0.2 s where it ended (the service's holding state)
+                    s = be.read_state()
+                    be.write_command(loop.hold_command(s) if not latch.active else loop.fault_hold_command(s.q_rad))
+                    clear.append(cm.clearance(be.read_state().q_rad).distance_m)
+                pairs = {f"{a}|{b}": n - before_pairs.get((a, b), 0) for (a, b), n in be.contact_pairs.items()
+                         if n - before_pairs.get((a, b), 0) > 0}
+                rec.update(admitted=True, planned_min_clearance_m=report.get("planned_path", {}).get("min_clearance_m"),
+                           status=outcome.status, reason=outcome.reason,
+                           contact_substeps=be.contact_substeps - before_sub, contact_pairs=pairs,
+                           min_clearance_m=float(min(clear)) if clear else None,
+                           q_end_rad=be.read_state().q_rad.tolist(),
+                           guard_trip=outcome.safety_events[0] if outcome.safety_events else None)
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            if (i + 1) % 25 == 0:
+                el = time.monotonic() - t0
+                print(f"collision campaign: {i + 1}/{args.n} targets, {el:.0f} s "
+                      f"({el / (i + 1 - done):.2f} s each)", flush=True)
+    return out
+
+
+def analyse(out: Path) -> dict:
+    recs = [json.loads(line) for line in (out / "targets.jsonl").read_text().splitlines()]
+    adm = [r for r in recs if r["admitted"]]
+    ref = [r for r in recs if not r["admitted"]]
+    coll = [r for r in ref if r["error"] in ("self_collision", "obstacle_collision")]
+    contacts = sum(r["contact_substeps"] for r in adm)
+    summary = {
+        "targets": len(recs), "admitted": len(adm), "refused": len(ref),
+        "refusals_by_error": dict(Counter(r["error"] for r in ref)),
+        "collision_refusals_by_where": dict(Counter(f"{r['where']}/{r.get('rule') or '-'}" for r in coll)),
+        "collision_refusals_by_pair": dict(Counter("|".join(r["pair"]) for r in coll).most_common(8)),
+        "admitted_outcomes": dict(Counter(f"{r['status']}:{r['reason']}" for r in adm)),
+        "contact_substeps_admitted": contacts,
+        "contact_pairs": dict(Counter(k for r in adm for k in r["contact_pairs"])),
+        "min_clearance_admitted_m": min((r["min_clearance_m"] for r in adm if r["min_clearance_m"] is not None),
+                                        default=None),
+        "admission_s_median": float(np.median([r["admission_s"] for r in recs])),
+        "admission_s_p90": float(np.percentile([r["admission_s"] for r in recs], 90)),
+        "acceptance": {
+            "zero_contacts_over_admitted": contacts == 0,
+            "every_collision_refusal_has_pair_and_distance": all(
+                r["pair"] and r["distance_m"] is not None for r in coll),
+        },
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    _plot(out, recs)
+    return summary
+
+
+def _plot(out: Path, recs: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = {
+        "admitted, executed": ([r for r in recs if r["admitted"] and not r["contact_substeps"]], "tab:green", "o"),
+        "admitted, contact": ([r for r in recs if r["admitted"] and r["contact_substeps"]], "red", "X"),
+        "refused: self_collision": ([r for r in recs if not r["admitted"] and r["error"] == "self_collision"],
+                                    "tab:orange", "s"),
+        "refused: other": ([r for r in recs if not r["admitted"] and r["error"] != "self_collision"], "tab:gray", "."),
+    }
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    for ax, (i, j, a, b) in zip(axes, ((0, 1, "x [m]", "y [m]"), (0, 2, "x [m]", "z [m]"))):
+        for label, (rs, color, marker) in groups.items():
+            if rs:
+                P = np.array([r["position_m"] for r in rs])
+                ax.scatter(P[:, i], P[:, j], s=12, c=color, marker=marker, label=f"{label} ({len(rs)})")
+        ax.set_xlabel(a)
+        ax.set_ylabel(b)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="best")
+    fig.suptitle("Collision campaign: targets (pelvis frame) by admission decision and plant contacts")
+    fig.tight_layout()
+    fig.savefig(out / "campaign.png", dpi=110)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=int, default=1000, help="targets")
+    p.add_argument("--seed", type=int, default=12, help="target sampling seed")
+    p.add_argument("--controller", choices=("policy", "minjerk"), default="policy")
+    p.add_argument("--plant", help="a plant TOML (sim_backend.plant): a foreign plant")
+    p.add_argument("--out", default=str(REPO / "results" / "collision" / "nominal"))
+    p.add_argument("--analyse", help="only summarise an existing OUT")
+    args = p.parse_args()
+    out = Path(args.analyse) if args.analyse else run(args)
+    print(json.dumps(analyse(out), indent=1))
+
+
+if __name__ == "__main__":
+    main()
