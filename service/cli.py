@@ -54,6 +54,9 @@ def _print_metrics(metrics: list[dict]) -> None:
         ("Time to settled (s)", lambda m: pm(m.get("settled_duration_s"))),
         ("Settled pos. error (mm)", lambda m: pm(m.get("settled_position_error_m"), 1000.0, "{:.2f}")),
         ("Settled ori. error (deg)", lambda m: pm(m.get("settled_orientation_error_rad"), 57.29577951308232, "{:.2f}")),
+        ("Episodes with body contact", lambda m: f"{m['contacts']['episodes_with_contact']} / {m['contacts']['episodes']}"
+         if m.get("contacts", {}).get("counted") else "-"),
+        ("Proximity-guard stops", lambda m: str(m.get("reasons", {}).get("collision_imminent", 0))),
     ]
     for name, fn in rows:
         t.add_row(name, *[fn(m) for m in metrics])
@@ -94,11 +97,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         backend = "kinematic" if args.backend == "kinematic-loop" else args.backend
         runs = [evaluate_dynamics(args.controller, args.episodes, args.seed, args.policy, args.targets,
                                   kp=args.kp, kd=args.kd, backend=backend, gravity_feedforward=args.gravity_ff,
-                                  paper=args.paper, plant=plant)]
+                                  paper=args.paper, plant=plant, collisions=args.collisions)]
         if args.compare:
             runs.append(evaluate_dynamics(args.compare, args.episodes, args.seed, args.policy, args.targets,
                                           kp=args.kp, kd=args.kd, backend=backend,
-                                          gravity_feedforward=args.gravity_ff, paper=args.paper, plant=plant))
+                                          gravity_feedforward=args.gravity_ff, paper=args.paper, plant=plant,
+                                          collisions=args.collisions))
     _print_metrics(runs)
     if args.json:
         from training.evaluation import write_json
@@ -314,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "entry); default: the service's loop (settle and hold)")
     ev.add_argument("--plant", default=None, metavar="FILE",
                     help="MuJoCo: plant specification TOML (payload, model error, driver, delay, noise)")
+    ev.add_argument("--collisions", action=argparse.BooleanOptionalAction, default=True,
+                    help="MuJoCo: the G1's body collision geoms in the plant (contacts counted and reported) and the "
+                         "runtime proximity guard (default: on; --no-collisions: the arm alone, as the paper's tables)")
     ev.add_argument("--json", default=None, help="write the metrics as JSON here")
     ev.set_defaults(func=_cmd_eval)
 

@@ -37,11 +37,13 @@ def make_targets(arm: ArmModel, kind: str, episodes: int, seed: int) -> tuple[Ta
     raise ValueError(f"unknown target distribution {kind!r}; choose joint or envelope")
 
 
-def make_backend(name: str, plant: PlantSpec | None = None):
+def make_backend(name: str, plant: PlantSpec | None = None, collisions: bool = True):
+    """``collisions``: the MuJoCo plant carries the G1's body collision geoms (contacts
+    are physical and counted); False: the arm alone, as the paper's tables were measured."""
     if name == "mujoco":
         from sim_backend.mujoco_backend import MujocoBackend
 
-        return MujocoBackend(plant=plant)
+        return MujocoBackend(plant=plant, body_collision=collisions)
     if name == "kinematic":
         from sim_backend.kinematic import KinematicBackend
 
@@ -130,7 +132,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
                       gravity_feedforward: bool | None = None, paper: bool = False, plant: PlantSpec | None = None,
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
-                      loop_overrides: dict | None = None) -> dict:
+                      loop_overrides: dict | None = None, collisions: bool = True) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -138,16 +140,18 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     paper's loop (no gravity feed-forward, no integral, stop at the first entry).
     ``plant``: the simulated robot (default nominal = the controller's MJCF); a randomised
     plant realises episode ``episode_offset + i`` for target i. ``loop_overrides``: fields of
-    :class:`LoopConfig` to replace (e.g. ``integral`` for an ablation).
+    :class:`LoopConfig` to replace (e.g. ``integral`` for an ablation). ``collisions``: the
+    G1's body in the MuJoCo plant and the runtime proximity guard in the safety pipeline
+    (False: neither, the arm alone as in the paper); the metrics report the plant's contacts.
 
     ``oracle_goal``: for joint-space targets, min-jerk aims at the sampled q* (the paper's
     oracle); the policy always gets the admission IK solution, as in the service.
     """
     arm = arm or load_arm_model()
-    backend = make_backend(backend_name, plant)
+    backend = make_backend(backend_name, plant, collisions)
     cfg = loop_config(kp, kd, paper, gravity_feedforward, **(loop_overrides or {}))
-    loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), cfg,
-                       SimulatedClock())
+    loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=collisions), FaultLatch(),
+                       build_power_model(arm), cfg, SimulatedClock())
     if controller_name == "policy":
         from policy_runtime.actor import load_actor
 
@@ -181,9 +185,13 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
             loop.latch.reset()
         outs.append(o)
         rows.append(_row(o, hold, getattr(backend, "plant", None) if plant is not None else None))
+        contacts = getattr(backend, "contacts", None)  # since this episode's reset
+        rows[-1]["contact_substeps"] = contacts["substeps"] if contacts is not None else None
+        rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
         sat.append(float(getattr(backend, "saturation_fraction", float("nan"))))
     backend.close()
     metrics = _metrics(outs, rows, sat, loop.config.dt_s)
+    metrics["contacts"] = _contacts(rows, collisions and backend_name == "mujoco")
     metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": kp, "kd": kd,
                     "gravity_feedforward": loop.config.gravity_feedforward, "paper_loop": paper,
                     "settle": dataclasses.asdict(loop.config.settle), "integral": dataclasses.asdict(loop.config.integral),
@@ -193,6 +201,20 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     if actor is not None:
         metrics["policy"] = {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
     return metrics
+
+
+def _contacts(rows: list[dict], counted: bool) -> dict:
+    """The plant's contacts between the left arm and anything (body geoms on), per episode."""
+    if not counted:
+        return {"counted": False}
+    pairs: dict[str, int] = {}
+    for r in rows:
+        for k, v in (r.get("contact_pairs") or {}).items():
+            pairs[k] = pairs.get(k, 0) + v
+    n = [r["contact_substeps"] or 0 for r in rows]
+    return {"counted": True, "episodes_with_contact": int(sum(x > 0 for x in n)), "episodes": len(rows),
+            "contact_substeps": int(sum(n)),
+            "pairs": dict(sorted(pairs.items(), key=lambda kv: -kv[1])[:8])}
 
 
 def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float) -> dict:
@@ -261,12 +283,13 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float) -> d
 def evaluate_dynamics(controller_name: str, episodes: int, seed: int, policy_path: str | Path | None = None,
                       targets_kind: str = "joint", kp: float = 50.0, kd: float = 1.5, backend: str = "mujoco",
                       progress: bool = True, gravity_feedforward: bool | None = None, paper: bool = False,
-                      plant: PlantSpec | None = None) -> dict:
-    """``g1reach eval --backend mujoco``: targets from ``seed``, PD gains kp [N m/rad], kd [N m s/rad]."""
+                      plant: PlantSpec | None = None, collisions: bool = True) -> dict:
+    """``g1reach eval --backend mujoco``: targets from ``seed``, PD gains kp [N m/rad], kd [N m s/rad];
+    ``collisions``: the G1's body in the plant and the proximity guard (see :func:`run_loop_episodes`)."""
     arm = load_arm_model()
     targets, ik_res = make_targets(arm, targets_kind, episodes, seed)
     m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress,
-                          gravity_feedforward=gravity_feedforward, paper=paper, plant=plant)
+                          gravity_feedforward=gravity_feedforward, paper=paper, plant=plant, collisions=collisions)
     m.update(seed=seed, targets=targets_kind)
     if ik_res is not None:
         m["ik_residual_m"] = _stats(ik_res)

@@ -132,6 +132,9 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
         "hold_trips": sum(1 for r in rows if r.get("hold_trip")),
         "entry_energy_j": e_entry, "settled_energy_j": e_settled,
         "reasons": {k: sum(1 for r in rows if r["reason"] == k) for k in sorted({r["reason"] for r in rows})},
+        # the plant's contacts between the left arm and the G1's body (None: rows without the count)
+        "episodes_with_contact": sum(1 for r in rows if (r.get("contact_substeps") or 0) > 0)
+        if any("contact_substeps" in r for r in rows) else None,
     }
     if nominal_energy_j:
         row["entry_energy_vs_nominal"] = e_entry / nominal_energy_j

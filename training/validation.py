@@ -44,7 +44,9 @@ def sweep_gains(kps=PAPER_KP_SWEEP, episodes: int = 100, seed: int = 0, policy_p
                                     progress=False, seed=seed)
     rows = []
     for kp in tqdm(kps, desc="k_p sweep", disable=not progress):
-        m = run_loop_episodes("policy", targets, "mujoco", policy_path, kp, kp / 20.0, arm, progress=False, paper=True)
+        # the paper's tables: the arm alone (its MuJoCo validation has no body collisions)
+        m = run_loop_episodes("policy", targets, "mujoco", policy_path, kp, kp / 20.0, arm, progress=False, paper=True,
+                              collisions=False)
         rows.append({
             "kp": kp, "kd": kp / 20.0, "kinematic_success_pct": 100 * kin["success_rate"],
             "dynamic_success_pct": 100 * m["success_rate"],
@@ -109,7 +111,8 @@ def reachability(n_points: int = 80, seed: int = 0, screening=(20, 200), policy_
     }
     for n in screening:
         targets, ik_res = sample_envelope_targets(arm, n, seed + 1000 + n, box)
-        m = run_loop_episodes("policy", targets, "mujoco", policy_path, 50.0, 1.5, arm, progress=progress, paper=True)
+        m = run_loop_episodes("policy", targets, "mujoco", policy_path, 50.0, 1.5, arm, progress=progress, paper=True,
+                              collisions=False)  # the paper's table: the arm alone
         out["screening"].append({
             "n": n, "success_pct": 100 * m["success_rate"],
             "position_error_cm_median": 100 * m["final_position_error_m"]["median"],
