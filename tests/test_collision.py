@@ -343,3 +343,19 @@ def test_an_obstacle_lapses_after_its_ttl(service):
     while time.monotonic() < t_end and m.safety.proximity.model.obstacles:
         time.sleep(0.05)
     assert client.get("/scene").json()["obstacles"] == [] and not m.safety.proximity.model.obstacles
+
+
+def test_a_configured_gripper_volume_replaces_the_hand_and_a_bad_one_refuses_start_up(tmp_path):
+    from service.settings import load_settings as load
+
+    gripper = {"name": "gripper", "type": "capsule", "from_m": [0.07, 0.0, 0.0], "to_m": [0.25, 0.0, 0.0],
+               "radius_m": 0.06}
+    with pytest.raises(Exception) as e:
+        load(runs_dir=tmp_path / "runs", hand_volume={**gripper, "radius_m": -0.06})
+    assert "radius_m" in str(e.value)
+    q = Q_REACHABLE
+    bare = CollisionModel(ARM)
+    big = CollisionModel(ARM, hand=primitive_from_dict(gripper))
+    k = bare.pair_names.index(("left_hand_collision", "torso_collision"))
+    assert big.pair_names[k] == ("left_hand_collision", "torso_collision")
+    assert big.distances(q)[k] < bare.distances(q)[k]  # a bigger volume comes closer
