@@ -370,7 +370,10 @@ def analyse(out: Path) -> dict:
         "rss_growth_after_warmup_mb": g, "rss_ok": g is not None and g <= RSS_GROWTH_MAX_MB * max(minutes, 60) / 60,
         "lateness_ratio": (l_ / e) if (e and l_) else None,
         "lateness_ok": bool(e and l_ and l_ <= LATENESS_RATIO_MAX * e and l_ <= LATENESS_P99_MAX_MS),
-        "outcomes_ok": all(k.startswith("succeeded/") for k in outcomes),
+        # a refusal at admission (422: the path from where the arm now is collides) is a
+        # correct answer, not a failed reach; every reach that ran must have succeeded
+        "outcomes_ok": all(k.startswith("succeeded/") or k.startswith("http_422/") for k in outcomes),
+        "refused_at_admission": int(sum(v for k, v in outcomes.items() if k.startswith("http_422/"))),
         "archive_budget_mb": budget, "archive_max_mb": summary["disk_mb"]["archives_mb"]["max"],
         "archive_ok": summary["disk_mb"]["archives_mb"]["max"] is not None
         and summary["disk_mb"]["archives_mb"]["max"] <= budget,
