@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import multiprocessing
 import json
 import logging
@@ -25,7 +24,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +47,8 @@ from service.errors import (  # noqa: F401 - re-exported for the API
     Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
 from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialEvents
 from service.retention import RetentionPolicy, prune_archives
-from service.scene import Scene, SceneError, SceneObstacle, parse_obstacles
+from service.requests import ReachRequest, _Job, build_backend  # noqa: F401 - ReachRequest re-exported for the API
+from service.scene import Scene, SceneError, parse_obstacles
 from service.settings import ServiceSettings
 from service.store import TERMINAL, TrialRecord, TrialStore
 
@@ -60,7 +59,8 @@ VERSION = "0.1.0"
 #: the GIL (HTTP, telemetry) delays the control thread by up to this much; 0.5 ms bounds it
 #: at 5 % of the 10 ms control period.
 GIL_SWITCH_INTERVAL_S = 0.0005
-#: Longest admission (IK with 30 restarts: ~10 ms typical, ~0.3 s worst seen) before 503 [s].
+#: Longest admission before 503 [s] (30-restart IK, collision checks and the planned path's
+#: rollout: median 0.27 s, p90 0.61 s in the 1000-target collision campaign).
 ADMISSION_TIMEOUT_S = 30.0
 #: Start-up of the admission worker process (imports Pinocchio) [s].
 ADMISSION_START_TIMEOUT_S = 120.0
@@ -82,68 +82,6 @@ SHUTDOWN_JOIN_S = BRAKE_TIMEOUT_S + RAMP_S + 1.0
 FIRST_STATE_TIMEOUT_S = 5.0
 #: A state older than this is not fresh for ``/ready`` [s] (10 control periods).
 READY_STATE_MAX_AGE_S = 0.1
-
-
-@dataclass(frozen=True)
-class ReachRequest:
-    """A validated reach request (see ``service.api.ReachBody`` for the HTTP schema)."""
-
-    position_m: list[float]
-    orientation_wxyz: list[float]
-    frame: str = "pelvis"
-    controller: str | None = None
-    position_tolerance_m: float | None = None
-    orientation_tolerance_rad: float | None = None
-    timeout_s: float | None = None
-    dry_run: bool = False
-    settle: bool | None = None
-    settle_position_tolerance_m: float | None = None
-    settle_orientation_tolerance_rad: float | None = None
-    settle_timeout_s: float | None = None
-    preempt: bool = False
-    obstacles: tuple = ()  # scene primitives' JSON (with optional ttl_s), put into the scene when admitted
-
-    def fingerprint(self) -> str:
-        d = dataclasses.asdict(self)
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
-
-
-@dataclass
-class _Job:
-    trial_id: str
-    request: ReachRequest
-    target: ReachTarget
-    controller: str
-    cancel: threading.Event = field(default_factory=threading.Event)
-    interrupt_requested_tick: int | None = None  # last tick handed to telemetry when cancel/stop came
-    preempted_by: str | None = None  # the trial that replaced this one (POST /reach with preempt)
-    archive: Path | None = None  # its MCAP file, set when it starts
-    telemetry_errors: list = field(default_factory=list)
-
-
-def build_backend(settings: ServiceSettings) -> Backend:
-    if settings.backend == "mujoco":
-        from sim_backend.mujoco_backend import MujocoBackend
-
-        plant = None
-        if settings.plant_path is not None:
-            from sim_backend.plant import load_plant
-
-            plant = load_plant(settings.plant_path)
-        return MujocoBackend(settings.model_path, plant=plant)
-    if settings.backend == "kinematic":
-        from sim_backend.kinematic import KinematicBackend
-
-        return KinematicBackend(load_arm_model(settings.model_path))
-    if settings.backend == "zenoh":
-        from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend
-
-        cfg = RobotLinkConfig(connect_endpoints=tuple(settings.zenoh_connect), listen_endpoints=tuple(settings.zenoh_listen),
-                              key_prefix=settings.zenoh_key_prefix or None,  # "" (the default): no prefix
-                              command_topic=settings.zenoh_command_topic,
-                              weight_path=str(settings.runs_dir / "arm_sdk_weight.bin"))
-        return ZenohRobotBackend(cfg)
-    raise ValueError(f"unknown backend {settings.backend!r}")
 
 
 class TrialManager:
