@@ -43,6 +43,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from tests.realtime_helpers import child_pids  # noqa: E402
+
 #: RSS sampling period [s].
 SAMPLE_EVERY_S = 10.0
 #: Warm-up excluded from the growth figures [min] (issue 16 acceptance: 5 minutes).
@@ -66,25 +68,13 @@ SAMPLE_FIELDS = ("t_s", "reaches", "pid", "name", "rss_mb", "archives_mb", "stor
 
 
 # ------------------------------------------------------------------ processes
-def _children(pid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
 def process_tree(pid: int) -> list[int]:
     """``pid`` and all its descendants."""
     todo, seen = [pid], []
     while todo:
         p = todo.pop()
         seen.append(p)
-        todo.extend(_children(p))
+        todo.extend(child_pids(p))
     return seen
 
 

@@ -45,10 +45,9 @@ class CollisionImminentTrip(SafetyTrip):
 
     reason = "collision_imminent"
 
-    def __init__(self, now: Clearance, next_tick: Clearance, predicted_m: float, closing_m_s: float,
-                 margin_m: float, lookahead_s: float) -> None:
-        closest = next_tick if next_tick.distance_m < now.distance_m else now
-        self.pair, self.kind = closest.pair, closest.kind
+    def __init__(self, now: Clearance, predicted_m: float, closing_m_s: float, margin_m: float,
+                 lookahead_s: float) -> None:
+        self.pair, self.kind = now.pair, now.kind
         self.distance_m, self.predicted_distance_m = float(now.distance_m), float(predicted_m)
         self.closing_speed_m_s = float(closing_m_s)
         self.margin_m, self.lookahead_s = float(margin_m), float(lookahead_s)
@@ -108,4 +107,4 @@ class ProximityGuard:
             return None
         k = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])
         now = model.clearance_of(k, float(d_now[k]))
-        return CollisionImminentTrip(now, now, float(predicted[k]), float(closing[k]), self.margin_m, self.lookahead_s)
+        return CollisionImminentTrip(now, float(predicted[k]), float(closing[k]), self.margin_m, self.lookahead_s)

@@ -83,3 +83,18 @@ def raise_priority() -> None:
         os.setpriority(os.PRIO_PROCESS, 0, DEPLOY_NICE)
     except (PermissionError, OSError):
         pass
+
+
+def child_pids(pid: int) -> list[int]:
+    """Pids of the direct children of ``pid`` (from /proc)."""
+    from pathlib import Path
+
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # exited meanwhile
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out

@@ -69,7 +69,6 @@ def test_a_sphere_beside_the_hand_is_at_its_analytic_distance(cm):
     M = dict(cm.placements(q))["left_hand_collision"]
     hand = next(p for link, p in cm.body.left_arm if p.name == "left_hand_collision")
     a, b = np.array(hand.from_m), np.array(hand.to_m)
-    wy = dict((f.name, f) for f in ARM.model.frames)  # noqa: F841 - the link frame's pose below
     T = ARM.copy()
     import pinocchio as pin
 
@@ -193,8 +192,7 @@ def test_ik_prefers_a_solution_clear_of_the_body(cm):
             continue
         try:
             a = _admit(cm, q)
-        except AdmissionError as e:
-            assert e.value.error not in ("unreachable", "unreachable_orientation") or True
+        except AdmissionError:
             continue
         assert cm.clearance(a.ik.q_rad).distance_m >= 0.015
         clear_ok += 1
@@ -202,21 +200,23 @@ def test_ik_prefers_a_solution_clear_of_the_body(cm):
 
 
 # ------------------------------------------------------------------ the runtime guard
-def test_the_guard_lets_an_arm_move_away_from_an_obstacle_beside_it(cm):
-    q = Q_REACHABLE
-    p, _ = ARM.fk(q)
-    near = cm.with_obstacles([Sphere("bin", p + np.array([0.0, 0.0, -0.075]), 0.04)])
-    guard = ProximityGuard(near)
-    up = np.zeros(7)
-    up[3] = -0.5  # elbow extends: the hand rises away from the sphere below
-    down = -up
-    assert guard.check(q, np.zeros(7)) is None or guard.last.distance_m >= guard.margin_m
-    trip_down = guard.check(q, down)
-    trip_up = guard.check(q, up)
-    assert (trip_down is None) or isinstance(trip_down, CollisionImminentTrip)
-    d_now = near.clearance(q).distance_m
-    if d_now < guard.margin_m:
-        assert trip_up is None  # retreat is allowed
+def test_the_guard_stops_an_arm_closing_in_and_lets_a_still_or_retreating_one_be(cm):
+    """The upper arm beside the torso (shoulder roll inward: 4.8 mm, under the 5 mm margin):
+    held still or rolling outward it is not stopped (an operator can retreat); rolling
+    inward it is, naming the pair."""
+    guard = ProximityGuard(cm.copy())
+    q = np.zeros(7)
+    q[1] = -0.1
+    assert cm.clearance(q).distance_m < guard.margin_m
+    inward, outward = np.zeros(7), np.zeros(7)
+    inward[1], outward[1] = -2.0, 2.0
+    assert guard.check(q, np.zeros(7)) is None
+    assert guard.check(q, outward) is None
+    trip = guard.check(q, inward)
+    assert isinstance(trip, CollisionImminentTrip) and trip.pair[1] == "torso_collision"
+    assert trip.closing_speed_m_s > 0 and trip.kind == "self"
+    # clear of the margin, closing fast enough that 0.1 s ahead it would be inside it
+    assert isinstance(guard.check(np.zeros(7), inward), CollisionImminentTrip)
 
 
 def test_an_obstacle_that_appears_mid_reach_stops_the_arm_before_contact(cm):

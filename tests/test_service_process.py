@@ -16,6 +16,7 @@ from arm import load_arm_model
 from arm.kinematics import matrix_to_quat_wxyz
 from service.archive import recover_archive
 from service.settings import load_settings
+from tests.realtime_helpers import child_pids
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,7 +95,7 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
         _wait_ready(url, proc)
         tid = _start_long_trial(url)
         t_running = time.monotonic()
-        children = _children(proc.pid)
+        children = child_pids(proc.pid)
         time.sleep(3.0)
         proc.send_signal(signal.SIGKILL)
         elapsed_s = time.monotonic() - t_running
@@ -129,19 +130,6 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
             proc2.kill()
 
 
-def _children(pid: int) -> list[int]:
-    """Pids of the direct children of ``pid`` (from /proc)."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue  # exited meanwhile
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -169,7 +157,7 @@ def test_sigterm_mid_trial_shuts_down_gracefully(tmp_path):
     proc = _start(tmp_path, port)
     try:
         _wait_ready(url, proc)
-        children = _children(proc.pid)
+        children = child_pids(proc.pid)
         assert children, "the admission worker process"
         tid = _start_long_trial(url)
         time.sleep(0.5)
