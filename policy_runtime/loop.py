@@ -303,6 +303,7 @@ class ControlLoop:
                 state = self.backend.read_state()                                # read
                 self.safety.check_state(t_wake, state.q_rad, state.dq_rad_s, state.seq, state.stamp_s, state.tau_nm,
                                         self.received_s(state))
+                self.safety.check_health(t_wake, getattr(state, "health", None), state.tau_nm)
             except Exception as exc:  # noqa: BLE001 - TrialRun.fail tells a trip, an error and a bug apart
                 run.fail(exc, state)
                 break

@@ -4,7 +4,8 @@ Every 100 Hz tick runs in the same fixed order, in every state::
 
     wait (absolute deadline; a streamed state that turns stale wakes it and trips)
     read the state
-    state guards (shapes, finite, stale, joint limits, joint speed)
+    state guards (shapes, finite, stale, joint limits, joint speed, proximity)
+    health guards (motor errors, temperatures, robot type; posture while reaching)
     update the current state, which writes at most one command
 
 States and their transitions (each one happens at a tick)::
@@ -153,6 +154,7 @@ class ControllerManager:
         self.errors = 0  # exceptions inside a tick that were not trips (latched as internal_error) [-]
         self.lateness_s = 0.0  # of the latest tick [s]
         self._release_wanted = False
+        self.engage_blocked: dict | None = None  # why an engage waits (the health guard's refusal)
         self._commanded = False  # this manager has sent a command (shutdown only releases what it engaged)
         self._shutdown = False
         self._wake = threading.Event()
@@ -273,6 +275,9 @@ class ControllerManager:
                 loop.safety.stale.reset()
             loop.safety.check_state(t_wake, s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,  # guards
                                     loop.received_s(s))
+            loop.safety.check_health(t_wake, getattr(s, "health", None), s.tau_nm,          # health
+                                     engaged=self.state is not ArmState.RELEASED,
+                                     reaching=self.state in (ArmState.REACHING, ArmState.SETTLING))
         except (SafetyTrip, BackendError) as exc:
             if self.state in (ArmState.FAULTED, ArmState.RELEASED, ArmState.RELEASING):
                 self.latch.latch_trip(exc, t_wake) if isinstance(exc, SafetyTrip) else \
@@ -340,6 +345,10 @@ class ControllerManager:
             return
         if not self.engage_wanted or self.latch.active or self._shutdown or s is None:
             return  # nothing is commanded; the guards above keep watching
+        health = self.loop.safety.health
+        self.engage_blocked = health.engage_refusal() if health is not None else None
+        if self.engage_blocked is not None:
+            return  # e.g. the robot is not the type the arm model is for: never engage it
         self.loop.capture_hold(s.q_rad)
         if self.blend and self.weight < 1.0:
             self._go(ArmState.ENGAGING, "engage")

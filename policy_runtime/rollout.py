@@ -27,12 +27,14 @@ class PlannedPath:
         q_rad: measured configuration of every tick, the start first [rad], (N + 1, 7).
         dt_s: tick period [s].
         status, reason: the rollout's outcome (``succeeded`` when it arrived and settled).
+        tau_nm: the torque of every tick (RNEA of the realised motion) [N m], (N, 7).
     """
 
     q_rad: np.ndarray
     dt_s: float
     status: str
     reason: str
+    tau_nm: np.ndarray | None = None
 
 
 def planned_path(arm: ArmModel, power: PowerModel, controller: Controller, target: ReachTarget,
@@ -41,8 +43,15 @@ def planned_path(arm: ArmModel, power: PowerModel, controller: Controller, targe
     backend = KinematicBackend(arm)
     backend.reset(np.clip(np.asarray(q_start_rad, float), arm.q_min_rad, arm.q_max_rad))
     qs = [backend.read_state().q_rad.copy()]
-    loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=False), FaultLatch(), power, config,
-                       SimulatedClock(), sink=lambda rec: qs.append(np.array(rec.q_rad, dtype=float)))
+    taus: list[np.ndarray] = []
+
+    def sink(rec) -> None:
+        qs.append(np.array(rec.q_rad, dtype=float))
+        taus.append(np.array(rec.tau_nm, dtype=float))
+
+    loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=False, health=False), FaultLatch(), power,
+                       config, SimulatedClock(), sink=sink)
     out = loop.run_trial(controller, target)
     qs.append(backend.read_state().q_rad.copy())  # the state after the last command
-    return PlannedPath(np.array(qs), config.dt_s, out.status, out.reason)
+    return PlannedPath(np.array(qs), config.dt_s, out.status, out.reason,
+                       np.array(taus) if taus else np.zeros((0, len(arm.joint_names))))

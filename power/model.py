@@ -218,6 +218,15 @@ class PowerModel:
             interaction_per_joint_w=inter_joint,
         )
 
+    def step_power_w(self, tau_nm: np.ndarray, dq_rad_s: np.ndarray) -> float:
+        """P_net of one step [W] for (n,) torques [N m] and velocities [rad/s]: the sum of
+        :meth:`terms` without building them (a hot loop's form; equal to :meth:`power_w`)."""
+        p = self.params
+        tau, dq = np.asarray(tau_nm, dtype=float), np.asarray(dq_rad_s, dtype=float)
+        adq = np.abs(dq)
+        per = p.a * tau * dq + p.b * (tau * tau - self._tau0_sq) + p.c * adq + p.d * dq * dq
+        return float(per.sum() + 0.5 * adq @ self._e_sym @ adq)
+
     def power_w(self, tau_nm: np.ndarray, dq_rad_s: np.ndarray) -> np.ndarray:
         """P_net per step [W]."""
         return self.terms(tau_nm, dq_rad_s).total_w

@@ -294,12 +294,22 @@ LOW_STATE_PAYLOAD_SIZE = HEADER_SIZE_BYTES + LOW_STATE_CDR_BODY_SIZE  # 2092
 _ARM_FIRST = LEFT_ARM_MOTOR_INDICES[0]
 _ARM_N = len(LEFT_ARM_MOTOR_INDICES)
 _ARM_MOTOR_DTYPE = _struct(
-    [("q", _LE + "f4", 4), ("dq", _LE + "f4", 8), ("tau_est", _LE + "f4", 16)], _MOTOR_STATE_STRIDE_BYTES
+    [("q", _LE + "f4", 4), ("dq", _LE + "f4", 8), ("tau_est", _LE + "f4", 16),
+     ("temperature", (_LE + "i2", (2,)), 20), ("motorstate", _LE + "u4", 36)], _MOTOR_STATE_STRIDE_BYTES
 )
+#: Waist motors 12..14 (yaw, roll, pitch; reference README "waist 12-14"): only q.
+WAIST_MOTOR_FIRST = 12
+_WAIST_MOTOR_DTYPE = _struct([("q", _LE + "f4", 4)], _MOTOR_STATE_STRIDE_BYTES)
 ARM_STATE_PAYLOAD_DTYPE = _struct(
     [
         ("mode_machine", "u1", HEADER_SIZE_BYTES + 9),
         ("tick", _LE + "u4", HEADER_SIZE_BYTES + 12),
+        ("imu_quaternion", (_LE + "f4", (4,)), HEADER_SIZE_BYTES + 16),
+        (
+            "waist",
+            (_WAIST_MOTOR_DTYPE, (3,)),
+            HEADER_SIZE_BYTES + _MOTOR_STATE_BASE + _MOTOR_STATE_STRIDE_BYTES * WAIST_MOTOR_FIRST,
+        ),
         (
             "arm",
             (_ARM_MOTOR_DTYPE, (_ARM_N,)),
@@ -566,6 +576,10 @@ class ArmState:
     tau_est_nm: np.ndarray
     tick_ms: int
     mode_machine: int
+    temperature_c: np.ndarray | None = None
+    motorstate: np.ndarray | None = None
+    waist_q_rad: np.ndarray | None = None
+    imu_quaternion_wxyz: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------
@@ -767,7 +781,8 @@ _ARM_PAYLOAD_PREFIX = ENCAPSULATION_HEADER_CDR_LE[:2]
 
 
 def decode_arm_state(payload: bytes) -> ArmState:
-    """Fast path: left-arm q, dq, tau_est (float64 copies), tick and mode_machine.
+    """Fast path: left-arm q, dq, tau_est, temperatures and motorstate, the waist q and the
+    IMU quaternion (copies), tick and mode_machine.
 
     Same validation as :func:`decode_low_state`; reads only the bytes it needs.
 
@@ -787,6 +802,10 @@ def decode_arm_state(payload: bytes) -> ArmState:
         tau_est_nm=arm["tau_est"].astype(np.float64),
         tick_ms=int(rec["tick"]),
         mode_machine=int(rec["mode_machine"]),
+        temperature_c=arm["temperature"].astype(np.float64),
+        motorstate=arm["motorstate"].astype(np.int64),
+        waist_q_rad=rec["waist"]["q"].astype(np.float64),
+        imu_quaternion_wxyz=rec["imu_quaternion"].astype(np.float64),
     )
 
 

@@ -43,6 +43,7 @@ wildcard listen address (all interfaces) is refused.
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -51,8 +52,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from robot_link import bms_codec as bms
 from robot_link import hg_codec as hg
 from robot_link.errors import BackendError
+from robot_link.health import RobotHealth
 from robot_link.transport import BytesPublisher, LinkConfig, LinkConfigError, SessionOpenError, open_session
 from robot_link.weight_file import SavedWeight, WeightFile, same_boot
 
@@ -86,6 +89,9 @@ HOLD_KD_NM_S_PER_RAD = 1.5
 #: reset(q) accepts a measured q this close to the request, per joint [rad] (chosen: the
 #: joint-limit watchdog margin of safety.guards, 0.05 rad; larger gaps need a motion).
 RESET_TOLERANCE_RAD = 0.05
+#: Battery samples kept for per-trial energy (chosen: 4096 samples = 205 s at the ~20 Hz
+#: the reference README reports for rt/lf/bmsstate, longer than any trial).
+BATTERY_HISTORY = 4096
 #: Wildcard addresses that would listen on every interface (refused for the robot link).
 _WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
 
@@ -214,6 +220,8 @@ class RobotJointState:
         power_w: measured electrical power [W]; nan (LowState_ carries none).
         received_s: ``time.monotonic()`` at which this tick was first received [s] (the
             value of :attr:`ZenohRobotBackend.last_sample_monotonic_s` for it).
+        health: the sample's temperatures, motor error bits, robot type, waist and IMU
+            (:class:`robot_link.health.RobotHealth`).
     """
 
     q_rad: np.ndarray
@@ -223,6 +231,7 @@ class RobotJointState:
     seq: int
     power_w: float = float("nan")
     received_s: float = float("nan")
+    health: RobotHealth | None = None
 
 
 def _positive(name: str, value: float) -> None:
@@ -257,6 +266,9 @@ class RobotLinkConfig:
         connect_timeout_ms: per-attempt connect timeout (None: zenoh's default).
         weight_path: file that keeps the last sent blend weight across restarts of this
             process (:mod:`robot_link.weight_file`); None: the weight starts at 0.
+        battery_scale: raw ``BmsState_`` counts to volts and amperes
+            (:class:`robot_link.bms_codec.BatteryScale`; default the emulator's mV / mA, to be
+            checked against a recording of the robot).
     """
 
     mode: str = "peer"
@@ -275,6 +287,7 @@ class RobotLinkConfig:
     stamp_command_seq: bool = True
     connect_timeout_ms: int | None = None
     weight_path: str | None = None
+    battery_scale: bms.BatteryScale = bms.EMULATOR_SCALE
     _link: LinkConfig = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -394,6 +407,8 @@ class ZenohRobotBackend:
         self._saved_weight: SavedWeight | None = self._weight_file.read() if self._weight_file else None
         #: how the start-up weight was decided, once the first state came (for /state, logs)
         self.weight_restored: dict | None = None
+        self._error_since_ns = 0  # receive time of the first sample of the current motor-error run (0: none)
+        self._battery: collections.deque[bms.BatterySample] = collections.deque(maxlen=BATTERY_HISTORY)
         self._closed = False
         try:
             self._session = open_session(config.link)
@@ -401,6 +416,7 @@ class ZenohRobotBackend:
             raise LinkUnavailableError(config.connect_endpoints, exc.cause) from exc
         try:
             self._sub = self._session.declare_subscriber(config.key(hg.TOPIC_LOWSTATE), self._on_lowstate)
+            self._bms_sub = self._session.declare_subscriber(config.key(bms.TOPIC_BMSSTATE), self._on_bmsstate)
             self._pub = BytesPublisher(self._session, config.command_key)
         except zenoh.ZError as exc:
             self._session.close()
@@ -432,9 +448,41 @@ class ZenohRobotBackend:
                 c["outages"] += 1
             if self._arm is not None and arm.tick_ms < self._arm.tick_ms:
                 c["robot_restarts"] += 1  # a rebooted robot counts from 0: it holds no arm_sdk weight
+            if arm.motorstate is not None and arm.motorstate.any():
+                if not self._error_since_ns:
+                    self._error_since_ns = now_ns
+                    c["motor_error_onsets"] = c.get("motor_error_onsets", 0) + 1
+            else:
+                self._error_since_ns = 0
             self._arm, self._recv_ns = arm, now_ns
             self._n_samples += 1
             self._cond.notify_all()
+
+    def _on_bmsstate(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: decode a BmsState_ and keep it (SI units). Never raises."""
+        now_s = time.monotonic()
+        try:
+            state = bms.decode_bms_state(sample.payload.to_bytes())
+        except hg.CodecError as exc:
+            with self._cond:
+                self._counts["bms_malformed"] = self._counts.get("bms_malformed", 0) + 1
+                self.last_error = str(exc)
+            return
+        reading = bms.battery_sample(state, now_s, self.config.battery_scale)
+        with self._cond:
+            self._battery.append(reading)
+            self._counts["bms_received"] = self._counts.get("bms_received", 0) + 1
+
+    def battery(self) -> bms.BatterySample | None:
+        """The latest battery reading, None before one (any thread)."""
+        with self._cond:
+            return self._battery[-1] if self._battery else None
+
+    def battery_samples(self, t0_s: float, t1_s: float) -> list[bms.BatterySample]:
+        """Battery readings received between ``t0_s`` and ``t1_s`` [s, ``time.monotonic()``]
+        (of the last :data:`BATTERY_HISTORY`), oldest first (any thread)."""
+        with self._cond:
+            return [b for b in self._battery if t0_s <= b.received_s <= t1_s]
 
     def read_state(self) -> RobotJointState:
         """The latest sample (never blocks).
@@ -446,7 +494,7 @@ class ZenohRobotBackend:
         self._require_open("read_state")
         now_ns = time.monotonic_ns()
         with self._cond:
-            arm, n, recv_ns = self._arm, self._n_samples, self._recv_ns
+            arm, n, recv_ns, since_ns = self._arm, self._n_samples, self._recv_ns, self._error_since_ns
             c = self._counts
             if arm is None:
                 raise NoStateError(0.0, c["received"], c["malformed"])
@@ -459,8 +507,10 @@ class ZenohRobotBackend:
             if (now_ns - recv_ns) * 1e-9 > self.config.stale_limit_s:
                 c["stale_reads"] += 1
         if new or self._state is None:
+            health = RobotHealth(arm.temperature_c, arm.motorstate, arm.mode_machine, arm.waist_q_rad,
+                                 arm.imu_quaternion_wxyz, arm.tick_ms, since_ns * 1e-9 if since_ns else float("nan"))
             self._state = RobotJointState(arm.q_rad, arm.dq_rad_s, arm.tau_est_nm, arm.tick_ms / 1000.0, n,
-                                          received_s=recv_ns * 1e-9)
+                                          received_s=recv_ns * 1e-9, health=health)
         return self._state
 
     def wait_for_state(self, timeout_s: float) -> RobotJointState:
@@ -684,7 +734,8 @@ class ZenohRobotBackend:
         previous one, measured on arrival: the gaps of the stream that the stale-state
         watchdog trips on), ``outages`` (a new sample after a gap > ``outage_s``),
         ``robot_restarts`` (the robot's tick went backwards),
-        ``commands_sent`` (ramps included)."""
+        ``commands_sent`` (ramps included); once they happen: ``motor_error_onsets``
+        (samples whose arm motorstate turned non-zero), ``bms_received``, ``bms_malformed``."""
         with self._cond:
             return dict(self._counts)
 
@@ -696,7 +747,7 @@ class ZenohRobotBackend:
         self._closed = True
         if self._weight_file is not None:
             self._weight_file.close()
-        for closer in (self._sub.undeclare, self._pub.close, self._session.close):
+        for closer in (self._sub.undeclare, self._bms_sub.undeclare, self._pub.close, self._session.close):
             try:
                 closer()
             except zenoh.ZError:

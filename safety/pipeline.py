@@ -26,6 +26,7 @@ from arm.collision import CollisionModel
 from arm.model import ArmModel
 from safety.clamp import PdCommand, TorqueClamp
 from safety.events import MalformedArrayTrip, NegativeGainTrip, SafetyTrip
+from safety.health import HealthGuard, HealthLimits
 from safety.proximity import GUARD_LOOKAHEAD_S, GUARD_MARGIN_M, ProximityGuard
 from safety.guards import (
     JOINT_LIMIT_MARGIN_RAD,
@@ -70,10 +71,11 @@ class SafetyPipeline:
 
     def __init__(self, joint_limit: JointLimitWatchdog, joint_velocity: JointVelocityWatchdog,
                  stale: StaleStateWatchdog, clamp: TorqueClamp, finite: FiniteGuard | None = None,
-                 proximity: ProximityGuard | None = None) -> None:
+                 proximity: ProximityGuard | None = None, health: HealthGuard | None = None) -> None:
         self.joint_limit, self.joint_velocity, self.stale, self.clamp = joint_limit, joint_velocity, stale, clamp
         self.finite = finite if finite is not None else FiniteGuard()
         self.proximity = proximity
+        self.health = health
         self.joint_names = clamp.joint_names
         self.n_joints = len(self.joint_names)
 
@@ -83,11 +85,13 @@ class SafetyPipeline:
                 max_age_s: float = STALE_STATE_MAX_AGE_S, torque_limit_nm: np.ndarray | None = None,
                 collision: CollisionModel | None = None, collision_margin_m: float = GUARD_MARGIN_M,
                 collision_lookahead_s: float = GUARD_LOOKAHEAD_S,
-                proximity: bool = True) -> "SafetyPipeline":
+                proximity: bool = True, health: HealthGuard | None | bool = True) -> "SafetyPipeline":
         """The pipeline with the arm's joint and torque limits and the documented defaults
         (``safety.guards`` and ``safety.proximity`` constants). The proximity guard uses
         ``collision`` (default: the G1 body without a scene); ``proximity=False`` leaves it
-        out (only for tests that isolate another guard, and for arms that are not the G1's)."""
+        out (only for tests that isolate another guard, and for arms that are not the G1's).
+        ``health``: the health guard (``True``: the default limits and thermal model on the
+        paper's copper coefficients; ``False``/None: none)."""
         names = tuple(arm.joint_names)
         guard = None
         if proximity:
@@ -99,6 +103,7 @@ class SafetyPipeline:
             StaleStateWatchdog(max_age_s),
             TorqueClamp(arm.torque_limit_nm if torque_limit_nm is None else torque_limit_nm, names),
             proximity=guard,
+            health=default_health_guard(names) if health is True else (health or None),
         )
 
     def reset(self) -> None:
@@ -143,6 +148,17 @@ class SafetyPipeline:
             trip = self.proximity.check(v["q_rad"], v["dq_rad_s"])
             if trip is not None:
                 raise trip
+
+    def check_health(self, now_s: float, health, tau_nm: np.ndarray, engaged: bool = True,
+                     reaching: bool = True) -> None:
+        """The health guard's tick (``safety.health``): advance the thermal estimate with the
+        measured torques [N m] and take ``health`` (a ``robot_link.health.RobotHealth``, or
+        None on a simulator), then raise its first stop condition. ``engaged``: the arm is
+        commanded (robot type checked); ``reaching``: a reach runs (posture checked)."""
+        if self.health is None:
+            return
+        self.health.update(now_s, health, tau_nm)
+        self._raise(self.health.check(now_s, engaged, reaching))
 
     def check_freshness(self, now_s: float, seq: int, stamp_s: float, received_s: float = float("nan")) -> None:
         """Only the stale-state check of :meth:`check_state`, run between ticks at the
@@ -189,6 +205,19 @@ class SafetyPipeline:
     def _raise(trip: SafetyTrip | None) -> None:
         if trip is not None:
             raise trip
+
+
+def default_health_guard(joint_names: tuple[str, ...], limits: HealthLimits | None = None,
+                         thermal=None) -> HealthGuard:
+    """A :class:`HealthGuard` with ``limits`` (default: :class:`HealthLimits`) and the
+    thermal model ``thermal`` (default: ``power.thermal`` defaults on the copper
+    coefficients b of the shipped power parameters, paper tab:energy_params)."""
+    if thermal is None:
+        from power.model import load_power_params
+        from power.thermal import ThermalParams
+
+        thermal = ThermalParams(tuple(float(v) for v in load_power_params().b))
+    return HealthGuard(limits or HealthLimits(), thermal, tuple(joint_names))
 
 
 @dataclass(frozen=True)

@@ -45,17 +45,33 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s: float,
-                   parent_pid: int | None = None, actor=None, hand: dict | None = None) -> None:
+                   parent_pid: int | None = None, actor=None, hand: dict | None = None, thermal=None) -> None:
     """Worker initialiser: tie the worker's life to the service process (``parent_pid``),
     then load the arm, power and collision models once. ``actor``: the policy as a
     :class:`policy_runtime.numpy_actor.NumpyActor` (None: no policy rollouts);
-    ``hand``: the configured hand volume (a primitive's JSON) or None."""
+    ``hand``: the configured hand volume (a primitive's JSON) or None; ``thermal``: the
+    service's ``power.thermal.ThermalParams`` (None: no temperature prediction)."""
     if parent_pid is not None:
         _die_with_parent(parent_pid)
     arm = load_arm_model(model_path)
     hand_prim = primitive_from_dict(hand) if hand is not None else None
     _W.update(arm=arm, power=build_power_model(arm, power_params_path), limits=limits, dt_s=dt_s, actor=actor,
-              collision=CollisionModel(arm, hand=hand_prim), scene_key="[]")
+              collision=CollisionModel(arm, hand=hand_prim), scene_key="[]", thermal=thermal)
+
+
+def predict_temperatures(params, winding_c, casing_c, tau_nm: np.ndarray, dt_s: float) -> dict:
+    """Winding and casing temperatures [degC] after a planned torque series (T, 7) [N m]
+    sampled every ``dt_s`` [s], from ``winding_c`` / ``casing_c`` now (``power.thermal``)."""
+    from power.thermal import ThermalModel
+
+    model = ThermalModel(params, np.asarray(winding_c, float), None if casing_c is None else np.asarray(casing_c, float))
+    peak = model.winding_c.copy()
+    for tau in np.asarray(tau_nm, float):
+        model.step(tau, dt_s)
+        np.maximum(peak, model.winding_c, out=peak)
+    return {"start_winding_c": [float(v) for v in winding_c], "predicted_winding_c": model.winding_c.tolist(),
+            "predicted_casing_c": model.casing_c.tolist(), "peak_winding_c": peak.tolist(),
+            "duration_s": float(len(tau_nm) * dt_s), "model": "power.thermal (first-order winding, lagged casing)"}
 
 
 def _collision_for(obstacles: list[dict]) -> CollisionModel:
@@ -68,12 +84,14 @@ def _collision_for(obstacles: list[dict]) -> CollisionModel:
 
 
 def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: str | None = None,
-                  config: LoopConfig | None = None, obstacles: list[dict] | None = None) -> tuple:
+                  config: LoopConfig | None = None, obstacles: list[dict] | None = None,
+                  winding_c: list[float] | None = None, casing_c: list[float] | None = None) -> tuple:
     """('ok', report, p, R, q_ik) or ('rejected', error dict): plain data, picklable.
 
     ``controller`` (``policy`` or ``minjerk``) and ``config``: the reach's; its rollout in
     the kinematic model is the path checked for collisions (None: only the target).
-    ``obstacles``: the scene (primitives' JSON)."""
+    ``obstacles``: the scene (primitives' JSON). ``winding_c``, ``casing_c``: the motors'
+    temperatures now [degC] (7,): the report's ``thermal`` gives them after the planned path."""
     arm = _W["arm"]
     try:
         collision = _collision_for(list(obstacles or []))
@@ -103,5 +121,7 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
         report["planned_path"] = {"controller": controller, "steps": int(len(plan.q_rad)), "duration_s":
                                   (len(plan.q_rad) - 1) * plan.dt_s, "status": plan.status,
                                   "min_clearance_m": min(collision.clearance(q).distance_m for q in plan.q_rad[::5])}
+        if _W.get("thermal") is not None and winding_c is not None and plan.tau_nm is not None:
+            report["thermal"] = predict_temperatures(_W["thermal"], winding_c, casing_c, plan.tau_nm, plan.dt_s)
     report["predicted_minjerk"] = predict_min_jerk(arm, _W["power"], q_now_rad, adm.ik.q_rad, _W["dt_s"])
     return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad)

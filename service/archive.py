@@ -323,6 +323,11 @@ def _num_array(description: str, n: int | None = None, item: str = "number") -> 
     return s
 
 
+def _nullable(schema: dict) -> dict:
+    """``schema`` that also admits null."""
+    return {**schema, "type": [schema["type"], "null"]}
+
+
 def _num(description: str, kind: str = "number") -> dict:
     return {"type": [kind, "null"], "description": description}
 
@@ -372,6 +377,22 @@ JSON_CHANNELS: dict[str, tuple[str, dict]] = {
     "/loop_timing": ("g1reach.LoopTiming", _object("g1reach.LoopTiming", {
         "lateness_s": _num("wake-up time minus the tick's absolute deadline [s]"),
         "compute_s": _num("read-to-write compute time of the tick [s]"),
+    })),
+    "/health": ("g1reach.Health", _object("g1reach.Health", {
+        "winding_c": _num_array("winding temperature the guards use per arm joint [degC]", 7),
+        "casing_c": _num_array("casing temperature the guards use [degC]", 7),
+        "source": {"type": "string", "description": "measured (the robot's MotorState_) or model (power.thermal)"},
+        "model_winding_c": _num_array("the thermal model's winding temperature [degC]", 7),
+        "motorstate": _nullable(_num_array("arm motors' error bits (MotorState_.motorstate); null without a robot", 7, "integer")),
+        "mode_machine": _num("robot type the robot reports; null without a robot", "integer"),
+        "waist_q_rad": _nullable(_num_array("waist yaw, roll, pitch [rad]; null without a robot", 3)),
+        "pelvis_tilt_rad": _num("pelvis tilt from the vertical (IMU) [rad]; null without a robot"),
+        "battery": {"type": ["object", "null"], "description": "latest rt/lf/bmsstate reading (soc_pct [%], voltage_v, current_a, age_s)"},
+    })),
+    "/battery": ("g1reach.Battery", _object("g1reach.Battery", {
+        "voltage_v": _num("pack voltage [V] (BmsState_.bmsvoltage[0] x the configured scale)"),
+        "current_a": _num("pack current, discharge positive [A] (BmsState_.current x the configured scale)"),
+        "soc_pct": _num("state of charge [%] (BmsState_.soc)"),
     })),
     "/result": ("g1reach.TrialResult", {
         "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "g1reach.TrialResult",
@@ -545,6 +566,27 @@ class TrialArchive:
                 self._transform(fg, stamp, name, p, qq) for name, (p, qq) in link_poses_xyzw.items()
                 if name != PELVIS_FRAME]).encode(), k)
         self._last_t_s = max(self._last_t_s, t)
+
+    def write_health(self, t_s: float, sample: Mapping[str, Any]) -> None:
+        """One ``/health`` message from the service's health sample (arrays, the robot's
+        ``RobotHealth`` or None, the latest ``BatterySample`` or None)."""
+        robot, battery = sample.get("robot"), sample.get("battery")
+        msg = {"tick": sample.get("tick"), "t_s": float(t_s), "winding_c": _vec(sample["winding_c"]), "casing_c": _vec(sample["casing_c"]),
+               "source": str(sample["source"]), "model_winding_c": _vec(sample["model_winding_c"]),
+               "motorstate": None, "mode_machine": None, "waist_q_rad": None, "pelvis_tilt_rad": None, "battery": None}
+        if robot is not None:
+            msg.update(motorstate=[int(v) for v in robot.motorstate], mode_machine=int(robot.mode_machine),
+                       waist_q_rad=_vec(robot.waist_q_rad), pelvis_tilt_rad=_f(robot.tilt_rad))
+        if battery is not None:
+            msg["battery"] = {"soc_pct": _f(battery.soc_pct), "voltage_v": _f(battery.voltage_v),
+                              "current_a": _f(battery.current_a)}
+        self._add("/health", t_s, _dumps_clean(msg))
+
+    def write_battery(self, samples: list) -> None:
+        """``/battery`` messages from [t_s, voltage_v, current_a, soc_pct] rows (trial time [s])."""
+        for t, v, a, soc in samples:
+            t = max(0.0, float(t))
+            self._add("/battery", t, _dumps_clean({"tick": None, "t_s": t, "voltage_v": _f(v), "current_a": _f(a), "soc_pct": _f(soc)}))
 
     def write_event(self, t_s: float, level: str, message: str, name: str = "g1reach.safety") -> None:
         """A ``foxglove.Log`` on ``/events``; ``level`` is debug | info | warning | error | fatal."""

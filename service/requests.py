@@ -72,11 +72,14 @@ def build_backend(settings: ServiceSettings) -> Backend:
 
         return KinematicBackend(load_arm_model(settings.model_path))
     if settings.backend == "zenoh":
+        from robot_link.bms_codec import BatteryScale
         from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend
 
         cfg = RobotLinkConfig(connect_endpoints=tuple(settings.zenoh_connect), listen_endpoints=tuple(settings.zenoh_listen),
                               key_prefix=settings.zenoh_key_prefix or None,  # "" (the default): no prefix
                               command_topic=settings.zenoh_command_topic,
-                              weight_path=str(settings.runs_dir / "arm_sdk_weight.bin"))
+                              weight_path=str(settings.runs_dir / "arm_sdk_weight.bin"),
+                              battery_scale=BatteryScale(settings.battery_voltage_v_per_count,
+                                                         settings.battery_current_a_per_count))
         return ZenohRobotBackend(cfg)
     raise ValueError(f"unknown backend {settings.backend!r}")

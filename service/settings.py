@@ -84,6 +84,23 @@ class ServiceSettings(BaseSettings):
     guard_margin_m: float = Field(0.005, ge=0, le=0.2, description="runtime proximity guard: safe stop when the arm closes in below this distance [m]")
     guard_lookahead_s: float = Field(0.1, ge=0, le=1.0, description="runtime proximity guard: prediction horizon at the measured joint speeds [s] (the safe stop's braking time)")
     hand_volume: dict | None = Field(None, description="hand/gripper volume on left_wrist_yaw_link, in its frame, as a scene primitive's JSON (e.g. {\"name\": \"gripper\", \"type\": \"capsule\", \"from_m\": [0.07, 0, 0], \"to_m\": [0.2, 0, 0], \"radius_m\": 0.05}); default: the G1 rubber hand's capsule")
+    # --- robot health (safety.health, power.thermal; defaults justified in safety.health)
+    winding_warn_c: float = Field(90.0, gt=0, le=150, description="refuse new reaches (409 motor_hot) when a winding is this hot [degC] (NVIDIA's G1 deployment warns at 90)")
+    winding_stop_c: float = Field(110.0, gt=0, le=150, description="safe stop and latch motor_overheat at this winding temperature [degC] (10 K below the SDK's 120 degC termination)")
+    casing_warn_c: float = Field(75.0, gt=0, le=150, description="refuse new reaches when a casing is this hot [degC]")
+    casing_stop_c: float = Field(80.0, gt=0, le=150, description="safe stop at this casing temperature [degC] (5 K below the SDK's 85 degC termination)")
+    temperature_clear_margin_c: float = Field(5.0, gt=0, le=50, description="a temperature warning clears this far below its level [K] (NVIDIA: warn 90, clear 85)")
+    battery_min_soc_pct: float = Field(25.0, ge=0, le=100, description="refuse new reaches (409 battery_low) below this state of charge [%] (the SDK stops at 20)")
+    robot_mode_machine: int = Field(5, ge=0, le=255, description="robot type the arm model is for (LowState_.mode_machine: 5 = 29-DoF G1); another one is never engaged")
+    waist_tolerance_rad: float = Field(0.01, gt=0, le=0.5, description="largest |waist angle| the robot may report (the arm model assumes 0) before reaches are refused / stopped [rad]")
+    pelvis_tilt_tolerance_rad: float = Field(0.1, gt=0, le=1.0, description="largest pelvis tilt from the vertical (IMU) before reaches are refused / stopped [rad]")
+    thermal_ambient_c: float = Field(25.0, ge=-40, le=80, description="thermal model: ambient temperature [degC] (assumption)")
+    thermal_resistance_k_per_w: float = Field(4.0, gt=0, le=100, description="thermal model: winding-to-ambient resistance [K/W] (assumption, power.thermal)")
+    thermal_time_constant_s: float = Field(180.0, gt=0, le=36_000, description="thermal model: winding time constant [s] (assumption, power.thermal)")
+    thermal_casing_fraction: float = Field(0.6, gt=0, le=1, description="thermal model: casing rise / winding rise at steady state [1] (assumption)")
+    thermal_casing_time_constant_s: float = Field(600.0, gt=0, le=36_000, description="thermal model: casing time constant [s] (assumption)")
+    battery_voltage_v_per_count: float = Field(0.001, description="rt/lf/bmsstate: volts per count of bmsvoltage[0] (default: the emulator's mV; read the robot's scale from a recording)")
+    battery_current_a_per_count: float = Field(0.001, description="rt/lf/bmsstate: amperes per count of current, signed so that a discharge is positive (default: the emulator's mA)")
     # --- trials and storage
     runs_dir: Path = Field(Path("runs"), description="trial records (SQLite) and MCAP archives, under the working directory")
     queue_size: int = Field(4, ge=0, le=64, description="admitted trials that may wait behind the running one")
@@ -133,6 +150,12 @@ class ServiceSettings(BaseSettings):
             raise UnsafeSettingsError("operator_token", "need at least 16 characters, different from the client token")
         if self.plant_path is not None and self.backend != "mujoco":
             raise UnsafeSettingsError("plant_path", f"a plant specification needs the mujoco backend, not {self.backend}")
+        if self.winding_stop_c >= 120.0 or self.casing_stop_c >= 85.0:
+            raise UnsafeSettingsError("winding_stop_c/casing_stop_c", "our stop must come before the SDK's own "
+                                      "termination (120 degC winding, 85 degC casing)")
+        for warn, stop in (("winding_warn_c", "winding_stop_c"), ("casing_warn_c", "casing_stop_c")):
+            if getattr(self, warn) >= getattr(self, stop):
+                raise UnsafeSettingsError(warn, f"must be below {stop} ({getattr(self, warn)} >= {getattr(self, stop)})")
         lo, hi = self.envelope_lower_m, self.envelope_upper_m
         if not all(h > l for l, h in zip(lo, hi)):
             raise UnsafeSettingsError("envelope", f"upper {hi} must exceed lower {lo} on every axis")
@@ -159,3 +182,21 @@ def load_settings(config_file: str | Path | None = None, **overrides) -> Service
     finally:
         if config_file is not None:
             os.environ.pop("G1REACH_CONFIG_FILE", None)
+
+
+def health_limits(settings: ServiceSettings):
+    """The :class:`safety.health.HealthLimits` of ``settings``."""
+    from safety.health import HealthLimits
+
+    return HealthLimits(settings.winding_warn_c, settings.winding_stop_c, settings.casing_warn_c, settings.casing_stop_c,
+                        settings.temperature_clear_margin_c, settings.battery_min_soc_pct, settings.robot_mode_machine,
+                        settings.waist_tolerance_rad, settings.pelvis_tilt_tolerance_rad)
+
+
+def thermal_params(settings: ServiceSettings, copper_w_per_nm2):
+    """The :class:`power.thermal.ThermalParams` of ``settings`` on the power model's b [W/(N m)^2]."""
+    from power.thermal import ThermalParams
+
+    return ThermalParams(tuple(float(v) for v in copper_w_per_nm2), settings.thermal_ambient_c,
+                         settings.thermal_resistance_k_per_w, settings.thermal_time_constant_s,
+                         settings.thermal_casing_fraction, settings.thermal_casing_time_constant_s)

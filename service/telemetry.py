@@ -163,6 +163,12 @@ class _Event:
 
 
 @dataclass(frozen=True)
+class _Health:
+    t_s: float
+    sample: dict
+
+
+@dataclass(frozen=True)
 class _Barrier:
     done: threading.Event
 
@@ -629,6 +635,19 @@ class TelemetryHub:
                 self._dropped += 1
             return False
 
+    def health(self, t_s: float, sample: dict) -> bool:
+        """Queue a health sample (``/health``: temperatures, motor errors, robot type, waist,
+        IMU, battery; see ``TrialArchive.write_health``) without blocking; True if queued."""
+        if self._closed:
+            return False
+        try:
+            self._q.put_nowait(_Health(t_s, sample))
+            return True
+        except queue.Full:
+            with self._drop_lock:
+                self._dropped += 1
+            return False
+
     def barrier(self) -> threading.Event:
         """Queue a barrier without waiting: the event is set once everything queued before
         it is processed (e.g. the trial's archive closed). For a thread that must not block."""
@@ -711,6 +730,12 @@ class TelemetryHub:
             self._end(item.result)
         elif isinstance(item, _Event):
             self._event(item)
+        elif isinstance(item, _Health):
+            if self._archive is not None:
+                try:
+                    self._archive.write_health(item.t_s, item.sample)
+                except (OSError, ArchiveError, ValueError, TypeError) as exc:
+                    self._archive_failed("write_health", exc)
         elif isinstance(item, _Barrier):
             self._flush_all(rerun_now=True)
             item.done.set()
@@ -779,6 +804,12 @@ class TelemetryHub:
             t = float(e.get("tick", 0)) * dt
             level = "warning" if e.get("reason") in ("cancelled", "stopped") else "error"
             self._event(_Event(t, level, f"{e.get('reason', 'event')}: {dumps_json(e)}"))
+        measured = result.get("measured_energy") or {}
+        if self._archive is not None and measured.get("samples_t_v_a_soc"):
+            try:
+                self._archive.write_battery(measured["samples_t_v_a_soc"])
+            except (OSError, ArchiveError, ValueError, TypeError) as exc:
+                self._archive_failed("write_battery", exc)
         self._close_trial(result, None)
 
     def _close_trial(self, result: dict | None, note: str | None) -> None:

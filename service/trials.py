@@ -41,7 +41,7 @@ from policy_runtime.settle import IntegralConfig, SettleConfig
 from policy_runtime.trial import TrialRun
 from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
-from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline
+from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline, default_health_guard
 from service.admission_worker import admission_init, admission_job
 from service.errors import (  # noqa: F401 - re-exported for the API
     Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
@@ -49,7 +49,7 @@ from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialE
 from service.retention import RetentionPolicy, prune_archives
 from service.requests import ReachRequest, _Job, build_backend  # noqa: F401 - ReachRequest re-exported for the API
 from service.scene import Scene, SceneError, parse_obstacles
-from service.settings import ServiceSettings
+from service.settings import ServiceSettings, health_limits, thermal_params
 from service.store import TERMINAL, TrialRecord, TrialStore
 
 log = logging.getLogger("g1reach.trials")
@@ -94,9 +94,15 @@ class TrialManager:
         self.latch = FaultLatch()
         self.hand = primitive_from_dict(settings.hand_volume) if settings.hand_volume is not None else None
         self.collision = CollisionModel(self.arm, hand=self.hand)
+        self.thermal_params = thermal_params(settings, self.power.params.b)
         self.safety = SafetyPipeline.for_arm(self.arm, collision=self.collision.copy(),
                                              collision_margin_m=settings.guard_margin_m,
-                                             collision_lookahead_s=settings.guard_lookahead_s)
+                                             collision_lookahead_s=settings.guard_lookahead_s,
+                                             health=default_health_guard(tuple(self.arm.joint_names),
+                                                                         health_limits(settings), self.thermal_params))
+        self.health = self.safety.health
+        #: copper loss of holding the arm at q = 0 [W], the baseline eq:delta_tau subtracts
+        self.power_baseline_w = float(np.sum(self.power.params.b * self.power.tau0_nm ** 2))
         self.scene = Scene(on_change=self._scene_changed)
         self.backend = backend if backend is not None else build_backend(settings)
         if settings.sim_power_sensor and hasattr(self.backend, "power_sensor"):
@@ -186,7 +192,7 @@ class TrialManager:
         return ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
             initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s,
-                      os.getpid(), self.numpy_actor, self.settings.hand_volume))
+                      os.getpid(), self.numpy_actor, self.settings.hand_volume, self.thermal_params))
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -280,6 +286,7 @@ class TrialManager:
         if not req.dry_run and not self.engage_wanted:
             raise Conflict("not_engaged", "the arm is released; POST /engage first")
         if not req.dry_run:
+            self._refuse_unhealthy()
             free_mb = shutil.disk_usage(self.settings.runs_dir).free / 1e6
             if free_mb < self.settings.disk_min_free_mb:
                 raise InsufficientStorage("disk_full", "too little free disk for the trial's records",
@@ -297,8 +304,10 @@ class TrialManager:
         latest = self.controller.latest
         q_now = latest.q_rad if latest is not None else self.arm.q_centre_rad
         try:
+            winding_c, casing_c, _ = self.health.temperatures()
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
-                                         np.asarray(q_now), controller, config, obstacles).result(timeout=ADMISSION_TIMEOUT_S)
+                                         np.asarray(q_now), controller, config, obstacles, winding_c.tolist(),
+                                         casing_c.tolist()).result(timeout=ADMISSION_TIMEOUT_S)
         except BrokenProcessPool as exc:
             self._admission = self._new_admission_pool()
             raise Unavailable("admission_unavailable", "the admission worker died; it was restarted, retry") from exc
@@ -321,6 +330,8 @@ class TrialManager:
                     values["trial_id"] = rec.id
                 raise AdmissionError(body["error"], body["message"], **values)
             _, report, p_t, R_t, q_ik = out
+            if not req.dry_run:
+                self._refuse_predicted_hot(report.get("thermal"))
             if req.dry_run:
                 return {"dry_run": True, "admission": report}, True
             try:
@@ -356,6 +367,48 @@ class TrialManager:
             self.controller.wake()
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
             return self._body(rec), True
+
+    def battery(self):
+        """The latest battery reading of a backend that has one (the robot link), else None."""
+        battery = getattr(self.backend, "battery", None)
+        return battery() if callable(battery) else None
+
+    def health_refusal(self) -> dict | None:
+        """Why the robot's health refuses new reaches now (``safety.health``), or None."""
+        b = self.battery()
+        return self.health.refusal(b.soc_pct if b is not None else None)
+
+    def _refuse_unhealthy(self) -> None:
+        """409 with the health guard's reason (motor_hot, battery_low, robot_type_mismatch,
+        motor_error, waist_deviation, pelvis_tilt) before any admission or motion."""
+        refusal = self.health_refusal()
+        if refusal is None:
+            return
+        self._count_rejection(refusal["error"])
+        log.warning("reach_refused_health", extra={"error": refusal["error"], "values": refusal})
+        raise Conflict(refusal["error"], refusal["message"],
+                       **{k: v for k, v in refusal.items() if k not in ("error", "message")})
+
+    def _refuse_predicted_hot(self, thermal: dict | None) -> None:
+        """409 ``motor_hot`` when the planned path would take a winding to its warning level."""
+        if not thermal:
+            return
+        peak = np.asarray(thermal["peak_winding_c"])
+        warn = self.settings.winding_warn_c
+        i = int(np.argmax(peak))
+        if peak[i] < warn:
+            return
+        joint = self.arm.joint_names[i]
+        self._count_rejection("motor_hot")
+        log.warning("reach_refused_health", extra={"error": "motor_hot", "joint": joint, "predicted_c": float(peak[i])})
+        raise Conflict("motor_hot", f"the planned reach would take {joint}'s winding to {peak[i]:.1f} degC "
+                       f"(warning level {warn:.1f} degC)", joint=joint, joint_index=i, sensor="winding",
+                       source="prediction", temperature_c=float(thermal["start_winding_c"][i]),
+                       predicted_c=float(peak[i]), limit_c=warn)
+
+    def _count_rejection(self, error: str) -> None:
+        self._counters["admission_rejections"] += 1
+        self.rejections_by_error[error] = self.rejections_by_error.get(error, 0) + 1
 
     def _retry_after_s(self) -> int:
         """A client's wait before retrying a full queue [s]: one trial's worst case."""
@@ -473,7 +526,14 @@ class TrialManager:
                "running_trial": job.trial_id if (job := self.running) is not None else None,
                "queued": self.queue.qsize(), "backend": self.backend.name,
                "controller_state": self.controller_state(), "arm_state": c.state.value,
-               "arm_sdk_weight": c.weight if c.blend else None}
+               "arm_sdk_weight": c.weight if c.blend else None,
+               "health": self.health.snapshot(), "health_refusal": self.health_refusal(),
+               "engage_blocked": c.engage_blocked}
+        b = self.battery()
+        if b is not None:
+            out["battery"] = {"soc_pct": b.soc_pct, "soh_pct": b.soh_pct, "voltage_v": b.voltage_v,
+                              "current_a": b.current_a, "power_w": b.power_w,
+                              "age_s": time.monotonic() - b.received_s, "source": "rt/lf/bmsstate"}
         if s is not None:
             p, R = self.arm.copy().fk(s.q_rad)
             out.update(q_rad=np.asarray(s.q_rad).tolist(), dq_rad_s=np.asarray(s.dq_rad_s).tolist(),
@@ -505,7 +565,10 @@ class TrialManager:
             # engaged or engaging (a queued reach waits for the ramp); released: POST /engage
             "engaged": c.engage_wanted,
         }
-        return {"ready": all(checks.values()), "checks": checks, "fault": self.latch.reason}
+        refusal = self.health_refusal()
+        checks["robot_type"] = self.health.engage_refusal() is None
+        checks["healthy"] = refusal is None
+        return {"ready": all(checks.values()), "checks": checks, "fault": self.latch.reason, "health": refusal}
 
     # ------------------------------------------------------------- control thread
     def _sink(self, rec: TickRecord) -> None:
@@ -518,6 +581,13 @@ class TrialManager:
                 {"event": "progress", "tick": rec.tick, "position_error_m": rec.position_error_m,
                  "orientation_error_rad": rec.orientation_error_rad, "energy_j": rec.energy_j}))
         self.telemetry.sink(rec)
+        if job is not None and rec.tick % PROGRESS_EVERY_TICKS == 0:
+            health = getattr(self.telemetry, "health", None)
+            if health is not None:  # references only: the telemetry thread builds the message
+                winding, casing, source = self.health.temperatures()
+                health(rec.t_s, {"tick": rec.tick, "winding_c": winding, "casing_c": casing, "source": source,
+                                 "model_winding_c": self.health.model.winding_c.copy(),
+                                 "robot": self.health.latest, "battery": self.battery()})
 
     def _on_transition(self, t: Transition) -> None:
         """Every controller state change, logged (control thread: only a queue hand-off)."""
@@ -530,6 +600,9 @@ class TrialManager:
         """``POST /engage``: the controller engages (ramps a blend backend in) from its next tick."""
         if self.latch.active:
             raise Conflict("fault_latched", "a fault is latched; an operator resets first", fault=self.latch.reason)
+        refused = self.health.engage_refusal()
+        if refused is not None:
+            raise Conflict(refused["error"], refused["message"], value=refused["value"], expected=refused["expected"])
         self.controller.request_engage()
         log.info("engage_requested")
         return {"controller_state": self.controller_state()}
@@ -619,6 +692,12 @@ class TrialManager:
             result["interrupt_requested_tick"] = job.interrupt_requested_tick
             if job.preempted_by is not None:
                 result["preempted_by"] = job.preempted_by
+            result["energy_model_absolute_j"] = out.energy_j + self.power_baseline_w * out.ticks * self.base_config.dt_s
+            samples = getattr(self.backend, "battery_samples", None)
+            if callable(samples):  # the robot's battery topic: a few dozen samples, cheap here
+                t1 = self.loop.clock.now()
+                result["measured_energy"] = self._measured_energy(run.t0_s, t1, samples(run.t0_s, t1),
+                                                                  result["energy_model_absolute_j"])
             self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
             self.last_compute_p99_s = out.compute_s["p99"] or 0.0
             lateness = out.trace.get("lateness")
@@ -657,6 +736,21 @@ class TrialManager:
         self.events.publish(tid, {"event": "end", "status": status, "reason": reason, "energy_j": energy_j})
         self.events.forget()
         self._retain()
+
+    def _measured_energy(self, t0_s: float, t1_s: float, samples: list, model_abs_j: float | None) -> dict:
+        """The battery's energy over a trial (``robot_link.bms_codec.energy_between``), beside
+        the model's absolute arm energy: what the battery topic says, with its resolution and scale."""
+        from robot_link.bms_codec import energy_between
+
+        out = energy_between(samples, t0_s, t1_s)
+        s = self.settings
+        out.update(source="rt/lf/bmsstate", voltage_v_per_count=s.battery_voltage_v_per_count,
+                   current_a_per_count=s.battery_current_a_per_count, model_absolute_energy_j=model_abs_j,
+                   note="the whole robot's draw from the battery (the arm's plus the rest of the robot's); "
+                        "scale assumed until read from a recording of the robot",
+                   samples_t_v_a_soc=[[round(b.received_s - t0_s, 4), b.voltage_v, b.current_a, b.soc_pct]
+                                      for b in samples])
+        return out
 
     def _retain(self) -> None:
         """Recorder thread, after each trial: prune archives and records (``service.retention``)."""

@@ -9,6 +9,17 @@ Stand-in for the robot behind zenoh-bridge-dds, for end-to-end tests of
   500 Hz"), ``tick`` = simulated time in ms (2 per step, uint32), left-arm motors at
   indices 15..21 (q, dq, tau_est = the torque applied in that step), ``mode_machine`` 5
   (29-DOF), IMU at identity;
+* health (``robot_link.health``): arm motor winding and casing temperatures from the
+  thermal model (``power.thermal``, the service's default parameters) driven by the torque
+  applied in each step, ``motorstate`` error bits on a schedule
+  (:attr:`EmulatorConfig.motorstate_events`), the configured ``mode_machine``, waist q
+  (motors 12..14) and pelvis IMU orientation;
+* ``rt/lf/bmsstate``: a BmsState_ every :data:`BMS_PERIOD_S` (20 Hz, reference README),
+  ``bmsvoltage[0]`` in mV (:data:`BATTERY_VOLTAGE_V`), ``current`` in mA, discharge
+  positive (``robot_link.bms_codec.EMULATOR_SCALE``): the arm's absolute electrical power
+  from the power model (eq:power without the q = 0 baseline) averaged over the period,
+  plus a standby power of the rest of the robot (default 0 W), over the voltage; ``soc``
+  from the configured start, drawn down by that energy from :data:`BATTERY_CAPACITY_WH`;
 * ``rt/arm_sdk`` and ``rt/lowcmd``: LowCmd_ payloads are decoded and their CRC checked;
   bad CRCs and malformed payloads are dropped and counted. The latest accepted command
   is used from the next step on and kept until another arrives (the drivers keep their
@@ -54,7 +65,11 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from power.model import PowerModel, load_power_params
+from power.thermal import ThermalModel, ThermalParams
+from robot_link import bms_codec as bms
 from robot_link import hg_codec as hg
+from robot_link.health import WAIST_MOTOR_INDICES
 from robot_link.transport import BytesPublisher, LinkConfig, TransportError, open_session
 from sim_backend.mujoco_backend import MujocoBackend
 from sim_backend.plant import PlantNoise, PlantSpec, load_plant
@@ -79,6 +94,15 @@ MAX_LAG_S = 0.020
 DEFAULT_LISTEN_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Records kept for ``--record-out`` (chosen: 10 minutes of 100 Hz commands).
 CLI_RECORD_COMMANDS = 60_000
+#: Period of the emulated BmsState_ [s] (reference README: probes saw ~20 Hz).
+BMS_PERIOD_S = 0.05
+#: Emulated pack voltage [V] (an assumption of the emulator, not a G1 fact: a 12-cell
+#: lithium pack at 4.2 V per cell).
+BATTERY_VOLTAGE_V = 50.4
+#: Emulated pack capacity [Wh] (assumption, 9 Ah at the voltage above).
+BATTERY_CAPACITY_WH = 453.6
+#: Default state of charge at start [%] (assumption: a charged robot).
+DEFAULT_SOC_PCT = 90.0
 #: MotorState_.mode written for the arm motors (1 = enabled, as commanded by the SDK).
 _ARM_MOTOR_MODE = 1
 
@@ -126,6 +150,16 @@ class EmulatorConfig:
             the realised driver gains scale the commanded kp, kd; a command is applied
             ``command_delay_ticks`` x 10 ms after it arrived; the noise is on the published
             LowState_ q and dq (the drivers use the true state).
+        winding_c: initial winding temperature per arm joint [degC], (joint index, value)
+            pairs; the others start at ambient, every casing at its steady share of the
+            winding's rise.
+        motorstate_events: (joint index, bits, at_s): from ``at_s`` of simulated time on,
+            that motor reports ``motorstate`` = bits.
+        soc_pct: state of charge at start [%]; standby_w: power of the rest of the robot [W].
+        waist_rad: waist yaw, roll, pitch the robot reports [rad].
+        pelvis_rpy_rad: roll, pitch, yaw of the pelvis IMU [rad].
+        thermal: thermal model parameters (default: the service's defaults on the shipped
+            power parameters' copper coefficients).
     """
 
     link: LinkConfig = field(default_factory=lambda: LinkConfig(mode="peer",
@@ -138,6 +172,13 @@ class EmulatorConfig:
     mode_machine: int = hg.MODE_MACHINE_29DOF
     record_commands: int = 0
     plant: PlantSpec | None = None
+    winding_c: tuple[tuple[int, float], ...] = ()
+    motorstate_events: tuple[tuple[int, int, float], ...] = ()
+    soc_pct: float = DEFAULT_SOC_PCT
+    standby_w: float = 0.0
+    waist_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pelvis_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    thermal: ThermalParams | None = None
 
     def __post_init__(self) -> None:
         if self.q0_rad is not None:
@@ -153,6 +194,21 @@ class EmulatorConfig:
             raise EmulatorConfigError("mode_machine", self.mode_machine, "uint8")
         if self.record_commands < 0:
             raise EmulatorConfigError("record_commands", self.record_commands, "need >= 0")
+        for i, c in self.winding_c:
+            if not (0 <= int(i) < _N and np.isfinite(c) and -40.0 <= c <= 200.0):
+                raise EmulatorConfigError("winding_c", (i, c), f"need a joint index < {_N} and -40..200 degC")
+        for i, bits, at_s in self.motorstate_events:
+            if not (0 <= int(i) < _N and 0 <= int(bits) <= 0xFFFFFFFF and np.isfinite(at_s) and at_s >= 0):
+                raise EmulatorConfigError("motorstate_events", (i, bits, at_s),
+                                          f"need a joint index < {_N}, a uint32 and a time >= 0 s")
+        if not (0.0 <= self.soc_pct <= 100.0):
+            raise EmulatorConfigError("soc_pct", self.soc_pct, "need a percentage")
+        if not (np.isfinite(self.standby_w) and self.standby_w >= 0):
+            raise EmulatorConfigError("standby_w", self.standby_w, "need a finite power >= 0 W")
+        for name in ("waist_rad", "pelvis_rpy_rad"):
+            v = np.asarray(getattr(self, name), float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > np.pi):
+                raise EmulatorConfigError(name, getattr(self, name), "need 3 finite angles in [-pi, pi] rad")
         if self.key_prefix is not None:
             try:
                 hg.key_expr(hg.TOPIC_LOWSTATE, scope=self.key_prefix)
@@ -234,6 +290,25 @@ class RobotEmulator:
         body = np.frombuffer(self._payload, np.uint8)[hg.HEADER_SIZE_BYTES:].view(hg.LOW_STATE_CDR_DTYPE)
         self._body = body  # shape (1,), a view of self._payload
         self._motor = body["motor_state"][0]  # (35,) structured view
+        self._motor["q"][list(WAIST_MOTOR_INDICES)] = config.waist_rad
+        body["imu_state"][0]["quaternion"] = _quat_wxyz_from_rpy(*config.pelvis_rpy_rad)
+        body["imu_state"][0]["rpy"] = config.pelvis_rpy_rad
+        # health: thermal model, motor errors, battery
+        params = load_power_params()
+        self.thermal = ThermalModel(config.thermal or ThermalParams(tuple(float(v) for v in params.b)))
+        p = self.thermal.params
+        for i, c in config.winding_c:
+            self.thermal.winding_c[int(i)] = float(c)
+        self.thermal.casing_c = p.ambient_c + p.casing_fraction * (self.thermal.winding_c - p.ambient_c)
+        self._absolute_power = PowerModel(params, np.zeros(_N))  # the arm's electrical power, no baseline
+        self._events = sorted(config.motorstate_events, key=lambda e: e[2])
+        self._motorstate = np.zeros(_N, np.uint32)
+        self._soc_pct = float(config.soc_pct)
+        self._bms_energy_j = 0.0  # arm energy since the last BmsState_ [J]
+        self._bms_steps = 0
+        self._bms_every = max(1, int(round(BMS_PERIOD_S / STEP_PERIOD_S)))
+        self._bms_payload: bytes | None = None  # the latest BmsState_, published by run()
+        self.energy_j = 0.0  # arm + standby energy drawn since start [J]
 
     # ------------------------------------------------------------------ commands
     def _on_command(self, topic: str, payload: bytes) -> None:
@@ -311,7 +386,28 @@ class RobotEmulator:
         zero = np.zeros(_N)
         self.sim.write_command(JointCommand(q, zero, zero, zero, tau))
         self._steps += 1
+        self._health_step(self.sim.last_tau_applied_nm, dq)
         return self._state_payload()
+
+    def _health_step(self, tau_nm: np.ndarray, dq_rad_s: np.ndarray) -> None:
+        """Temperatures, scheduled motor errors and the battery after one step."""
+        self.thermal.step(tau_nm, STEP_PERIOD_S)
+        t_s = self._steps * STEP_PERIOD_S
+        while self._events and self._events[0][2] <= t_s:
+            i, bits, _ = self._events.pop(0)
+            self._motorstate[int(i)] = int(bits)
+        p_w = self._absolute_power.step_power_w(tau_nm, dq_rad_s) + self.config.standby_w
+        self._bms_energy_j += p_w * STEP_PERIOD_S
+        self._bms_steps += 1
+        if self._bms_steps >= self._bms_every:
+            e, dt = self._bms_energy_j, self._bms_steps * STEP_PERIOD_S
+            self._bms_energy_j, self._bms_steps = 0.0, 0
+            self.energy_j += e
+            self._soc_pct = max(0.0, self._soc_pct - 100.0 * e / (BATTERY_CAPACITY_WH * 3600.0))
+            current_a = (e / dt) / BATTERY_VOLTAGE_V
+            self._bms_payload = bms.encode_bms_state(bms.BmsState(
+                bmsvoltage=[int(round(BATTERY_VOLTAGE_V * 1000)), 0, 0], current=int(round(current_a * 1000)),
+                soc=int(round(self._soc_pct)), soh=100))
 
     def _state_payload(self) -> bytes:
         s = self.sim.read_state()
@@ -321,7 +417,15 @@ class RobotEmulator:
         m["q"][_ARM] = q
         m["dq"][_ARM] = dq
         m["tau_est"][_ARM] = self.sim.last_tau_applied_nm
+        m["temperature"][_ARM, 0] = np.rint(self.thermal.casing_c)
+        m["temperature"][_ARM, 1] = np.rint(self.thermal.winding_c)
+        m["motorstate"][_ARM] = self._motorstate
         return bytes(self._payload)
+
+    def take_bms_payload(self) -> bytes | None:
+        """The BmsState_ payload made since the last call, or None (one per :data:`BMS_PERIOD_S`)."""
+        out, self._bms_payload = self._bms_payload, None
+        return out
 
     @property
     def tick_ms(self) -> int:
@@ -338,25 +442,28 @@ class RobotEmulator:
         """
         session = open_session(self.config.link)
         subs = []
-        pub = None
+        pub = bms_pub = None
         try:
             for topic in (hg.TOPIC_ARM_SDK, hg.TOPIC_LOWCMD):
                 subs.append(session.declare_subscriber(
                     self.config.key(topic), lambda sample, t=topic: self._on_command(t, sample.payload.to_bytes())))
             pub = BytesPublisher(session, self.config.key(hg.TOPIC_LOWSTATE))
+            bms_pub = BytesPublisher(session, self.config.key(bms.TOPIC_BMSSTATE))
             self.ready.set()
-            self._serve(stop_event, pub, report_every_s, report)
+            self._serve(stop_event, pub, report_every_s, report, bms_pub)
         finally:
             self.ready.clear()
             for sub in subs:
                 sub.undeclare()
             if pub is not None:
                 pub.close()
+            if bms_pub is not None:
+                bms_pub.close()
             session.close()
         return self.stats()
 
     def _serve(self, stop_event: StopEvent, pub: BytesPublisher, report_every_s: float | None,
-               report: Callable[[dict], None] | None) -> None:
+               report: Callable[[dict], None] | None, bms_pub: BytesPublisher | None = None) -> None:
         t_next = time.monotonic()
         t_report = t_next + report_every_s if (report is not None and report_every_s) else float("inf")
         while not stop_event.is_set():
@@ -371,6 +478,9 @@ class RobotEmulator:
             elif lag > STEP_PERIOD_S:
                 self._count("late_steps")
             pub.put(self.step())
+            battery = self.take_bms_payload()
+            if battery is not None and bms_pub is not None:
+                bms_pub.put(battery)
             t_next += STEP_PERIOD_S
             if now >= t_report:
                 report(self.stats())
@@ -382,15 +492,62 @@ class RobotEmulator:
         with self._lock:
             return dict(self._counts)
 
+    def health(self) -> dict:
+        """Emulated temperatures [degC], motor error bits, state of charge [%] and energy drawn [J]."""
+        return {"winding_c": [float(v) for v in self.thermal.winding_c],
+                "casing_c": [float(v) for v in self.thermal.casing_c],
+                "motorstate": [int(v) for v in self._motorstate], "soc_pct": self._soc_pct,
+                "energy_j": self.energy_j}
+
     def command_records(self) -> list[CommandRecord]:
         """Timing records of the last ``record_commands`` accepted commands, oldest first."""
         with self._lock:
             return list(self._records) if self._recording else []
 
 
+def _quat_wxyz_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
 # --------------------------------------------------------------------------------------
 # CLI: g1reach sim
 # --------------------------------------------------------------------------------------
+
+
+def _joint_index(name: str) -> int:
+    from arm.model import JOINT_NAMES
+
+    if name not in JOINT_NAMES:
+        raise argparse.ArgumentTypeError(f"unknown joint {name!r}; one of {', '.join(JOINT_NAMES)}")
+    return JOINT_NAMES.index(name)
+
+
+def _joint_value(text: str) -> tuple[int, float]:
+    """``JOINT=CELSIUS`` -> (joint index, value)."""
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected JOINT=CELSIUS")
+    try:
+        return _joint_index(name), float(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+
+
+def _motorstate_event(text: str) -> tuple[int, int, float]:
+    """``JOINT=BITS@SECONDS`` -> (joint index, bits, seconds); BITS decimal or 0x-hex."""
+    name, sep, rest = text.partition("=")
+    bits, at, seconds = rest.partition("@")
+    if not sep or not at:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected JOINT=BITS@SECONDS")
+    try:
+        return _joint_index(name), int(bits, 0), float(seconds)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -407,6 +564,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-out", default=None, metavar="PATH",
                    help="on exit, write the timing records of the accepted commands here (JSON lines: "
                         "marker, received_ns, applied_ns; time.monotonic_ns)")
+    p.add_argument("--temperature-c", action="append", default=[], metavar="JOINT=CELSIUS", type=_joint_value,
+                   help="initial winding temperature of one arm joint (MJCF joint name, e.g. "
+                        "left_shoulder_pitch_joint=100); repeatable")
+    p.add_argument("--motorstate", action="append", default=[], metavar="JOINT=BITS@SECONDS", type=_motorstate_event,
+                   help="that motor reports motorstate BITS (decimal or 0x-hex) from SECONDS after start; repeatable")
+    p.add_argument("--mode-machine", type=int, default=hg.MODE_MACHINE_29DOF, metavar="N",
+                   help="LowState_.mode_machine (4 = 23-DoF, 5 = 29-DoF, 6 = 27-DoF; default 5)")
+    p.add_argument("--soc", type=float, default=DEFAULT_SOC_PCT, metavar="PERCENT", help="battery state of charge at start [%%]")
+    p.add_argument("--standby-w", type=float, default=0.0, metavar="WATTS",
+                   help="power the rest of the robot draws from the battery [W] (default 0: the battery shows the arm alone)")
+    p.add_argument("--waist-rad", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("YAW", "ROLL", "PITCH"),
+                   help="waist joint angles the robot reports [rad]")
+    p.add_argument("--pelvis-rpy-rad", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("ROLL", "PITCH", "YAW"),
+                   help="pelvis IMU orientation [rad]")
     p.add_argument("--plant", default=None, metavar="FILE",
                    help="plant specification TOML: how the emulated robot differs from the controller's model")
     return p
@@ -421,7 +592,10 @@ def main(argv: list[str] | None = None) -> int:
                                                 connect_endpoints=tuple(args.zenoh_connect)),
                                 key_prefix=args.key_prefix, q0_rad=None if args.q0 is None else tuple(args.q0),
                                 record_commands=CLI_RECORD_COMMANDS if args.record_out else 0,
-                                plant=load_plant(args.plant) if args.plant else None)
+                                plant=load_plant(args.plant) if args.plant else None,
+                                winding_c=tuple(args.temperature_c), motorstate_events=tuple(args.motorstate),
+                                mode_machine=args.mode_machine, soc_pct=args.soc, standby_w=args.standby_w,
+                                waist_rad=tuple(args.waist_rad), pelvis_rpy_rad=tuple(args.pelvis_rpy_rad))
         emulator = RobotEmulator(config)
     except (TransportError, BackendError, ValueError, FileNotFoundError) as exc:
         print(f"g1reach sim: error: {exc}", file=sys.stderr)
@@ -436,7 +610,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"g1reach sim: listening on {list(listen)}, connecting to {list(args.zenoh_connect)}, "
           f"key prefix {args.key_prefix!r}", flush=True)
     try:
-        final = emulator.run(stop, args.print_every, lambda s: print(json.dumps(s), flush=True))
+        final = emulator.run(stop, args.print_every,
+                             lambda s: print(json.dumps({**s, "health": emulator.health()}), flush=True))
     except TransportError as exc:
         print(f"g1reach sim: error: {exc}", file=sys.stderr)
         return 2

@@ -45,6 +45,9 @@ class JointState:
             (the robot link); nan when the backend does not know it (simulators, whose
             samples are produced on demand). The stale-state watchdog measures the age of
             a real-time sample from it.
+        health: what the robot reports about itself with this sample
+            (``robot_link.health.RobotHealth``: temperatures, motor error bits, robot type,
+            waist, IMU); None on a backend that reports none (the simulators).
     """
 
     q_rad: np.ndarray
@@ -54,6 +57,7 @@ class JointState:
     seq: int
     power_w: float = float("nan")
     received_s: float = float("nan")
+    health: object | None = None
 
 
 @dataclass(frozen=True)

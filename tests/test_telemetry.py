@@ -17,6 +17,7 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 
 from arm.model import embedded_model_path, file_sha256
+from robot_link.health import RobotHealth
 from service.archive import (
     JSON_CHANNELS,
     PROTOBUF_CHANNELS,
@@ -81,10 +82,17 @@ def archive(arm, records, tmp_path_factory):
     path = tmp_path_factory.mktemp("arch") / "runs" / "archives" / "t-200.mcap"
     hub = TelemetryHub(arm)
     hub.begin_trial(synthetic_meta("t-200", path, CARD))
+    robot = RobotHealth(np.tile([40.0, 55.0], (7, 1)), np.array([0, 0, 0, 0x200, 0, 0, 0]), 5, np.zeros(3),
+                        np.array([1.0, 0, 0, 0]))
     for r in records:
         assert hub.sink(r)
+        if r.tick % 10 == 0:  # the service's /health rate
+            assert hub.health(r.t_s, {"tick": r.tick, "winding_c": np.full(7, 55.0), "casing_c": np.full(7, 40.0),
+                                      "source": "measured", "model_winding_c": np.full(7, 54.0), "robot": robot,
+                                      "battery": None})
     result = {"status": "aborted", "reason": "joint_velocity", "ticks": N_TICKS, "energy_j": records[-1].energy_j,
-              "final_position_error_m": float("nan"), "safety_events": [SAFETY_EVENT]}
+              "final_position_error_m": float("nan"), "safety_events": [SAFETY_EVENT],
+              "measured_energy": {"energy_j": 2.0, "samples_t_v_a_soc": [[0.0, 50.4, 0.2, 90.0], [0.05, 50.4, 0.3, 90.0]]}}
     hub.end_trial(result)
     stats = hub.close()
     return path, stats, list(hub.errors)
@@ -110,7 +118,8 @@ def test_archive_channels_counts_and_decoding(archive, records, arm):
     per_tick = ["/joint_state", "/command", "/policy/observation", "/policy/action", "/power", "/tracking",
                 "/loop_timing", "/ee/pose", "/tf"]
     expected = {**{t: N_TICKS for t in per_tick}, "/ee/target": 1, "/tf_static": 1, "/result": 1,
-                "/events": 3}  # trial start, the safety event, trial end
+                "/events": 3,  # trial start, the safety event, trial end
+                "/health": N_TICKS // 10, "/battery": 2}
     assert counts == expected
     assert set(counts) == set(JSON_CHANNELS) | set(PROTOBUF_CHANNELS)
     assert stats.written_messages == sum(expected.values()) == summary.statistics.message_count
