@@ -59,6 +59,40 @@ def render_metrics(m) -> str:
         g.labels(what).set(getattr(disk, what))
     Gauge("g1reach_archives_pruned_total", "archives deleted by the retention policy", registry=reg).set(
         m.counters.get("archives_pruned", 0))
+    winding, casing, source = m.health.temperatures()
+    temp = Gauge("g1reach_motor_temperature_celsius", "arm motor temperatures [degC]: what the guards use "
+                 "(source measured or model), the thermal model's, and the robot's measurement",
+                 ["joint", "sensor", "source"], registry=reg)
+    robot = m.health.latest
+    for i, joint in enumerate(m.arm.joint_names):
+        temp.labels(joint, "winding", "guard").set(winding[i])
+        temp.labels(joint, "casing", "guard").set(casing[i])
+        temp.labels(joint, "winding", "model").set(m.health.model.winding_c[i])
+        temp.labels(joint, "casing", "model").set(m.health.model.casing_c[i])
+        if robot is not None:
+            temp.labels(joint, "winding", "measured").set(robot.winding_c[i])
+            temp.labels(joint, "casing", "measured").set(robot.casing_c[i])
+    Gauge("g1reach_temperature_source_measured", "1 when the robot reports temperatures (else the model guards)",
+          registry=reg).set(1 if source == "measured" else 0)
+    if robot is not None:
+        ms = Gauge("g1reach_motorstate", "arm motors' error bits (MotorState_.motorstate)", ["joint"], registry=reg)
+        for i, joint in enumerate(m.arm.joint_names):
+            ms.labels(joint).set(int(robot.motorstate[i]))
+        Gauge("g1reach_mode_machine", "robot type the robot reports (5 = 29-DoF)", registry=reg).set(robot.mode_machine)
+        Gauge("g1reach_pelvis_tilt_radians", "pelvis tilt from the vertical (IMU) [rad]", registry=reg).set(robot.tilt_rad)
+    battery = m.battery()
+    if battery is not None:
+        b = Gauge("g1reach_battery", "latest rt/lf/bmsstate reading (soc [%], voltage [V], current [A], power [W])",
+                  ["quantity"], registry=reg)
+        for q, v in (("soc_pct", battery.soc_pct), ("voltage_v", battery.voltage_v), ("current_a", battery.current_a),
+                     ("power_w", battery.power_w)):
+            b.labels(q).set(v)
+    refusal = m.health_refusal()
+    h = Gauge("g1reach_health_refusal", "1 for the reason new reaches are refused now (none: healthy)", ["error"],
+              registry=reg)
+    for err in ("none", "motor_hot", "motor_error", "battery_low", "robot_type_mismatch", "waist_deviation",
+                "pelvis_tilt"):
+        h.labels(err).set(1 if (refusal["error"] if refusal else "none") == err else 0)
     stats = getattr(m.backend, "stats", None)
     if callable(stats):
         link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)
