@@ -97,11 +97,11 @@ def _stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
 class EmulatorProcess:
     """``python -m service.cli sim`` on ``endpoint``; a thread collects its counters."""
 
-    def __init__(self, endpoint: str, cwd: Path) -> None:
+    def __init__(self, endpoint: str, cwd: Path, extra_args: tuple[str, ...] = ()) -> None:
         self.endpoint = endpoint
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint, "--q0", *map(str, Q0_RAD),
-             "--print-every", str(PRINT_EVERY_S)],
+             "--print-every", str(PRINT_EVERY_S), *extra_args],
             cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
             preexec_fn=raise_priority)
         self._cond = threading.Condition()
@@ -181,13 +181,13 @@ class Stack:
     """The emulator and the service, both on free loopback ports, in ``cwd``, and a tap
     on the service's command stream."""
 
-    def __init__(self, cwd: Path) -> None:
+    def __init__(self, cwd: Path, emulator_args: tuple[str, ...] = ()) -> None:
         self.cwd = cwd
         self.endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
         self.port = _free_tcp_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.seen = {"late": 0.0, "outages": 0.0}  # robot link counters when last explained
-        self.emulators = [EmulatorProcess(self.endpoint, cwd)]
+        self.emulators = [EmulatorProcess(self.endpoint, cwd, emulator_args)]
         self.emulator.wait_stats(lambda s: s["steps"] > 0, START_TIMEOUT_S)  # session open, stepping
         self.tap = CommandTap()
         # auto_engage: these tests exercise the link, not the operator's POST /engage
