@@ -578,6 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="waist joint angles the robot reports [rad]")
     p.add_argument("--pelvis-rpy-rad", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("ROLL", "PITCH", "YAW"),
                    help="pelvis IMU orientation [rad]")
+    p.add_argument("--ambient-c", type=float, default=None, metavar="CELSIUS",
+                   help="ambient temperature of the thermal model [degC] (default 25, power.thermal)")
     p.add_argument("--plant", default=None, metavar="FILE",
                    help="plant specification TOML: how the emulated robot differs from the controller's model")
     return p
@@ -595,7 +597,9 @@ def main(argv: list[str] | None = None) -> int:
                                 plant=load_plant(args.plant) if args.plant else None,
                                 winding_c=tuple(args.temperature_c), motorstate_events=tuple(args.motorstate),
                                 mode_machine=args.mode_machine, soc_pct=args.soc, standby_w=args.standby_w,
-                                waist_rad=tuple(args.waist_rad), pelvis_rpy_rad=tuple(args.pelvis_rpy_rad))
+                                waist_rad=tuple(args.waist_rad), pelvis_rpy_rad=tuple(args.pelvis_rpy_rad),
+                                thermal=None if args.ambient_c is None else ThermalParams(
+                                    tuple(float(v) for v in load_power_params().b), ambient_c=args.ambient_c))
         emulator = RobotEmulator(config)
     except (TransportError, BackendError, ValueError, FileNotFoundError) as exc:
         print(f"g1reach sim: error: {exc}", file=sys.stderr)
