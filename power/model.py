@@ -218,6 +218,13 @@ class PowerModel:
             interaction_per_joint_w=inter_joint,
         )
 
+    @property
+    def baseline_w(self) -> float:
+        """sum_i b_i tau0_i^2 [W]: the copper loss of holding the arm at q = 0 that
+        eq:delta_tau subtracts; the absolute arm energy is the net energy plus this times
+        the duration."""
+        return float(np.sum(self.params.b * self._tau0_sq))
+
     def step_power_w(self, tau_nm: np.ndarray, dq_rad_s: np.ndarray) -> float:
         """P_net of one step [W] for (n,) torques [N m] and velocities [rad/s]: the sum of
         :meth:`terms` without building them (a hot loop's form; equal to :meth:`power_w`)."""

@@ -123,6 +123,7 @@ class ThermalModel:
         self.params = params
         n = params.n_joints
         self._b, self._r, self._tau = params.b, params.r_k_per_w, params.tau_s
+        self._rb, self._inv_tau = self._r * self._b, 1.0 / self._tau  # [K/(N m)^2], [1/s]
         self.winding_c = np.full(n, params.ambient_c)
         self.casing_c = np.full(n, params.ambient_c)
         self.set(winding_c, casing_c)
@@ -150,27 +151,16 @@ class ThermalModel:
         """Winding temperature a torque held for ever settles at [degC], (n,)."""
         return self.params.ambient_c + self._r * self.copper_w(tau_nm)
 
-    def _gains(self, dt_s: float) -> tuple[np.ndarray, float]:
-        """(1 - exp(-dt / tau_th) per joint, 1 - exp(-dt / tau_c)) for a step ``dt_s``
-        (the last step's are kept: a loop steps at one period)."""
-        cached = getattr(self, "_gain_cache", None)
-        if cached is None or cached[0] != dt_s:
-            cached = (dt_s, self._r * self._b, 1.0 - np.exp(-dt_s / self._tau),
-                      1.0 - math.exp(-dt_s / self.params.casing_time_constant_s))
-            self._gain_cache = cached
-        return cached
-
     def step(self, tau_nm: np.ndarray, dt_s: float) -> None:
         """Advance by ``dt_s`` [s] with the torques ``tau_nm`` [N m], (n,), held over it."""
         if not dt_s > 0:
             return
-        _, rb, g_w, g_c = self._gains(float(dt_s))
         amb, f = self.params.ambient_c, self.params.casing_fraction
         tau = np.asarray(tau_nm, dtype=float)
         w = self.winding_c
-        w += (amb + rb * tau * tau - w) * g_w
+        w += (amb + self._rb * tau * tau - w) * -np.expm1(-dt_s * self._inv_tau)
         c = self.casing_c
-        c += (amb + f * (w - amb) - c) * g_c
+        c += (amb + f * (w - amb) - c) * -math.expm1(-dt_s / self.params.casing_time_constant_s)
 
     def run(self, tau_nm: np.ndarray, dt_s: float) -> np.ndarray:
         """Advance through a torque series (T, n) sampled every ``dt_s`` [s]; returns the

@@ -399,7 +399,7 @@ class ZenohRobotBackend:
         self._state: RobotJointState | None = None  # cached result of the last read
         self._counts = {"received": 0, "malformed": 0, "duplicates": 0, "dropped": 0, "reads": 0,
                         "repeated_reads": 0, "stale_reads": 0, "late": 0, "outages": 0, "robot_restarts": 0,
-                        "commands_sent": 0}
+                        "commands_sent": 0, "motor_error_onsets": 0, "bms_received": 0, "bms_malformed": 0}
         self._restarts_seen = 0  # robot restarts already applied to the weight
         self.last_error: str | None = None  # text of the last malformed payload's rejection
         self._weight = 0.0 if config.command_topic == "arm_sdk" else 1.0
@@ -451,7 +451,7 @@ class ZenohRobotBackend:
             if arm.motorstate is not None and arm.motorstate.any():
                 if not self._error_since_ns:
                     self._error_since_ns = now_ns
-                    c["motor_error_onsets"] = c.get("motor_error_onsets", 0) + 1
+                    c["motor_error_onsets"] += 1
             else:
                 self._error_since_ns = 0
             self._arm, self._recv_ns = arm, now_ns
@@ -465,13 +465,13 @@ class ZenohRobotBackend:
             state = bms.decode_bms_state(sample.payload.to_bytes())
         except hg.CodecError as exc:
             with self._cond:
-                self._counts["bms_malformed"] = self._counts.get("bms_malformed", 0) + 1
+                self._counts["bms_malformed"] += 1
                 self.last_error = str(exc)
             return
         reading = bms.battery_sample(state, now_s, self.config.battery_scale)
         with self._cond:
             self._battery.append(reading)
-            self._counts["bms_received"] = self._counts.get("bms_received", 0) + 1
+            self._counts["bms_received"] += 1
 
     def battery(self) -> bms.BatterySample | None:
         """The latest battery reading, None before one (any thread)."""
@@ -734,8 +734,8 @@ class ZenohRobotBackend:
         previous one, measured on arrival: the gaps of the stream that the stale-state
         watchdog trips on), ``outages`` (a new sample after a gap > ``outage_s``),
         ``robot_restarts`` (the robot's tick went backwards),
-        ``commands_sent`` (ramps included); once they happen: ``motor_error_onsets``
-        (samples whose arm motorstate turned non-zero), ``bms_received``, ``bms_malformed``."""
+        ``commands_sent`` (ramps included), ``motor_error_onsets`` (samples whose arm
+        motorstate turned non-zero), ``bms_received``, ``bms_malformed`` (BmsState_)."""
         with self._cond:
             return dict(self._counts)
 

@@ -222,7 +222,8 @@ class HealthGuard:
 
     def update(self, now_s: float, health: RobotHealth | None, tau_nm: np.ndarray) -> None:
         """One tick: advance the thermal model by the time since the previous tick with
-        the measured torque [N m], take the latest health sample, update the hysteresis."""
+        the measured torque [N m], take the latest health sample, update the hysteresis
+        (only near a warning level: the common tick is a few array operations)."""
         measured = self.reports_temperature(health)
         if measured and not self._anchored:
             self.model.set(health.winding_c, health.casing_c)
@@ -230,23 +231,26 @@ class HealthGuard:
         elif math.isfinite(self._t_last_s):
             self.model.step(tau_nm, min(max(now_s - self._t_last_s, 0.0), MAX_THERMAL_STEP_S))
         self._t_last_s = float(now_s)
-        self.last_tau_nm = np.asarray(tau_nm, dtype=float).copy()
+        self.last_tau_nm = tau_nm  # a sample's own array: never written to afterwards
         self.latest = health
+        # the sample's arrays (immutable records) or the model's (updated in place on this
+        # thread; the read-only views copy them)
         if measured:
-            winding, casing, self._source = health.winding_c.copy(), health.casing_c.copy(), "measured"
+            winding, casing, self._source = health.winding_c, health.casing_c, "measured"
         else:
-            winding, casing, self._source = self.model.winding_c.copy(), self.model.casing_c.copy(), "model"
-        lim = self.limits
-        hot = dict(self._hot)
-        for sensor, temps, warn in (("winding", winding, lim.winding_warn_c), ("casing", casing, lim.casing_warn_c)):
-            for i, t in enumerate(temps):
-                key = (i, sensor)
-                if t >= warn:
-                    hot[key] = warn
-                elif key in hot and t < warn - lim.clear_margin_c:
-                    del hot[key]
-        self._hot = hot
+            winding, casing, self._source = self.model.winding_c, self.model.casing_c, "model"
         self._winding_c, self._casing_c = winding, casing
+        lim = self.limits
+        if self._hot or winding.max() >= lim.winding_warn_c or casing.max() >= lim.casing_warn_c:
+            hot = dict(self._hot)
+            for sensor, temps, warn in (("winding", winding, lim.winding_warn_c), ("casing", casing, lim.casing_warn_c)):
+                for i, t in enumerate(temps):
+                    key = (i, sensor)
+                    if t >= warn:
+                        hot[key] = warn
+                    elif key in hot and t < warn - lim.clear_margin_c:
+                        del hot[key]
+            self._hot = hot  # one assignment: readers see the old or the new set
 
     def check(self, now_s: float, engaged: bool, reaching: bool) -> SafetyTrip | None:
         """The stop conditions on the latest sample (module docstring); a trip or None."""
@@ -262,8 +266,8 @@ class HealthGuard:
                 return RobotTypeTrip(h.mode_machine, lim.mode_machine)
         for sensor, temps, stop in (("winding", self._winding_c, lim.winding_stop_c),
                                     ("casing", self._casing_c, lim.casing_stop_c)):
-            i = int(np.argmax(temps))
-            if temps[i] >= stop:
+            if temps.max() >= stop:
+                i = int(np.argmax(temps))
                 return MotorOverheatTrip(i, self.joint_names[i], float(temps[i]), stop, sensor, self._source)
         if reaching and h is not None:
             trip = self._posture(h)
@@ -335,7 +339,7 @@ class HealthGuard:
         its lag); +inf when that load keeps it above."""
         model = self.model.copy()
         if sensor == "winding":
-            model.set(winding_c=self._winding_c)
+            model.set(winding_c=self._winding_c.copy())
             return float(model.cooling_time_s(clear_c, self.last_tau_nm)[i])
         # casing: follows the winding's steady state with its own lag
         p = model.params

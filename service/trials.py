@@ -43,6 +43,7 @@ from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
 from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline, default_health_guard
 from service.admission_worker import admission_init, admission_job
+from service import health as health_view
 from service.errors import (  # noqa: F401 - re-exported for the API
     Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
 from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialEvents
@@ -101,8 +102,6 @@ class TrialManager:
                                              health=default_health_guard(tuple(self.arm.joint_names),
                                                                          health_limits(settings), self.thermal_params))
         self.health = self.safety.health
-        #: copper loss of holding the arm at q = 0 [W], the baseline eq:delta_tau subtracts
-        self.power_baseline_w = float(np.sum(self.power.params.b * self.power.tau0_nm ** 2))
         self.scene = Scene(on_change=self._scene_changed)
         self.backend = backend if backend is not None else build_backend(settings)
         if settings.sim_power_sensor and hasattr(self.backend, "power_sensor"):
@@ -286,7 +285,7 @@ class TrialManager:
         if not req.dry_run and not self.engage_wanted:
             raise Conflict("not_engaged", "the arm is released; POST /engage first")
         if not req.dry_run:
-            self._refuse_unhealthy()
+            self._refuse(self.health_refusal())  # before any admission or motion
             free_mb = shutil.disk_usage(self.settings.runs_dir).free / 1e6
             if free_mb < self.settings.disk_min_free_mb:
                 raise InsufficientStorage("disk_full", "too little free disk for the trial's records",
@@ -331,7 +330,8 @@ class TrialManager:
                 raise AdmissionError(body["error"], body["message"], **values)
             _, report, p_t, R_t, q_ik = out
             if not req.dry_run:
-                self._refuse_predicted_hot(report.get("thermal"))
+                self._refuse(health_view.predicted_hot(report.get("thermal"), self.settings.winding_warn_c,
+                                                       tuple(self.arm.joint_names)))
             if req.dry_run:
                 return {"dry_run": True, "admission": report}, True
             try:
@@ -369,42 +369,18 @@ class TrialManager:
             return self._body(rec), True
 
     def battery(self):
-        """The latest battery reading of a backend that has one (the robot link), else None."""
-        battery = getattr(self.backend, "battery", None)
-        return battery() if callable(battery) else None
+        """The latest battery reading (the robot link's), else None."""
+        return health_view.battery(self.backend)
 
     def health_refusal(self) -> dict | None:
         """Why the robot's health refuses new reaches now (``safety.health``), or None."""
-        b = self.battery()
-        return self.health.refusal(b.soc_pct if b is not None else None)
+        return health_view.refusal(self.health, self.backend)
 
-    def _refuse_unhealthy(self) -> None:
-        """409 with the health guard's reason (motor_hot, battery_low, robot_type_mismatch,
-        motor_error, waist_deviation, pelvis_tilt) before any admission or motion."""
-        refusal = self.health_refusal()
-        if refusal is None:
-            return
-        self._count_rejection(refusal["error"])
-        log.warning("reach_refused_health", extra={"error": refusal["error"], "values": refusal})
-        raise Conflict(refusal["error"], refusal["message"],
-                       **{k: v for k, v in refusal.items() if k not in ("error", "message")})
-
-    def _refuse_predicted_hot(self, thermal: dict | None) -> None:
-        """409 ``motor_hot`` when the planned path would take a winding to its warning level."""
-        if not thermal:
-            return
-        peak = np.asarray(thermal["peak_winding_c"])
-        warn = self.settings.winding_warn_c
-        i = int(np.argmax(peak))
-        if peak[i] < warn:
-            return
-        joint = self.arm.joint_names[i]
-        self._count_rejection("motor_hot")
-        log.warning("reach_refused_health", extra={"error": "motor_hot", "joint": joint, "predicted_c": float(peak[i])})
-        raise Conflict("motor_hot", f"the planned reach would take {joint}'s winding to {peak[i]:.1f} degC "
-                       f"(warning level {warn:.1f} degC)", joint=joint, joint_index=i, sensor="winding",
-                       source="prediction", temperature_c=float(thermal["start_winding_c"][i]),
-                       predicted_c=float(peak[i]), limit_c=warn)
+    def _refuse(self, why: dict | None) -> None:
+        """409 for a health refusal (counted with the admission rejections)."""
+        if why is not None:
+            self._count_rejection(why["error"])
+        health_view.refuse(why)
 
     def _count_rejection(self, error: str) -> None:
         self._counters["admission_rejections"] += 1
@@ -531,9 +507,7 @@ class TrialManager:
                "engage_blocked": c.engage_blocked}
         b = self.battery()
         if b is not None:
-            out["battery"] = {"soc_pct": b.soc_pct, "soh_pct": b.soh_pct, "voltage_v": b.voltage_v,
-                              "current_a": b.current_a, "power_w": b.power_w,
-                              "age_s": time.monotonic() - b.received_s, "source": "rt/lf/bmsstate"}
+            out["battery"] = health_view.battery_view(b)
         if s is not None:
             p, R = self.arm.copy().fk(s.q_rad)
             out.update(q_rad=np.asarray(s.q_rad).tolist(), dq_rad_s=np.asarray(s.dq_rad_s).tolist(),
@@ -692,12 +666,13 @@ class TrialManager:
             result["interrupt_requested_tick"] = job.interrupt_requested_tick
             if job.preempted_by is not None:
                 result["preempted_by"] = job.preempted_by
-            result["energy_model_absolute_j"] = out.energy_j + self.power_baseline_w * out.ticks * self.base_config.dt_s
+            result["energy_model_absolute_j"] = out.energy_j + self.power.baseline_w * out.ticks * self.base_config.dt_s
             samples = getattr(self.backend, "battery_samples", None)
             if callable(samples):  # the robot's battery topic: a few dozen samples, cheap here
                 t1 = self.loop.clock.now()
-                result["measured_energy"] = self._measured_energy(run.t0_s, t1, samples(run.t0_s, t1),
-                                                                  result["energy_model_absolute_j"])
+                result["measured_energy"] = health_view.measured_energy(
+                    samples(run.t0_s, t1), run.t0_s, t1, result["energy_model_absolute_j"],
+                    self.settings.battery_voltage_v_per_count, self.settings.battery_current_a_per_count)
             self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
             self.last_compute_p99_s = out.compute_s["p99"] or 0.0
             lateness = out.trace.get("lateness")
@@ -736,21 +711,6 @@ class TrialManager:
         self.events.publish(tid, {"event": "end", "status": status, "reason": reason, "energy_j": energy_j})
         self.events.forget()
         self._retain()
-
-    def _measured_energy(self, t0_s: float, t1_s: float, samples: list, model_abs_j: float | None) -> dict:
-        """The battery's energy over a trial (``robot_link.bms_codec.energy_between``), beside
-        the model's absolute arm energy: what the battery topic says, with its resolution and scale."""
-        from robot_link.bms_codec import energy_between
-
-        out = energy_between(samples, t0_s, t1_s)
-        s = self.settings
-        out.update(source="rt/lf/bmsstate", voltage_v_per_count=s.battery_voltage_v_per_count,
-                   current_a_per_count=s.battery_current_a_per_count, model_absolute_energy_j=model_abs_j,
-                   note="the whole robot's draw from the battery (the arm's plus the rest of the robot's); "
-                        "scale assumed until read from a recording of the robot",
-                   samples_t_v_a_soc=[[round(b.received_s - t0_s, 4), b.voltage_v, b.current_a, b.soc_pct]
-                                      for b in samples])
-        return out
 
     def _retain(self) -> None:
         """Recorder thread, after each trial: prune archives and records (``service.retention``)."""

@@ -8,6 +8,7 @@ a different robot.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -44,8 +45,7 @@ def _wait_state(stack: Stack, predicate, timeout_s: float = 10.0) -> dict:
 
 @pytest.mark.timeout(240)
 def test_motor_error_stops_a_running_reach_within_20_ms_and_battery_energy_is_measured(tmp_path):
-    stack = _stack(tmp_path, "--motorstate", f"left_elbow_joint=0x200@{MOTOR_ERROR_AT_S}")
-    try:
+    with contextlib.closing(_stack(tmp_path, "--motorstate", f"left_elbow_joint=0x200@{MOTOR_ERROR_AT_S}")) as stack:
         stack.ensure_ready(START_TIMEOUT_S)
         # a short reach first: the battery topic's energy beside the model's
         for attempt in range(STALL_RETRIES):
@@ -93,14 +93,11 @@ def test_motor_error_stops_a_running_reach_within_20_ms_and_battery_energy_is_me
         assert elbow["motorstate"] == 0x200 and elbow["motorstate_bits"] == ["winding_overheat"]
         metrics = stack.get("/metrics").text
         assert 'g1reach_motorstate{joint="left_elbow_joint"} 512.0' in metrics
-    finally:
-        stack.close()
 
 
 @pytest.mark.timeout(180)
 def test_hot_shoulder_refuses_reaches_before_any_motion(tmp_path):
-    stack = _stack(tmp_path, "--temperature-c", "left_shoulder_pitch_joint=100")
-    try:
+    with contextlib.closing(_stack(tmp_path, "--temperature-c", "left_shoulder_pitch_joint=100")) as stack:
         # the winding cools from 100 degC at ~0.4 K/s (tau 180 s) while the service starts
         state = _wait_state(stack, lambda s: s["health"]["joints"][0].get("measured_winding_c", 0) >= 90.0)
         q0 = np.asarray(state["q_rad"])
@@ -117,14 +114,11 @@ def test_hot_shoulder_refuses_reaches_before_any_motion(tmp_path):
         np.testing.assert_allclose(stack.get("/state").json()["q_rad"], q0, atol=0.01)  # held where it was
         assert 'g1reach_motor_temperature_celsius{joint="left_shoulder_pitch_joint",sensor="winding",source="measured"}' \
             in stack.get("/metrics").text
-    finally:
-        stack.close()
 
 
 @pytest.mark.timeout(180)
 def test_another_robot_type_is_not_ready_and_never_engaged(tmp_path):
-    stack = _stack(tmp_path, "--mode-machine", "4")
-    try:
+    with contextlib.closing(_stack(tmp_path, "--mode-machine", "4")) as stack:
         ready = stack.get("/ready")
         body = ready.json()
         assert ready.status_code == 503 and body["checks"]["robot_type"] is False
@@ -137,18 +131,13 @@ def test_another_robot_type_is_not_ready_and_never_engaged(tmp_path):
         r = stack.post("/reach", json=_reach_body(np.asarray(state["q_rad"]) + REACH_OFFSET_RAD))
         assert r.status_code == 409 and r.json()["error"] == "robot_type_mismatch", r.text
         assert stack.tap.commands_since(0.0) == []  # nothing was ever commanded
-    finally:
-        stack.close()
 
 
 @pytest.mark.timeout(180)
 def test_low_battery_refuses_reaches(tmp_path):
-    stack = _stack(tmp_path, "--soc", "10")
-    try:
+    with contextlib.closing(_stack(tmp_path, "--soc", "10")) as stack:
         state = _wait_state(stack, lambda s: "battery" in s)
         assert state["battery"]["soc_pct"] == 10.0 and state["battery"]["voltage_v"] == pytest.approx(50.4)
         r = stack.post("/reach", json=_reach_body(np.asarray(state["q_rad"]) + REACH_OFFSET_RAD))
         assert r.status_code == 409, r.text
         assert r.json()["error"] == "battery_low" and r.json()["soc_pct"] == 10.0 and r.json()["limit_pct"] == 25.0
-    finally:
-        stack.close()
