@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ambient-c", type=float, default=45.0)
     ap.add_argument("--seed", type=int, default=13)
     ap.add_argument("--shoulder-start-c", type=float, default=80.0, help="initial shoulder pitch winding [degC]")
+    ap.add_argument("--plant", type=Path, default=None,
+                    help="plant specification TOML for the emulator (a foreign plant: payload, drivers, ...)")
     ap.add_argument("--out", type=Path, default=REPO / "results" / "health" / "thermal_100")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -68,8 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     import os
 
     os.environ["G1REACH_THERMAL_AMBIENT_C"] = str(args.ambient_c)
-    stack = Stack(Path(tempfile.mkdtemp(prefix="thermal_")), (
-        "--ambient-c", str(args.ambient_c), "--temperature-c", f"left_shoulder_pitch_joint={args.shoulder_start_c}"))
+    emulator_args = ("--ambient-c", str(args.ambient_c),
+                     "--temperature-c", f"left_shoulder_pitch_joint={args.shoulder_start_c}")
+    if args.plant is not None:
+        emulator_args += ("--plant", str(args.plant.resolve()))
+    stack = Stack(Path(tempfile.mkdtemp(prefix="thermal_")), emulator_args)
     rows = []
     try:
         stack.wait_state_fresh(START_TIMEOUT_S)
@@ -84,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
                 joints = state["health"]["joints"]
                 row = {"k": k, "t_s": time.monotonic() - t_start, "http": r.status_code,
                        "measured_winding_c": [j.get("measured_winding_c") for j in joints],
-                       "model_winding_c": [j["model_winding_c"] for j in joints], "fault": state["fault"]}
+                       "model_winding_c": [j["model_winding_c"] for j in joints], "fault": state["fault"],
+                       "cool_downs": (state.get("cool_down") or {}).get("started")}
                 if r.status_code == 200:
                     thermal = (body.get("admission") or {}).get("thermal") or {}
                     row.update(status=body["status"], reason=body["reason"],
@@ -121,7 +127,9 @@ def summarise(args, rows: list[dict]) -> int:
                "refused": {e: sum(r["reason"] == e for r in rows if r["status"] == "refused")
                            for e in sorted({r["reason"] for r in rows if r["status"] == "refused"})},
                "faults": sorted({r["fault"] for r in rows if r["fault"]}),
+               "cool_downs": max((r.get("cool_downs") or 0) for r in rows),
                "ambient_c": args.ambient_c, "shoulder_start_c": args.shoulder_start_c,
+               "plant": None if args.plant is None else args.plant.name,
                "first_motor_hot": None if first_refusal is None else {
                    "attempt": first_refusal["k"], "t_s": first_refusal["t_s"],
                    "shoulder_measured_c": first_refusal["measured_winding_c"][0],

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Gauge, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, generate_latest
 
 from service.retention import disk_status
 
@@ -93,6 +93,11 @@ def render_metrics(m) -> str:
     for err in ("none", "motor_hot", "motor_error", "battery_low", "robot_type_mismatch", "waist_deviation",
                 "pelvis_tilt"):
         h.labels(err).set(1 if (refusal["error"] if refusal else "none") == err else 0)
+    if m.cooling is not None:
+        c = Counter("g1reach_cool_downs", "cool-down reaches to cool_down_q_rad (service.cooling) by outcome",
+                    ["outcome"], registry=reg)
+        c.labels("submitted").inc(m.cooling.started)
+        c.labels("refused").inc(m.cooling.failed)
     stats = getattr(m.backend, "stats", None)
     if callable(stats):
         link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)

@@ -38,6 +38,7 @@ class ReachRequest:
     settle_timeout_s: float | None = None
     preempt: bool = False
     obstacles: tuple = ()  # scene primitives' JSON (with optional ttl_s), put into the scene when admitted
+    purpose: str = "client"  # "cool_down": the service's own reach to its cool-down pose (service.cooling)
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)

@@ -99,6 +99,8 @@ class ServiceSettings(BaseSettings):
     thermal_time_constant_s: float = Field(180.0, gt=0, le=36_000, description="thermal model: winding time constant [s] (assumption, power.thermal)")
     thermal_casing_fraction: float = Field(0.6, gt=0, le=1, description="thermal model: casing rise / winding rise at steady state [1] (assumption)")
     thermal_casing_time_constant_s: float = Field(600.0, gt=0, le=36_000, description="thermal model: casing time constant [s] (assumption)")
+    cool_down: bool = Field(True, description="when a joint is at its warning level and the pose the arm holds would keep it there, move the arm to cool_down_q_rad (a recorded trial, purpose cool_down) and hold it there while it cools")
+    cool_down_q_rad: list[float] = Field([0.2, 0.25, 0.0, 0.0, 0.0, 0.0, 0.0], min_length=7, max_length=7, description="the cool-down pose, 7 joint angles [rad]: upper arm hanging just behind vertical, forearm forward (gravity copper loss 2.46 W, shoulder pitch 0.53 W, vs 13.5 W and 11.2 W at the thermal benchmark's raised pose; 3.6 cm from the torso; hand (0.155, 0.206, 0.069) m pelvis; measured with arm.collision and the power model, service.cooling)")
     battery_voltage_v_per_count: float = Field(0.001, description="rt/lf/bmsstate: volts per count of bmsvoltage[0] (default: the emulator's mV; read the robot's scale from a recording)")
     battery_current_a_per_count: float = Field(0.001, description="rt/lf/bmsstate: amperes per count of current, signed so that a discharge is positive (default: the emulator's mA)")
     # --- trials and storage

@@ -44,6 +44,7 @@ from safety.envelope import WorkspaceBox
 from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline, default_health_guard
 from service.admission_worker import admission_init, admission_job
 from service import health as health_view
+from service.cooling import CoolDown
 from service.errors import (  # noqa: F401 - re-exported for the API
     Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
 from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialEvents
@@ -172,6 +173,7 @@ class TrialManager:
                                             on_reach_end=self._on_reach_end, on_transition=self._on_transition,
                                             engage=bool(auto))
         self._admission = self._new_admission_pool()
+        self.cooling = CoolDown(self, settings.cool_down_q_rad) if settings.cool_down else None
 
     @property
     def counters(self) -> dict:
@@ -219,6 +221,8 @@ class TrialManager:
             self.latch.latch("backend_error", {"message": str(exc)})
         self._worker = threading.Thread(target=self._work, name="g1reach-control", daemon=True)
         self._worker.start()
+        if self.cooling is not None:
+            self.cooling.start()
 
     def _work(self) -> None:
         """The control thread: the controller manager's ticks until :meth:`close`."""
@@ -252,6 +256,8 @@ class TrialManager:
         if self._closed:
             return
         self._closed = True
+        if self.cooling is not None:
+            self.cooling.close()
         self._stop.set()
         self.controller.wake()
         if self._worker is not None:
@@ -285,7 +291,7 @@ class TrialManager:
         if not req.dry_run and not self.engage_wanted:
             raise Conflict("not_engaged", "the arm is released; POST /engage first")
         if not req.dry_run:
-            self._refuse(self.health_refusal())  # before any admission or motion
+            self._refuse(self._health_refusal_for(req))  # before any admission or motion
             free_mb = shutil.disk_usage(self.settings.runs_dir).free / 1e6
             if free_mb < self.settings.disk_min_free_mb:
                 raise InsufficientStorage("disk_full", "too little free disk for the trial's records",
@@ -329,7 +335,7 @@ class TrialManager:
                     values["trial_id"] = rec.id
                 raise AdmissionError(body["error"], body["message"], **values)
             _, report, p_t, R_t, q_ik = out
-            if not req.dry_run:
+            if not req.dry_run and req.purpose != "cool_down":
                 self._refuse(health_view.predicted_hot(report.get("thermal"), self.settings.winding_warn_c,
                                                        tuple(self.arm.joint_names)))
             if req.dry_run:
@@ -375,6 +381,14 @@ class TrialManager:
     def health_refusal(self) -> dict | None:
         """Why the robot's health refuses new reaches now (``safety.health``), or None."""
         return health_view.refusal(self.health, self.backend)
+
+    def _health_refusal_for(self, req: ReachRequest) -> dict | None:
+        """The health refusal for this request: the cool-down reach (``service.cooling``) is
+        exempt from ``motor_hot`` only (it is how a hot joint cools)."""
+        why = self.health_refusal()
+        if why is not None and why["error"] == "motor_hot" and req.purpose == "cool_down":
+            return None
+        return why
 
     def _refuse(self, why: dict | None) -> None:
         """409 for a health refusal (counted with the admission rejections)."""
@@ -504,7 +518,10 @@ class TrialManager:
                "controller_state": self.controller_state(), "arm_state": c.state.value,
                "arm_sdk_weight": c.weight if c.blend else None,
                "health": self.health.snapshot(), "health_refusal": self.health_refusal(),
-               "engage_blocked": c.engage_blocked}
+               "engage_blocked": c.engage_blocked,
+               "cool_down": None if self.cooling is None else {
+                   "started": self.cooling.started, "refused": self.cooling.failed, "last": self.cooling.last,
+                   "q_cool_rad": self.cooling.q_cool_rad.tolist()}}
         b = self.battery()
         if b is not None:
             out["battery"] = health_view.battery_view(b)

@@ -329,3 +329,82 @@ def test_emulator_plays_temperatures_motor_errors_and_the_battery():
     # current = (arm power + standby) / V: at least the 20 W standby
     assert b.current / 1000 * 50.4 >= 20.0 - 0.1
     assert emu.health()["energy_j"] == pytest.approx(sum(bb.current / 1000 * 50.4 * BMS_PERIOD_S for _, bb in batteries), rel=0.01)
+
+
+# ------------------------------------------------------------------ cool-down
+Q_RAISED_RAD = np.array([-0.8, 0.3, 0.0, 0.45, 0.0, 0.0, 0.0])  # ~5 N m on the shoulder (benchmarks/thermal_reaches)
+
+
+def _poll(predicate, timeout_s: float = 60.0, what: str = "condition"):
+    import time
+
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_a_hot_joint_held_where_it_heats_is_moved_to_the_cool_down_pose(tmp_path):
+    """A shoulder at 95 degC held raised (steady winding far above the clear level): client
+    reaches are refused, the supervisor submits one admitted cool-down reach (recorded,
+    purpose cool_down), the hand ends at the cool-down pose, where the refusal gets a finite
+    cooling time and no second cool-down is asked for."""
+    from fastapi.testclient import TestClient
+
+    from arm.kinematics import matrix_to_quat_wxyz
+    from service.api import create_app
+    from service.cooling import CoolDown
+    from service.settings import load_settings
+    from service.trials import TrialManager
+
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False,
+                                   cool_down=False, thermal_ambient_c=70.0))
+    m.start()
+    try:
+        client = TestClient(create_app(m))
+        p, R = ARM.fk(Q_RAISED_RAD)
+        body = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "controller": "minjerk"}
+        r = client.post("/reach?wait=true", json=body)
+        assert r.status_code == 200 and r.json()["status"] == "succeeded", r.json()
+        cooling = CoolDown(m, m.settings.cool_down_q_rad)
+        assert cooling.needed() is None  # nothing is hot yet
+        winding = m.health.model.winding_c.copy()
+        winding[0] = 95.0
+        m.health.model.set(winding_c=winding)
+        m.controller.wake()
+        why = _poll(lambda: m.health_refusal(), what="the motor_hot refusal")
+        assert why["error"] == "motor_hot" and why["joint"] == "left_shoulder_pitch_joint"
+        assert why["cooled_in_s"] is None  # the raised hold keeps it above the clear level
+        assert client.post("/reach", json=body).status_code == 409  # a client reach: refused
+        out = cooling.check()
+        assert out is not None and cooling.started == 1
+        tid = out["trial_id"]
+        rec = _poll(lambda: (r := m.get(tid)).status in ("succeeded", "failed", "aborted") and r,
+                    what="the cool-down trial's end")
+        assert rec.status == "succeeded", rec.result
+        assert rec.request["purpose"] == "cool_down" and rec.controller == "minjerk"
+        p_now, _ = ARM.fk(m.controller.latest.q_rad)
+        assert np.linalg.norm(p_now - cooling.p_cool_m) < 0.02
+        m.controller.wake()
+        why = _poll(lambda: (w := m.health_refusal()) is not None and w.get("cooled_in_s") is not None and w,
+                    what="a finite cooling time at the cool-down pose")
+        assert why["error"] == "motor_hot" and 0.0 < why["cooled_in_s"] < 600.0
+        assert cooling.needed() is None and cooling.check() is None and cooling.started == 1
+        assert client.post("/reach", json=body).status_code == 409  # still refused until it has cooled
+    finally:
+        m.close()
+
+
+def test_cool_down_pose_is_validated():
+    from service.cooling import CoolDown
+
+    class _T:
+        arm = ARM
+
+    with pytest.raises(ValueError, match="joint limits"):
+        CoolDown(_T(), [9.0, 0, 0, 0, 0, 0, 0])
+    with pytest.raises(ValueError, match="finite"):
+        CoolDown(_T(), [float("nan")] * 7)
