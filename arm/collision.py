@@ -366,6 +366,7 @@ class CollisionModel:
             pairs.append((by_name[a], by_name[b], False))
         for i, j, _ in pairs:
             gm.addCollisionPair(pin.CollisionPair(i, j))
+        self._pair_geoms = np.array([(i, j) for i, j, _ in pairs], dtype=int).reshape(-1, 2)
         self._pair_obstacle = [o for _, _, o in pairs]
         self._pair_names = [(gm.geometryObjects[i].name, gm.geometryObjects[j].name) for i, j, _ in pairs]
         self.geometry_data = pin.GeometryData(gm)
@@ -388,6 +389,51 @@ class CollisionModel:
             radius = max(radius, reach_to_joint[obj.parentJoint] + float(np.linalg.norm(obj.placement.translation))
                          + extent)
         return shoulder, radius
+
+    def motion_bounds(self) -> np.ndarray:
+        """Per pair and left-arm joint, how far the pair's distance can change per radian of
+        that joint [m/rad], (n_pairs, 7), for every configuration: the distance of the
+        joint's origin to the farthest point of the pair's moving primitive (the sum of the
+        joint offsets down the chain, the primitive's placement and its extent; both
+        primitives of a self pair). A signed distance is 1-Lipschitz in the points' motion
+        and a rotation by dq about an axis moves a point at most |dq| times its distance from
+        the axis, so |d(q') - d(q)| <= sum_i bounds[k, i] |q'_i - q_i| (the proximity guard's
+        broad phase, ``safety.proximity``)."""
+        model, gm = self.model, self.geometry
+        n_arm = len(self.arm.joint_names)
+        # reach[i][j]: sum of the joint offsets from left-arm joint i (1-based) down to joint j
+        reach = np.zeros((n_arm + 1, n_arm + 1))
+        for i in range(1, n_arm + 1):
+            for j in range(i + 1, n_arm + 1):
+                reach[i, j] = reach[i, model.parents[j]] + float(np.linalg.norm(model.jointPlacements[j].translation))
+
+        def bound(gid: int) -> np.ndarray:
+            obj = gm.geometryObjects[gid]
+            out = np.zeros(n_arm)
+            if not 1 <= obj.parentJoint <= n_arm:
+                return out  # static (body, right arm at its fixed pose, scene)
+            g = obj.geometry
+            extent = float(np.linalg.norm(g.halfSide)) if isinstance(g, coal.Box) else \
+                getattr(g, "radius", 0.0) + getattr(g, "halfLength", 0.0)
+            own = float(np.linalg.norm(obj.placement.translation)) + extent
+            for i in range(1, obj.parentJoint + 1):
+                out[i - 1] = reach[i, obj.parentJoint] + own
+            return out
+
+        per_geom = {gid: bound(gid) for gid in set(self._pair_geoms.ravel().tolist())}
+        return np.array([per_geom[i] + per_geom[j] for i, j in self._pair_geoms]).reshape(-1, n_arm)
+
+    def distances_of(self, q_left_rad: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        """Signed distance [m] of the pairs with indices ``pairs`` (of :attr:`pair_names`) at
+        ``q_left_rad`` [rad] (7,) (the right arm at its last pose): the same narrow phase as
+        :meth:`distances` (Pinocchio's ``computeDistance``), for a few pairs."""
+        q = self._set_q(q_left_rad, None)
+        gm, gd = self.geometry, self.geometry_data
+        pin.updateGeometryPlacements(self.model, self.data, gm, gd, q)
+        out = np.empty(len(pairs))
+        for n, k in enumerate(pairs):
+            out[n] = pin.computeDistance(gm, gd, int(k)).min_distance
+        return out
 
     # -------------------------------------------------------------- queries
     @property

@@ -7,6 +7,7 @@ EE coordinates to pelvis coordinates.
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
 #: Number of constellation points N_c (paper sec:reward).
 N_CONSTELLATION = 4
@@ -73,8 +74,13 @@ def exp3(w: np.ndarray) -> np.ndarray:
 def orientation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
     """e_o = Log(R* R^T) [rad], expressed in the pelvis frame (paper eq:state).
 
-    Shapes (..., 3, 3) -> (..., 3).
+    Shapes (..., 3, 3) -> (..., 3). One pair of (3, 3) matrices (the control loop's tick)
+    goes to Pinocchio's ``log3`` (6 us against 90 us for the batched numpy form here,
+    measured on this 2-core VM; equal to 1e-15 away from an angle of pi, where Pinocchio's
+    is the exact one); batches use :func:`log3` (Pinocchio's has no batched form).
     """
+    if np.shape(R_target) == (3, 3) and np.shape(R) == (3, 3):
+        return pin.log3(np.asarray(R_target, dtype=float) @ np.asarray(R, dtype=float).T)
     return log3(R_target @ np.swapaxes(R, -1, -2))
 
 

@@ -177,8 +177,7 @@ class ArmModel:
 
     def gravity_torque(self, q_rad: np.ndarray) -> np.ndarray:
         """Static torque holding the arm at q [N m] (RNEA with zero velocity/acceleration)."""
-        z = np.zeros(N_JOINTS)
-        return self.rnea(q_rad, z, z)
+        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q_rad, float)).copy()
 
     def tau0_nm(self) -> np.ndarray:
         """The power model's static baseline torque tau_0 = RNEA(q=0, 0, 0) [N m] (eq:delta_tau)."""

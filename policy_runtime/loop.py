@@ -29,7 +29,8 @@ from arm.kinematics import orientation_error
 from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget, TickInput
 from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig
-from policy_runtime.trial import TickRecord, TrialOutcome, TrialRun
+from policy_runtime.tick_record import TickRecord, TickRow
+from policy_runtime.trial import TrialOutcome, TrialRun
 from power import PowerModel
 from safety.clamp import safe_stop_command
 from safety.events import SafetyTrip
@@ -129,17 +130,20 @@ class ControlLoop:
         config: gains, period, timeout, tolerances.
         clock: :class:`RealTimeClock` on a robot, :class:`SimulatedClock` for lock-step
             simulation as fast as possible.
-        sink: telemetry hand-off, called once per tick with a :class:`TickRecord`; must
-            not block (e.g. ``queue.put_nowait``).
+        sink: telemetry hand-off, called once per reach tick with the tick's row (an
+            ``np.record`` of :data:`policy_runtime.tick_record.TICK_DTYPE`, fields by
+            attribute or key); the row is reused at the next tick, so a sink copies what it
+            keeps; must not block (e.g. ``queue.put_nowait(row.copy())``).
     """
 
     def __init__(self, backend: Backend, arm: ArmModel, safety: SafetyPipeline, latch: FaultLatch,
                  power: PowerModel, config: LoopConfig = LoopConfig(), clock: LoopClock | None = None,
-                 sink: Callable[[TickRecord], None] | None = None) -> None:
+                 sink: Callable[[np.record], None] | None = None) -> None:
         self.backend, self.arm, self.safety, self.latch, self.power = backend, arm.copy(), safety, latch, power
         self._config = config
         self.clock = clock or RealTimeClock()
         self.sink = sink
+        self.tick_row = TickRow()  # the tick's record, reused every tick (policy_runtime.tick_record)
         n = len(arm.joint_names)
         self.kp = np.full(n, config.kp_nm_per_rad)
         self.kd = np.full(n, config.kd_nm_s_per_rad)
@@ -253,7 +257,7 @@ class ControlLoop:
         self.hold(s)
         return s
 
-    def _hand_off(self, record: TickRecord) -> None:
+    def _hand_off(self, record: np.record) -> None:
         """Telemetry never stops the arm: a failing sink is counted, not raised."""
         try:
             self.sink(record)

@@ -18,52 +18,21 @@ settled (``policy_runtime.settle``) or the settle timeout.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from arm.kinematics import matrix_to_quat_wxyz, orientation_error
+from arm.kinematics import orientation_error
 from policy_runtime.backend import BackendError, JointState
 from policy_runtime.controllers import Controller, ControlOutput, ReachTarget
 from policy_runtime.settle import SettleDetector
+from policy_runtime.tick_record import ENERGY_TERMS, TickRecord, TickRow, new_rows  # noqa: F401 - re-exported
 from safety.events import SafetyTrip
 
 if TYPE_CHECKING:  # pragma: no cover
     from policy_runtime.loop import ControlLoop
-
-#: Names of the energy terms of eq:power, in the order of ``PowerTerms.by_term_w``.
-ENERGY_TERMS = ("mechanical", "copper", "coulomb", "viscous", "interaction")
-
-
-@dataclass(frozen=True)
-class TickRecord:
-    """Everything one tick did, handed to telemetry (arrays (7,) unless noted)."""
-
-    tick: int
-    t_s: float
-    q_rad: np.ndarray
-    dq_rad_s: np.ndarray
-    tau_nm: np.ndarray
-    q_target_rad: np.ndarray
-    dq_cmd_rad_s: np.ndarray
-    kp_nm_per_rad: np.ndarray
-    kd_nm_s_per_rad: np.ndarray
-    tau_ff_nm: np.ndarray
-    clamped: np.ndarray
-    p_ee_m: np.ndarray
-    quat_ee_wxyz: np.ndarray
-    position_error_m: float
-    orientation_error_rad: float
-    power_terms_w: dict
-    power_w: float
-    energy_j: float
-    lateness_s: float
-    compute_s: float
-    observation: np.ndarray | None = None
-    action: np.ndarray | None = None
-    measured_power_w: float = float("nan")
-
 
 @dataclass
 class TrialOutcome:
@@ -117,8 +86,18 @@ class TrialOutcome:
         return d
 
 
-def _percentiles(x: list[float]) -> dict:
-    if not x:
+#: The energy is integrated from the trace every this many ticks [ticks] (the service's
+#: progress events, every 10 ticks, report it; telemetry integrates its own per tick).
+ENERGY_ACCOUNT_TICKS = 10
+#: An action component at or above this magnitude counts as saturated [-] (tanh output).
+ACTION_SATURATION = 0.98
+#: The hand tracking error when not near the pose (the settle detector ignores it) [m, rad].
+_FAR_EE = np.full(6, np.inf)
+_FAR_EE.setflags(write=False)
+
+
+def _percentiles(x) -> dict:
+    if len(x) == 0:
         return {"p50": None, "p99": None, "max": None, "mean": None}
     a = np.asarray(x)
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
@@ -148,11 +127,10 @@ class TrialRun:
         self.dt_s = cfg.dt_s
         self.t0_s = float(t0_s)
         loop.safety.reset()
-        self.rec: dict[str, list] = {k: [] for k in ("q", "dq", "tau", "q_target", "dq_cmd", "power_w", "clamped",
-                                                     "saturated", "lateness", "compute", "pos_err", "ori_err")}
         self.terms_j = {k: 0.0 for k in ENERGY_TERMS}
         self.joint_j = np.zeros(7)
         self.energy_j = 0.0
+        self._accounted = 0  # ticks whose energy is in energy_j, terms_j, joint_j [ticks]
         self.events: list[dict] = []
         self.state: JointState | None = None
         self.status, self.reason = "failed", "timeout"
@@ -167,6 +145,9 @@ class TrialRun:
                 + float(np.linalg.norm(orientation_error(target.R_target, R_ik))))
         self.settle_cfg = settle_cfg
         self.detector = SettleDetector(settle_cfg, self.dt_s)
+        # the trace: one TICK_DTYPE row per tick, preallocated for the longest run
+        self.trace = new_rows(cfg.max_ticks + settle_cfg.timeout_ticks + 1)
+        self.row: TickRow = loop.tick_row
         self.first_entry: dict | None = None
         self.settled: dict | None = None
         self.q_ref: np.ndarray | None = None  # the controller's last reference (before the clamp)
@@ -200,7 +181,24 @@ class TrialRun:
         return self.first_entry is not None and not self.done
 
     # ------------------------------------------------------------ ticks
+    def _account(self, upto: int | None = None) -> None:
+        """Integrate eq:power over the trace's rows recorded since the last call, up to
+        ``upto`` (default :attr:`k`) (one vectorised ``PowerModel.terms``): ``energy_j``,
+        ``terms_j`` and ``joint_j`` then cover ticks 0 .. upto-1 [J]."""
+        a, b = self._accounted, self.k if upto is None else upto
+        if b <= a:
+            return
+        rows = self.trace[a:b]
+        terms = self.loop.power.terms(rows["tau_nm"], rows["dq_rad_s"])
+        dt = self.dt_s
+        self.energy_j += float(terms.total_w.sum()) * dt
+        for name, v in terms.by_term_w().items():
+            self.terms_j[name] += float(v.sum()) * dt
+        self.joint_j += terms.per_joint_w.sum(axis=0) * dt
+        self._accounted = b
+
     def _snapshot(self, k: int, pe: float, oe: float) -> dict:
+        self._account()
         return {"tick": k, "duration_s": k * self.dt_s, "energy_j": self.energy_j,
                 "energy_terms_j": dict(self.terms_j), "position_error_m": pe, "orientation_error_rad": oe}
 
@@ -242,7 +240,11 @@ class TrialRun:
 
     def step(self, state: JointState, t_wake_s: float, lateness_s: float) -> bool:
         """One tick after the wait, with ``state`` read and checked by the caller: observe,
-        detect entry and settle, act, shape, write, account. Returns :attr:`done`."""
+        detect entry and settle, act, shape, write, record. Returns :attr:`done`.
+
+        The record is the trace row of this tick (:data:`policy_runtime.tick_record.TICK_DTYPE`),
+        written into preallocated views and handed to the sink; the energy is integrated
+        from the trace every :data:`ENERGY_ACCOUNT_TICKS` ticks and at the end."""
         self.wrote = False
         if self.done:
             return True
@@ -254,15 +256,17 @@ class TrialRun:
         try:
             tick = loop._observe(state, self.target, k)                           # observe
             self._observed = True
-            pos_err = float(np.linalg.norm(self.target.p_target_m - tick.p_ee_m))
-            ori_err = float(np.linalg.norm(tick.e_o_rad))
+            e_p = self.target.p_target_m - tick.p_ee_m
+            pos_err = math.sqrt(float(e_p @ e_p))
+            e_o = tick.e_o_rad
+            ori_err = math.sqrt(float(e_o @ e_o))
             if k == 0:
                 self.detector.reset(state.dq_rad_s)
             sc = self.settle_cfg
             near = pos_err < sc.position_m and ori_err < sc.orientation_rad
             # the joint error to the reference, seen at the hand (only near the pose: a Jacobian)
             e_ee = None if self.q_ref is None else \
-                (loop.arm.jacobian(state.q_rad) @ (self.q_ref - state.q_rad) if near else np.full(6, np.inf))
+                (loop.arm.jacobian(state.q_rad) @ (self.q_ref - state.q_rad) if near else _FAR_EE)
             at_rest = self.detector.update(pos_err, ori_err, state.dq_rad_s, e_ee, self.dq_ref)
             if self.first_entry is None and pos_err < cfg.success_position_m and ori_err < cfg.success_orientation_rad:
                 self.first_entry = self._snapshot(k, pos_err, ori_err)
@@ -291,28 +295,45 @@ class TrialRun:
         except Exception as exc:  # noqa: BLE001 - a trip, a backend error or a bug: fail() says which
             self.fail(exc)
             return True
-        terms = loop.power.terms(state.tau_nm[None], state.dq_rad_s[None])         # account energy
-        p_w = float(terms.total_w[0])
-        self.energy_j += p_w * dt
-        by_term = terms.by_term_w()
-        for name, v in by_term.items():
-            self.terms_j[name] += float(v[0]) * dt
-        self.joint_j += terms.per_joint_w[0] * dt
-        compute = loop.clock.now() - t_wake_s
-        rec = self.rec
-        rec["q"].append(state.q_rad); rec["dq"].append(state.dq_rad_s); rec["tau"].append(state.tau_nm)
-        rec["q_target"].append(shaped.command.q_target_rad); rec["dq_cmd"].append(shaped.command.dq_cmd_rad_s)
-        rec["power_w"].append(p_w); rec["clamped"].append(bool(shaped.clamped.any()))
-        rec["saturated"].append(bool(out.action is not None and np.any(np.abs(out.action) >= 0.98)))
-        rec["lateness"].append(lateness_s); rec["compute"].append(compute)
-        rec["pos_err"].append(pos_err); rec["ori_err"].append(ori_err)
+        row = self.row                                                           # record
+        cmd = shaped.command
+        row.tick[0] = k
+        row.t_s[0] = t_wake_s - self.t0_s
+        np.copyto(row.q_rad, state.q_rad)
+        np.copyto(row.dq_rad_s, state.dq_rad_s)
+        np.copyto(row.tau_nm, state.tau_nm)
+        np.copyto(row.q_target_rad, cmd.q_target_rad)
+        np.copyto(row.dq_cmd_rad_s, cmd.dq_cmd_rad_s)
+        np.copyto(row.kp_nm_per_rad, cmd.kp_nm_per_rad)
+        np.copyto(row.kd_nm_s_per_rad, cmd.kd_nm_s_per_rad)
+        np.copyto(row.tau_ff_nm, cmd.tau_ff_nm)
+        np.copyto(row.clamped, shaped.clamped)
+        np.copyto(row.p_ee_m, tick.p_ee_m)
+        np.copyto(row.R_ee, tick.R_ee)
+        row.position_error_m[0] = pos_err
+        row.orientation_error_rad[0] = ori_err
+        row.lateness_s[0] = lateness_s
+        row.measured_power_w[0] = state.power_w
+        if out.observation is not None:
+            n_obs = out.observation.shape[0]
+            row.obs_dim[0] = n_obs
+            row.observation[:n_obs] = out.observation
+        else:
+            row.obs_dim[0] = -1
+        if out.action is not None:
+            row.has_action[0] = True
+            np.copyto(row.action, out.action, casting="unsafe")
+        else:
+            row.has_action[0] = False
+        row.compute_s[0] = loop.clock.now() - t_wake_s  # wake -> command written, recorded
+        self.trace[k] = row.row[0]
+        if k % ENERGY_ACCOUNT_TICKS == 0:
+            self._account(k + 1)
+            row.energy_j[0] = self.trace["energy_j"][k] = self.energy_j  # through this tick
+        else:
+            row.energy_j[0] = self.trace["energy_j"][k] = math.nan  # telemetry integrates its own
         if loop.sink is not None:                                                # telemetry
-            loop._hand_off(TickRecord(k, t_wake_s - self.t0_s, state.q_rad, state.dq_rad_s, state.tau_nm,
-                                      shaped.command.q_target_rad, shaped.command.dq_cmd_rad_s, loop.kp, loop.kd,
-                                      shaped.command.tau_ff_nm, shaped.clamped, tick.p_ee_m,
-                                      matrix_to_quat_wxyz(tick.R_ee), pos_err, ori_err,
-                                      {n: float(v[0]) for n, v in by_term.items()}, p_w, self.energy_j,
-                                      lateness_s, compute, out.observation, out.action, state.power_w))
+            loop._hand_off(row.record)
         self.k += 1
         return False
 
@@ -321,6 +342,7 @@ class TrialRun:
         """Decide what the arm does next and fix the final errors (on the calling thread:
         the loop's model copy belongs to it)."""
         self.done = True
+        self._account()
         loop, state = self.loop, self.state
         if self.status == "aborted" and self.reason == "cancelled":
             # a cancel is not a fault: brake and hold where the arm is, the next reach may follow
@@ -347,10 +369,13 @@ class TrialRun:
         """The trial's :class:`TrialOutcome` (once done; pure array work, any thread)."""
         if not self.done:
             raise RuntimeError("the trial is still running")
-        rec, k, dt = self.rec, self.k, self.dt_s
-        n = max(len(rec["power_w"]), 1)
-        tau = np.array(rec["tau"]) if rec["tau"] else np.zeros((1, 7))
-        dq = np.array(rec["dq"]) if rec["dq"] else np.zeros((1, 7))
+        k, dt = self.k, self.dt_s
+        rows = self.trace[:k]
+        n = max(k, 1)
+        tau = rows["tau_nm"] if k else np.zeros((1, 7))
+        dq = rows["dq_rad_s"] if k else np.zeros((1, 7))
+        power_w = self.loop.power.terms(rows["tau_nm"], rows["dq_rad_s"]).total_w if k else np.zeros(0)
+        saturated = rows["has_action"] & np.any(np.abs(rows["action"]) >= ACTION_SATURATION, axis=1)
         sc = self.settle_cfg
         return TrialOutcome(
             status=self.status, reason=self.reason, ticks=k, duration_s=k * dt,
@@ -359,11 +384,16 @@ class TrialRun:
             energy_terms_j=self.terms_j, energy_per_joint_j=self.joint_j.tolist(),
             peak_torque_nm=np.abs(tau).max(axis=0).tolist(), peak_velocity_rad_s=np.abs(dq).max(axis=0).tolist(),
             mean_power_w=self.energy_j / (k * dt) if k else 0.0,
-            peak_power_w=float(max(rec["power_w"])) if rec["power_w"] else 0.0,
-            clamp_fraction=sum(rec["clamped"]) / n, action_saturation_fraction=sum(rec["saturated"]) / n,
-            lateness_s=_percentiles(rec["lateness"]), compute_s=_percentiles(rec["compute"]),
+            peak_power_w=float(power_w.max()) if k else 0.0,
+            clamp_fraction=int(rows["clamped"].any(axis=1).sum()) / n,
+            action_saturation_fraction=int(saturated.sum()) / n,
+            lateness_s=_percentiles(rows["lateness_s"]), compute_s=_percentiles(rows["compute_s"]),
             safety_events=self.events, first_entry=self.first_entry, settled=self.settled,
             settle_tolerance={"position_m": sc.position_m, "orientation_rad": sc.orientation_rad,
                               "enabled": sc.enabled},
-            trace={k2: np.asarray(v) for k2, v in rec.items()},
+            trace={"q": rows["q_rad"].copy(), "dq": rows["dq_rad_s"].copy(), "tau": rows["tau_nm"].copy(),
+                   "q_target": rows["q_target_rad"].copy(), "dq_cmd": rows["dq_cmd_rad_s"].copy(),
+                   "power_w": power_w, "clamped": rows["clamped"].any(axis=1), "saturated": saturated,
+                   "lateness": rows["lateness_s"].copy(), "compute": rows["compute_s"].copy(),
+                   "pos_err": rows["position_error_m"].copy(), "ori_err": rows["orientation_error_rad"].copy()},
         )

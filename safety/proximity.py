@@ -33,6 +33,11 @@ from safety.events import SafetyTrip
 GUARD_MARGIN_M = 0.005
 #: Prediction horizon at the measured joint speeds [s] (the safe stop's braking time).
 GUARD_LOOKAHEAD_S = 0.1
+#: Broad phase: a pair is computed exactly while its distance's lower bound is within this
+#: much of the distance where it could trip [m] (hysteresis: chosen so that a pair near the
+#: trip region is computed every tick, and one that moves away is dropped after a few
+#: centimetres; soundness does not depend on it, only how often far pairs are refreshed).
+BROAD_PHASE_BUFFER_M = 0.05
 
 
 class CollisionImminentTrip(SafetyTrip):
@@ -72,6 +77,14 @@ class ProximityGuard:
 
     A new scene is a new model handed over with :meth:`set_model` (any thread: one
     reference assignment, read once per check).
+
+    Broad phase: each pair keeps the exact distance d_ref at the configuration q_ref where
+    it was last computed; its distance now is at least d_ref - sum_i B_i |q_i - q_ref,i|
+    (``CollisionModel.motion_bounds`` B [m/rad]) and its closing speed at most
+    v = sum_i B_i |dq_i|, so it cannot trip while that lower bound is at least
+    margin + v lookahead. Only the other pairs (plus :data:`BROAD_PHASE_BUFFER_M`) are
+    computed exactly, at q and at q + dq dt: the same trips as computing every pair
+    (``tests/test_collision.py`` compares them), at a few pairs' cost per tick.
     """
 
     def __init__(self, model: CollisionModel, margin_m: float = GUARD_MARGIN_M,
@@ -84,27 +97,47 @@ class ProximityGuard:
         if not (math.isfinite(dt_s) and dt_s > 0.0):
             raise ValueError(f"dt_s must be finite and > 0 s, got {dt_s!r}")
         self.margin_m, self.lookahead_s, self.dt_s = float(margin_m), float(lookahead_s), float(dt_s)
-        self.last: Clearance | None = None  # the measured configuration's, of the latest check
+        self.last: Clearance | None = None  # the closest exactly computed pair, of the latest check
+        self.exact_pairs = 0  # pairs computed exactly at the latest check [-]
         self._q_pred = np.zeros(7)
+        self._bp_model: CollisionModel | None = None  # the model the broad-phase state is for
 
     def set_model(self, model: CollisionModel) -> None:
         self.model = model
 
+    def _reset_broad_phase(self, model: CollisionModel) -> None:
+        n = len(model.pair_names)
+        self._bounds = model.motion_bounds()  # (pairs, 7) [m/rad]
+        self._d_ref = np.full(n, -np.inf)  # unknown: computed at the first check
+        self._q_ref = np.zeros((n, 7))
+        self._bp_model = model
+
     def check(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> CollisionImminentTrip | None:
         """Measured q [rad] and dq [rad/s], (7,) -> a trip, or None."""
         model = self.model
-        d_now = model.distances(q_rad)
-        if not len(d_now):
+        if model is not self._bp_model:
+            self._reset_broad_phase(model)
+        if not len(self._d_ref):
             return None
+        B = self._bounds
+        lower = self._d_ref - (B * np.abs(q_rad - self._q_ref)).sum(axis=1)  # per pair [m]
+        speed = B @ np.abs(dq_rad_s)  # closing speed bound per pair [m/s]
+        idx = np.flatnonzero(lower < self.margin_m + BROAD_PHASE_BUFFER_M + speed * self.lookahead_s)
+        self.exact_pairs = len(idx)
+        if not len(idx):
+            return None
+        d_now = model.distances_of(q_rad, idx)
+        self._d_ref[idx] = d_now
+        self._q_ref[idx] = q_rad
         k_min = int(np.argmin(d_now))
-        self.last = model.clearance_of(k_min, float(d_now[k_min]))
+        self.last = model.clearance_of(int(idx[k_min]), float(d_now[k_min]))
         np.multiply(dq_rad_s, self.dt_s, out=self._q_pred)
         self._q_pred += q_rad
-        closing = (d_now - model.distances(self._q_pred)) / self.dt_s  # per pair [m/s]
+        closing = (d_now - model.distances_of(self._q_pred, idx)) / self.dt_s  # per pair [m/s]
         predicted = d_now - np.maximum(closing, 0.0) * self.lookahead_s
         bad = (closing > 0.0) & (np.minimum(d_now, predicted) < self.margin_m)
         if not bad.any():
             return None
-        k = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])
-        now = model.clearance_of(k, float(d_now[k]))
-        return CollisionImminentTrip(now, float(predicted[k]), float(closing[k]), self.margin_m, self.lookahead_s)
+        j = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])
+        now = model.clearance_of(int(idx[j]), float(d_now[j]))
+        return CollisionImminentTrip(now, float(predicted[j]), float(closing[j]), self.margin_m, self.lookahead_s)

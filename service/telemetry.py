@@ -28,6 +28,7 @@ is being written.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import queue
 import threading
@@ -51,9 +52,11 @@ from service.archive import (
     dumps_json,
 )
 
+from policy_runtime.tick_record import TickRecord
+
 if TYPE_CHECKING:
     from arm import ArmModel
-    from policy_runtime.loop import TickRecord
+    from power import PowerModel
 
 #: Queue capacity [items]: 1024 ticks = 10.24 s of a 100 Hz trial (paper sec:mdp, dt 0.01 s)
 #: of backlog before records are dropped.
@@ -534,7 +537,7 @@ class TelemetryHub:
         control_timeout_s: how long begin/end/close wait for queue space [s].
     """
 
-    def __init__(self, arm: "ArmModel | None" = None, *, link_frames: bool = True,
+    def __init__(self, arm: "ArmModel | None" = None, *, power: "PowerModel | None" = None, link_frames: bool = True,
                  rerun: RerunSink | bool | None = None, rerun_grpc_port: int = RERUN_GRPC_PORT,
                  rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT,
                  queue_size: int = TELEMETRY_QUEUE_SIZE, flush_period_s: float = ARCHIVE_FLUSH_PERIOD_S,
@@ -552,6 +555,8 @@ class TelemetryHub:
         else:
             self._arm = None
         self._geom = ArmGeometry.from_arm(self._arm) if self._arm is not None else None
+        self._power = power  # eq:power of each row's torque and speed (the loop leaves it to telemetry)
+        self._energy_j = 0.0  # the open trial's energy integrated from its rows [J]
         if rerun is True:
             rerun = RerunSink(serve=True, grpc_port=rerun_grpc_port, server_memory_limit=rerun_memory_limit)
         self._rerun: RerunSink | None = rerun or None
@@ -582,11 +587,13 @@ class TelemetryHub:
         self._thread.start()
 
     # ----------------------------------------------------------- producers
-    def sink(self, record: "TickRecord") -> bool:
-        """Queue one tick without blocking; a full queue drops it (counted). Returns True if queued."""
+    def sink(self, record: "TickRecord | np.record") -> bool:
+        """Queue one tick without blocking; a full queue drops it (counted). Returns True if
+        queued. ``record``: a :data:`policy_runtime.tick_record.TICK_DTYPE` row (copied
+        here: the control loop reuses it) or a :class:`TickRecord`."""
         if not self._closed:
             try:
-                self._q.put_nowait(record)
+                self._q.put_nowait(record if isinstance(record, TickRecord) else record.copy())
                 self._queued += 1
                 return True
             except queue.Full:
@@ -740,7 +747,20 @@ class TelemetryHub:
             self._flush_all(rerun_now=True)
             item.done.set()
         else:
-            self._tick(item)
+            self._tick(item if isinstance(item, TickRecord) else self._from_row(item))
+
+    def _from_row(self, row) -> TickRecord:
+        """A loop row as a record; with a power model, its eq:power terms [W] and the trial's
+        energy through it [J] (integrated here, at the trial's dt)."""
+        rec = TickRecord.from_row(row)
+        if self._power is None:
+            return rec
+        t = self._power.terms(rec.tau_nm[None], rec.dq_rad_s[None])
+        p_w = float(t.total_w[0])
+        dt = self._meta.dt_s if self._meta is not None else 0.0
+        self._energy_j += p_w * dt
+        return dataclasses.replace(rec, power_terms_w={n: float(v[0]) for n, v in t.by_term_w().items()},
+                                   power_w=p_w, energy_j=self._energy_j)
 
     def _link_quats(self, q_rad: np.ndarray) -> dict | None:
         """body -> (p [m], quat (x, y, z, w)) in the pelvis frame (``ArmModel.link_poses_xyzw``)."""
@@ -754,6 +774,7 @@ class TelemetryHub:
             self._close_trial(None, "superseded by trial " + meta.trial_id)
         self._meta = meta
         self._archive = None
+        self._energy_j = 0.0
         self._started += 1
         if meta.archive_path is not None:
             try:

@@ -35,10 +35,10 @@ from arm.kinematics import matrix_to_quat_wxyz
 from policy_runtime.backend import Backend, BackendError
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model
-from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock, TickRecord
+from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
 from policy_runtime.manager import BRAKE_TIMEOUT_S, RAMP_S, ControllerManager, Reach, Transition
 from policy_runtime.settle import IntegralConfig, SettleConfig
-from policy_runtime.trial import TrialRun
+from policy_runtime.trial import ENERGY_ACCOUNT_TICKS, TrialRun
 from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
 from safety.pipeline import FaultLatch, LatchedFault, SafetyPipeline, default_health_guard
@@ -66,8 +66,9 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 ADMISSION_TIMEOUT_S = 30.0
 #: Start-up of the admission worker process (imports Pinocchio) [s].
 ADMISSION_START_TIMEOUT_S = 120.0
-#: Progress events for SSE every this many ticks [ticks] (10 Hz at the 100 Hz loop).
-PROGRESS_EVERY_TICKS = 10
+#: Progress events for SSE every this many ticks [ticks] (10 Hz at the 100 Hz loop): the
+#: ticks on which the run integrates its energy (``policy_runtime.trial``).
+PROGRESS_EVERY_TICKS = ENERGY_ACCOUNT_TICKS
 #: Longest wait for the telemetry thread to close a trial's MCAP file after the trial [s].
 ARCHIVE_CLOSE_TIMEOUT_S = 5.0
 #: Longest sleep of a ``?wait=true`` waiter between two reads of the store [s] (it wakes at
@@ -142,7 +143,7 @@ class TrialManager:
         elif settings.telemetry:
             from service.telemetry import TelemetryHub
 
-            self.telemetry = TelemetryHub(arm=self.arm, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port,
+            self.telemetry = TelemetryHub(arm=self.arm, power=self.power, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port,
                                           rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
         else:
             self.telemetry = NullTelemetry()
@@ -562,21 +563,25 @@ class TrialManager:
         return {"ready": all(checks.values()), "checks": checks, "fault": self.latch.reason, "health": refusal}
 
     # ------------------------------------------------------------- control thread
-    def _sink(self, rec: TickRecord) -> None:
+    def _sink(self, rec) -> None:
+        """Control thread, every reach tick: ``rec`` is the tick's row (``TICK_DTYPE``,
+        reused next tick): progress events every 10 ticks, the row to telemetry."""
         self._counters["ticks"] += 1
-        self._trial_tick = rec.tick
+        tick = int(rec["tick"])
+        self._trial_tick = tick
         job = self.running
-        if job is not None and rec.tick % PROGRESS_EVERY_TICKS == 0:
+        progress = job is not None and tick % PROGRESS_EVERY_TICKS == 0
+        if progress:  # the run integrates its energy on these ticks (policy_runtime.trial)
             self.records.post(functools.partial(
                 self.events.publish, job.trial_id,
-                {"event": "progress", "tick": rec.tick, "position_error_m": rec.position_error_m,
-                 "orientation_error_rad": rec.orientation_error_rad, "energy_j": rec.energy_j}))
+                {"event": "progress", "tick": tick, "position_error_m": float(rec["position_error_m"]),
+                 "orientation_error_rad": float(rec["orientation_error_rad"]), "energy_j": float(rec["energy_j"])}))
         self.telemetry.sink(rec)
-        if job is not None and rec.tick % PROGRESS_EVERY_TICKS == 0:
+        if progress:
             health = getattr(self.telemetry, "health", None)
             if health is not None:  # references only: the telemetry thread builds the message
                 winding, casing, source = self.health.temperatures()
-                health(rec.t_s, {"tick": rec.tick, "winding_c": winding, "casing_c": casing, "source": source,
+                health(float(rec["t_s"]), {"tick": tick, "winding_c": winding, "casing_c": casing, "source": source,
                                  "model_winding_c": self.health.model.winding_c.copy(),
                                  "robot": self.health.latest, "battery": self.battery()})
 

@@ -219,6 +219,50 @@ def test_the_guard_stops_an_arm_closing_in_and_lets_a_still_or_retreating_one_be
     assert isinstance(guard.check(np.zeros(7), inward), CollisionImminentTrip)
 
 
+def _brute_force_trip(model, q, dq, margin_m, lookahead_s, dt_s=0.01):
+    """The guard's rule on every pair (the definition the broad phase must reproduce)."""
+    d_now = model.distances(q)
+    closing = (d_now - model.distances(q + dq * dt_s)) / dt_s
+    predicted = d_now - np.maximum(closing, 0.0) * lookahead_s
+    bad = (closing > 0.0) & (np.minimum(d_now, predicted) < margin_m)
+    if not bad.any():
+        return None
+    k = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])
+    return model.pair_names[k], float(d_now[k]), float(predicted[k])
+
+
+def test_the_broad_phase_trips_exactly_where_checking_every_pair_does(cm):
+    """Random walks through the joint space at random speeds, with a ball in the scene:
+    the guard (broad phase, a few exact pairs per tick) and the brute-force rule over all
+    pairs give the same trip (pair, distance, predicted distance) at every step, and the
+    broad phase computes far fewer pairs on average."""
+    from arm.collision import Sphere
+
+    scene = cm.with_obstacles([Sphere("ball", (0.3, 0.25, 0.1), 0.05)])
+    guard = ProximityGuard(scene.copy())
+    ref = scene.copy()
+    rng = np.random.default_rng(7)
+    trips, exact = 0, []
+    for walk in range(20):
+        q = rng.uniform(ARM.q_min_rad, ARM.q_max_rad)
+        for step in range(60):
+            dq = rng.normal(0.0, 1.5, 7)
+            q = np.clip(q + dq * 0.01, ARM.q_min_rad, ARM.q_max_rad)
+            got = guard.check(q, dq)
+            want = _brute_force_trip(ref, q, dq, guard.margin_m, guard.lookahead_s)
+            exact.append(guard.exact_pairs)
+            if want is None:
+                assert got is None, (walk, step, got)
+            else:
+                trips += 1
+                assert got is not None and tuple(got.pair) == want[0], (walk, step, got, want)
+                assert got.distance_m == pytest.approx(want[1], abs=1e-12)
+                assert got.predicted_distance_m == pytest.approx(want[2], abs=1e-12)
+    print(f"trips {trips}, exact pairs per check {np.mean(exact):.1f} of {len(scene.pair_names)}")
+    assert trips > 20  # the walks did come close
+    assert np.mean(exact) < 0.5 * len(scene.pair_names), np.mean(exact)
+
+
 def test_an_obstacle_that_appears_mid_reach_stops_the_arm_before_contact(cm):
     """MuJoCo plant, min-jerk reach; a ball on the planned hand path appears (a branch
     swinging into view) when the arm is 15 cm from it. The guard trips (collision_imminent,
