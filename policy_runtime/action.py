@@ -28,6 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+
+def _clip(x: np.ndarray, lo, hi) -> np.ndarray:
+    """``np.clip(x, lo, hi)`` (lo <= hi) as two ufunc calls: the same values, without
+    ``np.clip``'s Python dispatch (3 us a call on the 100 Hz tick, measured)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 ACTION_MODES = ("incremental", "residual_attractor", "attractor_gain")
 
 
@@ -81,14 +88,14 @@ def attractor_action(spec: ActionSpec, q_rad: np.ndarray, dq_rad_s: np.ndarray, 
     """Critically damped step towards q_goal with frequency w [rad/s] (default the spec's), in [-1, 1]."""
     w = spec.attractor_omega_rad_s if omega_rad_s is None else omega_rad_s
     dq_next = dq_rad_s + spec.dt_s * (w * w * (q_goal_rad - q_rad) - 2.0 * w * dq_rad_s)
-    return np.clip(dq_next / spec.dq_max_rad_s, -1.0, 1.0)
+    return _clip(dq_next / spec.dq_max_rad_s, -1.0, 1.0)
 
 
 def effective_action(
     spec: ActionSpec, a_policy: np.ndarray, q_rad: np.ndarray, dq_rad_s: np.ndarray, q_goal_rad: np.ndarray | None = None
 ) -> np.ndarray:
     """The action in [-1, 1]^7 that enters eq:q_target, for the spec's mode."""
-    a = np.clip(np.asarray(a_policy, dtype=float), -1.0, 1.0)
+    a = _clip(np.asarray(a_policy, dtype=float), -1.0, 1.0)
     if spec.mode == "incremental":
         return a
     if q_goal_rad is None:
@@ -96,7 +103,7 @@ def effective_action(
     if spec.mode == "attractor_gain":
         omega = spec.attractor_omega_rad_s * np.exp(spec.residual_scale * a)
         return attractor_action(spec, q_rad, dq_rad_s, q_goal_rad, omega)
-    return np.clip(attractor_action(spec, q_rad, dq_rad_s, q_goal_rad) + spec.residual_scale * a, -1.0, 1.0)
+    return _clip(attractor_action(spec, q_rad, dq_rad_s, q_goal_rad) + spec.residual_scale * a, -1.0, 1.0)
 
 
 def action_to_command(spec: ActionSpec, a: np.ndarray, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -108,9 +115,9 @@ def action_to_command(spec: ActionSpec, a: np.ndarray, q_rad: np.ndarray, dq_rad
     Returns:
         (q_target_rad, dq_cmd_rad_s).
     """
-    q_tgt = np.clip(q_rad + a * spec.dq_step_max_rad, spec.q_min_rad, spec.q_max_rad)
+    q_tgt = _clip(q_rad + a * spec.dq_step_max_rad, spec.q_min_rad, spec.q_max_rad)
     dq_des = spec.kp_per_s * (q_tgt - q_rad) - spec.kd * dq_rad_s
-    dq_cmd = np.clip(dq_des, -spec.dq_max_rad_s, spec.dq_max_rad_s)
+    dq_cmd = _clip(dq_des, -spec.dq_max_rad_s, spec.dq_max_rad_s)
     return q_tgt, dq_cmd
 
 
@@ -123,5 +130,5 @@ def attractor_reference_step(spec: ActionSpec, q_ref_rad: np.ndarray, dq_ref_rad
     """
     a = effective_action(spec, a_policy, q_ref_rad, dq_ref_rad_s, q_goal_rad)
     _, dq_cmd = action_to_command(spec, a, q_ref_rad, dq_ref_rad_s)
-    q_next = np.clip(q_ref_rad + dq_cmd * spec.dt_s, spec.q_min_rad, spec.q_max_rad)
+    q_next = _clip(q_ref_rad + dq_cmd * spec.dt_s, spec.q_min_rad, spec.q_max_rad)
     return q_next, (q_next - q_ref_rad) / spec.dt_s

@@ -16,10 +16,11 @@ import numpy as np
 
 from policy_runtime.action import action_to_command, attractor_reference_step, effective_action
 from policy_runtime.minjerk import MinJerkPlan, plan_min_jerk
-from policy_runtime.observation import build_observation
+from policy_runtime.observation import build_observation, observation_single
 
 if TYPE_CHECKING:  # torch stays out of processes that only roll out (policy_runtime.numpy_actor)
     from policy_runtime.actor import FrozenActor
+    from policy_runtime.numpy_actor import NumpyActor
 
 
 @dataclass(frozen=True)
@@ -79,12 +80,16 @@ class ControllerInputError(ValueError):
 
 
 class PolicyController:
-    """The frozen actor behind eq:q_target / eq:dq_cmd."""
+    """The frozen actor behind eq:q_target / eq:dq_cmd: a torch :class:`FrozenActor`
+    (evaluation, training: the batched observation of the kinematic environment) or its
+    checked numpy copy (the service's tick: :func:`observation_single` and
+    ``NumpyActor.act1``, no torch on the control thread)."""
 
     name = "policy"
 
-    def __init__(self, actor: FrozenActor) -> None:
+    def __init__(self, actor: "FrozenActor | NumpyActor") -> None:
         self.actor = actor
+        self._act1 = getattr(actor, "act1", None)  # a NumpyActor: the tick's single-observation path
         self.needs_ik = actor.obs_spec.layout == "ik28" or actor.act_spec.mode in ("residual_attractor", "attractor_gain")
         self.target: ReachTarget | None = None
 
@@ -97,13 +102,18 @@ class PolicyController:
 
     def act(self, tick: TickInput) -> ControlOutput:
         t = self.target
-        q_ik = None if t.q_ik_rad is None else t.q_ik_rad[None]
         # past the trained horizon (settling after the first entry) the remaining time stays 0
         k = min(tick.step_index, self.actor.obs_spec.horizon_steps)
-        obs = build_observation(self.actor.obs_spec, tick.q_rad[None], tick.dq_rad_s[None], tick.p_ee_m[None],
-                                tick.R_ee[None], t.p_target_m[None], t.R_target[None],
-                                np.array([k]), q_ik, tick.e_o_rad[None])[0]
-        a = self.actor.act(obs)
+        if self._act1 is not None:  # the tick's path: one observation, the float64 numpy actor
+            obs = observation_single(self.actor.obs_spec, tick.q_rad, tick.dq_rad_s, tick.p_ee_m, t.p_target_m,
+                                     tick.e_o_rad, k, t.q_ik_rad)
+            a = self._act1(obs)
+        else:
+            q_ik = None if t.q_ik_rad is None else t.q_ik_rad[None]
+            obs = build_observation(self.actor.obs_spec, tick.q_rad[None], tick.dq_rad_s[None], tick.p_ee_m[None],
+                                    tick.R_ee[None], t.p_target_m[None], t.R_target[None],
+                                    np.array([k]), q_ik, tick.e_o_rad[None])[0]
+            a = self.actor.act(obs)
         spec = self.actor.act_spec
         if spec.mode == "attractor_gain":
             self.q_ref, self.dq_ref = attractor_reference_step(spec, self.q_ref, self.dq_ref, t.q_ik_rad, a)

@@ -34,6 +34,7 @@ callbacks that must not block: the service posts them to its recorder thread.
 from __future__ import annotations
 
 import enum
+import gc
 import math
 import threading
 import time
@@ -121,6 +122,10 @@ class ControllerManager:
         on_transition(transition): every state change; must not block.
         engage: engage at start-up (``auto_engage``); else only on :meth:`request_engage`.
         ramp_s: blend ramp duration [s].
+        pause_gc: disable Python's cyclic garbage collector from a reach's first tick to its
+            end (a collection run by any thread holds the GIL and so delays the tick; the
+            service also ``gc.freeze()``s its start-up objects so that the collections
+            between reaches are short). Process-wide: only for the process that owns the arm.
 
     Thread-safety: :meth:`run` is the only thread that commands the backend. The
     ``request_*`` methods, :meth:`wake` and the read-only properties may be used from
@@ -132,13 +137,15 @@ class ControllerManager:
                  on_reach_end: Callable[[Reach, TrialRun], None] | None = None,
                  on_transition: Callable[[Transition], None] | None = None,
                  engage: bool = False, ramp_s: float = RAMP_S,
-                 brake_speed_rad_s: float = BRAKE_SPEED_RAD_S, brake_timeout_s: float = BRAKE_TIMEOUT_S) -> None:
+                 brake_speed_rad_s: float = BRAKE_SPEED_RAD_S, brake_timeout_s: float = BRAKE_TIMEOUT_S,
+                 pause_gc: bool = False) -> None:
         if not (math.isfinite(ramp_s) and ramp_s > 0):
             raise ValueError(f"ramp_s must be finite and > 0 s, got {ramp_s!r}")
         self.loop, self.backend, self.latch = loop, loop.backend, loop.latch
         self.next_reach = next_reach
         self.on_reach_start, self.on_reach_end, self.on_transition = on_reach_start, on_reach_end, on_transition
         self.ramp_s, self.brake_speed_rad_s, self.brake_timeout_s = ramp_s, brake_speed_rad_s, brake_timeout_s
+        self.pause_gc = bool(pause_gc)
         self.blend = bool(getattr(self.backend, "has_blend", False)) and callable(getattr(self.backend, "write_blend", None))
         self.lockstep = not getattr(loop.clock, "is_monotonic", False)
         self.engage_wanted = bool(engage) or not self.blend  # a simulator has no one else to hand the arm to
@@ -204,6 +211,8 @@ class ControllerManager:
                 if self.reach is not None:
                     self.reach.cancel.set()
             if self._shutdown and self._finished():
+                if self.pause_gc:
+                    gc.enable()
                 return
             if self.lockstep and self._quiet():
                 woke = self._wake.wait(LOCKSTEP_IDLE_S)
@@ -413,6 +422,8 @@ class ControllerManager:
         self.loop.config = reach.config
         self.reach = reach
         self.run_ = TrialRun(self.loop, reach.controller, reach.target, t_wake - lateness)  # t0 = this deadline
+        if self.pause_gc:
+            gc.disable()  # no collection pause inside a reach (re-enabled at its end)
         self._go(ArmState.REACHING, "reach")
         if self.on_reach_start is not None:
             self.on_reach_start(reach)
@@ -437,6 +448,8 @@ class ControllerManager:
     def _end_reach(self, run: TrialRun, s: JointState | None, t_wake: float) -> None:
         reach = self.reach
         self.run_, self.reach = None, None
+        if self.pause_gc:
+            gc.enable()
         if self.latch.active:
             self._go(ArmState.FAULTED, run.reason)
         elif run.reason == "cancelled":

@@ -104,3 +104,22 @@ def build_observation(
             raise ObservationLayoutError("layout ik28 needs q_ik_rad (the admission IK solution)")
         out[:, 21:28] = 2.0 * (q_ik_rad - q_rad) / spec.q_range_rad
     return out
+
+
+def observation_single(spec: ObservationSpec, q_rad: np.ndarray, dq_rad_s: np.ndarray, p_ee_m: np.ndarray,
+                       p_target_m: np.ndarray, e_o_rad: np.ndarray, step_index: int,
+                       q_ik_rad: np.ndarray | None = None) -> np.ndarray:
+    """One observation (spec.dim,) float32: :func:`build_observation` for a single state
+    (the same expressions, without the batch axis: the control loop's tick). Arguments as
+    there, (7,) and (3,) arrays; ``e_o_rad`` is required (the loop has it)."""
+    out = np.empty(spec.dim, dtype=np.float32)
+    out[0:7] = 2.0 * (q_rad - spec.q_centre_rad) / spec.q_range_rad
+    out[7:14] = dq_rad_s / spec.dq_max_rad_s
+    out[14:17] = (p_target_m - p_ee_m) / spec.d_norm_m
+    out[17:20] = e_o_rad / np.pi
+    out[20] = 1.0 - float(step_index) / spec.horizon_steps
+    if spec.layout == "ik28":
+        if q_ik_rad is None:
+            raise ObservationLayoutError("layout ik28 needs q_ik_rad (the admission IK solution)")
+        out[21:28] = 2.0 * (q_ik_rad - q_rad) / spec.q_range_rad
+    return out

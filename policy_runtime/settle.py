@@ -111,14 +111,16 @@ class JointIntegrator:
             clamped: bool (n,): the torque clamp shaped the joint's previous command.
         """
         cfg = self.config
-        if cfg.gain_nm_per_rad_s == 0.0 or np.max(np.abs(dq_ref_rad_s)) >= cfg.gate_speed_rad_s:
+        if cfg.gain_nm_per_rad_s == 0.0 or np.maximum.reduce(np.abs(dq_ref_rad_s)) >= cfg.gate_speed_rad_s:
             return self.tau_nm
         step = cfg.gain_nm_per_rad_s * (q_ref_rad - q_rad) * dt_s
-        if clamped is not None and clamped.any():
+        if clamped is not None and np.logical_or.reduce(clamped):
             # do not push a shaped joint further into its limit
             step = np.where(clamped & (np.sign(step) == np.sign(self.tau_nm)), 0.0, step)
-        np.clip(self.tau_nm + step, -self.limit_nm, self.limit_nm, out=self.tau_nm)
-        return self.tau_nm
+        tau = self.tau_nm
+        tau += step
+        np.minimum(np.maximum(tau, -self.limit_nm, out=tau), self.limit_nm, out=tau)  # np.clip's values
+        return tau
 
 
 @dataclass(frozen=True)
@@ -160,11 +162,13 @@ class SettleDetector:
         self.alpha = 1.0 if config.speed_filter_s == 0 else 1.0 - math.exp(-dt_s / config.speed_filter_s)
         self.dq_filtered = np.zeros(n_joints)
         self.error_filtered = np.full(6, np.inf)  # J (q_ref - q): hand position [m], rotation [rad]
+        self._error_finite = False  # error_filtered holds no inf/nan
         self.dwell = 0
 
     def reset(self, dq_rad_s: np.ndarray) -> None:
         self.dq_filtered[:] = dq_rad_s
         self.error_filtered[:] = np.inf
+        self._error_finite = False
         self.dwell = 0
 
     def update(self, position_error_m: float, orientation_error_rad: float, dq_rad_s: np.ndarray,
@@ -182,10 +186,12 @@ class SettleDetector:
         self.dq_filtered += a * (dq_rad_s - self.dq_filtered)
         if tracking_error_ee is None:
             return False
-        if not np.all(np.isfinite(self.error_filtered)):
+        if not self._error_finite:
             self.error_filtered[:] = tracking_error_ee
+            self._error_finite = math.isfinite(self.error_filtered.sum())
         else:
             self.error_filtered += a * (tracking_error_ee - self.error_filtered)
+            self._error_finite = math.isfinite(self.error_filtered.sum())
         c = self.config
         inside = (position_error_m < c.position_m and orientation_error_rad < c.orientation_rad
                   and float(np.max(np.abs(self.dq_filtered))) < c.speed_rad_s

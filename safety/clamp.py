@@ -137,6 +137,14 @@ class TorqueClamp:
         return shape_pd_target(q_rad, dq_rad_s, q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad,
                                tau_ff_nm, self.torque_limit_nm)
 
+    def within(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, q_target_rad: np.ndarray, dq_cmd_rad_s: np.ndarray,
+               kp_nm_per_rad: np.ndarray, kd_nm_s_per_rad: np.ndarray, tau_ff_nm: np.ndarray) -> bool:
+        """The predicted PD torque is within +-limit on every joint, i.e. :meth:`shape`
+        would change nothing (the tick's fast path; (n,) arrays as there)."""
+        tau = predicted_pd_torque_nm(q_rad, dq_rad_s, q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad,
+                                     tau_ff_nm)
+        return bool((np.abs(tau) <= self.torque_limit_nm).all())
+
     def trip_for(self, result: ClampResult, tau_ff_nm: np.ndarray) -> TorqueLimitTrip | None:
         """The trip for the first unshapeable joint of ``result``; ``value`` is its
         feed-forward tau_ff [N m], which then sets the torque."""

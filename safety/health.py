@@ -49,6 +49,10 @@ from safety.events import JointTrip, SafetyConfigError, SafetyTrip
 #: Longest time step the thermal estimate integrates at once [s] (a longer gap between
 #: ticks, e.g. a paused process, is integrated as this: the torque over it is unknown).
 MAX_THERMAL_STEP_S = 1.0
+#: The thermal estimate integrates the ticks' mean copper loss in steps of this length [s]
+#: (the winding's time constant is minutes, power.thermal: a 0.1 s step of the mean of
+#: b tau^2 differs from ten 10 ms steps by < 1e-6 K; it keeps the model off most ticks).
+THERMAL_STEP_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -213,6 +217,11 @@ class HealthGuard:
         self._casing_c = self.model.casing_c.copy()
         self._source = "model"
         self.last_tau_nm = np.zeros(len(joint_names))
+        self._tau_sq_dt = np.zeros(len(joint_names))  # sum of tau^2 dt since the last model step [N^2 m^2 s]
+        self._sq = np.zeros(len(joint_names))
+        self._acc_s = 0.0  # time since the last model step [s]
+        self._winding_max_c = float(self._winding_c.max())
+        self._casing_max_c = float(self._casing_c.max())
 
     # ------------------------------------------------------------ per tick
     @staticmethod
@@ -224,24 +233,50 @@ class HealthGuard:
         """One tick: advance the thermal model by the time since the previous tick with
         the measured torque [N m], take the latest health sample, update the hysteresis
         (only near a warning level: the common tick is a few array operations)."""
-        measured = self.reports_temperature(health)
+        measured = health is not None and bool(health.winding_c.any())  # reports_temperature
+        stepped = False
         if measured and not self._anchored:
             self.model.set(health.winding_c, health.casing_c)
-            self._anchored = True
+            self._anchored = stepped = True
         elif math.isfinite(self._t_last_s):
-            self.model.step(tau_nm, min(max(now_s - self._t_last_s, 0.0), MAX_THERMAL_STEP_S))
+            dt = min(max(now_s - self._t_last_s, 0.0), MAX_THERMAL_STEP_S)
+            np.multiply(tau_nm, tau_nm, out=self._sq)
+            self._sq *= dt
+            self._tau_sq_dt += self._sq
+            self._acc_s += dt
+            if self._acc_s >= THERMAL_STEP_S:  # the mean copper loss over the step: tau_rms
+                self.model.step(np.sqrt(self._tau_sq_dt / self._acc_s), self._acc_s)
+                self._tau_sq_dt[:] = 0.0
+                self._acc_s = 0.0
+                stepped = True
         self._t_last_s = float(now_s)
         self.last_tau_nm = tau_nm  # a sample's own array: never written to afterwards
         self.latest = health
+        if not (measured or stepped or self._source == "measured"):
+            return  # nothing the guards read has changed
+        self._refresh(health if measured else None)
+
+    def set_model_temperatures(self, winding_c=None, casing_c=None) -> None:
+        """Overwrite the thermal model's temperatures [degC] (``ThermalModel.set``; e.g. a
+        service restarted on a warm robot that reports none) and refresh what the guards
+        read; on the control thread (or before it runs)."""
+        self.model.set(winding_c, casing_c)
+        self._refresh(self.latest if self._source == "measured" else None)
+
+    def _refresh(self, measured: RobotHealth | None) -> None:
+        """The temperatures the guards read (``measured``'s, else the model's), their
+        maxima, and the warning hysteresis."""
         # the sample's arrays (immutable records) or the model's (updated in place on this
         # thread; the read-only views copy them)
-        if measured:
+        health = measured
+        if measured is not None:
             winding, casing, self._source = health.winding_c, health.casing_c, "measured"
         else:
             winding, casing, self._source = self.model.winding_c, self.model.casing_c, "model"
         self._winding_c, self._casing_c = winding, casing
+        self._winding_max_c, self._casing_max_c = float(winding.max()), float(casing.max())
         lim = self.limits
-        if self._hot or winding.max() >= lim.winding_warn_c or casing.max() >= lim.casing_warn_c:
+        if self._hot or self._winding_max_c >= lim.winding_warn_c or self._casing_max_c >= lim.casing_warn_c:
             hot = dict(self._hot)
             for sensor, temps, warn in (("winding", winding, lim.winding_warn_c), ("casing", casing, lim.casing_warn_c)):
                 for i, t in enumerate(temps):
@@ -256,17 +291,20 @@ class HealthGuard:
         """The stop conditions on the latest sample (module docstring); a trip or None."""
         h, lim = self.latest, self.limits
         if h is not None:
-            bad = np.flatnonzero(h.motorstate)
-            if bad.size:
-                i = int(bad[0])
+            if h.motorstate.any():
+                i = int(np.flatnonzero(h.motorstate)[0])
                 since = h.motor_error_since_s
                 return MotorErrorTrip(i, self.joint_names[i], int(h.motorstate[i]),
                                       now_s - since if math.isfinite(since) else float("nan"))
             if engaged and int(h.mode_machine) != int(lim.mode_machine):
                 return RobotTypeTrip(h.mode_machine, lim.mode_machine)
-        for sensor, temps, stop in (("winding", self._winding_c, lim.winding_stop_c),
-                                    ("casing", self._casing_c, lim.casing_stop_c)):
-            if temps.max() >= stop:
+        if self._winding_max_c < lim.winding_stop_c and self._casing_max_c < lim.casing_stop_c:
+            pass  # the common tick
+        else:
+            for sensor, temps, stop in (("winding", self._winding_c, lim.winding_stop_c),
+                                        ("casing", self._casing_c, lim.casing_stop_c)):
+                if temps.max() < stop:
+                    continue
                 i = int(np.argmax(temps))
                 return MotorOverheatTrip(i, self.joint_names[i], float(temps[i]), stop, sensor, self._source)
         if reaching and h is not None:

@@ -15,6 +15,7 @@ Usage in a control loop (sketch)::
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -78,6 +79,8 @@ class SafetyPipeline:
         self.health = health
         self.joint_names = clamp.joint_names
         self.n_joints = len(self.joint_names)
+        self._unclamped = np.zeros(self.n_joints, dtype=bool)  # shared, read-only: nothing clamped
+        self._unclamped.setflags(write=False)
 
     @classmethod
     def for_arm(cls, arm: ArmModel, margin_rad: float = JOINT_LIMIT_MARGIN_RAD,
@@ -111,6 +114,19 @@ class SafetyPipeline:
         self.stale.reset()
 
     # ------------------------------------------------------------------ checks
+    def _all_plain(self, *arrays) -> bool:
+        """The tick's fast path: every array is an (n,) float64 ndarray and all are finite
+        (the sum of their squares is finite exactly when every entry is: a nan or an inf
+        makes it nan or inf; an overflow only sends the tick down the checking path). False: take
+        :meth:`_vectors`, which names the first bad array and entry."""
+        n = self.n_joints
+        total = 0.0
+        for a in arrays:
+            if type(a) is not np.ndarray or a.shape != (n,) or a.dtype != np.float64:
+                return False
+            total += np.dot(a, a)  # finite exactly when every entry is (an overflow: the checking path)
+        return math.isfinite(total)
+
     def _vectors(self, named: Mapping[str, object]) -> dict[str, np.ndarray]:
         out = {}
         for name, value in named.items():
@@ -136,16 +152,18 @@ class SafetyPipeline:
                 when finite the stale-state age is ``now_s - received_s`` (see
                 :class:`safety.guards.StaleStateWatchdog`).
         """
-        named = {"q_rad": q_rad, "dq_rad_s": dq_rad_s}
-        if tau_nm is not None:
-            named["tau_nm"] = tau_nm
-        v = self._vectors(named)
-        for trip in (self.stale.check(now_s, seq, stamp_s, received_s), self.joint_limit.check(v["q_rad"]),
-                     self.joint_velocity.check(v["dq_rad_s"])):
+        if not (self._all_plain(q_rad, dq_rad_s) if tau_nm is None else self._all_plain(q_rad, dq_rad_s, tau_nm)):
+            named = {"q_rad": q_rad, "dq_rad_s": dq_rad_s}
+            if tau_nm is not None:
+                named["tau_nm"] = tau_nm
+            v = self._vectors(named)
+            q_rad, dq_rad_s = v["q_rad"], v["dq_rad_s"]
+        for trip in (self.stale.check(now_s, seq, stamp_s, received_s), self.joint_limit.check(q_rad),
+                     self.joint_velocity.check(dq_rad_s)):
             if trip is not None:
                 raise trip
         if self.proximity is not None:
-            trip = self.proximity.check(v["q_rad"], v["dq_rad_s"])
+            trip = self.proximity.check(q_rad, dq_rad_s)
             if trip is not None:
                 raise trip
 
@@ -171,10 +189,14 @@ class SafetyPipeline:
 
     def check_observation(self, observation: np.ndarray) -> None:
         """Raise :class:`NonFiniteTrip` (array ``"observation"``) on a nan/inf entry."""
+        if type(observation) is np.ndarray and math.isfinite(np.dot(observation, observation)):
+            return
         self._raise(self.finite.check({"observation": observation}))
 
     def check_action(self, action: np.ndarray) -> None:
         """Raise :class:`NonFiniteTrip` (array ``"action"``) on a nan/inf entry."""
+        if type(action) is np.ndarray and math.isfinite(np.dot(action, action)):
+            return
         self._raise(self.finite.check({"action": action}))
 
     def shape_command(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, q_target_rad: np.ndarray,
@@ -186,6 +208,13 @@ class SafetyPipeline:
         All arguments are (n,) arrays: q [rad], dq [rad/s], q_target [rad], dq_cmd [rad/s],
         kp [N m/rad], kd [N m s/rad], tau_ff [N m].
         """
+        if self._all_plain(q_rad, dq_rad_s, q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad, tau_ff_nm) \
+                and np.minimum.reduce(kp_nm_per_rad) >= 0.0 and np.minimum.reduce(kd_nm_s_per_rad) >= 0.0:
+            within = self.clamp.within(q_rad, dq_rad_s, q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad,
+                                       tau_ff_nm)
+            if within:  # the common tick: nothing to shape, the targets pass as they are
+                return ShapedCommand(PdCommand(q_target_rad.copy(), dq_cmd_rad_s.copy(), kp_nm_per_rad.copy(),
+                                               kd_nm_s_per_rad.copy(), tau_ff_nm.copy()), self._unclamped)
         v = self._vectors({"q_rad": q_rad, "dq_rad_s": dq_rad_s, "q_target_rad": q_target_rad,
                            "dq_cmd_rad_s": dq_cmd_rad_s, "kp_nm_per_rad": kp_nm_per_rad,
                            "kd_nm_s_per_rad": kd_nm_s_per_rad, "tau_ff_nm": tau_ff_nm})

@@ -78,9 +78,9 @@ class ProximityGuard:
     A new scene is a new model handed over with :meth:`set_model` (any thread: one
     reference assignment, read once per check).
 
-    Broad phase: each pair keeps the exact distance d_ref at the configuration q_ref where
-    it was last computed; its distance now is at least d_ref - sum_i B_i |q_i - q_ref,i|
-    (``CollisionModel.motion_bounds`` B [m/rad]) and its closing speed at most
+    Broad phase: each pair keeps a lower bound of its distance: the exact distance where it
+    was last computed, less sum_i B_i |dq_i| of every step since (``CollisionModel.motion_bounds``
+    B [m/rad]: the distance changes by at most that), and its closing speed is at most
     v = sum_i B_i |dq_i|, so it cannot trip while that lower bound is at least
     margin + v lookahead. Only the other pairs (plus :data:`BROAD_PHASE_BUFFER_M`) are
     computed exactly, at q and at q + dq dt: the same trips as computing every pair
@@ -108,8 +108,9 @@ class ProximityGuard:
     def _reset_broad_phase(self, model: CollisionModel) -> None:
         n = len(model.pair_names)
         self._bounds = model.motion_bounds()  # (pairs, 7) [m/rad]
-        self._d_ref = np.full(n, -np.inf)  # unknown: computed at the first check
-        self._q_ref = np.zeros((n, 7))
+        self._lower = np.full(n, -np.inf)  # per pair: a lower bound of its distance now [m] (unknown)
+        self._q_prev: np.ndarray | None = None  # the configuration of the previous check [rad]
+        self._motion = np.zeros((2, 7))  # |q - q_prev| [rad], |dq| [rad/s]
         self._bp_model = model
 
     def check(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> CollisionImminentTrip | None:
@@ -117,18 +118,24 @@ class ProximityGuard:
         model = self.model
         if model is not self._bp_model:
             self._reset_broad_phase(model)
-        if not len(self._d_ref):
+        if not len(self._lower):
             return None
-        B = self._bounds
-        lower = self._d_ref - (B * np.abs(q_rad - self._q_ref)).sum(axis=1)  # per pair [m]
-        speed = B @ np.abs(dq_rad_s)  # closing speed bound per pair [m/s]
-        idx = np.flatnonzero(lower < self.margin_m + BROAD_PHASE_BUFFER_M + speed * self.lookahead_s)
+        m = self._motion
+        if self._q_prev is None:
+            self._q_prev = np.array(q_rad, dtype=float)
+        np.subtract(q_rad, self._q_prev, out=m[0])
+        np.copyto(m[1], dq_rad_s)
+        np.abs(m, out=m)
+        np.copyto(self._q_prev, q_rad)
+        bound = self._bounds @ m.T  # (pairs, 2): motion since the last check [m], closing speed [m/s]
+        lower = self._lower
+        lower -= bound[:, 0]
+        idx = np.flatnonzero(lower < self.margin_m + BROAD_PHASE_BUFFER_M + bound[:, 1] * self.lookahead_s)
         self.exact_pairs = len(idx)
         if not len(idx):
             return None
         d_now = model.distances_of(q_rad, idx)
-        self._d_ref[idx] = d_now
-        self._q_ref[idx] = q_rad
+        lower[idx] = d_now
         k_min = int(np.argmin(d_now))
         self.last = model.clearance_of(int(idx[k_min]), float(d_now[k_min]))
         np.multiply(dq_rad_s, self.dt_s, out=self._q_pred)

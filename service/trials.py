@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import gc
 import multiprocessing
 import json
 import logging
@@ -130,7 +131,7 @@ class TrialManager:
             self.actor = load_actor(settings.policy_path, self.arm)
         except (FileNotFoundError, ValueError) as exc:
             self.actor_error = str(exc)
-        self.numpy_actor = None  # the admission worker's copy (no torch there)
+        self.numpy_actor = None  # the control tick's and the admission worker's copy (no torch there)
         if self.actor is not None:
             from policy_runtime.numpy_actor import NumpyActor
 
@@ -172,7 +173,7 @@ class TrialManager:
         auto = settings.auto_engage if settings.auto_engage is not None else not blend
         self.controller = ControllerManager(self.loop, self._next_reach, on_reach_start=self._on_reach_start,
                                             on_reach_end=self._on_reach_end, on_transition=self._on_transition,
-                                            engage=bool(auto))
+                                            engage=bool(auto), pause_gc=True)
         self._admission = self._new_admission_pool()
         self.cooling = CoolDown(self, settings.cool_down_q_rad) if settings.cool_down else None
 
@@ -220,6 +221,8 @@ class TrialManager:
             self.controller.latest_wall_s = time.monotonic()
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
+        gc.collect()
+        gc.freeze()  # start-up objects (models, modules, torch) out of every later collection
         self._worker = threading.Thread(target=self._work, name="g1reach-control", daemon=True)
         self._worker.start()
         if self.cooling is not None:
@@ -632,7 +635,7 @@ class TrialManager:
         s = self.settings
         dt = self.base_config.dt_s
         config = self._reach_config(job.request)
-        controller = PolicyController(self.actor) if job.controller == "policy" else \
+        controller = PolicyController(self.numpy_actor) if job.controller == "policy" else \
             MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
         job.archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
         self._trial_tick = -1

@@ -373,9 +373,8 @@ def test_a_hot_joint_held_where_it_heats_is_moved_to_the_cool_down_pose(tmp_path
         assert cooling.needed() is None  # nothing is hot yet
         winding = m.health.model.winding_c.copy()
         winding[0] = 95.0
-        m.health.model.set(winding_c=winding)
-        m.controller.wake()
-        why = _poll(lambda: m.health_refusal(), what="the motor_hot refusal")
+        m.health.set_model_temperatures(winding_c=winding)
+        why = _poll(lambda: (m.controller.wake(), m.health_refusal())[1], what="the motor_hot refusal")
         assert why["error"] == "motor_hot" and why["joint"] == "left_shoulder_pitch_joint"
         assert why["cooled_in_s"] is None  # the raised hold keeps it above the clear level
         assert client.post("/reach", json=body).status_code == 409  # a client reach: refused
@@ -388,8 +387,8 @@ def test_a_hot_joint_held_where_it_heats_is_moved_to_the_cool_down_pose(tmp_path
         assert rec.request["purpose"] == "cool_down" and rec.controller == "minjerk"
         p_now, _ = ARM.fk(m.controller.latest.q_rad)
         assert np.linalg.norm(p_now - cooling.p_cool_m) < 0.02
-        m.controller.wake()
-        why = _poll(lambda: (w := m.health_refusal()) is not None and w.get("cooled_in_s") is not None and w,
+        why = _poll(lambda: (m.controller.wake(), w := m.health_refusal())[1] is not None
+                    and w.get("cooled_in_s") is not None and w,
                     what="a finite cooling time at the cool-down pose")
         assert why["error"] == "motor_hot" and 0.0 < why["cooled_in_s"] < 600.0
         assert cooling.needed() is None and cooling.check() is None and cooling.started == 1
