@@ -13,6 +13,7 @@ reads and validates them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,6 +156,15 @@ def command_arrays(command: object, n_joints: int = N_JOINTS) -> tuple[np.ndarra
     Raises:
         InvalidCommandError: an attribute is missing, has the wrong shape or is not finite.
     """
+    fast = tuple(getattr(command, name, None) for name in COMMAND_FIELDS)
+    shape = (n_joints,)
+    # the tick's path: plain (n,) float64 arrays, all finite (a dot product of an array with
+    # itself is finite exactly when every entry is, up to an overflow that takes the
+    # checking path below)
+    if all(type(a) is np.ndarray and a.shape == shape and a.dtype == np.float64 for a in fast) \
+            and math.isfinite(np.dot(fast[0], fast[0]) + np.dot(fast[1], fast[1]) + np.dot(fast[2], fast[2])
+                              + np.dot(fast[3], fast[3]) + np.dot(fast[4], fast[4])):
+        return fast
     out = []
     for name in COMMAND_FIELDS:
         if not hasattr(command, name):
