@@ -55,6 +55,7 @@ class ServiceSettings(BaseSettings):
     zenoh_command_topic: Literal["arm_sdk", "lowcmd"] = Field("arm_sdk", description="rt/arm_sdk (blended) or rt/lowcmd")
     plant_path: Path | None = Field(None, description="MuJoCo backend: plant specification TOML (payload, model error, driver, delay, noise; sim_backend.plant); default: the nominal plant")
     auto_engage: bool | None = Field(None, description="engage the arm without POST /engage (default: true on the simulation backends, false on the robot)")
+    control_cpus: list[int] | None = Field(None, min_length=1, description="CPUs the control thread is pinned to (sched_setaffinity of that thread only; e.g. one isolated with isolcpus= on the robot PC, the rest of the service elsewhere via the unit's CPUAffinity=); default: not pinned")
     realtime_priority: int | None = Field(None, ge=1, le=99, description="SCHED_FIFO priority of the control thread (needs LimitRTPRIO in the unit, deploy/g1reach.service; refused: logged, normal priority); default: none")
     sim_power_sensor: bool = Field(False, description="MuJoCo: report a synthetic measured power (1 Hz, 1.07 W noise) as an identification test source")
     # --- control

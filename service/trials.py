@@ -142,10 +142,10 @@ class TrialManager:
         if telemetry is not None:
             self.telemetry = telemetry
         elif settings.telemetry:
-            from service.telemetry import TelemetryHub
+            from service.telemetry_process import TelemetryProcess  # encoding, FK, MCAP, rerun off this process
 
-            self.telemetry = TelemetryHub(arm=self.arm, power=self.power, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port,
-                                          rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
+            self.telemetry = TelemetryProcess(arm=self.arm, power=self.power, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port,
+                                              rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
         else:
             self.telemetry = NullTelemetry()
         self.events = TrialEvents()
@@ -242,8 +242,16 @@ class TrialManager:
                                                     "weight": self.controller.weight})
 
     def _raise_priority(self) -> None:
-        """Ask for SCHED_FIFO (``realtime_priority``) for the control thread; refused (no
-        ``LimitRTPRIO``/CAP_SYS_NICE) is logged and the thread goes on at normal priority."""
+        """Pin the control thread to ``control_cpus`` and ask for SCHED_FIFO
+        (``realtime_priority``) for it; refused (no ``LimitRTPRIO``/CAP_SYS_NICE, a CPU
+        outside the unit's ``CPUAffinity``) is logged and the thread goes on as it was."""
+        cpus = self.settings.control_cpus
+        if cpus and hasattr(os, "sched_setaffinity"):
+            try:
+                os.sched_setaffinity(0, set(cpus))  # 0: the calling thread (Linux)
+                log.info("control_cpus", extra={"cpus": sorted(cpus)})
+            except OSError as exc:
+                log.warning("control_cpus_refused", extra={"cpus": sorted(cpus), "error": repr(exc)})
         prio = getattr(self.settings, "realtime_priority", None)
         if not prio or not hasattr(os, "sched_setscheduler"):
             return

@@ -788,3 +788,22 @@ def test_the_robot_starts_released_and_engages_only_when_asked(tmp_path):
         assert rec["status"] == "succeeded" and be.ramps() == ["in"]
     finally:
         m.close()
+
+
+def test_the_control_thread_is_pinned_to_control_cpus_and_a_bad_cpu_is_refused_not_fatal(tmp_path):
+    import os
+
+    from service.settings import load_settings
+    from service.trials import TrialManager
+
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    for cpus, want in (([cpu], {cpu}), ([4095], None)):
+        m = TrialManager(load_settings(runs_dir=tmp_path / f"runs{cpus[0]}", realtime=True, telemetry=False,
+                                       rerun=False, control_cpus=cpus))
+        m.start()
+        try:
+            got = os.sched_getaffinity(m._worker.native_id)
+            assert got == (want if want is not None else os.sched_getaffinity(0))
+            assert m._worker.is_alive()
+        finally:
+            m.close()
