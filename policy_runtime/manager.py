@@ -216,9 +216,14 @@ class ControllerManager:
                 return
             if self.lockstep and self._quiet():
                 woke = self._wake.wait(LOCKSTEP_IDLE_S)
-                self._wake.clear()
-                if not woke and not stop.is_set():
-                    continue
+                if not woke:
+                    # timed out: do not clear (a wake() that came after the timeout, with its
+                    # reach already queued, would be lost and the reach never started)
+                    if not stop.is_set():
+                        continue
+                else:
+                    self._wake.clear()  # a wake() after this is seen at the next wait; one
+                    # before it queued its reach before setting, so this tick's next_reach sees it
                 deadline = self.loop.clock.now()
             if self.run_ is not None:
                 deadline = self.run_.deadline_s  # a reach keeps its own absolute schedule

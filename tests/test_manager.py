@@ -1,6 +1,7 @@
 """The controller manager: one thread, a ticked state machine, guards in every state."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -288,3 +289,40 @@ def test_weight_file_survives_a_reopen_and_believes_only_the_same_boot(tmp_path)
     assert not same_boot(SavedWeight(1.0, 50_000, later_ns + 10**10, 1), 55_000, later_ns)  # saved in the future
     (tmp_path / "junk.bin").write_bytes(b"\xff" * 64)
     assert WeightFile(tmp_path / "junk.bin").read() is None
+
+
+def test_a_wake_right_after_a_lockstep_idle_timeout_is_not_lost(arm):
+    """Lock-step idle: the manager waits for a wake; a reach queued and woken just as that
+    wait times out must still start (a clear() after the timeout lost it: the reach sat
+    queued until the next request)."""
+    m = _manager(arm, KinematicBackend(), engage=True)
+    q0 = m.backend.read_state().q_rad.copy()
+
+    class LateWake(threading.Event):
+        """wait() times out, and the client's reach and wake() land right after it."""
+
+        armed = False
+
+        def wait(self, timeout=None):
+            woke = super().wait(0.001)
+            if not woke and self.armed:
+                self.armed = False
+                m.queue.append(_reach(arm, q0, np.array([0.2, 0.1, 0.0, 0.2, 0.0, 0.0, 0.0])))
+                self.set()
+            return woke
+
+    m._wake = LateWake()
+    stop = threading.Event()
+    th = threading.Thread(target=m.run, args=(stop,), daemon=True)
+    th.start()
+    deadline = time.monotonic() + 10.0
+    while m.state is not ArmState.HOLDING and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.1)  # idle: the manager waits for a wake
+    m._wake.armed = True
+    while not m.ended and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    m.wake()
+    th.join(5.0)
+    assert m.ended and m.ended[0][1].status == "succeeded"
