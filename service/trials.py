@@ -34,6 +34,7 @@ from arm.collision import CollisionModel, CollisionModelError, primitive_from_di
 from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
 from policy_runtime.backend import Backend, BackendError
+from power.metrics import energy_metrics
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
@@ -347,6 +348,10 @@ class TrialManager:
                     values["trial_id"] = rec.id
                 raise AdmissionError(body["error"], body["message"], **values)
             _, report, p_t, R_t, q_ik = out
+            pred = report.get("predicted_minjerk")
+            if pred and pred.get("energy_j") is not None:  # the three metrics (power.metrics)
+                pred["energy"] = energy_metrics(pred["energy_j"], pred["duration_s"], self.power.baseline_w,
+                                                self.settings.standby_power_w).to_dict()
             if not req.dry_run and req.purpose != "cool_down":
                 self._refuse(health_view.predicted_hot(report.get("thermal"), self.settings.winding_warn_c,
                                                        tuple(self.arm.joint_names)))
@@ -699,7 +704,12 @@ class TrialManager:
             result["interrupt_requested_tick"] = job.interrupt_requested_tick
             if job.preempted_by is not None:
                 result["preempted_by"] = job.preempted_by
-            result["energy_model_absolute_j"] = out.energy_j + self.power.baseline_w * out.ticks * self.base_config.dt_s
+            dt, baseline, standby = self.base_config.dt_s, self.power.baseline_w, self.settings.standby_power_w
+            result["energy"] = energy_metrics(out.energy_j, out.ticks * dt, baseline, standby).to_dict()
+            result["energy_model_absolute_j"] = result["energy"]["absolute_j"]
+            for snap in (result.get("first_entry"), result.get("settled")):
+                if snap:
+                    snap["energy"] = energy_metrics(snap["energy_j"], snap["duration_s"], baseline, standby).to_dict()
             samples = getattr(self.backend, "battery_samples", None)
             if callable(samples):  # the robot's battery topic: a few dozen samples, cheap here
                 t1 = self.loop.clock.now()

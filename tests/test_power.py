@@ -104,3 +104,32 @@ def test_power_imports_neither_torch_nor_fastapi():
 
     code = "import power, sys; bad=[m for m in ('torch','fastapi') if m in sys.modules]; sys.exit(1 if bad else 0)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_energy_metrics_absolute_is_eq_power_without_the_baseline_and_battery_adds_standby():
+    """power.metrics: the absolute energy equals eq:power's terms integrated without the
+    tau0 subtraction (computed here term by term), the battery energy adds the standby
+    power x duration; bad inputs are refused with the field."""
+    import pytest
+
+    from arm import load_arm_model
+    from policy_runtime.energy import build_power_model
+    from power.metrics import EnergyMetricError, energy_metrics
+
+    arm = load_arm_model()
+    pm = build_power_model(arm)
+    p = pm.params
+    rng = np.random.default_rng(3)
+    tau, dq, dt = rng.normal(0, 3, (250, 7)), rng.normal(0, 1, (250, 7)), 0.01
+    net = float(pm.terms(tau, dq).total_w.sum() * dt)
+    adq = np.abs(dq)
+    inter = np.array([sum(p.e[i, j] * a[i] * a[j] for i in range(7) for j in range(7) if i < j) for a in adq])
+    absolute = float(((p.a * tau * dq + p.b * tau**2 + p.c * adq + p.d * dq**2).sum(axis=1) + inter).sum() * dt)
+    m = energy_metrics(net, 250 * dt, pm.baseline_w, standby_w=40.0)
+    assert m.absolute_j == pytest.approx(absolute, rel=1e-12, abs=1e-9)
+    assert m.battery_j == pytest.approx(absolute + 40.0 * 2.5)
+    assert m.net_j == net and m.to_dict()["standby_w"] == 40.0
+    for bad in ({"duration_s": -1.0}, {"standby_w": -1.0}, {"net_j": float("nan")}):
+        kw = {"net_j": net, "duration_s": 2.5, "baseline_w": pm.baseline_w, **bad}
+        with pytest.raises(EnergyMetricError, match=next(iter(bad))):
+            energy_metrics(**kw)

@@ -807,3 +807,21 @@ def test_the_control_thread_is_pinned_to_control_cpus_and_a_bad_cpu_is_refused_n
             assert m._worker.is_alive()
         finally:
             m.close()
+
+
+@pytest.mark.parametrize("service", [{"standby_power_w": 25.0}], indirect=True)
+def test_a_trial_and_its_admission_carry_net_absolute_and_battery_energy(service):
+    m, c = service
+    r = c.post("/reach?wait=true", json=reachable_body())
+    assert r.status_code == 200, r.json()
+    body = r.json()
+    e = body["result"]["energy"]
+    T = body["result"]["duration_s"]
+    assert e["net_j"] == body["result"]["energy_j"] and e["duration_s"] == T
+    assert e["absolute_j"] == pytest.approx(e["net_j"] + m.power.baseline_w * T)
+    assert e["battery_j"] == pytest.approx(e["absolute_j"] + 25.0 * T)
+    assert body["result"]["energy_model_absolute_j"] == e["absolute_j"]
+    fe = body["result"]["first_entry"]["energy"]
+    assert fe["absolute_j"] == pytest.approx(fe["net_j"] + m.power.baseline_w * fe["duration_s"])
+    pred = body["admission"]["predicted_minjerk"]["energy"]
+    assert pred["battery_j"] == pytest.approx(pred["absolute_j"] + 25.0 * pred["duration_s"])
