@@ -5,9 +5,14 @@ timestep (0.002 s in the embedded MJCF, so 5 substeps). In every substep the dri
 
     tau = kp (q_target - q) + kd (dq_cmd - dq) + tau_ff            (reference README)
 
-is evaluated at the *current substep* state (q, dq), clipped per joint to the actuator
-limits read from the model, written to ``data.ctrl`` and integrated with ``mj_step``.
-This mimics the real driver, which closes the PD loop faster than the 100 Hz policy.
+is evaluated at the *current substep* state (q, dq) and clipped per joint to the actuator
+limits read from the model. This mimics the real driver, which closes the PD loop faster
+than the 100 Hz policy. The law runs inside MuJoCo (issue 14): the arm's actuators are
+rewritten after compiling into general actuators whose fixed gain and affine bias are the
+law (:meth:`MujocoBackend._configure_drivers`), so a control period is one ``ctrl``/bias
+write and ``n_substeps`` bare ``mj_step`` calls; the integrator becomes Euler, which with
+these actuators integrates what implicitfast integrated with the compiled motors.
+``tests/mujoco_pd_reference.py`` keeps the former Python law as the tests' reference.
 
 Passive joint properties are those of the MJCF, not set here: damping 0.05 N m s/rad,
 friction loss 0.1 N m (plausible, not identified) and rotor armature 0.003609725 /
@@ -80,14 +85,11 @@ def _interval(a: float, b: float) -> tuple[float, float]:
     return (min(a, b), max(a, b))
 
 
-def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, joint_ids: np.ndarray,
-                           path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per arm joint: (tau_min_nm, tau_max_nm, gear) of its actuator.
-
-    The joint-torque interval is the intersection of ctrlrange x gear (when
-    ``ctrllimited``), forcerange x gear (when ``forcelimited``) and the joint's
-    ``actuatorfrcrange`` (when ``actfrclimited``): the torque MuJoCo can actually apply.
-    """
+def _torque_interval(model: mujoco.MjModel, actuator_ids: np.ndarray, joint_ids: np.ndarray,
+                     path: str | Path, ctrl_clamped: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lo, hi, gear) per arm joint as :func:`joint_torque_limits_nm`, without the
+    finiteness check; ``ctrl_clamped=False`` leaves ctrlrange out (what MuJoCo itself
+    applies under ``mjDSBL_CLAMPCTRL``)."""
     lo = np.full(len(actuator_ids), -np.inf)
     hi = np.full(len(actuator_ids), np.inf)
     gear = model.actuator_gear[actuator_ids, 0].astype(float)
@@ -95,7 +97,7 @@ def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, join
         if gear[k] == 0.0:
             raise MujocoModelError(path, f"actuator {a} has zero gear")
         intervals = []
-        if model.actuator_ctrllimited[a]:
+        if model.actuator_ctrllimited[a] and ctrl_clamped:
             intervals.append(_interval(*(model.actuator_ctrlrange[a] * gear[k])))
         if model.actuator_forcelimited[a]:
             intervals.append(_interval(*(model.actuator_forcerange[a] * gear[k])))
@@ -103,9 +105,62 @@ def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, join
             intervals.append(tuple(model.jnt_actfrcrange[j]))
         for a_lo, a_hi in intervals:
             lo[k], hi[k] = max(lo[k], a_lo), min(hi[k], a_hi)
+    return lo, hi, gear
+
+
+def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, joint_ids: np.ndarray,
+                           path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per arm joint: (tau_min_nm, tau_max_nm, gear) of its actuator, as compiled.
+
+    The joint-torque interval is the intersection of ctrlrange x gear (when
+    ``ctrllimited``), forcerange x gear (when ``forcelimited``) and the joint's
+    ``actuatorfrcrange`` (when ``actfrclimited``): the torque MuJoCo can actually apply.
+    Read it before :meth:`MujocoBackend._configure_drivers` rewrites the actuators.
+    """
+    lo, hi, gear = _torque_interval(model, actuator_ids, joint_ids, path)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
         raise MujocoModelError(path, f"actuator torque limits must be finite and non-empty, got {lo} .. {hi}")
     return lo, hi, gear
+
+
+def _index_or_slice(ids: np.ndarray) -> np.ndarray | slice:
+    """``ids`` as a slice when they are consecutive (a view, not a fancy-index copy)."""
+    if ids.size and np.array_equal(ids, np.arange(ids[0], ids[0] + ids.size)):
+        return slice(int(ids[0]), int(ids[0]) + ids.size)
+    return ids
+
+
+def _require_pd_model(model: mujoco.MjModel, actuator_ids: np.ndarray, path: str | Path) -> None:
+    """:class:`MujocoModelError` unless the driver law can move into MuJoCo's actuators
+    with the same dynamics: the arm's actuators are motors (no activation, fixed gain 1,
+    no bias) and the integrator is Euler, or implicitfast with nothing velocity-dependent
+    that implicitfast treats implicitly and Euler would not (tendon damping, fluid forces,
+    flexes, free joints, other actuators' velocity terms)."""
+    m = model
+    for a in actuator_ids:
+        if (m.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE or m.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
+                or m.actuator_gainprm[a, 0] != 1.0 or m.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE):
+            raise MujocoModelError(path, f"actuator {a} is not a motor (the PD driver law needs one)")
+    integrator = m.opt.integrator
+    if integrator == mujoco.mjtIntegrator.mjINT_EULER:
+        return
+    if integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+        raise MujocoModelError(path, f"integrator {mujoco.mjtIntegrator(integrator).name}: the PD driver law "
+                                     "runs in MuJoCo's actuators and needs Euler or implicitfast")
+    others = np.setdiff1d(np.arange(m.nu), actuator_ids)
+    others_affine = bool(np.any(m.actuator_gaintype[others] != mujoco.mjtGain.mjGAIN_FIXED)
+                         or np.any(m.actuator_biastype[others] != mujoco.mjtBias.mjBIAS_NONE))
+    velocity_terms = [
+        ("tendon damping", m.ntendon > 0 and bool(np.any(m.tendon_damping != 0))),
+        ("fluid forces", m.opt.density > 0 or m.opt.viscosity > 0),
+        ("flexes", m.nflex > 0),
+        ("a free joint", bool(np.any(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE))),
+        ("other non-motor actuators", others_affine),
+    ]
+    for what, present in velocity_terms:
+        if present:
+            raise MujocoModelError(path, f"implicitfast with {what}: Euler would integrate it differently, "
+                                         "so the PD driver law cannot move into MuJoCo's actuators")
 
 
 class SimulatedPowerSensor:
@@ -235,12 +290,14 @@ class MujocoBackend:
         q0_rad: initial configuration [rad], (7,); default: zeros.
 
     Attributes (after each ``write_command``):
-        last_saturated: bool (7,): joint's PD torque was clipped (by more than
-            :data:`SATURATION_TOL_NM`) in at least one substep.
+        last_saturated: bool (7,): joint's PD torque tau_pd (before the plant's torque
+            scale) was beyond [tau_min_nm, tau_max_nm] (by more than
+            :data:`SATURATION_TOL_NM`) in at least one substep; computed from the law at
+            each substep's state, as when the law ran in Python.
         last_saturation_fraction: fraction of the period's substeps in which any joint's
             PD torque was clipped [-].
         last_tau_applied_nm: torque applied in the last substep [N m], (7,).
-        tau_min_nm, tau_max_nm: per-joint applied-torque limits read from the model [N m].
+        tau_min_nm, tau_max_nm: per-joint applied-torque limits read from the model as compiled [N m].
 
     ``read_state().tau_nm`` is the applied torque (``qfrc_actuator``) averaged over the
     substeps of the last control period; zeros after :meth:`reset`. ``power_w`` is nan.
@@ -290,6 +347,12 @@ class MujocoBackend:
         self._map_contacts()
         self.tau_min_nm, self.tau_max_nm, self._gear = joint_torque_limits_nm(
             self.model, self._act_ids, self._jnt_ids, path)
+        # the torque interval MuJoCo itself clips to (ctrlrange only while ctrl is clamped)
+        clamp_ctrl = not (self.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
+        self._mj_lo_nm, self._mj_hi_nm, _ = _torque_interval(self.model, self._act_ids, self._jnt_ids, path,
+                                                             ctrl_clamped=bool(clamp_ctrl))
+        _require_pd_model(self.model, self._act_ids, path)
+        self._configure_drivers(plant)
         self._delay = CommandDelay(plant.command_delay_ticks)
         self._noise = PlantNoise(plant.q_noise_rad, plant.dq_noise_rad_s, self._noise_rng) \
             if (plant.q_noise_rad > 0 or plant.dq_noise_rad_s > 0) else None
@@ -332,12 +395,70 @@ class MujocoBackend:
         self._arm_geom = np.array([n.startswith(COLLISION_PREFIX) and m.geom_contype[g] == ARM_CONTYPE
                                    for g, n in enumerate(names)], dtype=bool)
 
+    def _configure_drivers(self, plant: PlantSpec) -> None:
+        """Make the arm's actuators the joint drivers' PD law for ``plant`` (its torque
+        scale; kp and kd come per command in :meth:`write_command`).
+
+        Each actuator becomes a general actuator with a fixed gain and an affine bias:
+
+            force = (s/g) ctrl - (s kp/g^2) length - (s kd/g^2) velocity,
+            length = g q, velocity = g dq  (joint transmission, gear g)
+
+        so with ``ctrl = kp q_target + kd dq_cmd + tau_ff`` the joint torque g force is
+        s (kp (q_target - q) + kd (dq_cmd - dq) + tau_ff) = s tau_pd, evaluated by MuJoCo at
+        every substep's state. The old path clipped tau_pd to [tau_min, tau_max] (= A) in
+        Python, scaled it by s and let MuJoCo clip again to the interval B it applies itself
+        (ctrlrange x g, forcerange x g, actuatorfrcrange); clip_B(s clip_A(x)) =
+        clip_[clip_B(s lo_A), clip_B(s hi_A)](s x), so the joint's actuator torque is limited
+        to that interval (``actfrclimited``/``actfrcrange``, in N m; with s <= 1 it is
+        s [tau_min, tau_max]). Neither ctrl (not a torque any more) nor the actuator force
+        is limited (``ctrllimited``, ``forcelimited`` off): ``actuator_force`` is then the
+        unclipped law s tau_pd / g, from which :meth:`write_command` reads saturation, and
+        ``qfrc_actuator`` the applied, clipped torque.
+
+        The integrator becomes Euler (MuJoCo's Euler is implicit in joint damping only):
+        implicitfast would also integrate the actuators' velocity term -kd implicitly, i.e.
+        a different (damper-stabilised) driver than the one sampled per substep. With
+        motor actuators, as compiled, implicitfast and Euler integrate the same terms
+        implicitly (:func:`_require_pd_model` checks that nothing else is velocity-dependent),
+        hence ``mjDSBL_EULERDAMP`` is cleared when converting.
+        """
+        m, a, g = self.model, self._act_ids, self._gear
+        s = float(plant.torque_scale)
+        lo_nm = np.clip(s * self.tau_min_nm, self._mj_lo_nm, self._mj_hi_nm)
+        hi_nm = np.clip(s * self.tau_max_nm, self._mj_lo_nm, self._mj_hi_nm)
+        m.actuator_gaintype[a] = mujoco.mjtGain.mjGAIN_FIXED
+        m.actuator_gainprm[a] = 0.0
+        m.actuator_gainprm[a, 0] = s / g
+        m.actuator_biastype[a] = mujoco.mjtBias.mjBIAS_AFFINE
+        m.actuator_biasprm[a] = 0.0
+        m.actuator_ctrllimited[a] = 0
+        m.actuator_forcelimited[a] = 0
+        m.jnt_actfrclimited[self._jnt_ids] = 1
+        m.jnt_actfrcrange[self._jnt_ids] = np.stack([lo_nm, hi_nm], axis=1)
+        if m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+            m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+            m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+        self._bias_per_gain = -s / g ** 2  # biasprm[1] = this x kp, biasprm[2] = this x kd [1/gear^2]
+        self._act_sel, self._dof_sel = _index_or_slice(self._act_ids), _index_or_slice(self._dofadr)
+        self._force_to_tau = g / s  # actuator force -> tau_pd [N m per force unit]
+        self._unit_force = bool(np.all(self._force_to_tau == 1.0))
+        self._sat_lo_nm = self.tau_min_nm - SATURATION_TOL_NM  # beyond these tau_pd counts as clipped [N m]
+        self._sat_hi_nm = self.tau_max_nm + SATURATION_TOL_NM
+        d = self.data  # views of the arrays write_command touches (fixed for this model/data)
+        self._ctrl, self._biasprm = d.ctrl, m.actuator_biasprm
+        self._qfrc, self._act_force = d.qfrc_actuator, d.actuator_force
+        self._substep_buffers = None  # (n_substeps, nv | nu) records, allocated on the first step
+
     def _count_contacts(self) -> None:
-        """After a substep with contacts: count the left arm's, by pair."""
+        """After a substep with contacts: count the left arm's, by pair.
+
+        Reads the contacts' geom pairs as one array (``d.contact.geom``): iterating
+        ``d.contact[:ncon]`` as structs cost ~140 us per call here whatever ncon (measured,
+        mujoco 4.0.1, this 2-core VM), against ~2 us for the array."""
         d, arm = self.data, self._arm_geom
         touching = False
-        for c in d.contact[:d.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
+        for g1, g2 in d.contact.geom[:d.ncon].tolist():
             if not (arm[g1] or arm[g2]):
                 continue
             touching = True
@@ -362,6 +483,29 @@ class MujocoBackend:
         """Simulate one control period under ``command`` (any object with the five
         ``JointCommand`` arrays).
 
+        The driver law runs in MuJoCo's actuators (:meth:`_configure_drivers`): per
+        command, ``ctrl = kp q_target + kd dq_cmd + tau_ff`` and the bias coefficients
+        -s kp / g^2, -s kd / g^2 (plant's kp, kd and torque scale s); then ``n_substeps``
+        ``mj_step`` calls, one per substep, each followed only by copying two arrays
+        (``qfrc_actuator``: the torque applied in that substep; ``actuator_force``: the law
+        before clipping, at the substep's initial state) and counting contacts when there
+        are any. The mean torque and the saturation flags come from those records after
+        the loop, so every published quantity means what it meant when the law ran in
+        Python (``tests/mujoco_pd_reference.py``; equal within 1e-10 rad / 1e-8 N m,
+        flags and contact counts identical, ``tests/test_mujoco_backend.py``).
+
+        Why not one ``mj_step(m, d, nstep=n_substeps)``: it leaves only the last substep's
+        torque, saturation and contacts. Measured with ``benchmarks/bench_mujoco.py
+        --nstep`` (2000 periods, backends interleaved call by call, this 2-core VM shared
+        with other jobs, so absolute times are high): per write_command, median, slow
+        tracking 590 us (Python PD) -> 331 us (this) -> 238 us (nstep); contact-rich
+        saturating commands, mean 1419 -> 498 -> 375 us. The nstep call would save
+        another ~25 %, but its last-substep torque differs from the period mean by up to
+        0.36 N m on the tracking and 35.7 N m on the saturating commands (the README's
+        energies integrate the mean), it sees saturation only in every fifth substep
+        (8120 vs 8280 saturated substeps, x5 estimate) and cannot count contacts per
+        substep and pair: the tables would not reproduce, so the five single calls stay.
+
         Raises:
             InvalidCommandError: a command array is missing, mis-shaped or non-finite
                 (nothing is stepped).
@@ -372,32 +516,35 @@ class MujocoBackend:
         plant = self.plant
         if plant.kp_scale != 1.0 or plant.kd_scale != 1.0:
             kp, kd = kp * plant.kp_scale, kd * plant.kd_scale
-        torque_scale = plant.torque_scale
-        m, d = self.model, self.data
-        qadr, dofadr, act = self._qadr, self._dofadr, self._act_ids
-        lo, hi, gear = self.tau_min_nm, self.tau_max_nm, self._gear
-        tau_sum = np.zeros(N_JOINTS)
-        saturated = np.zeros(N_JOINTS, dtype=bool)
-        n_sat = 0
-        for _ in range(self.n_substeps):
-            tau_pd = kp * (q_t - d.qpos[qadr]) + kd * (dq_c - d.qvel[dofadr]) + tau_ff
-            clipped = (tau_pd < lo - SATURATION_TOL_NM) | (tau_pd > hi + SATURATION_TOL_NM)
-            d.ctrl[act] = torque_scale * np.clip(tau_pd, lo, hi) / gear
+        m, d, act, n = self.model, self.data, self._act_sel, self.n_substeps
+        self._ctrl[act] = kp * q_t + kd * dq_c + tau_ff
+        self._biasprm[act, 1] = self._bias_per_gain * kp
+        self._biasprm[act, 2] = self._bias_per_gain * kd
+        if self._substep_buffers is None:
+            self._substep_buffers = (np.empty((n, m.nv)), np.empty((n, m.nu)))
+        tau_k, force_k = self._substep_buffers
+        qfrc, force = self._qfrc, self._act_force
+        for k in range(n):
             mujoco.mj_step(m, d)
             if d.ncon:
                 self._count_contacts()
-            # qfrc_actuator is computed in this step's forward pass from the ctrl above
-            tau_applied = d.qfrc_actuator[dofadr]
-            tau_sum += tau_applied
-            saturated |= clipped
-            n_sat += bool(clipped.any())
+            # both from this step's forward pass, i.e. at the substep's initial state
+            tau_k[k] = qfrc
+            force_k[k] = force
+        tau_applied = tau_k[:, self._dof_sel]
+        tau_pd = force_k[:, act]  # the law before clipping, per substep
+        if not self._unit_force:
+            tau_pd = tau_pd * self._force_to_tau
+        clipped = (tau_pd < self._sat_lo_nm) | (tau_pd > self._sat_hi_nm)
+        clipped_any = clipped.any(axis=1)
+        n_sat = int(clipped_any.sum())
         self._steps += 1
-        self._substeps += self.n_substeps
+        self._substeps += n
         self._sat_substeps += n_sat
-        self.last_saturated = saturated
-        self.last_saturation_fraction = n_sat / self.n_substeps
-        self.last_tau_applied_nm = tau_applied.copy()
-        self._publish(tau_sum / self.n_substeps)
+        self.last_saturated = clipped.any(axis=0)
+        self.last_saturation_fraction = n_sat / n
+        self.last_tau_applied_nm = tau_applied[-1].copy()
+        self._publish(tau_applied.sum(axis=0) / n)
 
     def reset(self, q_rad: np.ndarray) -> None:
         """Place the arm at rest at ``q_rad`` (within the model's joint ranges): qpos = q,
@@ -416,6 +563,7 @@ class MujocoBackend:
         self.data.qpos[self._qadr] = q
         self.data.qvel[:] = 0.0
         self.data.ctrl[:] = 0.0
+        self.model.actuator_biasprm[self._act_ids, 1:3] = 0.0  # ctrl 0 is then no torque, as with motors
         mujoco.mj_forward(self.model, self.data)
         self.last_saturated = np.zeros(N_JOINTS, dtype=bool)
         self.last_saturation_fraction = 0.0
@@ -449,6 +597,7 @@ class MujocoBackend:
         if self.plant.changes_model or previous.changes_model:
             self._build_model(self.plant)
         else:
+            self._configure_drivers(self.plant)  # the torque scale may differ
             self._delay = CommandDelay(self.plant.command_delay_ticks)
             self._noise = PlantNoise(self.plant.q_noise_rad, self.plant.dq_noise_rad_s, self._noise_rng) \
                 if (self.plant.q_noise_rad > 0 or self.plant.dq_noise_rad_s > 0) else None

@@ -98,7 +98,9 @@ def test_applied_torque_never_exceeds_actuator_limits(arm):
                 s = backend.read_state()
                 assert np.all(np.abs(backend.last_tau_applied_nm) <= lim), k
                 assert np.all(np.abs(s.tau_nm) <= lim), k
-                assert np.all(np.abs(backend.data.ctrl) <= lim), k
+                # ctrl and actuator_force are the law before clipping (issue 14); what the
+                # joint receives is qfrc_actuator
+                assert np.all(np.abs(backend.data.qfrc_actuator) <= lim), k
                 assert np.all(np.isfinite(s.q_rad)) and np.all(np.isfinite(s.dq_rad_s))
         n_saturated += int(coarse.last_saturated.any())
         assert 0.0 <= coarse.last_saturation_fraction <= 1.0
@@ -311,3 +313,147 @@ def test_simulated_power_sensor_reports_window_means(arm):
     assert np.isnan(readings[0])
     assert readings[9] == pytest.approx(np.mean(truth[:10]), rel=1e-9)  # window (0, 0.1 s]
     assert readings[15] == readings[10] and readings[19] == pytest.approx(np.mean(truth[10:20]), rel=1e-9)
+
+
+# ------------------------------------------- the driver law in MuJoCo (issue 14)
+#: Periods of the equivalence runs [-] (4 s simulated per plant).
+EQUIV_PERIODS = 400
+#: New random target every this many periods [-].
+EQUIV_HOLD_TICKS = 25
+#: Equivalence tolerances, new backend vs the Python-PD reference: q [rad], dq [rad/s],
+#: tau [N m]. Both integrate the same law at the same substep states; they differ only in
+#: float rounding (ctrl = kp q_t + ... - kp q instead of kp (q_t - q), Euler's M + h B
+#: factorisation instead of implicitfast's). Measured max over the four plants below,
+#: seed 11: q 4.3e-13 rad, dq 6.0e-12 rad/s, tau 1.3e-11 N m; seeds 0..7: 2.0e-12 rad,
+#: 1.1e-10 rad/s, 4.2e-10 N m (the torque-scale-1.25 plant, saturating and touching most).
+#: The tolerances leave 24..90x over the worst seed for rounding grown by other libraries.
+EQUIV_Q_TOL_RAD, EQUIV_DQ_TOL_RAD_S, EQUIV_TAU_TOL_NM = 1e-10, 1e-8, 1e-8
+
+
+#: Gain ranges of the equivalence commands [N m/rad], [N m s/rad]: up to 4x the paper's
+#: kp 50 and 2x its kd 1.5. Beyond kd ~4.5 N m s/rad the explicit 2 ms PD of the wrist
+#: (h kd / M > 2, M ~ 0.0045 kg m^2 with armature) is unstable: the arm chatters between
+#: the torque limits, the substep dynamics are chaotic and any rounding difference grows
+#: ~10x per period (measured: 6e-9 -> 6e-6 rad/s in 3 periods at kd 8..33), so there only
+#: bounds can be compared (test_applied_torque_never_exceeds_actuator_limits).
+EQUIV_KP, EQUIV_KD = (10.0, 200.0), (0.3, 3.0)
+
+
+def _equivalence_commands(arm, rng, n):
+    """Random commands, half of the holds gentle (targets in the middle half of the ranges,
+    soft gains, small feed-forward), half harsh (targets anywhere, inside the body too,
+    feed-forward up to the limits): the drivers saturate in part of the substeps and the
+    arm touches the body."""
+    cmds = []
+    for k in range(n):
+        if k % EQUIV_HOLD_TICKS == 0:
+            harsh = rng.uniform() < 0.5
+            shrink = 0.0 if harsh else 0.25
+            q_t = rng.uniform(arm.q_min_rad + shrink * arm.q_range_rad, arm.q_max_rad - shrink * arm.q_range_rad)
+            kp_hi = EQUIV_KP[1] if harsh else EQUIV_KP[0] + 0.25 * (EQUIV_KP[1] - EQUIV_KP[0])
+            kp, kd = rng.uniform(EQUIV_KP[0], kp_hi, N), rng.uniform(*EQUIV_KD, N)
+            ff_amp = rng.uniform(0, 1 if harsh else 0.1) * arm.torque_limit_nm
+        cmds.append(JointCommand(q_t, rng.normal(0, 0.5, N), kp, kd, rng.uniform(-1, 1, N) * ff_amp))
+    return cmds
+
+
+def _run_pair(arm, plant, seed, resets=2):
+    """The same commands on the backend and on the Python-PD reference; returns the max
+    |difference| of (true q, true dq, published tau) and asserts everything discrete equal."""
+    from tests.mujoco_pd_reference import PythonPDBackend
+
+    rng = np.random.default_rng(seed)
+    new, ref = MujocoBackend(plant=plant), PythonPDBackend(plant=plant)
+    err = np.zeros(3)
+    per_episode = EQUIV_PERIODS // resets
+    models, torque_scales = [], set()
+    for episode in range(resets):
+        q0 = _random_q(arm, rng, shrink=0.05)
+        new.reset(q0)
+        ref.reset(q0)
+        assert new.plant == ref.plant
+        if not any(new.model is m for m in models):
+            models.append(new.model)
+        torque_scales.add(new.plant.torque_scale)
+        for cmd in _equivalence_commands(arm, rng, per_episode):
+            new.write_command(cmd)
+            ref.write_command(cmd)
+            (qn, dqn), (qr, dqr) = new.true_state(), ref.true_state()
+            sn, sr = new.read_state(), ref.read_state()
+            err = np.maximum(err, [np.max(np.abs(qn - qr)), np.max(np.abs(dqn - dqr)),
+                                   np.max(np.abs(sn.tau_nm - sr.tau_nm))])
+            np.testing.assert_array_equal(new.last_saturated, ref.last_saturated)
+            assert new.last_saturation_fraction == ref.last_saturation_fraction
+            np.testing.assert_allclose(new.last_tau_applied_nm, ref.last_tau_applied_nm, atol=EQUIV_TAU_TOL_NM)
+            np.testing.assert_allclose(sn.q_rad, sr.q_rad, atol=EQUIV_Q_TOL_RAD)  # noise: same draws
+            assert sn.seq == sr.seq and sn.stamp_s == sr.stamp_s
+        assert new.saturation_fraction == ref.saturation_fraction
+        assert new.contacts == ref.contacts
+    stats = {"saturation_fraction": new.saturation_fraction, "contact_substeps": new.contacts["substeps"],
+             "models": len(models), "torque_scales": len(torque_scales)}
+    new.close()
+    ref.close()
+    return err, stats
+
+
+_EQUIV_TOML = {
+    # a foreign plant with a stronger driver (torque_scale > 1: MuJoCo's own limits clip again)
+    "strong": """payload_kg = 0.3
+payload_com_m = [0.04, 0.01, 0.0]
+link_mass_scale = 1.1
+damping_scale = 2.0
+frictionloss_scale = 1.5
+armature_scale = 1.2
+torque_scale = 1.25
+kp_scale = 1.3
+kd_scale = 0.7
+command_delay_ticks = 1
+""",
+    # randomised: a new plant (payload: the model rebuilt) at every reset
+    "randomised": """[randomize]
+seed = 3
+payload_kg = [0.0, 0.5]
+torque_scale = [0.8, 1.2]
+kp_scale = [0.8, 1.2]
+kd_scale = [0.8, 1.2]
+command_delay_ticks = [0, 2]
+q_noise_rad = [0.001, 0.001]
+dq_noise_rad_s = [0.05, 0.05]
+""",
+    # randomised drivers only: the model is kept, seek_episode redoes the actuators alone
+    "randomised_drivers": """[randomize]
+seed = 4
+torque_scale = [0.8, 1.2]
+kp_scale = [0.8, 1.2]
+kd_scale = [0.8, 1.2]
+command_delay_ticks = [0, 2]
+""",
+}
+
+
+@pytest.mark.parametrize("which", ["nominal", "foreign", "strong", "randomised", "randomised_drivers"])
+def test_pd_in_mujoco_matches_the_python_pd_reference(arm, tmp_path, which):
+    """The driver law in MuJoCo's actuators reproduces the former Python PD per substep:
+    q, dq and the published mean torque within rounding, saturation flags, saturation
+    fractions and contact counts equal, on the nominal plant, the repository's foreign
+    plant (payload, heavier links, weaker detuned drivers, delay, noise), a stronger one
+    and two randomised ones (a new plant per reset, with and without a model rebuild)."""
+    from sim_backend.plant import PlantSpec, load_plant
+
+    if which == "nominal":
+        plant = PlantSpec()
+    elif which == "foreign":
+        from pathlib import Path
+
+        plant = load_plant(Path(__file__).resolve().parents[1] / "results" / "collision" / "foreign_plant.toml")
+    else:
+        f = tmp_path / f"{which}.toml"
+        f.write_text(_EQUIV_TOML[which])
+        plant = load_plant(f)
+    err, stats = _run_pair(arm, plant, seed=11, resets=4 if which.startswith("randomised") else 2)
+    assert err[0] <= EQUIV_Q_TOL_RAD and err[1] <= EQUIV_DQ_TOL_RAD_S and err[2] <= EQUIV_TAU_TOL_NM
+    assert stats["saturation_fraction"] > 0.05 and stats["contact_substeps"] > 0  # the sample saturates and touches
+    if which == "randomised":
+        assert stats["models"] == 4 and stats["torque_scales"] == 4  # rebuilt at every reset
+    if which == "randomised_drivers":
+        assert stats["models"] == 1 and stats["torque_scales"] == 4  # drivers redone on the same model
