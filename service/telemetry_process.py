@@ -1,0 +1,1325 @@
+"""Telemetry in its own process: the control process only copies a fixed-size row.
+
+:class:`TelemetryProcess` has the public API of :class:`service.telemetry.TelemetryHub`
+as the service uses it (``sink``, ``begin_trial``, ``end_trial``, ``event``, ``health``,
+``barrier``/``wait_idle``, ``close``, ``stats``, ``dropped``/``dropped_records``,
+``written_messages``, ``rerun_url``, ``errors``). A child process (``spawn``) runs an
+ordinary :class:`TelemetryHub`: the FK of every link, JSON/protobuf encoding, the MCAP
+archive and rerun all run there, under their own GIL, so they cannot slow the tick (the
+in-process hub's thread raised the service's tick compute p50 3.38 ms vs 2.75 ms and p99
+14 ms vs 5.6 ms without it, issue 14).
+
+Channels::
+
+    control process                               telemetry process
+    sink(row) ── shared-memory ring (TICK_DTYPE rows) ──► consumer ─► TelemetryHub
+    begin/end/event/health/barrier/close                   (thread: archive, rerun)
+        ── feeder thread, pipe; each item stamped ──►
+           with the ring's write counter
+    supervisor thread ◄── pipe: ready, barrier done, errors, closed; process sentinel
+
+Hot path: :meth:`TelemetryProcess.sink` checks one flag, copies the row's bytes into the
+next slot (one ``memoryview`` slice assignment), stores the slot's check word and the
+write counter: no pickling, no lock, no system call; the loop's reused row is viewed
+once, not converted. Measured (``benchmarks/bench_telemetry.py``, shared 2-core x86 VM,
+rows at 100 Hz beside a 1 kHz busy thread): p50 43 us / p99 122 us, of which a do-nothing
+call costs 6 / 25 us there (cold caches after each sleep; ~5 us flat out), against 173 /
+5542 us for the in-process hub's ``put_nowait`` of a row copy. A full ring drops the row
+(counted) and never blocks. It must be called from one thread (the control thread): single
+producer, single consumer.
+
+Ring (one ``multiprocessing.shared_memory`` segment, :class:`TickRing`): a header of
+64-bit counters, each writer's on its own cache line (write counter: the producer's;
+read counter, control items applied and the child's statistics: the consumer's), one
+64-bit check word per slot, and ``capacity`` rows of :data:`TICK_DTYPE`. Counters only
+increase; row ``k`` lives in slot ``k % capacity``; the producer writes row ``w`` only
+when ``w - read < capacity``; the consumer reads rows ``read .. write - 1``.
+
+Memory ordering. The producer stores (1) the row, (2) the slot's check word (low half:
+``crc32(row bytes, seed = w mod 2**32)``; high half: the control items posted before the
+row, see below; one aligned 8-byte store, single-copy atomic on x86-64 and AArch64),
+(3) the write counter ``w + 1``; the consumer
+loads the write counter, then the rows and check words, and verifies each check word
+before it hands the row on and advances the read counter. Each store is a separate C call
+(numpy, memoryview, zlib) on memory the compiler cannot see through, so the compiler
+keeps program order; the question is what another core observes:
+
+* x86-64 (TSO): stores become visible in program order and loads are not reordered with
+  older loads, so a consumer that sees ``w + 1`` sees row ``w`` whole; the check always
+  passes (the tests assert no row ever failed it).
+* ARM (AArch64, the robot PC may be one) is weakly ordered: without a barrier the
+  counter may become visible before the row's bytes, and the consumer's loads may be
+  satisfied out of order; Python exposes no fence, and a lock shared with the child on
+  the hot path is what this design avoids. Hence the check word: the consumer recomputes
+  the seeded CRC of what it read, so a row that is stale, part-written or from the
+  slot's previous lap (seed ``w - capacity``: a CRC with another seed never matches the
+  same bytes, CRC being affine in its initial value) fails, and the consumer simply
+  reads it again on its next pass (coherence makes the stores visible within
+  microseconds); a row still failing after :data:`TORN_TIMEOUT_S` is counted
+  (``torn_rows``) and skipped. A mix of old and new bytes passes only with the CRC's
+  2**-32 chance. The reverse direction needs no check: the consumer advances the read
+  counter only after the comparison that depends on every byte it loaded (a
+  control-dependent store, which ARM never makes visible before the loads it depends
+  on), and the producer overwrites a slot only after the compare with the read counter
+  it loaded (again a control dependency), so a slot is never rewritten while read.
+
+Order of rows and control items (begin before the trial's ticks, end after them): each
+item carries its stamp, the write counter when it was posted, and each row the number of
+items posted before it (the check word's high half, verified with the CRC as one store).
+The child applies an item once it has consumed exactly ``stamp`` rows, and consumes a row
+only once it has received every item posted before it: the feeder thread may deliver an
+item after rows written later (measured: without this rule the first 100 rows of a trial
+reached the child before its begin and were counted as orphans).
+
+Control items (begin/end with their :class:`TrialMeta`/result dict, events, health
+samples, barriers, close) are pickled in the caller (a pickling error is the caller's, at
+once; a health sample is a snapshot) and appended to a local buffer that a feeder thread
+writes to a pipe (:class:`_Feeder`; a stalled child blocks that thread, never the caller).
+Items from several threads are stamped and buffered under one lock of this process, so
+their order is their stamps' order. At most ``control_queue_size`` items wait: beyond
+that events and health samples are dropped (counted) and begin/end/barrier raise
+:class:`TelemetryBackpressureError` at once (the control thread never waits).
+
+Crashes: a dead child never stops or slows the control loop. The supervisor thread sees
+its sentinel, logs ``telemetry_process_died`` once (``g1reach.telemetry``), and from then
+on ``sink`` returns False at once (counted in ``dropped``, which ``/metrics`` exports as
+``g1reach_telemetry_dropped_total``); begin/end raise :class:`TelemetryProcessDeadError`
+(the trial manager records it in the trial's ``telemetry_errors``). The next
+``begin_trial`` restarts the child (at most every ``restart_min_interval_s``): the ring's
+unread rows of the dead trial are discarded (counted), the process is spawned by the
+supervisor thread (never the control thread: a spawn takes 2-10 ms, measured), and rows
+and items posted meanwhile wait in the ring and a local backlog. Shared memory is
+unlinked by :meth:`close`, by a finalizer at interpreter exit, by the child when its
+parent died (it polls ``getppid``), and, for a SIGKILLed service whose whole process
+tree died, by :func:`cleanup_stale_segments` at the next start (segment names carry the
+creating pid: ``g1reach_tlm_<pid>_<n>``).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import itertools
+import logging
+import multiprocessing
+import multiprocessing.connection as mpc
+import os
+import pickle
+import re
+import signal
+import sys
+import threading
+import time
+import weakref
+import zlib
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping
+
+import numpy as np
+
+from policy_runtime.tick_record import TICK_DTYPE, TickRecord
+from service.archive import (
+    ARCHIVE_CHUNK_SIZE_BYTES,
+    ARCHIVE_COMPRESSION,
+    ARCHIVE_FLUSH_PERIOD_S,
+    NS_PER_S,
+    TrialMeta,
+)
+from service.telemetry import (
+    RERUN_BATCH_PERIOD_S,
+    RERUN_GRPC_PORT,
+    RERUN_SERVER_MEMORY_LIMIT,
+    TELEMETRY_CONTROL_TIMEOUT_S,
+    TELEMETRY_ERRORS_KEPT,
+    TELEMETRY_QUEUE_SIZE,
+    TelemetryBackpressureError,
+    TelemetryClosedError,
+    TelemetryCloseTimeout,
+    TelemetryError,
+    TelemetryStats,
+)
+
+if TYPE_CHECKING:
+    from arm import ArmModel
+    from power import PowerModel
+
+log = logging.getLogger("g1reach.telemetry")
+
+#: Ring capacity [rows]: 1024 ticks = 10.24 s of a 100 Hz trial (paper sec:mdp, dt 0.01 s),
+#: the in-process hub's queue (``TELEMETRY_QUEUE_SIZE``); 845 KiB of shared memory.
+RING_CAPACITY_ROWS = TELEMETRY_QUEUE_SIZE
+#: Control items that may wait for the child [items]: ~100 s of the service's 10 Hz health
+#: samples (``service.trials.PROGRESS_EVERY_TICKS``) with the child stalled.
+CONTROL_QUEUE_SIZE = 1024
+#: Most rows the child copies out of the ring per pass [rows] (1 s at 100 Hz, the
+#: in-process hub's batch, ``TELEMETRY_BATCH_MAX``).
+CONSUMER_BATCH_ROWS = 100
+#: The child's wait for a control item when it has nothing to do [s]: one 10 ms control
+#: period, the longest a row waits in the ring before the child looks (the archive's
+#: SIGKILL loss bound is 1 s: ``service.archive.ARCHIVE_FLUSH_PERIOD_S`` 0.5 s + this).
+CONSUMER_POLL_S = 0.01
+#: How long a row may fail its check word before it is counted torn and skipped [s] (a
+#: store becomes visible to another core within microseconds; 0.1 s = 10 ticks means
+#: the slot was corrupted, not late).
+TORN_TIMEOUT_S = 0.1
+#: Hub queue entries the child keeps free for control items [items] (it stops copying
+#: rows out of the ring while the hub's queue holds more than its size minus this, so a
+#: slow hub backs up into the ring, where the producer counts the drops).
+HUB_QUEUE_RESERVE = 2 * CONSUMER_BATCH_ROWS
+#: Longest wait for the child's ``ready`` (imports Pinocchio, mcap, rerun; starts the
+#: rerun server) [s] (measured 0.6-2.5 s on a shared 2-core x86 machine; 20x margin for a
+#: slow ARM robot PC).
+START_TIMEOUT_S = 60.0
+#: Shortest time between two restarts of a dead child [s] (chosen: a child that crashes
+#: at start-up is retried at most every 10 s, not at every trial).
+RESTART_MIN_INTERVAL_S = 10.0
+#: Niceness added to the telemetry process (chosen: under CPU contention on the robot PC
+#: the control process wins; at +5 the child still gets ~25 % of a contended core, CFS
+#: weight 335 vs 1024, where it needs ~5 %: ~0.5 ms of work per 10 ms tick with rerun,
+#: the measurement in ``service.telemetry``'s docstring).
+CHILD_NICE = 5
+#: Shared-memory segment name prefix; names are ``<prefix><creator pid>_<n>`` (31
+#: characters at most, the macOS limit; Linux: /dev/shm/<name>).
+SHM_PREFIX = "g1reach_tlm_"
+#: Where Linux keeps POSIX shared memory (shm_overview(7)).
+SHM_DIR = Path("/dev/shm")
+#: Cache line [bytes]: 64 on x86-64 and on the Cortex-A/Neoverse cores of ARM robot PCs;
+#: each writer's counters get their own line (no false sharing between the processes).
+CACHE_LINE_BYTES = 64
+#: Ring identification, header word 0: ASCII "g1reachR" as a big-endian 64-bit number.
+RING_MAGIC = 0x67317265_61636852
+#: Ring layout version, header word 1 (this module's layout; a child of another version refuses).
+RING_LAYOUT_VERSION = 1
+#: Low 32 bits of a row index: the seed of its check word.
+_SEED_MASK = 0xFFFF_FFFF
+_WORDS_PER_LINE = CACHE_LINE_BYTES // 8
+
+# header word indices (uint64); line 0: layout (parent, written once)
+H_MAGIC, H_VERSION, H_CAPACITY, H_ITEMSIZE, H_PRODUCER_PID = range(5)
+H_WRITE = 1 * _WORDS_PER_LINE  # line 1: the producer's write counter [rows]
+H_READ = 2 * _WORDS_PER_LINE  # line 2: the consumer's read counter [rows] and what else it writes
+H_APPLIED = H_READ + 1  # control items applied [items]
+H_CHILD_PID = H_READ + 2
+H_HEARTBEAT_NS = H_READ + 3  # child's time.monotonic_ns() at its last pass
+#: the child's statistics (line 3), in this order; absolute counts of the current child
+CHILD_STATS = ("orphan_records", "written_messages", "trials_started", "trials_finished", "rerun_rows",
+               "write_errors", "hub_dropped", "torn_rows")
+H_STATS = 3 * _WORDS_PER_LINE
+HEADER_WORDS = 4 * _WORDS_PER_LINE
+
+_SEGMENT_SEQ = itertools.count()
+_SEGMENT_RE = re.compile(re.escape(SHM_PREFIX) + r"(\d+)_(\d+)")
+
+
+# ------------------------------------------------------------------------- errors
+class TelemetryProcessError(TelemetryError):
+    """Base of the telemetry process's own failures."""
+
+
+class TelemetryStartError(TelemetryProcessError):
+    """The child did not come up. Attributes: reason, exitcode (None: still running, killed)."""
+
+    def __init__(self, reason: str, exitcode: int | None = None) -> None:
+        self.reason, self.exitcode = reason, exitcode
+        super().__init__(f"telemetry process failed to start: {reason} (exit code {exitcode})")
+
+
+class TelemetryProcessDied(TelemetryProcessError):
+    """The child exited unexpectedly (kept in :attr:`TelemetryProcess.errors`).
+
+    Attributes: pid, exitcode (negative: killed by that signal), generation (0: the first
+    child), lost_rows (rows written to the ring it never read).
+    """
+
+    def __init__(self, pid: int | None, exitcode: int | None, generation: int, lost_rows: int) -> None:
+        self.pid, self.exitcode, self.generation, self.lost_rows = pid, exitcode, generation, lost_rows
+        super().__init__(f"telemetry process {pid} (generation {generation}) died with exit code {exitcode}; "
+                         f"{lost_rows} rows unread")
+
+
+class TelemetryProcessDeadError(TelemetryProcessError):
+    """A control item for a dead child that is not being restarted. Attributes: operation, exitcode."""
+
+    def __init__(self, operation: str, exitcode: int | None) -> None:
+        self.operation, self.exitcode = operation, exitcode
+        super().__init__(f"telemetry process is dead (exit code {exitcode}); cannot {operation}")
+
+
+class TelemetryPayloadError(TelemetryProcessError, TypeError):
+    """A control item that does not pickle. Attributes: operation, cause."""
+
+    def __init__(self, operation: str, cause: BaseException) -> None:
+        self.operation, self.cause = operation, cause
+        super().__init__(f"cannot send {operation} to the telemetry process: {type(cause).__name__}: {cause}")
+
+
+class TickRowTypeError(TelemetryProcessError, TypeError):
+    """``sink`` got something that is not a :data:`TICK_DTYPE` row or a TickRecord. Attributes: got."""
+
+    def __init__(self, got: str) -> None:
+        self.got = got
+        super().__init__(f"sink needs a TICK_DTYPE row or a TickRecord, got {got}")
+
+
+class RingLayoutError(TelemetryProcessError, ValueError):
+    """A segment that is not this version's ring. Attributes: name, field_name, found, expected."""
+
+    def __init__(self, name: str, field_name: str, found: int, expected: int) -> None:
+        self.name, self.field_name, self.found, self.expected = name, field_name, found, expected
+        super().__init__(f"shared memory {name}: {field_name} {found}, expected {expected}")
+
+
+class TelemetryRemoteCause(Exception):
+    """An exception of the child, carried over as its type name and text. Attributes: type_name."""
+
+    def __init__(self, type_name: str, message: str) -> None:
+        self.type_name = type_name
+        super().__init__(f"{type_name}: {message}")
+
+
+# ----------------------------------------------------------------- shared memory
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def cleanup_stale_segments(shm_dir: Path = SHM_DIR) -> list[str]:
+    """Unlink ring segments whose creating process is dead (a SIGKILLed service whose
+    child and resource tracker died with it); returns the names removed. Segments of
+    live processes (this one included) are left alone; no-op where ``shm_dir`` is absent."""
+    removed: list[str] = []
+    if not shm_dir.is_dir():
+        return removed
+    for path in shm_dir.glob(SHM_PREFIX + "*"):
+        m = _SEGMENT_RE.fullmatch(path.name)
+        if m is None:
+            continue
+        pid = int(m.group(1))
+        if pid == os.getpid() or _pid_alive(pid):
+            continue
+        try:
+            path.unlink()
+            removed.append(path.name)
+        except FileNotFoundError:
+            pass
+        except PermissionError as exc:
+            log.warning("telemetry_stale_segment_kept", extra={"segment": path.name, "error": repr(exc)})
+    if removed:
+        log.warning("telemetry_stale_segments_removed", extra={"segments": removed})
+    return removed
+
+
+def _align(n: int) -> int:
+    return (n + CACHE_LINE_BYTES - 1) // CACHE_LINE_BYTES * CACHE_LINE_BYTES
+
+
+def ring_size_bytes(capacity: int) -> int:
+    """Bytes of a ring of ``capacity`` rows: header, check words, rows."""
+    return HEADER_WORDS * 8 + _align(8 * capacity) + capacity * TICK_DTYPE.itemsize
+
+
+class TickRing:
+    """The shared block: header counters (``hdr``), one check word per slot (``check``)
+    and the rows (``rows``, ``capacity`` of :data:`TICK_DTYPE`); see the module docstring
+    for who writes what and the ordering argument. Build with :meth:`create` (the control
+    process) or :meth:`attach` (the child)."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, capacity: int) -> None:
+        self.shm, self.name, self.capacity = shm, shm.name, int(capacity)
+        buf = shm.buf
+        check_off = HEADER_WORDS * 8
+        rows_off = check_off + _align(8 * self.capacity)
+        self.hdr = np.ndarray((HEADER_WORDS,), np.uint64, buffer=buf, offset=0)
+        self.check = np.ndarray((self.capacity,), np.uint64, buffer=buf, offset=check_off)
+        self.rows = np.ndarray((self.capacity,), TICK_DTYPE, buffer=buf, offset=rows_off)
+        size = TICK_DTYPE.itemsize
+        #: per slot, its bytes (what ``sink`` assigns into and the CRC reads)
+        self.slots = [buf[rows_off + i * size: rows_off + (i + 1) * size] for i in range(self.capacity)]
+
+    @classmethod
+    def create(cls, capacity: int, name: str | None = None) -> "TickRing":
+        if capacity < 2:
+            raise ValueError(f"ring capacity {capacity} must be >= 2 rows")
+        name = name or f"{SHM_PREFIX}{os.getpid()}_{next(_SEGMENT_SEQ)}"
+        try:
+            shm = shared_memory.SharedMemory(name=name, create=True, size=ring_size_bytes(capacity))
+        except FileExistsError:  # left by a dead process that had this pid (names are unique per process)
+            old = shared_memory.SharedMemory(name=name)
+            old.close()
+            old.unlink()
+            shm = shared_memory.SharedMemory(name=name, create=True, size=ring_size_bytes(capacity))
+        ring = cls(shm, capacity)
+        ring.hdr[:] = 0
+        ring.check[:] = 0
+        ring.hdr[H_MAGIC], ring.hdr[H_VERSION] = RING_MAGIC, RING_LAYOUT_VERSION
+        ring.hdr[H_CAPACITY], ring.hdr[H_ITEMSIZE] = capacity, TICK_DTYPE.itemsize
+        ring.hdr[H_PRODUCER_PID] = os.getpid()
+        return ring
+
+    @classmethod
+    def attach(cls, name: str) -> "TickRing":
+        shm = shared_memory.SharedMemory(name=name)
+        hdr = np.ndarray((HEADER_WORDS,), np.uint64, buffer=shm.buf, offset=0)
+        found = {"magic": int(hdr[H_MAGIC]), "layout version": int(hdr[H_VERSION]),
+                 "row size": int(hdr[H_ITEMSIZE])}
+        capacity = int(hdr[H_CAPACITY])
+        del hdr
+        for field_name, expected in (("magic", RING_MAGIC), ("layout version", RING_LAYOUT_VERSION),
+                                     ("row size", TICK_DTYPE.itemsize)):
+            if found[field_name] != expected:
+                shm.close()
+                raise RingLayoutError(name, field_name, found[field_name], expected)
+        return cls(shm, capacity)
+
+    def read_rows(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of rows ``start .. start + n - 1`` and their check words (consumer side)."""
+        i = start % self.capacity
+        j = i + n
+        if j <= self.capacity:
+            return self.rows[i:j].copy(), self.check[i:j].copy()
+        j -= self.capacity
+        return (np.concatenate([self.rows[i:], self.rows[:j]]), np.concatenate([self.check[i:], self.check[:j]]))
+
+    def release(self) -> None:
+        """Drop the views and close the mapping (the segment stays until unlinked)."""
+        for mv in self.slots:
+            mv.release()
+        self.slots = []
+        self.hdr = self.check = self.rows = None  # type: ignore[assignment]
+        try:
+            self.shm.close()
+        except BufferError:  # a view is still held somewhere: the mapping goes with the process
+            pass
+
+    def unlink(self) -> None:
+        try:
+            self.shm.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def row_check(row_bytes: Any, index: int) -> int:
+    """The check word of row ``index`` (CRC-32 of its bytes seeded with the index's low 32 bits)."""
+    return zlib.crc32(row_bytes, index & _SEED_MASK)
+
+
+# ---------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class ChildSettings:
+    """What the child needs to build its :class:`TelemetryHub` (picklable).
+
+    Attributes:
+        model_path: arm model for the link frames (None: the embedded model).
+        link_frames: write ``/tf`` and the rerun arm.
+        power: a :class:`PowerModel` (pickled) for the eq:power terms of each row; None:
+            the rows' own power fields (or ``power_params_path``).
+        power_params_path: build the power model in the child from this file
+            (``policy_runtime.energy.build_power_model``) when ``power`` is None and
+            ``power_from_params`` is set.
+        power_from_params: see above.
+        rerun: serve live rerun on ``rerun_grpc_port``.
+        rerun_grpc_port: [TCP port].
+        rerun_memory_limit: the live server's buffer (rerun syntax).
+        rerun_rrd_dir: also write one ``.rrd`` per trial there.
+        hub: keyword arguments of :class:`TelemetryHub` (archive flush period, chunk size,
+            compression, fsync, rerun batch period, queue size).
+        nice: niceness added to the child.
+    """
+
+    model_path: str | None = None
+    link_frames: bool = True
+    power: Any = None
+    power_params_path: str | None = None
+    power_from_params: bool = False
+    rerun: bool = False
+    rerun_grpc_port: int = RERUN_GRPC_PORT
+    rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT
+    rerun_rrd_dir: str | None = None
+    hub: dict = dataclasses.field(default_factory=dict)
+    nice: int = CHILD_NICE
+
+
+# ------------------------------------------------------------------ error transfer
+def _plain(v: Any) -> Any:
+    if v is None or isinstance(v, (str, int, float, bool)):
+        return v
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, BaseException):
+        return ("__exception__", type(v).__name__, str(v))
+    return repr(v)
+
+
+def _encode_error(err: BaseException) -> tuple:
+    return type(err).__name__, str(err), {k: _plain(v) for k, v in vars(err).items()}
+
+
+def _decode_error(enc: tuple) -> TelemetryError:
+    """A child's error as the same class (``service.telemetry`` or this module), its text
+    and attributes; a nested exception (``cause``) as :class:`TelemetryRemoteCause`."""
+    import service.telemetry as tm
+
+    name, message, attrs = enc
+    cls = getattr(tm, name, None) or globals().get(name)
+    if not (isinstance(cls, type) and issubclass(cls, TelemetryError)):
+        cls = TelemetryProcessError
+    err = cls.__new__(cls)
+    Exception.__init__(err, message)
+    for k, v in attrs.items():
+        if isinstance(v, tuple) and len(v) == 3 and v[0] == "__exception__":
+            v = TelemetryRemoteCause(v[1], v[2])
+        setattr(err, k, v)
+    return err
+
+
+# ----------------------------------------------------------------------- child
+def _build_hub(cfg: ChildSettings):
+    from service.telemetry import RerunSink, TelemetryHub
+
+    arm = None
+    if cfg.link_frames or cfg.power_from_params:
+        from arm import load_arm_model
+
+        arm = load_arm_model(cfg.model_path)
+    power = cfg.power
+    if power is None and cfg.power_from_params:
+        from policy_runtime.energy import build_power_model
+
+        power = build_power_model(arm, cfg.power_params_path)
+    rerun = None
+    if cfg.rerun or cfg.rerun_rrd_dir is not None:
+        rerun = RerunSink(serve=cfg.rerun, grpc_port=cfg.rerun_grpc_port, rrd_dir=cfg.rerun_rrd_dir,
+                          server_memory_limit=cfg.rerun_memory_limit)
+    return TelemetryHub(arm, power=power, link_frames=cfg.link_frames, rerun=rerun, **cfg.hub)
+
+
+def _child_main(cfg: ChildSettings, shm_name: str, ctrl, reply, parent_pid: int) -> None:
+    """Entry point of the telemetry process (``spawn``)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C is the parent's to handle
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())  # terminate(): close the hub, then exit
+    try:
+        os.nice(cfg.nice)
+    except OSError:
+        pass
+    try:
+        ring = TickRing.attach(shm_name)
+        hub = _build_hub(cfg)
+    except BaseException as exc:  # everything, to tell the parent why before exiting
+        reply.send(("failed", f"{type(exc).__name__}: {exc}"))
+        raise SystemExit(1) from exc
+    ring.hdr[H_CHILD_PID] = os.getpid()
+    reply.send(("ready", hub.rerun_url, os.getpid()))
+    _Consumer(ring, hub, ctrl, reply, parent_pid, stop, cfg.hub["queue_size"]).run()
+    # The archive, rerun and the ring are closed: skip the interpreter's teardown (rerun's
+    # and Pinocchio's exit hooks: 0.3-1.3 s measured), which the parent's close() waits for.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+class _Consumer:
+    """The child's loop: rows from the ring and control items from the pipe into the hub,
+    in the order of their stamps; statistics into the ring header; replies to the parent."""
+
+    def __init__(self, ring: TickRing, hub, ctrl, reply, parent_pid: int, stop: threading.Event,
+                 hub_queue_size: int) -> None:
+        self.ring, self.hub, self.ctrl, self.reply = ring, hub, ctrl, reply
+        self.parent_pid, self.stop = parent_pid, stop
+        self.read = int(ring.hdr[H_READ])
+        self.pending: collections.deque = collections.deque()
+        self.barriers: list[tuple[int, threading.Event]] = []
+        self.applied = 0
+        self.received = 0  # control items taken from the pipe [items]
+        self.parent_gone = False
+        self.errors_sent = 0
+        self.torn = 0
+        self.torn_since: float | None = None
+        self.hub_limit = int(hub_queue_size) - HUB_QUEUE_RESERVE
+
+    def run(self) -> None:
+        progressed = True
+        while True:
+            self._receive(block=not progressed)
+            progressed, closing = self._apply()
+            self._publish()
+            if closing:
+                self._finish(orderly=True)
+                return
+            if self.stop.is_set() or self.parent_gone or os.getppid() != self.parent_pid:
+                self._finish(orderly=False)
+                return
+
+    def _receive(self, block: bool) -> None:
+        try:
+            timeout_s = CONSUMER_POLL_S if block else 0.0
+            while self.ctrl.poll(timeout_s):
+                self.pending.append(self.ctrl.recv())
+                self.received += 1
+                timeout_s = 0.0
+        except (EOFError, OSError):  # the parent closed its end or died
+            self.parent_gone = True
+
+    def _apply(self) -> tuple[bool, bool]:
+        """Rows and items in stamp order; returns (progress made, close reached)."""
+        progressed = False
+        while True:
+            limit = self.pending[0][0] if self.pending else int(self.ring.hdr[H_WRITE])
+            if self.read < limit:
+                n = self._take(limit)
+                if n == 0:
+                    return progressed, False
+                progressed = True
+                if not self.pending:  # caught up with the rows: let the loop publish and poll
+                    return True, False
+            elif self.pending:
+                _, blob = self.pending.popleft()
+                closing = self._item(*pickle.loads(blob))
+                self.applied += 1
+                self.ring.hdr[H_APPLIED] = self.applied
+                progressed = True
+                if closing:
+                    return True, True
+            else:
+                return progressed, False
+
+    def _take(self, limit: int) -> int:
+        """Verified rows ``read ..`` (at most a batch, and what the hub's queue takes) into the hub."""
+        space = self.hub_limit - self.hub.stats.pending_items
+        n = min(limit - self.read, CONSUMER_BATCH_ROWS, space)
+        if n <= 0:
+            return 0
+        rows, checks = self.ring.read_rows(self.read, n)
+        raw = rows.view(np.uint8).reshape(n, TICK_DTYPE.itemsize)
+        done = 0
+        for j in range(n):
+            k = self.read + j
+            word = int(checks[j])
+            if row_check(raw[j], k) != word & _SEED_MASK:
+                now = time.monotonic()
+                if self.torn_since is None:
+                    self.torn_since = now
+                if now - self.torn_since < TORN_TIMEOUT_S:
+                    break  # not visible yet: read it again next pass
+                self.torn += 1  # corrupted: skip it
+            elif 0 < ((word >> 32) - self.received) & _SEED_MASK < 1 << 31:
+                break  # a control item posted before this row is still in the pipe: wait for it
+            else:
+                self.hub.sink(rows[j])
+            self.torn_since = None
+            done = j + 1
+        self.read += done
+        self.ring.hdr[H_READ] = self.read
+        return done
+
+    def _item(self, kind: str, payload: Any) -> bool:
+        hub = self.hub
+        try:
+            if kind == "begin":
+                hub.begin_trial(payload)
+            elif kind == "end":
+                hub.end_trial(payload)
+            elif kind == "event":
+                hub.event(payload[2], payload[1], payload[0])
+            elif kind == "health":
+                hub.health(payload[0], payload[1])
+            elif kind == "barrier":
+                self.barriers.append((payload, hub.barrier()))
+            elif kind == "close":
+                return True
+        except TelemetryError as exc:  # the hub's backpressure: tell the parent, go on
+            self._send(("errors", [_encode_error(exc)]))
+        return False
+
+    def _send(self, msg: tuple) -> None:
+        try:
+            self.reply.send(msg)
+        except OSError:  # the parent is gone (BrokenPipeError): run() notices and finishes
+            pass
+
+    def _write_stats(self) -> None:
+        s, hdr = self.hub.stats, self.ring.hdr
+        values = (s.orphan_records, s.written_messages, s.trials_started, s.trials_finished, s.rerun_rows,
+                  s.write_errors, s.dropped_records, self.torn)
+        for i, v in enumerate(values):
+            hdr[H_STATS + i] = v
+        hdr[H_HEARTBEAT_NS] = time.monotonic_ns()
+
+    def _send_errors(self) -> None:
+        total = self.hub.stats.write_errors
+        if total > self.errors_sent:
+            new = list(self.hub.errors)[-(total - self.errors_sent):]
+            self.errors_sent = total
+            self._send(("errors", [_encode_error(e) for e in new]))
+
+    def _publish(self) -> None:
+        self._write_stats()
+        done = [b for b in self.barriers if b[1].is_set()]
+        if done:
+            self._send_errors()
+            for bid, _ in done:
+                self._send(("barrier", bid))
+            self.barriers = [b for b in self.barriers if not b[1].is_set()]
+
+    def _finish(self, orderly: bool) -> None:
+        """Close the hub (an open trial without result unless the close item came after
+        its end), publish the last counters; unlink the segment if the parent died."""
+        try:
+            self.hub.close()
+        except TelemetryError as exc:
+            self._send(("errors", [_encode_error(exc)]))
+        self._write_stats()
+        self._send_errors()
+        self._send(("closed", dataclasses.asdict(self.hub.stats), orderly))
+        if os.getppid() != self.parent_pid:  # the parent died: nobody else will unlink the segment
+            self.ring.unlink()
+        self.ring.release()
+
+
+# --------------------------------------------------------------------- parent
+class _Feeder:
+    """Control items to the child through a plain pipe, written by a thread of its own, so
+    a caller only appends to a list: a stalled child (full pipe) blocks this thread, never
+    the control thread. (A ``multiprocessing.Queue`` does the same with three named
+    semaphores, which a SIGKILLed process tree leaves in /dev/shm.)"""
+
+    def __init__(self, conn, generation: int) -> None:
+        self.conn = conn
+        self._buf: collections.deque = collections.deque()
+        self._cond = threading.Condition()  # this process only
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=f"telemetry-feeder-{generation}", daemon=True)
+        self._thread.start()
+
+    def put(self, item: tuple) -> None:
+        with self._cond:
+            self._buf.append(item)
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._buf and not self._closed:
+                    self._cond.wait()
+                if not self._buf:
+                    break
+                item = self._buf.popleft()
+            try:
+                self.conn.send(item)
+            except OSError:  # the child is gone (EPIPE)
+                break
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        """Send what is buffered, then close the pipe (the thread stays blocked, as a daemon,
+        only if the child stopped reading)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+
+
+@dataclass
+class _Child:
+    """One child process and its channels."""
+
+    generation: int
+    proc: Any
+    ctrl: "_Feeder"  # (stamp, pickled item) to the child
+    reply: Any  # the parent's end of the child's reply pipe
+    pid: int | None = None
+    ready: bool = False
+    exited: bool = False
+    #: set by the supervisor once it reaped the process: only that thread joins it
+    #: (``Process.join``/``is_alive`` from two threads race on ``waitpid``: the loser
+    #: reads a reaped child as alive, with no exit code)
+    done: threading.Event = dataclasses.field(default_factory=threading.Event)
+
+
+class _Resources:
+    """What the interpreter-exit finalizer cleans (no reference back to the TelemetryProcess)."""
+
+    def __init__(self, ring: TickRing) -> None:
+        self.ring = ring
+        self.child: _Child | None = None
+
+    def cleanup(self) -> None:
+        child, self.child = self.child, None
+        if child is not None and not child.done.is_set() and child.proc.is_alive():  # (supervisor stopped)
+            child.proc.terminate()  # SIGTERM: the child closes its hub and exits
+            child.proc.join(3.0)
+            if child.proc.is_alive():
+                child.proc.kill()
+                child.proc.join(1.0)
+        if self.ring is not None:
+            ring, self.ring = self.ring, None
+            ring.unlink()
+            ring.release()
+
+
+class TelemetryProcess:
+    """Telemetry in a child process behind a shared-memory ring (see the module docstring).
+
+    Args:
+        arm: the loop's arm model: the child loads ``arm.source_path`` (the service's arm
+            is ``load_arm_model(settings.model_path)``); or give ``model_path``.
+        model_path: arm model file for the child (None with no ``arm``: the embedded one).
+        power: the loop's :class:`PowerModel` (pickled to the child) for the eq:power
+            terms of each row; or ``power_params_path`` with ``power=True`` (built in the
+            child); None/False: the rows' own power fields.
+        power_params_path: power-model parameter file (None: the shipped parameters).
+        link_frames: ``/tf`` link frames and the rerun arm (FK in the child).
+        rerun: serve live rerun on ``rerun_grpc_port`` (:attr:`rerun_url`).
+        rerun_grpc_port: [TCP port].
+        rerun_memory_limit: the live server's buffer (rerun syntax).
+        rerun_rrd_dir: also write one ``.rrd`` per trial.
+        ring_capacity: ring rows [rows] (:data:`RING_CAPACITY_ROWS`).
+        control_queue_size: most control items waiting [items] (:data:`CONTROL_QUEUE_SIZE`).
+        flush_period_s, chunk_size_bytes, compression, fsync, rerun_batch_period_s: as
+            :class:`TelemetryHub`.
+        start_timeout_s: wait for the child's start [s] (:data:`START_TIMEOUT_S`).
+        restart: restart a dead child at the next ``begin_trial``.
+        restart_min_interval_s: at most one restart per this interval [s].
+        nice: niceness added to the child (:data:`CHILD_NICE`).
+
+    Raises :class:`TelemetryStartError` when the child does not start (e.g. the rerun
+    port is taken), like :class:`TelemetryHub` raises from its constructor.
+    """
+
+    def __init__(self, arm: "ArmModel | None" = None, *, model_path: str | Path | None = None,
+                 power: "PowerModel | bool | None" = None, power_params_path: str | Path | None = None,
+                 link_frames: bool = True, rerun: bool = False, rerun_grpc_port: int = RERUN_GRPC_PORT,
+                 rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT, rerun_rrd_dir: str | Path | None = None,
+                 ring_capacity: int = RING_CAPACITY_ROWS, control_queue_size: int = CONTROL_QUEUE_SIZE,
+                 flush_period_s: float = ARCHIVE_FLUSH_PERIOD_S, chunk_size_bytes: int = ARCHIVE_CHUNK_SIZE_BYTES,
+                 compression: str = ARCHIVE_COMPRESSION, fsync: bool = False,
+                 rerun_batch_period_s: float = RERUN_BATCH_PERIOD_S, start_timeout_s: float = START_TIMEOUT_S,
+                 restart: bool = True, restart_min_interval_s: float = RESTART_MIN_INTERVAL_S,
+                 nice: int = CHILD_NICE) -> None:
+        if control_queue_size < 1:
+            raise ValueError(f"control_queue_size {control_queue_size} must be >= 1")
+        if model_path is None and arm is not None:
+            model_path = arm.source_path
+        self._cfg = ChildSettings(
+            model_path=str(model_path) if model_path is not None else None, link_frames=link_frames,
+            power=None if power is None or isinstance(power, bool) else power,
+            power_params_path=str(power_params_path) if power_params_path is not None else None,
+            power_from_params=power is True, rerun=bool(rerun), rerun_grpc_port=int(rerun_grpc_port),
+            rerun_memory_limit=rerun_memory_limit, rerun_rrd_dir=str(rerun_rrd_dir) if rerun_rrd_dir else None,
+            hub=dict(flush_period_s=flush_period_s, chunk_size_bytes=chunk_size_bytes, compression=compression,
+                     fsync=fsync, rerun_batch_period_s=rerun_batch_period_s,
+                     queue_size=max(TELEMETRY_QUEUE_SIZE, 2 * HUB_QUEUE_RESERVE + CONSUMER_BATCH_ROWS),
+                     control_timeout_s=TELEMETRY_CONTROL_TIMEOUT_S),
+            nice=int(nice))
+        self._ctx = multiprocessing.get_context("spawn")
+        self._start_timeout_s = float(start_timeout_s)
+        self._restart_enabled = bool(restart)
+        self._restart_min_interval_s = float(restart_min_interval_s)
+        self._control_size = int(control_queue_size)
+        cleanup_stale_segments()
+        ring = TickRing.create(ring_capacity)
+        self._ring = ring
+        self._res = _Resources(ring)
+        self._finalizer = weakref.finalize(self, _Resources.cleanup, self._res)
+        # hot-path state (control thread): ring views, counters, the accepting flag
+        self._hdr, self._check, self._slots, self._cap = ring.hdr, ring.check, ring.slots, ring.capacity
+        self._w = 0  # rows written [rows]; also queued_records
+        self._read_seen = 0  # the read counter as last loaded [rows]
+        self._src_rec: Any = None  # the last record sunk and its bytes (the loop reuses one row)
+        self._src_mv: memoryview | None = None
+        self._accepting = False  # sink writes rows (child alive or being restarted, not closed)
+        self._dropped = 0  # rows dropped by sink (control thread only) [rows]
+        # everything else
+        self._post_lock = threading.Lock()  # control items: stamp + put in one step (this process only)
+        self._closed = False
+        self._alive = False
+        self._restarting = False
+        self._backlog: list = []  # items posted while a child is being started
+        self._posted = 0  # control items put for the current child [items]
+        self._dropped_ctl = 0  # events / health samples dropped [items]
+        self._lost_rows = 0  # rows in the ring when a child died [rows]
+        self._lost_items = 0  # control items a dead child never applied [items]
+        self._base = dict.fromkeys(CHILD_STATS, 0)  # counters of dead children
+        self._parent_errors = 0
+        self.errors: collections.deque = collections.deque(maxlen=TELEMETRY_ERRORS_KEPT)
+        self._barriers: dict[int, threading.Event] = {}
+        self._barrier_seq = itertools.count()
+        self._rerun_url: str | None = None
+        self._final_stats: TelemetryStats | None = None
+        self._generation = -1
+        self.restarts = 0
+        self._last_start = 0.0
+        self._exitcode: int | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_w, False)
+        self._stop_supervisor = False
+        self._child: _Child | None = None
+        try:
+            child = self._spawn()
+            self._await_ready(child)
+        except BaseException:
+            self._res.cleanup()
+            self._finalizer.detach()
+            os.close(self._wake_r)
+            os.close(self._wake_w)
+            raise
+        self._install(child)
+        self._supervisor = threading.Thread(target=self._supervise, name="telemetry-supervisor", daemon=True)
+        self._supervisor.start()
+
+    # ----------------------------------------------------------- hot path
+    def sink(self, record: "np.record | np.void | TickRecord") -> bool:
+        """Copy one tick into the ring without blocking; a full ring, a dead child or a
+        closed hub drops it (counted). Returns True if written. ``record``: a
+        :data:`TICK_DTYPE` row (copied here: the control loop reuses it) or a TickRecord."""
+        if self._accepting:
+            try:
+                w = self._w
+                if w - self._read_seen < self._cap or self._room(w):
+                    if record is not self._src_rec:
+                        self._src_mv, self._src_rec = _row_bytes(record), record
+                    i = w % self._cap
+                    slot = self._slots[i]
+                    slot[:] = self._src_mv
+                    self._check[i] = zlib.crc32(slot, w & _SEED_MASK) | (self._posted & _SEED_MASK) << 32
+                    w += 1
+                    self._hdr[H_WRITE] = w
+                    self._w = w
+                    return True
+            except (TypeError, IndexError, ValueError):  # close() released the ring under us
+                if self._accepting:
+                    raise
+        self._dropped += 1
+        return False
+
+    def _room(self, w: int) -> bool:
+        self._read_seen = int(self._hdr[H_READ])
+        return w - self._read_seen < self._cap
+
+    # ------------------------------------------------------ control items
+    def _post(self, kind: str, payload: Any, operation: str, droppable: bool) -> bool:
+        try:
+            blob = pickle.dumps((kind, payload), protocol=pickle.HIGHEST_PROTOCOL)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            if droppable:
+                self._count_ctl_drop()
+                return False
+            raise TelemetryPayloadError(operation, exc) from exc
+        with self._post_lock:
+            refusal: TelemetryError | None = None
+            if self._closed:
+                refusal = TelemetryClosedError(operation)
+            elif not (self._alive or self._restarting):
+                refusal = TelemetryProcessDeadError(operation, self._exitcode)
+            elif self._posted - self._applied() >= self._control_size:
+                refusal = TelemetryBackpressureError(operation, self._control_size, 0.0)
+            if refusal is not None:
+                if droppable:
+                    self._dropped_ctl += 1
+                    return False
+                raise refusal
+            item = (self._w, blob)
+            child = self._child
+            if child is None or not child.ready:
+                self._backlog.append(item)
+            else:
+                child.ctrl.put(item)  # appends to the feeder thread's buffer: never blocks
+            self._posted += 1
+            return True
+
+    def _count_ctl_drop(self) -> None:
+        with self._post_lock:
+            self._dropped_ctl += 1
+
+    def _applied(self) -> int:
+        hdr = self._hdr
+        return int(hdr[H_APPLIED]) if hdr is not None else 0
+
+    def begin_trial(self, meta: TrialMeta | Mapping[str, Any]) -> None:
+        """Queue the start of a trial (validated here: raises ``TrialMetaError``); restarts
+        a dead child first when allowed (the restart runs on the supervisor thread)."""
+        if not isinstance(meta, TrialMeta):
+            meta = TrialMeta.from_mapping(meta)
+        with self._post_lock:
+            if not self._closed and not self._alive and not self._restarting and self._restart_allowed():
+                self._begin_restart()
+        self._post("begin", meta, "begin_trial", droppable=False)
+
+    def end_trial(self, result: Mapping[str, Any]) -> None:
+        """Queue the end of the trial (safety events, ``/result``, the file closed)."""
+        self._post("end", dict(result), "end_trial", droppable=False)
+
+    def event(self, message: str, level: str = "warning", t_s: float | None = None) -> bool:
+        """Queue a text event without blocking; True if queued (``TelemetryHub.event``)."""
+        return self._post("event", (t_s, level, message), "event", droppable=True)
+
+    def health(self, t_s: float, sample: dict) -> bool:
+        """Queue a health sample without blocking (pickled here: a snapshot); True if queued."""
+        return self._post("health", (float(t_s), sample), "health", droppable=True)
+
+    def barrier(self) -> threading.Event:
+        """Queue a barrier: the event is set once the child processed everything posted
+        before it (e.g. the trial's archive closed). Never set if the child dies first."""
+        bid = next(self._barrier_seq)
+        done = threading.Event()
+        self._barriers[bid] = done
+        try:
+            self._post("barrier", bid, "barrier", droppable=False)
+        except TelemetryError:
+            self._barriers.pop(bid, None)
+            raise
+        return done
+
+    def wait_idle(self, timeout_s: float = 5.0) -> bool:
+        """Block until the child processed everything posted so far; False on timeout or
+        when the child is dead."""
+        try:
+            return self.barrier().wait(timeout_s)
+        except (TelemetryProcessDeadError, TelemetryBackpressureError):
+            return False
+
+    # ------------------------------------------------------------- close
+    def close(self, timeout_s: float = 10.0) -> TelemetryStats:
+        """Process everything posted (an open trial is closed without result), stop the
+        child (joined within ``timeout_s``, else killed: :class:`TelemetryCloseTimeout`
+        after the clean-up), unlink the shared memory. Idempotent; never blocked by a dead child."""
+        with self._post_lock:
+            if self._final_stats is not None:
+                return self._final_stats
+            first = not self._closed
+            if first and (self._alive or self._restarting):
+                item = (self._w, pickle.dumps(("close", None)))
+                if self._child is not None and self._child.ready:
+                    self._child.ctrl.put(item)
+                else:
+                    self._backlog.append(item)
+                self._posted += 1
+            self._closed = True
+            self._accepting = False
+        timed_out = False
+        deadline = time.monotonic() + timeout_s
+        while self._restarting and time.monotonic() < deadline:  # a start in progress finishes first
+            time.sleep(0.01)
+        child = self._child
+        if child is not None and not child.exited:
+            timed_out = not child.done.wait(max(0.0, deadline - time.monotonic()))
+        self._stop_supervisor = True
+        self._wake()
+        self._supervisor.join(2.0)
+        if child is not None and not child.exited:
+            self._drain(child)  # the child's last errors, if the supervisor stopped first
+        pending = self.stats.pending_items
+        self._final_stats = self.stats
+        self._base = self._child_stats()  # the last child's counters outlive the segment
+        if child is not None:
+            self._drop_child_channels(child)
+        self._hdr = self._check = None  # type: ignore[assignment]  # (views into the segment)
+        self._slots = []
+        self._src_rec = self._src_mv = None
+        self._res.cleanup()  # kills a child that did not exit, unlinks the segment
+        self._finalizer.detach()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        if timed_out:
+            raise TelemetryCloseTimeout(timeout_s, pending)
+        return self._final_stats
+
+    def __enter__(self) -> "TelemetryProcess":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ----------------------------------------------------------- counters
+    @property
+    def alive(self) -> bool:
+        """The child runs and has started (False while restarting, dead or closed)."""
+        return self._alive
+
+    @property
+    def child_pid(self) -> int | None:
+        child = self._child
+        return child.pid if child is not None else None
+
+    @property
+    def heartbeat_age_s(self) -> float | None:
+        """Time since the child's last pass over the ring [s] (it passes at least every
+        :data:`CONSUMER_POLL_S`; a large age with ``alive`` means a hung child); None when closed."""
+        hdr = self._hdr
+        if hdr is None or int(hdr[H_HEARTBEAT_NS]) == 0:
+            return None
+        return (time.monotonic_ns() - int(hdr[H_HEARTBEAT_NS])) / NS_PER_S
+
+    @property
+    def shm_name(self) -> str:
+        return self._ring.name
+
+    @property
+    def ring_capacity(self) -> int:
+        return self._ring.capacity
+
+    def _child_stats(self) -> dict:
+        hdr = self._hdr
+        cur = {n: int(hdr[H_STATS + i]) for i, n in enumerate(CHILD_STATS)} if hdr is not None \
+            else dict.fromkeys(CHILD_STATS, 0)
+        return {n: self._base[n] + cur[n] for n in CHILD_STATS}
+
+    @property
+    def dropped_records(self) -> int:
+        """Rows and items dropped: ring full, child dead or restarting too soon, hub closed,
+        rows lost in a crash, rows whose check word never matched, the child hub's drops."""
+        if self._final_stats is not None:
+            return self._final_stats.dropped_records
+        c = self._child_stats()
+        return self._dropped + self._dropped_ctl + self._lost_rows + c["hub_dropped"] + c["torn_rows"]
+
+    dropped = dropped_records  # the trial manager's NullTelemetry name
+
+    @property
+    def torn_rows(self) -> int:
+        """Rows skipped because their check word never matched (0 on x86; see the module docstring)."""
+        return self._child_stats()["torn_rows"]
+
+    @property
+    def written_messages(self) -> int:
+        if self._final_stats is not None:
+            return self._final_stats.written_messages
+        return self._child_stats()["written_messages"]
+
+    @property
+    def rerun_url(self) -> str | None:
+        """The rerun gRPC connect string of the child's server (when ``rerun``)."""
+        return self._rerun_url
+
+    @property
+    def stats(self) -> TelemetryStats:
+        if self._final_stats is not None:
+            return self._final_stats
+        c = self._child_stats()
+        hdr = self._hdr
+        unread = self._w - int(hdr[H_READ]) if hdr is not None else 0
+        waiting = self._posted - self._applied()  # (the backlog is counted in _posted)
+        return TelemetryStats(self._w, self.dropped_records, c["orphan_records"], c["written_messages"],
+                              c["trials_started"], c["trials_finished"], c["rerun_rows"],
+                              c["write_errors"] + self._parent_errors, max(0, unread) + max(0, waiting))
+
+    # ------------------------------------------------------- child life cycle
+    def _spawn(self) -> _Child:
+        """A new child on the current ring (its read counter where the child should start)."""
+        self._generation += 1
+        ctrl_r, ctrl_w = self._ctx.Pipe(duplex=False)
+        reply_r, reply_w = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(target=_child_main, name=f"g1reach-telemetry-{self._generation}",
+                                 args=(self._cfg, self._ring.name, ctrl_r, reply_w, os.getpid()), daemon=True)
+        proc.start()
+        ctrl_r.close()  # the child's ends: a dead child closes them (EPIPE/EOF here, not a hang)
+        reply_w.close()
+        child = _Child(self._generation, proc, _Feeder(ctrl_w, self._generation), reply_r)
+        self._res.child = child
+        self._last_start = time.monotonic()
+        return child
+
+    def _await_ready(self, child: _Child) -> None:
+        deadline = time.monotonic() + self._start_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TelemetryStartError(f"no ready within {self._start_timeout_s} s")
+            ready = mpc.wait([child.reply, child.proc.sentinel], left)
+            if child.reply in ready:
+                try:
+                    msg = child.reply.recv()
+                except EOFError:
+                    child.proc.join(5.0)
+                    raise TelemetryStartError("exited before ready", child.proc.exitcode) from None
+                if msg[0] == "ready":
+                    self._rerun_url, child.pid = msg[1], msg[2]
+                    return
+                if msg[0] == "failed":
+                    child.proc.join(5.0)
+                    raise TelemetryStartError(msg[1], child.proc.exitcode)
+            elif child.proc.sentinel in ready:
+                child.proc.join(5.0)
+                raise TelemetryStartError("exited before ready", child.proc.exitcode)
+
+    def _install(self, child: _Child) -> None:
+        """The started child takes over: backlog to its feeder, rows accepted."""
+        with self._post_lock:
+            child.ready = True
+            self._child = child
+            for item in self._backlog:
+                child.ctrl.put(item)
+            self._backlog = []
+            self._alive, self._restarting = True, False
+            self._accepting = not self._closed
+        log.info("telemetry_process_started", extra={"pid": child.pid, "generation": child.generation,
+                                                     "segment": self._ring.name, "ring_rows": self._ring.capacity})
+
+    def _restart_allowed(self) -> bool:
+        return self._restart_enabled and time.monotonic() - self._last_start >= self._restart_min_interval_s
+
+    def _begin_restart(self) -> None:
+        """Under the post lock, on the caller's thread: discard the dead child's unread rows,
+        accept rows again, ask the supervisor to spawn."""
+        hdr = self._hdr
+        if self._child is not None:
+            self._child.ready = False  # items wait in the backlog for the new child
+        read = int(hdr[H_READ])
+        self._lost_rows += max(0, self._w - read)
+        for i, n in enumerate(CHILD_STATS):
+            hdr[H_STATS + i] = 0
+        hdr[H_READ] = self._w
+        hdr[H_APPLIED] = 0
+        self._read_seen = self._w
+        self._posted = 0
+        self._backlog = []
+        self._restarting = True
+        self._accepting = True
+        self._wake()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except (BlockingIOError, OSError):  # full: a wake-up is pending anyway; closed: shutting down
+            pass
+
+    def _drop_child_channels(self, child: _Child) -> None:
+        for close in (child.reply.close, child.ctrl.close):
+            try:
+                close()
+            except OSError:
+                pass
+
+    # ------------------------------------------------------------ supervisor
+    def _supervise(self) -> None:
+        """Replies of the child, its death, restarts (this process's only other thread)."""
+        while not self._stop_supervisor:
+            child = self._child
+            waits: list = [self._wake_r]
+            if child is not None and not child.exited:
+                waits += [child.reply, child.proc.sentinel]
+            try:
+                ready = mpc.wait(waits)
+            except OSError:  # the wake pipe closed under us: shutting down
+                return
+            if self._wake_r in ready:
+                try:
+                    os.read(self._wake_r, 4096)
+                except OSError:
+                    return
+                if self._restarting and not self._stop_supervisor:
+                    self._restart()
+                    continue
+            if child is None or child.exited:
+                continue
+            if child.reply in ready:
+                self._drain(child)
+            if child.proc.sentinel in ready:
+                self._drain(child)
+                child.proc.join(1.0)
+                child.exited = True
+                self._on_exit(child)
+                child.done.set()
+
+    def _drain(self, child: _Child) -> None:
+        try:
+            while child.reply.poll():
+                self._reply(child.reply.recv())
+        except (EOFError, OSError):
+            pass
+
+    def _reply(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "barrier":
+            done = self._barriers.pop(msg[1], None)
+            if done is not None:
+                done.set()
+        elif kind == "errors":
+            for enc in msg[1]:
+                self.errors.append(_decode_error(enc))
+
+    def _on_exit(self, child: _Child) -> None:
+        with self._post_lock:
+            expected = self._closed
+            self._alive = False
+            if not self._restarting:
+                self._accepting = False
+            self._exitcode = child.proc.exitcode
+            hdr = self._hdr
+            lost = max(0, self._w - int(hdr[H_READ])) if hdr is not None else 0
+            lost_items = max(0, self._posted - self._applied())
+        if expected and child.proc.exitcode == 0:
+            return
+        # carry the dead child's counters (the next child starts from 0)
+        if hdr is not None:
+            for i, n in enumerate(CHILD_STATS):
+                self._base[n] += int(hdr[H_STATS + i])
+                hdr[H_STATS + i] = 0
+        self._lost_items += lost_items
+        self._parent_errors += 1
+        self._barriers.clear()  # never set: what they wait for will not happen
+        err = TelemetryProcessDied(child.pid, child.proc.exitcode, child.generation, lost)
+        self.errors.append(err)
+        log.error("telemetry_process_died", extra={"pid": child.pid, "exitcode": child.proc.exitcode,
+                                                   "generation": child.generation, "unread_rows": lost,
+                                                   "unapplied_items": lost_items, "restart": self._restart_enabled})
+
+    def _restart(self) -> None:
+        old = self._child
+        if old is not None:
+            if old.proc.is_alive():  # a hung child replaced: make sure it is gone
+                old.proc.kill()
+                old.proc.join(1.0)
+            self._drop_child_channels(old)
+        child = None
+        try:
+            child = self._spawn()
+            self._await_ready(child)
+        except (TelemetryStartError, OSError) as exc:
+            if child is not None:  # a child that hangs at start-up, or its channels
+                if child.proc.is_alive():
+                    child.proc.kill()
+                    child.proc.join(1.0)
+                child.exited = True
+                child.done.set()
+                self._drop_child_channels(child)
+            with self._post_lock:
+                self._restarting = False
+                self._accepting = False
+                self._lost_items += len(self._backlog)
+                self._backlog = []
+                self._parent_errors += 1
+            self.errors.append(exc if isinstance(exc, TelemetryError) else TelemetryStartError(repr(exc)))
+            log.error("telemetry_process_restart_failed", extra={"error": repr(exc), "restarts": self.restarts})
+            return
+        self.restarts += 1
+        self._install(child)
+        log.warning("telemetry_process_restarted", extra={"pid": child.pid, "restarts": self.restarts})
+
+
+def _row_bytes(record: Any) -> memoryview:
+    """A byte view of ``record``'s memory (a :data:`TICK_DTYPE` ``np.record``/``np.void``,
+    e.g. the loop's reused row: the view follows its values) or, for a TickRecord, of a
+    new row with its values."""
+    if isinstance(record, TickRecord):
+        arr = record.to_row()
+    else:
+        arr = np.asarray(record)
+        if arr.dtype != TICK_DTYPE or arr.size != 1:
+            raise TickRowTypeError(f"{type(record).__name__} of dtype {getattr(arr, 'dtype', None)}")
+        arr = arr.reshape(1)
+        if not arr.flags.c_contiguous:
+            arr = arr.copy()
+    return memoryview(arr.view(np.uint8))
