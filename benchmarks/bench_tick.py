@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+if not os.environ.get("PYTHONPATH"):
+    sys.path.insert(0, str(REPO))  # else the code under test comes from PYTHONPATH (an older checkout)
 
 #: A gap of the witness process longer than this is a pause of the VM [s] (the witness
 #: sleeps 1 ms; this VM's scheduler gaps under load stay below 2 ms, bench_host_jitter.py).
@@ -175,10 +176,14 @@ def run_service(reaches: int, telemetry: bool) -> tuple[np.ndarray, np.ndarray, 
         m = TrialManager(load_settings(runs_dir=d, port=port, rerun_grpc_port=_free_port(), **overrides))
         original_end = m._on_reach_end
 
-        def on_reach_end(reach, run):  # control thread: the trace's own numbers, copied
-            rows = run.trace[:run.k]
-            walls.append(run.t0_s + rows["t_s"])
-            comps.append(rows["compute_s"].copy())
+        def on_reach_end(reach, run):  # control thread: the run's own per-tick numbers, copied
+            if hasattr(run, "trace"):
+                lateness, compute = run.trace["lateness_s"][:run.k].copy(), run.trace["compute_s"][:run.k].copy()
+            else:  # the code before issue 14 (per-tick lists), for the before/after comparison
+                lateness, compute = np.asarray(run.rec["lateness"]), np.asarray(run.rec["compute"])
+            n = len(compute)
+            walls.append(run.t0_s + np.arange(n) * run.dt_s + lateness)  # wake = deadline + lateness
+            comps.append(compute)
             original_end(reach, run)
 
         m.controller.on_reach_end = on_reach_end
@@ -236,6 +241,19 @@ def load_generator(url: str, rate_hz: float) -> None:
     print(json.dumps({"codes": codes}), flush=True)
 
 
+def _code_version() -> str:
+    """The git commit of the code under test (the service's modules, which may come from
+    another checkout via PYTHONPATH)."""
+    import service
+
+    root = Path(service.__file__).resolve().parents[1]
+    try:
+        return subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--witness"]:
@@ -248,20 +266,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reaches", type=int, default=8)
     ap.add_argument("--floor-ticks", type=int, default=1500)
     ap.add_argument("--out", type=Path, default=REPO / "results" / "tick_floor")
+    ap.add_argument("--only", nargs="+", choices=("floor", "service", "service_telemetry_off"),
+                    help="run only these (e.g. the service runs on an older checkout: PYTHONPATH=that checkout)")
     args = ap.parse_args(argv)
     runs = {}
     for name, fn in (("floor", lambda: run_floor(args.floor_ticks) + ({},)),
                      ("service", lambda: run_service(args.reaches, True)),
                      ("service_telemetry_off", lambda: run_service(args.reaches, False))):
+        if args.only and name not in args.only:
+            continue
         print(f"running {name} ...", flush=True)
         with Witness() as w:
             t_wake, comp, info = fn()
         outside, n_paused = split_by_pauses(t_wake, comp, w.pauses)
         runs[name] = {"outside_pauses_ms": stats_ms(outside), "all_ms": stats_ms(comp), "ticks_in_pauses": n_paused,
                       "pauses": len(w.pauses), **info}
-    f, s, off = (runs[k]["outside_pauses_ms"] for k in ("floor", "service", "service_telemetry_off"))
+    nan = {"p50": float("nan"), "p99": float("nan")}
+    f, s, off = (runs[k]["outside_pauses_ms"] if k in runs else nan for k in ("floor", "service", "service_telemetry_off"))
     summary = {"service_over_floor_p50": s["p50"] / f["p50"], "telemetry_on_over_off_p50": s["p50"] / off["p50"],
-               "cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
+               "cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0], "code": _code_version(),
                "acceptance": {"service_p50_le_0.3ms": s["p50"] <= 0.3, "service_p99_le_1ms": s["p99"] <= 1.0,
                               "service_over_floor_le_2": s["p50"] / f["p50"] <= 2.0,
                               "telemetry_ratio_le_1.1": s["p50"] / off["p50"] <= 1.1}}

@@ -109,6 +109,7 @@ class ServiceSettings(BaseSettings):
     runs_dir: Path = Field(Path("runs"), description="trial records (SQLite) and MCAP archives, under the working directory")
     queue_size: int = Field(4, ge=0, le=64, description="admitted trials that may wait behind the running one")
     telemetry: bool = Field(True, description="write an MCAP archive per trial")
+    telemetry_process: bool = Field(True, description="run telemetry (FK for drawing, encoding, MCAP, rerun) in its own process behind a shared-memory ring (false: a thread of the service process, sharing its GIL; for comparisons)")
     archive_max_mb: float | None = Field(2000.0, gt=0, description="largest total size of the archive directory [MB]; the oldest archives are pruned (None: unbounded)")
     archive_max_age_days: float | None = Field(30.0, gt=0, description="archives older than this are pruned [days] (None: unbounded)")
     trials_max_rows: int | None = Field(100_000, ge=100, description="most trial records kept in SQLite; the oldest finished ones are deleted (None: unbounded)")

@@ -143,10 +143,13 @@ class TrialManager:
         if telemetry is not None:
             self.telemetry = telemetry
         elif settings.telemetry:
-            from service.telemetry_process import TelemetryProcess  # encoding, FK, MCAP, rerun off this process
-
-            self.telemetry = TelemetryProcess(arm=self.arm, power=self.power, rerun=settings.rerun, rerun_grpc_port=settings.rerun_grpc_port,
-                                              rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
+            if settings.telemetry_process:  # encoding, FK, MCAP, rerun off this process
+                from service.telemetry_process import TelemetryProcess as Telemetry
+            else:
+                from service.telemetry import TelemetryHub as Telemetry
+            self.telemetry = Telemetry(arm=self.arm, power=self.power, rerun=settings.rerun,
+                                       rerun_grpc_port=settings.rerun_grpc_port,
+                                       rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
         else:
             self.telemetry = NullTelemetry()
         self.events = TrialEvents()

@@ -107,7 +107,9 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
     archive = tmp_path / "runs" / "archives" / f"{tid}.mcap"
     assert archive.is_file()
     report = recover_archive(archive, tmp_path / "recovered.mcap")
-    assert report.messages > 0 and not report.complete
+    # telemetry runs in its own process (service.telemetry_process): orphaned by the kill, it
+    # finishes the trial's archive itself, so the file is complete, not truncated
+    assert report.messages > 0 and report.complete
     assert report.last_t_s >= elapsed_s - 1.0, (report.last_t_s, elapsed_s)  # at most 1 s lost
 
     proc2 = _start(tmp_path, port)
