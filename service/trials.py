@@ -85,6 +85,9 @@ SHUTDOWN_JOIN_S = BRAKE_TIMEOUT_S + RAMP_S + 1.0
 #: the LAN or loopback connects well within a second; the admission worker's start-up
 #: usually gives it several more).
 FIRST_STATE_TIMEOUT_S = 5.0
+#: Longest wait of ``POST /reset`` for the controller to leave faulted [s] (its next tick:
+#: 10 ms; 20 periods leave room for this VM's pauses).
+RESET_SETTLE_S = 0.2
 #: A state older than this is not fresh for ``/ready`` [s] (10 control periods).
 READY_STATE_MAX_AGE_S = 0.1
 
@@ -495,6 +498,11 @@ class TrialManager:
         self.store.clear_faults(by)
         fault = self.latch.reset()  # last: the manager leaves faulted only once all else is clear
         self.controller.wake()
+        # the manager leaves faulted at its next tick: answer once it has (a client reading
+        # /state right after the reset sees the new state), at most RESET_SETTLE_S later
+        t_end = time.monotonic() + RESET_SETTLE_S
+        while self.controller.state.value == "faulted" and not self.latch.active and time.monotonic() < t_end:
+            time.sleep(0.002)
         log.warning("fault_reset", extra={"by": by, "reason": None if fault is None else fault.reason})
         return {"cleared": None if fault is None else {"reason": fault.reason, "details": fault.details}}
 
