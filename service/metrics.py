@@ -34,6 +34,11 @@ def render_metrics(m) -> str:
     Gauge("g1reach_last_trial_compute_p99_seconds", "tick compute time p99 of the last trial [s]", registry=reg).set(m.last_compute_p99_s)
     Gauge("g1reach_telemetry_dropped_total", "telemetry records dropped (queue full)", registry=reg).set(
         getattr(m.telemetry, "dropped", 0))
+    if hasattr(m.telemetry, "alive"):  # telemetry in its own process (service.telemetry_process)
+        Gauge("g1reach_telemetry_process_alive", "1 while the telemetry process runs", registry=reg).set(
+            1 if m.telemetry.alive else 0)
+        Gauge("g1reach_telemetry_process_restarts_total", "telemetry process restarts since start-up",
+              registry=reg).set(getattr(m.telemetry, "restarts", 0))
     trips = Gauge("g1reach_faults_total", "faults latched since start-up, by reason (trips, stops, errors)",
                   ["reason"], registry=reg)
     for reason, n in dict(m.trips_by_reason).items():

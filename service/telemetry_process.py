@@ -1,5 +1,9 @@
 """Telemetry in its own process: the control process only copies a fixed-size row.
 
+Three modules: this one (the parent: :class:`TelemetryProcess`, the control channel, the
+supervisor), :mod:`service.telemetry_ring` (the shared-memory ring and its check words)
+and :mod:`service.telemetry_child` (the child: its settings and the consumer loop).
+
 :class:`TelemetryProcess` has the public API of :class:`service.telemetry.TelemetryHub`
 as the service uses it (``sink``, ``begin_trial``, ``end_trial``, ``event``, ``health``,
 ``barrier``/``wait_idle``, ``close``, ``stats``, ``dropped``/``dropped_records``,
@@ -106,14 +110,11 @@ import multiprocessing.connection as mpc
 import os
 import pickle
 import re
-import signal
-import sys
 import threading
 import time
 import weakref
 import zlib
 from dataclasses import dataclass
-from multiprocessing import shared_memory
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
@@ -145,6 +146,11 @@ if TYPE_CHECKING:
     from arm import ArmModel
     from power import PowerModel
 
+from service.telemetry_child import *  # noqa: F401,F403 - ChildSettings, the consumer, error transfer
+from service.telemetry_child import _child_main, _decode_error  # noqa: F401
+from service.telemetry_ring import *  # noqa: F401,F403 - TickRing, cleanup_stale_segments, layout constants
+from service.telemetry_ring import _SEED_MASK  # noqa: F401
+
 log = logging.getLogger("g1reach.telemetry")
 
 #: Ring capacity [rows]: 1024 ticks = 10.24 s of a 100 Hz trial (paper sec:mdp, dt 0.01 s),
@@ -153,21 +159,6 @@ RING_CAPACITY_ROWS = TELEMETRY_QUEUE_SIZE
 #: Control items that may wait for the child [items]: ~100 s of the service's 10 Hz health
 #: samples (``service.trials.PROGRESS_EVERY_TICKS``) with the child stalled.
 CONTROL_QUEUE_SIZE = 1024
-#: Most rows the child copies out of the ring per pass [rows] (1 s at 100 Hz, the
-#: in-process hub's batch, ``TELEMETRY_BATCH_MAX``).
-CONSUMER_BATCH_ROWS = 100
-#: The child's wait for a control item when it has nothing to do [s]: one 10 ms control
-#: period, the longest a row waits in the ring before the child looks (the archive's
-#: SIGKILL loss bound is 1 s: ``service.archive.ARCHIVE_FLUSH_PERIOD_S`` 0.5 s + this).
-CONSUMER_POLL_S = 0.01
-#: How long a row may fail its check word before it is counted torn and skipped [s] (a
-#: store becomes visible to another core within microseconds; 0.1 s = 10 ticks means
-#: the slot was corrupted, not late).
-TORN_TIMEOUT_S = 0.1
-#: Hub queue entries the child keeps free for control items [items] (it stops copying
-#: rows out of the ring while the hub's queue holds more than its size minus this, so a
-#: slow hub backs up into the ring, where the producer counts the drops).
-HUB_QUEUE_RESERVE = 2 * CONSUMER_BATCH_ROWS
 #: Longest wait for the child's ``ready`` (imports Pinocchio, mcap, rerun; starts the
 #: rerun server) [s] (measured 0.6-2.5 s on a shared 2-core x86 machine; 20x margin for a
 #: slow ARM robot PC).
@@ -175,48 +166,8 @@ START_TIMEOUT_S = 60.0
 #: Shortest time between two restarts of a dead child [s] (chosen: a child that crashes
 #: at start-up is retried at most every 10 s, not at every trial).
 RESTART_MIN_INTERVAL_S = 10.0
-#: Niceness added to the telemetry process (chosen: under CPU contention on the robot PC
-#: the control process wins; at +5 the child still gets ~25 % of a contended core, CFS
-#: weight 335 vs 1024, where it needs ~5 %: ~0.5 ms of work per 10 ms tick with rerun,
-#: the measurement in ``service.telemetry``'s docstring).
-CHILD_NICE = 5
-#: Shared-memory segment name prefix; names are ``<prefix><creator pid>_<n>`` (31
-#: characters at most, the macOS limit; Linux: /dev/shm/<name>).
-SHM_PREFIX = "g1reach_tlm_"
-#: Where Linux keeps POSIX shared memory (shm_overview(7)).
-SHM_DIR = Path("/dev/shm")
-#: Cache line [bytes]: 64 on x86-64 and on the Cortex-A/Neoverse cores of ARM robot PCs;
-#: each writer's counters get their own line (no false sharing between the processes).
-CACHE_LINE_BYTES = 64
-#: Ring identification, header word 0: ASCII "g1reachR" as a big-endian 64-bit number.
-RING_MAGIC = 0x67317265_61636852
-#: Ring layout version, header word 1 (this module's layout; a child of another version refuses).
-RING_LAYOUT_VERSION = 1
-#: Low 32 bits of a row index: the seed of its check word.
-_SEED_MASK = 0xFFFF_FFFF
-_WORDS_PER_LINE = CACHE_LINE_BYTES // 8
-
-# header word indices (uint64); line 0: layout (parent, written once)
-H_MAGIC, H_VERSION, H_CAPACITY, H_ITEMSIZE, H_PRODUCER_PID = range(5)
-H_WRITE = 1 * _WORDS_PER_LINE  # line 1: the producer's write counter [rows]
-H_READ = 2 * _WORDS_PER_LINE  # line 2: the consumer's read counter [rows] and what else it writes
-H_APPLIED = H_READ + 1  # control items applied [items]
-H_CHILD_PID = H_READ + 2
-H_HEARTBEAT_NS = H_READ + 3  # child's time.monotonic_ns() at its last pass
-#: the child's statistics (line 3), in this order; absolute counts of the current child
-CHILD_STATS = ("orphan_records", "written_messages", "trials_started", "trials_finished", "rerun_rows",
-               "write_errors", "hub_dropped", "torn_rows")
-H_STATS = 3 * _WORDS_PER_LINE
-HEADER_WORDS = 4 * _WORDS_PER_LINE
-
-_SEGMENT_SEQ = itertools.count()
-_SEGMENT_RE = re.compile(re.escape(SHM_PREFIX) + r"(\d+)_(\d+)")
-
 
 # ------------------------------------------------------------------------- errors
-class TelemetryProcessError(TelemetryError):
-    """Base of the telemetry process's own failures."""
-
 
 class TelemetryStartError(TelemetryProcessError):
     """The child did not come up. Attributes: reason, exitcode (None: still running, killed)."""
@@ -224,6 +175,7 @@ class TelemetryStartError(TelemetryProcessError):
     def __init__(self, reason: str, exitcode: int | None = None) -> None:
         self.reason, self.exitcode = reason, exitcode
         super().__init__(f"telemetry process failed to start: {reason} (exit code {exitcode})")
+
 
 
 class TelemetryProcessDied(TelemetryProcessError):
@@ -239,12 +191,14 @@ class TelemetryProcessDied(TelemetryProcessError):
                          f"{lost_rows} rows unread")
 
 
+
 class TelemetryProcessDeadError(TelemetryProcessError):
     """A control item for a dead child that is not being restarted. Attributes: operation, exitcode."""
 
     def __init__(self, operation: str, exitcode: int | None) -> None:
         self.operation, self.exitcode = operation, exitcode
         super().__init__(f"telemetry process is dead (exit code {exitcode}); cannot {operation}")
+
 
 
 class TelemetryPayloadError(TelemetryProcessError, TypeError):
@@ -255,432 +209,13 @@ class TelemetryPayloadError(TelemetryProcessError, TypeError):
         super().__init__(f"cannot send {operation} to the telemetry process: {type(cause).__name__}: {cause}")
 
 
+
 class TickRowTypeError(TelemetryProcessError, TypeError):
     """``sink`` got something that is not a :data:`TICK_DTYPE` row or a TickRecord. Attributes: got."""
 
     def __init__(self, got: str) -> None:
         self.got = got
         super().__init__(f"sink needs a TICK_DTYPE row or a TickRecord, got {got}")
-
-
-class RingLayoutError(TelemetryProcessError, ValueError):
-    """A segment that is not this version's ring. Attributes: name, field_name, found, expected."""
-
-    def __init__(self, name: str, field_name: str, found: int, expected: int) -> None:
-        self.name, self.field_name, self.found, self.expected = name, field_name, found, expected
-        super().__init__(f"shared memory {name}: {field_name} {found}, expected {expected}")
-
-
-class TelemetryRemoteCause(Exception):
-    """An exception of the child, carried over as its type name and text. Attributes: type_name."""
-
-    def __init__(self, type_name: str, message: str) -> None:
-        self.type_name = type_name
-        super().__init__(f"{type_name}: {message}")
-
-
-# ----------------------------------------------------------------- shared memory
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's live process
-        return True
-    return True
-
-
-def cleanup_stale_segments(shm_dir: Path = SHM_DIR) -> list[str]:
-    """Unlink ring segments whose creating process is dead (a SIGKILLed service whose
-    child and resource tracker died with it); returns the names removed. Segments of
-    live processes (this one included) are left alone; no-op where ``shm_dir`` is absent."""
-    removed: list[str] = []
-    if not shm_dir.is_dir():
-        return removed
-    for path in shm_dir.glob(SHM_PREFIX + "*"):
-        m = _SEGMENT_RE.fullmatch(path.name)
-        if m is None:
-            continue
-        pid = int(m.group(1))
-        if pid == os.getpid() or _pid_alive(pid):
-            continue
-        try:
-            path.unlink()
-            removed.append(path.name)
-        except FileNotFoundError:
-            pass
-        except PermissionError as exc:
-            log.warning("telemetry_stale_segment_kept", extra={"segment": path.name, "error": repr(exc)})
-    if removed:
-        log.warning("telemetry_stale_segments_removed", extra={"segments": removed})
-    return removed
-
-
-def _align(n: int) -> int:
-    return (n + CACHE_LINE_BYTES - 1) // CACHE_LINE_BYTES * CACHE_LINE_BYTES
-
-
-def ring_size_bytes(capacity: int) -> int:
-    """Bytes of a ring of ``capacity`` rows: header, check words, rows."""
-    return HEADER_WORDS * 8 + _align(8 * capacity) + capacity * TICK_DTYPE.itemsize
-
-
-class TickRing:
-    """The shared block: header counters (``hdr``), one check word per slot (``check``)
-    and the rows (``rows``, ``capacity`` of :data:`TICK_DTYPE`); see the module docstring
-    for who writes what and the ordering argument. Build with :meth:`create` (the control
-    process) or :meth:`attach` (the child)."""
-
-    def __init__(self, shm: shared_memory.SharedMemory, capacity: int) -> None:
-        self.shm, self.name, self.capacity = shm, shm.name, int(capacity)
-        buf = shm.buf
-        check_off = HEADER_WORDS * 8
-        rows_off = check_off + _align(8 * self.capacity)
-        self.hdr = np.ndarray((HEADER_WORDS,), np.uint64, buffer=buf, offset=0)
-        self.check = np.ndarray((self.capacity,), np.uint64, buffer=buf, offset=check_off)
-        self.rows = np.ndarray((self.capacity,), TICK_DTYPE, buffer=buf, offset=rows_off)
-        size = TICK_DTYPE.itemsize
-        #: per slot, its bytes (what ``sink`` assigns into and the CRC reads)
-        self.slots = [buf[rows_off + i * size: rows_off + (i + 1) * size] for i in range(self.capacity)]
-
-    @classmethod
-    def create(cls, capacity: int, name: str | None = None) -> "TickRing":
-        if capacity < 2:
-            raise ValueError(f"ring capacity {capacity} must be >= 2 rows")
-        name = name or f"{SHM_PREFIX}{os.getpid()}_{next(_SEGMENT_SEQ)}"
-        try:
-            shm = shared_memory.SharedMemory(name=name, create=True, size=ring_size_bytes(capacity))
-        except FileExistsError:  # left by a dead process that had this pid (names are unique per process)
-            old = shared_memory.SharedMemory(name=name)
-            old.close()
-            old.unlink()
-            shm = shared_memory.SharedMemory(name=name, create=True, size=ring_size_bytes(capacity))
-        ring = cls(shm, capacity)
-        ring.hdr[:] = 0
-        ring.check[:] = 0
-        ring.hdr[H_MAGIC], ring.hdr[H_VERSION] = RING_MAGIC, RING_LAYOUT_VERSION
-        ring.hdr[H_CAPACITY], ring.hdr[H_ITEMSIZE] = capacity, TICK_DTYPE.itemsize
-        ring.hdr[H_PRODUCER_PID] = os.getpid()
-        return ring
-
-    @classmethod
-    def attach(cls, name: str) -> "TickRing":
-        shm = shared_memory.SharedMemory(name=name)
-        hdr = np.ndarray((HEADER_WORDS,), np.uint64, buffer=shm.buf, offset=0)
-        found = {"magic": int(hdr[H_MAGIC]), "layout version": int(hdr[H_VERSION]),
-                 "row size": int(hdr[H_ITEMSIZE])}
-        capacity = int(hdr[H_CAPACITY])
-        del hdr
-        for field_name, expected in (("magic", RING_MAGIC), ("layout version", RING_LAYOUT_VERSION),
-                                     ("row size", TICK_DTYPE.itemsize)):
-            if found[field_name] != expected:
-                shm.close()
-                raise RingLayoutError(name, field_name, found[field_name], expected)
-        return cls(shm, capacity)
-
-    def read_rows(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of rows ``start .. start + n - 1`` and their check words (consumer side)."""
-        i = start % self.capacity
-        j = i + n
-        if j <= self.capacity:
-            return self.rows[i:j].copy(), self.check[i:j].copy()
-        j -= self.capacity
-        return (np.concatenate([self.rows[i:], self.rows[:j]]), np.concatenate([self.check[i:], self.check[:j]]))
-
-    def release(self) -> None:
-        """Drop the views and close the mapping (the segment stays until unlinked)."""
-        for mv in self.slots:
-            mv.release()
-        self.slots = []
-        self.hdr = self.check = self.rows = None  # type: ignore[assignment]
-        try:
-            self.shm.close()
-        except BufferError:  # a view is still held somewhere: the mapping goes with the process
-            pass
-
-    def unlink(self) -> None:
-        try:
-            self.shm.unlink()
-        except FileNotFoundError:
-            pass
-
-
-def row_check(row_bytes: Any, index: int) -> int:
-    """The check word of row ``index`` (CRC-32 of its bytes seeded with the index's low 32 bits)."""
-    return zlib.crc32(row_bytes, index & _SEED_MASK)
-
-
-# ---------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class ChildSettings:
-    """What the child needs to build its :class:`TelemetryHub` (picklable).
-
-    Attributes:
-        model_path: arm model for the link frames (None: the embedded model).
-        link_frames: write ``/tf`` and the rerun arm.
-        power: a :class:`PowerModel` (pickled) for the eq:power terms of each row; None:
-            the rows' own power fields (or ``power_params_path``).
-        power_params_path: build the power model in the child from this file
-            (``policy_runtime.energy.build_power_model``) when ``power`` is None and
-            ``power_from_params`` is set.
-        power_from_params: see above.
-        rerun: serve live rerun on ``rerun_grpc_port``.
-        rerun_grpc_port: [TCP port].
-        rerun_memory_limit: the live server's buffer (rerun syntax).
-        rerun_rrd_dir: also write one ``.rrd`` per trial there.
-        hub: keyword arguments of :class:`TelemetryHub` (archive flush period, chunk size,
-            compression, fsync, rerun batch period, queue size).
-        nice: niceness added to the child.
-    """
-
-    model_path: str | None = None
-    link_frames: bool = True
-    power: Any = None
-    power_params_path: str | None = None
-    power_from_params: bool = False
-    rerun: bool = False
-    rerun_grpc_port: int = RERUN_GRPC_PORT
-    rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT
-    rerun_rrd_dir: str | None = None
-    hub: dict = dataclasses.field(default_factory=dict)
-    nice: int = CHILD_NICE
-
-
-# ------------------------------------------------------------------ error transfer
-def _plain(v: Any) -> Any:
-    if v is None or isinstance(v, (str, int, float, bool)):
-        return v
-    if isinstance(v, Path):
-        return str(v)
-    if isinstance(v, BaseException):
-        return ("__exception__", type(v).__name__, str(v))
-    return repr(v)
-
-
-def _encode_error(err: BaseException) -> tuple:
-    return type(err).__name__, str(err), {k: _plain(v) for k, v in vars(err).items()}
-
-
-def _decode_error(enc: tuple) -> TelemetryError:
-    """A child's error as the same class (``service.telemetry`` or this module), its text
-    and attributes; a nested exception (``cause``) as :class:`TelemetryRemoteCause`."""
-    import service.telemetry as tm
-
-    name, message, attrs = enc
-    cls = getattr(tm, name, None) or globals().get(name)
-    if not (isinstance(cls, type) and issubclass(cls, TelemetryError)):
-        cls = TelemetryProcessError
-    err = cls.__new__(cls)
-    Exception.__init__(err, message)
-    for k, v in attrs.items():
-        if isinstance(v, tuple) and len(v) == 3 and v[0] == "__exception__":
-            v = TelemetryRemoteCause(v[1], v[2])
-        setattr(err, k, v)
-    return err
-
-
-# ----------------------------------------------------------------------- child
-def _build_hub(cfg: ChildSettings):
-    from service.telemetry import RerunSink, TelemetryHub
-
-    arm = None
-    if cfg.link_frames or cfg.power_from_params:
-        from arm import load_arm_model
-
-        arm = load_arm_model(cfg.model_path)
-    power = cfg.power
-    if power is None and cfg.power_from_params:
-        from policy_runtime.energy import build_power_model
-
-        power = build_power_model(arm, cfg.power_params_path)
-    rerun = None
-    if cfg.rerun or cfg.rerun_rrd_dir is not None:
-        rerun = RerunSink(serve=cfg.rerun, grpc_port=cfg.rerun_grpc_port, rrd_dir=cfg.rerun_rrd_dir,
-                          server_memory_limit=cfg.rerun_memory_limit)
-    return TelemetryHub(arm, power=power, link_frames=cfg.link_frames, rerun=rerun, **cfg.hub)
-
-
-def _child_main(cfg: ChildSettings, shm_name: str, ctrl, reply, parent_pid: int) -> None:
-    """Entry point of the telemetry process (``spawn``)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C is the parent's to handle
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())  # terminate(): close the hub, then exit
-    try:
-        os.nice(cfg.nice)
-    except OSError:
-        pass
-    try:
-        ring = TickRing.attach(shm_name)
-        hub = _build_hub(cfg)
-    except BaseException as exc:  # everything, to tell the parent why before exiting
-        reply.send(("failed", f"{type(exc).__name__}: {exc}"))
-        raise SystemExit(1) from exc
-    ring.hdr[H_CHILD_PID] = os.getpid()
-    reply.send(("ready", hub.rerun_url, os.getpid()))
-    _Consumer(ring, hub, ctrl, reply, parent_pid, stop, cfg.hub["queue_size"]).run()
-    # The archive, rerun and the ring are closed: skip the interpreter's teardown (rerun's
-    # and Pinocchio's exit hooks: 0.3-1.3 s measured), which the parent's close() waits for.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)
-
-
-class _Consumer:
-    """The child's loop: rows from the ring and control items from the pipe into the hub,
-    in the order of their stamps; statistics into the ring header; replies to the parent."""
-
-    def __init__(self, ring: TickRing, hub, ctrl, reply, parent_pid: int, stop: threading.Event,
-                 hub_queue_size: int) -> None:
-        self.ring, self.hub, self.ctrl, self.reply = ring, hub, ctrl, reply
-        self.parent_pid, self.stop = parent_pid, stop
-        self.read = int(ring.hdr[H_READ])
-        self.pending: collections.deque = collections.deque()
-        self.barriers: list[tuple[int, threading.Event]] = []
-        self.applied = 0
-        self.received = 0  # control items taken from the pipe [items]
-        self.parent_gone = False
-        self.errors_sent = 0
-        self.torn = 0
-        self.torn_since: float | None = None
-        self.hub_limit = int(hub_queue_size) - HUB_QUEUE_RESERVE
-
-    def run(self) -> None:
-        progressed = True
-        while True:
-            self._receive(block=not progressed)
-            progressed, closing = self._apply()
-            self._publish()
-            if closing:
-                self._finish(orderly=True)
-                return
-            if self.stop.is_set() or self.parent_gone or os.getppid() != self.parent_pid:
-                self._finish(orderly=False)
-                return
-
-    def _receive(self, block: bool) -> None:
-        try:
-            timeout_s = CONSUMER_POLL_S if block else 0.0
-            while self.ctrl.poll(timeout_s):
-                self.pending.append(self.ctrl.recv())
-                self.received += 1
-                timeout_s = 0.0
-        except (EOFError, OSError):  # the parent closed its end or died
-            self.parent_gone = True
-
-    def _apply(self) -> tuple[bool, bool]:
-        """Rows and items in stamp order; returns (progress made, close reached)."""
-        progressed = False
-        while True:
-            limit = self.pending[0][0] if self.pending else int(self.ring.hdr[H_WRITE])
-            if self.read < limit:
-                n = self._take(limit)
-                if n == 0:
-                    return progressed, False
-                progressed = True
-                if not self.pending:  # caught up with the rows: let the loop publish and poll
-                    return True, False
-            elif self.pending:
-                _, blob = self.pending.popleft()
-                closing = self._item(*pickle.loads(blob))
-                self.applied += 1
-                self.ring.hdr[H_APPLIED] = self.applied
-                progressed = True
-                if closing:
-                    return True, True
-            else:
-                return progressed, False
-
-    def _take(self, limit: int) -> int:
-        """Verified rows ``read ..`` (at most a batch, and what the hub's queue takes) into the hub."""
-        space = self.hub_limit - self.hub.stats.pending_items
-        n = min(limit - self.read, CONSUMER_BATCH_ROWS, space)
-        if n <= 0:
-            return 0
-        rows, checks = self.ring.read_rows(self.read, n)
-        raw = rows.view(np.uint8).reshape(n, TICK_DTYPE.itemsize)
-        done = 0
-        for j in range(n):
-            k = self.read + j
-            word = int(checks[j])
-            if row_check(raw[j], k) != word & _SEED_MASK:
-                now = time.monotonic()
-                if self.torn_since is None:
-                    self.torn_since = now
-                if now - self.torn_since < TORN_TIMEOUT_S:
-                    break  # not visible yet: read it again next pass
-                self.torn += 1  # corrupted: skip it
-            elif 0 < ((word >> 32) - self.received) & _SEED_MASK < 1 << 31:
-                break  # a control item posted before this row is still in the pipe: wait for it
-            else:
-                self.hub.sink(rows[j])
-            self.torn_since = None
-            done = j + 1
-        self.read += done
-        self.ring.hdr[H_READ] = self.read
-        return done
-
-    def _item(self, kind: str, payload: Any) -> bool:
-        hub = self.hub
-        try:
-            if kind == "begin":
-                hub.begin_trial(payload)
-            elif kind == "end":
-                hub.end_trial(payload)
-            elif kind == "event":
-                hub.event(payload[2], payload[1], payload[0])
-            elif kind == "health":
-                hub.health(payload[0], payload[1])
-            elif kind == "barrier":
-                self.barriers.append((payload, hub.barrier()))
-            elif kind == "close":
-                return True
-        except TelemetryError as exc:  # the hub's backpressure: tell the parent, go on
-            self._send(("errors", [_encode_error(exc)]))
-        return False
-
-    def _send(self, msg: tuple) -> None:
-        try:
-            self.reply.send(msg)
-        except OSError:  # the parent is gone (BrokenPipeError): run() notices and finishes
-            pass
-
-    def _write_stats(self) -> None:
-        s, hdr = self.hub.stats, self.ring.hdr
-        values = (s.orphan_records, s.written_messages, s.trials_started, s.trials_finished, s.rerun_rows,
-                  s.write_errors, s.dropped_records, self.torn)
-        for i, v in enumerate(values):
-            hdr[H_STATS + i] = v
-        hdr[H_HEARTBEAT_NS] = time.monotonic_ns()
-
-    def _send_errors(self) -> None:
-        total = self.hub.stats.write_errors
-        if total > self.errors_sent:
-            new = list(self.hub.errors)[-(total - self.errors_sent):]
-            self.errors_sent = total
-            self._send(("errors", [_encode_error(e) for e in new]))
-
-    def _publish(self) -> None:
-        self._write_stats()
-        done = [b for b in self.barriers if b[1].is_set()]
-        if done:
-            self._send_errors()
-            for bid, _ in done:
-                self._send(("barrier", bid))
-            self.barriers = [b for b in self.barriers if not b[1].is_set()]
-
-    def _finish(self, orderly: bool) -> None:
-        """Close the hub (an open trial without result unless the close item came after
-        its end), publish the last counters; unlink the segment if the parent died."""
-        try:
-            self.hub.close()
-        except TelemetryError as exc:
-            self._send(("errors", [_encode_error(exc)]))
-        self._write_stats()
-        self._send_errors()
-        self._send(("closed", dataclasses.asdict(self.hub.stats), orderly))
-        if os.getppid() != self.parent_pid:  # the parent died: nobody else will unlink the segment
-            self.ring.unlink()
-        self.ring.release()
 
 
 # --------------------------------------------------------------------- parent

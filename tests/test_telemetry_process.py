@@ -21,13 +21,13 @@ from robot_link.bms_codec import BatterySample
 from robot_link.health import RobotHealth
 from service.archive import NS_PER_S
 from service.telemetry import TelemetryBackpressureError, TelemetryHub
+from service.telemetry_child import _Consumer
 from service.telemetry_process import (
     SHM_PREFIX,
     TelemetryProcess,
     TelemetryProcessDeadError,
     TelemetryProcessDied,
     TickRing,
-    _Consumer,
     cleanup_stale_segments,
     row_check,
 )
@@ -296,7 +296,7 @@ def test_consumer_rereads_a_row_that_fails_its_check_and_waits_for_items_posted_
     """What protects a weakly ordered (ARM) consumer: a row whose bytes do not match its
     check word is read again, then skipped after TORN_TIMEOUT_S; a row written after a
     control item the consumer has not received waits for it."""
-    import service.telemetry_process as tp_mod
+    import service.telemetry_child as child_mod
 
     ring = TickRing.create(8)
     try:
@@ -307,7 +307,7 @@ def test_consumer_rereads_a_row_that_fails_its_check_and_waits_for_items_posted_
         ring.rows["t_s"][1] = 1.0  # row 1's bytes changed after its check word: stale/torn
         assert c._take(3) == 1 and hub.ticks == [100] and c.read == 1
         assert c._take(3) == 0 and c.torn == 0  # still within TORN_TIMEOUT_S: wait
-        monkeypatch.setattr(tp_mod, "TORN_TIMEOUT_S", 0.0)
+        monkeypatch.setattr(child_mod, "TORN_TIMEOUT_S", 0.0)
         assert c._take(3) == 2 and hub.ticks == [100, 102] and c.torn == 1
         _write(ring, 3, 103, posted=1)  # an item was posted before row 3
         assert c._take(4) == 0 and c.read == 3  # not received yet
@@ -388,3 +388,21 @@ def test_a_child_that_cannot_start_raises_and_leaves_no_segment(tmp_path):
         TelemetryProcess(model_path=tmp_path / "missing.xml")
     assert "ArmModelError" in info.value.reason and info.value.exitcode == 1
     assert ours() == before
+
+
+def test_metrics_show_the_telemetry_process(tmp_path):
+    """/metrics says whether the telemetry process runs, and how often it was restarted."""
+    from fastapi.testclient import TestClient
+
+    from service.api import create_app
+    from service.settings import load_settings
+    from service.trials import TrialManager
+
+    m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=False, telemetry=True, rerun=False))
+    m.start()
+    try:
+        text = TestClient(create_app(m)).get("/metrics").text
+        assert "g1reach_telemetry_process_alive 1.0" in text
+        assert "g1reach_telemetry_process_restarts_total 0.0" in text
+    finally:
+        m.close()
