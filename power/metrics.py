@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 #: The metric names, in the order the tables print them.
 METRICS = ("net", "absolute", "battery")
 
@@ -64,3 +66,15 @@ def energy_metrics(net_j: float, duration_s: float, baseline_w: float, standby_w
     absolute = float(net_j) + float(baseline_w) * float(duration_s)
     return EnergyMetrics(float(net_j), absolute, absolute + float(standby_w) * float(duration_s), float(duration_s),
                          float(baseline_w), float(standby_w))
+
+
+def energy_metric_arrays(net_j, duration_s, baseline_w: float, standby_w: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`energy_metrics` over many reaches: (absolute [J], battery [J]) arrays from the
+    net energies [J] and durations [s] (same shapes), for evaluation tables."""
+    net, dur = np.asarray(net_j, dtype=float), np.asarray(duration_s, dtype=float)
+    if net.shape != dur.shape:
+        raise EnergyMetricError("duration_s", dur.shape, f"needs the shape of net_j {net.shape}")
+    if not (math.isfinite(baseline_w) and baseline_w >= 0 and math.isfinite(standby_w) and standby_w >= 0):
+        raise EnergyMetricError("baseline_w/standby_w", (baseline_w, standby_w), "powers drawn must be finite, >= 0 W")
+    absolute = net + baseline_w * dur
+    return absolute, absolute + standby_w * dur

@@ -40,6 +40,9 @@ def _print_metrics(metrics: list[dict]) -> None:
         ("Energy, all episodes (J)", lambda m: pm(m["energy_j"], fmt="{:.2f}")),
         ("Energy, successes (J)", lambda m: f"{m['energy_success_j']['mean']:.2f} (n={m['energy_success_j']['n']})"
          if m["energy_success_j"]["n"] else "-"),
+        ("Energy, absolute (J)", lambda m: pm(m.get("energy_absolute_j"), fmt="{:.2f}")),
+        ("Energy, battery (J)", lambda m: pm(m.get("energy_battery_j"), fmt="{:.2f}")
+         + (f" (+{m['standby_w']:g} W)" if m.get("standby_w") else "") if m.get("energy_battery_j") else "-"),
         ("Episode duration (s)", lambda m: pm(m["duration_s"])),
         ("Planned duration (s)", lambda m: pm(m.get("planned_duration_s"))),
         ("Final pos. error (cm)", lambda m: pm(m["final_position_error_m"], 100.0, "{:.2f}")),

@@ -133,3 +133,17 @@ def test_energy_metrics_absolute_is_eq_power_without_the_baseline_and_battery_ad
         kw = {"net_j": net, "duration_s": 2.5, "baseline_w": pm.baseline_w, **bad}
         with pytest.raises(EnergyMetricError, match=next(iter(bad))):
             energy_metrics(**kw)
+
+
+def test_the_eval_table_carries_the_absolute_and_battery_energy():
+    """``g1reach eval``'s metrics: per episode absolute = net + baseline x duration, so the
+    means differ by baseline x mean duration; battery = absolute at 0 W standby."""
+    from policy_runtime.energy import build_power_model
+    from training.evaluation import evaluate
+
+    from arm import load_arm_model
+
+    m = evaluate("minjerk", 20, 7, progress=False)
+    baseline = build_power_model(load_arm_model()).baseline_w
+    assert m["energy_absolute_j"]["mean"] == pytest.approx(m["energy_j"]["mean"] + baseline * m["duration_s"]["mean"])
+    assert m["energy_battery_j"]["mean"] == m["energy_absolute_j"]["mean"] and m["standby_w"] == 0.0

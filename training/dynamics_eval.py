@@ -19,6 +19,7 @@ from tqdm import tqdm
 from arm import JOINT_NAMES, ArmModel, load_arm_model
 from arm.ik import IKOptions, solve_ik
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
+from power.metrics import energy_metric_arrays
 from policy_runtime.energy import build_power_model
 from arm.kinematics import orientation_error
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock
@@ -190,7 +191,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
         sat.append(float(getattr(backend, "saturation_fraction", float("nan"))))
     backend.close()
-    metrics = _metrics(outs, rows, sat, loop.config.dt_s)
+    metrics = _metrics(outs, rows, sat, loop.config.dt_s, loop.power.baseline_w)
     metrics["contacts"] = _contacts(rows, collisions and backend_name == "mujoco")
     metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": kp, "kd": kd,
                     "gravity_feedforward": loop.config.gravity_feedforward, "paper_loop": paper,
@@ -217,13 +218,14 @@ def _contacts(rows: list[dict], counted: bool) -> dict:
             "pairs": dict(sorted(pairs.items(), key=lambda kv: -kv[1])[:8])}
 
 
-def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float) -> dict:
+def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, baseline_w: float) -> dict:
     """Paper metrics at the first entry (episodes that never entered: the whole trial) and
     the settled metrics beside them."""
     entered = np.array([r["entered"] for r in rows])
     settled = np.array([r["settled"] for r in rows])
     entry_energy = np.array([r["entry_energy_j"] if r["entered"] else r["energy_j"] for r in rows])
     entry_steps = np.array([max(r["entry_ticks"] if r["entered"] else r["ticks"], 1) for r in rows])
+    entry_absolute, entry_battery = energy_metric_arrays(entry_energy, entry_steps * dt, baseline_w)
     entry_pos = [o.first_entry["position_error_m"] if o.first_entry else o.final_position_error_m for o in rows_out]
     entry_ori = [o.first_entry["orientation_error_rad"] if o.first_entry else o.final_orientation_error_rad
                  for o in rows_out]
@@ -241,6 +243,7 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float) -> d
     m = {
         "success_rate": float(entered.mean()),
         "energy_j": _stats(entry_energy), "energy_success_j": _stats(entry_energy[entered]),
+        "energy_absolute_j": _stats(entry_absolute), "energy_battery_j": _stats(entry_battery), "standby_w": 0.0,
         "duration_s": _stats(entry_steps * dt), "steps": _stats(entry_steps),
         "final_position_error_m": _stats(entry_pos),
         "final_orientation_error_rad": _stats(entry_ori),

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from arm import JOINT_NAMES, ArmModel, load_arm_model
 from policy_runtime.minjerk import plan_min_jerk
+from power.metrics import energy_metric_arrays
 from power import TERM_NAMES
 from training.env import BatchedReachEnv, ReachEnvConfig, StepResult
 from training.targets import TargetSet, sample_target_set
@@ -138,7 +139,10 @@ class EpisodeStats:
         self.success[act] |= res.terminated[act]
         self.done |= act & (res.terminated | res.truncated)
 
-    def metrics(self, dt_s: float) -> dict:
+    def metrics(self, dt_s: float, baseline_w: float, standby_w: float = 0.0) -> dict:
+        """The table's numbers; ``baseline_w``: the power model's subtracted copper loss [W]
+        (``PowerModel.baseline_w``), ``standby_w``: the rest of the robot's draw [W], for the
+        absolute and battery energies (``power.metrics``)."""
         succ = self.success
         steps = np.maximum(self.steps, 1)
         per_joint = {
@@ -153,11 +157,13 @@ class EpisodeStats:
         terms_mean = {k: float(v.mean()) for k, v in self.terms_j.items()}
         total = sum(terms_mean.values())
         msj = self.jerk_sq_sum / np.maximum(self.jerk_count, 1)
+        absolute, battery = energy_metric_arrays(self.energy_j, self.steps * dt_s, baseline_w, standby_w)
         return {
             "episodes": self.n,
             "success_rate": float(succ.mean()),
             "energy_j": _stats(self.energy_j),
             "energy_success_j": _stats(self.energy_j[succ]),
+            "energy_absolute_j": _stats(absolute), "energy_battery_j": _stats(battery), "standby_w": standby_w,
             "duration_s": _stats(self.steps * dt_s),
             "steps": _stats(self.steps),
             "final_position_error_m": _stats(self.final_pos_m),
@@ -186,7 +192,7 @@ def run_kinematic_episodes(
         obs = res.obs
         if stats.done.all():
             break
-    metrics = stats.metrics(dt)
+    metrics = stats.metrics(dt, env.power.baseline_w)
     metrics["controller"] = controller.name
     if isinstance(controller, MinJerkBatchController):
         metrics["planned_duration_s"] = _stats(controller.planned_duration_s)
