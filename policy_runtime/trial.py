@@ -190,6 +190,7 @@ class TrialRun:
             return
         rows = self.trace[a:b]
         terms = self.loop.power.terms(rows["tau_nm"], rows["dq_rad_s"])
+        rows["power_w"] = terms.total_w  # the trace keeps each tick's P_net [W] (the outcome's peak)
         dt = self.dt_s
         self.energy_j += float(terms.total_w.sum()) * dt
         for name, v in terms.by_term_w().items():
@@ -374,7 +375,7 @@ class TrialRun:
         n = max(k, 1)
         tau = rows["tau_nm"] if k else np.zeros((1, 7))
         dq = rows["dq_rad_s"] if k else np.zeros((1, 7))
-        power_w = self.loop.power.terms(rows["tau_nm"], rows["dq_rad_s"]).total_w if k else np.zeros(0)
+        power_w = rows["power_w"].copy()  # integrated by _account (all ticks: the run is done)
         saturated = rows["has_action"] & np.any(np.abs(rows["action"]) >= ACTION_SATURATION, axis=1)
         sc = self.settle_cfg
         return TrialOutcome(

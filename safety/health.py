@@ -227,13 +227,13 @@ class HealthGuard:
     @staticmethod
     def reports_temperature(health: RobotHealth | None) -> bool:
         """The sample carries temperatures (a robot that fills them: not all windings 0)."""
-        return health is not None and bool(np.any(health.winding_c != 0.0))
+        return health is not None and bool(health.winding_c.any())
 
     def update(self, now_s: float, health: RobotHealth | None, tau_nm: np.ndarray) -> None:
         """One tick: advance the thermal model by the time since the previous tick with
         the measured torque [N m], take the latest health sample, update the hysteresis
         (only near a warning level: the common tick is a few array operations)."""
-        measured = health is not None and bool(health.winding_c.any())  # reports_temperature
+        measured = self.reports_temperature(health)
         stepped = False
         if measured and not self._anchored:
             self.model.set(health.winding_c, health.casing_c)

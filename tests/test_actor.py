@@ -104,3 +104,22 @@ def test_runtime_observation_is_the_environments(exported, arm):
         out_rt = ctrl.act(tick)
         np.testing.assert_allclose(out_rt.observation, obs_env[0], atol=1e-6)
         obs_env = env.step(actor.act(obs_env)).obs
+
+
+def test_the_ticks_single_observation_equals_the_batched_one():
+    """``observation_single`` (the control tick's) is ``build_observation`` for one state,
+    bit for bit, on both layouts."""
+    import numpy as np
+
+    from policy_runtime.observation import ObservationSpec, build_observation, observation_single
+
+    rng = np.random.default_rng(5)
+    for layout in ("paper21", "ik28"):
+        spec = ObservationSpec(layout, rng.normal(size=7), rng.uniform(1, 3, 7), 2.5, 0.5, 300)
+        for k in (0, 17, 300):
+            q, dq, qik = rng.normal(size=7), rng.normal(size=7), rng.normal(size=7)
+            p, pt, e = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+            single = observation_single(spec, q, dq, p, pt, e, k, qik)
+            batched = build_observation(spec, q[None], dq[None], p[None], np.eye(3)[None], pt[None], np.eye(3)[None],
+                                        np.array([k]), qik[None], e[None])[0]
+            np.testing.assert_array_equal(single, batched)
