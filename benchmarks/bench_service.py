@@ -106,6 +106,9 @@ def load_generator(url: str, rate_hz: float) -> None:
 
 
 def main() -> None:
+    # the load generator stops on SIGINT, which a job started in the background by a
+    # non-interactive shell inherits ignored
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if len(sys.argv) > 1 and sys.argv[1] == "--load":
         load_generator(sys.argv[2], float(sys.argv[3]))
         return

@@ -9,6 +9,10 @@ Three runs on the MuJoCo backend at 100 Hz real time, side by side:
   posting 50 dry-run admissions per second; ``--reaches`` real reaches through ``POST /reach``.
 - ``service, telemetry off``: the same with ``telemetry = false`` (no MCAP, no rerun).
 
+- ``mujoco_substeps``: only the C part every tick above contains, the backend's
+  ``n_substeps`` bare ``mj_step`` calls per 10 ms period: a lower bound of the floor on this
+  machine (what no Python-side work can remove).
+
 Per tick: compute = wake-up -> command written (backend step included), the number every
 trial record reports. A separate process (``--witness``) sleeps 1 ms at a time and records
 when it was not run for more than :data:`PAUSE_MIN_S`: ticks overlapping such a pause are
@@ -149,6 +153,30 @@ def run_floor(n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
     return t_wake, compute
 
 
+def run_substeps(n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
+    """The backend's bare substeps at 100 Hz real time: (wake times [s], compute times [s])
+    of ``n_ticks`` periods of ``n_substeps`` ``mj_step`` calls, nothing else."""
+    import mujoco
+
+    from sim_backend.mujoco_backend import MujocoBackend
+
+    be = MujocoBackend()
+    m, d, n = be.model, be.data, be.n_substeps
+    t_wake, compute = np.zeros(n_ticks), np.zeros(n_ticks)
+    deadline = time.monotonic()
+    for k in range(n_ticks):
+        deadline += 0.01
+        remaining = deadline - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+        t0 = time.monotonic()
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+        t_wake[k], compute[k] = t0, time.monotonic() - t0
+    be.close()
+    return t_wake, compute
+
+
 # ----------------------------------------------------------------- the service
 def _free_port() -> int:
     with socket.socket() as s:
@@ -256,6 +284,9 @@ def _code_version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    # the children stop on SIGINT; a job started in the background by a non-interactive
+    # shell inherits SIGINT ignored (found: the witness never stopped, bench hung)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if argv[:1] == ["--witness"]:
         witness_main()
         return 0
@@ -266,11 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reaches", type=int, default=8)
     ap.add_argument("--floor-ticks", type=int, default=1500)
     ap.add_argument("--out", type=Path, default=REPO / "results" / "tick_floor")
-    ap.add_argument("--only", nargs="+", choices=("floor", "service", "service_telemetry_off"),
+    ap.add_argument("--only", nargs="+", choices=("mujoco_substeps", "floor", "service", "service_telemetry_off"),
                     help="run only these (e.g. the service runs on an older checkout: PYTHONPATH=that checkout)")
     args = ap.parse_args(argv)
     runs = {}
-    for name, fn in (("floor", lambda: run_floor(args.floor_ticks) + ({},)),
+    for name, fn in (("mujoco_substeps", lambda: run_substeps(args.floor_ticks) + ({},)),
+                     ("floor", lambda: run_floor(args.floor_ticks) + ({},)),
                      ("service", lambda: run_service(args.reaches, True)),
                      ("service_telemetry_off", lambda: run_service(args.reaches, False))):
         if args.only and name not in args.only:
@@ -283,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
                       "pauses": len(w.pauses), **info}
     nan = {"p50": float("nan"), "p99": float("nan")}
     f, s, off = (runs[k]["outside_pauses_ms"] if k in runs else nan for k in ("floor", "service", "service_telemetry_off"))
-    summary = {"service_over_floor_p50": s["p50"] / f["p50"], "telemetry_on_over_off_p50": s["p50"] / off["p50"],
+    sub = runs["mujoco_substeps"]["outside_pauses_ms"] if "mujoco_substeps" in runs else nan
+    summary = {"service_over_floor_p50": s["p50"] / f["p50"], "mujoco_substeps_p50_ms": sub["p50"], "telemetry_on_over_off_p50": s["p50"] / off["p50"],
                "cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0], "code": _code_version(),
                "acceptance": {"service_p50_le_0.3ms": s["p50"] <= 0.3, "service_p99_le_1ms": s["p99"] <= 1.0,
                               "service_over_floor_le_2": s["p50"] / f["p50"] <= 2.0,
