@@ -80,6 +80,36 @@ def _print_metrics(metrics: list[dict]) -> None:
         console.print(jt)
 
 
+def _cmd_oracle(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from training.oracle.campaign import run_oracle
+    from training.oracle.problem import OracleOptions, OracleOptionsError
+
+    try:
+        options = OracleOptions(intervals=args.intervals, metric=args.metric, standby_w=args.standby_w,
+                                compile_dir=None if args.no_compile else args.compile_dir)
+    except OracleOptionsError as exc:
+        raise SystemExit(f"g1reach oracle: {exc}")
+    if args.episodes < 1 or args.workers < 1:
+        raise SystemExit("g1reach oracle: --episodes and --workers must be >= 1")
+    out = run_oracle(args.episodes, args.seed, Path(args.json), options, args.policy, args.workers)
+    for end in ("region", "settled"):
+        s = out["summary"][end]
+        r, m = s["ratio_policy_to_oracle"], s["ratio_minjerk_to_oracle"]
+        print(f"{end:8s} absolute energy: oracle {s['energy_abs_oracle_j']['mean']:.2f} J, policy "
+              f"{(s['energy_abs_policy_j']['mean'] or float('nan')):.2f} J, min-jerk {s['energy_abs_minjerk_j']['mean']:.2f} J; "
+              f"policy/oracle mean {(r['mean'] or float('nan')):.3f} median {(r['median'] or float('nan')):.3f} "
+              f"(n={r['n']}); min-jerk/oracle mean {m['mean']:.3f}; solved below min-jerk "
+              f"{s['solved_below_minjerk_pct']:.1f} %, fallbacks {s['fallbacks']}")
+    if args.plot:
+        from training.oracle.report import plot_oracle
+
+        plot_oracle(out, Path(args.plot))
+    print(f"written {args.json}")
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     if args.backend != "mujoco" and (args.plant or args.paper):
         raise SystemExit("g1reach eval: --plant and --paper need --backend mujoco")
@@ -326,6 +356,24 @@ def build_parser() -> argparse.ArgumentParser:
                          "runtime proximity guard (default: on; --no-collisions: the arm alone, as the paper's tables)")
     ev.add_argument("--json", default=None, help="write the metrics as JSON here")
     ev.set_defaults(func=_cmd_eval)
+
+    oc = sub.add_parser("oracle", help="minimum-energy reach per target (CasADi + IPOPT) against the actor and "
+                                       "min-jerk, replayed through the kinematic environment")
+    oc.add_argument("--episodes", type=int, default=200)
+    oc.add_argument("--seed", type=int, default=2026, help="target seed (default: the report seed)")
+    oc.add_argument("--json", required=True, help="write per-target results and the summary here (resumes from "
+                                                  "<json>.partial.jsonl)")
+    oc.add_argument("--metric", choices=["absolute", "battery"], default="absolute")
+    oc.add_argument("--standby-w", type=float, default=0.0, help="battery metric: rest-of-robot power [W]")
+    oc.add_argument("--intervals", type=int, default=20, help="shooting intervals per reach")
+    oc.add_argument("--workers", type=int, default=1)
+    oc.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
+    oc.add_argument("--compile-dir", default="~/.cache/g1reach/oracle",
+                    help="compile the solver's functions once and keep them here (a C compiler; ~3 min per end "
+                         "condition the first time)")
+    oc.add_argument("--no-compile", action="store_true", help="CasADi's virtual machine instead (slower solves)")
+    oc.add_argument("--plot", default=None, help="also write the figure (PNG) here")
+    oc.set_defaults(func=_cmd_oracle)
 
     tr = sub.add_parser("train", help="train the SAC actor (training companion)")
     tr.add_argument("--config", default=None, help="TOML overriding the paper's defaults")
