@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> Path:
                 rec.update(admitted=False, error=err["error"], pair=err.get("pair"), distance_m=err.get("distance_m"),
                            where=err.get("where"), rule=err.get("rule"))
             else:
-                _, report, p_t, R_t, q_ik = res
+                _, report, p_t, R_t, q_ik, _plan = res
                 latch = FaultLatch()
                 safety = SafetyPipeline.for_arm(arm, collision=cm.copy(), collision_margin_m=settings.guard_margin_m,
                                                 collision_lookahead_s=settings.guard_lookahead_s)

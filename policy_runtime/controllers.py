@@ -17,6 +17,7 @@ import numpy as np
 from policy_runtime.action import action_to_command, attractor_reference_step, effective_action
 from policy_runtime.minjerk import MinJerkPlan, plan_min_jerk
 from policy_runtime.observation import build_observation, observation_single
+from policy_runtime.trajectory import PiecewiseQuadratic
 
 if TYPE_CHECKING:  # torch stays out of processes that only roll out (policy_runtime.numpy_actor)
     from policy_runtime.actor import FrozenActor
@@ -31,11 +32,14 @@ class ReachTarget:
         p_target_m: position [m], (3,).
         R_target: rotation (pelvis <- EE), (3, 3).
         q_ik_rad: admission IK solution for the pose [rad], (7,), or None.
+        trajectory: the energy oracle's plan from the admission state to ``q_ik_rad`` at
+            rest (the ``optimal`` controller's), or None.
     """
 
     p_target_m: np.ndarray
     R_target: np.ndarray
     q_ik_rad: np.ndarray | None = None
+    trajectory: "PiecewiseQuadratic | None" = None
 
 
 @dataclass(frozen=True)
@@ -149,4 +153,61 @@ class MinJerkController:
         return ControlOutput(self.plan.position(t)[0], self.plan.velocity(t)[0])
 
 
-CONTROLLER_NAMES = ("policy", "minjerk")
+#: The ``optimal`` controller follows its plan only from where the plan starts: the
+#: measured joints within this of the plan's first node [rad] (chosen: 10 mrad, a fifth of
+#: the hold's 0.05 rad capture band; a queued reach starts where the one before it ended)
+#: and below this joint speed [rad/s] (the plan starts at rest) ...
+OPTIMAL_START_TOL_RAD = 0.01
+OPTIMAL_START_SPEED_RAD_S = 0.05
+
+
+class OptimalController:
+    """Tracks the energy oracle's plan (``training.oracle``: the minimum-energy reach to the
+    IK goal at rest, solved at admission): q_target = q((k+1) dt), dq_cmd = dq/dt((k+1) dt),
+    then the goal at rest.
+
+    When the reach has no plan (the solver failed or ran out of its budget) or the arm is
+    not where and as the plan starts (moved since admission, or moving), it runs min-jerk
+    from the measured state instead and says why in :attr:`fallback`.
+    """
+
+    name = "optimal"
+
+    def __init__(self, dq_max_rad_s: float, dt_s: float) -> None:
+        self.dt_s = dt_s
+        self._minjerk = MinJerkController(dq_max_rad_s, dt_s)
+        self.plan: PiecewiseQuadratic | None = None
+        self.fallback: str | None = None
+
+    def start(self, tick: TickInput, target: ReachTarget) -> None:
+        if target.q_ik_rad is None:
+            raise ControllerInputError("the optimal controller needs the admission IK solution as its goal")
+        traj, self.plan, self.fallback = target.trajectory, None, None
+        if traj is None:
+            self.fallback = "no plan"
+        elif not np.allclose(traj.q_rad[-1], target.q_ik_rad, atol=1e-6):
+            self.fallback = "the plan does not end at the IK goal"
+        else:
+            moved = float(np.max(np.abs(tick.q_rad - traj.q_rad[0])))
+            speed = float(np.max(np.abs(tick.dq_rad_s)))
+            if moved > OPTIMAL_START_TOL_RAD:
+                self.fallback = f"the arm is {moved:.4f} rad from the plan's start"
+            elif speed > OPTIMAL_START_SPEED_RAD_S:
+                self.fallback = f"the arm moves at {speed:.3f} rad/s, the plan starts at rest"
+            else:
+                self.plan = traj
+        if self.plan is None:
+            self._minjerk.start(tick, target)
+
+    @property
+    def planned_duration_s(self) -> float:
+        return self.plan.duration_s if self.plan is not None else self._minjerk.planned_duration_s
+
+    def act(self, tick: TickInput) -> ControlOutput:
+        if self.plan is None:
+            return self._minjerk.act(tick)
+        t = (tick.step_index + 1) * self.dt_s
+        return ControlOutput(self.plan.position(t), self.plan.velocity(t))
+
+
+CONTROLLER_NAMES = ("policy", "minjerk", "optimal")

@@ -17,7 +17,7 @@ import numpy as np
 
 from arm import load_arm_model
 from arm.collision import CollisionModel, CollisionModelError, primitive_from_dict
-from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
+from policy_runtime.controllers import MinJerkController, OptimalController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model, predict_min_jerk
 from policy_runtime.loop import LoopConfig
 from policy_runtime.rollout import planned_path
@@ -45,18 +45,32 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s: float,
-                   parent_pid: int | None = None, actor=None, hand: dict | None = None, thermal=None) -> None:
+                   parent_pid: int | None = None, actor=None, hand: dict | None = None, thermal=None,
+                   optimal: dict | None = None) -> None:
     """Worker initialiser: tie the worker's life to the service process (``parent_pid``),
     then load the arm, power and collision models once. ``actor``: the policy as a
     :class:`policy_runtime.numpy_actor.NumpyActor` (None: no policy rollouts);
     ``hand``: the configured hand volume (a primitive's JSON) or None; ``thermal``: the
-    service's ``power.thermal.ThermalParams`` (None: no temperature prediction)."""
+    service's ``power.thermal.ThermalParams`` (None: no temperature prediction);
+    ``optimal``: the optimal controller's planning options (``training.oracle.problem.
+    OracleOptions`` fields; its planner is built at the first optimal reach)."""
     if parent_pid is not None:
         _die_with_parent(parent_pid)
     arm = load_arm_model(model_path)
     hand_prim = primitive_from_dict(hand) if hand is not None else None
     _W.update(arm=arm, power=build_power_model(arm, power_params_path), limits=limits, dt_s=dt_s, actor=actor,
-              collision=CollisionModel(arm, hand=hand_prim), scene_key="[]", thermal=thermal)
+              collision=CollisionModel(arm, hand=hand_prim), scene_key="[]", thermal=thermal,
+              optimal_options=dict(optimal or {}), planner=None)
+
+
+def _planner():
+    """The optimal controller's planner, built once (CasADi, IPOPT: imported only here)."""
+    if _W["planner"] is None:
+        from training.oracle.planner import OptimalPlanner
+        from training.oracle.problem import OracleOptions
+
+        _W["planner"] = OptimalPlanner(_W["arm"], _W["power"], OracleOptions(**_W["optimal_options"]))
+    return _W["planner"]
 
 
 def predict_temperatures(params, winding_c, casing_c, tau_nm: np.ndarray, dt_s: float) -> dict:
@@ -86,13 +100,18 @@ def _collision_for(obstacles: list[dict]) -> CollisionModel:
 def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: str | None = None,
                   config: LoopConfig | None = None, obstacles: list[dict] | None = None,
                   winding_c: list[float] | None = None, casing_c: list[float] | None = None) -> tuple:
-    """('ok', report, p, R, q_ik) or ('rejected', error dict): plain data, picklable.
+    """('ok', report, p, R, q_ik, plan) or ('rejected', error dict): plain data, picklable.
 
-    ``controller`` (``policy`` or ``minjerk``) and ``config``: the reach's; its rollout in
+    ``controller`` (``policy``, ``minjerk`` or ``optimal``) and ``config``: the reach's; for
+    ``optimal`` the energy oracle's plan from ``q_now_rad`` (at rest) to the IK solution is
+    solved first (``plan``: its ``PiecewiseQuadratic.to_dict()``, None without one; the
+    report's ``optimal`` says how the solve went); its rollout in
     the kinematic model is the path checked for collisions (None: only the target).
     ``obstacles``: the scene (primitives' JSON). ``winding_c``, ``casing_c``: the motors'
     temperatures now [degC] (7,): the report's ``thermal`` gives them after the planned path."""
     arm = _W["arm"]
+    _W.pop("last_plan", None)  # nothing of an earlier, rejected admission
+    _W.pop("last_optimal", None)
     try:
         collision = _collision_for(list(obstacles or []))
     except CollisionModelError as exc:
@@ -106,9 +125,17 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
             R = quat_wxyz_to_matrix(np.asarray(quat, float) / np.linalg.norm(quat))
             if controller == "policy" and _W["actor"] is None:
                 raise RuntimeError("a policy reach, but the worker has no actor")
-            ctl = PolicyController(_W["actor"]) if controller == "policy" else \
-                MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
-            plan = planned_path(arm, _W["power"], ctl, ReachTarget(p, R, q_ik), config, q_now)
+            trajectory = None
+            if controller == "policy":
+                ctl = PolicyController(_W["actor"])
+            elif controller == "optimal":
+                opt = _planner().plan(q_now, q_ik)
+                _W["last_optimal"] = opt
+                trajectory = opt.trajectory
+                ctl = OptimalController(float(arm.dq_max_rad_s[0]), config.dt_s)
+            else:
+                ctl = MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
+            plan = planned_path(arm, _W["power"], ctl, ReachTarget(p, R, q_ik, trajectory), config, q_now)
             _W["last_plan"] = plan
             return plan.q_rad, plan.dt_s
     try:
@@ -117,6 +144,9 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
         return ("rejected", exc.to_dict())
     report = adm.to_dict()
     plan = _W.pop("last_plan", None)
+    opt = _W.pop("last_optimal", None)
+    if opt is not None:
+        report["optimal"] = opt.report()
     if plan is not None:
         report["planned_path"] = {"controller": controller, "steps": int(len(plan.q_rad)), "duration_s":
                                   (len(plan.q_rad) - 1) * plan.dt_s, "status": plan.status,
@@ -124,4 +154,5 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
         if _W.get("thermal") is not None and winding_c is not None and plan.tau_nm is not None:
             report["thermal"] = predict_temperatures(_W["thermal"], winding_c, casing_c, plan.tau_nm, plan.dt_s)
     report["predicted_minjerk"] = predict_min_jerk(arm, _W["power"], q_now_rad, adm.ik.q_rad, _W["dt_s"])
-    return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad)
+    trajectory = None if opt is None or opt.trajectory is None else opt.trajectory.to_dict()
+    return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad, trajectory)

@@ -113,6 +113,9 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     if args.backend != "mujoco" and (args.plant or args.paper):
         raise SystemExit("g1reach eval: --plant and --paper need --backend mujoco")
+    if args.backend == "kinematic" and "optimal" in (args.controller, args.compare):
+        raise SystemExit("g1reach eval: the optimal controller runs in the loop (--backend mujoco or kinematic-loop); "
+                         "g1reach oracle compares it in the kinematic environment")
     if args.backend == "kinematic":
         from training.evaluation import evaluate, write_json
 
@@ -331,8 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
     msub.add_parser("path", help="print the absolute path of the embedded MJCF file").set_defaults(func=_cmd_model_path)
 
     ev = sub.add_parser("eval", help="evaluate a controller (paper tab:sim_results metrics)")
-    ev.add_argument("--controller", choices=["minjerk", "policy"], default="policy")
-    ev.add_argument("--compare", choices=["minjerk", "policy"], default=None, help="second controller, same targets")
+    ev.add_argument("--controller", choices=["minjerk", "policy", "optimal"], default="policy",
+                    help="optimal: the energy oracle's plan tracked by the loop (--backend mujoco or kinematic-loop)")
+    ev.add_argument("--compare", choices=["minjerk", "policy", "optimal"], default=None,
+                    help="second controller, same targets")
     ev.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
     ev.add_argument("--backend", choices=["kinematic", "mujoco", "kinematic-loop"], default="kinematic",
                     help="kinematic: the training environment (batched, stops at the first entry); mujoco: the "
@@ -368,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     oc.add_argument("--intervals", type=int, default=20, help="shooting intervals per reach")
     oc.add_argument("--workers", type=int, default=1)
     oc.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
-    oc.add_argument("--compile-dir", default="~/.cache/g1reach/oracle",
+    oc.add_argument("--compile-dir", default="~/.cache/g1reach/oracle",  # training.oracle.problem.DEFAULT_COMPILE_DIR
                     help="compile the solver's functions once and keep them here (a C compiler; ~3 min per end "
                          "condition the first time)")
     oc.add_argument("--no-compile", action="store_true", help="CasADi's virtual machine instead (slower solves)")
@@ -411,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--seed", type=int, default=2026, help="target and plant seed")
     rb.add_argument("--hold-s", type=float, default=10.0, help="hold after each reach [s]")
     rb.add_argument("--conditions", nargs="*", default=None, help="subset of the conditions (default: all)")
-    rb.add_argument("--controller", choices=["policy", "minjerk"], default="policy")
+    rb.add_argument("--controller", choices=["policy", "minjerk", "optimal"], default="policy")
     rb.add_argument("--policy", default=None)
     rb.add_argument("--workers", type=int, default=2, help="processes")
     rb.add_argument("--out", default="results/robustness")
@@ -488,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--targets", type=int, default=10, help="targets per batch (paper: 10)")
     cp.add_argument("--seed", type=int, default=0)
     cp.add_argument("--token", default=None, help="the service's bearer token")
-    cp.add_argument("--controller", choices=["policy", "minjerk"], default=None, help="default: the service's")
+    cp.add_argument("--controller", choices=["policy", "minjerk", "optimal"], default=None, help="default: the service's")
     cp.add_argument("--reference", default=None, help="reference energy distribution (JSON) for the report")
     cp.add_argument("--out", required=True, help="campaign directory (resumed when it exists)")
     cp.set_defaults(func=_cmd_campaign)

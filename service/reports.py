@@ -1435,8 +1435,8 @@ def run_campaign(url: str, batches: int = 3, targets: int = 10, seed: int = 0, t
     for name, v in (("batches", batches), ("targets", targets)):
         if not (isinstance(v, int) and v >= 1):
             raise CampaignConfigError(name, v, "an integer >= 1")
-    if controller not in (None, "policy", "minjerk"):
-        raise CampaignConfigError("controller", controller, "policy, minjerk or None")
+    if controller not in (None, "policy", "minjerk", "optimal"):
+        raise CampaignConfigError("controller", controller, "policy, minjerk, optimal or None")
     box = box or WorkspaceBox()
     out = Path(out_dir)
     archives = out / "archives"

@@ -35,7 +35,8 @@ from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
 from policy_runtime.backend import Backend, BackendError
 from power.metrics import energy_metrics
-from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
+from policy_runtime.controllers import MinJerkController, OptimalController, PolicyController, ReachTarget
+from policy_runtime.trajectory import PiecewiseQuadratic
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
 from policy_runtime.manager import BRAKE_TIMEOUT_S, RAMP_S, ControllerManager, Reach, Transition
@@ -202,7 +203,14 @@ class TrialManager:
         return ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
             initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s,
-                      os.getpid(), self.numpy_actor, self.settings.hand_volume, self.thermal_params))
+                      os.getpid(), self.numpy_actor, self.settings.hand_volume, self.thermal_params,
+                      self._optimal_options()))
+
+    def _optimal_options(self):
+        """The optimal controller's planning options (built in the worker at its first use)."""
+        s = self.settings
+        return {"intervals": s.optimal_intervals, "max_wall_time_s": s.optimal_budget_s,
+                "compile_dir": None if s.oracle_compile_dir is None else str(s.oracle_compile_dir)}
 
     # ------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -353,7 +361,8 @@ class TrialManager:
                                             admission=body, reason=body["error"])
                     values["trial_id"] = rec.id
                 raise AdmissionError(body["error"], body["message"], **values)
-            _, report, p_t, R_t, q_ik = out
+            _, report, p_t, R_t, q_ik, plan = out
+            trajectory = None if plan is None else PiecewiseQuadratic.from_dict(plan)
             pred = report.get("predicted_minjerk")
             if pred and pred.get("energy_j") is not None:  # the three metrics (power.metrics)
                 pred["energy"] = energy_metrics(pred["energy_j"], pred["duration_s"], self.power.baseline_w,
@@ -375,7 +384,7 @@ class TrialManager:
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size, retry_after_s=self._retry_after_s())
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
-            job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik), controller)
+            job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory), controller)
             with self._jobs_lock:
                 self._jobs[rec.id] = job
             if req.preempt:
@@ -659,8 +668,12 @@ class TrialManager:
         s = self.settings
         dt = self.base_config.dt_s
         config = self._reach_config(job.request)
-        controller = PolicyController(self.numpy_actor) if job.controller == "policy" else \
-            MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
+        if job.controller == "policy":
+            controller = PolicyController(self.numpy_actor)
+        elif job.controller == "optimal":
+            controller = OptimalController(float(self.arm.dq_max_rad_s[0]), dt)
+        else:
+            controller = MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
         job.archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None
         self._trial_tick = -1
         self.running = job
@@ -715,6 +728,9 @@ class TrialManager:
             result["interrupt_requested_tick"] = job.interrupt_requested_tick
             if job.preempted_by is not None:
                 result["preempted_by"] = job.preempted_by
+            if isinstance(reach.controller, OptimalController):  # did the plan run, or min-jerk, and why
+                result["optimal"] = {"ran": "minjerk" if reach.controller.fallback else "plan",
+                                     "fallback": reach.controller.fallback}
             dt, baseline, standby = self.base_config.dt_s, self.power.baseline_w, self.settings.standby_power_w
             result["energy"] = energy_metrics(out.energy_j, out.ticks * dt, baseline, standby).to_dict()
             result["energy_model_absolute_j"] = result["energy"]["absolute_j"]

@@ -14,9 +14,9 @@ from arm import load_arm_model
 from policy_runtime.energy import build_power_model
 from training.env import ReachEnvConfig
 from training.evaluation import MinJerkBatchController, run_kinematic_episodes
-from training.oracle.campaign import _guess, _plan_table, replay, run_oracle
+from training.oracle.campaign import _plan_table, replay, run_oracle
 from training.oracle.dynamics import symbolic_arm
-from training.oracle.problem import EndCondition, OracleOptions, OracleOptionsError, OracleProblem
+from training.oracle.problem import EndCondition, OracleOptions, OracleOptionsError, OracleProblem, min_jerk_guess
 from training.targets import sample_target_set
 
 #: Few intervals keep a solve at a few seconds in CasADi's virtual machine (no compiler).
@@ -105,7 +105,7 @@ def test_settled_solve_ends_at_rest_at_the_goal_within_limits_and_below_min_jerk
     prob = OracleProblem(arm, power, EndCondition.SETTLED, o)
     targets = sample_target_set(arm, 1, 5)
     q0, q1 = targets.q_init_rad[0], targets.q_goal_rad[0]
-    sol = prob.solve(q0, _guess(q0, q1, TEST_INTERVALS, 2.5), q_end_rad=q1)
+    sol = prob.solve(q0, min_jerk_guess(q0, q1, TEST_INTERVALS, 2.5), q_end_rad=q1)
     assert sol.solved, sol.status
     tr = sol.trajectory
     np.testing.assert_allclose(tr.q_rad[-1], q1, atol=1e-9)

@@ -133,7 +133,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
                       gravity_feedforward: bool | None = None, paper: bool = False, plant: PlantSpec | None = None,
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
-                      loop_overrides: dict | None = None, collisions: bool = True) -> dict:
+                      loop_overrides: dict | None = None, collisions: bool = True,
+                      oracle_options=None) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -147,6 +148,9 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
 
     ``oracle_goal``: for joint-space targets, min-jerk aims at the sampled q* (the paper's
     oracle); the policy always gets the admission IK solution, as in the service.
+    ``optimal``: the energy oracle's plan to the IK solution at rest (``training.oracle``),
+    solved per episode with ``oracle_options`` (default: 20 intervals, compiled and cached
+    in ``DEFAULT_COMPILE_DIR``), min-jerk where it has none; rows say which.
     """
     arm = arm or load_arm_model()
     backend = make_backend(backend_name, plant, collisions)
@@ -161,6 +165,14 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     elif controller_name == "minjerk":
         actor = None
         controller = MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s)
+    elif controller_name == "optimal":
+        from policy_runtime.controllers import OptimalController
+        from training.oracle.planner import OptimalPlanner
+        from training.oracle.problem import DEFAULT_COMPILE_DIR, OracleOptions
+
+        actor = None
+        planner = OptimalPlanner(arm, loop.power, oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
+        controller = OptimalController(arm.dq_max_rad_s[0], loop.config.dt_s)
     else:
         raise ValueError(f"unknown controller {controller_name!r}")
     n = len(targets)
@@ -179,13 +191,18 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         else:
             q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
                               seed=episode_offset + i, options=IKOptions()).q_rad
-        target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal)
+        plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
+        target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
+                             None if plan is None else plan.trajectory)
         o = loop.run_trial(controller, target)
         hold = run_hold(loop, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
         if loop.latch.active:
             loop.latch.reset()
         outs.append(o)
         rows.append(_row(o, hold, getattr(backend, "plant", None) if plant is not None else None))
+        if plan is not None:
+            rows[-1]["optimal"] = {**plan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
+                                   "controller_fallback": controller.fallback}
         contacts = getattr(backend, "contacts", None)  # since this episode's reset
         rows[-1]["contact_substeps"] = contacts["substeps"] if contacts is not None else None
         rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
@@ -197,6 +214,13 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                     "gravity_feedforward": loop.config.gravity_feedforward, "paper_loop": paper,
                     "settle": dataclasses.asdict(loop.config.settle), "integral": dataclasses.asdict(loop.config.integral),
                     "plant": plant.to_dict() if plant is not None else PlantSpec().to_dict()})
+    if controller_name == "optimal":
+        opt = [r["optimal"] for r in rows]
+        metrics["optimal"] = {"planned": int(sum(x["ran"] == "plan" for x in opt)), "episodes": n,
+                              "fallbacks": {k: int(sum((x["fallback"] or x["controller_fallback"]) == k for x in opt))
+                                            for k in {x["fallback"] or x["controller_fallback"] for x in opt} - {None}},
+                              "solve_s": _stats([x["solve_s"] for x in opt if np.isfinite(x["solve_s"])]),
+                              "planned_duration_s": _stats([x["duration_s"] for x in opt if x["duration_s"] is not None])}
     if keep_rows:
         metrics["rows"] = rows
     if actor is not None:
@@ -257,6 +281,8 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, base
         "lateness_p99_s": float(np.max([o.lateness_s["p99"] or 0 for o in rows_out])),
         "settled_success_rate": float(settled.mean()),
         "settled_energy_j": _stats([r["settle_energy_j"] for r in rows if r["settled"]]),
+        "settled_energy_absolute_j": _stats([r["settle_energy_j"] + baseline_w * r["settle_ticks"] * dt
+                                             for r in rows if r["settled"]]),
         "settled_duration_s": _stats([r["settle_ticks"] * dt for r in rows if r["settled"]]),
         "settled_position_error_m": _stats([r["settle_position_error_m"] for r in rows if r["settled"]]),
         "settled_orientation_error_rad": _stats([r["settle_orientation_error_rad"] for r in rows if r["settled"]]),
@@ -286,13 +312,14 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, base
 def evaluate_dynamics(controller_name: str, episodes: int, seed: int, policy_path: str | Path | None = None,
                       targets_kind: str = "joint", kp: float = 50.0, kd: float = 1.5, backend: str = "mujoco",
                       progress: bool = True, gravity_feedforward: bool | None = None, paper: bool = False,
-                      plant: PlantSpec | None = None, collisions: bool = True) -> dict:
+                      plant: PlantSpec | None = None, collisions: bool = True, oracle_options=None) -> dict:
     """``g1reach eval --backend mujoco``: targets from ``seed``, PD gains kp [N m/rad], kd [N m s/rad];
     ``collisions``: the G1's body in the plant and the proximity guard (see :func:`run_loop_episodes`)."""
     arm = load_arm_model()
     targets, ik_res = make_targets(arm, targets_kind, episodes, seed)
     m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress,
-                          gravity_feedforward=gravity_feedforward, paper=paper, plant=plant, collisions=collisions)
+                          gravity_feedforward=gravity_feedforward, paper=paper, plant=plant, collisions=collisions,
+                          oracle_options=oracle_options)
     m.update(seed=seed, targets=targets_kind)
     if ik_res is not None:
         m["ik_residual_m"] = _stats(ik_res)

@@ -39,7 +39,7 @@ from policy_runtime.minjerk import plan_min_jerk
 from power import TERM_NAMES, PowerModel
 from training.env import BatchedReachEnv, ReachEnvConfig
 from training.evaluation import ActorBatchController, MinJerkBatchController, run_kinematic_episodes
-from training.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, trajectory_from_samples
+from training.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, min_jerk_guess
 from training.targets import TargetSet, sample_target_set
 
 #: The actor counts as settled from the step after which it stays within this of its IK
@@ -49,8 +49,6 @@ SETTLE_Q_TOL_RAD = 1e-3
 #: ... and below this joint speed [rad/s] (chosen: 1 % of the speed limit of 2.5 rad/s,
 #: tab:joint_limits, at which a step moves 0.1 mrad).
 SETTLE_DQ_TOL_RAD_S = 0.025
-#: Shortest warm-start duration [s] (a min-jerk between nearly equal poses has T -> 0).
-MIN_GUESS_DURATION_S = 0.3
 #: A replay is within the limits when the largest |tau| / tau_max and |a_eff| stay at or
 #: below this [-] (exact limits; the solver keeps ``limit_margin`` free for the sampling).
 LIMIT_RATIO_MAX = 1.0 + 1e-9
@@ -126,14 +124,6 @@ def _plan_table(q0: np.ndarray, q1: np.ndarray, dt_s: float, dq_max: float) -> n
     return np.stack([plan.position(min(k * dt_s, T))[0] for k in range(K + 1)])
 
 
-def _guess(q0: np.ndarray, q1: np.ndarray, intervals: int, dq_max: float) -> Trajectory:
-    plan = plan_min_jerk(q0, q1, dq_max)
-    T = max(float(plan.duration_s[0]), MIN_GUESS_DURATION_S)
-    scaled = plan_min_jerk(q0, q1, dq_max * float(plan.duration_s[0]) / T) if plan.duration_s[0] > 0 else plan
-    return trajectory_from_samples(lambda t: np.stack([scaled.position(x)[0] for x in t]),
-                                   lambda t: np.stack([scaled.velocity(x)[0] for x in t]), T, intervals)
-
-
 # ----------------------------------------------------------------- solving (workers)
 _WORKER: dict = {}
 
@@ -167,7 +157,7 @@ def _solve_one(item: tuple) -> dict:
     for end, goal in ((EndCondition.REGION, q_goal), (EndCondition.SETTLED, q_ik)):
         prob: OracleProblem = _WORKER["problems"][end]
         try:
-            sol = prob.solve(q0, _guess(q0, goal, o.intervals, dq_max), q_end_rad=q_ik, p_target_m=p_t, R_target=R_t)
+            sol = prob.solve(q0, min_jerk_guess(q0, goal, o.intervals, dq_max), q_end_rad=q_ik, p_target_m=p_t, R_target=R_t)
             out[end.value] = {"status": sol.status, "solved": sol.solved, "iterations": sol.iterations,
                               "solve_s": sol.solve_s, "objective_j": sol.objective_j,
                               "trajectory": _traj_json(sol.trajectory)}

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import enum
 import hashlib
+import inspect
 import math
 import os
 import subprocess
@@ -39,6 +40,7 @@ import numpy as np
 
 from arm import ArmModel
 from policy_runtime.mdp import PAPER_MDP, MDPConstants
+from policy_runtime.trajectory import PiecewiseQuadratic
 from power import PowerModel
 from training.oracle import dynamics as dynamics_module
 from training.oracle.dynamics import symbolic_arm
@@ -81,6 +83,8 @@ class OracleOptions:
     abs_smoothing_rad_s: eps of the smoothed |dq| [rad/s].
     max_iter: IPOPT iteration cap [-].
     hessian: IPOPT's ``hessian_approximation``: "exact" or "limited-memory".
+    max_wall_time_s: IPOPT's wall-time cap per solve [s] (None: only ``max_iter``), e.g.
+        the admission budget of the ``optimal`` controller.
     compile_dir: where the solver's functions are compiled and cached (None: CasADi's
         virtual machine, no compiler needed, ~3x slower solves).
     mdp: the paper's MDP constants (dt, horizon, success radii, speed limit).
@@ -97,6 +101,7 @@ class OracleOptions:
     abs_smoothing_rad_s: float = 0.02
     max_iter: int = 400
     hessian: str = "exact"
+    max_wall_time_s: float | None = None
     compile_dir: str | None = None
     mdp: MDPConstants = field(default=PAPER_MDP)
 
@@ -117,40 +122,12 @@ class OracleOptions:
             raise OracleOptionsError("region_margin", self.region_margin, "a fraction in (0, 1]")
         if self.max_iter < 1:
             raise OracleOptionsError("max_iter", self.max_iter, "needs >= 1")
+        if self.max_wall_time_s is not None and not (math.isfinite(self.max_wall_time_s) and self.max_wall_time_s > 0):
+            raise OracleOptionsError("max_wall_time_s", self.max_wall_time_s, "a positive number of seconds or None")
 
 
-@dataclass(frozen=True)
-class Trajectory:
-    """A continuous reach: N intervals of length ``h_s``, piecewise-constant acceleration.
-
-    Attributes:
-        q_rad, dq_rad_s: node positions and velocities, (N + 1, n).
-        ddq_rad_s2: interval accelerations, (N, n).
-        h_s: interval length [s].
-    """
-
-    q_rad: np.ndarray
-    dq_rad_s: np.ndarray
-    ddq_rad_s2: np.ndarray
-    h_s: float
-
-    @property
-    def duration_s(self) -> float:
-        return self.h_s * self.ddq_rad_s2.shape[0]
-
-    def position(self, t_s: np.ndarray) -> np.ndarray:
-        """q(t) [rad] at times ``t_s`` [s] (clamped to [0, T]), (len(t), n)."""
-        t = np.clip(np.asarray(t_s, dtype=float), 0.0, self.duration_s)
-        i = np.minimum((t / self.h_s).astype(int), self.ddq_rad_s2.shape[0] - 1)
-        s = (t - i * self.h_s)[:, None]
-        return self.q_rad[i] + self.dq_rad_s[i] * s + 0.5 * self.ddq_rad_s2[i] * s * s
-
-    def sample(self, dt_s: float) -> np.ndarray:
-        """Positions on the control grid [rad], (K + 1, n): q(k dt) for k < K and q(T) last,
-        K = ceil(T / dt) (the last step lands on the end node)."""
-        K = max(1, int(math.ceil(self.duration_s / dt_s - 1e-9)))
-        t = np.minimum(np.arange(K + 1) * dt_s, self.duration_s)
-        return self.position(t)
+#: The oracle's trajectory: what the ``optimal`` controller samples on the control thread.
+Trajectory = PiecewiseQuadratic
 
 
 def trajectory_from_samples(q_of_t, dq_of_t, duration_s: float, intervals: int) -> Trajectory:
@@ -160,6 +137,26 @@ def trajectory_from_samples(q_of_t, dq_of_t, duration_s: float, intervals: int) 
     t = np.arange(intervals + 1) * h
     q, dq = np.asarray(q_of_t(t)), np.asarray(dq_of_t(t))
     return Trajectory(q, dq, np.diff(dq, axis=0) / h, h)
+
+
+#: Shortest warm-start duration [s] (a min-jerk between nearly equal poses has T -> 0).
+MIN_GUESS_DURATION_S = 0.3
+#: Where ``g1reach oracle`` and the ``optimal`` controller's evaluation keep the compiled
+#: solver functions (one library per model, power parameters, intervals and end condition).
+DEFAULT_COMPILE_DIR = "~/.cache/g1reach/oracle"
+
+
+def min_jerk_guess(q0_rad: np.ndarray, q1_rad: np.ndarray, intervals: int, dq_max_rad_s: float) -> Trajectory:
+    """The warm start: min-jerk from q0 to q1 at rest (app:minjerk: peak speed dq_max),
+    stretched to at least :data:`MIN_GUESS_DURATION_S`, on ``intervals`` intervals."""
+    from policy_runtime.minjerk import plan_min_jerk
+
+    plan = plan_min_jerk(q0_rad, q1_rad, dq_max_rad_s)
+    T0 = float(plan.duration_s[0])
+    T = max(T0, MIN_GUESS_DURATION_S)
+    scaled = plan_min_jerk(q0_rad, q1_rad, dq_max_rad_s * T0 / T) if T0 > 0 else plan
+    return trajectory_from_samples(lambda t: np.stack([scaled.position(x)[0] for x in t]),
+                                   lambda t: np.stack([scaled.velocity(x)[0] for x in t]), T, intervals)
 
 
 @dataclass(frozen=True)
@@ -265,6 +262,8 @@ class OracleProblem:
         ipopt = {"print_level": 0, "max_iter": o.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4,
                  "acceptable_iter": 10, "mu_strategy": "adaptive", "sb": "yes",
                  "hessian_approximation": o.hessian}
+        if o.max_wall_time_s is not None:
+            ipopt["max_wall_time"] = float(o.max_wall_time_s)
         opts = {"ipopt": ipopt, "print_time": False}
         name = f"oracle_{self.end.value}"
         self._solver = ca.nlpsol(name, "ipopt", nlp, opts)
@@ -275,16 +274,18 @@ class OracleProblem:
 
     def _key(self) -> str:
         """What the compiled problem depends on: the model, the power parameters, the
-        options, CasADi's version and the source of this module and the dynamics."""
+        options, CasADi's version and the source that builds the graph (this constructor
+        and the dynamics module)."""
         h = hashlib.sha256()
         h.update(self.arm.source_sha256.encode())
         p = self.power.params
         for v in (p.a, p.b, p.c, p.d, p.e):
             h.update(np.asarray(v, float).tobytes())
-        h.update(repr(self.options).encode())
+        o = self.options  # only what enters the graph: bounds and IPOPT's options are inputs
+        h.update(repr((o.intervals, o.standby_w, o.abs_smoothing_rad_s, self.end.value)).encode())
         h.update(ca.__version__.encode())
-        for module in (__file__, dynamics_module.__file__):  # the code that builds the graph
-            h.update(Path(module).read_bytes())
+        h.update(inspect.getsource(OracleProblem.__init__).encode())
+        h.update(Path(dynamics_module.__file__).read_bytes())
         return h.hexdigest()[:16]
 
     def _bounds(self, q0_rad: np.ndarray, q_end_rad: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
