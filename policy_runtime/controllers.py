@@ -162,7 +162,7 @@ OPTIMAL_START_SPEED_RAD_S = 0.05
 
 
 class OptimalController:
-    """Tracks the energy oracle's plan (``training.oracle``: the minimum-energy reach to the
+    """Tracks the energy oracle's plan (``policy_runtime.oracle``: the minimum-energy reach to the
     IK goal at rest, solved at admission): q_target = q((k+1) dt), dq_cmd = dq/dt((k+1) dt),
     then the goal at rest.
 

@@ -1,5 +1,5 @@
 """A planned joint trajectory with piecewise-constant acceleration (the energy oracle's
-transcription, ``training.oracle.problem``), sampled by the ``optimal`` controller on the
+transcription, ``policy_runtime.oracle.problem``), sampled by the ``optimal`` controller on the
 control thread: plain numpy, no solver."""
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s:
     :class:`policy_runtime.numpy_actor.NumpyActor` (None: no policy rollouts);
     ``hand``: the configured hand volume (a primitive's JSON) or None; ``thermal``: the
     service's ``power.thermal.ThermalParams`` (None: no temperature prediction);
-    ``optimal``: the optimal controller's planning options (``training.oracle.problem.
+    ``optimal``: the optimal controller's planning options (``policy_runtime.oracle.problem.
     OracleOptions`` fields; its planner is built at the first optimal reach)."""
     if parent_pid is not None:
         _die_with_parent(parent_pid)
@@ -66,8 +66,8 @@ def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s:
 def _planner():
     """The optimal controller's planner, built once (CasADi, IPOPT: imported only here)."""
     if _W["planner"] is None:
-        from training.oracle.planner import OptimalPlanner
-        from training.oracle.problem import OracleOptions
+        from policy_runtime.oracle.planner import OptimalPlanner
+        from policy_runtime.oracle.problem import OracleOptions
 
         _W["planner"] = OptimalPlanner(_W["arm"], _W["power"], OracleOptions(**_W["optimal_options"]))
     return _W["planner"]

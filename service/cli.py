@@ -84,7 +84,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from training.oracle.campaign import run_oracle
-    from training.oracle.problem import OracleOptions, OracleOptionsError
+    from policy_runtime.oracle.problem import OracleOptions, OracleOptionsError
 
     try:
         options = OracleOptions(intervals=args.intervals, metric=args.metric, standby_w=args.standby_w,
@@ -373,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     oc.add_argument("--intervals", type=int, default=20, help="shooting intervals per reach")
     oc.add_argument("--workers", type=int, default=1)
     oc.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
-    oc.add_argument("--compile-dir", default="~/.cache/g1reach/oracle",  # training.oracle.problem.DEFAULT_COMPILE_DIR
+    oc.add_argument("--compile-dir", default="~/.cache/g1reach/oracle",  # policy_runtime.oracle.problem.DEFAULT_COMPILE_DIR
                     help="compile the solver's functions once and keep them here (a C compiler; ~3 min per end "
                          "condition the first time)")
     oc.add_argument("--no-compile", action="store_true", help="CasADi's virtual machine instead (slower solves)")

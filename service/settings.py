@@ -62,7 +62,7 @@ class ServiceSettings(BaseSettings):
     policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")
     default_controller: Literal["policy", "minjerk", "optimal"] = Field("policy", description="controller when a request names none")
     optimal_budget_s: float = Field(5.0, gt=0, le=25, description="the optimal controller's planning budget at admission [s]: IPOPT's wall-time cap; without a plan in time the reach runs min-jerk and says so (chosen: the oracle's solves take 0.8-12 s at 20 intervals on this 2-core VM, median ~3 s; below the 30 s admission timeout)")
-    optimal_intervals: int = Field(12, ge=4, le=60, description="shooting intervals of the optimal controller's plan [-] (training.oracle; fewer: faster, coarser)")
+    optimal_intervals: int = Field(12, ge=4, le=60, description="shooting intervals of the optimal controller's plan [-] (policy_runtime.oracle; fewer: faster, coarser)")
     oracle_compile_dir: Path | None = Field(None, description="compile the optimal planner's functions once and keep them here (a C compiler, ~3 min the first time; ~5x faster solves); none: CasADi's virtual machine")
     kp_nm_per_rad: float = Field(50.0, ge=0, description="driver position gain [N m/rad] (paper: 50)")
     kd_nm_s_per_rad: float = Field(1.5, ge=0, description="driver velocity gain [N m s/rad] (paper: 1.5)")

@@ -116,7 +116,7 @@ def test_the_service_plans_at_admission_and_records_what_ran(tmp_path, budget_s,
 def test_the_loop_evaluation_plans_every_episode_and_settles():
     """``g1reach eval --controller optimal`` on the service's loop over the perfect tracker."""
     from training.dynamics_eval import run_loop_episodes
-    from training.oracle.problem import OracleOptions
+    from policy_runtime.oracle.problem import OracleOptions
     from training.targets import sample_target_set
 
     m = run_loop_episodes("optimal", sample_target_set(ARM, 2, 2026), "kinematic", arm=ARM, progress=False,

@@ -15,8 +15,8 @@ from policy_runtime.energy import build_power_model
 from training.env import ReachEnvConfig
 from training.evaluation import MinJerkBatchController, run_kinematic_episodes
 from training.oracle.campaign import _plan_table, replay, run_oracle
-from training.oracle.dynamics import symbolic_arm
-from training.oracle.problem import EndCondition, OracleOptions, OracleOptionsError, OracleProblem, min_jerk_guess
+from policy_runtime.oracle.dynamics import symbolic_arm
+from policy_runtime.oracle.problem import EndCondition, OracleOptions, OracleOptionsError, OracleProblem, min_jerk_guess
 from training.targets import sample_target_set
 
 #: Few intervals keep a solve at a few seconds in CasADi's virtual machine (no compiler).

@@ -148,7 +148,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
 
     ``oracle_goal``: for joint-space targets, min-jerk aims at the sampled q* (the paper's
     oracle); the policy always gets the admission IK solution, as in the service.
-    ``optimal``: the energy oracle's plan to the IK solution at rest (``training.oracle``),
+    ``optimal``: the energy oracle's plan to the IK solution at rest (``policy_runtime.oracle``),
     solved per episode with ``oracle_options`` (default: 20 intervals, compiled and cached
     in ``DEFAULT_COMPILE_DIR``), min-jerk where it has none; rows say which.
     """
@@ -167,8 +167,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         controller = MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s)
     elif controller_name == "optimal":
         from policy_runtime.controllers import OptimalController
-        from training.oracle.planner import OptimalPlanner
-        from training.oracle.problem import DEFAULT_COMPILE_DIR, OracleOptions
+        from policy_runtime.oracle.planner import OptimalPlanner
+        from policy_runtime.oracle.problem import DEFAULT_COMPILE_DIR, OracleOptions
 
         actor = None
         planner = OptimalPlanner(arm, loop.power, oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))

@@ -1,4 +1,4 @@
-"""Minimum-energy reaches per target (issue 15): the arm's dynamics as CasADi expressions
-(:mod:`training.oracle.dynamics`), the free-duration optimal-control problem solved with
-IPOPT (:mod:`training.oracle.problem`) and the campaign behind ``g1reach oracle``
-(:mod:`training.oracle.campaign`)."""
+"""The energy oracle's campaign (issue 15): per target, the minimum-energy reach
+(:mod:`policy_runtime.oracle`) against the shipped actor and min-jerk, every energy
+replayed through the kinematic environment (:mod:`training.oracle.campaign`), and its
+figure (:mod:`training.oracle.report`)."""

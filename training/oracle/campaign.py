@@ -39,7 +39,7 @@ from policy_runtime.minjerk import plan_min_jerk
 from power import TERM_NAMES, PowerModel
 from training.env import BatchedReachEnv, ReachEnvConfig
 from training.evaluation import ActorBatchController, MinJerkBatchController, run_kinematic_episodes
-from training.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, min_jerk_guess
+from policy_runtime.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, min_jerk_guess
 from training.targets import TargetSet, sample_target_set
 
 #: The actor counts as settled from the step after which it stays within this of its IK

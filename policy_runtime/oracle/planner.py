@@ -10,7 +10,7 @@ import numpy as np
 
 from arm import ArmModel
 from power import PowerModel
-from training.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, min_jerk_guess
+from policy_runtime.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, min_jerk_guess
 
 
 @dataclass(frozen=True)

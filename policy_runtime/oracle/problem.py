@@ -14,7 +14,7 @@ and the torque limits (+-25 N m, +-5 N m on the two last wrist joints), the dura
 Transcription (direct multiple shooting of a double integrator): N intervals of one length
 h = T / N, piecewise-constant joint acceleration u_i, exact integration
 q_{i+1} = q_i + h dq_i + h^2 u_i / 2, dq_{i+1} = dq_i + h u_i; the torque is the rigid-body
-RNEA (:mod:`training.oracle.dynamics`) at the start, middle and end of every interval, the
+RNEA (:mod:`policy_runtime.oracle.dynamics`) at the start, middle and end of every interval, the
 energy the Simpson rule of the power over each interval. The solver sees |x| smoothed as
 sqrt(x^2 + eps^2); the exact metric is what the campaign reports, from the trajectory
 replayed through the kinematic environment at 100 Hz (:mod:`training.oracle.campaign`).
@@ -42,8 +42,8 @@ from arm import ArmModel
 from policy_runtime.mdp import PAPER_MDP, MDPConstants
 from policy_runtime.trajectory import PiecewiseQuadratic
 from power import PowerModel
-from training.oracle import dynamics as dynamics_module
-from training.oracle.dynamics import symbolic_arm
+from policy_runtime.oracle import dynamics as dynamics_module
+from policy_runtime.oracle.dynamics import symbolic_arm
 
 #: IPOPT return statuses that count as solved.
 SOLVED_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
