@@ -155,10 +155,14 @@ class MinJerkController:
 
 #: The ``optimal`` controller follows its plan only from where the plan starts: the
 #: measured joints within this of the plan's first node [rad] (chosen: 10 mrad, a fifth of
-#: the hold's 0.05 rad capture band; a queued reach starts where the one before it ended)
-#: and below this joint speed [rad/s] (the plan starts at rest) ...
+#: the hold's 0.05 rad capture band; a queued reach starts where the one before it ended) ...
 OPTIMAL_START_TOL_RAD = 0.01
-OPTIMAL_START_SPEED_RAD_S = 0.05
+#: ... and no joint faster than this [rad/s]: the plan starts at rest, a moving arm (a
+#: preempted reach) gets min-jerk from its state. Above the sensor noise: 0.05 rad/s
+#: refused 46 of 50 plans on the foreign plant, whose velocity noise has sigma 0.05 rad/s
+#: (``results/collision/foreign_plant.toml``, measured); 0.3 rad/s is 6 sigma, 12 % of the
+#: 2.5 rad/s speed limit.
+OPTIMAL_START_SPEED_RAD_S = 0.3
 
 
 class OptimalController:

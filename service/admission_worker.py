@@ -8,6 +8,7 @@ in the service process it would hold the GIL against the 100 Hz control thread.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -24,6 +25,9 @@ from policy_runtime.rollout import planned_path
 from safety.admission import AdmissionError, AdmissionLimits, admit
 
 _W: dict = {}
+#: Admission errors of a colliding path: for an optimal reach, the plan is dropped and
+#: min-jerk's path checked instead (``safety.admission``).
+COLLISION_ERRORS = ("self_collision", "obstacle_collision")
 
 
 #: prctl(2) option: the signal this process gets when its parent dies (linux/prctl.h).
@@ -129,8 +133,10 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
             if controller == "policy":
                 ctl = PolicyController(_W["actor"])
             elif controller == "optimal":
-                opt = _planner().plan(q_now, q_ik)
-                _W["last_optimal"] = opt
+                opt = _W.get("last_optimal")  # set: the plan collided, this is the min-jerk retry
+                if opt is None:
+                    opt = _planner().plan(q_now, q_ik)
+                    _W["last_optimal"] = opt
                 trajectory = opt.trajectory
                 ctl = OptimalController(float(arm.dq_max_rad_s[0]), config.dt_s)
             else:
@@ -141,7 +147,17 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
     try:
         adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision, path=path)
     except AdmissionError as exc:
-        return ("rejected", exc.to_dict())
+        opt = _W.get("last_optimal")
+        if exc.error not in COLLISION_ERRORS or opt is None or opt.trajectory is None:
+            return ("rejected", exc.to_dict())
+        # the oracle knows no collision model: a plan that touches the body or the scene is
+        # dropped and the reach admitted (or refused) on min-jerk's path, which it then runs
+        _W["last_optimal"] = dataclasses.replace(opt, trajectory=None,
+                                                 fallback=f"the plan collides ({exc.error}: {exc.message})")
+        try:
+            adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision, path=path)
+        except AdmissionError as exc2:
+            return ("rejected", exc2.to_dict())
     report = adm.to_dict()
     plan = _W.pop("last_plan", None)
     opt = _W.pop("last_optimal", None)

@@ -207,9 +207,12 @@ class TrialManager:
                       self._optimal_options()))
 
     def _optimal_options(self):
-        """The optimal controller's planning options (built in the worker at its first use)."""
+        """The optimal controller's planning options (built in the worker at its first use):
+        it minimises the battery energy when a standby power is configured, else the
+        absolute arm energy (``power.metrics``)."""
         s = self.settings
-        return {"intervals": s.optimal_intervals, "max_wall_time_s": s.optimal_budget_s,
+        metric = {"metric": "battery", "standby_w": s.standby_power_w} if s.standby_power_w > 0 else {}
+        return {**metric, "intervals": s.optimal_intervals, "max_wall_time_s": s.optimal_budget_s,
                 "compile_dir": None if s.oracle_compile_dir is None else str(s.oracle_compile_dir)}
 
     # ------------------------------------------------------------- lifecycle

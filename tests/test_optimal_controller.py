@@ -63,7 +63,7 @@ def test_without_a_plan_or_away_from_its_start_it_runs_min_jerk_and_says_why(cas
     p, R = ARM.fk(Q_GOAL_RAD)
     plan = None if case == "no plan" else _plan(q0, Q_GOAL_RAD)
     q_start = q0 + (2 * OPTIMAL_START_TOL_RAD if case == "moved" else 0.0)
-    dq = np.full(7, 0.2) if case == "moving" else None
+    dq = np.full(7, 0.5) if case == "moving" else None
     c = OptimalController(2.5, 0.01)
     c.start(_tick(q_start, dq), ReachTarget(p, R, Q_GOAL_RAD, plan))
     assert c.plan is None and c.fallback
@@ -124,3 +124,37 @@ def test_the_loop_evaluation_plans_every_episode_and_settles():
     assert m["optimal"]["planned"] == 2 and m["optimal"]["fallbacks"] == {}
     assert m["settled_success_rate"] == 1.0
     assert m["settled_energy_absolute_j"]["mean"] > m["settled_energy_j"]["mean"]  # + the baseline x duration
+
+
+def test_a_plan_that_hits_the_body_is_dropped_and_the_reach_admitted_on_min_jerks_path():
+    """The oracle knows no collision model: admission checks the plan's path, and when it
+    collides the reach is admitted on min-jerk's path instead (no plan sent), saying why."""
+    from policy_runtime.loop import LoopConfig
+    from policy_runtime.oracle.planner import OptimalPlan
+    from safety.admission import AdmissionLimits
+    from service import admission_worker as aw
+
+    aw.admission_init(None, None, AdmissionLimits(), 0.01)
+    q_now = ARM.q_centre_rad.copy()
+    q_body = np.array([0.0, -1.2, 0.0, 0.5, 0.0, 0.0, 0.0])  # the hand inside the torso (clearance -0.12 m)
+
+    class CollidingPlanner:  # rest to rest through q_body, then to the goal (1.5 s each, within 2.5 rad/s)
+        def plan(self, q0, q1):
+            a, b = _plan(q0, q_body, T=1.5, N=10), _plan(q_body, q1, T=1.5, N=10)
+            through = PiecewiseQuadratic(np.vstack([a.q_rad, b.q_rad[1:]]), np.vstack([a.dq_rad_s, b.dq_rad_s[1:]]),
+                                         np.vstack([a.ddq_rad_s2, b.ddq_rad_s2]), a.h_s)
+            return OptimalPlan(through, "Solve_Succeeded", 0.1, 10, 1.0, None)
+
+    aw._W["planner"] = CollidingPlanner()
+    p, R = ARM.fk(Q_GOAL_RAD)
+    out = aw.admission_job(p.tolist(), matrix_to_quat_wxyz(R).tolist(), "pelvis", q_now, "optimal", LoopConfig(), [])
+    assert out[0] == "ok", out
+    report, plan = out[1], out[5]
+    assert plan is None
+    assert report["optimal"]["fallback"].startswith("the plan collides (self_collision")
+    assert report["planned_path"]["min_clearance_m"] > 0
+    # a plan that stays clear is kept
+    aw._W["planner"] = type("Clear", (), {"plan": lambda self, q0, q1: OptimalPlan(
+        _plan(q0, q1), "Solve_Succeeded", 0.1, 10, 1.0, None)})()
+    out = aw.admission_job(p.tolist(), matrix_to_quat_wxyz(R).tolist(), "pelvis", q_now, "optimal", LoopConfig(), [])
+    assert out[0] == "ok" and out[5] is not None and out[1]["optimal"]["fallback"] is None
