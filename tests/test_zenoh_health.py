@@ -19,7 +19,10 @@ from tests.test_zenoh_service import (LONG_OFFSET_RAD, REACH_OFFSET_RAD, START_T
 
 #: Simulated time at which the emulator's elbow reports a winding overheat [s]: after the
 #: service is up (10-20 s on this VM) and one short reach.
-MOTOR_ERROR_AT_S = 30.0
+MOTOR_ERROR_AT_S = 36.0
+#: How long before the error the long reach is posted [s]: its admission rolls out a 10 s
+#: reach (~1.7 s here idle; in CI the reach was still queued 2 s later, aborted unstarted).
+LONG_REACH_LEAD_S = 4.0
 #: Longest time from the first LowState carrying the bit to the stop (issue 13) [s].
 MOTOR_ERROR_STOP_S = 0.020
 
@@ -71,8 +74,9 @@ def test_motor_error_stops_a_running_reach_within_20_ms_and_battery_energy_is_me
         assert measured["energy_j"] == pytest.approx(model_abs, rel=0.5)
         # a long reach running when the elbow reports 0x200
         t_emu = _emulator_time_s(stack)
-        assert t_emu < MOTOR_ERROR_AT_S - 3.0, f"the stack took too long to start ({t_emu:.1f} s of emulation)"
-        while _emulator_time_s(stack) < MOTOR_ERROR_AT_S - 2.0:
+        assert t_emu < MOTOR_ERROR_AT_S - LONG_REACH_LEAD_S - 1.0, \
+            f"the stack took too long to start ({t_emu:.1f} s of emulation)"
+        while _emulator_time_s(stack) < MOTOR_ERROR_AT_S - LONG_REACH_LEAD_S:
             time.sleep(0.1)
         stack.ensure_ready()
         q = np.asarray(stack.get("/state").json()["q_rad"])
@@ -82,6 +86,7 @@ def test_motor_error_stops_a_running_reach_within_20_ms_and_battery_energy_is_me
         assert r.status_code == 202, r.text
         tid = r.json()["trial_id"]
         rec = stack.wait_trial(tid, lambda t: t["status"] in ("succeeded", "failed", "aborted"), 20.0)
+        assert rec["result"] is not None, f"the reach had not started when the error came: {rec['reason']}"
         print(rec["reason"], rec["result"]["safety_events"])
         assert rec["status"] == "aborted" and rec["reason"] == "winding_overheat", rec["reason"]
         event = next(e for e in rec["result"]["safety_events"] if e["reason"] == "winding_overheat")
