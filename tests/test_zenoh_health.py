@@ -129,8 +129,10 @@ def test_another_robot_type_is_not_ready_and_never_engaged(tmp_path):
         assert ready.status_code == 503 and body["checks"]["robot_type"] is False
         assert body["health"]["error"] == "robot_type_mismatch"
         assert (body["health"]["value"], body["health"]["expected"]) == (4, 5)
-        state = stack.get("/state").json()
-        assert state["arm_state"] == "released" and state["engage_blocked"]["value"] == 4
+        # /ready reads the latest sample; the manager records the blocked engage at its next
+        # released tick (in CI /state was read before that tick: engage_blocked still None)
+        state = _wait_state(stack, lambda s: s.get("engage_blocked") is not None, timeout_s=10.0)
+        assert state["arm_state"] == "released" and state["engage_blocked"]["value"] == 4, state
         r = stack.post("/engage")
         assert r.status_code == 409 and r.json()["error"] == "robot_type_mismatch"
         r = stack.post("/reach", json=_reach_body(np.asarray(state["q_rad"]) + REACH_OFFSET_RAD))
