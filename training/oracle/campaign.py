@@ -135,19 +135,6 @@ def _init_worker(options: OracleOptions) -> None:
                    problems={e: OracleProblem(arm, power, e, options) for e in EndCondition})
 
 
-def _traj_json(tr: Trajectory | None) -> dict | None:
-    if tr is None:
-        return None
-    return {"q_rad": tr.q_rad.tolist(), "dq_rad_s": tr.dq_rad_s.tolist(), "ddq_rad_s2": tr.ddq_rad_s2.tolist(),
-            "h_s": tr.h_s}
-
-
-def _traj_from_json(d: dict | None) -> Trajectory | None:
-    if d is None:
-        return None
-    return Trajectory(np.array(d["q_rad"]), np.array(d["dq_rad_s"]), np.array(d["ddq_rad_s2"]), float(d["h_s"]))
-
-
 def _solve_one(item: tuple) -> dict:
     """Both end conditions for one target (in a worker): solver outcomes, JSON-ready."""
     j, q0, q_goal, q_ik, p_t, R_t = item
@@ -160,7 +147,7 @@ def _solve_one(item: tuple) -> dict:
             sol = prob.solve(q0, min_jerk_guess(q0, goal, o.intervals, dq_max), q_end_rad=q_ik, p_target_m=p_t, R_target=R_t)
             out[end.value] = {"status": sol.status, "solved": sol.solved, "iterations": sol.iterations,
                               "solve_s": sol.solve_s, "objective_j": sol.objective_j,
-                              "trajectory": _traj_json(sol.trajectory)}
+                              "trajectory": None if sol.trajectory is None else sol.trajectory.to_dict()}
         except Exception as exc:  # a solver crash is a failed solve: min-jerk stands in, the reason is kept
             out[end.value] = {"status": f"error: {type(exc).__name__}: {exc}", "solved": False, "iterations": 0,
                               "solve_s": float("nan"), "objective_j": float("nan"), "trajectory": None}
@@ -287,7 +274,7 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
         tabs, recs = [], []
         for j in range(episodes):
             rec = solved[j][end.value]
-            tr = _traj_from_json(rec["trajectory"])
+            tr = None if rec["trajectory"] is None else Trajectory.from_dict(rec["trajectory"])
             if tr is not None:
                 tab = tr.sample(dt)
                 tab[0] = targets.q_init_rad[j]
