@@ -44,6 +44,39 @@ def test_training_writes_checkpoints_logs_and_resumes(exported):
     assert m.replay_buffer.size() * m.replay_buffer.n_envs >= 800  # the buffer came back with the run
 
 
+def test_sigterm_mid_run_checkpoints_where_it_stopped_and_resumes(tmp_path, monkeypatch):
+    """A run killed politely (SIGTERM, as a session's end or an operator sends) between two
+    periodic checkpoints saves model and buffer on its way out; the resume continues from there."""
+    import os
+    import signal
+
+    from stable_baselines3 import SAC
+
+    import training.sac as sac
+
+    cfg = load_config(None, total_steps=2000, learning_starts=100, eval_every_steps=10_000,
+                      checkpoint_every_steps=10_000, eval_episodes=4, gradient_steps=1, batch_size=32)
+    original = sac.TrainCallback._on_step
+    sent = []
+
+    def on_step(self):
+        if self.model.num_timesteps >= 400 and not sent:
+            sent.append(self.model.num_timesteps)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return original(self)
+
+    monkeypatch.setattr(sac.TrainCallback, "_on_step", on_step)
+    before = signal.getsignal(signal.SIGTERM)
+    state = train(cfg, tmp_path / "run", seed=4)
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is the caller's again
+    assert sent and state.steps == sent[0] < 2000  # stopped at the signal, not at the budget
+    m = SAC.load(tmp_path / "run" / "checkpoints" / "last.zip")
+    assert m.num_timesteps == state.steps
+    monkeypatch.setattr(sac.TrainCallback, "_on_step", original)
+    state = train(cfg, tmp_path / "run", resume=True)
+    assert state.steps >= 2000
+
+
 def test_exported_actor_reproduces_sb3_actions(exported):
     run, out, card = exported
     from stable_baselines3 import SAC

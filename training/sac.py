@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,6 +77,12 @@ class TrainCallback(BaseCallback):
         self.next_eval = (state.steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps
         self.next_ckpt = (state.steps // cfg.checkpoint_every_steps + 1) * cfg.checkpoint_every_steps
         self.bar = tqdm(total=total_steps, initial=state.steps, unit="step", desc="train", smoothing=0.05)
+        self.stop_requested = False
+
+    def request_stop(self, signum: int, _frame) -> None:
+        """SIGTERM / SIGINT: end ``learn`` after this step; ``_on_training_end`` checkpoints."""
+        logging.getLogger(__name__).warning("signal %d: stopping after this step and checkpointing", signum)
+        self.stop_requested = True
 
     def _wall(self) -> float:
         return self.wall0 + time.time() - self.t_start
@@ -88,7 +96,7 @@ class TrainCallback(BaseCallback):
         if steps >= self.next_ckpt:
             self.next_ckpt += self.cfg.checkpoint_every_steps
             self.checkpoint(steps, snapshot=True)
-        return True
+        return not self.stop_requested
 
     def evaluate(self, steps: int) -> dict:
         m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(self.model)), self.targets, self.cfg.env, self.arm,
@@ -179,7 +187,15 @@ def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = Fal
     remaining = cfg.total_steps - model.num_timesteps
     if remaining > 0:
         cb = TrainCallback(cfg, run_dir, state, cfg.total_steps)
-        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, log_interval=10)
+        # a stopped run checkpoints on its way out and resumes from where it stopped
+        previous = {sig: signal.signal(sig, cb.request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, log_interval=10)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        if cb.stop_requested:
+            return RunState.load(run_dir / "state.json")
     if not (run_dir / "best" / "model.zip").exists():  # no periodic evaluation ran: evaluate once now
         cb = TrainCallback(cfg, run_dir, state, cfg.total_steps)
         cb.init_callback(model)
