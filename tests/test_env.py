@@ -121,6 +121,28 @@ def test_alpha_power_term():
     assert res.info["reward_terms"]["power"][0] == pytest.approx(-2.0 * res.info["power_w"][0] * 0.01)
 
 
+@pytest.mark.parametrize("metric,standby_w", [("absolute", 0.0), ("battery", 12.5)])
+def test_alpha_prices_the_chosen_energy_metric(metric, standby_w):
+    """Same state and action: the absolute metric adds the power model's baseline, the
+    battery metric the standby draw on top; net stays the paper's eq:power."""
+    rewards = {}
+    for m, s in (("net", 0.0), (metric, standby_w)):
+        env = BatchedReachEnv(1, ReachEnvConfig(reward=RewardWeights(alpha_power_per_j=2.0, energy_metric=m,
+                                                                     standby_power_w=s)), seed=4)
+        env.reset()
+        rewards[m] = env.step(np.full((1, 7), 0.3)).info["reward_terms"]["power"][0]
+    baseline_w = env.power.baseline_w
+    assert baseline_w > 3.0  # the paper's 3.30 W of copper loss at q = 0
+    assert rewards[metric] - rewards["net"] == pytest.approx(-2.0 * (baseline_w + standby_w) * 0.01)
+
+
+@pytest.mark.parametrize("kwargs", [{"energy_metric": "joules"}, {"standby_power_w": -1.0},
+                                    {"standby_power_w": 5.0, "energy_metric": "absolute"}])
+def test_reward_energy_metric_rejects_bad_settings(kwargs):
+    with pytest.raises(ValueError):
+        RewardWeights(**kwargs)
+
+
 def test_residual_attractor_with_ik_observation(arm):
     cfg = ReachEnvConfig(observation_layout="ik28", action_mode="residual_attractor")
     env = BatchedReachEnv(4, cfg, seed=9)

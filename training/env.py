@@ -45,6 +45,30 @@ class RewardWeights:
     lambda_tau: float = 5e-5        # torque-norm proxy [1/(N m)^2]
     r_success: float = 700.0        # terminal bonus [-]
     alpha_power_per_j: float = 0.0  # full power model in the reward, alpha * P dt [1/J]; 0 in the paper
+    #: which power alpha prices (``power.metrics``): "net" (eq:power, the paper's, baseline
+    #: subtracted: pays for dawdling in low-gravity poses), "absolute" (the arm's drivers'
+    #: draw, net + PowerModel.baseline_w) or "battery" (absolute + ``standby_power_w``) [-]
+    energy_metric: str = "net"
+    standby_power_w: float = 0.0    # the rest of the robot's draw for "battery" [W] (setting; measure it)
+
+    def __post_init__(self) -> None:
+        from power.metrics import METRICS
+
+        if self.energy_metric not in METRICS:
+            raise ValueError(f"energy_metric must be one of {METRICS}, got {self.energy_metric!r}")
+        if not (np.isfinite(self.standby_power_w) and self.standby_power_w >= 0.0):
+            raise ValueError(f"standby_power_w must be finite and >= 0 W, got {self.standby_power_w}")
+        if self.standby_power_w > 0.0 and self.energy_metric != "battery":
+            raise ValueError(f"standby_power_w = {self.standby_power_w} W is only priced by energy_metric "
+                             f"'battery', not {self.energy_metric!r}")
+
+    def priced_power_w(self, net_power_w: np.ndarray, baseline_w: float) -> np.ndarray:
+        """The power [W] that ``alpha_power_per_j`` prices, from eq:power's net power [W] and
+        the power model's subtracted baseline [W] (``PowerModel.baseline_w``)."""
+        if self.energy_metric == "net":
+            return net_power_w
+        extra = baseline_w + (self.standby_power_w if self.energy_metric == "battery" else 0.0)
+        return net_power_w + extra
 
 
 @dataclass(frozen=True)
@@ -197,7 +221,7 @@ class BatchedReachEnv:
             "step": np.full(self.n, -rw.c_step),
             "smooth": -rw.lambda_smooth * smooth,
             "torque": -rw.lambda_tau * np.sum(tau * tau, axis=1),
-            "power": -rw.alpha_power_per_j * power_w * mdp.dt_s,
+            "power": -rw.alpha_power_per_j * rw.priced_power_w(power_w, self.power.baseline_w) * mdp.dt_s,
             "success": rw.r_success * success,
         }
         reward = sum(r_terms.values())

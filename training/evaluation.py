@@ -164,6 +164,7 @@ class EpisodeStats:
             "energy_j": _stats(self.energy_j),
             "energy_success_j": _stats(self.energy_j[succ]),
             "energy_absolute_j": _stats(absolute), "energy_battery_j": _stats(battery), "standby_w": standby_w,
+            "energy_absolute_success_j": _stats(absolute[succ]), "energy_battery_success_j": _stats(battery[succ]),
             "duration_s": _stats(self.steps * dt_s),
             "steps": _stats(self.steps),
             "final_position_error_m": _stats(self.final_pos_m),
@@ -192,7 +193,7 @@ def run_kinematic_episodes(
         obs = res.obs
         if stats.done.all():
             break
-    metrics = stats.metrics(dt, env.power.baseline_w)
+    metrics = stats.metrics(dt, env.power.baseline_w, config.reward.standby_power_w)
     metrics["controller"] = controller.name
     if isinstance(controller, MinJerkBatchController):
         metrics["planned_duration_s"] = _stats(controller.planned_duration_s)

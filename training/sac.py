@@ -64,6 +64,11 @@ class RunState:
         tmp.replace(path)
 
 
+#: the evaluation key of the energy a run selects on, by the metric its reward prices
+SELECTION_ENERGY_KEY = {"net": "energy_success_j", "absolute": "energy_absolute_success_j",
+                        "battery": "energy_battery_success_j"}
+
+
 class TrainCallback(BaseCallback):
     """Progress bar, periodic held-out evaluation keeping the best, periodic checkpoints."""
 
@@ -101,10 +106,17 @@ class TrainCallback(BaseCallback):
     def evaluate(self, steps: int) -> dict:
         m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(self.model)), self.targets, self.cfg.env, self.arm,
                                       progress=False, seed=self.cfg.eval_seed)
-        succ, e_s = m["success_rate"], m["energy_success_j"]["mean"]
-        e_s = float("inf") if e_s is None else e_s
+        succ = m["success_rate"]
+
+        def mean_or_inf(key: str) -> float:
+            v = m[key]["mean"]
+            return float("inf") if v is None else v
+
+        e_s = mean_or_inf(SELECTION_ENERGY_KEY[self.cfg.env.reward.energy_metric])  # selection energy [J]
         row = {"steps": steps, "wall_clock_s": round(self._wall(), 1), "success_rate": succ,
-               "energy_success_j": e_s, "energy_all_j": m["energy_j"]["mean"],
+               "energy_success_j": mean_or_inf("energy_success_j"),
+               "energy_absolute_success_j": mean_or_inf("energy_absolute_success_j"),
+               "energy_all_j": m["energy_j"]["mean"],
                "final_position_error_m": m["final_position_error_m"]["mean"],
                "final_orientation_error_rad": m["final_orientation_error_rad"]["mean"],
                "duration_s": m["duration_s"]["mean"]}
@@ -125,6 +137,7 @@ class TrainCallback(BaseCallback):
             self.model.save(self.run_dir / "best" / "model.zip")
             (self.run_dir / "best" / "eval.json").write_text(json.dumps({**m, "steps": steps}, indent=2))
         self.bar.write(f"[eval] steps={steps} success={succ:.3f} energy_success={e_s:.1f} J"
+                       f" ({self.cfg.env.reward.energy_metric})"
                        f" best={self.state.best_success:.3f}@{self.state.best_steps}")
         self.state.steps, self.state.wall_clock_s = steps, self._wall()
         self.state.save(self.run_dir / "state.json")
