@@ -237,7 +237,8 @@ class ControlLoop:
         if self.q_hold_rad is None:
             self.capture_hold(state.q_rad)
         zero = np.zeros(7)
-        self.integrator.update(self.q_hold_rad, zero, state.q_rad, self.config.dt_s, self._last_clamped)
+        self.integrator.update(self.q_hold_rad, zero, state.q_rad, state.dq_rad_s, self.config.dt_s,
+                               self._last_clamped)
         shaped = self.safety.shape_command(state.q_rad, state.dq_rad_s, self.q_hold_rad, zero, self.kp, self.kd,
                                            self._tau_ff(state.q_rad))
         self._last_clamped = shaped.clamped

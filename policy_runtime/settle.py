@@ -7,7 +7,9 @@ Two small parts used by :class:`policy_runtime.loop.ControlLoop`:
   error that an unknown payload, link-mass error or weaker motors leave under the PD law
   and the model's gravity feed-forward (kp 50 N m/rad: 1 N m of unmodelled gravity is
   0.02 rad of sag). It integrates only while the reference is (nearly) at rest, so the
-  tracking lag of a fast motion does not wind it up; a joint whose last command the torque
+  tracking lag of a fast motion does not wind it up, and only while the arm itself is
+  (nearly) at rest, so an oscillation does not wind it up either (a motor weaker than its
+  specification saturates unseen by the torque clamp); a joint whose last command the torque
   clamp shaped does not integrate further in the same direction (conditional-integration
   anti-windup); each joint's integral torque is bounded. The integral is kept from the hold
   into the next reach (the arm carries the same payload: no torque step at the start) and
@@ -41,6 +43,18 @@ INTEGRAL_LIMIT_FRACTION = 0.3
 #: The integral runs only while every joint of the reference moves slower than this
 #: [rad/s] (chosen: 0.2 rad/s, a tenth of the 2.5 rad/s speed limit).
 INTEGRAL_GATE_SPEED_RAD_S = 0.2
+#: ... and only while every low-pass filtered *measured* joint speed is below this [rad/s]
+#: (same 0.2 rad/s). Measured (issue 15, README "Settle and hold"): on the foreign plant
+#: (``results/collision/foreign_plant.toml``: motors at 90 % of their torque, 80 % gains,
+#: 2 ticks of delay, 0.5 kg payload) a hold released 0.1 rad off its pose, or the optimal
+#: controller's arrival, wound the integral up against the motor's hidden saturation into a
+#: +-0.45 rad shoulder limit cycle that never decayed (6 of 50 reaches unsettled); with this
+#: gate all 6 settle and the hold converges. The reference gate alone cannot see it: in a
+#: hold the reference is at rest.
+INTEGRAL_ARM_SPEED_GATE_RAD_S = 0.2
+#: Time constant of that speed filter [s] (the settle detector's, 5 control periods: the
+#: filtered 0.05 rad/s white sensor noise is ~0.016 rad/s, far below the gate).
+INTEGRAL_SPEED_FILTER_S = 0.05
 
 #: Settle tolerances (issue 10 defaults): 5 mm, 1.5 deg.
 SETTLE_POSITION_M = 0.005
@@ -73,14 +87,21 @@ class IntegralConfig:
     gain_nm_per_rad_s: Ki [N m/(rad s)]; 0 turns the integral off.
     limit_fraction: per-joint bound as a fraction of the torque limit [-].
     gate_speed_rad_s: integrate only while max |dq_ref| is below this [rad/s].
+    arm_speed_gate_rad_s: ... and max |filtered dq| of the measured joints below this [rad/s]
+        (``math.inf``: no such gate, as before issue 15).
+    speed_filter_s: low-pass time constant of that measured speed [s].
     """
 
     gain_nm_per_rad_s: float = INTEGRAL_GAIN_NM_PER_RAD_S
     limit_fraction: float = INTEGRAL_LIMIT_FRACTION
     gate_speed_rad_s: float = INTEGRAL_GATE_SPEED_RAD_S
+    arm_speed_gate_rad_s: float = INTEGRAL_ARM_SPEED_GATE_RAD_S
+    speed_filter_s: float = INTEGRAL_SPEED_FILTER_S
 
     def __post_init__(self) -> None:
-        if not (self.gain_nm_per_rad_s >= 0 and 0 <= self.limit_fraction <= 1 and self.gate_speed_rad_s >= 0):
+        if not (self.gain_nm_per_rad_s >= 0 and 0 <= self.limit_fraction <= 1 and self.gate_speed_rad_s >= 0
+                and self.arm_speed_gate_rad_s > 0 and math.isfinite(self.speed_filter_s)
+                and self.speed_filter_s >= 0):
             raise ValueError(f"invalid integral configuration {self}")
 
 
@@ -96,22 +117,32 @@ class JointIntegrator:
         self.config = config
         self.limit_nm = config.limit_fraction * np.asarray(torque_limit_nm, float)
         self.tau_nm = np.zeros(len(self.limit_nm))
+        self.dq_filtered_rad_s = np.zeros(len(self.limit_nm))  # low-pass measured joint speeds [rad/s]
+        self._alpha_dt: tuple[float, float] = (math.nan, 1.0)   # (dt [s], filter weight [-]) cached
 
     def reset(self) -> None:
+        """A new plant at rest: nothing integrated, no motion."""
         self.tau_nm[:] = 0.0
+        self.dq_filtered_rad_s[:] = 0.0
 
-    def update(self, q_ref_rad: np.ndarray, dq_ref_rad_s: np.ndarray, q_rad: np.ndarray, dt_s: float,
-               clamped: np.ndarray | None = None) -> np.ndarray:
+    def update(self, q_ref_rad: np.ndarray, dq_ref_rad_s: np.ndarray, q_rad: np.ndarray, dq_rad_s: np.ndarray,
+               dt_s: float, clamped: np.ndarray | None = None) -> np.ndarray:
         """One control period; returns the integral torque [N m] (the internal array: copy to keep).
 
         Args:
             q_ref_rad, dq_ref_rad_s: the controller's reference (before the clamp) [rad], [rad/s].
-            q_rad: measured joint positions [rad].
+            q_rad, dq_rad_s: measured joint positions [rad] and speeds [rad/s].
             dt_s: control period [s].
             clamped: bool (n,): the torque clamp shaped the joint's previous command.
         """
         cfg = self.config
-        if cfg.gain_nm_per_rad_s == 0.0 or np.maximum.reduce(np.abs(dq_ref_rad_s)) >= cfg.gate_speed_rad_s:
+        if self._alpha_dt[0] != dt_s:
+            tau_f = cfg.speed_filter_s
+            self._alpha_dt = (dt_s, 1.0 if tau_f == 0 else 1.0 - math.exp(-dt_s / tau_f))
+        f = self.dq_filtered_rad_s
+        f += self._alpha_dt[1] * (dq_rad_s - f)
+        if (cfg.gain_nm_per_rad_s == 0.0 or np.maximum.reduce(np.abs(dq_ref_rad_s)) >= cfg.gate_speed_rad_s
+                or np.maximum.reduce(np.abs(f)) >= cfg.arm_speed_gate_rad_s):
             return self.tau_nm
         step = cfg.gain_nm_per_rad_s * (q_ref_rad - q_rad) * dt_s
         if clamped is not None and np.logical_or.reduce(clamped):

@@ -287,7 +287,7 @@ class TrialRun:
                 loop.safety.check_observation(out.observation)
                 loop.safety.check_action(out.action)
             self.q_ref, self.dq_ref = out.q_target_rad, out.dq_cmd_rad_s
-            loop.integrator.update(self.q_ref, self.dq_ref, state.q_rad, dt, loop._last_clamped)
+            loop.integrator.update(self.q_ref, self.dq_ref, state.q_rad, state.dq_rad_s, dt, loop._last_clamped)
             shaped = loop.safety.shape_command(state.q_rad, state.dq_rad_s, out.q_target_rad,  # safety
                                                out.dq_cmd_rad_s, loop.kp, loop.kd, loop._tau_ff(state.q_rad))
             loop._last_clamped = shaped.clamped

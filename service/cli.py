@@ -158,6 +158,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_curves(args: argparse.Namespace) -> int:
+    from training.curves import plot_learning_curves
+
+    runs = []
+    for spec in args.run:
+        label, sep, path = spec.partition("=")
+        if not sep or not label or not path:
+            raise SystemExit(f"--run wants LABEL=PATH/progress.csv, got {spec!r}")
+        runs.append((label, path))
+    print(plot_learning_curves(runs, args.out, None if args.no_paper else args.paper_success))
+    return 0
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from training.export import export_run
 
@@ -388,6 +401,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="new run directory")
     g.add_argument("--resume", help="continue the run in this directory (with its replay buffer)")
     tr.set_defaults(func=_cmd_train)
+
+    cu = sub.add_parser("curves", help="learning curves of training runs side by side (progress.csv files)")
+    cu.add_argument("--run", action="append", required=True, help="LABEL=PATH to a run's progress.csv (repeat)")
+    cu.add_argument("--out", required=True, help="PNG to write")
+    cu.add_argument("--paper-success", type=float, default=0.699, help="reference line [-] (paper tab:sim_results)")
+    cu.add_argument("--no-paper", action="store_true", help="no reference line")
+    cu.set_defaults(func=_cmd_curves)
 
     ex = sub.add_parser("export", help="export a run's actor as a torch-only artifact with its card")
     ex.add_argument("run_dir")

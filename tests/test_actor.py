@@ -156,3 +156,27 @@ def test_the_ticks_single_observation_equals_the_batched_one():
             batched = build_observation(spec, q[None], dq[None], p[None], np.eye(3)[None], pt[None], np.eye(3)[None],
                                         np.array([k]), qik[None], e[None])[0]
             np.testing.assert_array_equal(single, batched)
+
+
+def test_learning_curves_draw_runs_side_by_side_and_refuse_bad_files(tmp_path):
+    from training.curves import ProgressFileError, plot_learning_curves, read_progress
+
+    head = "steps,wall_clock_s,success_rate,energy_success_j,energy_all_j\n"
+    a = tmp_path / "a.csv"
+    a.write_text(head + "200000,300,0.1,80.0,90\n100000,120,0.0,inf,70\n")
+    b = tmp_path / "b.csv"
+    b.write_text(head + "100000,400,0.3,60.0,65\n")
+    d = read_progress(a)
+    np.testing.assert_array_equal(d["steps"], [100000, 200000])  # sorted by steps
+    assert np.isinf(d["energy_success_j"][0])
+    png = plot_learning_curves([("gs1", a), ("gs4", b)], tmp_path / "fig" / "curves.png")
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    bad = tmp_path / "bad.csv"
+    bad.write_text("steps,success_rate\n1,0.5\n")
+    with pytest.raises(ProgressFileError, match="missing columns"):
+        read_progress(bad)
+    (tmp_path / "empty.csv").write_text(head)
+    with pytest.raises(ProgressFileError, match="no evaluation rows"):
+        read_progress(tmp_path / "empty.csv")
+    with pytest.raises(FileNotFoundError):
+        read_progress(tmp_path / "missing.csv")

@@ -145,6 +145,45 @@ def test_idle_hold_at_start_up_captures_the_first_pose_and_keeps_it_under_a_payl
     assert drift < 0.03  # the unknown payload pulls it down at first (sagged ~1-2 cm), the integral brings it back
 
 
+#: The foreign plant (``results/collision/foreign_plant.toml``, without its body geoms) and a
+#: pose where it holds on the edge: report-seed target 15 of 50 (seed 2026), its admission IK
+#: goal, arm out to the side with the wrist roll at its limit.
+FOREIGN = PlantSpec(payload_kg=0.5, payload_com_m=(0.05, 0.0, 0.0), link_mass_scale=1.15, damping_scale=3.0,
+                    frictionloss_scale=3.0, torque_scale=0.9, kp_scale=0.8, kd_scale=0.8, command_delay_ticks=2,
+                    q_noise_rad=0.001, dq_noise_rad_s=0.05)
+Q_EDGE = np.array([-2.5609, 0.9059, -1.6785, 1.8894, 1.972, 0.3153, -0.5635])
+
+
+def _hold_released_off_pose(config: LoopConfig, ticks: int = 800) -> np.ndarray:
+    """The hold of ``Q_EDGE`` on the foreign plant, the arm released at rest 0.1 rad off it
+    (shoulder roll, half that at the elbow: a bump, or a reach arriving with overshoot);
+    returns the measured joint positions of every hold tick [rad], (ticks, 7)."""
+    q0 = Q_EDGE.copy()
+    q0[1] -= 0.1
+    q0[3] -= 0.05
+    be = MujocoBackend(plant=FOREIGN, q0_rad=q0)
+    loop = ControlLoop(be, ARM, SafetyPipeline.for_arm(ARM), FaultLatch(), build_power_model(ARM), config,
+                       SimulatedClock())
+    loop.capture_hold(Q_EDGE)
+    return np.array([loop.hold_tick().q_rad.copy() for _ in range(ticks)])
+
+
+def test_a_hold_released_off_its_pose_on_the_foreign_plant_converges():
+    """The integral runs only while the arm is at rest: it cannot wind up against the
+    weaker motor's hidden saturation while the arm swings back."""
+    q = _hold_released_off_pose(LoopConfig())
+    assert np.ptp(q[-200:], axis=0).max() < 0.02  # at rest: sensor noise (0.001 rad) only
+    assert np.abs(q[-200:] - Q_EDGE).max() < 0.02
+
+
+def test_without_the_arm_speed_gate_the_hold_winds_up_into_a_limit_cycle():
+    """The regression the test above guards against (what main shipped before issue 15): the
+    reference is at rest, the integral winds up while the arm swings, and the hold ends in a
+    shoulder oscillation of about +-0.45 rad that never decays."""
+    q = _hold_released_off_pose(LoopConfig(integral=IntegralConfig(arm_speed_gate_rad_s=math.inf)))
+    assert np.ptp(q[-200:, 1]) > 0.3
+
+
 def test_safe_stop_captures_the_stop_pose():
     loop, be = _loop(PlantSpec())
     s = be.read_state()
@@ -156,22 +195,46 @@ def test_safe_stop_captures_the_stop_pose():
 def test_integrator_is_bounded_gated_and_does_not_wind_up_a_clamped_joint():
     limit = np.array([25.0] * 5 + [5.0] * 2)
     integ = JointIntegrator(IntegralConfig(gain_nm_per_rad_s=100.0, limit_fraction=0.3, gate_speed_rad_s=0.2), limit)
-    q = np.zeros(7)
+    q, still = np.zeros(7), np.zeros(7)
     err = np.full(7, 0.1)
-    integ.update(err, np.zeros(7), q, 0.01)
+    integ.update(err, np.zeros(7), q, still, 0.01)
     np.testing.assert_allclose(integ.tau_nm, 0.1)  # 100 * 0.1 * 0.01
     before = integ.tau_nm.copy()
-    integ.update(err, np.full(7, 0.5), q, 0.01)  # reference moving: frozen
+    integ.update(err, np.full(7, 0.5), q, still, 0.01)  # reference moving: frozen
     np.testing.assert_array_equal(integ.tau_nm, before)
     clamped = np.zeros(7, bool)
     clamped[0] = True
-    integ.update(err, np.zeros(7), q, 0.01, clamped)
+    integ.update(err, np.zeros(7), q, still, 0.01, clamped)
     assert integ.tau_nm[0] == before[0] and integ.tau_nm[1] > before[1]
-    integ.update(-err, np.zeros(7), q, 0.01, clamped)  # unwinding a clamped joint is allowed
+    integ.update(-err, np.zeros(7), q, still, 0.01, clamped)  # unwinding a clamped joint is allowed
     assert integ.tau_nm[0] < before[0]
     for _ in range(10_000):
-        integ.update(err, np.zeros(7), q, 0.01)
+        integ.update(err, np.zeros(7), q, still, 0.01)
     np.testing.assert_allclose(integ.tau_nm, 0.3 * limit)
+
+
+def test_integrator_is_frozen_while_the_arm_swings_but_not_by_sensor_noise():
+    """Reference at rest (a hold): one joint swinging at 1 rad/s freezes every joint's
+    integral once its filtered speed passes the 0.2 rad/s gate; 0.05 rad/s white sensor
+    noise (the foreign plant's) does not."""
+    limit = np.array([25.0] * 5 + [5.0] * 2)
+    integ = JointIntegrator(IntegralConfig(gain_nm_per_rad_s=100.0), limit)
+    rng = np.random.default_rng(3)
+    err, ref_speed = np.full(7, 0.01), np.zeros(7)
+    for _ in range(100):
+        integ.update(err, ref_speed, np.zeros(7), rng.normal(0.0, 0.05, 7), 0.01)
+    np.testing.assert_allclose(integ.tau_nm, 100 * 100.0 * 0.01 * 0.01)  # 1 N m: never gated by the noise
+    swing = np.zeros(7)
+    swing[1] = 1.0
+    taus = []
+    for _ in range(20):
+        taus.append(integ.update(err, ref_speed, np.zeros(7), swing, 0.01).copy())
+    assert np.abs(integ.dq_filtered_rad_s[1]) > 0.2
+    np.testing.assert_array_equal(taus[-1], taus[5])  # frozen after the filter passed the gate
+    integ.reset()
+    assert not integ.tau_nm.any() and not integ.dq_filtered_rad_s.any()
+    with pytest.raises(ValueError):
+        IntegralConfig(arm_speed_gate_rad_s=0.0)
 
 
 def test_settle_detector_tolerates_noise_but_not_motion():
