@@ -157,3 +157,21 @@ def test_cli_refuses_a_standby_power_with_the_absolute_metric_and_writes_nothing
         main(["oracle", "--episodes", "2", "--json", str(out), "--standby-w", "40", "--no-compile"])
     assert "standby_w" in str(e.value) and "battery" in str(e.value)
     assert not out.exists() and not (tmp_path / "o.json.partial.jsonl").exists()
+
+
+def test_attractor_bound_is_at_or_below_the_constants_it_tried(arm):
+    """The clairvoyant constant action is never worse than a = -1 and a = 0, which it tries,
+    and its energy is the environment's own (replayed once more with that constant)."""
+    from policy_runtime.actor import load_actor
+    from training.export import env_config_from_card
+    from training.oracle.attractor_bound import best_constant_actions, constant_action_energies
+
+    cfg = env_config_from_card(load_actor(None, arm).card)
+    ts = sample_target_set(arm, 2, 5)
+    rows = best_constant_actions(ts, cfg, candidates=4, seed=1, arm=arm, progress=False)
+    for j, r in enumerate(rows):
+        assert r["energy_abs_best_constant_j"] <= min(r["energy_abs_constant_m1_j"], r["energy_abs_constant_0_j"]) + 1e-9
+        again, _ = constant_action_energies(arm, cfg, ts, j, np.array([r["best_constant_action"]]), seed=1 + j)
+        assert again[0] == pytest.approx(r["energy_abs_best_constant_j"], rel=1e-9)
+    with pytest.raises(ValueError, match="attractor-gain"):
+        best_constant_actions(ts, ReachEnvConfig(), candidates=4, arm=arm, progress=False)
