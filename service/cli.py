@@ -217,7 +217,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from training.robustness import run_robustness
 
     r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
-                       controller=args.controller, policy_path=args.policy, workers=args.workers)
+                       controller=args.controller, policy_path=args.policy, workers=args.workers,
+                       collisions=args.collisions)
     for row in r["rows"]:
         print(f"{row['condition']:16s} entry {row['entry_success_pct']:5.1f} %  settled {row['settled_success_pct']:5.1f} %  "
               f"within 1 cm/3 deg {row['settled_within_acceptance_pct']:5.1f} %  drift p95 {row['hold_drift_p95_mm']:5.2f} mm  "
@@ -440,6 +441,9 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--policy", default=None)
     rb.add_argument("--workers", type=int, default=2, help="processes")
     rb.add_argument("--out", default="results/robustness")
+    rb.add_argument("--collisions", action=argparse.BooleanOptionalAction, default=True,
+                    help="the G1's body in the plant and the proximity guard (default, as the service); "
+                         "--no-collisions: the arm alone")
     rb.set_defaults(func=_cmd_robustness)
 
     sg = sub.add_parser("sweep-gains", help="MuJoCo PD-gain sweep (paper tab:kp_sweep)")

@@ -19,6 +19,11 @@ def test_small_run_writes_summary_and_resumes(tmp_path):
     before = (out / "conditions" / "delay.json").stat().st_mtime_ns
     run_robustness(out, episodes=2, seed=3, hold_s=0.2, conditions=["delay"], workers=1, progress=False)
     assert (out / "conditions" / "delay.json").stat().st_mtime_ns == before  # resumed: not run again
+    assert json.loads((out / "conditions" / "delay.json").read_text())["collisions"] is True  # the service's default
+    r = run_robustness(out, episodes=2, seed=3, hold_s=0.2, conditions=["delay"], workers=1, progress=False,
+                       collisions=False)  # another campaign: the arm alone, run again
+    assert json.loads((out / "conditions" / "delay.json").read_text())["collisions"] is False
+    assert r["collisions"] is False
 
 
 def test_conditions_and_summary():

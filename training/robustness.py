@@ -91,6 +91,7 @@ class _Job:
     controller: str
     policy_path: str | None
     loop_overrides: dict
+    collisions: bool
 
 
 def _run_chunk(job: _Job) -> dict:
@@ -98,7 +99,8 @@ def _run_chunk(job: _Job) -> dict:
 
     torch.set_num_threads(1)
     m = run_loop_episodes(job.controller, job.targets, "mujoco", job.policy_path, plant=job.plant, hold_ticks=job.hold_ticks,
-                          progress=False, episode_offset=job.start, keep_rows=True, loop_overrides=job.loop_overrides)
+                          progress=False, episode_offset=job.start, keep_rows=True, loop_overrides=job.loop_overrides,
+                          collisions=job.collisions)
     return {"condition": job.condition, "start": job.start, "rows": m["rows"], "reasons": m["reasons"]}
 
 
@@ -143,8 +145,10 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
 
 def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, hold_s: float = 10.0,
                    conditions: list[str] | None = None, controller: str = "policy", policy_path: str | None = None,
-                   workers: int = 2, progress: bool = True) -> dict:
-    """Run (or resume) every condition; writes JSON per condition, the summary and the plot."""
+                   workers: int = 2, progress: bool = True, collisions: bool = True) -> dict:
+    """Run (or resume) every condition; writes JSON per condition, the summary and the plot.
+    ``collisions``: the G1's body in the plant and the proximity guard (as the service);
+    False: the arm alone (the paper's tables, and this table before the body model)."""
     from tqdm import tqdm
 
     out = Path(out_dir)
@@ -157,10 +161,10 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
     all_conditions = {c: _condition(c, seed) for c in names}
     hold_ticks = int(round(hold_s / 0.01))
     chunk = max(1, math.ceil(episodes / max(1, 4 * workers)))
-    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller)]
+    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller, collisions)]
     targets = reachable_targets(episodes, seed) if todo else None
     jobs = [_Job(c, all_conditions[c][0], targets.subset(np.arange(s, min(s + chunk, episodes))), s, hold_ticks,
-                 controller, policy_path, all_conditions[c][1])
+                 controller, policy_path, all_conditions[c][1], collisions)
             for c in todo for s in range(0, episodes, chunk)]
     rows: dict[str, dict[int, list]] = {}
     if jobs:
@@ -173,7 +177,8 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
                 if sum(len(v) for v in got.values()) == episodes:
                     ordered = [row for s in sorted(got) for row in got[s]]
                     doc = {"condition": r["condition"], "episodes": episodes, "seed": seed, "hold_ticks": hold_ticks,
-                           "controller": controller, "plant": all_conditions[r["condition"]][0].to_dict(),
+                           "controller": controller, "collisions": collisions,
+                           "plant": all_conditions[r["condition"]][0].to_dict(),
                            "loop_overrides": {k: dataclasses.asdict(v) for k, v in
                                               all_conditions[r["condition"]][1].items()},
                            "rows": ordered}
@@ -189,7 +194,7 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
         row = summarise(c, doc["rows"], nominal)
         row["plant"] = doc["plant"]
         table.append(row)
-    result = {"episodes": episodes, "seed": seed, "hold_s": hold_s, "controller": controller,
+    result = {"episodes": episodes, "seed": seed, "hold_s": hold_s, "controller": controller, "collisions": collisions,
               "acceptance": {"position_m": ACCEPT_POSITION_M, "orientation_rad": ACCEPT_ORIENTATION_RAD},
               "rows": table}
     (out / "robustness.json").write_text(json.dumps(result, indent=2))
@@ -197,12 +202,14 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
     return result
 
 
-def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller: str) -> bool:
+def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller: str, collisions: bool) -> bool:
     p = out / "conditions" / f"{condition}.json"
     if not p.is_file():
         return False
     doc = json.loads(p.read_text())
-    return doc.get("episodes") == episodes and doc.get("hold_ticks") == hold_ticks and doc.get("controller") == controller
+    # a condition file from before the body model ran without it
+    return (doc.get("episodes") == episodes and doc.get("hold_ticks") == hold_ticks
+            and doc.get("controller") == controller and doc.get("collisions", False) == collisions)
 
 
 def plot_robustness(result: dict, path: Path) -> None:
