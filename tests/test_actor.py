@@ -180,3 +180,35 @@ def test_learning_curves_draw_runs_side_by_side_and_refuse_bad_files(tmp_path):
         read_progress(tmp_path / "empty.csv")
     with pytest.raises(FileNotFoundError):
         read_progress(tmp_path / "missing.csv")
+
+
+def test_distillation_dataset_is_the_teachers_episodes_and_fitting_reduces_the_loss():
+    """Every row is a step of a teacher episode up to its first entry, labelled with that
+    episode's constant action; behaviour cloning moves the student towards the labels."""
+    from training.distill import LABEL_CLIP, fit, teacher_dataset
+    from training.targets import sample_target_set
+    from policy_runtime.actor import MLPActor
+
+    from arm import load_arm_model
+
+    arm = load_arm_model()
+    shipped = load_actor(None, arm)
+    cfg = env_config_from_card(shipped.card)
+    ts = sample_target_set(arm, 3, 11)
+    actions = np.array([[-1.0] * 7, [0.0] * 7, [0.5] * 7])
+    x, y = teacher_dataset(ts, cfg, actions, arm)
+    env = BatchedReachEnv(3, cfg, seed=0, arm=arm)
+    env.reset(ts)
+    steps = np.zeros(3, int)
+    done = np.zeros(3, bool)
+    for _ in range(300):
+        steps[~done] += 1
+        done |= env.step(actions).terminated
+        if done.all():
+            break
+    assert done.all() and len(x) == steps.sum() == len(y)
+    assert x.shape[1] == shipped.obs_spec.dim
+    np.testing.assert_allclose(np.unique(y, axis=0), np.clip(np.unique(actions, axis=0), -LABEL_CLIP, LABEL_CLIP), atol=1e-6)
+    net = MLPActor(shipped.obs_spec.dim, [32, 32])
+    losses = fit(net, x, y, epochs=20, lr=1e-3, seed=0)
+    assert losses[-1] < 0.5 * losses[0]
