@@ -62,11 +62,11 @@ def plot_learning_curves(runs: Sequence[tuple[str, str | Path]], png: str | Path
     for label, d in data:
         steps_m = d["steps"] / 1e6
         best = int(np.argmax(d["success_rate"]))
-        line, = ax_s.plot(steps_m, 100 * d["success_rate"], lw=1.2,
+        line, = ax_s.plot(steps_m, 100 * d["success_rate"], lw=1.2, marker="o", ms=2.5,
                           label=f"{label} (best {100 * d['success_rate'][best]:.1f} % at {d['steps'][best] / 1e6:.2f}M, "
                                 f"{d['wall_clock_s'][-1] / 3600:.1f} h)")
         e = np.where(np.isfinite(d["energy_success_j"]), d["energy_success_j"], np.nan)
-        ax_e.plot(steps_m, e, lw=1.2, color=line.get_color(), label=label)
+        ax_e.plot(steps_m, e, lw=1.2, marker="o", ms=2.5, color=line.get_color(), label=label)
     if paper_success_rate is not None and math.isfinite(paper_success_rate):
         ax_s.axhline(100 * paper_success_rate, color="k", ls="--", lw=0.8, label=f"paper ({100 * paper_success_rate:.1f} %)")
     ax_s.set_xlabel("environment steps [millions]"); ax_s.set_ylabel("held-out success [%]")
