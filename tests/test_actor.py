@@ -209,6 +209,9 @@ def test_distillation_dataset_is_the_teachers_episodes_and_fitting_reduces_the_l
     assert done.all() and len(x) == steps.sum() == len(y)
     assert x.shape[1] == shipped.obs_spec.dim
     np.testing.assert_allclose(np.unique(y, axis=0), np.clip(np.unique(actions, axis=0), -LABEL_CLIP, LABEL_CLIP), atol=1e-6)
+    import torch
+
+    torch.manual_seed(0)  # the student's initial weights, independent of the tests before
     net = MLPActor(shipped.obs_spec.dim, [32, 32])
-    losses = fit(net, x, y, epochs=20, lr=1e-3, seed=0)
-    assert losses[-1] < 0.5 * losses[0]
+    losses = fit(net, x, y, epochs=60, lr=3e-3, seed=0)
+    assert losses[-1] < 0.2 * losses[0]
