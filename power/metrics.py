@@ -78,3 +78,16 @@ def energy_metric_arrays(net_j, duration_s, baseline_w: float, standby_w: float 
         raise EnergyMetricError("baseline_w/standby_w", (baseline_w, standby_w), "powers drawn must be finite, >= 0 W")
     absolute = net + baseline_w * dur
     return absolute, absolute + standby_w * dur
+
+
+def metric_power_w(metric: str, net_power_w, baseline_w: float, standby_w: float = 0.0):
+    """The instantaneous power [W] whose integral is ``metric``'s energy, from eq:power's net
+    power [W] (array or float): net as is, absolute + ``baseline_w``, battery + ``standby_w``
+    on top (the per-step form of :func:`energy_metrics`, e.g. for a reward)."""
+    if metric == "net":
+        return net_power_w
+    if metric == "absolute":
+        return net_power_w + baseline_w
+    if metric == "battery":
+        return net_power_w + (baseline_w + standby_w)
+    raise EnergyMetricError("metric", metric, f"must be one of {METRICS}")

@@ -147,3 +147,15 @@ def test_the_eval_table_carries_the_absolute_and_battery_energy():
     baseline = build_power_model(load_arm_model()).baseline_w
     assert m["energy_absolute_j"]["mean"] == pytest.approx(m["energy_j"]["mean"] + baseline * m["duration_s"]["mean"])
     assert m["energy_battery_j"]["mean"] == m["energy_absolute_j"]["mean"] and m["standby_w"] == 0.0
+
+
+def test_metric_power_integrates_to_the_metric_energies():
+    from power.metrics import EnergyMetricError, energy_metrics, metric_power_w
+
+    net_w, dt_s, steps, baseline_w, standby_w = np.array([4.0, -1.0, 2.5]), 0.01, 150, 3.3, 12.0
+    e = energy_metrics(float(net_w.sum() * dt_s * steps), 3 * steps * dt_s, baseline_w, standby_w)
+    for metric, expected in (("net", e.net_j), ("absolute", e.absolute_j), ("battery", e.battery_j)):
+        got = float(metric_power_w(metric, net_w, baseline_w, standby_w).sum() * dt_s * steps)
+        assert got == pytest.approx(expected, rel=1e-12)
+    with pytest.raises(EnergyMetricError):
+        metric_power_w("joules", net_w, baseline_w)

@@ -25,6 +25,7 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.mdp import PAPER_MDP, MDPConstants
 from policy_runtime.observation import ObservationSpec, build_observation
 from power import PowerModel
+from power.metrics import METRICS, metric_power_w
 from sim_backend.kinematic import perfect_tracker_step
 from training.targets import TargetSet, sample_initial_states, sample_joint_targets
 
@@ -52,8 +53,6 @@ class RewardWeights:
     standby_power_w: float = 0.0    # the rest of the robot's draw for "battery" [W] (setting; measure it)
 
     def __post_init__(self) -> None:
-        from power.metrics import METRICS
-
         if self.energy_metric not in METRICS:
             raise ValueError(f"energy_metric must be one of {METRICS}, got {self.energy_metric!r}")
         if not (np.isfinite(self.standby_power_w) and self.standby_power_w >= 0.0):
@@ -65,10 +64,7 @@ class RewardWeights:
     def priced_power_w(self, net_power_w: np.ndarray, baseline_w: float) -> np.ndarray:
         """The power [W] that ``alpha_power_per_j`` prices, from eq:power's net power [W] and
         the power model's subtracted baseline [W] (``PowerModel.baseline_w``)."""
-        if self.energy_metric == "net":
-            return net_power_w
-        extra = baseline_w + (self.standby_power_w if self.energy_metric == "battery" else 0.0)
-        return net_power_w + extra
+        return metric_power_w(self.energy_metric, net_power_w, baseline_w, self.standby_power_w)
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,7 @@ def constant_action_energies(arm: ArmModel, config: ReachEnvConfig, targets: Tar
     """Absolute energy to the first entry [J] (``inf`` where it never entered) and steps [-]
     of target ``j`` under each constant action (K, 7) in [-1, 1], one batched environment."""
     k = len(actions)
-    sub = TargetSet(*(np.repeat(getattr(targets, f)[j:j + 1], k, axis=0)
-                      for f in ("q_goal_rad", "p_target_m", "R_target", "q_init_rad")))
+    sub = targets.subset(np.full(k, j))
     env = BatchedReachEnv(k, config, seed=seed, arm=arm)
     env.reset(sub)
     dt = config.mdp.dt_s
@@ -93,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     arm = load_arm_model()
     targets = sample_target_set(arm, args.set_size, args.seed)
     n = min(args.episodes, len(targets))
-    sub = TargetSet(*(getattr(targets, f)[:n] for f in ("q_goal_rad", "p_target_m", "R_target", "q_init_rad")))
+    sub = targets.subset(np.arange(n))
     actor = load_actor(None, arm)
     rows = best_constant_actions(sub, env_config_from_card(actor.card), args.candidates, seed=args.seed, arm=arm)
     best = np.array([r["energy_abs_best_constant_j"] for r in rows])
