@@ -132,6 +132,9 @@ def test_another_robot_type_is_not_ready_and_never_engaged(tmp_path):
         # /ready reads the latest sample; the manager records the blocked engage at its next
         # released tick (in CI /state was read before that tick: engage_blocked still None)
         state = _wait_state(stack, lambda s: s.get("engage_blocked") is not None, timeout_s=10.0)
+        # the manager sets it only while no fault is latched (a host pause can trip stale_state):
+        # say which state it was in when it never came
+        assert state.get("engage_blocked") is not None, state
         assert state["arm_state"] == "released" and state["engage_blocked"]["value"] == 4, state
         r = stack.post("/engage")
         assert r.status_code == 409 and r.json()["error"] == "robot_type_mismatch"
