@@ -107,7 +107,6 @@ def run_floor(n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
     from arm.ik import solve_ik
     from policy_runtime.actor import load_actor
     from policy_runtime.loop import LoopConfig
-    from policy_runtime.numpy_actor import NumpyActor
     from policy_runtime.action import attractor_reference_step
     from policy_runtime.observation import observation_single
     from arm.kinematics import orientation_error
@@ -115,7 +114,7 @@ def run_floor(n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
     from sim_backend.mujoco_backend import MujocoBackend
 
     arm = load_arm_model()
-    actor = NumpyActor.from_frozen(load_actor(arm=arm))
+    actor = load_actor(arm=arm)
     be = MujocoBackend()
     safety = SafetyPipeline.for_arm(arm, proximity=False, health=False)
     cfg = LoopConfig()

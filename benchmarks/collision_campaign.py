@@ -62,7 +62,6 @@ def run(args: argparse.Namespace) -> Path:
     from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
     from policy_runtime.energy import build_power_model
     from policy_runtime.loop import ControlLoop, SimulatedClock
-    from policy_runtime.numpy_actor import NumpyActor
     from safety.admission import AdmissionLimits
     from safety.pipeline import FaultLatch, SafetyPipeline
     from service import admission_worker as aw
@@ -83,7 +82,7 @@ def run(args: argparse.Namespace) -> Path:
     actor = load_actor(None, arm)
     limits = AdmissionLimits(collision_margin_m=settings.collision_margin_m, guard_margin_m=settings.guard_margin_m,
                              guard_lookahead_s=settings.guard_lookahead_s)
-    aw.admission_init(None, None, limits, 0.01, None, NumpyActor.from_frozen(actor), settings.hand_volume)
+    aw.admission_init(None, None, limits, 0.01, None, actor, settings.hand_volume)
     config = _loop_config(settings)
     cm = CollisionModel(arm)
     plant = load_plant(args.plant) if args.plant else None

@@ -19,9 +19,8 @@ from policy_runtime.minjerk import MinJerkPlan, plan_min_jerk
 from policy_runtime.observation import build_observation, observation_single
 from policy_runtime.trajectory import PiecewiseQuadratic
 
-if TYPE_CHECKING:  # torch stays out of processes that only roll out (policy_runtime.numpy_actor)
+if TYPE_CHECKING:
     from policy_runtime.actor import FrozenActor
-    from policy_runtime.numpy_actor import NumpyActor
 
 
 @dataclass(frozen=True)
@@ -84,16 +83,15 @@ class ControllerInputError(ValueError):
 
 
 class PolicyController:
-    """The frozen actor behind eq:q_target / eq:dq_cmd: a torch :class:`FrozenActor`
-    (evaluation, training: the batched observation of the kinematic environment) or its
-    checked numpy copy (the service's tick: :func:`observation_single` and
-    ``NumpyActor.act1``, no torch on the control thread)."""
+    """The frozen actor behind eq:q_target / eq:dq_cmd: a :class:`FrozenActor` (numpy,
+    float64) evaluated on :func:`observation_single` with ``act1``, the tick's path; an
+    actor without ``act1`` (a test's stand-in) gets the batched observation."""
 
     name = "policy"
 
-    def __init__(self, actor: "FrozenActor | NumpyActor") -> None:
+    def __init__(self, actor: "FrozenActor") -> None:
         self.actor = actor
-        self._act1 = getattr(actor, "act1", None)  # a NumpyActor: the tick's single-observation path
+        self._act1 = getattr(actor, "act1", None)  # the tick's single-observation path
         self.needs_ik = actor.obs_spec.layout == "ik28" or actor.act_spec.mode in ("residual_attractor", "attractor_gain")
         self.target: ReachTarget | None = None
 

@@ -53,7 +53,7 @@ def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s:
                    optimal: dict | None = None) -> None:
     """Worker initialiser: tie the worker's life to the service process (``parent_pid``),
     then load the arm, power and collision models once. ``actor``: the policy as a
-    :class:`policy_runtime.numpy_actor.NumpyActor` (None: no policy rollouts);
+    :class:`policy_runtime.actor.FrozenActor` (numpy) (None: no policy rollouts);
     ``hand``: the configured hand volume (a primitive's JSON) or None; ``thermal``: the
     service's ``power.thermal.ThermalParams`` (None: no temperature prediction);
     ``optimal``: the optimal controller's planning options (``policy_runtime.oracle.problem.

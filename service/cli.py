@@ -12,6 +12,43 @@ import sys
 from pathlib import Path
 
 
+#: Optional dependencies and the extra that installs them (pyproject.toml).
+EXTRA_OF_MODULE = {"torch": "train", "stable_baselines3": "train", "tensorboard": "train"}
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    """The start-up self-checks with their margins (README: checking a new machine)."""
+    from policy_runtime.selfcheck import machine_facts, run_all_checks
+
+    facts = machine_facts()
+    results, failure = run_all_checks(args.policy or None, torch_check=False if args.no_torch else None)
+    print(f"machine: {facts['machine']}, {facts['cpu']}; Python {facts['python']}; numpy {facts['numpy']} "
+          f"({facts['blas'].get('name')} {facts['blas'].get('version')}, {'/'.join(facts['simd']) or '-'}); "
+          f"torch {facts['torch'] or 'not installed (the .pt is not checked)'}"
+          + (f"; {facts['kernel_env']}" if facts["kernel_env"] else ""))
+    last = None
+    for r in results:
+        if r["artifact"] != last:
+            print(f"{r['artifact']}:")
+            last = r["artifact"]
+        if "max_abs_diff" in r:
+            margin = "inf" if r["margin"] is None else f"{r['margin']:.3g}"
+            print(f"  {'ok  ' if r['passed'] else 'FAIL'} {r['name']:32s} max|diff| {r['max_abs_diff']:9.3g}  "
+                  f"tolerance {r['tolerance']:9.3g}  margin {margin:>7s}")
+        else:
+            print(f"  FAIL {r['name']}: {r['hint']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"machine": facts, "checks": results, "passed": failure is None},
+                                              indent=2, allow_nan=False))
+        print(f"wrote {args.json}")
+    if failure:
+        print(f"g1reach check: {failure}", file=sys.stderr)
+        return 1
+    print("all self-checks passed (margin: the smallest tolerance / difference over the compared elements)")
+    return 0
+
+
 def _cmd_model_path(args: argparse.Namespace) -> int:
     from arm import embedded_model_path
 
@@ -343,6 +380,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="g1reach", description="Energy-aware reaching for the Unitree G1 left arm")
     sub = p.add_subparsers(dest="command", required=True)
 
+    ck = sub.add_parser("check", help="run the start-up self-checks (arm kinematics, each shipped actor) and print their margins")
+    ck.add_argument("--policy", action="append", default=[], help="an actor .pt/.npz to check (repeatable; default: the shipped ones)")
+    ck.add_argument("--no-torch", action="store_true", help="skip the checks against the .pt even where torch is installed")
+    ck.add_argument("--json", default=None, help="also write the results and the machine's facts here")
+    ck.set_defaults(func=_cmd_check)
     model = sub.add_parser("model", help="the embedded arm model")
     msub = model.add_subparsers(dest="model_command", required=True)
     msub.add_parser("path", help="print the absolute path of the embedded MJCF file").set_defaults(func=_cmd_model_path)
@@ -528,6 +570,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except ModuleNotFoundError as exc:
+        root = (exc.name or "").split(".")[0]
+        if root not in EXTRA_OF_MODULE:
+            raise
+        print(f"g1reach {args.command}: needs {root}, which the '{EXTRA_OF_MODULE[root]}' extra installs: "
+              f"pip install 'g1reach[{EXTRA_OF_MODULE[root]}]'", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError, FileExistsError) as exc:
         print(f"g1reach: error: {exc}", file=sys.stderr)
         return 2

@@ -41,6 +41,7 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
 from policy_runtime.manager import BRAKE_TIMEOUT_S, RAMP_S, ControllerManager, Reach, Transition
 from policy_runtime.settle import IntegralConfig, SettleConfig
+from policy_runtime.selfcheck import SelfCheckError
 from policy_runtime.trial import ENERGY_ACCOUNT_TICKS, TrialRun
 from safety.admission import AdmissionError, AdmissionLimits
 from safety.envelope import WorkspaceBox
@@ -134,13 +135,12 @@ class TrialManager:
             from policy_runtime.actor import load_actor
 
             self.actor = load_actor(settings.policy_path, self.arm)
-        except (FileNotFoundError, ValueError) as exc:
+        except (FileNotFoundError, ValueError) as exc:  # PolicyCardError, SelfCheckError: ValueErrors
             self.actor_error = str(exc)
-        self.numpy_actor = None  # the control tick's and the admission worker's copy (no torch there)
-        if self.actor is not None:
-            from policy_runtime.numpy_actor import NumpyActor
-
-            self.numpy_actor = NumpyActor.from_frozen(self.actor)
+            if isinstance(exc, SelfCheckError):  # a wrong copy or broken numerics: never serve without the check
+                raise
+        # the control tick's and the admission worker's actor: numpy float64, no torch (picklable)
+        self.numpy_actor = self.actor
         settings.runs_dir.mkdir(parents=True, exist_ok=True)
         (settings.runs_dir / "archives").mkdir(exist_ok=True)
         self.store = TrialStore(settings.runs_dir / "trials.sqlite")

@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from policy_runtime.actor import PolicyCardError, load_actor
+from policy_runtime.selfcheck import U_FLOAT32, U_FLOAT64, compare, rounding_sigma
 from policy_runtime.backend import JointState
 from policy_runtime.controllers import PolicyController, ReachTarget, TickInput
 from training.config import load_config
 from training.env import BatchedReachEnv
-from training.export import env_config_from_card, export_run
+from training.config import env_config_from_card
+from training.export import export_run
 from training.sac import train
 
 
@@ -84,14 +86,21 @@ def test_exported_actor_reproduces_sb3_actions(exported):
     model = SAC.load(run / "best" / "model.zip")
     actor = load_actor(out)
     obs = np.random.default_rng(1).normal(size=(100, actor.obs_spec.dim)).astype(np.float32)
-    expected, _ = model.predict(obs, deterministic=True)
-    np.testing.assert_allclose(actor.act(obs), expected, atol=1e-6)
-    np.testing.assert_allclose(actor.act(obs[0]), expected[0], atol=1e-6)
+    expected, _ = model.predict(obs, deterministic=True)  # SB3: float32
+    # float32 against the float64 function: the tolerance of float32 rounding (selfcheck's model)
+    check = compare("sb3", expected, actor.act(obs), rounding_sigma(actor.layers, obs, U_FLOAT32), U_FLOAT32, "", "")
+    assert check.passed, check
+    assert check.max_abs_diff > 0 or np.all(expected == actor.act(obs))
+    # one observation alone and in a batch: one float64 function (BLAS may sum in another order)
+    one = compare("single", actor.act(obs[:1]), actor.act(obs)[:1], rounding_sigma(actor.layers, obs[:1], U_FLOAT64),
+                  U_FLOAT64, "", "")
+    assert one.passed and actor.act(obs[0]).shape == (7,)
 
 
 def test_card_contents(exported):
     _, out, card = exported
-    for key in ("observation", "action", "joint_order", "limits", "training", "evaluation", "weights_sha256"):
+    for key in ("observation", "action", "joint_order", "limits", "training", "evaluation", "weights_sha256",
+                "weights_npz", "self_check"):
         assert key in card
     assert card["action"]["dq_step_max_rad"] == pytest.approx(2.5 / 15.0)
     assert card["training"]["config"]["learning_rate"] == 3e-4
@@ -101,6 +110,7 @@ def test_card_contents(exported):
 def _mutated(out, tmp_path, mutate):
     pt = tmp_path / "m.pt"
     shutil.copy(out, pt)
+    shutil.copy(out.with_suffix(".npz"), pt.with_suffix(".npz"))
     card = json.loads(out.with_suffix(".json").read_text())
     mutate(card)
     pt.with_suffix(".json").write_text(json.dumps(card))
@@ -111,6 +121,8 @@ def _mutated(out, tmp_path, mutate):
     ("limits.q_min_rad", lambda c: c["limits"]["q_min_rad"].__setitem__(0, -3.0)),
     ("joint_order", lambda c: c["joint_order"].reverse()),
     ("weights_sha256", lambda c: c.__setitem__("weights_sha256", "0" * 64)),
+    ("weights_npz.sha256", lambda c: c["weights_npz"].__setitem__("sha256", "0" * 64)),
+    ("weights_npz", lambda c: c.pop("weights_npz")),
     ("action.dq_step_max_rad", lambda c: c["action"].__setitem__("kp_per_s", 10.0)),
     ("observation.q_range_rad", lambda c: c["observation"]["q_range_rad"].__setitem__(2, 1.0)),
 ])
@@ -187,7 +199,7 @@ def test_distillation_dataset_is_the_teachers_episodes_and_fitting_reduces_the_l
     episode's constant action; behaviour cloning moves the student towards the labels."""
     from training.distill import LABEL_CLIP, fit, teacher_dataset
     from training.targets import sample_target_set
-    from policy_runtime.actor import MLPActor
+    from policy_runtime.torch_actor import MLPActor
 
     from arm import load_arm_model
 

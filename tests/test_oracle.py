@@ -163,7 +163,7 @@ def test_attractor_bound_is_at_or_below_the_constants_it_tried(arm):
     """The clairvoyant constant action is never worse than a = -1 and a = 0, which it tries,
     and its energy is the environment's own (replayed once more with that constant)."""
     from policy_runtime.actor import load_actor
-    from training.export import env_config_from_card
+    from training.config import env_config_from_card
     from training.oracle.attractor_bound import best_constant_actions, constant_action_energies
 
     cfg = env_config_from_card(load_actor(None, arm).card)

@@ -79,3 +79,8 @@ def config_from_dict(d: dict) -> SACConfig:
     mdp = MDPConstants(**env.pop("mdp"))
     d["net_arch"] = tuple(d["net_arch"])
     return SACConfig(**d, env=ReachEnvConfig(mdp=mdp, reward=reward, **env))
+
+
+def env_config_from_card(card: dict) -> ReachEnvConfig:
+    """The environment configuration an actor was trained with (from its card)."""
+    return config_from_dict(card["training"]["config"]).env

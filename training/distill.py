@@ -23,9 +23,10 @@ import torch
 from tqdm import tqdm
 
 from arm import load_arm_model
-from policy_runtime.actor import MLPActor, card_path_for, load_actor, sha256_file
+from policy_runtime.actor import card_path_for, load_actor, sha256_file
+from policy_runtime.torch_actor import MLPActor, write_npz
 from training.env import BatchedReachEnv
-from training.export import env_config_from_card
+from training.config import env_config_from_card
 from training.oracle.attractor_bound import best_constant_actions
 from training.targets import sample_target_set
 
@@ -106,13 +107,15 @@ def main(argv: list[str] | None = None) -> int:
     torch.save(net.state_dict(), out)
     card = json.loads(json.dumps(shipped.card))
     card.update(name=out.stem, created_unix_s=time.time(), weights_sha256=sha256_file(out))
-    card.pop("evaluation", None)
+    for key in ("evaluation", "weights_npz", "self_check"):  # the teacher's; write_npz writes the student's
+        card.pop(key, None)
     card["training"] = {**card["training"], "distillation": {
         "teacher": "training.oracle.attractor_bound: per-target best constant action (absolute energy to first entry)",
         "student_init": shipped.name, "targets": args.targets, "seed": args.seed, "candidates": args.candidates,
         "samples": int(len(x)), "epochs": args.epochs, "lr": args.lr, "final_loss": losses[-1],
         "teacher_energy_abs_j": float(np.mean([r["energy_abs_best_constant_j"] for r in rows]))}}
     card_path_for(out).write_text(json.dumps(card, indent=2))
+    write_npz(out)  # the torch-free weights and the self-check reference
     load_actor(out, arm)  # the card and the weights agree
     print(json.dumps(card["training"]["distillation"], indent=2))
     return 0

@@ -224,7 +224,7 @@ def evaluate(
 
         actor = load_actor(policy_path)
         controller = ActorBatchController(actor)
-        from training.export import env_config_from_card
+        from training.config import env_config_from_card
 
         config = env_config_from_card(actor.card)
     else:

@@ -1,4 +1,5 @@
-"""Export a run's SAC actor as a torch-only artifact plus its card, and evaluate it."""
+"""Export a run's SAC actor: the ``.pt`` (torch), the ``.npz`` (numpy, what the service loads)
+and their card; evaluate it."""
 
 from __future__ import annotations
 
@@ -11,20 +12,17 @@ import torch
 from stable_baselines3 import SAC
 
 from arm import JOINT_NAMES, load_arm_model
-from policy_runtime.actor import CARD_FORMAT, MLPActor, card_path_for, load_actor, sha256_file
-from training.config import config_from_dict
-from training.env import ReachEnvConfig, build_specs
+from policy_runtime.actor import CARD_FORMAT, card_path_for, load_actor, sha256_file
+from policy_runtime.selfcheck import HINT_F32, U_FLOAT32, SelfCheckError, compare, rounding_sigma
+from policy_runtime.torch_actor import MLPActor, write_npz
+from training.config import config_from_dict, env_config_from_card  # noqa: F401 - env_config_from_card re-exported
+from training.env import build_specs
 
 
 def actor_state_dict(model: SAC) -> dict[str, torch.Tensor]:
     """SB3 actor weights renamed for :class:`MLPActor` (latent_pi.*, mu.*)."""
     sd = model.policy.actor.state_dict()
     return {k: v.detach().clone().cpu() for k, v in sd.items() if k.startswith(("latent_pi.", "mu."))}
-
-
-def env_config_from_card(card: dict) -> ReachEnvConfig:
-    """The environment configuration an actor was trained with (from its card)."""
-    return config_from_dict({"seed": 0, **{"config": card["training"]["config"]}}["config"]).env
 
 
 def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, checkpoint: str = "best",
@@ -73,6 +71,8 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
         },
     }
     card_path_for(out).write_text(json.dumps(card, indent=2))
+    write_npz(out)  # the torch-free weights the service loads, and the self-check reference
+    card = json.loads(card_path_for(out).read_text())
     if eval_episodes > 0:
         from training.evaluation import evaluate
 
@@ -85,7 +85,9 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
     # round trip: the artifact reproduces the SB3 deterministic actions
     actor = load_actor(out, arm)
     obs = np.random.default_rng(0).normal(size=(64, obs_spec.dim)).astype(np.float32)
-    a_sb3, _ = model.predict(obs, deterministic=True)
-    if not np.allclose(actor.act(obs), a_sb3, atol=1e-5):
-        raise RuntimeError("exported actor does not reproduce the SB3 policy's deterministic actions")
+    a_sb3, _ = model.predict(obs, deterministic=True)  # SB3's float32 path
+    check = compare("sb3_float32_vs_npz_float64", a_sb3, actor.act(obs), rounding_sigma(actor.layers, obs, U_FLOAT32),
+                    U_FLOAT32, "SB3's deterministic float32 actions against the exported float64 function", HINT_F32)
+    if not check.passed:
+        raise SelfCheckError(check, str(out))
     return card

@@ -95,9 +95,6 @@ class _Job:
 
 
 def _run_chunk(job: _Job) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
     m = run_loop_episodes(job.controller, job.targets, "mujoco", job.policy_path, plant=job.plant, hold_ticks=job.hold_ticks,
                           progress=False, episode_offset=job.start, keep_rows=True, loop_overrides=job.loop_overrides,
                           collisions=job.collisions)

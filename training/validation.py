@@ -35,7 +35,7 @@ def sweep_gains(kps=PAPER_KP_SWEEP, episodes: int = 100, seed: int = 0, policy_p
     """Frozen policy in MuJoCo at each k_p (k_d = k_p/20) on the same joint-space targets,
     with the kinematic success on those targets as reference. Writes JSON and a PNG."""
     from policy_runtime.actor import load_actor
-    from training.export import env_config_from_card
+    from training.config import env_config_from_card
 
     arm = load_arm_model()
     targets = sample_target_set(arm, episodes, seed)

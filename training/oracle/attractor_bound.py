@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", required=True)
     args = ap.parse_args(argv)
     from policy_runtime.actor import load_actor
-    from training.export import env_config_from_card
+    from training.config import env_config_from_card
 
     arm = load_arm_model()
     targets = sample_target_set(arm, args.set_size, args.seed)

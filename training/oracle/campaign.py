@@ -194,7 +194,7 @@ def actor_until_settled(actor, targets: TargetSet, arm: ArmModel, power: PowerMo
     """Run the actor the whole horizon (no stop at success) and cut each episode where it
     has settled at its IK goal: net energy [J], terms [J] and steps up to there (steps = -1:
     not settled within the horizon). The environment and its IK seed are the table's."""
-    from training.export import env_config_from_card
+    from training.config import env_config_from_card
 
     config = env_config_from_card(actor.card)
     env = BatchedReachEnv(len(targets), config, seed=seed, arm=arm, power_model=power)
@@ -245,7 +245,7 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
                policy_path: str | Path | None = None, workers: int = 1, progress: bool = True) -> dict:
     """The whole campaign; writes ``json_path`` and returns its content (see the module doc)."""
     from policy_runtime.actor import load_actor
-    from training.export import env_config_from_card
+    from training.config import env_config_from_card
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
