@@ -7,6 +7,29 @@ import sys
 from service.settings import UnsafeSettingsError, load_settings
 
 
+def banner(settings, manager) -> list[str]:
+    """What ``g1reach serve`` prints at start-up: where the API, docs and live rerun are
+    (the rerun line only for a server this process runs; a taken port says so)."""
+    base = f"http://{settings.host}:{settings.port}"
+    lines = [f"g1reach: backend {settings.backend}, policy {manager.actor.name if manager.actor else 'NONE'}, "
+             f"runs in {settings.runs_dir}", f"  API      {base}", f"  docs     {base}/docs"]
+    if settings.token is None:
+        lines.append("  auth     none: any process on this machine may move the arm (set token and operator_token)")
+    rerun_url = getattr(manager.telemetry, "rerun_url", None)
+    refused = getattr(manager.telemetry, "rerun_refused", None)
+    if rerun_url:
+        lines.append(f"  rerun    rerun --connect {rerun_url}")
+    elif refused:
+        lines.append(f"  rerun    OFF: {refused['host']}:{refused['port']} is taken by another process "
+                     f"({refused['reason']}); free it or set rerun_grpc_port")
+    if manager.interrupted_at_start:
+        lines.append(f"  marked {manager.interrupted_at_start} trial(s) interrupted (left running by an earlier process)")
+    if manager.latch.active:
+        lines.append(f"  FAULT latched: {manager.latch.reason} {manager.latch.details}; the arm is not engaged until "
+                     f"an operator resets (POST /reset with the operator token)")
+    return lines
+
+
 def serve(config_file=None, **overrides) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -23,20 +46,9 @@ def serve(config_file=None, **overrides) -> int:
     listener = configure_logging()
 
     manager = TrialManager(settings)
-    rerun_url = getattr(manager.telemetry, "rerun_url", None)
     manager.start()
     app = create_app(manager, close_manager_on_shutdown=True)
-    base = f"http://{settings.host}:{settings.port}"
-    print(f"g1reach: backend {settings.backend}, policy {manager.actor.name if manager.actor else 'NONE'}, "
-          f"runs in {settings.runs_dir}")
-    print(f"  API      {base}\n  docs     {base}/docs")
-    if rerun_url:
-        print(f"  rerun    rerun --connect {rerun_url}")
-    if manager.interrupted_at_start:
-        print(f"  marked {manager.interrupted_at_start} trial(s) interrupted (left running by an earlier process)")
-    if manager.latch.active:
-        print(f"  FAULT latched: {manager.latch.reason} {manager.latch.details}; the arm is not engaged until an "
-              f"operator resets (POST /reset with the operator token)")
+    print("\n".join(banner(settings, manager)))
     try:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     finally:

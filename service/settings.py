@@ -8,11 +8,13 @@ and ``deploy/g1reach.example.toml`` list them.
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
+import typing
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
 
@@ -22,6 +24,16 @@ class UnsafeSettingsError(ValueError):
     def __init__(self, setting: str, reason: str) -> None:
         self.setting, self.reason = setting, reason
         super().__init__(f"refusing setting {setting}: {reason}")
+
+
+#: Shortest accepted bearer token [characters] (16 characters of a random token: >= 64
+#: bits from a hex alphabet; OWASP's session-id guidance asks for at least 64 bits).
+MIN_TOKEN_CHARS = 16
+
+
+def _is_secret(annotation) -> bool:
+    """A field whose value is a secret (``SecretStr``, optional or not): kept out of dumps."""
+    return annotation is SecretStr or SecretStr in typing.get_args(annotation)
 
 
 def _is_loopback(host: str) -> bool:
@@ -36,13 +48,16 @@ def _is_loopback(host: str) -> bool:
 class ServiceSettings(BaseSettings):
     """Settings of ``g1reach serve``."""
 
-    model_config = SettingsConfigDict(env_prefix="G1REACH_", extra="forbid", validate_default=True)
+    # hide_input_in_errors: a refused start-up names the setting and the reason, never the
+    # values given (pydantic prints ``input_value=`` otherwise: the tokens, into journald)
+    model_config = SettingsConfigDict(env_prefix="G1REACH_", extra="forbid", validate_default=True,
+                                      hide_input_in_errors=True)
 
     # --- network and security
     host: str = Field("127.0.0.1", description="bind address; loopback unless a token is set")
     port: int = Field(8000, ge=1, le=65535, description="HTTP port")
-    token: str | None = Field(None, description="client bearer token for every endpoint that moves the arm or changes state (and, off loopback, the read endpoints)")
-    operator_token: str | None = Field(None, description="operator bearer token, needed for /reset (a client cannot clear its own trips); required when token is set")
+    token: SecretStr | None = Field(None, description="client bearer token for every endpoint that moves the arm or changes state (and, off loopback, the read endpoints); default none: loopback only, and any local process may move the arm")
+    operator_token: SecretStr | None = Field(None, description="operator bearer token, needed for /reset, /engage and /release (a client cannot clear its own trips); also accepted by /stop and the read endpoints; required when token is set")
     max_body_bytes: int = Field(16_384, ge=256, description="largest accepted request body [bytes]")
     # --- robot / simulation
     backend: Literal["mujoco", "kinematic", "zenoh"] = Field("mujoco", description="robot backend")
@@ -148,14 +163,16 @@ class ServiceSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> "ServiceSettings":
-        if not _is_loopback(self.host) and not self.token:
+        token, operator = self.secret("token"), self.secret("operator_token")
+        if not _is_loopback(self.host) and not token:
             raise UnsafeSettingsError("host", f"binding to {self.host} (not loopback) needs a token")
-        if self.token is not None and len(self.token) < 16:
-            raise UnsafeSettingsError("token", "a bearer token must have at least 16 characters")
-        if self.token is not None and self.operator_token is None:
+        if token is not None and len(token) < MIN_TOKEN_CHARS:
+            raise UnsafeSettingsError("token", f"a bearer token must have at least {MIN_TOKEN_CHARS} characters")
+        if token is not None and operator is None:
             raise UnsafeSettingsError("operator_token", "a client token needs a separate operator token for /reset")
-        if self.operator_token is not None and (len(self.operator_token) < 16 or self.operator_token == self.token):
-            raise UnsafeSettingsError("operator_token", "need at least 16 characters, different from the client token")
+        if operator is not None and (len(operator) < MIN_TOKEN_CHARS or operator == token):
+            raise UnsafeSettingsError("operator_token", f"need at least {MIN_TOKEN_CHARS} characters, "
+                                      "different from the client token")
         if self.plant_path is not None and self.backend != "mujoco":
             raise UnsafeSettingsError("plant_path", f"a plant specification needs the mujoco backend, not {self.backend}")
         if self.winding_stop_c >= 120.0 or self.casing_stop_c >= 85.0:
@@ -168,6 +185,17 @@ class ServiceSettings(BaseSettings):
         if not all(h > l for l, h in zip(lo, hi)):
             raise UnsafeSettingsError("envelope", f"upper {hi} must exceed lower {lo} on every axis")
         return self
+
+    def secret(self, name: str) -> str | None:
+        """The value of the secret setting ``name`` (``token``, ``operator_token``), or None."""
+        v = getattr(self, name)
+        return None if v is None else v.get_secret_value()
+
+    def public_dict(self) -> dict:
+        """The settings as JSON values without any secret field (what an archive records:
+        a reader of the archive learns which settings were set, never a token)."""
+        secret = {k for k, f in type(self).model_fields.items() if _is_secret(f.annotation)}
+        return json.loads(self.model_dump_json(exclude=secret))
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings):

@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import math
 import queue
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -77,6 +79,10 @@ RERUN_BATCH_PERIOD_S = 0.1
 RERUN_APP_ID = "g1reach"
 #: Rerun's default gRPC port (rerun docs: ``rerun+http://127.0.0.1:9876/proxy``).
 RERUN_GRPC_PORT = 9876
+#: Where the rerun server listens unless told otherwise: loopback, as the service (rerun's
+#: own ``serve_grpc`` listens on 0.0.0.0 and takes no address; ``GrpcServerSink`` does).
+#: The service passes its own ``host``.
+RERUN_GRPC_HOST = "127.0.0.1"
 #: Buffer of the live rerun server for a viewer that connects late (rerun syntax) (chosen:
 #: ~100 recent reaches at ~0.4 MB each, measured; the process RSS with rerun on then stays
 #: flat, see ``RerunSink``). Setting ``rerun_memory_limit_mb``.
@@ -139,12 +145,52 @@ class TrialSequenceError(TelemetryError):
         super().__init__(f"{operation} with open trial {open_trial_id!r}")
 
 
+class RerunPortTaken(TelemetryError, OSError):
+    """The rerun server's address is taken (another process listens there). Attributes:
+    host, port, reason."""
+
+    def __init__(self, host: str, port: int, reason: str) -> None:
+        self.host, self.port, self.reason = host, port, reason
+        super().__init__(f"rerun gRPC port {host}:{port} is taken: {reason}")
+
+
+def grpc_bind_ip(host: str) -> str:
+    """The address the rerun server binds for the service's ``host`` (an IP address;
+    ``localhost`` is loopback)."""
+    return "127.0.0.1" if host == "localhost" else host
+
+
+def check_rerun_port(host: str, port: int) -> None:
+    """Raise :class:`RerunPortTaken` when ``host:port`` cannot be bound: another listener
+    is there (rerun's server logs a Rust error and goes on serving nothing when its port
+    is taken, so the service asks first). SO_REUSEADDR as the server's own listener: a
+    port in TIME_WAIT is free, a listening one (on this address or on every interface) is
+    not. A listener that appears between this check and the server's bind is not seen."""
+    ip = grpc_bind_ip(host)
+    family = socket.AF_INET6 if ":" in ip else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((ip, port))
+        except OSError as exc:
+            raise RerunPortTaken(ip, port, exc.strerror or str(exc)) from exc
+
+
 class RerunConfigError(TelemetryError, ValueError):
     """A :class:`RerunSink` with no destination. Attributes: serve, rrd_dir."""
 
     def __init__(self, serve: bool, rrd_dir: Path | None) -> None:
         self.serve, self.rrd_dir = serve, rrd_dir
         super().__init__(f"RerunSink needs serve=True or an rrd_dir (serve={serve}, rrd_dir={rrd_dir})")
+
+
+def refuse_rerun(exc: RerunPortTaken) -> dict:
+    """Log a taken rerun port (``rerun_port_taken``, a warning: the service runs on without
+    a live viewer) and return what :attr:`TelemetryHub.rerun_refused` says."""
+    why = {"host": exc.host, "port": exc.port, "reason": exc.reason}
+    logging.getLogger("g1reach.telemetry").warning(
+        "rerun_port_taken", extra={**why, "action": "rerun disabled: no live viewer; free the port or set rerun_grpc_port"})
+    return why
 
 
 # -------------------------------------------------------------------------- items
@@ -309,18 +355,21 @@ class RerunSink:
 
     Args:
         app_id: rerun application id.
-        serve: host a rerun gRPC server (``serve_grpc``); :attr:`url` is the connect
+        serve: host a rerun gRPC server (``GrpcServerSink``); :attr:`url` is the connect
             string for ``rerun <url>``.
+        grpc_host: the server's address (the service's host; default loopback).
         grpc_port: server port [TCP port].
         rrd_dir: also write one ``.rrd`` per trial.
         server_memory_limit: the server's buffer for late viewers (rerun syntax, e.g.
             ``64MiB``; default :data:`RERUN_SERVER_MEMORY_LIMIT`).
 
-    Only the telemetry thread calls the logging methods.
+    Only the telemetry thread calls the logging methods. Raises :class:`RerunPortTaken`
+    when the server's address is taken.
     """
 
     def __init__(self, app_id: str = RERUN_APP_ID, *, serve: bool = False, grpc_port: int = RERUN_GRPC_PORT,
-                 rrd_dir: str | Path | None = None, server_memory_limit: str = "") -> None:
+                 grpc_host: str = RERUN_GRPC_HOST, rrd_dir: str | Path | None = None,
+                 server_memory_limit: str = "") -> None:
         import rerun as rr
 
         self._rr = rr
@@ -333,11 +382,16 @@ class RerunSink:
         self._live_static_sent = False
         self._live_tick_base = 0  # ticks of the live recording before this trial [ticks]
         if serve:
+            check_rerun_port(grpc_host, grpc_port)
             # The server lives as long as this recording (rerun 0.41: dropping or
-            # disconnecting the recording shuts its server down); it is also the live stream.
+            # disconnecting the recording, or replacing its sinks, shuts its server down);
+            # it is also the live stream. GrpcServerSink, not serve_grpc: only the sink
+            # takes the address to bind.
             self._live = rr.RecordingStream(app_id, recording_id=f"{app_id}-live")
-            self.url = self._live.serve_grpc(grpc_port=grpc_port, default_blueprint=rerun_blueprint(),
-                                             server_memory_limit=server_memory_limit or RERUN_SERVER_MEMORY_LIMIT)
+            server = rr.GrpcServerSink(bind_ip=grpc_bind_ip(grpc_host), port=grpc_port,
+                                       server_memory_limit=server_memory_limit or RERUN_SERVER_MEMORY_LIMIT)
+            self._live.set_sinks(server, default_blueprint=rerun_blueprint())
+            self.url = server.uri
             self._live.send_recording_name(f"{app_id} live (recent trials)")
         self._file = None  # this trial's .rrd recording
         self._active = False  # between begin_trial and end_trial
@@ -524,8 +578,11 @@ class TelemetryHub:
             embedded model (:func:`arm.load_arm_model`). Pass the model the loop uses.
         link_frames: write ``/tf`` link frames and the rerun arm (one FK per tick on the
             telemetry thread); False: EE pose only.
-        rerun: a :class:`RerunSink`; True: a serving one on ``rerun_grpc_port``
-            (:attr:`rerun_url` is its connect string); None/False: no rerun (the default).
+        rerun: a :class:`RerunSink`; True: a serving one on ``rerun_grpc_host:rerun_grpc_port``
+            (:attr:`rerun_url` is its connect string; when that address is taken, no rerun,
+            logged ``rerun_port_taken`` and said in :attr:`rerun_refused`); None/False: no
+            rerun (the default).
+        rerun_grpc_host: address of the rerun server when ``rerun`` is True (the service's host).
         rerun_grpc_port: port of the rerun server when ``rerun`` is True [TCP port].
         rerun_memory_limit: the live server's buffer when ``rerun`` is True (rerun syntax).
         queue_size: queue capacity [items] (:data:`TELEMETRY_QUEUE_SIZE`).
@@ -539,7 +596,7 @@ class TelemetryHub:
 
     def __init__(self, arm: "ArmModel | None" = None, *, power: "PowerModel | None" = None, link_frames: bool = True,
                  rerun: RerunSink | bool | None = None, rerun_grpc_port: int = RERUN_GRPC_PORT,
-                 rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT,
+                 rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT, rerun_grpc_host: str = RERUN_GRPC_HOST,
                  queue_size: int = TELEMETRY_QUEUE_SIZE, flush_period_s: float = ARCHIVE_FLUSH_PERIOD_S,
                  chunk_size_bytes: int = ARCHIVE_CHUNK_SIZE_BYTES, compression: str = ARCHIVE_COMPRESSION,
                  fsync: bool = False, rerun_batch_period_s: float = RERUN_BATCH_PERIOD_S,
@@ -557,8 +614,14 @@ class TelemetryHub:
         self._geom = ArmGeometry.from_arm(self._arm) if self._arm is not None else None
         self._power = power  # eq:power of each row's torque and speed (the loop leaves it to telemetry)
         self._energy_j = 0.0  # the open trial's energy integrated from its rows [J]
+        self.rerun_refused: dict | None = None  # why a requested rerun server is not there
         if rerun is True:
-            rerun = RerunSink(serve=True, grpc_port=rerun_grpc_port, server_memory_limit=rerun_memory_limit)
+            try:
+                rerun = RerunSink(serve=True, grpc_host=rerun_grpc_host, grpc_port=rerun_grpc_port,
+                                  server_memory_limit=rerun_memory_limit)
+            except RerunPortTaken as exc:
+                rerun = None
+                self.rerun_refused = refuse_rerun(exc)
         self._rerun: RerunSink | None = rerun or None
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._archive_kw = dict(chunk_size_bytes=chunk_size_bytes, flush_period_s=flush_period_s,

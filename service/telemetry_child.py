@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from policy_runtime.tick_record import TICK_DTYPE
-from service.telemetry import RERUN_GRPC_PORT, RERUN_SERVER_MEMORY_LIMIT, TelemetryError
+from service.telemetry import RERUN_GRPC_HOST, RERUN_GRPC_PORT, RERUN_SERVER_MEMORY_LIMIT, TelemetryError
 
 from service.telemetry_ring import *  # noqa: F401,F403 - the ring's layout constants and TickRing
 from service.telemetry_ring import _SEED_MASK  # noqa: F401 - private names the consumer uses
@@ -71,7 +71,8 @@ class ChildSettings:
             (``policy_runtime.energy.build_power_model``) when ``power`` is None and
             ``power_from_params`` is set.
         power_from_params: see above.
-        rerun: serve live rerun on ``rerun_grpc_port``.
+        rerun: serve live rerun on ``rerun_grpc_host:rerun_grpc_port``.
+        rerun_grpc_host: the server's address (the service's host).
         rerun_grpc_port: [TCP port].
         rerun_memory_limit: the live server's buffer (rerun syntax).
         rerun_rrd_dir: also write one ``.rrd`` per trial there.
@@ -87,6 +88,7 @@ class ChildSettings:
     power_from_params: bool = False
     rerun: bool = False
     rerun_grpc_port: int = RERUN_GRPC_PORT
+    rerun_grpc_host: str = RERUN_GRPC_HOST
     rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT
     rerun_rrd_dir: str | None = None
     hub: dict = dataclasses.field(default_factory=dict)
@@ -130,7 +132,7 @@ def _decode_error(enc: tuple) -> TelemetryError:
 
 # ----------------------------------------------------------------------- child
 def _build_hub(cfg: ChildSettings):
-    from service.telemetry import RerunSink, TelemetryHub
+    from service.telemetry import RerunPortTaken, RerunSink, TelemetryHub
 
     arm = None
     if cfg.link_frames or cfg.power_from_params:
@@ -144,8 +146,11 @@ def _build_hub(cfg: ChildSettings):
         power = build_power_model(arm, cfg.power_params_path)
     rerun = None
     if cfg.rerun or cfg.rerun_rrd_dir is not None:
-        rerun = RerunSink(serve=cfg.rerun, grpc_port=cfg.rerun_grpc_port, rrd_dir=cfg.rerun_rrd_dir,
-                          server_memory_limit=cfg.rerun_memory_limit)
+        try:
+            rerun = RerunSink(serve=cfg.rerun, grpc_host=cfg.rerun_grpc_host, grpc_port=cfg.rerun_grpc_port,
+                              rrd_dir=cfg.rerun_rrd_dir, server_memory_limit=cfg.rerun_memory_limit)
+        except RerunPortTaken:  # taken since the parent looked (or by the child before a restart): no live rerun
+            rerun = None if cfg.rerun_rrd_dir is None else RerunSink(rrd_dir=cfg.rerun_rrd_dir)
     return TelemetryHub(arm, power=power, link_frames=cfg.link_frames, rerun=rerun, **cfg.hub)
 
 

@@ -130,6 +130,7 @@ from service.archive import (
 )
 from service.telemetry import (
     RERUN_BATCH_PERIOD_S,
+    RERUN_GRPC_HOST,
     RERUN_GRPC_PORT,
     RERUN_SERVER_MEMORY_LIMIT,
     TELEMETRY_CONTROL_TIMEOUT_S,
@@ -140,6 +141,9 @@ from service.telemetry import (
     TelemetryCloseTimeout,
     TelemetryError,
     TelemetryStats,
+    RerunPortTaken,
+    check_rerun_port,
+    refuse_rerun,
 )
 
 if TYPE_CHECKING:
@@ -313,7 +317,10 @@ class TelemetryProcess:
             child); None/False: the rows' own power fields.
         power_params_path: power-model parameter file (None: the shipped parameters).
         link_frames: ``/tf`` link frames and the rerun arm (FK in the child).
-        rerun: serve live rerun on ``rerun_grpc_port`` (:attr:`rerun_url`).
+        rerun: serve live rerun on ``rerun_grpc_host:rerun_grpc_port`` (:attr:`rerun_url`);
+            when that address is taken, no rerun (logged ``rerun_port_taken``, said in
+            :attr:`rerun_refused`).
+        rerun_grpc_host: the rerun server's address (the service's host).
         rerun_grpc_port: [TCP port].
         rerun_memory_limit: the live server's buffer (rerun syntax).
         rerun_rrd_dir: also write one ``.rrd`` per trial.
@@ -334,7 +341,7 @@ class TelemetryProcess:
                  power: "PowerModel | bool | None" = None, power_params_path: str | Path | None = None,
                  link_frames: bool = True, rerun: bool = False, rerun_grpc_port: int = RERUN_GRPC_PORT,
                  rerun_memory_limit: str = RERUN_SERVER_MEMORY_LIMIT, rerun_rrd_dir: str | Path | None = None,
-                 ring_capacity: int = RING_CAPACITY_ROWS, control_queue_size: int = CONTROL_QUEUE_SIZE,
+                 rerun_grpc_host: str = RERUN_GRPC_HOST, ring_capacity: int = RING_CAPACITY_ROWS, control_queue_size: int = CONTROL_QUEUE_SIZE,
                  flush_period_s: float = ARCHIVE_FLUSH_PERIOD_S, chunk_size_bytes: int = ARCHIVE_CHUNK_SIZE_BYTES,
                  compression: str = ARCHIVE_COMPRESSION, fsync: bool = False,
                  rerun_batch_period_s: float = RERUN_BATCH_PERIOD_S, start_timeout_s: float = START_TIMEOUT_S,
@@ -344,11 +351,19 @@ class TelemetryProcess:
             raise ValueError(f"control_queue_size {control_queue_size} must be >= 1")
         if model_path is None and arm is not None:
             model_path = arm.source_path
+        self.rerun_refused: dict | None = None  # why a requested rerun server is not there
+        if rerun:
+            try:  # asked here, so that the service's own log says so (the child's stderr is raw)
+                check_rerun_port(rerun_grpc_host, int(rerun_grpc_port))
+            except RerunPortTaken as exc:
+                rerun = False
+                self.rerun_refused = refuse_rerun(exc)
         self._cfg = ChildSettings(
             model_path=str(model_path) if model_path is not None else None, link_frames=link_frames,
             power=None if power is None or isinstance(power, bool) else power,
             power_params_path=str(power_params_path) if power_params_path is not None else None,
             power_from_params=power is True, rerun=bool(rerun), rerun_grpc_port=int(rerun_grpc_port),
+            rerun_grpc_host=str(rerun_grpc_host),
             rerun_memory_limit=rerun_memory_limit, rerun_rrd_dir=str(rerun_rrd_dir) if rerun_rrd_dir else None,
             hub=dict(flush_period_s=flush_period_s, chunk_size_bytes=chunk_size_bytes, compression=compression,
                      fsync=fsync, rerun_batch_period_s=rerun_batch_period_s,

@@ -14,7 +14,6 @@ import dataclasses
 import functools
 import gc
 import multiprocessing
-import json
 import logging
 import math
 import os
@@ -152,7 +151,7 @@ class TrialManager:
             else:
                 from service.telemetry import TelemetryHub as Telemetry
             self.telemetry = Telemetry(arm=self.arm, power=self.power, rerun=settings.rerun,
-                                       rerun_grpc_port=settings.rerun_grpc_port,
+                                       rerun_grpc_host=settings.host, rerun_grpc_port=settings.rerun_grpc_port,
                                        rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
         else:
             self.telemetry = NullTelemetry()
@@ -811,6 +810,6 @@ class TrialManager:
             "policy_card_path": str(a.path.with_suffix(".json")) if a else None,
             "model_path": str(self.arm.source_path), "model_sha256": self.arm.source_sha256,
             "gains": {"kp_nm_per_rad": self.loop.config.kp_nm_per_rad, "kd_nm_s_per_rad": self.loop.config.kd_nm_s_per_rad},
-            "settings": json.loads(self.settings.model_dump_json(exclude={"token"})),
+            "settings": self.settings.public_dict(),  # no secret field
             "version": VERSION, "backend": self.backend.name,
         }

@@ -131,7 +131,7 @@ def test_idempotent_retries_return_the_same_trial(service):
     h = {"Idempotency-Key": "pick-42"}
     a = c.post("/reach", json=reachable_body(), headers=h)
     b = c.post("/reach", json=reachable_body(), headers=h)
-    assert a.status_code == 202 and b.status_code == 200
+    assert a.status_code == b.status_code == 202 and b.headers["idempotent-replayed"] == "true"
     assert a.json()["trial_id"] == b.json()["trial_id"]
     other = c.post("/reach", json=reachable_body(q=Q_REACHABLE + 0.1), headers=h)
     assert other.status_code == 409 and other.json()["error"] == "idempotency_key_reused"
@@ -190,11 +190,11 @@ def test_unknown_trial_and_archive_path_traversal(service, tmp_path):
     rec = m.store.create("succeeded", {"position_m": [0, 0, 0]}, "policy")
     m.store.update(rec.id, archive_path=str(secret))  # a record pointing outside runs/archives
     r = c.get(f"/trials/{rec.id}/archive")
-    assert r.status_code == 400 and r.json()["error"] == "no_archive" and b"not yours" not in r.content
+    assert r.status_code == 404 and r.json()["error"] == "no_archive" and b"not yours" not in r.content
     inside = m.settings.runs_dir / "archives" / "ok.mcap"
     inside.write_bytes(b"mcap bytes")
     m.store.update(rec.id, archive_path=str(inside / ".." / ".." / ".." / secret.name))
-    assert c.get(f"/trials/{rec.id}/archive").status_code == 400
+    assert c.get(f"/trials/{rec.id}/archive").status_code == 404
 
 
 def test_cancelled_queued_trial_frees_its_queue_slot(tmp_path):

@@ -606,7 +606,7 @@ CLIENT_TOKEN, OPERATOR_TOKEN = "client-secret-0123456789", "operator-secret-0123
 def test_zz_sigkill_mid_trial_restarts_faulted_and_sends_nothing_until_reset_and_engage(stack):
     """Issue 11 acceptance (the last test of the module: it replaces the service). SIGKILL
     in a trial; the restarted service (auto_engage off, tokens on) reports the fault, is
-    not ready and sends no command until an operator resets and a client engages; the
+    not ready and sends no command until an operator resets and engages; the
     client token cannot reset. The robot kept the dead process's weight (1): the engage
     continues from it (no ramp from 0.01, a step to the built-in controller)."""
     stack.ensure_ready()
@@ -639,7 +639,8 @@ def test_zz_sigkill_mid_trial_restarts_faulted_and_sends_nothing_until_reset_and
     assert stack.get(f"/trials/{tid}").json()["status"] == "interrupted"
     assert stack.ready().status_code == 503
     assert stack.post("/reset", headers=client).status_code == 403  # a client cannot clear the trip
-    assert stack.post("/engage", headers=client).status_code == 409  # nor engage while faulted
+    assert stack.post("/engage", headers=client).status_code == 403  # engaging is the operator's
+    assert stack.post("/engage", headers=operator).status_code == 409  # nor engage while faulted
     assert len(stack.tap.between(t_kill + 0.1, time.monotonic())) == 0, "a restarted, faulted service commanded"
 
     assert stack.post("/reset", headers=operator).status_code == 200
@@ -651,7 +652,7 @@ def test_zz_sigkill_mid_trial_restarts_faulted_and_sends_nothing_until_reset_and
     assert len(stack.tap.between(t_kill + 0.1, time.monotonic())) == 0, "a reset alone commanded the arm"
 
     t_engage = time.monotonic()
-    assert stack.post("/engage", headers=client).status_code == 200
+    assert stack.post("/engage", headers=operator).status_code == 200
     stack.wait_ready(10.0)
     time.sleep(0.2)
     cmds = stack.tap.commands_since(t_engage)
