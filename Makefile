@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test bench serve clean
+.PHONY: install test bench serve clean wheel-smoke
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
+# the wheel in a fresh venv without torch/SB3, from an empty directory (CI runs it after test)
+wheel-smoke:
+	PYTHON=$(PYTHON) bash scripts/wheel_smoke.sh
+
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
@@ -29,4 +33,4 @@ serve: $(STAMP)
 	$(VENV)/bin/g1reach serve
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build dist *.egg-info
