@@ -273,6 +273,11 @@ class FaultLatch:
     def __init__(self) -> None:
         self._fault: LatchedFault | None = None
         self.count = 0  # faults reported since the latch was last clear [-]
+        #: Faults latched since construction [-]: increments when a fault latches on a clear
+        #: latch (never on reset). A request that reads it before its admission and finds
+        #: it changed afterwards knows a fault latched meanwhile, even one already reset.
+        self.generation = 0
+        self.last: LatchedFault | None = None  # the latest fault latched, kept after a reset
         self._lock = threading.Lock()  # the control thread latches, an operator's thread resets
         self._listeners: list = []
 
@@ -313,7 +318,8 @@ class FaultLatch:
         with self._lock:
             self.count += 1
             if self._fault is None:
-                self._fault = new = LatchedFault(str(reason), dict(details or {}), float(now_s))
+                self._fault = self.last = new = LatchedFault(str(reason), dict(details or {}), float(now_s))
+                self.generation += 1
         self._notify(new)
 
     def latch_trip(self, trip: SafetyTrip, now_s: float = float("nan")) -> None:
@@ -322,8 +328,14 @@ class FaultLatch:
         with self._lock:
             self.count += 1
             if self._fault is None:
-                self._fault = new = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
+                self._fault = self.last = new = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
+                self.generation += 1
         self._notify(new)
+
+    def snapshot(self) -> tuple[int, LatchedFault | None]:
+        """(generation, the latched fault or None), read together under the lock."""
+        with self._lock:
+            return self.generation, self._fault
 
     def reset(self) -> LatchedFault | None:
         """Clear the latch (operator action); returns the fault that was latched."""

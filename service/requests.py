@@ -56,6 +56,7 @@ class _Job:
     preempted_by: str | None = None  # the trial that replaced this one (POST /reach with preempt)
     archive: Path | None = None  # its MCAP file, set when it starts
     telemetry_errors: list = field(default_factory=list)
+    fault_generation: int = 0  # FaultLatch.generation at the request: another one at its start aborts it
 
 
 def build_backend(settings: ServiceSettings) -> Backend:

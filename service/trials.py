@@ -67,6 +67,15 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 #: Longest admission before 503 [s] (30-restart IK, collision checks and the planned path's
 #: rollout: median 0.27 s, p90 0.61 s in the 1000-target collision campaign).
 ADMISSION_TIMEOUT_S = 30.0
+#: Admission p90 [s] (the 1000-target collision campaign, as above): a refused client's
+#: ``Retry-After`` for each admission ahead of it.
+ADMISSION_P90_S = 0.61
+#: Admissions in progress at once beyond the queue's own slots (``queue_size`` waiting + 1
+#: running, whose admissions are counted against the queue) [-]: dry runs and preempting
+#: reaches (chosen: with the default queue of 4, 8 admissions at most; the one worker
+#: process runs them one after another, so the last waits ~8 x 0.61 s = 4.9 s at the
+#: campaign's p90, well inside ``ADMISSION_TIMEOUT_S``). Beyond: 429 ``admission_busy`` at once.
+ADMISSIONS_EXTRA_IN_FLIGHT = 3
 #: Start-up of the admission worker process (imports Pinocchio) [s].
 ADMISSION_START_TIMEOUT_S = 120.0
 #: Progress events for SSE every this many ticks [ticks] (10 Hz at the 100 Hz loop): the
@@ -161,6 +170,8 @@ class TrialManager:
         self._jobs: dict[str, _Job] = {}
         self._jobs_lock = threading.Lock()
         self._submit_lock = threading.RLock()
+        self._admissions_in_flight = 0  # submit() calls between their reservation and their answer [-]
+        self._admitting = 0  # of those, reaches that will take a queue slot when admitted [-]
         self.running: _Job | None = None
         self._stop = threading.Event()
         self._closed = False
@@ -315,8 +326,11 @@ class TrialManager:
         if controller == "policy" and self.actor is None:
             raise Unavailable("policy_unavailable", "no policy loaded", detail=self.actor_error)
         request_doc = {**dataclasses.asdict(req), "controller": controller, "fingerprint": req.fingerprint()}
-        if not req.dry_run and self.latch.active:
-            raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=self.latch.reason)
+        # the fault generation at the request: a fault that latches at any moment from here to
+        # the reach's first tick (even one reset meanwhile) changes it, and the reach never runs
+        generation, fault = self.latch.snapshot()
+        if not req.dry_run and fault is not None:
+            raise Conflict("fault_latched", "a fault is latched; POST /reset first", fault=fault.reason)
         if not req.dry_run and not self.engage_wanted:
             raise Conflict("not_engaged", "the arm is released; POST /engage first")
         if not req.dry_run:
@@ -335,6 +349,46 @@ class TrialManager:
         except ValueError as exc:  # e.g. a timeout shorter than one tick
             raise ServiceError("malformed", "the reach's timeouts or tolerances give no valid loop configuration "
                                f"(each timeout at least one tick, {self.base_config.dt_s} s): {exc}") from exc
+        queued_slot = not req.dry_run and not req.preempt
+        self._reserve_admission(queued_slot)  # 429 at once: before any IK or path check
+        try:
+            return self._admit_and_enqueue(req, idempotency_key, controller, request_doc, extra, obstacles, config,
+                                           generation)
+        finally:
+            with self._submit_lock:
+                self._admissions_in_flight -= 1
+                if queued_slot:
+                    self._admitting -= 1
+
+    def _reserve_admission(self, queued_slot: bool) -> None:
+        """Backpressure before work: refuse at once (429) a reach that could not be queued
+        (the queue's slots, the admissions in flight included, are taken), and any admission
+        beyond the queue's slots plus :data:`ADMISSIONS_EXTRA_IN_FLIGHT`; else count this
+        one in flight."""
+        with self._submit_lock:
+            limit = self.settings.queue_size + 1 + ADMISSIONS_EXTRA_IN_FLIGHT
+            if self._admissions_in_flight >= limit:
+                raise QueueFull("admission_busy", "too many admissions are in progress; retry later",
+                                in_flight=self._admissions_in_flight, limit=limit,
+                                retry_after_s=max(1, math.ceil(self._admissions_in_flight * ADMISSION_P90_S)))
+            if queued_slot:
+                waiting, capacity = self._queue_occupancy()
+                if waiting + self._admitting >= capacity:
+                    raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
+                                    queue_size=self.settings.queue_size, retry_after_s=self._retry_after_s())
+                self._admitting += 1
+            self._admissions_in_flight += 1
+
+    def _queue_occupancy(self) -> tuple[int, int]:
+        """(admitted jobs waiting, how many may wait): ``queue_size`` behind a running
+        trial, one more when none runs (it starts at the next tick)."""
+        with self._jobs_lock:
+            running = self.running
+            waiting = sum(1 for j in self._jobs.values() if j is not running and not j.cancel.is_set())
+        return waiting, self.settings.queue_size + (0 if running is not None else 1)
+
+    def _admit_and_enqueue(self, req: ReachRequest, idempotency_key: str | None, controller: str, request_doc: dict,
+                           extra: list, obstacles: list[dict], config: LoopConfig, generation: int) -> tuple[dict, bool]:
         latest = self.controller.latest
         q_now = latest.q_rad if latest is not None else self.arm.q_centre_rad
         try:
@@ -351,6 +405,8 @@ class TrialManager:
             prev = self._idempotent(req, idempotency_key)  # a concurrent retry may have won the race
             if prev is not None:
                 return self._body(prev), False
+            if not req.dry_run:
+                self._refuse_if_faulted_since(generation)
             if out[0] == "rejected":
                 body = out[1]
                 log.info("reach_rejected", extra={"error": body["error"], "values": body,
@@ -378,15 +434,13 @@ class TrialManager:
                 self.scene.upsert(extra)  # the reach's obstacles join the scene (and the guard) once admitted
             except SceneError as exc:
                 raise ServiceError(exc.error, exc.message, **exc.values) from exc
-            with self._jobs_lock:
-                running = self.running
-                waiting = sum(1 for j in self._jobs.values() if j is not running and not j.cancel.is_set())
-            busy = running is not None
-            if not req.preempt and waiting >= self.settings.queue_size + (0 if busy else 1):
+            waiting, capacity = self._queue_occupancy()
+            running = self.running
+            if not req.preempt and waiting >= capacity:
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size, retry_after_s=self._retry_after_s())
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
-            job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory), controller)
+            job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory), controller, fault_generation=generation)
             with self._jobs_lock:
                 self._jobs[rec.id] = job
             if req.preempt:
@@ -407,6 +461,18 @@ class TrialManager:
             self.controller.wake()
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
             return self._body(rec), True
+
+    def _refuse_if_faulted_since(self, generation: int) -> None:
+        """409 when a fault latched after the request's fault ``generation`` was read (during
+        its admission): the reach was admitted for a world that a fault has ended."""
+        now, fault = self.latch.snapshot()
+        if now != generation or fault is not None:
+            last = fault if fault is not None else self.latch.last
+            raise Conflict("fault_latched", "a fault latched while the reach was being admitted; it does not run "
+                           "(POST /reset, then send it again)", fault=None if last is None else last.reason,
+                           still_latched=fault is not None)
+        if not self.engage_wanted:
+            raise Conflict("not_engaged", "the arm was released while the reach was being admitted; POST /engage first")
 
     def battery(self):
         """The latest battery reading (the robot link's), else None."""
@@ -535,15 +601,26 @@ class TrialManager:
                 job = self.queue.get_nowait()
             except queue.Empty:
                 return
-            with self._jobs_lock:
-                self._jobs.pop(job.trial_id, None)
             if job.cancel.is_set():
+                with self._jobs_lock:
+                    self._jobs.pop(job.trial_id, None)
                 continue  # cancelled while queued: already recorded as aborted
-            job.cancel.set()
-            tid = job.trial_id
-            self.records.post(lambda tid=tid: (
-                self.store.update(tid, only_from=("queued",), status="aborted", reason=reason),
-                self.events.publish(tid, {"event": "end", "status": "aborted", "reason": event_reason})))
+            self._abort_job(job, reason, event_reason)
+
+    def _fault_reason_since(self) -> str:
+        last = self.latch.last
+        return last.reason if last is not None else "unknown"
+
+    def _abort_job(self, job: _Job, reason: str, event_reason: str) -> None:
+        """A queued job that never runs: cancelled, forgotten, its record aborted (recorder thread)."""
+        with self._jobs_lock:
+            self._jobs.pop(job.trial_id, None)
+        job.cancel.set()
+        tid = job.trial_id
+        log.warning("trial_aborted_unstarted", extra={"trial_id": tid, "reason": reason})
+        self.records.post(lambda tid=tid: (
+            self.store.update(tid, only_from=("queued",), status="aborted", reason=reason),
+            self.events.publish(tid, {"event": "end", "status": "aborted", "reason": event_reason})))
 
     # ------------------------------------------------------------- state
     def state(self) -> dict:
@@ -663,10 +740,16 @@ class TrialManager:
                 job = self.queue.get_nowait()
             except queue.Empty:
                 return None
-            if not job.cancel.is_set():
-                break
-            with self._jobs_lock:  # cancelled while queued: already recorded as aborted
-                self._jobs.pop(job.trial_id, None)
+            if job.cancel.is_set():
+                with self._jobs_lock:  # cancelled while queued: already recorded as aborted
+                    self._jobs.pop(job.trial_id, None)
+                continue
+            if job.fault_generation != self.latch.generation:
+                # a fault latched after this reach was requested (and was reset since): it was
+                # admitted for a world the fault ended, and never runs
+                self._abort_job(job, f"fault_latched:{self._fault_reason_since()}", "fault_latched")
+                continue
+            break
         s = self.settings
         dt = self.base_config.dt_s
         config = self._reach_config(job.request)
