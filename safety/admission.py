@@ -24,7 +24,7 @@ import numpy as np
 
 from arm import ArmModel
 from arm.collision import Clearance, CollisionModel
-from safety.proximity import GUARD_LOOKAHEAD_S, GUARD_MARGIN_M
+from safety.proximity import CLOSING_SPEED_MIN_M_S, GUARD_LOOKAHEAD_S, GUARD_MARGIN_M
 from arm.ik import IKMode, IKOptions, IKSolution, solve_ik
 from arm.kinematics import quat_wxyz_to_matrix
 from safety.envelope import EnvelopeError, WorkspaceBox
@@ -125,7 +125,7 @@ def check_path(arm: ArmModel, collision: CollisionModel, q_path_rad: np.ndarray,
     closing = np.zeros_like(D)
     closing[:-1] = (D[:-1] - D[1:]) / dt_s  # per pair, as the guard sees it [m/s]
     predicted = D - np.maximum(closing, 0.0) * guard_lookahead_s
-    approach = (closing > 0) & (np.minimum(D, predicted) < guard_margin_m)
+    approach = (closing > CLOSING_SPEED_MIN_M_S) & (np.minimum(D, predicted) < guard_margin_m)
     bad_clear = d < allowed
     bad_approach = approach.any(axis=1)
     bad = np.flatnonzero(bad_clear | bad_approach)

@@ -7,8 +7,9 @@ difference is the closing speed v = (d - d1) / dt [m/s] and the distance predict
 ``lookahead_s`` ahead is d - v lookahead (a distance extrapolated, not a configuration, so
 a small obstacle cannot be jumped over; per pair, so an obstacle approached fast is seen
 while another pair is still the closest). It trips (``collision_imminent``) when a pair is
-closing in (v > 0) and the smaller of its d and predicted distance is below ``margin_m``. An arm held still next
-to an obstacle that appeared beside it, or one moving away from it, is not stopped, so an
+closing in (v above :data:`CLOSING_SPEED_MIN_M_S`) and the smaller of its d and predicted
+distance is below ``margin_m``. An arm held still next to an obstacle (its holding jitter
+closes no pair at a measurable speed), or one moving away from it, is not stopped, so an
 operator can reset and retreat.
 
 Defaults:
@@ -33,6 +34,16 @@ from safety.events import SafetyTrip
 GUARD_MARGIN_M = 0.005
 #: Prediction horizon at the measured joint speeds [s] (the safe stop's braking time).
 GUARD_LOOKAHEAD_S = 0.1
+#: A pair closes in only above this closing speed [m/s]. A still arm's holding jitter is
+#: no approach: on the MuJoCo plant a held arm's closing speeds are below 1e-6 m/s
+#: (issue 25 measured 4.8e-08 m/s and 1.2e-11 m/s, ``tests/test_scene_guard.py`` measures
+#: the hold), on the kinematic backend exactly 0. 1 mm/s gains 0.1 mm in the 0.1 s
+#: lookahead (2 % of the 5 mm margin) and needs 5 s to cross the whole margin, so the
+#: guard's stops of a moving arm are unchanged to 0.1 mm. Not a filter of sensor noise:
+#: the robot's dq noise (sigma 0.05 rad/s on the foreign plant, ~25 mm/s at a pair) is
+#: far above it; a scene change is therefore refused inside the admission margin of the
+#: arm's current pose (``service.trials.TrialManager.put_scene``) instead.
+CLOSING_SPEED_MIN_M_S = 1e-3
 #: Broad phase: a pair is computed exactly while its distance's lower bound is within this
 #: much of the distance where it could trip [m] (hysteresis: chosen so that a pair near the
 #: trip region is computed every tick, and one that moves away is dropped after a few
@@ -142,7 +153,7 @@ class ProximityGuard:
         self._q_pred += q_rad
         closing = (d_now - model.distances_of(self._q_pred, idx)) / self.dt_s  # per pair [m/s]
         predicted = d_now - np.maximum(closing, 0.0) * self.lookahead_s
-        bad = (closing > 0.0) & (np.minimum(d_now, predicted) < self.margin_m)
+        bad = (closing > CLOSING_SPEED_MIN_M_S) & (np.minimum(d_now, predicted) < self.margin_m)
         if not bad.any():
             return None
         j = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])

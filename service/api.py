@@ -423,7 +423,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     @scene.put("", dependencies=Auth)
     def put_scene(body: SceneBody, m: Manager):
         obstacles = _scene_call(lambda: parse_obstacles(_obstacle_dicts(body.obstacles)))
-        _scene_call(lambda: m.scene.replace(obstacles))
+        _scene_call(lambda: m.put_scene(obstacles))  # refused near the arm (409)
         return m.scene.to_dict()
 
     @scene.delete("/{name}", dependencies=Auth)

@@ -226,7 +226,10 @@ class TrialManager:
                 "compile_dir": None if s.oracle_compile_dir is None else str(s.oracle_compile_dir)}
 
     # ------------------------------------------------------------- lifecycle
-    def start(self) -> None:
+    def start(self, control_thread: bool = True) -> None:
+        """Start the admission worker, restore faults, read the first state and start the
+        control thread. ``control_thread=False``: no control thread; the caller ticks
+        ``self.controller`` itself (``tests/test_interleaving.py``: a seeded scheduler)."""
         import sys
 
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
@@ -249,6 +252,9 @@ class TrialManager:
             self.controller.latest_wall_s = time.monotonic()
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
+        if not control_thread:
+            self.cooling = None  # its reaches wait for an idle arm that only the control thread reports
+            return
         gc.collect()
         gc.freeze()  # start-up objects (models, modules, torch) out of every later collection
         self._worker = threading.Thread(target=self._work, name="g1reach-control", daemon=True)
@@ -344,6 +350,7 @@ class TrialManager:
             obstacles = [p.to_dict() for p in self.scene.primitives(extra)]
         except (CollisionModelError, SceneError) as exc:
             raise ServiceError("malformed", f"obstacles: {exc}") from exc
+        self._refuse_obstacles_near_the_arm(extra)  # they join the scene once admitted: as PUT /scene
         try:
             config = self._reach_config(req)
         except ValueError as exc:  # e.g. a timeout shorter than one tick
@@ -783,6 +790,39 @@ class TrialManager:
                 position_m=req.settle_position_tolerance_m or s.settle_position_tolerance_m,
                 orientation_rad=req.settle_orientation_tolerance_rad or s.settle_orientation_tolerance_rad,
                 timeout_ticks=int(round((req.settle_timeout_s or s.settle_timeout_s) / dt))))
+
+    def put_scene(self, obstacles: list) -> dict:
+        """``PUT /scene``: replace the scene, unless an obstacle is inside the admission
+        margin of the arm's current pose (409 ``obstacle_too_close``, nothing changes):
+        a scene change never faults a still arm. Raises :class:`SceneError` on a bad scene."""
+        self._refuse_obstacles_near_the_arm(obstacles)
+        self.scene.replace(obstacles)
+        return self.scene.to_dict()
+
+    def _refuse_obstacles_near_the_arm(self, obstacles: list) -> None:
+        """409 ``obstacle_too_close`` when one of ``obstacles`` (:class:`service.scene.SceneObstacle`)
+        is closer than ``collision_margin_m`` to the arm at its latest measured pose: where
+        admission plans nothing, and where the runtime guard's margin plus its lookahead at
+        the robot's velocity noise (0.1 s at ~25 mm/s, ``safety.proximity``) would stop a
+        still arm. The arm may retreat from an obstacle that is farther than that."""
+        latest = self.controller.latest
+        if not obstacles or latest is None:
+            return
+        margin_m = self.settings.collision_margin_m
+        model = self.collision.with_obstacles([o.primitive for o in obstacles])
+        distances = model.distances(np.asarray(latest.q_rad, float))
+        worst = None
+        for k, d in enumerate(distances):
+            c = model.clearance_of(k, float(d))
+            if c.obstacle and d < margin_m and (worst is None or d < worst.distance_m):
+                worst = c
+        if worst is not None:
+            raise Conflict("obstacle_too_close",
+                           f"obstacle {worst.pair[1]!r} is {worst.distance_m * 1e3:.1f} mm from {worst.pair[0]} at the "
+                           f"arm's current pose, inside the {margin_m * 1e3:.1f} mm margin; move the arm away first "
+                           "(the scene is unchanged)",
+                           obstacle=worst.pair[1], pair=list(worst.pair), distance_m=worst.distance_m,
+                           margin_m=margin_m, q_rad=np.asarray(latest.q_rad, float).tolist())
 
     def _scene_changed(self, primitives: tuple) -> None:
         """A new scene: a new collision model for the runtime guard, built here (the
