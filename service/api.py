@@ -222,11 +222,16 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         if off_loopback and not _matches(credentials, client_token, operator_token):
             raise Unauthorized("unauthorized", "a valid bearer token is required")
 
+    def guard(check, needed: bool) -> list:
+        # only where a token is needed: the OpenAPI schema then says which endpoints ask for
+        # one (a bearer security requirement) in this configuration, and no more
+        return [Depends(check)] if needed else []
+
     Manager = Annotated[TrialManager, Depends(get_manager)]
-    Auth = [Depends(require_token)]
-    Operator = [Depends(require_operator)]
-    AnyToken = [Depends(require_any_token)]
-    Reader = [Depends(require_reader)]
+    Auth = guard(require_token, client_token is not None)
+    Operator = guard(require_operator, operator_token is not None)
+    AnyToken = guard(require_any_token, client_token is not None)
+    Reader = guard(require_reader, off_loopback)
 
     # ------------------------------------------------------------- errors: one body
     @app.exception_handler(ServiceError)
@@ -270,8 +275,6 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
                         "description": "cancel it"},
         "GetArchive": {"operationId": "get_archive", "parameters": {"trial_id": "$response.body#/trial_id"},
                        "description": "its MCAP archive once it has ended"},
-        "TrialEvents": {"operationId": "trial_events", "parameters": {"trial_id": "$response.body#/trial_id"},
-                        "description": "its progress events"},
     }
     record_links = {k: {**v, "parameters": {"trial_id": "$response.body#/id"}} for k, v in trial_links.items()}
 

@@ -1,9 +1,16 @@
-"""Property-based API fuzzing against the service's own OpenAPI schema: never a 5xx.
+"""Property-based API fuzzing against the service's own OpenAPI schema (Schemathesis).
 
-The backend is the kinematic one in lock-step mode (stubbed for speed: the same loop,
-safety and store, without physics). Cases per operation: G1REACH_FUZZ_EXAMPLES
-(default 40; 12 operations -> about 480 cases per CI run; the README's full run uses
-100 per operation, over 1,000 cases).
+Every answer, of every operation, for data that fits the schema (positive) and data that
+does not (negative): never a 5xx (``/ready`` may say 503: not ready), every 4xx/5xx the
+one error body ``{"error", "message", ...values}`` (``service.errors``), and negative
+data refused with a 4xx (Schemathesis's ``negative_data_rejection``). Then stateful
+sequences along the schema's OpenAPI links (``POST /reach`` -> ``GET /trials/{id}``,
+``POST /trials/{id}/cancel``, ``GET /trials/{id}/archive``), with the same checks.
+
+The backend is the kinematic one in lock-step mode (the same loop, safety and store,
+without physics). Cases per operation: G1REACH_FUZZ_EXAMPLES (default 40; 12 operations,
+positive and negative -> about 1,000 cases per CI run); stateful scenarios:
+G1REACH_FUZZ_SCENARIOS (default 40).
 """
 
 import os
@@ -11,38 +18,109 @@ import tempfile
 import warnings
 
 import hypothesis
-import pytest
+import numpy as np
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 import schemathesis  # noqa: E402  (a test dependency: missing means a broken install, not a skip)
+from schemathesis.specs.openapi.checks import negative_data_rejection  # noqa: E402
 
+from arm import load_arm_model  # noqa: E402
+from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
 
 EXAMPLES = int(os.environ.get("G1REACH_FUZZ_EXAMPLES", "40"))
+SCENARIOS = int(os.environ.get("G1REACH_FUZZ_SCENARIOS", "40"))
 
 _runs = tempfile.mkdtemp(prefix="g1reach-fuzz-")
-MANAGER = TrialManager(load_settings(runs_dir=_runs, backend="kinematic", realtime=False, telemetry=False,
-                                     rerun=False, queue_size=64))
+MANAGER = TrialManager(load_settings(runs_dir=_runs, backend="kinematic", realtime=False, telemetry=True,
+                                     telemetry_process=False, rerun=False, queue_size=64,
+                                     default_controller="minjerk"))
 MANAGER.start()
 APP = create_app(MANAGER)
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
-CASES = {"n": 0, "5xx": []}
+CASES = {"n": 0, "negative": 0, "5xx": [], "stateful": {}}
+
+_p, _R = load_arm_model().fk(np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0]))
+#: A target the arm reaches (the stateful runs put it into some reaches, so that links
+#: from an admitted trial lead somewhere).
+REACHABLE = {"position": _p.tolist(), "orientation": matrix_to_quat_wxyz(_R).tolist(), "controller": "minjerk"}
+
+
+def _may_be_5xx(path: str, status: int) -> bool:
+    return status == 503 and path == "/ready"  # not ready (a fuzzed /stop latched a fault): the endpoint's answer
+
+
+def check_answer(response, case) -> None:
+    """No 5xx; every 4xx/5xx answers the one error body."""
+    status = response.status_code
+    if status >= 500 and not _may_be_5xx(case.path, status):
+        CASES["5xx"].append((case.method, case.path, status, response.text[:200]))
+    assert status < 500 or _may_be_5xx(case.path, status), \
+        f"{case.method} {case.path} -> {status}: {response.text[:300]}"
+    if status >= 400 and not (case.path == "/ready" and status == 503):
+        body = response.json()
+        assert isinstance(body, dict) and {"error", "message"} <= set(body) and "detail" not in body, \
+            f"{case.method} {case.path} -> {status}: not the error body: {response.text[:300]}"
+        assert isinstance(body["error"], str) and isinstance(body["message"], str)
 
 
 @schema.parametrize()
 @hypothesis.settings(max_examples=EXAMPLES, deadline=None,
                      suppress_health_check=list(hypothesis.HealthCheck), derandomize=True)
-def test_api_never_answers_5xx(case):
+def test_api_never_answers_5xx_and_every_error_is_the_one_body(case):
     response = case.call()
     CASES["n"] += 1
-    if response.status_code >= 500 and not (response.status_code == 503 and case.path == "/ready"):
-        CASES["5xx"].append((case.method, case.path, response.status_code, response.text[:200]))
-    assert response.status_code < 500 or (response.status_code == 503 and case.path == "/ready"), \
-        f"{case.method} {case.path} -> {response.status_code}: {response.text[:300]}"
+    negative = case.meta is not None and case.meta.generation.mode.is_negative
+    CASES["negative"] += negative
+    check_answer(response, case)
+    if negative:  # data outside the schema is refused, never acted upon
+        case.validate_response(response, checks=[negative_data_rejection])
+
+
+class APIWorkflow(schema.as_state_machine()):
+    """Sequences along the OpenAPI links; some reaches target a reachable pose."""
+
+    def before_call(self, case) -> None:
+        if case.method == "POST" and case.path == "/reach" and isinstance(case.body, dict) \
+                and hash(repr(sorted(case.body))) % 2 == 0:
+            case.body = {**case.body, **REACHABLE, "dry_run": False, "obstacles": None, "preempt": False}
+            case.body = {k: v for k, v in case.body.items() if v is not None}
+            case.body.pop("frame", None)
+            for k in ("timeout_s", "settle_timeout_s"):
+                if k in case.body:
+                    case.body[k] = max(float(case.body[k]), 0.5)
+
+    def after_call(self, response, case) -> None:
+        key = (case.method, case.path, response.status_code)
+        CASES["stateful"][key] = CASES["stateful"].get(key, 0) + 1
+
+    def validate_response(self, response, case, additional_checks=None, **kwargs) -> None:
+        check_answer(response, case)
+
+
+def test_stateful_sequences_follow_the_links_and_keep_the_promises():
+    APIWorkflow.run(settings=hypothesis.settings(max_examples=SCENARIOS, stateful_step_count=6, deadline=None,
+                                                 suppress_health_check=list(hypothesis.HealthCheck),
+                                                 derandomize=True))
+    seen = CASES["stateful"]
+    admitted = sum(n for (m, p, s), n in seen.items() if (m, p, s) == ("POST", "/reach", 202))
+    followed = {(m, p) for (m, p, s), n in seen.items() if "{trial_id}" in p and s < 400}
+    assert admitted > 0, seen
+    # a link from an admitted trial was followed to an existing trial (not a fuzzed id's 404)
+    assert ("GET", "/trials/{trial_id}") in followed, seen
+
+
+def test_the_links_are_in_the_schema():
+    spec = APP.openapi()
+    links = spec["paths"]["/reach"]["post"]["responses"]["202"]["links"]
+    assert {v["operationId"] for v in links.values()} >= {"get_trial", "cancel_trial", "get_archive"}
+    ops = {op.get("operationId") for path in spec["paths"].values() for op in path.values()}
+    assert {v["operationId"] for v in links.values()} <= ops
 
 
 def teardown_module(module):
-    print(f"\nschemathesis: {CASES['n']} generated cases, {len(CASES['5xx'])} answered 5xx")
+    print(f"\nschemathesis: {CASES['n']} generated cases ({CASES['negative']} negative), "
+          f"{len(CASES['5xx'])} answered 5xx; stateful calls: {sum(CASES['stateful'].values())}")
     MANAGER.close()
