@@ -133,7 +133,7 @@ class ServiceSettings(BaseSettings):
     trials_max_rows: int | None = Field(100_000, ge=100, description="most trial records kept in SQLite; the oldest finished ones are deleted (None: unbounded)")
     disk_min_free_mb: float = Field(500.0, ge=0, description="admission refuses a reach while the runs directory's file system has less free space [MB]")
     rerun: bool = Field(True, description="serve live telemetry to a rerun viewer over gRPC")
-    rerun_grpc_port: int = Field(9876, ge=1, le=65535, description="rerun gRPC server port")
+    rerun_grpc_port: int = Field(9876, ge=1, le=65535, description="rerun gRPC server port (on `host`; taken by another process: rerun off, said at start-up)")
     rerun_memory_limit_mb: float = Field(64.0, gt=0, le=4096, description="live rerun server's buffer for a late viewer [MiB]: a window of the most recent trials, oldest dropped first (process memory stays bounded)")
 
     @field_validator("plant_path")
