@@ -105,6 +105,23 @@ class SceneBody(BaseModel):
     model_config = STRICT_BODY
 
 
+class ErrorBody(BaseModel):
+    """The body of every 4xx/5xx answer (``service.errors``): a code, a sentence, and the
+    values of the check that failed (limits, the offending field, ``details`` of a schema
+    fault, ``trial_id``, ``retry_after_s``, ...)."""
+
+    error: str = Field(..., description="what failed, snake_case (e.g. unreachable, malformed, fault_latched)")
+    message: str = Field(..., description="the same, for a person")
+    model_config = ConfigDict(extra="allow")
+
+
+#: Declared for every operation: FastAPI's default 422 schema (``{"detail": ...}``) is
+#: not what this API answers.
+ERROR_RESPONSES = {"4XX": {"model": ErrorBody, "description": "refused: the one error body"},
+                   "5XX": {"model": ErrorBody, "description": "failed: the one error body (503 from /ready: its "
+                                                              "readiness report)"}}
+
+
 def _obstacle_dicts(items) -> list[dict]:
     return [o.model_dump(exclude_none=True) for o in items]
 
@@ -182,6 +199,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
             await asyncio.to_thread(manager.close)
 
     app = FastAPI(title="g1reach", version="0.1.0", default_response_class=StrictJSONResponse, lifespan=lifespan,
+                  responses=ERROR_RESPONSES,
                   description="Energy-aware reaching for the Unitree G1 left arm: admission, trials, telemetry.")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
@@ -400,7 +418,8 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     async def health():
         return {"status": "ok"}
 
-    @control.get("/ready", dependencies=Reader)
+    @control.get("/ready", dependencies=Reader, responses={
+        503: {"description": "not ready: the same readiness report, `ready` false (not an error body)"}})
     def ready(m: Manager):
         r = m.readiness()
         return StrictJSONResponse(r, status_code=200 if r["ready"] else 503)

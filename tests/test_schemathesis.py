@@ -2,8 +2,9 @@
 
 Every answer, of every operation, for data that fits the schema (positive) and data that
 does not (negative): never a 5xx (``/ready`` may say 503: not ready), every 4xx/5xx the
-one error body ``{"error", "message", ...values}`` (``service.errors``), and negative
-data refused with a 4xx (Schemathesis's ``negative_data_rejection``). Then stateful
+one error body ``{"error", "message", ...values}`` (``service.errors``; the schema declares
+it, ``api.ErrorBody``, and ``response_schema_conformance`` holds each answer to the
+schema), and negative data refused with a 4xx (``negative_data_rejection``). Then stateful
 sequences along the schema's OpenAPI links (``POST /reach`` -> ``GET /trials/{id}``,
 ``POST /trials/{id}/cancel``, ``GET /trials/{id}/archive``), with the same checks.
 
@@ -22,7 +23,7 @@ import numpy as np
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 import schemathesis  # noqa: E402  (a test dependency: missing means a broken install, not a skip)
-from schemathesis.specs.openapi.checks import negative_data_rejection  # noqa: E402
+from schemathesis.specs.openapi.checks import negative_data_rejection, response_schema_conformance  # noqa: E402
 
 from arm import load_arm_model  # noqa: E402
 from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
@@ -75,8 +76,10 @@ def test_api_never_answers_5xx_and_every_error_is_the_one_body(case):
     negative = case.meta is not None and case.meta.generation.mode.is_negative
     CASES["negative"] += negative
     check_answer(response, case)
-    if negative:  # data outside the schema is refused, never acted upon
-        case.validate_response(response, checks=[negative_data_rejection])
+    # the answer matches the schema's (every 4xx/5xx its ErrorBody); data outside the
+    # schema is refused, never acted upon
+    case.validate_response(response, checks=[response_schema_conformance]
+                           + ([negative_data_rejection] if negative else []))
 
 
 class APIWorkflow(schema.as_state_machine()):
@@ -98,6 +101,7 @@ class APIWorkflow(schema.as_state_machine()):
 
     def validate_response(self, response, case, additional_checks=None, **kwargs) -> None:
         check_answer(response, case)
+        case.validate_response(response, checks=[response_schema_conformance])
 
 
 def test_stateful_sequences_follow_the_links_and_keep_the_promises():
