@@ -37,6 +37,7 @@ from policy_runtime.loop import LoopConfig
 from safety.admission import AdmissionError
 from service.archive import dumps_json
 from service.errors import Unauthorized, error_body, status_error_code
+from service.docs import mount_offline_docs
 from service.metrics import render_metrics
 from arm.collision import CollisionModelError
 from service.scene import MAX_OBSTACLES, SceneError, parse_obstacles
@@ -199,8 +200,10 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
             await asyncio.to_thread(manager.close)
 
     app = FastAPI(title="g1reach", version="0.1.0", default_response_class=StrictJSONResponse, lifespan=lifespan,
+                  docs_url=None, redoc_url=None,  # /docs from local files: service.docs
                   responses=ERROR_RESPONSES,
                   description="Energy-aware reaching for the Unitree G1 left arm: admission, trials, telemetry.")
+    mount_offline_docs(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
     async def get_manager() -> TrialManager:  # async: no thread-pool hop (/stop must not wait for one)

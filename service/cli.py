@@ -14,6 +14,37 @@ from pathlib import Path
 
 #: Optional dependencies and the extra that installs them (pyproject.toml).
 EXTRA_OF_MODULE = {"torch": "train", "stable_baselines3": "train", "tensorboard": "train"}
+#: Longest wait for ``git ls-files`` when checking a results folder [s] (chosen: it answers in
+#: milliseconds; a hung git must not hang the command).
+GIT_LS_FILES_TIMEOUT_S = 10.0
+
+
+def _tracked_files(path: Path) -> list[str]:
+    """Files under ``path`` that git tracks (none: ``path`` does not exist, is not in a git
+    work tree, or git is not installed)."""
+    if not path.exists():
+        return []
+    import subprocess
+
+    where = path if path.is_dir() else path.parent
+    try:
+        r = subprocess.run(["git", "ls-files", "--", "." if path.is_dir() else path.name], cwd=where,
+                           capture_output=True, text=True, timeout=GIT_LS_FILES_TIMEOUT_S)
+    except (OSError, subprocess.TimeoutExpired):
+        return []
+    return r.stdout.split() if r.returncode == 0 else []
+
+
+def _results_out(args: argparse.Namespace, default: str) -> str:
+    """The output folder of a results command: ``--out``, else ``default``; refused while it
+    holds committed (git-tracked) results, unless ``--force``: a run writes over them."""
+    out = Path(args.out if args.out is not None else default)
+    tracked = [] if args.force else _tracked_files(out)
+    if tracked:
+        raise SystemExit(f"g1reach {args.command}: {out} holds {len(tracked)} committed file(s) (git-tracked, e.g. "
+                         f"{tracked[0]}) that this run would overwrite; pass --out DIR for a new folder, or --force "
+                         "to overwrite the committed results")
+    return str(out)
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -220,6 +251,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_sweep_gains(args: argparse.Namespace) -> int:
     from training.validation import sweep_gains
 
+    args.out = _results_out(args, "results/kp_sweep")
     r = sweep_gains(tuple(args.kp), args.episodes, args.seed, args.policy, args.out)
     for row in r["rows"]:
         print(f"kp={row['kp']:6.1f} kd={row['kd']:5.2f}  kin={row['kinematic_success_pct']:5.1f}%  "
@@ -233,6 +265,7 @@ def _cmd_sweep_gains(args: argparse.Namespace) -> int:
 def _cmd_reachability(args: argparse.Namespace) -> int:
     from training.validation import reachability
 
+    args.out = _results_out(args, "results/reachability")
     r = reachability(args.points, args.seed, tuple(args.screening), args.policy, out_dir=args.out)
     print(f"reachable within 2 cm: {r['reachable']}/{r['n_points']} ({r['reachable_pct']:.1f} %); misses: "
           f"median {r['miss_median_m']:.3f} m, p90 {r['miss_p90_m']:.3f} m, max {r['miss_max_m']:.3f} m")
@@ -253,6 +286,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 def _cmd_robustness(args: argparse.Namespace) -> int:
     from training.robustness import run_robustness
 
+    args.out = _results_out(args, "results/robustness")
     r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
                        controller=args.controller, policy_path=args.policy, workers=args.workers,
                        collisions=args.collisions)
@@ -482,7 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--controller", choices=["policy", "minjerk", "optimal"], default="policy")
     rb.add_argument("--policy", default=None)
     rb.add_argument("--workers", type=int, default=2, help="processes")
-    rb.add_argument("--out", default="results/robustness")
+    rb.add_argument("--out", default=None, help="folder to write (default results/robustness, refused while it "
+                    "holds committed results)")
+    rb.add_argument("--force", action="store_true", help="write over committed results in the output folder")
     rb.add_argument("--collisions", action=argparse.BooleanOptionalAction, default=True,
                     help="the G1's body in the plant and the proximity guard (default, as the service); "
                          "--no-collisions: the arm alone")
@@ -493,7 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--episodes", type=int, default=100)
     sg.add_argument("--seed", type=int, default=0)
     sg.add_argument("--policy", default=None)
-    sg.add_argument("--out", default="results/kp_sweep")
+    sg.add_argument("--out", default=None, help="folder to write (default results/kp_sweep, refused while it "
+                    "holds committed results)")
+    sg.add_argument("--force", action="store_true", help="write over committed results in the output folder")
     sg.set_defaults(func=_cmd_sweep_gains)
 
     rc = sub.add_parser("reachability", help="workspace reachability and envelope screening (paper tab:reachability)")
@@ -501,7 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--screening", type=int, nargs="*", default=[20, 200], help="envelope screening sizes")
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--policy", default=None)
-    rc.add_argument("--out", default="results/reachability")
+    rc.add_argument("--out", default=None, help="folder to write (default results/reachability, refused while "
+                    "it holds committed results)")
+    rc.add_argument("--force", action="store_true", help="write over committed results in the output folder")
     rc.set_defaults(func=_cmd_reachability)
 
     pw = sub.add_parser("power", help="identify the power model (eq:power) from measured trials")

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, generate_latest
+from prometheus_client import CollectorRegistry, Gauge, generate_latest
+from prometheus_client.core import CounterMetricFamily
 
 from service.retention import disk_status
 
@@ -10,21 +11,45 @@ from service.retention import disk_status
 CONTROLLER_STATES = ("released", "engaging", "holding", "reaching", "settling", "stopping", "faulted", "releasing")
 
 
+class _Counters:
+    """The scrape's counters (``# TYPE ... counter``, exposed as ``<name>_total``): values
+    counted since start-up by the service, so a collector of metric families, not
+    ``prometheus_client.Counter`` (whose ``_created`` sample would be the scrape's time in
+    this fresh-per-scrape registry)."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.families: list[CounterMetricFamily] = []
+        registry.register(self)
+
+    def add(self, name: str, doc: str, value: float | None = None, labels: list[str] | None = None,
+            by: dict | None = None) -> None:
+        """``name`` without ``_total``; one value, or ``by``: {label value: value} for one label."""
+        fam = CounterMetricFamily(name, doc, labels=labels)
+        if by is None:
+            fam.add_metric([], float(value))
+        else:
+            for label, v in by.items():
+                fam.add_metric([str(label)], float(v))
+        self.families.append(fam)
+
+    def collect(self):
+        return list(self.families)
+
+
 def render_metrics(m) -> str:
     reg = CollectorRegistry()
+    total = _Counters(reg)
     trials = Gauge("g1reach_trials", "trial records by status", ["status"], registry=reg)
     for status, n in m.store.counts().items():
         trials.labels(status).set(n)
-    Gauge("g1reach_trials_started_total", "trials started since start-up", registry=reg).set(m.counters["trials_started"])
-    Gauge("g1reach_loop_ticks_total", "control ticks run in trials", registry=reg).set(m.counters["ticks"])
+    total.add("g1reach_trials_started", "trials started since start-up", m.counters["trials_started"])
+    total.add("g1reach_loop_ticks", "control ticks run in trials", m.counters["ticks"])
     counters = m.counters
-    Gauge("g1reach_idle_ticks_total", "hold ticks between trials", registry=reg).set(counters["idle_ticks"])
-    ticks = Gauge("g1reach_control_ticks_total", "control-thread ticks since start-up, by controller state",
-                  ["state"], registry=reg)
-    for name, n in dict(m.controller.ticks_by_state).items():
-        ticks.labels(name).set(n)
-    Gauge("g1reach_control_overruns_total", "control ticks that started more than one period late (the idle "
-          "schedule skipped ahead)", registry=reg).set(counters["control_overruns"])
+    total.add("g1reach_idle_ticks", "hold ticks between trials", counters["idle_ticks"])
+    total.add("g1reach_control_ticks", "control-thread ticks since start-up, by controller state", labels=["state"],
+              by=dict(m.controller.ticks_by_state))
+    total.add("g1reach_control_overruns", "control ticks that started more than one period late (the idle "
+              "schedule skipped ahead)", counters["control_overruns"])
     rej = Gauge("g1reach_admission_rejections", "rejected targets by failed check", ["error"], registry=reg)
     for err, n in dict(m.rejections_by_error).items():  # a copy: submit threads insert
         rej.labels(err).set(n)
@@ -32,17 +57,14 @@ def render_metrics(m) -> str:
     Gauge("g1reach_queue_depth", "admitted trials waiting", registry=reg).set(m.queue.qsize())
     Gauge("g1reach_last_trial_lateness_p99_seconds", "tick lateness p99 of the last trial [s]", registry=reg).set(m.last_lateness_p99_s)
     Gauge("g1reach_last_trial_compute_p99_seconds", "tick compute time p99 of the last trial [s]", registry=reg).set(m.last_compute_p99_s)
-    Gauge("g1reach_telemetry_dropped_total", "telemetry records dropped (queue full)", registry=reg).set(
-        getattr(m.telemetry, "dropped", 0))
+    total.add("g1reach_telemetry_dropped", "telemetry records dropped (queue full)", getattr(m.telemetry, "dropped", 0))
     if hasattr(m.telemetry, "alive"):  # telemetry in its own process (service.telemetry_process)
         Gauge("g1reach_telemetry_process_alive", "1 while the telemetry process runs", registry=reg).set(
             1 if m.telemetry.alive else 0)
-        Gauge("g1reach_telemetry_process_restarts_total", "telemetry process restarts since start-up",
-              registry=reg).set(getattr(m.telemetry, "restarts", 0))
-    trips = Gauge("g1reach_faults_total", "faults latched since start-up, by reason (trips, stops, errors)",
-                  ["reason"], registry=reg)
-    for reason, n in dict(m.trips_by_reason).items():
-        trips.labels(reason).set(n)
+        total.add("g1reach_telemetry_process_restarts", "telemetry process restarts since start-up",
+                  getattr(m.telemetry, "restarts", 0))
+    total.add("g1reach_faults", "faults latched since start-up, by reason (trips, stops, errors)", labels=["reason"],
+              by=dict(m.trips_by_reason))
     state = Gauge("g1reach_controller_state", "1 for the controller's current state", ["state"], registry=reg)
     current = m.controller_state()
     for name in CONTROLLER_STATES:
@@ -56,14 +78,13 @@ def render_metrics(m) -> str:
     Gauge("g1reach_tick_lateness_seconds_count", "trial ticks measured", registry=reg).set(m.lateness_histogram.count)
     Gauge("g1reach_tick_lateness_seconds_sum", "sum of the trial ticks' lateness [s]", registry=reg).set(
         m.lateness_histogram.sum_s)
-    Gauge("g1reach_record_errors_total", "record-keeping closures that failed", registry=reg).set(m.records.errors)
+    total.add("g1reach_record_errors", "record-keeping closures that failed", m.records.errors)
     disk = disk_status(m.settings.runs_dir)
     g = Gauge("g1reach_disk_bytes", "disk: archive directory, SQLite store, free and total of the runs file system",
               ["what"], registry=reg)
     for what in ("archives", "store", "free", "total"):
         g.labels(what).set(getattr(disk, what))
-    Gauge("g1reach_archives_pruned_total", "archives deleted by the retention policy", registry=reg).set(
-        m.counters.get("archives_pruned", 0))
+    total.add("g1reach_archives_pruned", "archives deleted by the retention policy", m.counters.get("archives_pruned", 0))
     winding, casing, source = m.health.temperatures()
     temp = Gauge("g1reach_motor_temperature_celsius", "arm motor temperatures [degC]: what the guards use "
                  "(source measured or model), the thermal model's, and the robot's measurement",
@@ -99,10 +120,8 @@ def render_metrics(m) -> str:
                 "pelvis_tilt"):
         h.labels(err).set(1 if (refusal["error"] if refusal else "none") == err else 0)
     if m.cooling is not None:
-        c = Counter("g1reach_cool_downs", "cool-down reaches to cool_down_q_rad (service.cooling) by outcome",
-                    ["outcome"], registry=reg)
-        c.labels("submitted").inc(m.cooling.started)
-        c.labels("refused").inc(m.cooling.failed)
+        total.add("g1reach_cool_downs", "cool-down reaches to cool_down_q_rad (service.cooling) by outcome",
+                  labels=["outcome"], by={"submitted": m.cooling.started, "refused": m.cooling.failed})
     stats = getattr(m.backend, "stats", None)
     if callable(stats):
         link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)

@@ -98,8 +98,26 @@ FIRST_STATE_TIMEOUT_S = 5.0
 #: Longest wait of ``POST /reset`` for the controller to leave faulted [s] (its next tick:
 #: 10 ms; 20 periods leave room for this VM's pauses).
 RESET_SETTLE_S = 0.2
+#: Most records left ``running`` by a process that died that start-up links archives for
+#: [-] (one process runs one trial at a time: more than one means several deaths).
+INTERRUPTED_SCAN_MAX_ROWS = 1000
 #: A state older than this is not fresh for ``/ready`` [s] (10 control periods).
 READY_STATE_MAX_AGE_S = 0.1
+
+
+def _mcap_summary_readable(path: Path) -> bool:
+    """The MCAP file ends in a footer and a summary that mcap's seeking reader reads (a file
+    whose writer was killed has neither)."""
+    import struct
+
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary() is not None
+    except (McapError, struct.error, ValueError, EOFError, OSError):
+        return False
 
 
 class TrialManager:
@@ -234,8 +252,11 @@ class TrialManager:
 
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._admission.submit(int).result(timeout=ADMISSION_START_TIMEOUT_S)  # start the worker (imports) now
+        died_running = [r.id for r in self.store.list(INTERRUPTED_SCAN_MAX_ROWS, 0, "running")]
         interrupted = self.store.mark_interrupted_by_status()
         self.interrupted_at_start = sum(interrupted.values())
+        for tid in died_running:
+            self._link_interrupted_archive(tid)
         restored = self.store.active_fault()
         if restored is not None:  # a fault survives restarts until an operator resets it
             self.latch.latch(restored["reason"], {**(restored["details"] or {}), "restored": True,
@@ -261,6 +282,38 @@ class TrialManager:
         self._worker.start()
         if self.cooling is not None:
             self.cooling.start()
+
+    def _link_interrupted_archive(self, trial_id: str) -> None:
+        """Start-up: a trial the last process died running (now ``interrupted``,
+        ``process_restarted``) gets its archive, ``runs/archives/<id>.mcap``, when the file
+        is there: read with mcap's stream reader and rewritten when it was cut
+        (:func:`service.archive.recover_archive`: every intact chunk, a valid summary),
+        linked as the record's ``archive_path`` with ``archive_recovered`` in its result."""
+        from service.archive import ArchiveRecoveryError, recover_archive
+
+        path = self.settings.runs_dir / "archives" / f"{trial_id}.mcap"
+        if not path.is_file():
+            return
+        if _mcap_summary_readable(path):  # whole (the telemetry process may have finished it)
+            recovered = {"intact": True, "source_bytes": path.stat().st_size}
+        else:
+            rewritten = path.with_name(path.name + ".recovering")  # not *.mcap: retention never sees it
+            try:
+                r = recover_archive(path, rewritten)
+            except (ArchiveRecoveryError, OSError) as exc:
+                rewritten.unlink(missing_ok=True)
+                log.warning("archive_unrecoverable", extra={"trial_id": trial_id, "path": str(path),
+                                                            "error": str(exc)})
+                return
+            os.replace(rewritten, path)
+            recovered = {"intact": False, "data_complete": r.complete, "messages": r.messages,
+                         "stop_reason": r.stop_reason, "source_bytes": r.source_bytes,
+                         "read_bytes": r.consumed_bytes, "last_t_s": r.last_t_s}
+        rec = self.store.get(trial_id)
+        self.store.update(trial_id, archive_path=str(path),
+                          result={**((rec.result if rec else None) or {}), "archive_complete": True,
+                                  "archive_path": str(path), "archive_recovered": recovered})
+        log.warning("archive_linked_after_restart", extra={"trial_id": trial_id, **recovered})
 
     def _work(self) -> None:
         """The control thread: the controller manager's ticks until :meth:`close`."""

@@ -236,6 +236,24 @@ def evaluate(
     return metrics
 
 
+def strict_json_value(o):
+    """``o`` with every non-finite float (NaN, +-Infinity: no JSON values) as None and numpy
+    scalars and arrays as plain Python, for ``json.dumps(..., allow_nan=False)``."""
+    if isinstance(o, dict):
+        return {k: strict_json_value(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [strict_json_value(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return strict_json_value(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
+
+
 def write_json(metrics: dict, path: str | Path) -> None:
+    """Strict JSON (RFC 8259: a metric that has no value, e.g. the energy mean of a run
+    without a success, is null, never a bare NaN)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(metrics, indent=2))
+    Path(path).write_text(json.dumps(strict_json_value(metrics), indent=2, allow_nan=False))
