@@ -257,8 +257,10 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
     # ------------------------------------------------------------- errors: one body
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
-        headers = {"Retry-After": str(exc.values["retry_after_s"])} if "retry_after_s" in exc.values else None
-        return StrictJSONResponse(exc.to_dict(), status_code=exc.status_code, headers=headers)
+        headers = {"Retry-After": str(exc.values["retry_after_s"])} if "retry_after_s" in exc.values else {}
+        if isinstance(exc, Unauthorized):
+            headers["WWW-Authenticate"] = "Bearer"  # RFC 7235: a 401 names the scheme it wants
+        return StrictJSONResponse(exc.to_dict(), status_code=exc.status_code, headers=headers or None)
 
     @app.exception_handler(AdmissionError)
     async def _admission_error(request: Request, exc: AdmissionError):

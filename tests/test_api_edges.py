@@ -267,7 +267,8 @@ def test_non_finite_numbers_are_refused_as_not_finite(service, literal):
 def test_bearer_scheme_is_case_insensitive(service, scheme):
     m, c = service
     assert c.post("/reach", json=reachable_body(dry_run=True), headers=_auth(CLIENT, scheme)).status_code == 200
-    assert c.post("/reach", json=reachable_body(dry_run=True), headers=_auth(CLIENT, "Basic")).status_code == 401
+    r = c.post("/reach", json=reachable_body(dry_run=True), headers=_auth(CLIENT, "Basic"))
+    assert r.status_code == 401 and _is_error_body(r) and r.headers["www-authenticate"] == "Bearer"
 
 
 # ------------------------------------------------------------------ 7. one error shape
