@@ -304,6 +304,8 @@ def test_schema_faults_answer_422_everywhere(service):
         "timeout shorter than a tick": c.post("/reach", json=reachable_body(timeout_s=0.001)),
         "settle timeout shorter than a tick": c.post("/reach", json=reachable_body(settle_timeout_s=0.004)),
         "bad query": c.get("/trials?limit=0"),
+        "not JSON": c.post("/reach", content=b'{"position": [0.3,', headers={"content-type": "application/json"}),
+        "path parameter too long": c.get("/trials/" + "x" * 100),
     }
     for what, r in answers.items():
         assert r.status_code == 422 and _is_error_body(r), (what, r.status_code, r.text)
