@@ -22,7 +22,7 @@ from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock  # noqa:
 from policy_runtime.rollout import planned_path  # noqa: E402
 from safety.admission import AdmissionError, admit  # noqa: E402
 from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
-from safety.proximity import CollisionImminentTrip, ProximityGuard  # noqa: E402
+from safety.proximity import CLOSING_SPEED_MIN_M_S, CollisionImminentTrip, ProximityGuard  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
@@ -224,7 +224,7 @@ def _brute_force_trip(model, q, dq, margin_m, lookahead_s, dt_s=0.01):
     d_now = model.distances(q)
     closing = (d_now - model.distances(q + dq * dt_s)) / dt_s
     predicted = d_now - np.maximum(closing, 0.0) * lookahead_s
-    bad = (closing > 0.0) & (np.minimum(d_now, predicted) < margin_m)
+    bad = (closing > CLOSING_SPEED_MIN_M_S) & (np.minimum(d_now, predicted) < margin_m)
     if not bad.any():
         return None
     k = int(np.flatnonzero(bad)[np.argmin(predicted[bad])])
@@ -323,9 +323,10 @@ def test_a_box_put_across_the_path_refuses_the_reach_and_deleting_it_admits_it(s
     r = client.post("/reach", json=body)
     assert r.status_code == 200, r.json()
     plan = _minjerk_path(np.asarray(m.controller.latest.q_rad), Q_REACHABLE)
-    mid = ARM.fk(plan.q_rad[len(plan.q_rad) // 3])[0]
+    mid = ARM.fk(plan.q_rad[2 * len(plan.q_rad) // 3])[0]  # across the path, clear of the arm where it stands
     box = {"name": "branch", "type": "box", "center_m": mid.tolist(), "half_extents_m": [0.03, 0.03, 0.03]}
     r = client.put("/scene", json={"obstacles": [box]})
+    assert r.status_code == 200, r.text
     assert r.status_code == 200 and [o["name"] for o in r.json()["obstacles"]] == ["branch"]
     assert client.get("/scene").json()["obstacles"][0]["center_m"] == pytest.approx(mid.tolist())
     r = client.post("/reach", json=body)
@@ -379,7 +380,7 @@ def test_an_obstacle_lapses_after_its_ttl(service):
     import time
 
     m, client = service
-    o = {"name": "hand_of_a_picker", "type": "sphere", "center_m": [0.4, 0.2, 0.1], "radius_m": 0.05, "ttl_s": 0.3}
+    o = {"name": "hand_of_a_picker", "type": "sphere", "center_m": [0.4, 0.2, 0.4], "radius_m": 0.05, "ttl_s": 0.3}
     client.put("/scene", json={"obstacles": [o]})
     assert len(client.get("/scene").json()["obstacles"]) == 1
     assert any(n[1] == "hand_of_a_picker" for n in m.safety.proximity.model.pair_names)
