@@ -22,12 +22,12 @@ $G eval --controller policy --policy $DEFAULT --backend mujoco --paper --targets
 $G eval --controller policy --policy $DEFAULT --backend mujoco --targets envelope --episodes 200 --seed 7 --paper --gravity-ff --json results/policy_mujoco_envelope_n200_gff.json
 $G eval --controller policy --policy $PAPER --backend mujoco --paper --targets envelope --episodes 200 --seed 7 --json results/paper21_mujoco_envelope_n200.json
 # tab:kp_sweep and tab:reachability
-$G sweep-gains --policy $DEFAULT --episodes 100 --out results/kp_sweep
-$G sweep-gains --policy $PAPER --episodes 100 --out results/kp_sweep_paper21
-$G reachability --policy $DEFAULT --out results/reachability
+$G sweep-gains --policy $DEFAULT --episodes 100 --out results/kp_sweep --force
+$G sweep-gains --policy $PAPER --episodes 100 --out results/kp_sweep_paper21 --force
+$G reachability --policy $DEFAULT --out results/reachability --force
 # the service's loop (gravity feed-forward, integral action, settle and hold): first entry and settled
 $G eval --controller policy --policy $DEFAULT --backend kinematic-loop --episodes 200 --seed 2026 --json results/policy_kinematic_loop_seed2026_n200.json
 $G eval --controller policy --policy $DEFAULT --backend mujoco --targets envelope --episodes 200 --seed 7 --json results/policy_mujoco_envelope_n200_service.json
 # settle and hold on foreign plants (issue 10): one axis at a time and the combined randomised plant
-$G robustness --episodes 200 --seed 2026 --out results/robustness
-$G robustness --episodes 200 --seed 2026 --out results/robustness --conditions combined_no_integral
+$G robustness --episodes 200 --seed 2026 --out results/robustness --force
+$G robustness --episodes 200 --seed 2026 --out results/robustness --force --conditions combined_no_integral
