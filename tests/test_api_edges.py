@@ -169,8 +169,15 @@ def test_settings_keep_tokens_secret_and_errors_show_no_input():
 
 # ------------------------------------------------------------------ 4. rerun bind
 def _listeners(port: int) -> list[str]:
-    out = subprocess.run(["ss", "-ltnH"], capture_output=True, text=True, check=True).stdout
-    return [line.split()[3] for line in out.splitlines() if line.split()[3].endswith(f":{port}")]
+    """The IPv4 addresses listening on TCP ``port`` (what ``ss -ltn`` shows, read from
+    /proc/net/tcp: no iproute2 needed)."""
+    out = []
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        ip_hex, port_hex = local.split(":")
+        if state == "0A" and int(port_hex, 16) == port:  # 0A: TCP_LISTEN
+            out.append(f"{socket.inet_ntoa(bytes.fromhex(ip_hex)[::-1])}:{port}")
+    return out
 
 
 @pytest.mark.parametrize("process", [False, True], ids=["hub", "child"])
