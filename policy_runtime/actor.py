@@ -15,17 +15,15 @@ It ships as three files side by side:
 :func:`load_actor` verifies the weights' sha256 against the card, the card against the
 arm model, and runs the self-checks that need no torch (the float64 function against the
 card's reference actions); where torch is installed it also checks the ``.pt`` against the
-``.npz`` (:func:`policy_runtime.selfcheck.run_actor_checks`). A failure raises
+``.npz`` (:func:`run_actor_checks`). A failure raises
 :class:`~policy_runtime.selfcheck.SelfCheckError` naming the check, the two values and
 what to do.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -35,55 +33,11 @@ from policy_runtime.action import ActionSpec
 from policy_runtime.mdp import PAPER_MDP
 from policy_runtime.observation import ObservationSpec
 
-#: Artifact shipped as the default policy (the best on held-out targets, see its card).
-DEFAULT_POLICY_NAME = "g1reach_attractor_gain"
-#: The paper-faithful actor (21-dim observation of eq:state, incremental action).
-PAPER_POLICY_NAME = "paper21_sac"
-CARD_FORMAT = "g1reach.actor-card/1"
-#: Tolerance when comparing card constants to the arm model [rad, rad/s, s]: the card
-#: stores the model's float64 values through JSON (exact round trip); 1e-6 admits a card
-#: written from a model file whose limits were rounded to the micro-radian.
-CARD_ATOL = 1e-6
-#: The card's key of the torch-free weights file.
-NPZ_CARD_KEY = "weights_npz"
-
-
-class PolicyCardError(ValueError):
-    """The card is missing, malformed, or does not match the weights or the arm model.
-
-    Attributes: field, card_value, expected.
-    """
-
-    def __init__(self, field: str, card_value, expected, path: Path | None = None) -> None:
-        self.field, self.card_value, self.expected, self.path = field, card_value, expected, path
-        super().__init__(f"policy card {path or ''} field {field!r}: {card_value!r}, expected {expected!r}")
-
-
-def models_dir() -> Path:
-    return Path(str(resources.files("policy_runtime") / "models")).resolve()
-
-
-def default_policy_path() -> Path:
-    return models_dir() / f"{DEFAULT_POLICY_NAME}.pt"
-
-
-def sha256_file(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def card_path_for(weights_path: Path) -> Path:
-    """The card beside an artifact's weights (``.pt`` or ``.npz``)."""
-    return Path(weights_path).with_suffix(".json")
-
-
-def npz_path_for(weights_path: Path) -> Path:
-    return Path(weights_path).with_suffix(".npz")
-
-
-def layer_names(n_hidden: int) -> list[tuple[str, str]]:
-    """State-dict names of the (weight, bias) pairs: hidden layers, then the mean head
-    (the torch module interleaves Linear and ReLU, so hidden Linear k is index 2k)."""
-    return [(f"latent_pi.{2 * k}.weight", f"latent_pi.{2 * k}.bias") for k in range(n_hidden)] + [("mu.weight", "mu.bias")]
+from policy_runtime.artifact import (  # noqa: F401 - the artifact's names, re-exported
+    CARD_ATOL, CARD_FORMAT, DEFAULT_POLICY_NAME, NPZ_CARD_KEY, PAPER_POLICY_NAME, PolicyCardError, card_path_for,
+    default_policy_path, layer_names, models_dir, npz_path_for, sha256_file)
+from policy_runtime.selfcheck import (HINT_CARD, REFERENCE_CARD_KEY, U_FLOAT32, U_FLOAT64, CheckResult, SelfCheckError,
+                                      compare, importable, rounding_sigma)
 
 
 def check_card(card: dict, arm: ArmModel, path: Path | None = None) -> None:
@@ -221,8 +175,6 @@ def load_actor(path: str | Path | None = None, arm: ArmModel | None = None, torc
     ``torch_check``: also compare the ``.pt`` with torch (None: when torch is importable).
     Raises FileNotFoundError, :class:`PolicyCardError`, or
     :class:`policy_runtime.selfcheck.SelfCheckError`."""
-    from policy_runtime.selfcheck import run_actor_checks
-
     path = Path(path) if path is not None else default_policy_path()
     npz = npz_path_for(path)
     if path.suffix not in (".pt", ".npz"):
@@ -251,3 +203,37 @@ def load_actor(path: str | Path | None = None, arm: ArmModel | None = None, torc
                         layers, weights_path=npz, weights_file_sha256=digest)
     actor.checks = run_actor_checks(actor, torch_check=torch_check)
     return actor
+
+
+def run_actor_checks(actor, torch_check: bool | None = None) -> list[CheckResult]:
+    """The actor's self-checks (module docstring); raise :class:`SelfCheckError` on the first
+    failure, return every result otherwise. ``torch_check``: also the checks against the
+    ``.pt`` (None: when torch is importable and the ``.pt`` is there)."""
+    card = actor.card
+    ref = card.get(REFERENCE_CARD_KEY)
+    if not isinstance(ref, dict) or "observations" not in ref or "actions_float64" not in ref:
+        raise PolicyCardError(REFERENCE_CARD_KEY, None if ref is None else sorted(ref), "observations, actions_float64",
+                              actor.path)
+    obs = np.asarray(ref["observations"], dtype=np.float32)
+    expected = np.asarray(ref["actions_float64"], dtype=np.float64)
+    if obs.ndim != 2 or obs.shape[1] != actor.obs_spec.dim or expected.shape != (obs.shape[0], 7):
+        raise PolicyCardError(f"{REFERENCE_CARD_KEY}.shape", [list(obs.shape), list(expected.shape)],
+                              f"(N, {actor.obs_spec.dim}) and (N, 7)", actor.path)
+    sigma64 = rounding_sigma(actor.layers, obs, U_FLOAT64)
+    single = np.array([actor.act1(o) for o in obs.astype(np.float64)])
+    results = [
+        compare("npz_float64_vs_card_reference", single, expected, sigma64, U_FLOAT64,
+                "the tick's float64 actor against the export's float64 actions in the card", HINT_CARD),
+        compare("float64_batch_vs_single", actor.act(obs), single, sigma64, U_FLOAT64,
+                "the batched float64 path against the tick's single-observation path", HINT_CARD),
+    ]
+    if torch_check is None:
+        torch_check = importable("torch") and actor.path.with_suffix(".pt").is_file()
+    if torch_check:
+        from policy_runtime.torch_actor import torch_checks  # the train extra
+
+        results += torch_checks(actor, obs, single, sigma64, rounding_sigma(actor.layers, obs, U_FLOAT32))
+    for r in results:
+        if not r.passed:
+            raise SelfCheckError(r, str(actor.path))
+    return results

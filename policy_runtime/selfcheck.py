@@ -162,42 +162,6 @@ HINT_F32 = ("torch's float32 result is further from the float64 function than fl
             "'g1reach check --json FILE' and report the file.")
 
 
-def run_actor_checks(actor, torch_check: bool | None = None) -> list[CheckResult]:
-    """The actor's self-checks (module docstring); raise :class:`SelfCheckError` on the first
-    failure, return every result otherwise. ``torch_check``: also the checks against the
-    ``.pt`` (None: when torch is importable and the ``.pt`` is there)."""
-    from policy_runtime.actor import PolicyCardError
-
-    card = actor.card
-    ref = card.get(REFERENCE_CARD_KEY)
-    if not isinstance(ref, dict) or "observations" not in ref or "actions_float64" not in ref:
-        raise PolicyCardError(REFERENCE_CARD_KEY, None if ref is None else sorted(ref), "observations, actions_float64",
-                              actor.path)
-    obs = np.asarray(ref["observations"], dtype=np.float32)
-    expected = np.asarray(ref["actions_float64"], dtype=np.float64)
-    if obs.ndim != 2 or obs.shape[1] != actor.obs_spec.dim or expected.shape != (obs.shape[0], 7):
-        raise PolicyCardError(f"{REFERENCE_CARD_KEY}.shape", [list(obs.shape), list(expected.shape)],
-                              f"(N, {actor.obs_spec.dim}) and (N, 7)", actor.path)
-    sigma64 = rounding_sigma(actor.layers, obs, U_FLOAT64)
-    single = np.array([actor.act1(o) for o in obs.astype(np.float64)])
-    results = [
-        compare("npz_float64_vs_card_reference", single, expected, sigma64, U_FLOAT64,
-                "the tick's float64 actor against the export's float64 actions in the card", HINT_CARD),
-        compare("float64_batch_vs_single", actor.act(obs), single, sigma64, U_FLOAT64,
-                "the batched float64 path against the tick's single-observation path", HINT_CARD),
-    ]
-    if torch_check is None:
-        torch_check = importable("torch") and actor.path.with_suffix(".pt").is_file()
-    if torch_check:
-        from policy_runtime.torch_actor import torch_checks
-
-        results += torch_checks(actor, obs, single, sigma64, rounding_sigma(actor.layers, obs, U_FLOAT32))
-    for r in results:
-        if not r.passed:
-            raise SelfCheckError(r, str(actor.path))
-    return results
-
-
 #: Pinocchio's and MuJoCo's forward kinematics of the embedded MJCF may differ by this
 #: much [m for positions, - for rotation-matrix entries]: both chain ~12 float64
 #: transforms over ~0.5 m (error ~12 x 1.1e-16 x 0.5 m ~ 1e-15; measured 1.9e-15 on 64
@@ -275,30 +239,3 @@ def machine_facts() -> dict:
         torch_version = torch.__version__
     return {"machine": platform.machine(), "cpu": cpu, "python": platform.python_version(),
             "numpy": np.__version__, "blas": blas, "simd": simd, "kernel_env": env, "torch": torch_version}
-
-
-def run_all_checks(policy_paths: list | None = None, torch_check: bool | None = None) -> tuple[list[dict], str | None]:
-    """Every start-up self-check: the arm model's kinematics, then each actor's (default: the
-    shipped default and the paper's). Returns ([{"artifact", **CheckResult}], the first
-    failure's message or None); a failing actor's remaining checks are not run."""
-    from policy_runtime.actor import PAPER_POLICY_NAME, PolicyCardError, default_policy_path, load_actor, models_dir
-
-    out: list[dict] = []
-    fk = arm_kinematics_check()
-    out.append({"artifact": "arm model", **fk.to_dict()})
-    failure = None if fk.passed else f"self-check {fk.name!r} failed: {fk.max_abs_diff:.3g} > {fk.tolerance:.3g}. {fk.hint}"
-    paths = policy_paths or [default_policy_path(), models_dir() / f"{PAPER_POLICY_NAME}.pt"]
-    for p in paths:
-        try:
-            actor = load_actor(p, torch_check=torch_check)
-        except SelfCheckError as exc:
-            out.append({"artifact": str(p), **exc.result.to_dict()})
-            failure = failure or str(exc)
-            continue
-        except (PolicyCardError, FileNotFoundError) as exc:
-            out.append({"artifact": str(p), "name": "load", "passed": False, "what": "load the artifact and its card",
-                        "hint": str(exc)})
-            failure = failure or str(exc)
-            continue
-        out += [{"artifact": str(p), **r.to_dict()} for r in actor.checks]
-    return out, failure

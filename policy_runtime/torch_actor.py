@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policy_runtime.actor import (NPZ_CARD_KEY, PolicyCardError, card_path_for, layer_names, npz_path_for,
+from policy_runtime.artifact import (NPZ_CARD_KEY, PolicyCardError, card_path_for, layer_names, npz_path_for,
                                   sha256_file)
 from policy_runtime.selfcheck import (HINT_F32, HINT_PT, REFERENCE_CARD_KEY, U_FLOAT32, U_FLOAT64, CheckResult,
                                       compare, reference_observations)

@@ -8,7 +8,10 @@ PYTHON="${PYTHON:-python3.11}"
 WORK="$(mktemp -d /tmp/g1reach-wheel.XXXXXX)"
 trap 'rm -rf "$WORK"' EXIT
 echo "wheel smoke: building the wheel into $WORK/dist"
-"$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" .
+# from a copy of the tracked files: setuptools' build/ keeps modules deleted from the tree
+mkdir -p "$WORK/src"
+git ls-files -z | xargs -0 cp --parents -t "$WORK/src"
+"$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" "$WORK/src"
 WHEEL="$(ls "$WORK"/dist/g1reach-*.whl)"
 echo "wheel smoke: $(basename "$WHEEL") ($(du -k "$WHEEL" | cut -f1) KiB); installing into a fresh venv"
 "$PYTHON" -m venv "$WORK/venv"

@@ -49,7 +49,8 @@ def _results_out(args: argparse.Namespace, default: str) -> str:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     """The start-up self-checks with their margins (README: checking a new machine)."""
-    from policy_runtime.selfcheck import machine_facts, run_all_checks
+    from policy_runtime.selfcheck import machine_facts
+    from policy_runtime.startup_checks import run_all_checks
 
     facts = machine_facts()
     results, failure = run_all_checks(args.policy or None, torch_check=False if args.no_torch else None)

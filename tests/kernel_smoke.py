@@ -44,7 +44,7 @@ def main(runs_dir: str) -> dict:
     if not (tree / "selfcheck.py").is_file():  # a tree from before the self-checks (to show this test failing there)
         checks, failure = [], None
     else:
-        from policy_runtime.selfcheck import run_all_checks
+        from policy_runtime.startup_checks import run_all_checks
 
         checks, failure = run_all_checks()
     out: dict = {"checks": checks, "failure": failure, "admission": [], "trials": []}

@@ -12,7 +12,8 @@ import pytest
 
 from policy_runtime.actor import PolicyCardError, default_policy_path, load_actor
 from policy_runtime.selfcheck import (SIGMA_MULTIPLE, U_FLOAT32, U_FLOAT64, SelfCheckError, arm_kinematics_check,
-                                      compare, reference_observations, rounding_sigma, run_all_checks)
+                                      compare, reference_observations, rounding_sigma)
+from policy_runtime.startup_checks import run_all_checks
 
 REPO = Path(__file__).resolve().parents[1]
 
