@@ -26,12 +26,32 @@ def reachable_body(q=Q_REACHABLE, **extra):
     return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), **extra}
 
 
+#: A lock-step manager is settled when neither its tick count nor the backend's sample
+#: changed for this long [s] (chosen: a hold tick takes ~1 ms here; 0.1 s is 100 of them).
+SETTLED_WINDOW_S = 0.1
+
+
+def _settled(m, timeout_s: float = 5.0) -> None:
+    """Wait for the start-up ticks (engage, the first hold) to finish: a test's "before"
+    reading is then the settled arm, not one tick short."""
+    t_end = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < t_end:
+        now = (m.controller.ticks, m.backend.read_state().seq)
+        if now == last:
+            return
+        last = now
+        time.sleep(SETTLED_WINDOW_S)
+
+
 @pytest.fixture()
 def service(tmp_path, request):
     opts = dict(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False)
     opts.update(getattr(request, "param", {}))
     m = TrialManager(load_settings(**opts))
     m.start()
+    if not m.settings.realtime:
+        _settled(m)
     client = TestClient(create_app(m))
     yield m, client
     m.close()
