@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test bench serve clean wheel-smoke
+.PHONY: install test bench serve clean wheel-smoke docs
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
@@ -32,5 +32,9 @@ bench: $(STAMP)
 serve: $(STAMP)
 	$(VENV)/bin/g1reach serve
 
+# the docs site into ./site (strict: a broken link fails; make test builds it too)
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build
+
 clean:
-	rm -rf $(VENV) build dist *.egg-info
+	rm -rf $(VENV) build dist site *.egg-info
