@@ -58,7 +58,7 @@ def _loop_compute(proximity: bool, ticks: int = 1000) -> dict:
     cfg = LoopConfig(max_ticks=ticks, success_position_m=0.0, success_orientation_rad=0.0)
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm, proximity=proximity), FaultLatch(),
                        build_power_model(arm), cfg, RealTimeClock())
-    out = loop.run_trial(PolicyController(load_actor(arm=arm)), ReachTarget(p, R, sol.q_rad))
+    out = run_reach(loop, PolicyController(load_actor(arm=arm)), ReachTarget(p, R, sol.q_rad))
     return {"ticks": out.ticks, "reason": out.reason, "compute_ms": {k: v * 1e3 for k, v in out.compute_s.items()}}
 
 

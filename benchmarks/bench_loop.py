@@ -26,7 +26,7 @@ def run(max_ticks: int = 1000, realtime: bool = True, controller: str = "policy"
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), cfg,
                        RealTimeClock() if realtime else SimulatedClock())
     ctrl = PolicyController(load_actor(arm=arm)) if controller == "policy" else MinJerkController(2.5, 0.01)
-    out = loop.run_trial(ctrl, ReachTarget(p, R, sol.q_rad))
+    out = run_reach(loop, ctrl, ReachTarget(p, R, sol.q_rad))
     return {"ticks": out.ticks, "compute_ms": {k: v * 1e3 for k, v in out.compute_s.items()},
             "lateness_ms": {k: v * 1e3 for k, v in out.lateness_s.items()}, "reason": out.reason}
 

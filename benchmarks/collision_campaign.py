@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> Path:
                 before_sub, before_pairs = be.contact_substeps, dict(be.contact_pairs)
                 ctl = PolicyController(actor) if args.controller == "policy" else \
                     MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
-                outcome = loop.run_trial(ctl, ReachTarget(p_t, R_t, q_ik))
+                outcome = run_reach(loop, ctl, ReachTarget(p_t, R_t, q_ik))
                 for _ in range(20):  # hold 0.2 s where it ended (the service's holding state)
                     s = be.read_state()
                     be.write_command(loop.hold_command(s) if not latch.active else loop.fault_hold_command(s.q_rad))

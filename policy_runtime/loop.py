@@ -1,4 +1,12 @@
-"""The 100 Hz control loop: wait, read, observe, act, safety, write, account energy, telemetry.
+"""The 100 Hz control loop's parts: clocks, the loop configuration, and :class:`ControlLoop`,
+what every tick uses (the backend to read, the model, the safety pipeline and fault latch,
+the gains, the integral action, the captured hold pose, the telemetry hand-off).
+
+The loop decides commands; it never writes them. The one writer of the backend is the
+controller manager (:class:`policy_runtime.manager.ControllerManager`), which ticks in
+every state, on the service's thread and, through
+:class:`policy_runtime.driver.SimulatedSession`, in evaluation, robustness and every
+campaign.
 
 A reach *arrives and stays*: after the first entry into the success tolerance (the
 paper's metric, recorded as ``first_entry``) the controller goes on until the arm has
@@ -30,13 +38,12 @@ from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget, TickInput
 from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig
 from policy_runtime.tick_record import TickRecord, TickRow
-from policy_runtime.trial import TrialOutcome, TrialRun
 from power import PowerModel
 from safety.clamp import safe_stop_command
 from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, SafetyPipeline
 
-__all__ = ["ControlLoop", "LoopConfig", "RealTimeClock", "SimulatedClock", "TickRecord", "TrialOutcome", "TrialRun"]
+__all__ = ["ControlLoop", "LoopConfig", "RealTimeClock", "SimulatedClock", "TickRecord"]
 
 #: Deployment PD gains of the paper (sec:mujoco_validation): k_p 50 N m/rad, k_d 1.5 N m s/rad.
 DEPLOY_KP_NM_PER_RAD = 50.0
@@ -119,7 +126,9 @@ class LoopConfig:
 
 
 class ControlLoop:
-    """Runs trials on one backend with one safety pipeline and fault latch.
+    """What the ticks of one backend share: its safety pipeline and fault latch, gains,
+    integral action, captured hold pose and telemetry hand-off. It reads the backend and
+    decides commands; the controller manager writes them.
 
     Args:
         backend: any :class:`Backend`.
@@ -151,7 +160,7 @@ class ControlLoop:
         self.sink_errors = 0  # telemetry hand-offs that raised [-]
         self.integrator = JointIntegrator(config.integral, self.safety.clamp.torque_limit_nm)
         self.q_hold_rad: np.ndarray | None = None  # the captured pose the hold holds [rad]
-        self._last_clamped = np.zeros(n, dtype=bool)
+        self.last_clamped = np.zeros(n, dtype=bool)  # the last shaped command's clamped joints
 
     @property
     def config(self) -> LoopConfig:
@@ -166,7 +175,9 @@ class ControlLoop:
             self.integrator.limit_nm = config.integral.limit_fraction * self.safety.clamp.torque_limit_nm
 
     # ------------------------------------------------------------ helpers
-    def _observe(self, s: JointState, target: ReachTarget, k: int) -> TickInput:
+    def observe(self, s: JointState, target: ReachTarget, k: int) -> TickInput:
+        """The controller's input at tick ``k``: the measured state, its FK and the
+        orientation error to ``target``."""
         p, R = self.arm.fk(s.q_rad)
         return TickInput(s.q_rad, s.dq_rad_s, p, R, orientation_error(target.R_target, R), k)
 
@@ -197,23 +208,17 @@ class ControlLoop:
             state = self.backend.read_state()  # overslept past the stale moment: check it now
             self.safety.check_freshness(self.clock.now(), state.seq, state.stamp_s, self.received_s(state))
 
-    def _tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
+    def tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
         """Feed-forward [N m]: the model's gravity torque (when configured) plus the integral torque."""
         g = self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)
         return g + self.integrator.tau_nm
 
-    def safe_stop(self, state: JointState | None) -> None:
-        """Hold the position at the stop with damping (best effort if the backend failed);
-        that pose becomes the captured hold pose. The feed-forward keeps the integral torque
-        (the best estimate of what holds the arm up)."""
-        if state is None:
-            return
+    def safe_stop_command(self, state: JointState):
+        """The safe stop at ``state``: hold its position with damping; that pose becomes the
+        captured hold pose. The feed-forward keeps the integral torque (the best estimate of
+        what holds the arm up). Not written."""
         self.q_hold_rad = state.q_rad.copy()
-        try:
-            self.backend.write_command(safe_stop_command(state.q_rad, state.dq_rad_s,
-                                                         tau_ff_nm=self._tau_ff(state.q_rad)))
-        except (BackendError, SafetyTrip, ValueError):
-            pass
+        return safe_stop_command(state.q_rad, state.dq_rad_s, tau_ff_nm=self.tau_ff(state.q_rad))
 
     def fault_hold_command(self, q_fallback_rad: np.ndarray | None = None):
         """With a fault latched: the safe stop's damped hold of the captured pose (kp 20, kd 2,
@@ -223,7 +228,7 @@ class ControlLoop:
         q = self.q_hold_rad if self.q_hold_rad is not None else q_fallback_rad
         if q is None:
             raise BackendError("no pose to hold yet")
-        return safe_stop_command(q, np.zeros(len(q)), tau_ff_nm=self._tau_ff(q))
+        return safe_stop_command(q, np.zeros(len(q)), tau_ff_nm=self.tau_ff(q))
 
     def capture_hold(self, q_rad: np.ndarray) -> None:
         """Set the pose the hold holds [rad], (7,) (a copy)."""
@@ -238,80 +243,30 @@ class ControlLoop:
             self.capture_hold(state.q_rad)
         zero = np.zeros(7)
         self.integrator.update(self.q_hold_rad, zero, state.q_rad, state.dq_rad_s, self.config.dt_s,
-                               self._last_clamped)
+                               self.last_clamped)
         shaped = self.safety.shape_command(state.q_rad, state.dq_rad_s, self.q_hold_rad, zero, self.kp, self.kd,
-                                           self._tau_ff(state.q_rad))
-        self._last_clamped = shaped.clamped
+                                           self.tau_ff(state.q_rad))
+        self.last_clamped = shaped.clamped
         return shaped.command
 
-    def hold(self, state: JointState) -> None:
-        """Write one :meth:`hold_command`."""
-        self.backend.write_command(self.hold_command(state))
-
-    def hold_tick(self, deadline_s: float | None = None) -> JointState:
-        """Wait for ``deadline_s`` (when given), read, check the state and hold (the
-        service's idle tick and the robustness harness's hold); raises a trip or a backend error."""
-        if deadline_s is not None:
-            self.wait_until(deadline_s, None)
-        s = self.backend.read_state()
-        self.safety.check_state(self.clock.now(), s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm, self.received_s(s))
-        self.hold(s)
-        return s
-
-    def _hand_off(self, record: np.record) -> None:
+    def hand_off(self, record: np.record) -> None:
         """Telemetry never stops the arm: a failing sink is counted, not raised."""
         try:
             self.sink(record)
         except Exception:
             self.sink_errors += 1
 
-    # ---------------------------------------------------------------- run
-    def end_command(self, run: TrialRun, state: JointState | None) -> None:
-        """Write what a finished run decided (:attr:`TrialRun.end`) with ``state``: the safe
-        stop of an aborted run, else the hold of its captured pose (a failed hold is an
-        event of the run, not a new fault)."""
+    # ---------------------------------------------------------------- a reach's end
+    def end_command(self, run, state: JointState | None):
+        """The command a finished run decided (:attr:`policy_runtime.trial.TrialRun.end`) at
+        ``state``: the safe stop of an aborted run, else the hold of its captured pose (a
+        hold that fails its checks is an event of the run, not a new fault: None). Not written."""
         if state is None:
-            return
+            return None
         if run.end == "safe_stop":
-            self.safe_stop(state)
-            return
+            return self.safe_stop_command(state)
         try:
-            self.hold(state)
+            return self.hold_command(state)
         except (BackendError, SafetyTrip) as exc:
             run.events.append({"tick": run.k, "reason": "hold_failed", "message": str(exc)})
-
-    def run_trial(self, controller: Controller, target: ReachTarget, cancel: threading.Event | None = None,
-                  on_start: Callable[[], None] | None = None) -> TrialOutcome:
-        """Drive ``controller`` towards ``target`` until success, timeout, trip or cancel,
-        blocking (evaluation, tests; the service's controller manager ticks a
-        :class:`TrialRun` itself)."""
-        if self.latch.active:
-            raise BackendError(f"fault latched ({self.latch.reason}); reset before a new trial")
-        if on_start:
-            on_start()
-        run = TrialRun(self, controller, target, self.clock.now())
-        while not run.done:
-            if run.expired:
-                run.expire()
-                break
-            state = None
-            try:
-                self.wait_until(run.deadline_s, run.state)                          # wait
-                t_wake = self.clock.now()
-                lateness = t_wake - run.deadline_s
-                if cancel is not None and cancel.is_set():
-                    run.interrupt("cancelled")
-                    break
-                if self.stop_event.is_set():
-                    run.interrupt("stopped")
-                    break
-                state = self.backend.read_state()                                # read
-                self.safety.check_state(t_wake, state.q_rad, state.dq_rad_s, state.seq, state.stamp_s, state.tau_nm,
-                                        self.received_s(state))
-                self.safety.check_health(t_wake, getattr(state, "health", None), state.tau_nm)
-            except Exception as exc:  # noqa: BLE001 - TrialRun.fail tells a trip, an error and a bug apart
-                run.fail(exc, state)
-                break
-            run.step(state, t_wake, lateness)                                    # observe .. write
-        self.end_command(run, run.state)
-        return run.outcome()
+            return None

@@ -47,7 +47,6 @@ from policy_runtime.backend import BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget
 from policy_runtime.loop import ControlLoop, LoopConfig
 from policy_runtime.trial import TrialRun
-from safety.clamp import safe_stop_command
 from safety.events import SafetyTrip
 
 #: arm_sdk weight ramp duration [s] (reference README: Unitree's example ramps in over
@@ -231,7 +230,7 @@ class ControllerManager:
                 self.tick(deadline)
             except Exception as exc:  # noqa: BLE001 - a bug must not end the thread that holds the arm
                 self.errors += 1
-                self.latch.latch("internal_error", {"message": repr(exc), "state": self.state.value})
+                self.latch.latch_from(exc, state=self.state.value)
                 if on_error is not None:
                     on_error(exc)
             deadline += dt
@@ -294,8 +293,7 @@ class ControllerManager:
                                      reaching=self.state in (ArmState.REACHING, ArmState.SETTLING))
         except (SafetyTrip, BackendError) as exc:
             if self.state in (ArmState.FAULTED, ArmState.RELEASED, ArmState.RELEASING):
-                self.latch.latch_trip(exc, t_wake) if isinstance(exc, SafetyTrip) else \
-                    self.latch.latch("backend_error", {"message": str(exc)}, t_wake)
+                self.latch.latch_from(exc, t_wake)
                 self._update(s if isinstance(exc, SafetyTrip) else None, t_wake, lateness)  # keeps holding
             else:
                 self._fault(exc, s, t_wake)
@@ -425,6 +423,7 @@ class ControllerManager:
             self._write(self.loop.hold_command(s))
             return
         self.loop.config = reach.config
+        self.loop.safety.reset()  # a reach starts its own watch of the stream (e.g. after a simulator's reset)
         self.reach = reach
         self.run_ = TrialRun(self.loop, reach.controller, reach.target, t_wake - lateness)  # t0 = this deadline
         if self.pause_gc:
@@ -441,14 +440,29 @@ class ControllerManager:
         elif self.loop.stop_event.is_set() or self.latch.active:
             run.interrupt("stopped")
         else:
-            run.step(s, t_wake, lateness)
+            command = run.step(s, t_wake, lateness)
+            if command is not None:
+                self._write(command)  # a failing write ends the run: _update -> _fault -> run.fail
+                run.record()
         if not run.done:
             if run.settling and self.state is ArmState.REACHING:
                 self._go(ArmState.SETTLING, "first_entry")
             return
-        if not run.wrote:  # the end command on this tick, with this tick's state
-            self.loop.end_command(run, s)
+        self._write_end(run, s)  # the end command on this tick, with this tick's state
         self._end_reach(run, s, t_wake)
+
+    def _write_end(self, run: TrialRun, s: JointState | None) -> None:
+        """Write what a finished run decided (:meth:`ControlLoop.end_command`): a hold that
+        cannot be written is an event of the run; a safe stop that cannot is tried again by
+        the faulted ticks."""
+        command = self.loop.end_command(run, s)
+        if command is None:
+            return
+        try:
+            self._write(command)
+        except (BackendError, SafetyTrip, ValueError) as exc:
+            if run.end == "hold":
+                run.events.append({"tick": run.k, "reason": "hold_failed", "message": str(exc)})
 
     def _end_reach(self, run: TrialRun, s: JointState | None, t_wake: float) -> None:
         reach = self.reach
@@ -509,15 +523,11 @@ class ControllerManager:
                 run.interrupt("stopped")
             else:
                 run.fail(exc, s)
-            self.loop.end_command(run, run.state if s is None else s)
+            self._write_end(run, run.state if s is None else s)
             self._end_reach(run, s, t_wake)
             return
-        if isinstance(exc, SafetyTrip):
-            self.latch.latch_trip(exc, t_wake)
-        elif isinstance(exc, BackendError):
-            self.latch.latch("backend_error", {"message": str(exc), "state": self.state.value}, t_wake)
-        elif exc is not None:
-            self.latch.latch("internal_error", {"message": repr(exc), "state": self.state.value}, t_wake)
+        if exc is not None:
+            self.latch.latch_from(exc, t_wake, state=self.state.value)
         elif not self.latch.active:
             self.latch.latch("stopped", {"while": self.state.value}, t_wake)
         stop_at = s if s is not None else self.latest
@@ -532,8 +542,7 @@ class ControllerManager:
         self._go(ArmState.FAULTED, self.latch.reason or "fault")
         if stop_at is not None and self._link_alive():
             try:
-                self._write(safe_stop_command(stop_at.q_rad, stop_at.dq_rad_s,
-                                              tau_ff_nm=self.loop._tau_ff(stop_at.q_rad)))
+                self._write(self.loop.safe_stop_command(stop_at))
             except (BackendError, SafetyTrip, ValueError):
                 pass  # e.g. the link is gone: the next faulted tick tries the hold again
 

@@ -1,7 +1,7 @@
 """The path a controller will take: its rollout in the kinematic model (admission, issue 12).
 
-The same :class:`~policy_runtime.loop.ControlLoop`, controller and loop configuration as
-the reach, on a :class:`~sim_backend.kinematic.KinematicBackend` (the commanded joint speed
+The same controller manager (:func:`policy_runtime.driver.run_reach`), controller and loop
+configuration as the reach, on a :class:`~sim_backend.kinematic.KinematicBackend` (the commanded joint speed
 tracked exactly) with a simulated clock, so the measured configuration of every tick is
 the plan. A foreign plant strays from it by its tracking error: admission keeps a margin.
 The rollout's own safety pipeline has no proximity guard (the caller checks the path).
@@ -15,6 +15,7 @@ import numpy as np
 
 from arm import ArmModel
 from policy_runtime.controllers import Controller, ReachTarget
+from policy_runtime.driver import run_reach
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock
 from power import PowerModel
 from safety.pipeline import FaultLatch, SafetyPipeline
@@ -51,7 +52,7 @@ def planned_path(arm: ArmModel, power: PowerModel, controller: Controller, targe
 
     loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=False, health=False), FaultLatch(), power,
                        config, SimulatedClock(), sink=sink)
-    out = loop.run_trial(controller, target)
+    out = run_reach(loop, controller, target)  # the service's manager: engage, then the reach
     qs.append(backend.read_state().q_rad.copy())  # the state after the last command
     return PlannedPath(np.array(qs), config.dt_s, out.status, out.reason,
                        np.array(taus) if taus else np.zeros((0, len(arm.joint_names))))

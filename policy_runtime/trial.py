@@ -1,14 +1,16 @@
 """One reach, one tick at a time: :class:`TrialRun`, and what a trial hands on.
 
-:class:`TrialRun` is the body of a reach as a step function: the caller waits for the
-tick's deadline, reads the state and runs the state guards (the controller manager does
-that for every state, :meth:`policy_runtime.loop.ControlLoop.run_trial` for evaluation),
-then calls :meth:`TrialRun.step`, which observes, detects the first entry and the settle,
-acts, shapes the command through the safety pipeline, writes it and accounts the energy.
-A trip or backend error seen by the caller goes to :meth:`TrialRun.fail`. When the run is
-done it has decided what the arm does next (:attr:`TrialRun.end`): ``hold`` the settled
-reference or the pose of a cancel, or ``safe_stop`` (aborted: a fault is latched); the
-caller writes that command (so it can do it with a fresh state).
+:class:`TrialRun` is the body of a reach as a controller of the tick: the controller
+manager (the one owner of the arm, on the service's thread and in every evaluation) waits
+for the tick's deadline, reads the state and runs the state guards, then calls
+:meth:`TrialRun.step`, which observes, detects the first entry and the settle, acts and
+shapes the command through the safety pipeline, and returns it: the run never touches the
+backend. The manager writes the command and calls :meth:`TrialRun.record`, which records
+the tick and accounts the energy. A trip or backend error seen by the manager goes to
+:meth:`TrialRun.fail`. When the run is done it has decided what the arm does next
+(:attr:`TrialRun.end`): ``hold`` the settled reference or the pose of a cancel, or
+``safe_stop`` (aborted: a fault is latched); the manager writes that command
+(:meth:`policy_runtime.loop.ControlLoop.end_command`).
 
 A reach *arrives and stays*: after the first entry into the success tolerance (the
 paper's metric, recorded as ``first_entry``) the controller goes on until the arm has
@@ -117,8 +119,8 @@ class TrialRun:
     Attributes:
         k: the next tick's index [ticks]. done: the run has ended. status, reason: as in
         :class:`TrialOutcome`. end: ``"hold"`` | ``"safe_stop"`` once done (what the
-        caller writes next). wrote: this tick's command was written by :meth:`step`.
-        state: the latest state the run used.
+        caller writes next). command: the command :meth:`step` decided this tick (None when
+        the run ended on it). state: the latest state the run used.
     """
 
     def __init__(self, loop: "ControlLoop", controller: Controller, target: ReachTarget, t0_s: float) -> None:
@@ -126,7 +128,6 @@ class TrialRun:
         self.cfg = cfg = loop.config
         self.dt_s = cfg.dt_s
         self.t0_s = float(t0_s)
-        loop.safety.reset()
         self.terms_j = {k: 0.0 for k in ENERGY_TERMS}
         self.joint_j = np.zeros(7)
         self.energy_j = 0.0
@@ -155,8 +156,9 @@ class TrialRun:
         self.k = 0
         self.done = False
         self.end: str | None = None
-        self.wrote = False
+        self.command = None
         self._observed = False
+        self._pending = None  # (tick input, errors, output, shaped, t_wake_s, lateness_s) until record()
 
     # ------------------------------------------------------------ schedule
     @property
@@ -224,38 +226,31 @@ class TrialRun:
         loop, k = self.loop, self.k
         if state is not None:
             self.state = state
+        self._pending, self.command = None, None
+        reason = loop.latch.latch_from(exc, loop.clock.now())  # a bug in a controller: internal_error
         if isinstance(exc, SafetyTrip):
-            loop.latch.latch_trip(exc, loop.clock.now())
             self.events.append({"tick": k, **exc.to_dict()})
-            reason = exc.reason
-        elif isinstance(exc, BackendError):
-            loop.latch.latch("backend_error", {"message": str(exc)}, loop.clock.now())
-            self.events.append({"tick": k, "reason": "backend_error", "message": str(exc)})
-            reason = "backend_error"
-        else:  # a controller, actor or model bug: stop the arm, say why
-            loop.latch.latch("internal_error", {"message": repr(exc)}, loop.clock.now())
-            self.events.append({"tick": k, "reason": "internal_error", "message": repr(exc)})
-            reason = "internal_error"
+        else:
+            self.events.append({"tick": k, "reason": reason,
+                                "message": str(exc) if isinstance(exc, BackendError) else repr(exc)})
         self.status, self.reason = "aborted", reason
         self._finish()
 
-    def step(self, state: JointState, t_wake_s: float, lateness_s: float) -> bool:
-        """One tick after the wait, with ``state`` read and checked by the caller: observe,
-        detect entry and settle, act, shape, write, record. Returns :attr:`done`.
-
-        The record is the trace row of this tick (:data:`policy_runtime.tick_record.TICK_DTYPE`),
-        written into preallocated views and handed to the sink; the energy is integrated
-        from the trace every :data:`ENERGY_ACCOUNT_TICKS` ticks and at the end."""
-        self.wrote = False
+    def step(self, state: JointState, t_wake_s: float, lateness_s: float):
+        """One tick after the wait, with ``state`` read and checked by the manager: observe,
+        detect entry and settle, act, shape. Returns the command to write (the manager
+        writes it, then calls :meth:`record`), or None when the run ended on this tick
+        (:attr:`done`; a trip or error inside is :meth:`fail`'s)."""
+        self.command = None
         if self.done:
-            return True
+            return None
         if self.expired:
             self.expire()
-            return True
+            return None
         loop, cfg, dt, k = self.loop, self.cfg, self.dt_s, self.k
         self.state = state
         try:
-            tick = loop._observe(state, self.target, k)                           # observe
+            tick = loop.observe(state, self.target, k)                            # observe
             self._observed = True
             e_p = self.target.p_target_m - tick.p_ee_m
             pos_err = math.sqrt(float(e_p @ e_p))
@@ -274,12 +269,12 @@ class TrialRun:
                 if not sc.enabled:
                     self.status, self.reason = "succeeded", "success"
                     self._finish()
-                    return True
+                    return None
             if self.first_entry is not None and at_rest:
                 self.settled = self._snapshot(k, pos_err, ori_err)
                 self.status, self.reason = "succeeded", "success"
                 self._finish()
-                return True
+                return None
             if k == 0:
                 self.controller.start(tick, self.target)
             out: ControlOutput = self.controller.act(tick)                        # act
@@ -287,15 +282,28 @@ class TrialRun:
                 loop.safety.check_observation(out.observation)
                 loop.safety.check_action(out.action)
             self.q_ref, self.dq_ref = out.q_target_rad, out.dq_cmd_rad_s
-            loop.integrator.update(self.q_ref, self.dq_ref, state.q_rad, state.dq_rad_s, dt, loop._last_clamped)
+            loop.integrator.update(self.q_ref, self.dq_ref, state.q_rad, state.dq_rad_s, dt, loop.last_clamped)
             shaped = loop.safety.shape_command(state.q_rad, state.dq_rad_s, out.q_target_rad,  # safety
-                                               out.dq_cmd_rad_s, loop.kp, loop.kd, loop._tau_ff(state.q_rad))
-            loop._last_clamped = shaped.clamped
-            loop.backend.write_command(shaped.command)                           # write
-            self.wrote = True
+                                               out.dq_cmd_rad_s, loop.kp, loop.kd, loop.tau_ff(state.q_rad))
+            loop.last_clamped = shaped.clamped
         except Exception as exc:  # noqa: BLE001 - a trip, a backend error or a bug: fail() says which
             self.fail(exc)
-            return True
+            return None
+        self._pending = (tick, pos_err, ori_err, out, shaped, t_wake_s, lateness_s)
+        self.command = shaped.command
+        return shaped.command
+
+    def record(self) -> None:
+        """After the manager wrote :meth:`step`'s command: record the tick.
+
+        The record is the trace row of this tick (:data:`policy_runtime.tick_record.TICK_DTYPE`),
+        written into preallocated views and handed to the sink; the energy is integrated
+        from the trace every :data:`ENERGY_ACCOUNT_TICKS` ticks and at the end."""
+        if self._pending is None:
+            raise RuntimeError("record() without a command from step()")
+        tick, pos_err, ori_err, out, shaped, t_wake_s, lateness_s = self._pending
+        self._pending = None
+        loop, k, state = self.loop, self.k, self.state
         row = self.row                                                           # record
         cmd = shaped.command
         row.tick[0] = k
@@ -326,7 +334,7 @@ class TrialRun:
             np.copyto(row.action, out.action, casting="unsafe")
         else:
             row.has_action[0] = False
-        row.compute_s[0] = loop.clock.now() - t_wake_s  # wake -> command written, recorded
+        row.compute_s[0] = loop.clock.now() - t_wake_s  # wake -> command written
         self.trace[k] = row.row[0]
         if k % ENERGY_ACCOUNT_TICKS == 0:
             self._account(k + 1)
@@ -334,9 +342,8 @@ class TrialRun:
         else:
             row.energy_j[0] = self.trace["energy_j"][k] = math.nan  # telemetry integrates its own
         if loop.sink is not None:                                                # telemetry
-            loop._hand_off(row.record)
+            loop.hand_off(row.record)
         self.k += 1
-        return False
 
     # ------------------------------------------------------------ the end
     def _finish(self) -> None:
@@ -360,7 +367,7 @@ class TrialRun:
             if state is not None:
                 loop.capture_hold(self.q_ref if self.q_ref is not None else state.q_rad)
         if self._observed and state is not None:
-            final_tick = loop._observe(state, self.target, self.k)
+            final_tick = loop.observe(state, self.target, self.k)
             self.final_position_error_m = float(np.linalg.norm(self.target.p_target_m - final_tick.p_ee_m))
             self.final_orientation_error_rad = float(np.linalg.norm(final_tick.e_o_rad))
         else:

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from arm.collision import CollisionModel
+from robot_link.errors import BackendError
 from arm.model import ArmModel
 from safety.clamp import PdCommand, TorqueClamp
 from safety.events import MalformedArrayTrip, NegativeGainTrip, SafetyTrip
@@ -331,6 +332,22 @@ class FaultLatch:
                 self._fault = self.last = new = LatchedFault(trip.reason, trip.to_dict(), float(now_s), trip)
                 self.generation += 1
         self._notify(new)
+
+    def latch_from(self, exc: BaseException, now_s: float = float("nan"), **context) -> str:
+        """Latch what ``exc`` means for the arm: the one mapping from an exception to a fault.
+        A :class:`SafetyTrip` latches its own reason and values; a backend error (the link,
+        the simulator: :class:`robot_link.errors.BackendError`) ``backend_error`` with its
+        message; anything else is a bug in a controller, the model or this code:
+        ``internal_error`` with its repr. ``context`` (e.g. ``state``) joins the details of the
+        latter two. Returns the reason latched (or that would have been, when already latched)."""
+        if isinstance(exc, SafetyTrip):
+            self.latch_trip(exc, now_s)
+            return exc.reason
+        if isinstance(exc, BackendError):
+            self.latch("backend_error", {"message": str(exc), **context}, now_s)
+            return "backend_error"
+        self.latch("internal_error", {"message": repr(exc), **context}, now_s)
+        return "internal_error"
 
     def snapshot(self) -> tuple[int, LatchedFault | None]:
         """(generation, the latched fault or None), read together under the lock."""

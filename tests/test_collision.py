@@ -15,6 +15,7 @@ from arm.collision import (  # noqa: E402
     Box, Capsule, CollisionModel, CollisionModelError, Sphere, body_collision_path, load_body_collision,
     primitive_from_dict)
 from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
+from policy_runtime.driver import SimulatedSession, run_reach
 from policy_runtime.backend import JointCommand  # noqa: E402
 from policy_runtime.controllers import MinJerkController, ReachTarget  # noqa: E402
 from policy_runtime.energy import build_power_model  # noqa: E402
@@ -289,7 +290,7 @@ def test_an_obstacle_that_appears_mid_reach_stops_the_arm_before_contact(cm):
             safety.proximity.set_model(scene.copy())
     loop = ControlLoop(be, ARM, safety, FaultLatch(), POWER, LoopConfig(), SimulatedClock(), sink=sink)
     p, R = ARM.fk(Q_REACHABLE)
-    out = loop.run_trial(MinJerkController(float(ARM.dq_max_rad_s[0]), 0.01), ReachTarget(p, R, Q_REACHABLE))
+    out = run_reach(loop, MinJerkController(float(ARM.dq_max_rad_s[0]), 0.01), ReachTarget(p, R, Q_REACHABLE))
     assert out.status == "aborted" and out.reason == "collision_imminent", out.reason
     assert appeared[0] > 10  # mid-reach, the arm moving
     ev = out.safety_events[0]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from arm.ik import solve_ik
+from policy_runtime.driver import SimulatedSession, run_reach
 from policy_runtime.backend import Backend, BackendError, JointState
 from policy_runtime.controllers import ControlOutput, MinJerkController, ReachTarget
 from policy_runtime.energy import build_power_model
@@ -14,6 +15,12 @@ from safety.clamp import SAFE_STOP_KD_NM_S_PER_RAD, SAFE_STOP_KP_NM_PER_RAD
 from safety.pipeline import FaultLatch, SafetyPipeline
 from sim_backend.kinematic import KinematicBackend
 from sim_backend.mujoco_backend import MujocoBackend
+
+
+#: Reads before a reach's tick 0: ``run_reach`` drives the service's manager, which engages
+#: at its first tick (one read, one hold command at loop time 0); the reach's tick k is then
+#: the backend's read k + 2, at loop time (k + 1) dt.
+ENGAGE_READS = 1
 
 
 class FaultyBackend:
@@ -77,7 +84,7 @@ def test_reach_succeeds_with_energy(arm, target, backend_cls):
     be = backend_cls()
     be.reset(q0)
     loop = _loop(arm, be)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     assert out.success and out.reason == "success"
     assert out.energy_j > 0 and out.final_position_error_m < 0.04
     assert sum(out.energy_terms_j.values()) == pytest.approx(out.energy_j)
@@ -99,7 +106,7 @@ def test_each_guard_trips_and_the_loop_safe_stops(arm, target, reason):
     be = FaultyBackend(MujocoBackend(), at=20, corrupt=CORRUPTIONS[reason])
     be.reset(q0)
     loop = _loop(arm, be)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     assert out.status == "aborted" and out.reason == reason
     assert loop.latch.active and loop.latch.reason == reason
     assert out.safety_events and out.safety_events[0]["reason"] == reason
@@ -111,16 +118,16 @@ def test_each_guard_trips_and_the_loop_safe_stops(arm, target, reason):
         assert out.safety_events[0]["joint"] == "left_elbow_joint"
     # a latched fault refuses new trials until an explicit reset
     with pytest.raises(BackendError):
-        loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+        run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     loop.latch.reset()
 
 
 def test_stale_backend_trips_within_30_ms_of_loop_time(arm, target):
     q0, tgt = target
-    be = FaultyBackend(KinematicBackend(), at=10, corrupt=CORRUPTIONS["stale_state"])
+    be = FaultyBackend(KinematicBackend(), at=10 + ENGAGE_READS, corrupt=CORRUPTIONS["stale_state"])
     be.reset(q0)
     loop = _loop(arm, be)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     # last new sample at tick 10 (t = 0.10 s); trip when 30 ms have passed without one
     assert out.reason == "stale_state"
     assert out.ticks == 13
@@ -168,20 +175,20 @@ class MonotonicSimulatedClock(SimulatedClock):
     is_monotonic = True
 
 
-@pytest.mark.parametrize("clock_cls, ticks, age_s, latched_at_s", [(MonotonicSimulatedClock, 13, 0.030, 0.125),
-                                                                   (SimulatedClock, 13, 0.030, 0.130)])
+@pytest.mark.parametrize("clock_cls, ticks, age_s, latched_at_s", [(MonotonicSimulatedClock, 13, 0.030, 0.135),
+                                                                   (SimulatedClock, 13, 0.030, 0.140)])
 def test_stale_trip_age_from_received_s_only_on_a_monotonic_clock(arm, target, clock_cls, ticks, age_s,
                                                                   latched_at_s):
     q0, tgt = target
     clock = clock_cls()
-    be = ReceivedStampBackend(clock, at=11)  # last new sample read at tick 10 (t = 0.10 s)
+    be = ReceivedStampBackend(clock, at=11 + ENGAGE_READS)  # last new sample read at reach tick 10 (t = 0.11 s)
     be.reset(q0)
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
                        clock)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     assert out.reason == "stale_state" and out.ticks == ticks
-    # monotonic: age from the receive time (0.095 s); the loop wakes when that sample goes
-    # stale (0.125 s, between ticks 12 and 13) and trips there, at exactly 30 ms;
+    # monotonic: age from the receive time (0.105 s); the loop wakes when that sample goes
+    # stale (0.135 s, between reach ticks 12 and 13) and trips there, at exactly 30 ms;
     # another clock: received_s is ignored and the age counts from the tick that saw it
     assert out.safety_events[0]["age_s"] == pytest.approx(age_s, abs=1e-6)
     assert loop.latch.fault.latched_at_s == pytest.approx(latched_at_s, abs=1e-9)
@@ -214,7 +221,7 @@ def test_a_slow_but_live_stream_never_trips(arm, target, period_s):
     be.reset(q0)
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
                        clock)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     assert out.reason in ("success", "timeout") and not loop.latch.active, out.safety_events
 
 
@@ -226,7 +233,7 @@ def test_a_silent_stream_trips_at_30_ms_after_its_last_sample(arm, target, silen
     be.reset(q0)
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
                        clock)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     last_sample_s = np.floor(silent_from_s / 0.002 + 1e-9) * 0.002
     assert out.reason == "stale_state"
     # tripped at the sample's stale deadline, between ticks, not at the next 10 ms tick
@@ -249,7 +256,7 @@ def test_non_finite_observation_trips(arm, target):
     be = KinematicBackend()
     be.reset(q0)
     loop = _loop(arm, be)
-    out = loop.run_trial(NanController(2.5, 0.01), tgt)
+    out = run_reach(loop, NanController(2.5, 0.01), tgt)
     assert out.reason == "non_finite" and out.ticks == 5
     assert out.safety_events[0]["array"] == "observation"
 
@@ -268,7 +275,7 @@ def test_cancel_interrupts_within_one_tick(arm, target):
 
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
                        SimulatedClock(), sink)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt, cancel=cancel)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt, cancel=cancel)
     assert out.reason == "cancelled" and out.ticks == 11 and ticks[-1] == 10
     assert not loop.latch.active  # a cancel is not a fault: the arm holds where it came
     np.testing.assert_array_equal(loop.q_hold_rad, out.trace["q"][-1])  # the pose of the last tick it ran
@@ -297,7 +304,7 @@ def test_deadlines_are_absolute(arm, target):
     clock = RecordingClock()
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm),
                        LoopConfig(max_ticks=50, success_position_m=1e-6), clock)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     d = np.array(clock.deadlines)
     np.testing.assert_allclose(np.diff(d), 0.01, atol=1e-12)  # t0 + k dt, whatever compute took
     assert out.lateness_s["max"] < 0.01 and out.compute_s["p50"] > 0
@@ -308,7 +315,7 @@ def test_torque_clamp_holds_in_the_loop_on_mujoco(arm, target):
     be = MujocoBackend()
     be.reset(q0)
     loop = _loop(arm, be, kp_nm_per_rad=400.0, kd_nm_s_per_rad=20.0)  # stiff gains ask for big torques
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
     assert out.clamp_fraction > 0
     tau = out.trace["tau"]
     assert np.all(np.abs(tau) <= arm.torque_limit_nm + 1e-9)
@@ -326,16 +333,16 @@ class LateMonotonicClock(MonotonicSimulatedClock):
 
 
 def test_a_late_wake_past_the_stale_moment_checks_it_at_once(arm, target):
-    # last sample 0.102 s, stale at 0.132 s; the tick at 0.13 s wakes 3 ms late (0.133 s),
-    # past that moment: the wait checks the sample there (the watchdog's deadline check,
-    # late by the machine, not by a tick)
+    # last sample 0.102 s, stale at 0.132 s; the tick at 0.13 s (reach tick 12: the engage
+    # tick was at 0) wakes 3 ms late (0.133 s), past that moment: the wait checks the sample
+    # there (the watchdog's deadline check, late by the machine, not by a tick)
     q0, tgt = target
     clock = LateMonotonicClock(0.003)
     be = StreamBackend(clock, 0.002, silent_from_s=0.1034)
     be.reset(q0)
     loop = ControlLoop(be, arm, SafetyPipeline.for_arm(arm), FaultLatch(), build_power_model(arm), LoopConfig(),
                        clock)
-    out = loop.run_trial(MinJerkController(2.5, 0.01), tgt)
-    assert out.reason == "stale_state" and out.ticks == 13
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
+    assert out.reason == "stale_state" and out.ticks == 12
     assert out.safety_events[0]["trigger"] == "deadline"
     assert out.safety_events[0]["age_s"] == pytest.approx(0.031, abs=1e-9)

@@ -16,6 +16,7 @@ import pytest
 import zenoh  # noqa: E402  (a core dependency: missing means a broken install)
 
 from arm.ik import solve_ik  # noqa: E402
+from policy_runtime.driver import SimulatedSession, run_reach
 from policy_runtime.backend import Backend, BackendError  # noqa: E402
 from policy_runtime.controllers import MinJerkController, ReachTarget  # noqa: E402
 from policy_runtime.energy import build_power_model  # noqa: E402
@@ -218,7 +219,7 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
     assert backend.arm_sdk_weight == 1.0
     loop = _loop(backend, arm, max_age_s=PATH_TEST_MAX_AGE_S)  # the path, not the watchdog, is tested
     target = _target(arm, backend.read_state().q_rad, [0.3, 0.2, -0.2, 0.3, 0.1, 0.1, 0.0])
-    out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
+    out = run_reach(loop, MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
     assert out.success, (out.reason, out.final_position_error_m, out.safety_events)
     assert out.energy_j > 0.0
     assert backend.ramp_out() == 20 and backend.arm_sdk_weight == 0.0
@@ -249,7 +250,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
             emu = emulators[-1]
             late_before = backend.stats()["late"]
             timer = threading.Timer(KILL_AFTER_S, lambda: (stopped_at.append(time.monotonic()), emu.stop()))
-            out = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target,
+            out = run_reach(loop, MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target,
                                  on_start=timer.start)
             timer.join()
             assert out.status == "aborted" and out.reason == "stale_state", out.reason
@@ -289,7 +290,7 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         assert STALE_STATE_MAX_AGE_S <= trip_latency_s <= STALE_STATE_MAX_AGE_S + TRIP_JITTER_S
         assert out.safety_events[0]["trigger"] == "deadline"
         with pytest.raises(BackendError):
-            loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
+            run_reach(loop, MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)  # latched
 
         seq_before = backend.read_state().seq
         outages_before = backend.stats()["outages"]
@@ -304,10 +305,10 @@ def test_emulator_stop_trips_stale_state_then_recovers(arm, endpoint, backend_pr
         restarted = backend.stats()["robot_restarts"] == restarts_before + 1
         assert backend.arm_sdk_weight == (0.0 if restarted else 1.0)  # restart: no weight; else the last sent
         if restarted:
-            again = loop.run_trial(MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
-            assert again.reason == "backend_error" and "ramp_in" in again.safety_events[0]["message"]
-            loop.latch.reset()
-            _ramp_in(backend, 0.05)
+            # the session is the service's manager: it ramps the blend in from 0 before the
+            # reach (a write at weight 0 without the ramp is refused: ramp_in), then reaches
+            again = run_reach(loop, MinJerkController(arm.dq_max_rad_s[0], loop.config.dt_s), target)
+            assert again.status == "succeeded", (again.reason, again.safety_events)
         assert backend.arm_sdk_weight == 1.0
     finally:
         witness.close()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from arm import load_arm_model
+from policy_runtime.driver import SimulatedSession, run_reach
 from policy_runtime.actor import load_actor
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from policy_runtime.energy import build_power_model
@@ -48,11 +49,11 @@ def _reach_and_hold(plant: PlantSpec, config: LoopConfig = LoopConfig(), control
     ctl = PolicyController(load_actor(None, ARM)) if controller == "policy" else \
         MinJerkController(float(ARM.dq_max_rad_s[0]), 0.01)
     target = _target()
-    out = loop.run_trial(ctl, target)
+    session = SimulatedSession(loop)
+    out = session.reach(ctl, target)
     p_settled = ARM.fk(be.true_state()[0])[0]
     drift = 0.0
-    for _ in range(hold_ticks):
-        loop.hold_tick()
+    for _ in session.hold(hold_ticks):
         drift = max(drift, float(np.linalg.norm(ARM.fk(be.true_state()[0])[0] - p_settled)))
     return out, drift, _true_error_m(be, target), loop
 
@@ -119,13 +120,15 @@ def test_hold_targets_the_captured_pose_not_the_measured_one():
     be = _Recorder(MujocoBackend(plant=PAYLOAD, q0_rad=Q_START))
     loop = ControlLoop(be, ARM, SafetyPipeline.for_arm(ARM), FaultLatch(), build_power_model(ARM), LoopConfig(),
                        SimulatedClock())
-    out = loop.run_trial(PolicyController(load_actor(None, ARM)), _target())
+    session = SimulatedSession(loop)
+    out = session.reach(PolicyController(load_actor(None, ARM)), _target())
     assert out.settled is not None
     captured = loop.q_hold_rad.copy()
     assert np.abs(captured - Q_GOAL).max() < 0.01  # the reference came to rest at the IK goal
     be.commands.clear()
-    for _ in range(50):
-        s = loop.hold_tick()
+    held = list(session.hold(50))
+    assert len(held) == 50
+    for s in held:
         assert not np.allclose(s.q_rad, captured, atol=0, rtol=0)
     for cmd in be.commands:
         np.testing.assert_array_equal(cmd.q_target_rad, captured)
@@ -137,8 +140,9 @@ def test_idle_hold_at_start_up_captures_the_first_pose_and_keeps_it_under_a_payl
     s0 = be.read_state()
     drift = 0.0
     p0 = ARM.fk(s0.q_rad)[0]
+    session = SimulatedSession(loop)  # engages at its first tick: captures the pose it finds
     for _ in range(300):
-        loop.hold_tick()
+        session.tick()
         drift = max(drift, float(np.linalg.norm(ARM.fk(be.true_state()[0])[0] - p0)))
     np.testing.assert_array_equal(loop.q_hold_rad, s0.q_rad)
     assert np.linalg.norm(ARM.fk(be.true_state()[0])[0] - p0) < 0.002  # back at the captured pose
@@ -164,8 +168,10 @@ def _hold_released_off_pose(config: LoopConfig, ticks: int = 800) -> np.ndarray:
     be = MujocoBackend(plant=FOREIGN, q0_rad=q0)
     loop = ControlLoop(be, ARM, SafetyPipeline.for_arm(ARM), FaultLatch(), build_power_model(ARM), config,
                        SimulatedClock())
-    loop.capture_hold(Q_EDGE)
-    return np.array([loop.hold_tick().q_rad.copy() for _ in range(ticks)])
+    session = SimulatedSession(loop)
+    session.engage()  # one tick holding the pose it found ...
+    loop.capture_hold(Q_EDGE)  # ... then the hold of Q_EDGE, as after a reach that arrived off it
+    return np.array([session.tick().q_rad.copy() for _ in range(ticks)])
 
 
 def test_a_hold_released_off_its_pose_on_the_foreign_plant_converges():
@@ -187,7 +193,7 @@ def test_without_the_arm_speed_gate_the_hold_winds_up_into_a_limit_cycle():
 def test_safe_stop_captures_the_stop_pose():
     loop, be = _loop(PlantSpec())
     s = be.read_state()
-    loop.safe_stop(s)
+    loop.safe_stop_command(s)
     np.testing.assert_array_equal(loop.q_hold_rad, s.q_rad)
 
 

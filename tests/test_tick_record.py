@@ -7,6 +7,7 @@ import numpy as np
 
 from arm import load_arm_model
 from arm.ik import solve_ik
+from policy_runtime.driver import SimulatedSession, run_reach
 from policy_runtime.controllers import MinJerkController, ReachTarget
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock
@@ -42,7 +43,7 @@ def test_the_loop_hands_its_row_and_the_trace_is_the_outcome():
     rows = []
     loop = ControlLoop(be, ARM, SafetyPipeline.for_arm(ARM), FaultLatch(), POWER, LoopConfig(), SimulatedClock(),
                        sink=lambda r: rows.append(np.array(r, dtype=TICK_DTYPE)))
-    out = loop.run_trial(MinJerkController(2.5, 0.01), ReachTarget(p, R, sol.q_rad))
+    out = run_reach(loop, MinJerkController(2.5, 0.01), ReachTarget(p, R, sol.q_rad))
     assert out.status == "succeeded" and len(rows) == out.ticks
     rows = np.array(rows)
     assert list(rows["tick"]) == list(range(out.ticks))

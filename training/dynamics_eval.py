@@ -22,11 +22,11 @@ from policy_runtime.controllers import MinJerkController, PolicyController, Reac
 from power.metrics import energy_metric_arrays
 from policy_runtime.energy import build_power_model
 from arm.kinematics import orientation_error
+from policy_runtime.driver import SimulatedSession
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock
-from safety.events import SafetyTrip
 from safety.pipeline import FaultLatch, SafetyPipeline
 from sim_backend.plant import PlantSpec
-from training.evaluation import _stats
+from training.evaluation import summary_stats
 from training.targets import TargetSet, sample_envelope_targets, sample_target_set
 
 
@@ -90,21 +90,16 @@ def true_ee_pose(backend, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
     return arm.fk(q)
 
 
-def run_hold(loop: ControlLoop, backend, arm: ArmModel, target: ReachTarget, ticks: int) -> HoldResult:
-    """``ticks`` hold ticks of the loop (the service's idle hold) after a trial; measures the
-    true EE drift from the pose at the start of the hold."""
+def run_hold(session: SimulatedSession, backend, arm: ArmModel, target: ReachTarget, ticks: int) -> HoldResult:
+    """``ticks`` holding ticks of the session's manager (the service's idle hold) after a
+    reach; measures the true EE drift from the pose at the start of the hold."""
     p0, _ = true_ee_pose(backend, arm)
-    drift, n, trip = 0.0, 0, None
-    for _ in range(ticks):
-        try:
-            loop.hold_tick()
-        except SafetyTrip as exc:
-            trip = exc.reason
-            loop.latch.latch_trip(exc)
-            break
+    drift, n = 0.0, 0
+    for _ in session.hold(ticks):
         n += 1
         p, _ = true_ee_pose(backend, arm)
         drift = max(drift, float(np.linalg.norm(p - p0)))
+    trip = session.loop.latch.reason if session.loop.latch.active else None
     p, R = true_ee_pose(backend, arm)
     return HoldResult(drift, float(np.linalg.norm(target.p_target_m - p)),
                       float(np.linalg.norm(orientation_error(target.R_target, R))), n, trip)
@@ -194,8 +189,9 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
         target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
                              None if plan is None else plan.trajectory)
-        o = loop.run_trial(controller, target)
-        hold = run_hold(loop, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
+        session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
+        o = session.reach(controller, target)
+        hold = run_hold(session, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
         if loop.latch.active:
             loop.latch.reset()
         outs.append(o)
@@ -219,8 +215,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         metrics["optimal"] = {"planned": int(sum(x["ran"] == "plan" for x in opt)), "episodes": n,
                               "fallbacks": {k: int(sum((x["fallback"] or x["controller_fallback"]) == k for x in opt))
                                             for k in {x["fallback"] or x["controller_fallback"] for x in opt} - {None}},
-                              "solve_s": _stats([x["solve_s"] for x in opt if np.isfinite(x["solve_s"])]),
-                              "planned_duration_s": _stats([x["duration_s"] for x in opt if x["duration_s"] is not None])}
+                              "solve_s": summary_stats([x["solve_s"] for x in opt if np.isfinite(x["solve_s"])]),
+                              "planned_duration_s": summary_stats([x["duration_s"] for x in opt if x["duration_s"] is not None])}
     if keep_rows:
         metrics["rows"] = rows
     if actor is not None:
@@ -266,11 +262,11 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, base
     traces = [o for o in rows_out if len(o.trace["dq"])]
     m = {
         "success_rate": float(entered.mean()),
-        "energy_j": _stats(entry_energy), "energy_success_j": _stats(entry_energy[entered]),
-        "energy_absolute_j": _stats(entry_absolute), "energy_battery_j": _stats(entry_battery), "standby_w": 0.0,
-        "duration_s": _stats(entry_steps * dt), "steps": _stats(entry_steps),
-        "final_position_error_m": _stats(entry_pos),
-        "final_orientation_error_rad": _stats(entry_ori),
+        "energy_j": summary_stats(entry_energy), "energy_success_j": summary_stats(entry_energy[entered]),
+        "energy_absolute_j": summary_stats(entry_absolute), "energy_battery_j": summary_stats(entry_battery), "standby_w": 0.0,
+        "duration_s": summary_stats(entry_steps * dt), "steps": summary_stats(entry_steps),
+        "final_position_error_m": summary_stats(entry_pos),
+        "final_orientation_error_rad": summary_stats(entry_ori),
         "msj_rad2_s6": float(np.mean(msj)) if msj else None,
         "saturation_fraction": float(np.mean([o.action_saturation_fraction for o in rows_out])),
         "actuator_saturation_fraction": float(np.nanmean(sat)) if np.any(np.isfinite(sat)) else None,
@@ -280,13 +276,13 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, base
         "reasons": {r: int(sum(o.reason == r for o in rows_out)) for r in sorted({o.reason for o in rows_out})},
         "lateness_p99_s": float(np.max([o.lateness_s["p99"] or 0 for o in rows_out])),
         "settled_success_rate": float(settled.mean()),
-        "settled_energy_j": _stats([r["settle_energy_j"] for r in rows if r["settled"]]),
-        "settled_energy_absolute_j": _stats([r["settle_energy_j"] + baseline_w * r["settle_ticks"] * dt
+        "settled_energy_j": summary_stats([r["settle_energy_j"] for r in rows if r["settled"]]),
+        "settled_energy_absolute_j": summary_stats([r["settle_energy_j"] + baseline_w * r["settle_ticks"] * dt
                                              for r in rows if r["settled"]]),
-        "settled_duration_s": _stats([r["settle_ticks"] * dt for r in rows if r["settled"]]),
-        "settled_position_error_m": _stats([r["settle_position_error_m"] for r in rows if r["settled"]]),
-        "settled_orientation_error_rad": _stats([r["settle_orientation_error_rad"] for r in rows if r["settled"]]),
-        "trial_energy_j": _stats([r["energy_j"] for r in rows]),
+        "settled_duration_s": summary_stats([r["settle_ticks"] * dt for r in rows if r["settled"]]),
+        "settled_position_error_m": summary_stats([r["settle_position_error_m"] for r in rows if r["settled"]]),
+        "settled_orientation_error_rad": summary_stats([r["settle_orientation_error_rad"] for r in rows if r["settled"]]),
+        "trial_energy_j": summary_stats([r["energy_j"] for r in rows]),
         "per_joint": {
             "joint": list(JOINT_NAMES),
             "dq_abs_mean_rad_s": np.mean([np.abs(o.trace["dq"]).mean(axis=0) for o in traces], axis=0).tolist(),
@@ -300,11 +296,11 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, base
     if any("hold_drift_m" in r for r in rows):
         held = [r for r in rows if r.get("hold_drift_m") is not None]
         drift = np.array([r["hold_drift_m"] for r in held])
-        m["hold"] = {"n": len(held), "drift_m": _stats(drift),
+        m["hold"] = {"n": len(held), "drift_m": summary_stats(drift),
                      "drift_p95_m": float(np.percentile(drift, 95)) if len(drift) else None,
                      "drift_max_m": float(drift.max()) if len(drift) else None,
-                     "final_position_error_m": _stats([r["hold_final_position_error_m"] for r in held]),
-                     "final_orientation_error_rad": _stats([r["hold_final_orientation_error_rad"] for r in held]),
+                     "final_position_error_m": summary_stats([r["hold_final_position_error_m"] for r in held]),
+                     "final_orientation_error_rad": summary_stats([r["hold_final_orientation_error_rad"] for r in held]),
                      "trips": sum(r["hold_trip"] is not None for r in held)}
     return m
 
@@ -322,5 +318,5 @@ def evaluate_dynamics(controller_name: str, episodes: int, seed: int, policy_pat
                           oracle_options=oracle_options)
     m.update(seed=seed, targets=targets_kind)
     if ik_res is not None:
-        m["ik_residual_m"] = _stats(ik_res)
+        m["ik_residual_m"] = summary_stats(ik_res)
     return m

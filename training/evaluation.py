@@ -71,7 +71,7 @@ class ActorBatchController:
         return env.step(self.actor.act(obs))
 
 
-def _stats(x: np.ndarray) -> dict:
+def summary_stats(x: np.ndarray) -> dict:
     x = np.asarray(x, dtype=float)
     if x.size == 0:
         return {"mean": None, "std": None, "median": None, "n": 0}
@@ -161,14 +161,14 @@ class EpisodeStats:
         return {
             "episodes": self.n,
             "success_rate": float(succ.mean()),
-            "energy_j": _stats(self.energy_j),
-            "energy_success_j": _stats(self.energy_j[succ]),
-            "energy_absolute_j": _stats(absolute), "energy_battery_j": _stats(battery), "standby_w": standby_w,
-            "energy_absolute_success_j": _stats(absolute[succ]), "energy_battery_success_j": _stats(battery[succ]),
-            "duration_s": _stats(self.steps * dt_s),
-            "steps": _stats(self.steps),
-            "final_position_error_m": _stats(self.final_pos_m),
-            "final_orientation_error_rad": _stats(self.final_ori_rad),
+            "energy_j": summary_stats(self.energy_j),
+            "energy_success_j": summary_stats(self.energy_j[succ]),
+            "energy_absolute_j": summary_stats(absolute), "energy_battery_j": summary_stats(battery), "standby_w": standby_w,
+            "energy_absolute_success_j": summary_stats(absolute[succ]), "energy_battery_success_j": summary_stats(battery[succ]),
+            "duration_s": summary_stats(self.steps * dt_s),
+            "steps": summary_stats(self.steps),
+            "final_position_error_m": summary_stats(self.final_pos_m),
+            "final_orientation_error_rad": summary_stats(self.final_ori_rad),
             "msj_rad2_s6": float(msj.mean()),
             "saturation_fraction": float(self.sat_steps.sum() / steps.sum()),
             "energy_terms_j": terms_mean,
@@ -196,7 +196,7 @@ def run_kinematic_episodes(
     metrics = stats.metrics(dt, env.power.baseline_w, config.reward.standby_power_w)
     metrics["controller"] = controller.name
     if isinstance(controller, MinJerkBatchController):
-        metrics["planned_duration_s"] = _stats(controller.planned_duration_s)
+        metrics["planned_duration_s"] = summary_stats(controller.planned_duration_s)
     return metrics, stats
 
 
