@@ -20,7 +20,7 @@
 # be built).
 #
 # Needs root on a Debian/Ubuntu x86_64 host, the Debian mirror and PyPI (nothing else).
-# First run ~8 min on this 2-core VM (debootstrap 3.3 min, pip under emulation 3.6 min, the
+# First run ~9 min on this 2-core VM (debootstrap 3.7 min, pip under emulation 3.9 min, the
 # runs 1.5 min; the issue saw ~17 min on a slower one); a rerun skips what is done:
 # debootstrap (marker file), the venv (stamp: hash of the wheel's contents and the
 # constraints), ~1.5 min in all.  Not part of CI (too slow).
@@ -200,7 +200,7 @@ if [ "$(cat "$ROOT$CVENV/.g1reach-stamp" 2>/dev/null)" = "$stamp" ]; then
     say "venv current (stamp $stamp)"
 else
     [ -x "$ROOT$CVENV/bin/python" ] || in_chroot /usr/bin/python3 -m venv "$CVENV"
-    say "pip install into $CVENV (log $WORK/log/pip.log; ~10 min the first time under emulation)"
+    say "pip install into $CVENV (log $WORK/log/pip.log; ~4 min the first time under emulation)"
     {
         in_chroot nice -n "$NICE" pip install -q --upgrade pip
         in_chroot nice -n "$NICE" pip install --constraint /tmp/g1reach-wheel/constraints.txt "$CWHEEL"
