@@ -97,7 +97,12 @@ class SimulatedSession:
         if self.loop.latch.active:
             raise SessionError("fault latched; reset before a new trial", self.manager.state.value,
                                self.loop.latch.reason)
-        self.engage()
+        try:
+            self.engage()
+        except SessionError:
+            if not self.loop.latch.active:
+                raise
+            return self._unstarted(controller, target)  # the engage tick tripped (e.g. a pose inside the margin)
         self._ended = None
         self._pending = Reach(trial_id, controller, target, config or self.loop.config, cancel or threading.Event())
         ticks_left = 10 * (self._pending.config.max_ticks + self._pending.config.settle.timeout_ticks) + 10
@@ -106,7 +111,23 @@ class SimulatedSession:
                 raise SessionError("the reach did not end", self.manager.state.value, self.loop.latch.reason)
             self.tick()
             ticks_left -= 1
+            if self._pending is not None and self.loop.latch.active:  # tripped before the reach's first tick
+                self._pending = None
+                return self._unstarted(controller, target)
         return self._ended[1].outcome()
+
+    def _unstarted(self, controller: Controller, target: ReachTarget) -> TrialOutcome:
+        """The outcome of a reach that a fault stopped before its first tick: aborted with
+        the fault's reason, no tick (what the service records for a reach a fault aborts
+        in the queue)."""
+        run = TrialRun(self.loop, controller, target, self.loop.clock.now())
+        fault = self.loop.latch.fault
+        run.status, run.reason = "aborted", fault.reason
+        run.events.append({"tick": 0, **fault.details, "reason": fault.reason})
+        run.end = "safe_stop"
+        run.done = True
+        run.final_position_error_m = run.final_orientation_error_rad = float("nan")
+        return run.outcome()
 
     def hold(self, ticks: int):
         """Tick ``ticks`` times while holding (no reach); yields each tick's state. Stops

@@ -129,7 +129,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       gravity_feedforward: bool | None = None, paper: bool = False, plant: PlantSpec | None = None,
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
                       loop_overrides: dict | None = None, collisions: bool = True,
-                      oracle_options=None) -> dict:
+                      oracle_options=None, ik_goals: np.ndarray | None = None, keep_traces: bool = False) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -146,6 +146,9 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     ``optimal``: the energy oracle's plan to the IK solution at rest (``policy_runtime.oracle``),
     solved per episode with ``oracle_options`` (default: 20 intervals, compiled and cached
     in ``DEFAULT_COMPILE_DIR``), min-jerk where it has none; rows say which.
+    ``ik_goals`` (n, 7) [rad]: the goal of every target instead of this function's IK (e.g.
+    the service's admission solutions). ``keep_traces``: ``metrics["traces"]`` holds every
+    episode's per-tick trace (numpy arrays, :attr:`TrialOutcome.trace`; not JSON).
     """
     arm = arm or load_arm_model()
     backend = make_backend(backend_name, plant, collisions)
@@ -181,7 +184,9 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         backend.reset(targets.q_init_rad[i])
         loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
         loop.q_hold_rad = None
-        if controller_name == "minjerk" and oracle_goal:
+        if ik_goals is not None:
+            q_goal = np.asarray(ik_goals[i], dtype=float)
+        elif controller_name == "minjerk" and oracle_goal:
             q_goal = targets.q_goal_rad[i]
         else:
             q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
@@ -219,6 +224,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                               "planned_duration_s": summary_stats([x["duration_s"] for x in opt if x["duration_s"] is not None])}
     if keep_rows:
         metrics["rows"] = rows
+    if keep_traces:
+        metrics["traces"] = [o.trace for o in outs]
     if actor is not None:
         metrics["policy"] = {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
     return metrics
