@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 from arm import load_arm_model  # noqa: E402
 from sim_backend.kinematic import KinematicBackend  # noqa: E402
 from sim_backend.mujoco_backend import MujocoBackend  # noqa: E402
-from sim_backend.types import JointCommand, command_arrays  # noqa: E402
+from hw_interface import JointCommand, command_arrays  # noqa: E402
 from tests.mujoco_pd_reference import PythonPDBackend  # noqa: E402
 
 #: Control steps per run [-] (the brief: 2000 steps = 20 s simulated).

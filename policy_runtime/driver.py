@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import threading
 
-from policy_runtime.backend import BackendError, JointState
+from hw_interface import BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget
 from policy_runtime.loop import ControlLoop, LoopConfig
 from policy_runtime.manager import ArmState, ControllerManager, Reach

@@ -34,7 +34,7 @@ import numpy as np
 
 from arm import ArmModel
 from arm.kinematics import orientation_error
-from policy_runtime.backend import Backend, BackendError, JointState
+from hw_interface import Backend, BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget, TickInput
 from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig
 from policy_runtime.tick_record import TickRecord, TickRow

@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from policy_runtime.backend import BackendError, JointState
+from hw_interface import BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget
 from policy_runtime.loop import ControlLoop, LoopConfig
 from policy_runtime.trial import TrialRun

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from arm.kinematics import orientation_error
-from policy_runtime.backend import BackendError, JointState
+from hw_interface import BackendError, JointState
 from policy_runtime.controllers import Controller, ControlOutput, ReachTarget
 from policy_runtime.settle import SettleDetector
 from policy_runtime.tick_record import ENERGY_TERMS, TickRecord, TickRow, new_rows  # noqa: F401 - re-exported

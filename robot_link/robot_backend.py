@@ -1,15 +1,14 @@
 """The G1 left arm over Zenoh (zenoh-bridge-dds): a backend for the 100 Hz control loop.
 
-:class:`ZenohRobotBackend` implements ``policy_runtime.backend.Backend`` structurally
-(``robot_link`` is the bottom layer and imports neither ``sim_backend`` nor
-``policy_runtime``; :class:`RobotJointState` has exactly the fields of
-``sim_backend.types.JointState`` and every error is a ``BackendError``, whose class
-lives in :mod:`robot_link.errors` and is re-exported by ``sim_backend.types``).
+:class:`ZenohRobotBackend` implements ``hw_interface.Backend`` and its capabilities
+``StreamingBackend``, ``BlendBackend``, ``BatteryBackend`` and ``LinkStatsBackend``
+structurally; it returns ``hw_interface.JointState`` samples and every error is a
+``hw_interface.BackendError``.
 
 State path: ``rt/lowstate`` (LowState_, ~500 Hz) is decoded in the Zenoh callback with
 the fast path :func:`hg_codec.decode_arm_state`; only the latest sample is kept.
 Freshness comes from the robot's ``tick`` [ms]: a sample whose tick differs from the
-previous one is a *new* sample and increments :attr:`RobotJointState.seq` (a counter of
+previous one is a *new* sample and increments ``JointState.seq`` (a counter of
 distinct ticks, monotonic across robot restarts, unlike the tick itself); a repeated
 tick is a duplicate and is ignored. ``stamp_s = tick / 1000``. Malformed payloads are
 counted and dropped; nothing raises into the Zenoh thread or the loop.
@@ -52,9 +51,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from hw_interface import BackendError, JointState
 from robot_link import bms_codec as bms
 from robot_link import hg_codec as hg
-from robot_link.errors import BackendError
 from robot_link.health import RobotHealth
 from robot_link.transport import BytesPublisher, LinkConfig, LinkConfigError, SessionOpenError, open_session
 from robot_link.weight_file import SavedWeight, WeightFile, same_boot
@@ -201,37 +200,6 @@ class RobotLinkClosedError(RobotLinkError):
     def __init__(self, operation: str) -> None:
         self.operation = operation
         super().__init__(f"robot backend is closed: {operation} refused")
-
-
-# --------------------------------------------------------------------------------------
-# Data types
-# --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RobotJointState:
-    """Latest joint state of the arm; the fields of ``sim_backend.types.JointState``.
-
-    Attributes:
-        q_rad, dq_rad_s: measured joint positions [rad] and velocities [rad/s], (7,).
-        tau_nm: estimated joint torques (MotorState_.tau_est) [N m], (7,).
-        stamp_s: robot time of the sample, tick / 1000 [s].
-        seq: number of distinct ticks received by this backend (+1 per new sample).
-        power_w: measured electrical power [W]; nan (LowState_ carries none).
-        received_s: ``time.monotonic()`` at which this tick was first received [s] (the
-            value of :attr:`ZenohRobotBackend.last_sample_monotonic_s` for it).
-        health: the sample's temperatures, motor error bits, robot type, waist and IMU
-            (:class:`robot_link.health.RobotHealth`).
-    """
-
-    q_rad: np.ndarray
-    dq_rad_s: np.ndarray
-    tau_nm: np.ndarray
-    stamp_s: float
-    seq: int
-    power_w: float = float("nan")
-    received_s: float = float("nan")
-    health: RobotHealth | None = None
 
 
 def _positive(name: str, value: float) -> None:
@@ -394,9 +362,9 @@ class ZenohRobotBackend:
         self._cond = threading.Condition()
         self._arm: hg.ArmState | None = None  # latest valid sample
         self._recv_ns = 0  # time.monotonic_ns() at which the latest tick was first received
-        self._n_samples = 0  # distinct ticks received (= RobotJointState.seq of the latest)
+        self._n_samples = 0  # distinct ticks received (= JointState.seq of the latest)
         self._n_read = 0  # _n_samples at the last read_state
-        self._state: RobotJointState | None = None  # cached result of the last read
+        self._state: JointState | None = None  # cached result of the last read
         self._counts = {"received": 0, "malformed": 0, "duplicates": 0, "dropped": 0, "reads": 0,
                         "repeated_reads": 0, "stale_reads": 0, "late": 0, "outages": 0, "robot_restarts": 0,
                         "commands_sent": 0, "motor_error_onsets": 0, "bms_received": 0, "bms_malformed": 0}
@@ -484,7 +452,7 @@ class ZenohRobotBackend:
         with self._cond:
             return [b for b in self._battery if t0_s <= b.received_s <= t1_s]
 
-    def read_state(self) -> RobotJointState:
+    def read_state(self) -> JointState:
         """The latest sample (never blocks).
 
         Raises:
@@ -509,11 +477,11 @@ class ZenohRobotBackend:
         if new or self._state is None:
             health = RobotHealth(arm.temperature_c, arm.motorstate, arm.mode_machine, arm.waist_q_rad,
                                  arm.imu_quaternion_wxyz, arm.tick_ms, since_ns * 1e-9 if since_ns else float("nan"))
-            self._state = RobotJointState(arm.q_rad, arm.dq_rad_s, arm.tau_est_nm, arm.tick_ms / 1000.0, n,
+            self._state = JointState(arm.q_rad, arm.dq_rad_s, arm.tau_est_nm, arm.tick_ms / 1000.0, n,
                                           received_s=recv_ns * 1e-9, health=health)
         return self._state
 
-    def wait_for_state(self, timeout_s: float) -> RobotJointState:
+    def wait_for_state(self, timeout_s: float) -> JointState:
         """Block until a fresh sample (age <= ``stale_limit_s``) is there, then read it.
 
         Raises:

@@ -37,7 +37,7 @@ MIN_SHAPING_GAIN = 1e-6
 @dataclass(frozen=True)
 class PdCommand:
     """A PD driver command as plain arrays, (n,) each. Attribute names match
-    ``sim_backend.types.JointCommand``, so every backend accepts it directly.
+    ``hw_interface.JointCommand``, so every backend accepts it directly.
 
     Attributes:
         q_target_rad: position targets [rad].

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from arm.collision import CollisionModel
-from robot_link.errors import BackendError
+from hw_interface import BackendError
 from arm.model import ArmModel
 from safety.clamp import PdCommand, TorqueClamp
 from safety.events import MalformedArrayTrip, NegativeGainTrip, SafetyTrip
@@ -336,7 +336,7 @@ class FaultLatch:
     def latch_from(self, exc: BaseException, now_s: float = float("nan"), **context) -> str:
         """Latch what ``exc`` means for the arm: the one mapping from an exception to a fault.
         A :class:`SafetyTrip` latches its own reason and values; a backend error (the link,
-        the simulator: :class:`robot_link.errors.BackendError`) ``backend_error`` with its
+        the simulator: :class:`hw_interface.BackendError`) ``backend_error`` with its
         message; anything else is a bug in a controller, the model or this code:
         ``internal_error`` with its repr. ``context`` (e.g. ``state``) joins the details of the
         latter two. Returns the reason latched (or that would have been, when already latched)."""

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from arm import load_arm_model
-from policy_runtime.backend import Backend
+from hw_interface import Backend
 from policy_runtime.controllers import ReachTarget
 from service.settings import ServiceSettings
 

@@ -32,7 +32,7 @@ from arm import load_arm_model
 from arm.collision import CollisionModel, CollisionModelError, primitive_from_dict
 from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
-from policy_runtime.backend import Backend, BackendError
+from hw_interface import Backend, BackendError
 from power.metrics import energy_metrics
 from policy_runtime.controllers import MinJerkController, OptimalController, PolicyController, ReachTarget
 from policy_runtime.trajectory import PiecewiseQuadratic

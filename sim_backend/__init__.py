@@ -1,8 +1,8 @@
 """Robot stand-ins: the kinematic perfect tracker, the MuJoCo backend and the MuJoCo
 robot emulator speaking the robot's wire protocol (``robot_emulator``, ``g1reach sim``).
 
-Both implement ``policy_runtime.backend.Backend`` structurally; the shared data types
-are in :mod:`sim_backend.types`. Import the backends from their modules
+Both implement ``hw_interface.Backend`` structurally; the shared data types
+are in :mod:`hw_interface`. Import the backends from their modules
 (``sim_backend.kinematic``, ``sim_backend.mujoco_backend``) so that importing the
 package does not load MuJoCo.
 """

@@ -1,8 +1,8 @@
 """The kinematic perfect tracker (the training assumption, paper eq:q_next).
 
 :func:`perfect_tracker_step` is the functional core shared with ``training.env``;
-:class:`KinematicBackend` wraps it in the ``policy_runtime.backend.Backend`` Protocol
-(implemented structurally: this module does not import ``policy_runtime``).
+:class:`KinematicBackend` wraps it in the ``hw_interface.Backend`` Protocol
+(implemented structurally).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from arm.model import N_JOINTS, ArmModel, load_arm_model
-from sim_backend.types import (
+from hw_interface import (
     CONTROL_PERIOD_S,
     BackendClosedError,
     JointState,

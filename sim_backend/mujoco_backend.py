@@ -24,7 +24,7 @@ realised driver gains, the torque the motor delivers, a command delay and measur
 noise act in :meth:`MujocoBackend.write_command` and the published state. With a
 ``[randomize]`` table every :meth:`MujocoBackend.reset` draws a new plant.
 
-The class implements ``policy_runtime.backend.Backend`` structurally (it does not import
+The class implements ``hw_interface.Backend`` structurally (it does not import
 ``policy_runtime``). Real-time-factor measurement lives in ``benchmarks/bench_mujoco.py``.
 """
 
@@ -37,7 +37,7 @@ import numpy as np
 
 from arm.model import JOINT_NAMES, N_JOINTS, embedded_model_path
 from sim_backend.plant import CommandDelay, PlantNoise, PlantSpec
-from sim_backend.types import (
+from hw_interface import (
     CONTROL_PERIOD_S,
     BackendClosedError,
     BackendError,

@@ -73,7 +73,7 @@ from robot_link.health import WAIST_MOTOR_INDICES
 from robot_link.transport import BytesPublisher, LinkConfig, TransportError, open_session
 from sim_backend.mujoco_backend import MujocoBackend
 from sim_backend.plant import PlantNoise, PlantSpec, load_plant
-from sim_backend.types import BackendError, JointCommand
+from hw_interface import BackendError, JointCommand
 
 #: Period of a physics step and of the LowState_ stream [s]: the MJCF timestep (0.002 s,
 #: arm/models/g1_left_arm.xml) = the robot's ~500 Hz state rate (reference README).

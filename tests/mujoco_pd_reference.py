@@ -13,7 +13,7 @@ import numpy as np
 from arm.model import N_JOINTS
 from sim_backend.mujoco_backend import SATURATION_TOL_NM, MujocoBackend
 from sim_backend.plant import PlantSpec
-from sim_backend.types import command_arrays
+from hw_interface import command_arrays
 
 
 class PythonPDBackend(MujocoBackend):

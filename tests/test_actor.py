@@ -8,7 +8,7 @@ import pytest
 
 from policy_runtime.actor import PolicyCardError, load_actor
 from policy_runtime.selfcheck import U_FLOAT32, U_FLOAT64, compare, rounding_sigma
-from policy_runtime.backend import JointState
+from hw_interface import JointState
 from policy_runtime.controllers import PolicyController, ReachTarget, TickInput
 from training.config import load_config
 from training.env import BatchedReachEnv

@@ -16,7 +16,7 @@ from arm.collision import (  # noqa: E402
     primitive_from_dict)
 from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from policy_runtime.driver import SimulatedSession, run_reach
-from policy_runtime.backend import JointCommand  # noqa: E402
+from hw_interface import JointCommand  # noqa: E402
 from policy_runtime.controllers import MinJerkController, ReachTarget  # noqa: E402
 from policy_runtime.energy import build_power_model  # noqa: E402
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock  # noqa: E402

@@ -7,7 +7,7 @@ import pytest
 
 from arm.ik import solve_ik
 from policy_runtime.driver import SimulatedSession, run_reach
-from policy_runtime.backend import Backend, BackendError, JointState
+from hw_interface import Backend, BackendError, JointState
 from policy_runtime.controllers import ControlOutput, MinJerkController, ReachTarget
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock

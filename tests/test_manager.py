@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from arm.ik import solve_ik
-from policy_runtime.backend import BackendError, JointState
+from hw_interface import BackendError, JointState
 from policy_runtime.controllers import MinJerkController, ReachTarget
 from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock

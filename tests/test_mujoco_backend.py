@@ -7,11 +7,11 @@ import pytest
 
 from arm import load_arm_model
 from arm.model import N_JOINTS
-from policy_runtime.backend import Backend
+from hw_interface import Backend
 from safety import SafetyPipeline, SafetyTrip, safe_stop_command
 from sim_backend.kinematic import KinematicBackend, perfect_tracker_step
 from sim_backend.mujoco_backend import MujocoBackend, substeps_per_period
-from sim_backend.types import (
+from hw_interface import (
     BackendClosedError,
     ControlPeriodError,
     InvalidCommandError,
@@ -304,7 +304,7 @@ def test_simulated_power_sensor_reports_window_means(arm):
     kp, kd = np.full(7, 50.0), np.full(7, 1.5)
     for k in range(30):
         q_t = arm.q_centre_rad + 0.3 * np.sin(0.2 * k)
-        from sim_backend.types import JointCommand
+        from hw_interface import JointCommand
 
         be.write_command(JointCommand(q_t, np.zeros(7), kp, kd, np.zeros(7)))
         s = be.read_state()

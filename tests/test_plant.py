@@ -8,7 +8,7 @@ import pytest
 
 from sim_backend.mujoco_backend import EE_BODY, MujocoBackend
 from sim_backend.plant import PlantSpec, PlantSpecError, Randomization, load_plant
-from sim_backend.types import JointCommand
+from hw_interface import JointCommand
 
 Q0 = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
 KP, KD = np.full(7, 50.0), np.full(7, 1.5)

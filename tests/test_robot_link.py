@@ -17,7 +17,7 @@ import zenoh  # noqa: E402  (a core dependency: missing means a broken install)
 
 from arm.ik import solve_ik  # noqa: E402
 from policy_runtime.driver import SimulatedSession, run_reach
-from policy_runtime.backend import Backend, BackendError  # noqa: E402
+from hw_interface import Backend, BackendError  # noqa: E402
 from policy_runtime.controllers import MinJerkController, ReachTarget  # noqa: E402
 from policy_runtime.energy import build_power_model  # noqa: E402
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock  # noqa: E402
@@ -27,7 +27,7 @@ from robot_link import transport as tr  # noqa: E402
 from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
 from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
 from sim_backend.robot_emulator import EmulatorConfig, RobotEmulator  # noqa: E402
-from sim_backend.types import JointCommand, JointState  # noqa: E402
+from hw_interface import JointCommand, JointState  # noqa: E402
 from tests.realtime_helpers import PauseWitness, raise_priority  # noqa: E402
 
 #: Start pose of the emulated arm [rad]: elbow bent, inside every joint range.

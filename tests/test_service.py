@@ -411,7 +411,7 @@ class BlendBackend:
         return self.inner.read_state()
 
     def write_command(self, cmd) -> None:
-        from policy_runtime.backend import BackendError
+        from hw_interface import BackendError
 
         if self.arm_sdk_weight < 1.0:
             raise BackendError(f"weight {self.arm_sdk_weight}: not engaged")
@@ -563,7 +563,7 @@ class StreamingBackend:
         return self.t0_s + np.floor((min(now_s, self.silent_from_s) - self.t0_s) / self.PERIOD_S) * self.PERIOD_S
 
     def read_state(self):
-        from policy_runtime.backend import JointState
+        from hw_interface import JointState
 
         s = self.inner.read_state()
         self.last_read_s = now_s = time.monotonic()

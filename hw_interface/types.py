@@ -1,9 +1,6 @@
-"""Plain data types shared by every backend and the control loop above them.
+"""The joint state and command every backend and the control loop above them share.
 
-Import direction: ``arm``/``power`` at the bottom, then ``safety``/``sim_backend``, then
-``policy_runtime``. These types live here (the lowest layer that needs them) and
-``policy_runtime.backend`` re-exports them next to its ``Backend`` Protocol, so a backend
-never imports the loop. Arrays are in the paper's joint order (``arm.JOINT_NAMES``).
+Arrays are in the paper's joint order (``arm.JOINT_NAMES``).
 
 Backends accept *any* command object that has the five attributes of
 :class:`JointCommand` (``q_target_rad``, ``dq_cmd_rad_s``, ``kp_nm_per_rad``,
@@ -18,9 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# BackendError is defined in the bottom layer so that robot_link's backend can raise it
-# (robot_link may not import sim_backend); re-exported here unchanged.
-from robot_link.errors import BackendError
+from hw_interface.errors import InvalidCommandError
 
 #: Control period Delta t of the 100 Hz loop [s] (paper sec:mdp; policy_runtime.mdp.dt_s).
 CONTROL_PERIOD_S = 0.01
@@ -38,9 +33,11 @@ class JointState:
         q_rad: joint positions [rad], (7,).
         dq_rad_s: joint velocities [rad/s], (7,).
         tau_nm: joint torques [N m], (7,): measured (robot), applied torque averaged over
-            the control period (MuJoCo) or RNEA of the realised motion (kinematic backend).
+            the control period (MuJoCo) or RNEA of the realised motion (kinematic backend),
+            the motors' estimate (robot: ``MotorState_.tau_est``).
         stamp_s: time of the sample on the backend's clock [s] (robot: tick / 1000).
-        seq: sample counter; increases by at least 1 with every new sample.
+        seq: sample counter; increases by at least 1 with every new sample (robot: the
+            number of distinct ticks received, monotonic across robot restarts).
         power_w: measured electrical power [W] when the backend provides it, else nan.
         received_s: ``time.monotonic()`` at which the backend received the sample [s]
             (the robot link); nan when the backend does not know it (simulators, whose
@@ -86,52 +83,6 @@ class JointCommand:
         z = np.zeros(7)
         return JointCommand(np.asarray(q_rad, float).copy(), z, np.asarray(kp_nm_per_rad, float),
                             np.asarray(kd_nm_s_per_rad, float), z.copy())
-
-
-class BackendClosedError(BackendError):
-    """A call on a backend after :meth:`close`.
-
-    Attributes:
-        backend: the backend's ``name``.
-        operation: the refused method (``read_state``, ``write_command``, ``reset``).
-    """
-
-    def __init__(self, backend: str, operation: str) -> None:
-        self.backend, self.operation = backend, operation
-        super().__init__(f"{backend} backend is closed: {operation} refused")
-
-
-class InvalidCommandError(BackendError):
-    """A command (or reset configuration) is malformed; the backend did not step.
-
-    Attributes:
-        field: offending attribute, e.g. ``"kp_nm_per_rad"`` or ``"q_rad"`` for reset.
-        problem: ``"missing"``, ``"shape"``, ``"non_finite"`` or ``"out_of_range"``.
-        shape: shape received (``None`` when missing).
-        index: first offending joint index, when one applies, else ``None``.
-        value: offending value at ``index``, else ``None``.
-    """
-
-    def __init__(self, field: str, problem: str, shape: tuple | None = None,
-                 index: int | None = None, value: float | None = None, detail: str = "") -> None:
-        self.field, self.problem, self.shape, self.index, self.value = field, problem, shape, index, value
-        where = f" at joint {index} (= {value!r})" if index is not None else ""
-        got = f" {shape}" if shape is not None and problem == "shape" else ""
-        super().__init__(f"invalid {field}: {problem}{got}{where}" + (f"; {detail}" if detail else ""))
-
-
-class ControlPeriodError(BackendError):
-    """The control period is not a positive integer multiple of the model timestep.
-
-    Attributes:
-        dt_s: requested control period [s].
-        timestep_s: the model's physics timestep [s].
-    """
-
-    def __init__(self, dt_s: float, timestep_s: float) -> None:
-        self.dt_s, self.timestep_s = dt_s, timestep_s
-        super().__init__(f"control period {dt_s!r} s is not a positive integer multiple of the "
-                         f"model timestep {timestep_s!r} s")
 
 
 def joint_array(name: str, value: object, n_joints: int = N_JOINTS) -> np.ndarray:
