@@ -5,9 +5,9 @@ Three variants, one after the other in one run, each configured like the service
 
 - ``none``: no telemetry (the busy thread's own jitter on this machine; its "sink" is a
   Python call that does nothing: the floor of the sink column);
-- ``hub``: :class:`service.telemetry.TelemetryHub` (``queue.put_nowait`` of a row copy; a
+- ``hub``: :class:`telemetry.hub.TelemetryHub` (``queue.put_nowait`` of a row copy; a
   thread of this process encodes, runs FK, writes MCAP and rerun);
-- ``process``: :class:`service.telemetry_process.TelemetryProcess` (the row's bytes into a
+- ``process``: :class:`telemetry.process.TelemetryProcess` (the row's bytes into a
   shared-memory ring; the child process does the rest).
 
 A "control" thread wakes every ``1 / --busy-hz`` s (1 kHz), runs a fixed GIL-holding
@@ -99,8 +99,8 @@ def _synthetic_rows(arm, n: int) -> np.ndarray:
 
 
 def _make(variant: str, arm, power, rerun: bool):
-    from service.telemetry import TelemetryHub
-    from service.telemetry_process import TelemetryProcess
+    from telemetry.hub import TelemetryHub
+    from telemetry.process import TelemetryProcess
 
     if variant == "hub":
         return TelemetryHub(arm, power=power, rerun=rerun, rerun_grpc_port=_free_port())

@@ -35,7 +35,7 @@ from starlette.middleware.base import BaseHTTPMiddleware
 
 from policy_runtime.loop import LoopConfig
 from safety.admission import AdmissionError
-from service.archive import dumps_json
+from telemetry.archive import dumps_json
 from service.errors import Unauthorized, error_body, status_error_code
 from service.docs import mount_offline_docs
 from service.metrics import render_metrics

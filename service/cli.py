@@ -365,7 +365,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_archive_recover(args: argparse.Namespace) -> int:
-    from service.archive import recover_archive
+    from telemetry.recovery import recover_archive
 
     r = recover_archive(args.file, args.out)
     state = "complete" if r.complete else f"truncated ({r.stop_reason})"

@@ -5,6 +5,7 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Gauge, generate_latest
 from prometheus_client.core import CounterMetricFamily
 
+from hw_interface import LinkStatsBackend
 from service.retention import disk_status
 
 #: What ``TrialManager.controller_state()`` can answer.
@@ -58,7 +59,7 @@ def render_metrics(m) -> str:
     Gauge("g1reach_last_trial_lateness_p99_seconds", "tick lateness p99 of the last trial [s]", registry=reg).set(m.last_lateness_p99_s)
     Gauge("g1reach_last_trial_compute_p99_seconds", "tick compute time p99 of the last trial [s]", registry=reg).set(m.last_compute_p99_s)
     total.add("g1reach_telemetry_dropped", "telemetry records dropped (queue full)", getattr(m.telemetry, "dropped", 0))
-    if hasattr(m.telemetry, "alive"):  # telemetry in its own process (service.telemetry_process)
+    if hasattr(m.telemetry, "alive"):  # telemetry in its own process (telemetry.process)
         Gauge("g1reach_telemetry_process_alive", "1 while the telemetry process runs", registry=reg).set(
             1 if m.telemetry.alive else 0)
         total.add("g1reach_telemetry_process_restarts", "telemetry process restarts since start-up",
@@ -122,10 +123,9 @@ def render_metrics(m) -> str:
     if m.cooling is not None:
         total.add("g1reach_cool_downs", "cool-down reaches to cool_down_q_rad (service.cooling) by outcome",
                   labels=["outcome"], by={"submitted": m.cooling.started, "refused": m.cooling.failed})
-    stats = getattr(m.backend, "stats", None)
-    if callable(stats):
+    if isinstance(m.backend, LinkStatsBackend):
         link = Gauge("g1reach_robot_link", "robot link message counters", ["counter"], registry=reg)
-        for k, v in stats().items():
+        for k, v in m.backend.stats().items():
             if isinstance(v, (int, float)):
                 link.labels(k).set(v)
     return generate_latest(reg).decode()

@@ -9,17 +9,19 @@ import threading
 
 import numpy as np
 
+from telemetry.sink import TelemetrySink
+
 log = logging.getLogger("g1reach.trials")
 
 
-class NullTelemetry:
-    """Telemetry that records nothing (``telemetry = false``)."""
+class NullTelemetry(TelemetrySink):
+    """Telemetry that records nothing (``telemetry = false``); the :class:`TelemetrySink` protocol."""
 
     dropped = 0
 
     def begin_trial(self, meta) -> None: ...
 
-    def sink(self, record: TickRecord) -> None: ...
+    def sink(self, record) -> None: ...
 
     def end_trial(self, result: dict) -> None: ...
 

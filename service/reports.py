@@ -1,6 +1,6 @@
 """Trial and campaign reports from MCAP trial archives (paper sec:hardware figures and tables).
 
-* :func:`load_trial_archive` reads one archive (:mod:`service.archive`) into numpy
+* :func:`load_trial_archive` reads one archive (:mod:`telemetry.archive`) into numpy
   arrays (:class:`TrialSeries`).
 * :func:`trial_report` draws one trial like the paper's fig:hw_trajectory (joint
   excursion, velocities, torques, EE position error with cumulative energy) plus its
@@ -50,7 +50,8 @@ from mcap.reader import make_reader
 
 from arm.model import JOINT_NAMES, ArmModel, embedded_model_path, file_sha256, load_arm_model
 from safety.envelope import WorkspaceBox
-from service.archive import POWER_TERMS, dumps_json
+from telemetry.archive import dumps_json
+from telemetry.archive_schemas import POWER_TERMS
 
 if TYPE_CHECKING:
     import httpx
@@ -79,7 +80,7 @@ JOINT_LABELS = ("Sh. pitch", "Sh. roll", "Sh. yaw", "Elbow", "Wr. roll", "Wr. pi
 OUTCOME_STATUSES = ("succeeded", "failed", "aborted", "interrupted")
 #: MCAP magic, first and last 8 bytes of a finished file (MCAP spec, "Magic").
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-#: JSON channels read by :func:`load_trial_archive` (service.archive.JSON_CHANNELS).
+#: JSON channels read by :func:`load_trial_archive` (telemetry.archive.JSON_CHANNELS).
 _READ_TOPICS = ("/joint_state", "/command", "/power", "/tracking", "/result")
 
 #: run_campaign: most position-IK draws per target before giving up [draws] (the default
@@ -266,7 +267,7 @@ class TrialSeries:
         q_target_rad: commanded position targets after safety shaping [rad], (T, 7).
         dq_cmd_rad_s: commanded velocities [rad/s], (T, 7).
         clamped: command clamped by the safety pipeline, (T, 7) bool.
-        power_terms_w: modelled power per term [W], name -> (T,) (service.archive.POWER_TERMS).
+        power_terms_w: modelled power per term [W], name -> (T,) (telemetry.archive.POWER_TERMS).
         power_w: total modelled power [W], (T,).
         energy_j: cumulative modelled energy [J], (T,).
         measured_power_w: measured power [W], (T,) with nan where not reported; None when
@@ -389,7 +390,7 @@ def _col(values: list) -> np.ndarray:
 
 
 def _decode_metadata(md: Mapping[str, str]) -> dict:
-    """MCAP metadata values are strings; objects/numbers are JSON (service.archive), text stays text."""
+    """MCAP metadata values are strings; objects/numbers are JSON (telemetry.archive), text stays text."""
     out: dict = {}
     for k, v in md.items():
         try:
@@ -433,7 +434,7 @@ def _arm_limits(meta: dict, attachments: dict[str, bytes], arm: ArmModel | None)
 
 
 def load_trial_archive(path: str | Path, arm: ArmModel | None = None) -> TrialSeries:
-    """Read one MCAP trial archive (:mod:`service.archive`) into a :class:`TrialSeries`.
+    """Read one MCAP trial archive (:mod:`telemetry.archive`) into a :class:`TrialSeries`.
 
     Rows are the ticks of ``/joint_state``; ``/command``, ``/power`` and ``/tracking`` are
     aligned to them by tick (nan where a tick is missing, e.g. in a recovered file).
@@ -1241,7 +1242,7 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
                                  out / "ee_error.png"),
                "energy_distribution": _save(energy_percentile_figure(pct, "campaign", ref),
                                             out / "energy_distribution.png")}
-    from service.archive import software_version
+    from telemetry.archive import software_version
 
     data = {
         "format": "g1reach.campaign-report/1", "title": title, "source": description,

@@ -15,7 +15,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.archive import dumps_json
+from telemetry.archive import dumps_json
 
 
 def _loads(text: str):

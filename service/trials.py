@@ -32,7 +32,7 @@ from arm import load_arm_model
 from arm.collision import CollisionModel, CollisionModelError, primitive_from_dict
 from arm.ik import IKOptions
 from arm.kinematics import matrix_to_quat_wxyz
-from hw_interface import Backend, BackendError
+from hw_interface import Backend, BackendError, BatteryBackend, BlendBackend, SimulatedPlant, StreamingBackend
 from power.metrics import energy_metrics
 from policy_runtime.controllers import MinJerkController, OptimalController, PolicyController, ReachTarget
 from policy_runtime.trajectory import PiecewiseQuadratic
@@ -139,7 +139,7 @@ class TrialManager:
         self.health = self.safety.health
         self.scene = Scene(on_change=self._scene_changed)
         self.backend = backend if backend is not None else build_backend(settings)
-        if settings.sim_power_sensor and hasattr(self.backend, "power_sensor"):
+        if settings.sim_power_sensor and isinstance(self.backend, SimulatedPlant):
             from sim_backend.mujoco_backend import SimulatedPowerSensor
 
             self.backend.power_sensor = SimulatedPowerSensor(self.power)
@@ -174,9 +174,9 @@ class TrialManager:
             self.telemetry = telemetry
         elif settings.telemetry:
             if settings.telemetry_process:  # encoding, FK, MCAP, rerun off this process
-                from service.telemetry_process import TelemetryProcess as Telemetry
+                from telemetry.process import TelemetryProcess as Telemetry
             else:
-                from service.telemetry import TelemetryHub as Telemetry
+                from telemetry.hub import TelemetryHub as Telemetry
             self.telemetry = Telemetry(arm=self.arm, power=self.power, rerun=settings.rerun,
                                        rerun_grpc_host=settings.host, rerun_grpc_port=settings.rerun_grpc_port,
                                        rerun_memory_limit=f"{settings.rerun_memory_limit_mb:g}MiB")
@@ -205,7 +205,7 @@ class TrialManager:
         self.worker_error: str | None = None
         # engagement: a simulator is engaged at once; the robot (a blend backend) ramps in on
         # POST /engage, or at start-up with auto_engage (default: off on a blend backend)
-        blend = bool(getattr(self.backend, "has_blend", False))
+        blend = isinstance(self.backend, BlendBackend) and bool(self.backend.has_blend)
         auto = settings.auto_engage if settings.auto_engage is not None else not blend
         self.controller = ControllerManager(self.loop, self._next_reach, on_reach_start=self._on_reach_start,
                                             on_reach_end=self._on_reach_end, on_transition=self._on_transition,
@@ -267,9 +267,8 @@ class TrialManager:
             # the last process died with the arm under its command: nothing moves until an operator looks
             self.latch.latch("died_mid_trial", {"interrupted_running_trials": interrupted["running"]})
         try:
-            wait_for_state = getattr(self.backend, "wait_for_state", None)  # a streaming backend (robot link)
-            self.controller.latest = wait_for_state(FIRST_STATE_TIMEOUT_S) if callable(wait_for_state) \
-                else self.backend.read_state()
+            self.controller.latest = self.backend.wait_for_state(FIRST_STATE_TIMEOUT_S) \
+                if isinstance(self.backend, StreamingBackend) else self.backend.read_state()  # the robot link
             self.controller.latest_wall_s = time.monotonic()
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
@@ -287,9 +286,10 @@ class TrialManager:
         """Start-up: a trial the last process died running (now ``interrupted``,
         ``process_restarted``) gets its archive, ``runs/archives/<id>.mcap``, when the file
         is there: read with mcap's stream reader and rewritten when it was cut
-        (:func:`service.archive.recover_archive`: every intact chunk, a valid summary),
+        (:func:`telemetry.recovery.recover_archive`: every intact chunk, a valid summary),
         linked as the record's ``archive_path`` with ``archive_recovered`` in its result."""
-        from service.archive import ArchiveRecoveryError, recover_archive
+        from telemetry.archive import ArchiveRecoveryError
+        from telemetry.recovery import recover_archive
 
         path = self.settings.runs_dir / "archives" / f"{trial_id}.mcap"
         if not path.is_file():
@@ -717,10 +717,9 @@ class TrialManager:
         return self.controller.state.value
 
     def readiness(self) -> dict:
-        state_age_s = getattr(self.backend, "state_age_s", None)
         c = self.controller
-        if callable(state_age_s):  # a live backend: its own receive time, also while a fault is latched
-            age = state_age_s()
+        if isinstance(self.backend, StreamingBackend):  # a live backend: its own receive time, also while a fault is latched
+            age = self.backend.state_age_s()
             age = age if math.isfinite(age) else float("inf")
         else:  # the control thread's ticks (a trial's too) keep the state fresh
             age = time.monotonic() - c.latest_wall_s if c.latest is not None else float("inf")
@@ -915,11 +914,10 @@ class TrialManager:
             for snap in (result.get("first_entry"), result.get("settled")):
                 if snap:
                     snap["energy"] = energy_metrics(snap["energy_j"], snap["duration_s"], baseline, standby).to_dict()
-            samples = getattr(self.backend, "battery_samples", None)
-            if callable(samples):  # the robot's battery topic: a few dozen samples, cheap here
+            if isinstance(self.backend, BatteryBackend):  # the robot's battery topic: a few dozen samples, cheap here
                 t1 = self.loop.clock.now()
                 result["measured_energy"] = health_view.measured_energy(
-                    samples(run.t0_s, t1), run.t0_s, t1, result["energy_model_absolute_j"],
+                    self.backend.battery_samples(run.t0_s, t1), run.t0_s, t1, result["energy_model_absolute_j"],
                     self.settings.battery_voltage_v_per_count, self.settings.battery_current_a_per_count)
             self.last_lateness_p99_s = out.lateness_s["p99"] or 0.0
             self.last_compute_p99_s = out.compute_s["p99"] or 0.0

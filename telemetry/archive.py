@@ -26,7 +26,7 @@ the whole of a typical (< 3 s) trial. The writer
 here uses small chunks and closes the chunk in progress and flushes the file every
 :data:`ARCHIVE_FLUSH_PERIOD_S` of trial time (or of wall time when the loop stalls), so
 a killed process loses at most that much data plus the telemetry queue latency.
-:func:`recover_archive` rewrites a truncated file into a valid MCAP with every intact
+:func:`telemetry.recovery.recover_archive` rewrites a truncated file into a valid MCAP with every intact
 message.
 """
 
@@ -35,7 +35,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import struct
 import time
 from dataclasses import dataclass, field
 from importlib import metadata as _pkg_metadata
@@ -43,15 +42,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from arm.model import embedded_model_path, file_sha256
+from telemetry.archive_schemas import JSON_CHANNELS, PROTOBUF_CHANNELS, foxglove_messages
 
-if TYPE_CHECKING:  # the loop imports torch (via the actor); telemetry must not
-    from policy_runtime.loop import TickRecord
+if TYPE_CHECKING:
+    from policy_runtime.tick_record import TickRecord
 
 #: Upper bound of one MCAP chunk, uncompressed [bytes]. mcap's default, 1 MiB, holds ~3 s
 #: of this archive (3.5 kB per 10 ms tick uncompressed, 1.2 kB zstd-compressed, measured
@@ -315,108 +312,6 @@ class TrialMeta:
         }
 
 
-# ------------------------------------------------------------------------ schemas
-def _num_array(description: str, n: int | None = None, item: str = "number") -> dict:
-    s: dict = {"type": "array", "items": {"type": [item, "null"]}, "description": description}
-    if n is not None:
-        s["minItems"] = s["maxItems"] = n
-    return s
-
-
-def _nullable(schema: dict) -> dict:
-    """``schema`` that also admits null."""
-    return {**schema, "type": [schema["type"], "null"]}
-
-
-def _num(description: str, kind: str = "number") -> dict:
-    return {"type": [kind, "null"], "description": description}
-
-
-_TICK = {"tick": _num("control tick since trial start", "integer"), "t_s": _num("trial time [s]")}
-
-
-def _object(title: str, props: dict) -> dict:
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
-            "properties": {**_TICK, **props}, "required": list(_TICK) + list(props)}
-
-
-POWER_TERMS = ("mechanical", "copper", "coulomb", "viscous", "interaction")
-
-#: JSON channels: topic -> (schema name, JSON Schema).
-JSON_CHANNELS: dict[str, tuple[str, dict]] = {
-    "/joint_state": ("g1reach.JointState", _object("g1reach.JointState", {
-        "q_rad": _num_array("measured joint positions [rad], arm.JOINT_NAMES order", 7),
-        "dq_rad_s": _num_array("measured joint velocities [rad/s]", 7),
-        "tau_nm": _num_array("measured joint torques [N m]", 7),
-    })),
-    "/command": ("g1reach.JointCommand", _object("g1reach.JointCommand", {
-        "q_target_rad": _num_array("commanded joint positions after safety shaping [rad]", 7),
-        "dq_cmd_rad_s": _num_array("commanded joint velocities [rad/s]", 7),
-        "kp_nm_per_rad": _num_array("PD stiffness [N m/rad]", 7),
-        "kd_nm_s_per_rad": _num_array("PD damping [N m s/rad]", 7),
-        "tau_ff_nm": _num_array("feed-forward torque [N m]", 7),
-        "clamped": _num_array("joint command clamped by the safety pipeline", 7, "boolean"),
-    })),
-    "/policy/observation": ("g1reach.Observation", _object("g1reach.Observation", {
-        "observation": _num_array("policy observation vector (policy_runtime.observation layout)"),
-    })),
-    "/policy/action": ("g1reach.Action", _object("g1reach.Action", {
-        "action": _num_array("policy action in [-1, 1] (policy_runtime.action layout)"),
-    })),
-    "/power": ("g1reach.Power", _object("g1reach.Power", {
-        "terms_w": {"type": "object", "description": "power model terms [W]",
-                    "properties": {k: _num(f"{k} power [W]") for k in POWER_TERMS}},
-        "total_w": _num("total modelled electrical power [W]"),
-        "measured_w": _num("measured power [W], null when the backend has no power sensing"),
-        "energy_j": _num("cumulative modelled energy since trial start [J]"),
-    })),
-    "/tracking": ("g1reach.Tracking", _object("g1reach.Tracking", {
-        "position_error_m": _num("|p_target - p_ee| [m]"),
-        "orientation_error_rad": _num("|Log(R_target R_ee^T)| [rad]"),
-    })),
-    "/loop_timing": ("g1reach.LoopTiming", _object("g1reach.LoopTiming", {
-        "lateness_s": _num("wake-up time minus the tick's absolute deadline [s]"),
-        "compute_s": _num("read-to-write compute time of the tick [s]"),
-    })),
-    "/health": ("g1reach.Health", _object("g1reach.Health", {
-        "winding_c": _num_array("winding temperature the guards use per arm joint [degC]", 7),
-        "casing_c": _num_array("casing temperature the guards use [degC]", 7),
-        "source": {"type": "string", "description": "measured (the robot's MotorState_) or model (power.thermal)"},
-        "model_winding_c": _num_array("the thermal model's winding temperature [degC]", 7),
-        "motorstate": _nullable(_num_array("arm motors' error bits (MotorState_.motorstate); null without a robot", 7, "integer")),
-        "mode_machine": _num("robot type the robot reports; null without a robot", "integer"),
-        "waist_q_rad": _nullable(_num_array("waist yaw, roll, pitch [rad]; null without a robot", 3)),
-        "pelvis_tilt_rad": _num("pelvis tilt from the vertical (IMU) [rad]; null without a robot"),
-        "battery": {"type": ["object", "null"], "description": "latest rt/lf/bmsstate reading (soc_pct [%], voltage_v, current_a, age_s)"},
-    })),
-    "/battery": ("g1reach.Battery", _object("g1reach.Battery", {
-        "voltage_v": _num("pack voltage [V] (BmsState_.bmsvoltage[0] x the configured scale)"),
-        "current_a": _num("pack current, discharge positive [A] (BmsState_.current x the configured scale)"),
-        "soc_pct": _num("state of charge [%] (BmsState_.soc)"),
-    })),
-    "/result": ("g1reach.TrialResult", {
-        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "g1reach.TrialResult",
-        "type": "object", "description": "policy_runtime.loop.TrialOutcome.to_dict() plus service fields",
-    }),
-}
-
-#: Protobuf channels: topic -> foxglove message class name (foxglove.messages).
-PROTOBUF_CHANNELS: dict[str, str] = {
-    "/ee/pose": "PoseInFrame",        # EE pose from FK of the measured q, per tick
-    "/ee/target": "PoseInFrame",      # target pose, once at trial start
-    "/tf": "FrameTransforms",         # pelvis -> every body frame, per tick
-    "/tf_static": "FrameTransforms",  # pelvis -> target, once at trial start
-    "/events": "Log",                 # trial start/end and safety events
-}
-
-
-def _fg():
-    """The foxglove message module (imported lazily: a Rust extension)."""
-    from foxglove import messages
-
-    return messages
-
-
 # ---------------------------------------------------------------------- the writer
 class TrialArchive:
     """Writes one trial's MCAP file; not thread-safe (the telemetry thread owns it).
@@ -459,7 +354,7 @@ class TrialArchive:
             for topic, (name, schema) in JSON_CHANNELS.items():
                 sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-            fg = _fg()
+            fg = foxglove_messages()
             fg_schema_ids: dict[str, int] = {}
             for topic, cls_name in PROTOBUF_CHANNELS.items():
                 if cls_name not in fg_schema_ids:
@@ -496,7 +391,7 @@ class TrialArchive:
 
     def _stamp(self, t_s: float):
         ns = self._time_ns(t_s)
-        return _fg().Timestamp(sec=ns // NS_PER_S, nsec=ns % NS_PER_S)
+        return foxglove_messages().Timestamp(sec=ns // NS_PER_S, nsec=ns % NS_PER_S)
 
     @staticmethod
     def _pose(fg, p: Any, q_xyzw: Any):
@@ -512,7 +407,7 @@ class TrialArchive:
                                                         z=float(q_xyzw[2]), w=float(q_xyzw[3])))
 
     def _write_start(self) -> None:
-        fg, m = _fg(), self.meta
+        fg, m = foxglove_messages(), self.meta
         stamp = self._stamp(0.0)
         w, x, y, z = m.target_quat_wxyz
         self._add("/ee/target", 0.0, fg.PoseInFrame(timestamp=stamp, frame_id=PELVIS_FRAME,
@@ -556,7 +451,7 @@ class TrialArchive:
                                           "orientation_error_rad": _f(rec.orientation_error_rad)}), k)
         add("/loop_timing", t, _dumps_clean({"tick": k, "t_s": t, "lateness_s": _f(rec.lateness_s),
                                              "compute_s": _f(rec.compute_s)}), k)
-        fg = _fg()
+        fg = foxglove_messages()
         stamp = self._stamp(t)
         q = np.asarray(rec.quat_ee_wxyz, dtype=float)
         add("/ee/pose", t, fg.PoseInFrame(timestamp=stamp, frame_id=PELVIS_FRAME,
@@ -590,7 +485,7 @@ class TrialArchive:
 
     def write_event(self, t_s: float, level: str, message: str, name: str = "g1reach.safety") -> None:
         """A ``foxglove.Log`` on ``/events``; ``level`` is debug | info | warning | error | fatal."""
-        fg = _fg()
+        fg = foxglove_messages()
         lv = {"debug": fg.LogLevel.Debug, "info": fg.LogLevel.Info, "warning": fg.LogLevel.Warning,
               "error": fg.LogLevel.Error, "fatal": fg.LogLevel.Fatal}.get(level, fg.LogLevel.Unknown)
         self._add("/events", t_s, fg.Log(timestamp=self._stamp(t_s), level=lv, message=message, name=name).encode())
@@ -637,173 +532,3 @@ class TrialArchive:
                 self._file.close()
             except OSError:
                 pass
-
-
-# ---------------------------------------------------------------------- recovery
-@dataclass(frozen=True)
-class RecoveryReport:
-    """What :func:`recover_archive` got back.
-
-    Attributes:
-        source, output: input and rewritten files.
-        complete: the input's data section was read to its end (DataEnd record): no
-            message was lost, though the summary section may have been cut.
-        messages: messages rewritten; messages_by_topic: per topic.
-        schemas, channels, attachments, metadata: records rewritten.
-        first_log_time_ns, last_log_time_ns: range of rewritten messages [ns] (None if none).
-        last_t_s: trial time of the last message, relative to the trial's ``start_time_ns``
-            metadata [s] (None without it).
-        consumed_bytes, source_bytes: bytes of the input read cleanly, and its size.
-        stop_reason: why reading stopped early (the first bad record), None if complete.
-    """
-
-    source: Path
-    output: Path
-    complete: bool
-    messages: int
-    messages_by_topic: dict
-    schemas: int
-    channels: int
-    attachments: int
-    metadata: int
-    first_log_time_ns: int | None
-    last_log_time_ns: int | None
-    last_t_s: float | None
-    consumed_bytes: int
-    source_bytes: int
-    stop_reason: str | None
-
-    def to_dict(self) -> dict:
-        d = dict(self.__dict__)
-        d["source"], d["output"] = str(self.source), str(self.output)
-        return d
-
-
-class _CorruptRecord(Exception):
-    """A record refers to a schema or channel that was never read (internal to recovery)."""
-
-
-def _read_errors() -> tuple[type[BaseException], ...]:
-    """What reading a damaged MCAP raises: truncation (EndOfFile, an McapError; struct.error),
-    CRC mismatch (CRCValidationError, a ValueError), garbage (UnicodeDecodeError, zstd errors)."""
-    errs: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError, _CorruptRecord]
-    try:
-        import zstandard
-
-        errs.append(zstandard.ZstdError)
-    except ImportError:  # zstd chunks then fail with UnsupportedCompressionError (an McapError)
-        pass
-    return tuple(errs)
-
-
-def recover_archive(path: str | Path, out_path: str | Path | None = None) -> RecoveryReport:
-    """Rewrite a (possibly truncated) MCAP file into a valid one with every intact message.
-
-    Reads records in file order with mcap's streaming reader (CRCs checked) and stops at
-    the first record that cannot be read: a chunk is atomic, so the chunk in progress at
-    a crash is lost and every earlier one is kept. Schemas, channels, metadata and
-    attachments read before that point are kept too.
-
-    Args:
-        path: the damaged file.
-        out_path: where to write; default ``<stem>.recovered.mcap`` beside ``path``.
-    Returns:
-        a :class:`RecoveryReport` with the counts.
-    Raises:
-        FileNotFoundError: ``path`` does not exist.
-        ArchiveRecoveryError: not an MCAP file, or ``out_path`` is ``path``.
-    """
-    src = Path(path)
-    if not src.is_file():
-        raise FileNotFoundError(f"no archive at {src}")
-    out = Path(out_path) if out_path is not None else src.with_name(src.stem + ".recovered.mcap")
-    if out.resolve() == src.resolve():
-        raise ArchiveRecoveryError(src, f"output {out} is the input file")
-    errors = _read_errors()
-    source_bytes = src.stat().st_size
-    tmp = out.with_name(out.name + ".tmp")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    schemas: dict[int, Schema] = {}
-    new_schema: dict[int, int] = {}
-    channels: dict[int, int] = {}
-    topics: dict[int, str] = {}
-    by_topic: dict[str, int] = {}
-    n_msg = n_att = n_meta = 0
-    first_ns = last_ns = None
-    start_ns: int | None = None
-    complete = False
-    stop_reason: str | None = None
-    consumed = 0
-    with open(src, "rb") as f, open(tmp, "wb") as g:
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=RECOVERY_RECORD_LIMIT_BYTES)
-        records = reader.records
-        try:
-            first = next(records)
-        except StopIteration:
-            first = None
-        except errors as exc:
-            g.close()
-            tmp.unlink(missing_ok=True)
-            raise ArchiveRecoveryError(src, f"not an MCAP file ({type(exc).__name__}: {exc})") from exc
-        profile, library = (first.profile, first.library) if isinstance(first, Header) else ("", "")
-        writer = Writer(g, chunk_size=ARCHIVE_CHUNK_SIZE_BYTES)
-        writer.start(profile=profile, library=library or "g1reach recover_archive")
-        consumed = f.tell()
-
-        def handle(rec: Any) -> None:
-            nonlocal n_msg, n_att, n_meta, first_ns, last_ns, start_ns, complete
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                if rec.id in channels:
-                    return
-                sid = 0
-                if rec.schema_id:
-                    if rec.schema_id not in schemas:
-                        raise _CorruptRecord(f"channel {rec.topic} refers to unknown schema {rec.schema_id}")
-                    if rec.schema_id not in new_schema:
-                        s = schemas[rec.schema_id]
-                        new_schema[rec.schema_id] = writer.register_schema(s.name, s.encoding, s.data)
-                    sid = new_schema[rec.schema_id]
-                channels[rec.id] = writer.register_channel(rec.topic, rec.message_encoding, sid, dict(rec.metadata))
-                topics[rec.id] = rec.topic
-            elif isinstance(rec, Message):
-                if rec.channel_id not in channels:
-                    raise _CorruptRecord(f"message on unknown channel {rec.channel_id}")
-                writer.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
-                n_msg += 1
-                topic = topics[rec.channel_id]
-                by_topic[topic] = by_topic.get(topic, 0) + 1
-                first_ns = rec.log_time if first_ns is None else min(first_ns, rec.log_time)
-                last_ns = rec.log_time if last_ns is None else max(last_ns, rec.log_time)
-            elif isinstance(rec, Metadata):
-                writer.add_metadata(rec.name, dict(rec.metadata))
-                n_meta += 1
-                if rec.name == "trial" and rec.metadata.get("start_time_ns", "").isdigit():
-                    start_ns = int(rec.metadata["start_time_ns"])
-            elif isinstance(rec, Attachment):
-                writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-                n_att += 1
-            elif isinstance(rec, (DataEnd, Footer)):
-                complete = True
-            # chunk/message/attachment/metadata indexes, statistics, summary offsets: rebuilt by the writer
-
-        rec = first if (first is not None and not isinstance(first, Header)) else None
-        while True:
-            try:
-                if rec is None:
-                    rec = next(records)
-                handle(rec)  # writing errors (OSError) propagate; only reading errors stop recovery
-            except StopIteration:
-                break
-            except errors as exc:
-                stop_reason = (f"{type(exc).__name__} after byte {consumed}: {exc}" if str(exc)
-                               else f"{type(exc).__name__} after byte {consumed} (truncated record)")
-                break
-            consumed = f.tell()
-            rec = None
-        writer.finish()
-    os.replace(tmp, out)
-    last_t = (last_ns - start_ns) / NS_PER_S if (last_ns is not None and start_ns is not None) else None
-    return RecoveryReport(src, out, complete, n_msg, by_topic, len(new_schema), len(channels), n_att, n_meta,
-                          first_ns, last_ns, last_t, min(consumed, source_bytes), source_bytes, stop_reason)

@@ -1,6 +1,6 @@
 """The telemetry process's side: its settings, the consumer loop that feeds an ordinary
-:class:`service.telemetry.TelemetryHub` from the ring and the control pipe, and errors
-carried back to the parent (the design: :mod:`service.telemetry_process`)."""
+:class:`telemetry.hub.TelemetryHub` from the ring and the control pipe, and errors
+carried back to the parent (the design: :mod:`telemetry.process`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import dataclasses
 import logging
 import os
 import pickle
-import re
 import signal
 import sys
 import threading
@@ -21,10 +20,10 @@ from typing import Any
 import numpy as np
 
 from policy_runtime.tick_record import TICK_DTYPE
-from service.telemetry import RERUN_GRPC_HOST, RERUN_GRPC_PORT, RERUN_SERVER_MEMORY_LIMIT, TelemetryError
-
-from service.telemetry_ring import *  # noqa: F401,F403 - the ring's layout constants and TickRing
-from service.telemetry_ring import _SEED_MASK  # noqa: F401 - private names the consumer uses
+from telemetry import errors as telemetry_errors
+from telemetry.errors import TelemetryError, TelemetryProcessError, TelemetryRemoteCause
+from telemetry.rerun_sink import RERUN_GRPC_HOST, RERUN_GRPC_PORT, RERUN_SERVER_MEMORY_LIMIT
+from telemetry.ring import H_APPLIED, H_CHILD_PID, H_HEARTBEAT_NS, H_READ, H_STATS, H_WRITE, SEED_MASK, TickRing, row_check
 
 log = logging.getLogger("g1reach.telemetry")
 
@@ -33,7 +32,7 @@ log = logging.getLogger("g1reach.telemetry")
 CONSUMER_BATCH_ROWS = 100
 #: The child's wait for a control item when it has nothing to do [s]: one 10 ms control
 #: period, the longest a row waits in the ring before the child looks (the archive's
-#: SIGKILL loss bound is 1 s: ``service.archive.ARCHIVE_FLUSH_PERIOD_S`` 0.5 s + this).
+#: SIGKILL loss bound is 1 s: ``telemetry.archive.ARCHIVE_FLUSH_PERIOD_S`` 0.5 s + this).
 CONSUMER_POLL_S = 0.01
 #: How long a row may fail its check word before it is counted torn and skipped [s] (a
 #: store becomes visible to another core within microseconds; 0.1 s = 10 ticks means
@@ -46,16 +45,8 @@ HUB_QUEUE_RESERVE = 2 * CONSUMER_BATCH_ROWS
 #: Niceness added to the telemetry process (chosen: under CPU contention on the robot PC
 #: the control process wins; at +5 the child still gets ~25 % of a contended core, CFS
 #: weight 335 vs 1024, where it needs ~5 %: ~0.5 ms of work per 10 ms tick with rerun,
-#: the measurement in ``service.telemetry``'s docstring).
+#: the measurement in ``telemetry.hub``'s docstring).
 CHILD_NICE = 5
-
-class TelemetryRemoteCause(Exception):
-    """An exception of the child, carried over as its type name and text. Attributes: type_name."""
-
-    def __init__(self, type_name: str, message: str) -> None:
-        self.type_name = type_name
-        super().__init__(f"{type_name}: {message}")
-
 
 # ---------------------------------------------------------------------- settings
 @dataclass(frozen=True)
@@ -106,19 +97,15 @@ def _plain(v: Any) -> Any:
     return repr(v)
 
 
-def _encode_error(err: BaseException) -> tuple:
+def encode_error(err: BaseException) -> tuple:
     return type(err).__name__, str(err), {k: _plain(v) for k, v in vars(err).items()}
 
 
-def _decode_error(enc: tuple) -> TelemetryError:
-    """A child's error as the same class (``service.telemetry`` or this module), its text
+def decode_error(enc: tuple) -> TelemetryError:
+    """A child's error as the same class (:mod:`telemetry.errors`), its text
     and attributes; a nested exception (``cause``) as :class:`TelemetryRemoteCause`."""
-    import service.telemetry as tm
-    import service.telemetry_process as tp
-    import service.telemetry_ring as tr
-
     name, message, attrs = enc
-    cls = getattr(tm, name, None) or getattr(tr, name, None) or getattr(tp, name, None) or globals().get(name)
+    cls = getattr(telemetry_errors, name, None)
     if not (isinstance(cls, type) and issubclass(cls, TelemetryError)):
         cls = TelemetryProcessError
     err = cls.__new__(cls)
@@ -132,7 +119,9 @@ def _decode_error(enc: tuple) -> TelemetryError:
 
 # ----------------------------------------------------------------------- child
 def _build_hub(cfg: ChildSettings):
-    from service.telemetry import RerunPortTaken, RerunSink, TelemetryHub
+    from telemetry.errors import RerunPortTaken
+    from telemetry.hub import TelemetryHub
+    from telemetry.rerun_sink import RerunSink
 
     arm = None
     if cfg.link_frames or cfg.power_from_params:
@@ -154,7 +143,7 @@ def _build_hub(cfg: ChildSettings):
     return TelemetryHub(arm, power=power, link_frames=cfg.link_frames, rerun=rerun, **cfg.hub)
 
 
-def _child_main(cfg: ChildSettings, shm_name: str, ctrl, reply, parent_pid: int) -> None:
+def child_main(cfg: ChildSettings, shm_name: str, ctrl, reply, parent_pid: int) -> None:
     """Entry point of the telemetry process (``spawn``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C is the parent's to handle
     stop = threading.Event()
@@ -256,14 +245,14 @@ class _Consumer:
         for j in range(n):
             k = self.read + j
             word = int(checks[j])
-            if row_check(raw[j], k) != word & _SEED_MASK:
+            if row_check(raw[j], k) != word & SEED_MASK:
                 now = time.monotonic()
                 if self.torn_since is None:
                     self.torn_since = now
                 if now - self.torn_since < TORN_TIMEOUT_S:
                     break  # not visible yet: read it again next pass
                 self.torn += 1  # corrupted: skip it
-            elif 0 < ((word >> 32) - self.received) & _SEED_MASK < 1 << 31:
+            elif 0 < ((word >> 32) - self.received) & SEED_MASK < 1 << 31:
                 break  # a control item posted before this row is still in the pipe: wait for it
             else:
                 self.hub.sink(rows[j])
@@ -289,7 +278,7 @@ class _Consumer:
             elif kind == "close":
                 return True
         except TelemetryError as exc:  # the hub's backpressure: tell the parent, go on
-            self._send(("errors", [_encode_error(exc)]))
+            self._send(("errors", [encode_error(exc)]))
         return False
 
     def _send(self, msg: tuple) -> None:
@@ -311,7 +300,7 @@ class _Consumer:
         if total > self.errors_sent:
             new = list(self.hub.errors)[-(total - self.errors_sent):]
             self.errors_sent = total
-            self._send(("errors", [_encode_error(e) for e in new]))
+            self._send(("errors", [encode_error(e) for e in new]))
 
     def _publish(self) -> None:
         self._write_stats()
@@ -328,7 +317,7 @@ class _Consumer:
         try:
             self.hub.close()
         except TelemetryError as exc:
-            self._send(("errors", [_encode_error(exc)]))
+            self._send(("errors", [encode_error(exc)]))
         self._write_stats()
         self._send_errors()
         self._send(("closed", dataclasses.asdict(self.hub.stats), orderly))

@@ -1,10 +1,10 @@
 """Telemetry in its own process: the control process only copies a fixed-size row.
 
 Three modules: this one (the parent: :class:`TelemetryProcess`, the control channel, the
-supervisor), :mod:`service.telemetry_ring` (the shared-memory ring and its check words)
-and :mod:`service.telemetry_child` (the child: its settings and the consumer loop).
+supervisor), :mod:`telemetry.ring` (the shared-memory ring and its check words)
+and :mod:`telemetry.child` (the child: its settings and the consumer loop).
 
-:class:`TelemetryProcess` has the public API of :class:`service.telemetry.TelemetryHub`
+:class:`TelemetryProcess` has the public API of :class:`telemetry.hub.TelemetryHub`
 as the service uses it (``sink``, ``begin_trial``, ``end_trial``, ``event``, ``health``,
 ``barrier``/``wait_idle``, ``close``, ``stats``, ``dropped``/``dropped_records``,
 ``written_messages``, ``rerun_url``, ``errors``). A child process (``spawn``) runs an
@@ -109,7 +109,6 @@ import multiprocessing
 import multiprocessing.connection as mpc
 import os
 import pickle
-import re
 import threading
 import time
 import weakref
@@ -121,39 +120,47 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from policy_runtime.tick_record import TICK_DTYPE, TickRecord
-from service.archive import (
+from telemetry.archive import (
     ARCHIVE_CHUNK_SIZE_BYTES,
     ARCHIVE_COMPRESSION,
     ARCHIVE_FLUSH_PERIOD_S,
     NS_PER_S,
     TrialMeta,
 )
-from service.telemetry import (
-    RERUN_BATCH_PERIOD_S,
-    RERUN_GRPC_HOST,
-    RERUN_GRPC_PORT,
-    RERUN_SERVER_MEMORY_LIMIT,
-    TELEMETRY_CONTROL_TIMEOUT_S,
-    TELEMETRY_ERRORS_KEPT,
-    TELEMETRY_QUEUE_SIZE,
+from telemetry.child import CHILD_NICE, CONSUMER_BATCH_ROWS, HUB_QUEUE_RESERVE, ChildSettings, child_main, decode_error
+from telemetry.errors import (
+    RerunPortTaken,
     TelemetryBackpressureError,
     TelemetryClosedError,
     TelemetryCloseTimeout,
     TelemetryError,
+    TelemetryPayloadError,
+    TelemetryProcessDeadError,
+    TelemetryProcessDied,
+    TelemetryStartError,
+    TickRowTypeError,
+)
+from telemetry.hub import (
+    TELEMETRY_CONTROL_TIMEOUT_S,
+    TELEMETRY_ERRORS_KEPT,
+    TELEMETRY_QUEUE_SIZE,
     TelemetryStats,
-    RerunPortTaken,
+)
+from telemetry.rerun_sink import (
+    RERUN_BATCH_PERIOD_S,
+    RERUN_GRPC_HOST,
+    RERUN_GRPC_PORT,
+    RERUN_SERVER_MEMORY_LIMIT,
     check_rerun_port,
     refuse_rerun,
 )
+from telemetry.sink import TelemetrySink
+from telemetry.ring import (CHILD_STATS, H_APPLIED, H_HEARTBEAT_NS, H_READ, H_STATS, H_WRITE, SEED_MASK, TickRing,
+                            cleanup_stale_segments)
 
 if TYPE_CHECKING:
     from arm import ArmModel
     from power import PowerModel
-
-from service.telemetry_child import *  # noqa: F401,F403 - ChildSettings, the consumer, error transfer
-from service.telemetry_child import _child_main, _decode_error  # noqa: F401
-from service.telemetry_ring import *  # noqa: F401,F403 - TickRing, cleanup_stale_segments, layout constants
-from service.telemetry_ring import _SEED_MASK  # noqa: F401
 
 log = logging.getLogger("g1reach.telemetry")
 
@@ -170,57 +177,6 @@ START_TIMEOUT_S = 60.0
 #: Shortest time between two restarts of a dead child [s] (chosen: a child that crashes
 #: at start-up is retried at most every 10 s, not at every trial).
 RESTART_MIN_INTERVAL_S = 10.0
-
-# ------------------------------------------------------------------------- errors
-
-class TelemetryStartError(TelemetryProcessError):
-    """The child did not come up. Attributes: reason, exitcode (None: still running, killed)."""
-
-    def __init__(self, reason: str, exitcode: int | None = None) -> None:
-        self.reason, self.exitcode = reason, exitcode
-        super().__init__(f"telemetry process failed to start: {reason} (exit code {exitcode})")
-
-
-
-class TelemetryProcessDied(TelemetryProcessError):
-    """The child exited unexpectedly (kept in :attr:`TelemetryProcess.errors`).
-
-    Attributes: pid, exitcode (negative: killed by that signal), generation (0: the first
-    child), lost_rows (rows written to the ring it never read).
-    """
-
-    def __init__(self, pid: int | None, exitcode: int | None, generation: int, lost_rows: int) -> None:
-        self.pid, self.exitcode, self.generation, self.lost_rows = pid, exitcode, generation, lost_rows
-        super().__init__(f"telemetry process {pid} (generation {generation}) died with exit code {exitcode}; "
-                         f"{lost_rows} rows unread")
-
-
-
-class TelemetryProcessDeadError(TelemetryProcessError):
-    """A control item for a dead child that is not being restarted. Attributes: operation, exitcode."""
-
-    def __init__(self, operation: str, exitcode: int | None) -> None:
-        self.operation, self.exitcode = operation, exitcode
-        super().__init__(f"telemetry process is dead (exit code {exitcode}); cannot {operation}")
-
-
-
-class TelemetryPayloadError(TelemetryProcessError, TypeError):
-    """A control item that does not pickle. Attributes: operation, cause."""
-
-    def __init__(self, operation: str, cause: BaseException) -> None:
-        self.operation, self.cause = operation, cause
-        super().__init__(f"cannot send {operation} to the telemetry process: {type(cause).__name__}: {cause}")
-
-
-
-class TickRowTypeError(TelemetryProcessError, TypeError):
-    """``sink`` got something that is not a :data:`TICK_DTYPE` row or a TickRecord. Attributes: got."""
-
-    def __init__(self, got: str) -> None:
-        self.got = got
-        super().__init__(f"sink needs a TICK_DTYPE row or a TickRecord, got {got}")
-
 
 # --------------------------------------------------------------------- parent
 class _Feeder:
@@ -305,7 +261,7 @@ class _Resources:
             ring.release()
 
 
-class TelemetryProcess:
+class TelemetryProcess(TelemetrySink):
     """Telemetry in a child process behind a shared-memory ring (see the module docstring).
 
     Args:
@@ -440,7 +396,7 @@ class TelemetryProcess:
                     i = w % self._cap
                     slot = self._slots[i]
                     slot[:] = self._src_mv
-                    self._check[i] = zlib.crc32(slot, w & _SEED_MASK) | (self._posted & _SEED_MASK) << 32
+                    self._check[i] = zlib.crc32(slot, w & SEED_MASK) | (self._posted & SEED_MASK) << 32
                     w += 1
                     self._hdr[H_WRITE] = w
                     self._w = w
@@ -671,7 +627,7 @@ class TelemetryProcess:
         self._generation += 1
         ctrl_r, ctrl_w = self._ctx.Pipe(duplex=False)
         reply_r, reply_w = self._ctx.Pipe(duplex=False)
-        proc = self._ctx.Process(target=_child_main, name=f"g1reach-telemetry-{self._generation}",
+        proc = self._ctx.Process(target=child_main, name=f"g1reach-telemetry-{self._generation}",
                                  args=(self._cfg, self._ring.name, ctrl_r, reply_w, os.getpid()), daemon=True)
         proc.start()
         ctrl_r.close()  # the child's ends: a dead child closes them (EPIPE/EOF here, not a hang)
@@ -798,7 +754,7 @@ class TelemetryProcess:
                 done.set()
         elif kind == "errors":
             for enc in msg[1]:
-                self.errors.append(_decode_error(enc))
+                self.errors.append(decode_error(enc))
 
     def _on_exit(self, child: _Child) -> None:
         with self._post_lock:

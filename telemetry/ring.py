@@ -1,6 +1,6 @@
 """The telemetry ring: a shared-memory block of :data:`policy_runtime.tick_record.TICK_DTYPE`
 rows with one check word per slot and each writer's counters on its own cache line (the
-design and its memory-ordering argument: :mod:`service.telemetry_process`)."""
+design and its memory-ordering argument: :mod:`telemetry.process`)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from policy_runtime.tick_record import TICK_DTYPE
-from service.telemetry import TelemetryError
+from telemetry.errors import RingLayoutError
 
 
 log = logging.getLogger("g1reach.telemetry")
@@ -34,7 +34,7 @@ RING_MAGIC = 0x67317265_61636852
 #: Ring layout version, header word 1 (this module's layout; a child of another version refuses).
 RING_LAYOUT_VERSION = 1
 #: Low 32 bits of a row index: the seed of its check word.
-_SEED_MASK = 0xFFFF_FFFF
+SEED_MASK = 0xFFFF_FFFF
 _WORDS_PER_LINE = CACHE_LINE_BYTES // 8
 
 # header word indices (uint64); line 0: layout (parent, written once)
@@ -53,19 +53,6 @@ HEADER_WORDS = 4 * _WORDS_PER_LINE
 _SEGMENT_SEQ = itertools.count()
 _SEGMENT_RE = re.compile(re.escape(SHM_PREFIX) + r"(\d+)_(\d+)")
 
-
-
-class TelemetryProcessError(TelemetryError):
-    """Base of the telemetry process's own failures."""
-
-
-
-class RingLayoutError(TelemetryProcessError, ValueError):
-    """A segment that is not this version's ring. Attributes: name, field_name, found, expected."""
-
-    def __init__(self, name: str, field_name: str, found: int, expected: int) -> None:
-        self.name, self.field_name, self.found, self.expected = name, field_name, found, expected
-        super().__init__(f"shared memory {name}: {field_name} {found}, expected {expected}")
 
 
 # ----------------------------------------------------------------- shared memory
@@ -196,4 +183,4 @@ class TickRing:
 
 def row_check(row_bytes: Any, index: int) -> int:
     """The check word of row ``index`` (CRC-32 of its bytes seeded with the index's low 32 bits)."""
-    return zlib.crc32(row_bytes, index & _SEED_MASK)
+    return zlib.crc32(row_bytes, index & SEED_MASK)

@@ -17,7 +17,8 @@ if __name__ == "__main__":  # run as a script from the repository root
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
-from service.archive import POWER_TERMS, TrialMeta  # noqa: E402
+from telemetry.archive import TrialMeta  # noqa: E402
+from telemetry.archive_schemas import POWER_TERMS  # noqa: E402
 
 #: Control period of the synthetic trials [s] (paper sec:mdp).
 DT_S = 0.01
@@ -59,7 +60,7 @@ def synthetic_meta(trial_id: str, archive: Path, card: dict | None = None) -> Tr
 
 def _writer_main(archive: Path, n_ticks: int) -> None:
     from arm import load_arm_model
-    from service.telemetry import TelemetryHub
+    from telemetry.hub import TelemetryHub
 
     arm = load_arm_model()
     hub = TelemetryHub(arm)

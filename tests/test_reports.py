@@ -22,7 +22,7 @@ from arm import load_arm_model  # noqa: E402
 from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from policy_runtime.energy import build_power_model  # noqa: E402
 from service.api import create_app  # noqa: E402
-from service.archive import recover_archive  # noqa: E402
+from telemetry.recovery import recover_archive  # noqa: E402
 from service.reports import (  # noqa: E402
     ArchiveWithoutPowerWarning,
     CampaignResumeError,

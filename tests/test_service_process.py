@@ -14,7 +14,7 @@ import pytest
 
 from arm import load_arm_model
 from arm.kinematics import matrix_to_quat_wxyz
-from service.archive import recover_archive
+from telemetry.recovery import recover_archive
 from service.settings import load_settings
 from tests.realtime_helpers import child_pids
 
@@ -107,7 +107,7 @@ def test_sigkill_mid_trial_then_restart(tmp_path):
     archive = tmp_path / "runs" / "archives" / f"{tid}.mcap"
     assert archive.is_file()
     report = recover_archive(archive, tmp_path / "recovered.mcap")
-    # telemetry runs in its own process (service.telemetry_process): orphaned by the kill, it
+    # telemetry runs in its own process (telemetry.process): orphaned by the kill, it
     # finishes the trial's archive itself, so the file is complete, not truncated
     assert report.messages > 0 and report.complete
     assert report.last_t_s >= elapsed_s - 1.0, (report.last_t_s, elapsed_s)  # at most 1 s lost

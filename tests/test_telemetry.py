@@ -18,15 +18,11 @@ from mcap.reader import make_reader
 
 from arm.model import embedded_model_path, file_sha256
 from robot_link.health import RobotHealth
-from service.archive import (
-    JSON_CHANNELS,
-    PROTOBUF_CHANNELS,
-    ArchiveRecoveryError,
-    TrialMeta,
-    TrialMetaError,
-    recover_archive,
-)
-from service.telemetry import TelemetryHub, TrialSequenceError
+from telemetry.archive import ArchiveRecoveryError, TrialMeta, TrialMetaError
+from telemetry.archive_schemas import JSON_CHANNELS, PROTOBUF_CHANNELS
+from telemetry.errors import TrialSequenceError
+from telemetry.hub import TelemetryHub
+from telemetry.recovery import recover_archive
 from tests.telemetry_helpers import DT_S, N_OBS, synthetic_meta, synthetic_record
 
 REPO = Path(__file__).resolve().parents[1]
@@ -337,7 +333,7 @@ def test_sigkill_loses_under_one_second(tmp_path):
 def test_rerun_rrd_output(arm, records, tmp_path):
     from rerun.chunk import RrdReader
 
-    from service.telemetry import RerunSink
+    from telemetry.rerun_sink import RerunSink
 
     hub = TelemetryHub(arm, rerun=RerunSink(rrd_dir=tmp_path / "rrd"))
     assert hub.rerun_url is None  # not serving
@@ -368,7 +364,7 @@ def test_live_rerun_streams_every_trial_into_one_recording_with_a_tick_count_acr
 
     from rerun.chunk import RrdReader
 
-    from service.telemetry import RerunSink
+    from telemetry.rerun_sink import RerunSink
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -1,4 +1,4 @@
-"""Telemetry in its own process (service.telemetry_process): the same archive as the
+"""Telemetry in its own process (telemetry.process): the same archive as the
 in-process hub, a ring that drops instead of blocking, a killed child, stamp ordering."""
 
 from __future__ import annotations
@@ -19,18 +19,12 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.tick_record import TICK_DTYPE, new_rows
 from robot_link.bms_codec import BatterySample
 from robot_link.health import RobotHealth
-from service.archive import NS_PER_S
-from service.telemetry import TelemetryBackpressureError, TelemetryHub
-from service.telemetry_child import _Consumer
-from service.telemetry_process import (
-    SHM_PREFIX,
-    TelemetryProcess,
-    TelemetryProcessDeadError,
-    TelemetryProcessDied,
-    TickRing,
-    cleanup_stale_segments,
-    row_check,
-)
+from telemetry.archive import NS_PER_S
+from telemetry.child import _Consumer
+from telemetry.errors import TelemetryBackpressureError, TelemetryProcessDeadError, TelemetryProcessDied
+from telemetry.hub import TelemetryHub
+from telemetry.process import TelemetryProcess
+from telemetry.ring import SHM_PREFIX, TickRing, cleanup_stale_segments, row_check
 from tests.telemetry_helpers import DT_S, synthetic_meta, synthetic_record
 
 N_TICKS = 200
@@ -296,7 +290,7 @@ def test_consumer_rereads_a_row_that_fails_its_check_and_waits_for_items_posted_
     """What protects a weakly ordered (ARM) consumer: a row whose bytes do not match its
     check word is read again, then skipped after TORN_TIMEOUT_S; a row written after a
     control item the consumer has not received waits for it."""
-    import service.telemetry_child as child_mod
+    import telemetry.child as child_mod
 
     ring = TickRing.create(8)
     try:
@@ -355,7 +349,7 @@ def test_a_killed_service_leaves_no_segment_and_its_child_closes_the_archive(tmp
     archive = tmp_path / "killed.mcap"
     code = (f"import sys, time; sys.path.insert(0, {str(repo)!r})\n"
             "from pathlib import Path\n"
-            "from service.telemetry_process import TelemetryProcess\n"
+            "from telemetry.process import TelemetryProcess\n"
             "from tests.telemetry_helpers import synthetic_meta\n"
             "tp = TelemetryProcess(link_frames=False)\n"
             f"tp.begin_trial(synthetic_meta('killed', Path({str(archive)!r})))\n"
@@ -378,7 +372,7 @@ def test_a_killed_service_leaves_no_segment_and_its_child_closes_the_archive(tmp
 
 
 def test_a_child_that_cannot_start_raises_and_leaves_no_segment(tmp_path):
-    from service.telemetry_process import TelemetryStartError
+    from telemetry.errors import TelemetryStartError
 
     def ours() -> set[str]:
         return {p.name for p in Path("/dev/shm").glob(f"{SHM_PREFIX}{os.getpid()}_*")}
