@@ -186,7 +186,7 @@ class ControlLoop:
         backend that reports it), else nan: the stale-state watchdog's receive time [s]."""
         if not getattr(self.clock, "is_monotonic", False):
             return float("nan")
-        return float(getattr(state, "received_s", float("nan")))
+        return float(state.received_s)
 
     def wait_until(self, deadline_s: float, state: JointState | None) -> None:
         """Sleep until the tick's ``deadline_s``; when the latest sample goes stale before

@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from hw_interface import BackendError, JointState
+from hw_interface import BackendError, BlendBackend, JointState, StreamingBackend
 from policy_runtime.controllers import Controller, ReachTarget
 from policy_runtime.loop import ControlLoop, LoopConfig
 from policy_runtime.trial import TrialRun
@@ -145,7 +145,8 @@ class ControllerManager:
         self.on_reach_start, self.on_reach_end, self.on_transition = on_reach_start, on_reach_end, on_transition
         self.ramp_s, self.brake_speed_rad_s, self.brake_timeout_s = ramp_s, brake_speed_rad_s, brake_timeout_s
         self.pause_gc = bool(pause_gc)
-        self.blend = bool(getattr(self.backend, "has_blend", False)) and callable(getattr(self.backend, "write_blend", None))
+        self.blend = isinstance(self.backend, BlendBackend) and bool(self.backend.has_blend)
+        self.streaming = isinstance(self.backend, StreamingBackend)  # its samples age on their own
         self.lockstep = not getattr(loop.clock, "is_monotonic", False)
         self.engage_wanted = bool(engage) or not self.blend  # a simulator has no one else to hand the arm to
         self.state = ArmState.RELEASED
@@ -288,7 +289,7 @@ class ControllerManager:
                 loop.safety.stale.reset()
             loop.safety.check_state(t_wake, s.q_rad, s.dq_rad_s, s.seq, s.stamp_s, s.tau_nm,  # guards
                                     loop.received_s(s))
-            loop.safety.check_health(t_wake, getattr(s, "health", None), s.tau_nm,          # health
+            loop.safety.check_health(t_wake, s.health, s.tau_nm,                            # health
                                      engaged=self.state is not ArmState.RELEASED,
                                      reaching=self.state in (ArmState.REACHING, ArmState.SETTLING))
         except (SafetyTrip, BackendError) as exc:
@@ -555,8 +556,7 @@ class ControllerManager:
         """The robot is talking: its latest sample is younger than the stale-state limit
         (a backend's own ``state_age_s``, else the sample's receive time; simulators: always)."""
         limit_s = self.loop.safety.stale.max_age_s
-        age = getattr(self.backend, "state_age_s", None)
-        if callable(age) and not age() <= limit_s:
+        if self.streaming and not self.backend.state_age_s() <= limit_s:
             return False
         s = self.latest
         if s is None:

@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from hw_interface import BatteryBackend
 from robot_link.bms_codec import BatterySample, energy_between
 from safety.health import HealthGuard
 from service.errors import Conflict
@@ -22,8 +23,7 @@ log = logging.getLogger("g1reach.health")
 
 def battery(backend) -> BatterySample | None:
     """The latest battery reading of a backend that has one (the robot link), else None."""
-    read = getattr(backend, "battery", None)
-    return read() if callable(read) else None
+    return backend.battery() if isinstance(backend, BatteryBackend) else None
 
 
 def battery_view(b: BatterySample) -> dict:

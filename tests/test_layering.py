@@ -46,3 +46,36 @@ def test_backends_do_not_import_the_loop():
     for path in list((REPO / "sim_backend").rglob("*.py")) + list((REPO / "robot_link").rglob("*.py")):
         for mod, _ in _imports(path):
             assert not mod.startswith("policy_runtime"), f"{path} imports {mod}"
+
+
+#: What a backend can do besides ``hw_interface.Backend``, by name: the members of the
+#: capability protocols (``isinstance(backend, BlendBackend)`` asks for one).
+CAPABILITY_NAMES = {
+    name for proto in ("StreamingBackend", "BlendBackend", "BatteryBackend", "LinkStatsBackend", "SimulatedPlant")
+    for cls in [getattr(__import__("hw_interface"), proto)]
+    for name in [*vars(cls), *getattr(cls, "__annotations__", {})] if not name.startswith("_")
+}
+
+
+def _capability_probes(source: str) -> list[str]:
+    """``getattr``/``hasattr`` calls on a backend (the first argument's source names one)
+    for a capability name."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("getattr", "hasattr") \
+                and len(node.args) >= 2 and isinstance(node.args[1], ast.Constant) \
+                and node.args[1].value in CAPABILITY_NAMES and "backend" in ast.unparse(node.args[0]).lower():
+            found.append((node.lineno, f"{node.lineno}: {ast.unparse(node)}"))
+    return [text for _, text in sorted(found)]
+
+
+def test_no_module_probes_a_backend_for_a_capability():
+    assert {"has_blend", "write_blend", "arm_sdk_weight", "wait_for_state", "state_age_s", "battery_samples",
+            "true_state", "seek_episode", "contacts", "saturation_fraction", "power_sensor"} <= CAPABILITY_NAMES
+    packages = sorted(p.parent for p in REPO.glob("*/__init__.py") if p.parent.name not in ("tests", "docs"))
+    found = [f"{path.relative_to(REPO)}:{probe}" for pkg in packages for path in sorted(pkg.rglob("*.py"))
+             for probe in _capability_probes(path.read_text())]
+    assert found == [], "ask isinstance(backend, <hw_interface capability protocol>) instead"
+    assert _capability_probes('if callable(getattr(self.backend, "state_age_s", None)): pass\n'
+                              'hasattr(backend, "has_blend")\ngetattr(self, "config")\n') == [
+        '1: getattr(self.backend, \'state_age_s\', None)', "2: hasattr(backend, 'has_blend')"]

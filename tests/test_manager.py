@@ -56,6 +56,9 @@ class Blend:
     def state_age_s(self) -> float:
         return self.age_s
 
+    def wait_for_state(self, timeout_s: float):
+        return self.read_state()
+
     def reset(self, q) -> None:
         self.inner.reset(q)
 

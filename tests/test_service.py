@@ -441,6 +441,9 @@ class BlendBackend:
     def state_age_s(self) -> float:
         return self.age_s
 
+    def wait_for_state(self, timeout_s: float):
+        return self.read_state()
+
     def reset(self, q) -> None:
         self.inner.reset(q)
 

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from arm import JOINT_NAMES, ArmModel, load_arm_model
 from arm.ik import IKOptions, solve_ik
+from hw_interface import SimulatedPlant
 from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
 from power.metrics import energy_metric_arrays
 from policy_runtime.energy import build_power_model
@@ -85,8 +86,7 @@ class HoldResult:
 
 def true_ee_pose(backend, arm: ArmModel) -> tuple[np.ndarray, np.ndarray]:
     """The plant's true EE pose (FK of the noise-free joint state when the backend has one)."""
-    true_state = getattr(backend, "true_state", None)
-    q = true_state()[0] if callable(true_state) else backend.read_state().q_rad
+    q = backend.true_state()[0] if isinstance(backend, SimulatedPlant) else backend.read_state().q_rad
     return arm.fk(q)
 
 
@@ -177,10 +177,10 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     rows = []
     outs = []
     sat = []
+    simulated = isinstance(backend, SimulatedPlant)  # MuJoCo: plant, contacts, saturation
     for i in tqdm(range(n), desc=f"{backend_name} {controller_name}", disable=not progress, leave=False):
-        seek = getattr(backend, "seek_episode", None)
-        if callable(seek):
-            seek(episode_offset + i)
+        if simulated:
+            backend.seek_episode(episode_offset + i)
         backend.reset(targets.q_init_rad[i])
         loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
         loop.q_hold_rad = None
@@ -200,14 +200,14 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         if loop.latch.active:
             loop.latch.reset()
         outs.append(o)
-        rows.append(_row(o, hold, getattr(backend, "plant", None) if plant is not None else None))
+        rows.append(_row(o, hold, backend.plant if simulated and plant is not None else None))
         if plan is not None:
             rows[-1]["optimal"] = {**plan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
                                    "controller_fallback": controller.fallback}
-        contacts = getattr(backend, "contacts", None)  # since this episode's reset
+        contacts = backend.contacts if simulated else None  # since this episode's reset
         rows[-1]["contact_substeps"] = contacts["substeps"] if contacts is not None else None
         rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
-        sat.append(float(getattr(backend, "saturation_fraction", float("nan"))))
+        sat.append(float(backend.saturation_fraction) if simulated else float("nan"))
     backend.close()
     metrics = _metrics(outs, rows, sat, loop.config.dt_s, loop.power.baseline_w)
     metrics["contacts"] = _contacts(rows, collisions and backend_name == "mujoco")
