@@ -301,7 +301,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 
 # Trial loaders for `g1reach power identify`: format -> "module:function" taking a path and
 # returning list[power.identify.TrialData]; add a loader here (e.g. MCAP archives).
-_POWER_TRIAL_LOADERS = {"npz": "power.identify:load_npz_trials", "mcap": "service.reports:load_mcap_trials"}
+_POWER_TRIAL_LOADERS = {"npz": "power.identify:load_npz_trials", "mcap": "analysis.power_data:load_mcap_trials"}
 
 
 def _cmd_power_identify(args: argparse.Namespace) -> int:
@@ -376,7 +376,7 @@ def _cmd_archive_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from service.reports import campaign_report, trial_report
+    from analysis.report import campaign_report, trial_report
 
     if bool(args.trial) == bool(args.campaign):
         raise ValueError("give either TRIAL.mcap or --campaign DIR_OR_TRIALS_JSON")
@@ -396,7 +396,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_campaign(args: argparse.Namespace) -> int:
     import httpx
 
-    from service.reports import CampaignError, run_campaign
+    from analysis.campaign_client import run_campaign
+    from analysis.errors import CampaignError
 
     try:
         c = run_campaign(args.url, args.batches, args.targets, args.seed, args.token, args.out,

@@ -9,7 +9,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: hw_interface (the declared state/command types, backend errors, capability protocols)
 #: sits below the bottom layer: every package, the bottom one included, may import it.
 LAYER = {"hw_interface": -1, "arm": 0, "power": 0, "robot_link": 0, "safety": 1, "sim_backend": 1, "policy_runtime": 2,
-         "training": 3, "telemetry": 3, "analysis": 3, "service": 4, "cli": 5}
+         "training": 3, "telemetry": 3, "analysis": 4, "service": 4, "cli": 5}
 
 
 def _imports(path: Path):

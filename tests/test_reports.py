@@ -1,4 +1,4 @@
-"""Trial and campaign reports (service.reports) on archives of real in-process service trials."""
+"""Trial and campaign reports (analysis) on archives of real in-process service trials."""
 
 import base64
 import dataclasses
@@ -23,17 +23,16 @@ from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from policy_runtime.energy import build_power_model  # noqa: E402
 from service.api import create_app  # noqa: E402
 from telemetry.recovery import recover_archive  # noqa: E402
-from service.reports import (  # noqa: E402
+from analysis.campaign_client import run_campaign  # noqa: E402
+from analysis.errors import (  # noqa: E402
     ArchiveWithoutPowerWarning,
     CampaignResumeError,
     ReferenceDistributionError,
     TrialArchiveReadError,
-    campaign_report,
-    load_mcap_trials,
-    load_trial_archive,
-    run_campaign,
-    trial_report,
 )
+from analysis.mcap_reader import load_trial_archive  # noqa: E402
+from analysis.power_data import load_mcap_trials  # noqa: E402
+from analysis.report import campaign_report, trial_report  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
 from sim_backend.kinematic import KinematicBackend  # noqa: E402
@@ -259,7 +258,7 @@ def test_load_mcap_trials_for_identification(trials, tmp_path, capsys):
         assert tr.n_joints == 7 and 1 < tr.t_power_s.size <= s.n_ticks // POWER_HOLD_PERIODS + 2
         assert np.all(np.diff(tr.t_power_s[1:]) >= POWER_HOLD_PERIODS * s.dt_s - 1e-9)  # held values deduplicated
         assert np.all(tr.power_w > 0)
-    assert _POWER_TRIAL_LOADERS["mcap"] == "service.reports:load_mcap_trials"
+    assert _POWER_TRIAL_LOADERS["mcap"] == "analysis.power_data:load_mcap_trials"
     # wired into `g1reach power identify`: two short trials are far too little data for 27 parameters
     from service.cli import main
 
@@ -326,7 +325,7 @@ def test_run_campaign_against_a_live_server(http_service, tmp_path):
 
 
 def test_campaign_report_on_unknown_source(tmp_path):
-    from service.reports import CampaignSourceError
+    from analysis.errors import CampaignSourceError
 
     (tmp_path / "empty").mkdir()
     with pytest.raises(CampaignSourceError):
@@ -334,3 +333,11 @@ def test_campaign_report_on_unknown_source(tmp_path):
     with pytest.raises(FileNotFoundError):
         campaign_report(tmp_path / "missing.json", tmp_path / "out")
     assert not Path(tmp_path / "out" / "report.html").exists()
+
+
+def test_campaign_client_terminal_states_are_the_service_s():
+    """The campaign client (layer 3) cannot import the service: its terminal states are the API's."""
+    from analysis.constants import TERMINAL_STATUSES
+    from service.store import TERMINAL
+
+    assert set(TERMINAL_STATUSES) == set(TERMINAL)

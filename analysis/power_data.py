@@ -1,0 +1,61 @@
+"""Archives with measured power as :class:`power.identify.TrialData` for ``g1reach power identify --format mcap``."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from analysis.errors import ArchiveWithoutPowerWarning
+from analysis.mcap_reader import load_trial_archive
+
+if TYPE_CHECKING:
+    from power.identify import TrialData
+
+
+# ------------------------------------------------------------------ identification
+def load_mcap_trials(directory: str | Path, dedup_repeats: bool = True) -> list["TrialData"]:
+    """Trial archives of a directory as :class:`power.identify.TrialData` (``--format mcap``).
+
+    Torques and velocities come from ``/joint_state``; the measured power from
+    ``/power.measured_w``. Archives whose measured power is null throughout (backends
+    without power sensing: every simulated backend and the Zenoh bridge today) are skipped
+    with an :class:`ArchiveWithoutPowerWarning`.
+
+    Power samples: ticks with a measured value. With ``dedup_repeats`` a value equal to the
+    previous tick's is taken as the same sensor sample held by the backend (the G1 reports
+    power at 1 Hz, joint state at 100 Hz here), so a sample is stamped at the tick where it
+    first appears and covers the window preceding it (power.identify.window_average);
+    ``window_s`` is left to the median sample spacing.
+
+    Raises:
+        FileNotFoundError: ``directory`` is not a directory.
+        power.identify.TooFewTrials: no archive, or none with measured power.
+        TrialArchiveReadError, TrialArchiveContentError: an unreadable archive.
+    """
+    from power.identify import TooFewTrials, TrialData
+
+    d = Path(directory)
+    if not d.is_dir():
+        raise FileNotFoundError(f"trial directory not found: {d}")
+    files = sorted(d.glob("*.mcap"))
+    if not files:
+        raise TooFewTrials(0, 1, f"identification (no *.mcap files in {d})")
+    trials = []
+    for f in files:
+        s = load_trial_archive(f)
+        if s.measured_power_w is None:
+            warnings.warn(ArchiveWithoutPowerWarning(f, s.trial_id), stacklevel=2)
+            continue
+        ok = np.isfinite(s.t_s) & np.isfinite(s.tau_nm).all(axis=1) & np.isfinite(s.dq_rad_s).all(axis=1)
+        pw, t = s.measured_power_w[ok], s.t_s[ok]
+        sample = np.isfinite(pw)
+        if dedup_repeats:
+            prev = np.concatenate([[np.nan], pw[:-1]])
+            sample &= ~(pw == prev)
+        trials.append(TrialData(s.trial_id, t, s.tau_nm[ok], s.dq_rad_s[ok], t[sample], pw[sample]))
+    if not trials:
+        raise TooFewTrials(0, 1, f"identification (none of the {len(files)} archives in {d} has measured power)")
+    return trials
