@@ -8,7 +8,7 @@ IDL (reference README, "Robot health")::
                 uint32 bmsstate[5]; uint32 reserve[3]; }
 
 CDR body offsets (XCDR1, every primitive aligned to its size from the body start, as in
-``robot_link.hg_codec``): version_high 0, version_low 1, fn 2, cell_vol 4 (1 byte of
+``robot_link.cdr``): version_high 0, version_low 1, fn 2, cell_vol 4 (1 byte of
 padding), bmsvoltage 84, current 96, soc 100, soh 101, temperature 102, cycle 126,
 manufacturer_date 128, bmsstate 132 (2 bytes of padding), reserve 152; 164 bytes in all,
 168 with the encapsulation header. Checked against rosbags' CDR serialiser in
@@ -27,12 +27,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robot_link.hg_codec import ENCAPSULATION_HEADER_CDR_LE, HEADER_SIZE_BYTES, _body, _field, _scalar, _struct, _trusted
+from robot_link.cdr import (
+    ENCAPSULATION_HEADER_CDR_LE,
+    HEADER_SIZE_BYTES,
+    cdr_body,
+    struct_dtype,
+    trusted,
+    wire_array,
+    wire_scalar,
+)
 
 #: Topic of the battery state (reference README).
 TOPIC_BMSSTATE = "rt/lf/bmsstate"
 _LE = "<"
-BMS_STATE_CDR_DTYPE = _struct(
+BMS_STATE_CDR_DTYPE = struct_dtype(
     [
         ("version_high", "u1", 0),
         ("version_low", "u1", 1),
@@ -77,10 +85,10 @@ class BmsState:
         s = object.__setattr__
         for name, dtype in (("version_high", "u1"), ("version_low", "u1"), ("fn", "u1"), ("current", "<i4"),
                             ("soc", "u1"), ("soh", "u1"), ("cycle", "<u2"), ("manufacturer_date", "<u2")):
-            s(self, name, _scalar(name, getattr(self, name), dtype))
+            s(self, name, wire_scalar(name, getattr(self, name), dtype))
         for name, dtype, n in (("cell_vol", "<u2", 40), ("bmsvoltage", "<u4", 3), ("temperature", "<i2", 12),
                                ("bmsstate", "<u4", 5), ("reserve", "<u4", 3)):
-            s(self, name, _field(name, getattr(self, name), dtype, (n,)).copy())
+            s(self, name, wire_array(name, getattr(self, name), dtype, (n,)).copy())
 
 
 _FIELDS = [name for name in BMS_STATE_CDR_DTYPE.names]
@@ -100,15 +108,15 @@ def decode_bms_state(payload: bytes) -> BmsState:
     """BmsState from a payload.
 
     Raises:
-        hg_codec.MalformedPayload: wrong length or encapsulation header.
+        robot_link.cdr.MalformedPayload: wrong length or encapsulation header.
     """
-    raw = _body(payload, BMS_STATE_CDR_BODY_SIZE, "BmsState_")
+    raw = cdr_body(payload, BMS_STATE_CDR_BODY_SIZE, "BmsState_")
     b = raw.view(BMS_STATE_CDR_DTYPE)[0]
     values = {}
     for name in _FIELDS:
         v = b[name]
         values[name] = v.copy() if isinstance(v, np.ndarray) else int(v)
-    return _trusted(BmsState, **values)
+    return trusted(BmsState, **values)
 
 
 @dataclass(frozen=True)

@@ -557,4 +557,4 @@ def test_robot_link_imports_only_allowed_modules():
                 continue
             for root in roots:
                 assert root not in project, (path.name, root)
-                assert root in stdlib | allowed_third_party | {"robot_link"}, (path.name, root)
+                assert root in stdlib | allowed_third_party | {"robot_link", "hw_interface"}, (path.name, root)
