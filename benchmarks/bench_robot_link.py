@@ -35,7 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend  # noqa: E402
+from robot_link.link_config import RobotLinkConfig  # noqa: E402
+from robot_link.robot_backend import ZenohRobotBackend  # noqa: E402
 
 
 #: Gap in the state stream tolerated by the benchmark's backend [s] (see main).

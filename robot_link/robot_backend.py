@@ -38,6 +38,9 @@ link tests, built on :meth:`write_blend`.
 Session: configured explicitly with :func:`robot_link.transport.build_config` (mode,
 listen/connect endpoints, multicast scouting off); defaults are loopback only, and a
 wildcard listen address (all interfaces) is refused.
+
+The parts: the settings in :mod:`robot_link.link_config`, the errors in
+:mod:`robot_link.errors`, the command check in :mod:`robot_link.arm_command`.
 """
 
 from __future__ import annotations
@@ -46,292 +49,31 @@ import collections
 import math
 import threading
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
-from hw_interface import BackendError, JointState
+from hw_interface import JointState
 from robot_link import bms_codec as bms
 from robot_link import hg_codec as hg
+from robot_link.arm_command import N_ARM, command_arrays, joint_array
+from robot_link.errors import (
+    ArmSdkNotEngagedError,
+    LinkUnavailableError,
+    NoStateError,
+    ResetRefusedError,
+    RobotCommandError,
+    RobotLinkClosedError,
+    StaleStateError,
+)
 from robot_link.health import RobotHealth
-from robot_link.transport import BytesPublisher, LinkConfig, LinkConfigError, SessionOpenError, open_session
+from robot_link.link_config import RobotLinkConfig
+from robot_link.transport import BytesPublisher, SessionOpenError, open_session
 from robot_link.weight_file import SavedWeight, WeightFile, same_boot
 
-# --------------------------------------------------------------------------------------
-# Constants
-# --------------------------------------------------------------------------------------
-
-#: Zenoh's default port is 7447 (zenoh docs); loopback: nothing leaves the machine.
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-#: Command topics by short name (reference README: rt/arm_sdk blends into the built-in
-#: controller, rt/lowcmd needs it released).
-COMMAND_TOPICS: dict[str, str] = {"arm_sdk": hg.TOPIC_ARM_SDK, "lowcmd": hg.TOPIC_LOWCMD}
-#: MotorCmd_.mode of an enabled motor (Unitree SDK2 G1 examples: 1 = enable, 0 = disable).
-MOTOR_MODE_ENABLE = 1
-#: Control period of the 100 Hz loop [s] (paper sec:mdp).
-CONTROL_PERIOD_S = 0.01
-#: Age beyond which the latest sample counts as stale [s]: 3 control periods, the value of
-#: ``safety.guards.STALE_STATE_MAX_AGE_S`` (not imported: safety is a layer above).
-STALE_LIMIT_S = 0.030
-#: A gap in the state stream this long is an outage (robot, bridge or link restarted) after
-#: which the arm_sdk weight must be ramped in again [s] (chosen: 10 control periods, well
-#: above scheduling jitter, far below a restart).
-OUTAGE_S = 0.100
-#: arm_sdk weight ramp duration [s] (chosen: slow enough that the hand-over from the
-#: built-in controller is smooth, short enough not to delay a trial).
-ARM_SDK_RAMP_S = 1.0
-#: Hold gains used during the arm_sdk ramps: the paper's deployment gains
-#: (sec:mujoco_validation, k_p 50 N m/rad, k_d 1.5 N m s/rad; policy_runtime.loop).
-HOLD_KP_NM_PER_RAD = 50.0
-HOLD_KD_NM_S_PER_RAD = 1.5
-#: reset(q) accepts a measured q this close to the request, per joint [rad] (chosen: the
-#: joint-limit watchdog margin of safety.guards, 0.05 rad; larger gaps need a motion).
-RESET_TOLERANCE_RAD = 0.05
 #: Battery samples kept for per-trial energy (chosen: 4096 samples = 205 s at the ~20 Hz
 #: the reference README reports for rt/lf/bmsstate, longer than any trial).
 BATTERY_HISTORY = 4096
-#: Wildcard addresses that would listen on every interface (refused for the robot link).
-_WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
-
-_N_ARM = len(hg.LEFT_ARM_MOTOR_INDICES)
-_COMMAND_FIELDS = ("q_target_rad", "dq_cmd_rad_s", "kp_nm_per_rad", "kd_nm_s_per_rad", "tau_ff_nm")
-
-
-# --------------------------------------------------------------------------------------
-# Errors (all BackendError: the control loop catches them and latches backend_error)
-# --------------------------------------------------------------------------------------
-
-
-class RobotLinkError(BackendError):
-    """Base class of the robot backend's errors."""
-
-
-class LinkUnavailableError(RobotLinkError):
-    """The Zenoh session cannot be opened.
-
-    Attributes:
-        endpoints: the connect endpoints tried; cause: zenoh's error text.
-    """
-
-    def __init__(self, endpoints: tuple[str, ...], cause: str) -> None:
-        self.endpoints, self.cause = endpoints, cause
-        super().__init__(f"robot link unavailable (connect {list(endpoints)}): {cause}")
-
-
-class NoStateError(RobotLinkError):
-    """No (fresh) LowState has been received.
-
-    Attributes:
-        waited_s: how long was waited [s] (0 for a non-blocking read).
-        received: valid samples received so far; malformed: malformed payloads so far.
-        age_s: age of the latest sample [s], nan when none was ever received.
-    """
-
-    def __init__(self, waited_s: float, received: int, malformed: int, age_s: float = float("nan")) -> None:
-        self.waited_s, self.received, self.malformed, self.age_s = waited_s, received, malformed, age_s
-        what = "no lowstate ever received" if math.isnan(age_s) else f"latest lowstate is {age_s * 1e3:.1f} ms old"
-        super().__init__(f"{what} (waited {waited_s:.3f} s; {received} valid, {malformed} malformed payloads)")
-
-
-class StaleStateError(RobotLinkError):
-    """The latest state is older than a limit where a live one is required (a ramp).
-
-    Attributes:
-        age_s: age of the latest sample [s]; limit_s: the limit it exceeds [s].
-    """
-
-    def __init__(self, age_s: float, limit_s: float) -> None:
-        self.age_s, self.limit_s = age_s, limit_s
-        super().__init__(f"latest lowstate is {age_s * 1e3:.1f} ms old (limit {limit_s * 1e3:.1f} ms)")
-
-
-class RobotCommandError(RobotLinkError, ValueError):
-    """A command (or a reset configuration) is malformed; nothing was published.
-
-    Attributes:
-        field: offending attribute; problem: ``missing``, ``shape``, ``non_finite`` or
-        ``negative``; index, value: first offending joint and its value (or None).
-    """
-
-    def __init__(self, field: str, problem: str, index: int | None = None, value: object = None) -> None:
-        self.field, self.problem, self.index, self.value = field, problem, index, value
-        where = f" at joint {index} (= {value!r})" if index is not None else (f" ({value!r})" if value is not None else "")
-        super().__init__(f"invalid {field}: {problem}{where}")
-
-
-class ArmSdkNotEngagedError(RobotLinkError):
-    """``write_command`` on ``rt/arm_sdk`` while the blend weight is below 1 (before
-    :meth:`ZenohRobotBackend.ramp_in` or after :meth:`ZenohRobotBackend.ramp_out`).
-
-    Attributes:
-        weight: the current blend weight [1].
-    """
-
-    def __init__(self, weight: float) -> None:
-        self.weight = weight
-        super().__init__(f"arm_sdk blend weight is {weight:.3f}, not 1: call ramp_in() before write_command()")
-
-
-class ResetRefusedError(RobotLinkError):
-    """``reset(q)`` on the robot, whose measured q is not within the tolerance of q.
-
-    Attributes:
-        requested_rad, measured_rad: (7,) joint positions [rad].
-        joint: index of the joint with the largest gap; error_rad: that gap [rad];
-        tolerance_rad: the accepted gap [rad].
-    """
-
-    def __init__(self, requested_rad: np.ndarray, measured_rad: np.ndarray, joint: int, error_rad: float,
-                 tolerance_rad: float) -> None:
-        self.requested_rad, self.measured_rad = requested_rad, measured_rad
-        self.joint, self.error_rad, self.tolerance_rad = joint, error_rad, tolerance_rad
-        super().__init__(f"cannot teleport the robot: joint {joint} is {error_rad:.4f} rad from the requested "
-                         f"reset pose (tolerance {tolerance_rad:.4f} rad); move it there first")
-
-
-class RobotLinkClosedError(RobotLinkError):
-    """A call after :meth:`ZenohRobotBackend.close`.
-
-    Attributes:
-        operation: the refused method.
-    """
-
-    def __init__(self, operation: str) -> None:
-        self.operation = operation
-        super().__init__(f"robot backend is closed: {operation} refused")
-
-
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise LinkConfigError(name, value, "must be a finite number > 0")
-
-
-@dataclass(frozen=True)
-class RobotLinkConfig:
-    """Settings of :class:`ZenohRobotBackend`.
-
-    Attributes:
-        mode: Zenoh session mode, "peer" or "client".
-        listen_endpoints: locators to listen on (a given interface address, or a wildcard
-            address bound to one interface with ``#iface=NAME``; a bare wildcard such as
-            ``tcp/0.0.0.0:7447`` is refused); default none.
-        connect_endpoints: locators to connect to, e.g. the bridge on the robot PC;
-            default :data:`DEFAULT_ENDPOINT` (loopback).
-        key_prefix: zenoh-bridge-dds partition or ``--scope`` prefixed to every topic
-            (``P/rt/lowstate``), or None.
-        command_topic: "arm_sdk" (default, blended) or "lowcmd" (built-in released).
-        stale_limit_s: a sample older than this counts as stale [s] (stats,
-            :meth:`ZenohRobotBackend.wait_for_state`); default :data:`STALE_LIMIT_S`.
-        outage_s: a gap in the state stream this long is counted as an outage, and a
-            state this old stops a blocking ramp [s]; default :data:`OUTAGE_S`.
-        arm_sdk_ramp_s: default ramp duration [s]; default :data:`ARM_SDK_RAMP_S`.
-        motor_mode: MotorCmd_.mode of the arm motors; default :data:`MOTOR_MODE_ENABLE`.
-        dt_s: control period [s]; also the period of the ramp's hold commands.
-        hold_kp_nm_per_rad, hold_kd_nm_s_per_rad: gains of the ramp's hold commands.
-        reset_tolerance_rad: accepted gap of :meth:`ZenohRobotBackend.reset` [rad].
-        stamp_command_seq: write the command sequence number to LowCmd_.reserve[0].
-        connect_timeout_ms: per-attempt connect timeout (None: zenoh's default).
-        weight_path: file that keeps the last sent blend weight across restarts of this
-            process (:mod:`robot_link.weight_file`); None: the weight starts at 0.
-        battery_scale: raw ``BmsState_`` counts to volts and amperes
-            (:class:`robot_link.bms_codec.BatteryScale`; default the emulator's mV / mA, to be
-            checked against a recording of the robot).
-    """
-
-    mode: str = "peer"
-    listen_endpoints: tuple[str, ...] = ()
-    connect_endpoints: tuple[str, ...] = (DEFAULT_ENDPOINT,)
-    key_prefix: str | None = None
-    command_topic: str = "arm_sdk"
-    stale_limit_s: float = STALE_LIMIT_S
-    outage_s: float = OUTAGE_S
-    arm_sdk_ramp_s: float = ARM_SDK_RAMP_S
-    motor_mode: int = MOTOR_MODE_ENABLE
-    dt_s: float = CONTROL_PERIOD_S
-    hold_kp_nm_per_rad: float = HOLD_KP_NM_PER_RAD
-    hold_kd_nm_s_per_rad: float = HOLD_KD_NM_S_PER_RAD
-    reset_tolerance_rad: float = RESET_TOLERANCE_RAD
-    stamp_command_seq: bool = True
-    connect_timeout_ms: int | None = None
-    weight_path: str | None = None
-    battery_scale: bms.BatteryScale = bms.EMULATOR_SCALE
-    _link: LinkConfig = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        link = LinkConfig(mode=self.mode, listen_endpoints=self.listen_endpoints,
-                          connect_endpoints=self.connect_endpoints, connect_timeout_ms=self.connect_timeout_ms)
-        object.__setattr__(self, "listen_endpoints", link.listen_endpoints)
-        object.__setattr__(self, "connect_endpoints", link.connect_endpoints)
-        object.__setattr__(self, "_link", link)
-        for locator in link.listen_endpoints:
-            address, _, metadata = locator.partition("/")[2].partition("#")
-            if address.rpartition(":")[0] in _WILDCARD_HOSTS and "iface=" not in metadata:
-                raise LinkConfigError("listen_endpoints", locator,
-                                      "listen on a given interface address (or add #iface=NAME), not all interfaces")
-        if self.command_topic not in COMMAND_TOPICS:
-            raise LinkConfigError("command_topic", self.command_topic, f"must be one of {tuple(COMMAND_TOPICS)}")
-        if self.key_prefix is not None:
-            try:
-                hg.key_expr(hg.TOPIC_LOWSTATE, scope=self.key_prefix)
-            except hg.KeyExprError as exc:
-                raise LinkConfigError("key_prefix", self.key_prefix, str(exc)) from exc
-        for name in ("stale_limit_s", "outage_s", "dt_s", "reset_tolerance_rad"):
-            _positive(name, getattr(self, name))
-        if not (math.isfinite(self.arm_sdk_ramp_s) and self.arm_sdk_ramp_s >= 0):
-            raise LinkConfigError("arm_sdk_ramp_s", self.arm_sdk_ramp_s, "must be a finite number >= 0")
-        for name in ("hold_kp_nm_per_rad", "hold_kd_nm_s_per_rad"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise LinkConfigError(name, value, "must be a finite gain >= 0")
-        if not (isinstance(self.motor_mode, int) and 0 <= self.motor_mode <= 255):
-            raise LinkConfigError("motor_mode", self.motor_mode, "must be an integer in [0, 255] (uint8)")
-
-    @property
-    def link(self) -> LinkConfig:
-        """The transport settings (multicast and gossip scouting off)."""
-        return self._link
-
-    def key(self, topic: str) -> str:
-        """Zenoh key of DDS topic ``topic`` under :attr:`key_prefix`."""
-        return hg.key_expr(topic, scope=self.key_prefix)
-
-    @property
-    def command_key(self) -> str:
-        """Zenoh key the commands are published on."""
-        return self.key(COMMAND_TOPICS[self.command_topic])
-
-
-def _joint_array(name: str, value: object) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise RobotCommandError(name, "shape", value=type(value).__name__) from None
-    if arr.shape != (_N_ARM,):
-        raise RobotCommandError(name, "shape", value=arr.shape)
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        raise RobotCommandError(name, "non_finite", int(bad[0]), float(arr[bad[0]]))
-    return arr
-
-
-def command_arrays(command: object) -> tuple[np.ndarray, ...]:
-    """(q_target_rad, dq_cmd_rad_s, kp_nm_per_rad, kd_nm_s_per_rad, tau_ff_nm) of any
-    object carrying these attributes, each a finite (7,) float array, gains >= 0.
-
-    Raises:
-        RobotCommandError: a missing, mis-shaped, non-finite or (gain) negative field.
-    """
-    out = []
-    for name in _COMMAND_FIELDS:
-        if not hasattr(command, name):
-            raise RobotCommandError(name, "missing", value=type(command).__name__)
-        out.append(_joint_array(name, getattr(command, name)))
-    for name, arr in zip(_COMMAND_FIELDS[2:4], out[2:4]):
-        neg = np.flatnonzero(arr < 0)
-        if neg.size:
-            raise RobotCommandError(name, "negative", int(neg[0]), float(arr[neg[0]]))
-    return tuple(out)
 
 
 # --------------------------------------------------------------------------------------
@@ -643,11 +385,11 @@ class ZenohRobotBackend:
                                     value=duration)
         self._require_live()
         self._sync_weight()
-        q_hold = self.read_state().q_rad.copy() if q_hold_rad is None else _joint_array("q_hold_rad", q_hold_rad)
-        tau_ff = np.zeros(_N_ARM) if tau_ff_nm is None else _joint_array("tau_ff_nm", tau_ff_nm)
-        kp = np.full(_N_ARM, self.config.hold_kp_nm_per_rad)
-        kd = np.full(_N_ARM, self.config.hold_kd_nm_s_per_rad)
-        dq = np.zeros(_N_ARM)
+        q_hold = self.read_state().q_rad.copy() if q_hold_rad is None else joint_array("q_hold_rad", q_hold_rad)
+        tau_ff = np.zeros(N_ARM) if tau_ff_nm is None else joint_array("tau_ff_nm", tau_ff_nm)
+        kp = np.full(N_ARM, self.config.hold_kp_nm_per_rad)
+        kd = np.full(N_ARM, self.config.hold_kd_nm_s_per_rad)
+        dq = np.zeros(N_ARM)
         w0 = self._weight
         n = max(1, math.ceil(duration / self.dt_s - 1e-9))
         t0 = time.monotonic()
@@ -686,7 +428,7 @@ class ZenohRobotBackend:
             NoStateError: no state yet. RobotLinkClosedError: after :meth:`close`.
         """
         self._require_open("reset")
-        q = _joint_array("q_rad", q_rad)
+        q = joint_array("q_rad", q_rad)
         measured = self.read_state().q_rad
         gap = np.abs(measured - q)
         i = int(np.argmax(gap))

@@ -75,7 +75,8 @@ def build_backend(settings: ServiceSettings) -> Backend:
         return KinematicBackend(load_arm_model(settings.model_path))
     if settings.backend == "zenoh":
         from robot_link.bms_codec import BatteryScale
-        from robot_link.robot_backend import RobotLinkConfig, ZenohRobotBackend
+        from robot_link.link_config import RobotLinkConfig
+        from robot_link.robot_backend import ZenohRobotBackend
 
         cfg = RobotLinkConfig(connect_endpoints=tuple(settings.zenoh_connect), listen_endpoints=tuple(settings.zenoh_listen),
                               key_prefix=settings.zenoh_key_prefix or None,  # "" (the default): no prefix

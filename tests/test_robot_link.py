@@ -22,7 +22,9 @@ from policy_runtime.controllers import MinJerkController, ReachTarget  # noqa: E
 from policy_runtime.energy import build_power_model  # noqa: E402
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock  # noqa: E402
 from robot_link import hg_codec as hg  # noqa: E402
+from robot_link import errors as link_errors  # noqa: E402
 from robot_link import robot_backend as rb  # noqa: E402
+from robot_link.link_config import RobotLinkConfig  # noqa: E402
 from robot_link import transport as tr  # noqa: E402
 from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
 from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
@@ -90,7 +92,7 @@ class EmulatorProcess:
         import subprocess
         import sys
 
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint,
+        self.proc = subprocess.Popen([sys.executable, "-m", "cli.main", "sim", "--zenoh-listen", endpoint,
                                       "--q0", *[str(x) for x in q0_rad]],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=raise_priority)
 
@@ -109,7 +111,7 @@ def emulator_proc(endpoint):
 
 @pytest.fixture()
 def backend_proc(endpoint, emulator_proc):
-    b = rb.ZenohRobotBackend(rb.RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2))
+    b = rb.ZenohRobotBackend(RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2))
     yield b
     b.close()
 
@@ -130,7 +132,7 @@ def emulator(endpoint):
 def backend(endpoint, emulator):
     # outage_s above this VM's pauses too (see PATH_TEST_MAX_AGE_S): a pause must not
     # drop the arm_sdk weight in the tests of the command/state path
-    b = rb.ZenohRobotBackend(rb.RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2,
+    b = rb.ZenohRobotBackend(RobotLinkConfig(mode="peer", connect_endpoints=(endpoint,), arm_sdk_ramp_s=0.2,
                                                 outage_s=PATH_TEST_MAX_AGE_S))
     yield b
     b.close()
@@ -149,7 +151,7 @@ def _ramp_in(backend, duration_s=None, attempts=3):
         outages = backend.stats()["outages"]
         try:
             return backend.ramp_in(duration_s)
-        except rb.StaleStateError as exc:
+        except link_errors.StaleStateError as exc:
             backend.wait_for_state(15.0)  # the next sample counts the gap
             assert backend.stats()["outages"] > outages, f"ramp stopped without an outage: {exc}"
             print(f"ramp_in stopped by a pause ({exc}); repeated")
@@ -185,16 +187,16 @@ def _target(arm, q_start, dq):
 
 def test_config_validation():
     with pytest.raises(tr.LinkConfigError):
-        rb.RobotLinkConfig(listen_endpoints=("tcp/0.0.0.0:7447",))
+        RobotLinkConfig(listen_endpoints=("tcp/0.0.0.0:7447",))
     with pytest.raises(tr.LinkConfigError):
-        rb.RobotLinkConfig(command_topic="rt/arm_sdk")
+        RobotLinkConfig(command_topic="rt/arm_sdk")
     with pytest.raises(tr.LinkConfigError):
-        rb.RobotLinkConfig(key_prefix="/bad")
+        RobotLinkConfig(key_prefix="/bad")
     with pytest.raises(tr.LinkConfigError):
-        rb.RobotLinkConfig(stale_limit_s=0.0)
-    assert rb.RobotLinkConfig(key_prefix="g1").key(hg.TOPIC_LOWSTATE) == "g1/rt/lowstate"
-    assert rb.RobotLinkConfig(command_topic="lowcmd").command_key == "rt/lowcmd"
-    assert issubclass(rb.RobotLinkError, BackendError)
+        RobotLinkConfig(stale_limit_s=0.0)
+    assert RobotLinkConfig(key_prefix="g1").key(hg.TOPIC_LOWSTATE) == "g1/rt/lowstate"
+    assert RobotLinkConfig(command_topic="lowcmd").command_key == "rt/lowcmd"
+    assert issubclass(link_errors.RobotLinkError, BackendError)
 
 
 @pytest.mark.timeout(60)
@@ -205,13 +207,13 @@ def test_reach_trial_through_control_loop(arm, backend, emulator):
     np.testing.assert_allclose(s.q_rad, Q0_RAD, atol=0.05)
     assert backend.mode_machine == hg.MODE_MACHINE_29DOF
     backend.reset(s.q_rad)  # already there: accepted
-    with pytest.raises(rb.ResetRefusedError) as exc:
+    with pytest.raises(link_errors.ResetRefusedError) as exc:
         backend.reset(s.q_rad + 0.3)  # a robot cannot teleport
     assert exc.value.error_rad == pytest.approx(0.3, abs=0.02)  # the arm settles meanwhile
     hold = JointCommand.hold(s.q_rad, np.full(7, 50.0), np.full(7, 1.5))
-    with pytest.raises(rb.ArmSdkNotEngagedError):
+    with pytest.raises(link_errors.ArmSdkNotEngagedError):
         backend.write_command(hold)  # weight 0 before ramp_in
-    with pytest.raises(rb.RobotCommandError) as bad:
+    with pytest.raises(link_errors.RobotCommandError) as bad:
         backend.write_command(JointCommand.hold(np.full(7, np.nan), np.ones(7), np.ones(7)))
     assert bad.value.problem == "non_finite" and bad.value.index == 0
 
@@ -348,7 +350,7 @@ def test_malformed_lowstate_is_counted_and_harmless(endpoint, emulator):
     # the emulator and to the test's own session, which publishes the bad payloads.
     test_endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
     session = tr.open_session(tr.LinkConfig(mode="peer", listen_endpoints=(test_endpoint,)))
-    backend = rb.ZenohRobotBackend(rb.RobotLinkConfig(connect_endpoints=(endpoint, test_endpoint)))
+    backend = rb.ZenohRobotBackend(RobotLinkConfig(connect_endpoints=(endpoint, test_endpoint)))
     try:
         backend.wait_for_state(10.0)
         pub = tr.BytesPublisher(session, hg.TOPIC_LOWSTATE)
@@ -374,13 +376,13 @@ def test_malformed_lowstate_is_counted_and_harmless(endpoint, emulator):
 
 def test_no_state_raises_backend_error():
     port = _free_tcp_port()  # nobody there: a peer session opens and retries in the background
-    with rb.ZenohRobotBackend(rb.RobotLinkConfig(connect_endpoints=(f"tcp/127.0.0.1:{port}",))) as b:
-        with pytest.raises(rb.NoStateError):
+    with rb.ZenohRobotBackend(RobotLinkConfig(connect_endpoints=(f"tcp/127.0.0.1:{port}",))) as b:
+        with pytest.raises(link_errors.NoStateError):
             b.read_state()
-        with pytest.raises(rb.NoStateError) as exc:
+        with pytest.raises(link_errors.NoStateError) as exc:
             b.wait_for_state(0.05)
         assert isinstance(exc.value, BackendError) and exc.value.received == 0
-    with pytest.raises(rb.RobotLinkClosedError):
+    with pytest.raises(link_errors.RobotLinkClosedError):
         b.read_state()
 
 
@@ -393,7 +395,7 @@ def test_lowcmd_topic_under_key_prefix():
     thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
     thread.start()
     try:
-        with rb.ZenohRobotBackend(rb.RobotLinkConfig(connect_endpoints=(endpoint,), key_prefix="g1",
+        with rb.ZenohRobotBackend(RobotLinkConfig(connect_endpoints=(endpoint,), key_prefix="g1",
                                                      command_topic="lowcmd")) as b:
             s = b.wait_for_state(10.0)
             assert b.ramp_in() == 0 and b.arm_sdk_weight == 1.0  # no blend on rt/lowcmd
