@@ -68,7 +68,8 @@ def run() -> dict:
     from arm import load_arm_model
     from arm.collision import Box, CollisionModel, Sphere
     from safety.proximity import ProximityGuard
-    from sim_backend.mujoco_backend import COLLISION_PREFIX, MujocoBackend
+    from sim_backend.mujoco_backend import MujocoBackend
+    from sim_backend.mujoco_plant import COLLISION_PREFIX
 
     arm = load_arm_model()
     cm = CollisionModel(arm)

@@ -140,7 +140,7 @@ class TrialManager:
         self.scene = Scene(on_change=self._scene_changed)
         self.backend = backend if backend is not None else build_backend(settings)
         if settings.sim_power_sensor and isinstance(self.backend, SimulatedPlant):
-            from sim_backend.mujoco_backend import SimulatedPowerSensor
+            from sim_backend.power_sensor import SimulatedPowerSensor
 
             self.backend.power_sensor = SimulatedPowerSensor(self.power)
         clock = RealTimeClock() if settings.realtime else SimulatedClock()

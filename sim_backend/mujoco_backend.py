@@ -24,8 +24,11 @@ realised driver gains, the torque the motor delivers, a command delay and measur
 noise act in :meth:`MujocoBackend.write_command` and the published state. With a
 ``[randomize]`` table every :meth:`MujocoBackend.reset` draws a new plant.
 
-The class implements ``hw_interface.Backend`` structurally (it does not import
-``policy_runtime``). Real-time-factor measurement lives in ``benchmarks/bench_mujoco.py``.
+The class implements ``hw_interface.Backend`` and ``hw_interface.SimulatedPlant``
+structurally. The MJCF's checks and torque limits are in :mod:`sim_backend.mujoco_model`,
+the plant's compiled model in :mod:`sim_backend.mujoco_plant`, the simulated power
+sensor in :mod:`sim_backend.power_sensor`. Real-time-factor measurement lives in
+``benchmarks/bench_mujoco.py``.
 """
 
 from __future__ import annotations
@@ -36,248 +39,30 @@ import mujoco
 import numpy as np
 
 from arm.model import JOINT_NAMES, N_JOINTS, embedded_model_path
-from sim_backend.plant import CommandDelay, PlantNoise, PlantSpec
 from hw_interface import (
     CONTROL_PERIOD_S,
     BackendClosedError,
-    BackendError,
-    ControlPeriodError,
     JointState,
     command_arrays,
     joint_array,
     within_range,
 )
+from sim_backend.mujoco_model import (
+    MujocoModelError,
+    index_or_slice,
+    joint_torque_limits_nm,
+    require_pd_model,
+    substeps_per_period,
+    torque_interval,
+)
+from sim_backend.mujoco_plant import ARM_CONTYPE, COLLISION_PREFIX, plant_model
+from sim_backend.plant import CommandDelay, PlantNoise, PlantSpec
+from sim_backend.power_sensor import SimulatedPowerSensor
 
-#: Relative tolerance on dt_s / timestep being an integer [-] (float rounding of 0.01/0.002).
-_SUBSTEP_RTOL = 1e-9
 #: A PD torque beyond its limit by at most this much is not counted as saturated [N m]:
 #: such a clip is float rounding, e.g. of a target shaped exactly onto the limit by
 #: ``safety.TorqueClamp`` (the torque is still clipped).
 SATURATION_TOL_NM = 1e-9
-
-
-class MujocoModelError(BackendError):
-    """The MJCF cannot drive the seven arm joints (missing joint or actuator, unsupported
-    transmission, unlimited torque).
-
-    Attributes:
-        path: model file.
-        reason: what is wrong.
-    """
-
-    def __init__(self, path: str | Path, reason: str) -> None:
-        self.path, self.reason = str(path), reason
-        super().__init__(f"{path}: {reason}")
-
-
-def substeps_per_period(dt_s: float, timestep_s: float) -> int:
-    """n with dt_s = n * timestep_s (n >= 1), else :class:`ControlPeriodError`."""
-    if not (np.isfinite(dt_s) and np.isfinite(timestep_s) and dt_s > 0 and timestep_s > 0):
-        raise ControlPeriodError(dt_s, timestep_s)
-    ratio = dt_s / timestep_s
-    n = int(round(ratio))
-    if n < 1 or abs(ratio - n) > _SUBSTEP_RTOL * ratio:
-        raise ControlPeriodError(dt_s, timestep_s)
-    return n
-
-
-def _interval(a: float, b: float) -> tuple[float, float]:
-    return (min(a, b), max(a, b))
-
-
-def _torque_interval(model: mujoco.MjModel, actuator_ids: np.ndarray, joint_ids: np.ndarray,
-                     path: str | Path, ctrl_clamped: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(lo, hi, gear) per arm joint as :func:`joint_torque_limits_nm`, without the
-    finiteness check; ``ctrl_clamped=False`` leaves ctrlrange out (what MuJoCo itself
-    applies under ``mjDSBL_CLAMPCTRL``)."""
-    lo = np.full(len(actuator_ids), -np.inf)
-    hi = np.full(len(actuator_ids), np.inf)
-    gear = model.actuator_gear[actuator_ids, 0].astype(float)
-    for k, (a, j) in enumerate(zip(actuator_ids, joint_ids)):
-        if gear[k] == 0.0:
-            raise MujocoModelError(path, f"actuator {a} has zero gear")
-        intervals = []
-        if model.actuator_ctrllimited[a] and ctrl_clamped:
-            intervals.append(_interval(*(model.actuator_ctrlrange[a] * gear[k])))
-        if model.actuator_forcelimited[a]:
-            intervals.append(_interval(*(model.actuator_forcerange[a] * gear[k])))
-        if model.jnt_actfrclimited[j]:
-            intervals.append(tuple(model.jnt_actfrcrange[j]))
-        for a_lo, a_hi in intervals:
-            lo[k], hi[k] = max(lo[k], a_lo), min(hi[k], a_hi)
-    return lo, hi, gear
-
-
-def joint_torque_limits_nm(model: mujoco.MjModel, actuator_ids: np.ndarray, joint_ids: np.ndarray,
-                           path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per arm joint: (tau_min_nm, tau_max_nm, gear) of its actuator, as compiled.
-
-    The joint-torque interval is the intersection of ctrlrange x gear (when
-    ``ctrllimited``), forcerange x gear (when ``forcelimited``) and the joint's
-    ``actuatorfrcrange`` (when ``actfrclimited``): the torque MuJoCo can actually apply.
-    Read it before :meth:`MujocoBackend._configure_drivers` rewrites the actuators.
-    """
-    lo, hi, gear = _torque_interval(model, actuator_ids, joint_ids, path)
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
-        raise MujocoModelError(path, f"actuator torque limits must be finite and non-empty, got {lo} .. {hi}")
-    return lo, hi, gear
-
-
-def _index_or_slice(ids: np.ndarray) -> np.ndarray | slice:
-    """``ids`` as a slice when they are consecutive (a view, not a fancy-index copy)."""
-    if ids.size and np.array_equal(ids, np.arange(ids[0], ids[0] + ids.size)):
-        return slice(int(ids[0]), int(ids[0]) + ids.size)
-    return ids
-
-
-def _require_pd_model(model: mujoco.MjModel, actuator_ids: np.ndarray, path: str | Path) -> None:
-    """:class:`MujocoModelError` unless the driver law can move into MuJoCo's actuators
-    with the same dynamics: the arm's actuators are motors (no activation, fixed gain 1,
-    no bias) and the integrator is Euler, or implicitfast with nothing velocity-dependent
-    that implicitfast treats implicitly and Euler would not (tendon damping, fluid forces,
-    flexes, free joints, other actuators' velocity terms)."""
-    m = model
-    for a in actuator_ids:
-        if (m.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE or m.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
-                or m.actuator_gainprm[a, 0] != 1.0 or m.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE):
-            raise MujocoModelError(path, f"actuator {a} is not a motor (the PD driver law needs one)")
-    integrator = m.opt.integrator
-    if integrator == mujoco.mjtIntegrator.mjINT_EULER:
-        return
-    if integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
-        raise MujocoModelError(path, f"integrator {mujoco.mjtIntegrator(integrator).name}: the PD driver law "
-                                     "runs in MuJoCo's actuators and needs Euler or implicitfast")
-    others = np.setdiff1d(np.arange(m.nu), actuator_ids)
-    others_affine = bool(np.any(m.actuator_gaintype[others] != mujoco.mjtGain.mjGAIN_FIXED)
-                         or np.any(m.actuator_biastype[others] != mujoco.mjtBias.mjBIAS_NONE))
-    velocity_terms = [
-        ("tendon damping", m.ntendon > 0 and bool(np.any(m.tendon_damping != 0))),
-        ("fluid forces", m.opt.density > 0 or m.opt.viscosity > 0),
-        ("flexes", m.nflex > 0),
-        ("a free joint", bool(np.any(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE))),
-        ("other non-motor actuators", others_affine),
-    ]
-    for what, present in velocity_terms:
-        if present:
-            raise MujocoModelError(path, f"implicitfast with {what}: Euler would integrate it differently, "
-                                         "so the PD driver law cannot move into MuJoCo's actuators")
-
-
-class SimulatedPowerSensor:
-    """A test source of measured power, like the G1's main-board sensor (paper sec:robot: 1 Hz).
-
-    Integrates a ground-truth power model over each ``period_s`` window of simulated time and
-    reports the window mean plus Gaussian noise, held until the next window closes (nan
-    before the first). Used to exercise identification from archives end to end.
-
-    Args:
-        model: the ground-truth power model (any object with ``power_w(tau, dq)``).
-        period_s: sensor period [s] (default 1 s, the G1's main-board power rate).
-        noise_w: standard deviation of the noise [W] (default 1.07 W, the paper's RMSE).
-        seed: noise seed.
-    """
-
-    def __init__(self, model, period_s: float = 1.0, noise_w: float = 1.07, seed: int = 0) -> None:
-        if not (period_s > 0 and noise_w >= 0):
-            raise ValueError(f"need period_s > 0 and noise_w >= 0, got {period_s}, {noise_w}")
-        self.model, self.period_s, self.noise_w = model, period_s, noise_w
-        self.rng = np.random.default_rng(seed)
-        self._sum_w, self._n, self._window_end_s, self.value_w = 0.0, 0, period_s, float("nan")
-
-    def update(self, t_s: float, tau_nm: np.ndarray, dq_rad_s: np.ndarray) -> float:
-        """Add one control period's sample at simulated time ``t_s`` [s]; returns the held reading [W]."""
-        self._sum_w += float(self.model.power_w(tau_nm[None], dq_rad_s[None])[0])
-        self._n += 1
-        if t_s >= self._window_end_s - 1e-12:
-            self.value_w = self._sum_w / self._n + float(self.rng.normal(0.0, self.noise_w))
-            self._sum_w, self._n = 0.0, 0
-            self._window_end_s += self.period_s
-        return self.value_w
-
-
-#: Name of the payload body the plant adds under the end-effector body [-].
-PAYLOAD_BODY = "plant_payload"
-#: The end-effector body of the embedded arm (its origin is the EE frame).
-EE_BODY = "left_wrist_yaw_link"
-
-
-#: Contact bits: left-arm collision geoms collide with the body's (and not with each other
-#: except the explicit pairs of ``arm.collision.LEFT_SELF_PAIRS``).
-ARM_CONTYPE, ARM_CONAFFINITY = 1, 2
-BODY_CONTYPE, BODY_CONAFFINITY = 2, 1
-#: Prefix of the collision geoms the backend adds (visual geoms keep their names).
-COLLISION_PREFIX = "collision/"
-
-
-def _add_geom(body, name: str, prim, contype: int, conaffinity: int, placement=None) -> None:
-    """A primitive of ``arm.collision`` as a MuJoCo geom on ``body`` (its frame; or at
-    ``placement``, a pin.SE3 in that frame, for one posed elsewhere)."""
-    shape, local = prim.shape()
-    M = local if placement is None else placement
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(M.rotation).ravel())
-    kind = type(shape).__name__
-    if kind == "Sphere":
-        gtype, size = mujoco.mjtGeom.mjGEOM_SPHERE, [shape.radius, 0, 0]
-    elif kind == "Capsule":
-        gtype, size = mujoco.mjtGeom.mjGEOM_CAPSULE, [shape.radius, shape.halfLength, 0]
-    else:
-        gtype, size = mujoco.mjtGeom.mjGEOM_BOX, list(shape.halfSide)
-    body.add_geom(name=COLLISION_PREFIX + name, type=gtype, size=size, pos=list(M.translation), quat=list(quat),
-                  contype=contype, conaffinity=conaffinity, density=0.0, group=3, rgba=[0.2, 0.6, 0.2, 0.3])
-
-
-def _add_body_collision(spec, path: Path) -> None:
-    """The G1's collision primitives (``arm.collision``): the body and the right arm (at
-    its default pose) static on the pelvis, the left arm's on its links, the left arm's
-    own pairs explicit. A contact in the plant is then physical and counted."""
-    from arm import load_arm_model
-    from arm.collision import LEFT_SELF_PAIRS, CollisionModel
-
-    cm = CollisionModel(load_arm_model(path))
-    pelvis = spec.body("pelvis")
-    if pelvis is None:
-        raise MujocoModelError(path, "no body 'pelvis' to carry the body collision geoms")
-    for prim in cm.body.body:
-        _add_geom(pelvis, prim.name, prim, BODY_CONTYPE, BODY_CONAFFINITY)
-    placed = dict(cm.placements(np.zeros(N_JOINTS)))
-    for _, prim in cm.body.right_arm:
-        _add_geom(pelvis, prim.name, prim, BODY_CONTYPE, BODY_CONAFFINITY, placement=placed[prim.name])
-    for link, prim in cm.body.left_arm:
-        body = spec.body(link)
-        if body is None:
-            raise MujocoModelError(path, f"no body {link!r} for {prim.name}")
-        _add_geom(body, prim.name, prim, ARM_CONTYPE, ARM_CONAFFINITY)
-    for a, b in LEFT_SELF_PAIRS:
-        spec.add_pair(geomname1=COLLISION_PREFIX + a, geomname2=COLLISION_PREFIX + b)
-
-
-def _plant_model(path: Path, plant: PlantSpec, body_collision: bool = False) -> mujoco.MjModel:
-    """The MJCF at ``path`` compiled with ``plant``'s changes (MjSpec edits):
-    every body's mass and inertia x ``link_mass_scale``, joint damping, friction loss and
-    armature x their scales, and a payload body (solid sphere inertia) welded to the
-    end-effector body at ``payload_com_m`` in the EE frame; with ``body_collision`` the
-    G1's collision geoms (:func:`_add_body_collision`)."""
-    spec = mujoco.MjSpec.from_file(str(path))
-    if body_collision:
-        _add_body_collision(spec, path)
-    if plant.link_mass_scale != 1.0:
-        for body in spec.bodies:
-            if body.name != "world":
-                body.mass = body.mass * plant.link_mass_scale
-                body.inertia = np.asarray(body.inertia) * plant.link_mass_scale
-    for joint in spec.joints:
-        joint.damping = np.asarray(joint.damping) * plant.damping_scale
-        joint.frictionloss = joint.frictionloss * plant.frictionloss_scale
-        joint.armature = joint.armature * plant.armature_scale
-    if plant.payload_kg > 0:
-        ee = spec.body(EE_BODY)
-        if ee is None:
-            raise MujocoModelError(path, f"no body {EE_BODY!r} to carry the payload")
-        inertia = 0.4 * plant.payload_kg * plant.payload_radius_m ** 2  # solid sphere [kg m^2]
-        ee.add_body(name=PAYLOAD_BODY, pos=list(plant.payload_com_m), mass=plant.payload_kg,
-                    inertia=[inertia] * 3)
-    return spec.compile()
 
 
 class MujocoBackend:
@@ -337,7 +122,7 @@ class MujocoBackend:
         path = self.model_path
         try:
             if plant.changes_model or self.body_collision:
-                self.model = _plant_model(path, plant, self.body_collision)
+                self.model = plant_model(path, plant, self.body_collision)
             else:
                 self.model = mujoco.MjModel.from_xml_path(str(path))
         except ValueError as exc:  # MuJoCo reports XML/compile errors as ValueError
@@ -349,9 +134,9 @@ class MujocoBackend:
             self.model, self._act_ids, self._jnt_ids, path)
         # the torque interval MuJoCo itself clips to (ctrlrange only while ctrl is clamped)
         clamp_ctrl = not (self.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
-        self._mj_lo_nm, self._mj_hi_nm, _ = _torque_interval(self.model, self._act_ids, self._jnt_ids, path,
+        self._mj_lo_nm, self._mj_hi_nm, _ = torque_interval(self.model, self._act_ids, self._jnt_ids, path,
                                                              ctrl_clamped=bool(clamp_ctrl))
-        _require_pd_model(self.model, self._act_ids, path)
+        require_pd_model(self.model, self._act_ids, path)
         self._configure_drivers(plant)
         self._delay = CommandDelay(plant.command_delay_ticks)
         self._noise = PlantNoise(plant.q_noise_rad, plant.dq_noise_rad_s, self._noise_rng) \
@@ -420,7 +205,7 @@ class MujocoBackend:
         implicitfast would also integrate the actuators' velocity term -kd implicitly, i.e.
         a different (damper-stabilised) driver than the one sampled per substep. With
         motor actuators, as compiled, implicitfast and Euler integrate the same terms
-        implicitly (:func:`_require_pd_model` checks that nothing else is velocity-dependent),
+        implicitly (:func:`require_pd_model` checks that nothing else is velocity-dependent),
         hence ``mjDSBL_EULERDAMP`` is cleared when converting.
         """
         m, a, g = self.model, self._act_ids, self._gear
@@ -440,7 +225,7 @@ class MujocoBackend:
             m.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
             m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
         self._bias_per_gain = -s / g ** 2  # biasprm[1] = this x kp, biasprm[2] = this x kd [1/gear^2]
-        self._act_sel, self._dof_sel = _index_or_slice(self._act_ids), _index_or_slice(self._dofadr)
+        self._act_sel, self._dof_sel = index_or_slice(self._act_ids), index_or_slice(self._dofadr)
         self._force_to_tau = g / s  # actuator force -> tau_pd [N m per force unit]
         self._unit_force = bool(np.all(self._force_to_tau == 1.0))
         self._sat_lo_nm = self.tau_min_nm - SATURATION_TOL_NM  # beyond these tau_pd counts as clipped [N m]

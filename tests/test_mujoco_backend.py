@@ -10,7 +10,8 @@ from arm.model import N_JOINTS
 from hw_interface import Backend
 from safety import SafetyPipeline, SafetyTrip, safe_stop_command
 from sim_backend.kinematic import KinematicBackend, perfect_tracker_step
-from sim_backend.mujoco_backend import MujocoBackend, substeps_per_period
+from sim_backend.mujoco_backend import MujocoBackend
+from sim_backend.mujoco_model import substeps_per_period
 from hw_interface import (
     BackendClosedError,
     ControlPeriodError,
@@ -294,7 +295,8 @@ def test_shaped_command_is_not_saturated_in_its_first_substep(arm):
 
 def test_simulated_power_sensor_reports_window_means(arm):
     from policy_runtime.energy import build_power_model
-    from sim_backend.mujoco_backend import MujocoBackend, SimulatedPowerSensor
+    from sim_backend.mujoco_backend import MujocoBackend
+    from sim_backend.power_sensor import SimulatedPowerSensor
 
     pm = build_power_model(arm)
     be = MujocoBackend()

@@ -6,7 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_backend.mujoco_backend import EE_BODY, MujocoBackend
+from sim_backend.mujoco_backend import MujocoBackend
+from sim_backend.mujoco_plant import EE_BODY
 from sim_backend.plant import PlantSpec, PlantSpecError, Randomization, load_plant
 from hw_interface import JointCommand
 
