@@ -124,7 +124,7 @@ def start_service(out: Path, port: int, plant: str | None, env_extra: dict[str, 
     env = {**os.environ, "G1REACH_PORT": str(port), "PYTHONPATH": str(REPO), **env_extra}
     cmd = [str(REPO / ".venv" / "bin" / "g1reach"), "serve"]
     if not Path(cmd[0]).exists():
-        cmd = [sys.executable, "-m", "service.cli", "serve"]
+        cmd = [sys.executable, "-m", "cli.main", "serve"]
     if plant:
         cmd += ["--plant", str(Path(plant).resolve())]
     log = (out / "service.log").open("ab")

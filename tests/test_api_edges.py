@@ -84,7 +84,7 @@ def _serve(cwd: Path, port: int | None, **env) -> subprocess.Popen:
     full.update(PYTHONPATH=str(REPO), **env)
     if port is not None:
         full.update(G1REACH_PORT=str(port), G1REACH_RERUN="false")
-    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--backend", "kinematic"], cwd=cwd,
+    return subprocess.Popen([sys.executable, "-m", "cli.main", "serve", "--backend", "kinematic"], cwd=cwd,
                             env=full, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 

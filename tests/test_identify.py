@@ -215,7 +215,7 @@ def test_pairs_and_malformed_trials(tau0):
 
 
 def test_npz_files_and_cli(tmp_path, capsys):
-    from service.cli import main
+    from cli.main import main
 
     trials_dir, out = tmp_path / "trials", tmp_path / "fit.toml"
     assert main(["power", "synth", "--out", str(trials_dir), "--trials", "6", "--duration-s", "300"]) == 0

@@ -33,9 +33,8 @@ def test_imports_flow_downwards(path):
     for mod, top_level in _imports(path):
         root = mod.split(".")[0]
         if root in LAYER and root != pkg:
-            if pkg == "service" and root == "training":
-                assert path.name == "cli.py" and not top_level, f"{path}: service imports training ({mod})"
-                continue
+            # the CLI (layer 5) is above both: the service never imports the training companion
+            assert not (pkg == "service" and root == "training"), f"{path}: service imports training ({mod})"
             assert LAYER[root] < LAYER[pkg] or (LAYER[root] == LAYER[pkg] == 1 and False), \
                 f"{path.relative_to(REPO)} imports {mod} (layer {LAYER[root]} >= {LAYER[pkg]})"
         if pkg in ("power", "safety"):

@@ -46,7 +46,7 @@ def test_min_jerk_evaluation_succeeds_within_tolerance():
 
 def test_cli_eval_writes_json(tmp_path):
     out = tmp_path / "mj.json"
-    r = subprocess.run([sys.executable, "-m", "service.cli", "eval", "--controller", "minjerk", "--backend",
+    r = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--controller", "minjerk", "--backend",
                         "kinematic", "--episodes", "20", "--seed", "0", "--json", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -56,7 +56,7 @@ def test_cli_eval_writes_json(tmp_path):
 
 
 def test_cli_model_path():
-    r = subprocess.run([sys.executable, "-m", "service.cli", "model", "path"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "cli.main", "model", "path"], capture_output=True, text=True)
     assert r.returncode == 0
     from pathlib import Path
 
@@ -65,6 +65,6 @@ def test_cli_model_path():
 
 
 def test_cli_bad_arguments():
-    r = subprocess.run([sys.executable, "-m", "service.cli", "eval", "--controller", "minjerk", "--episodes", "0"],
+    r = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--controller", "minjerk", "--episodes", "0"],
                        capture_output=True, text=True)
     assert r.returncode != 0

@@ -150,7 +150,7 @@ def test_campaign_writes_every_key_never_above_min_jerk_and_resumes(arm, tmp_pat
 
 
 def test_cli_refuses_a_standby_power_with_the_absolute_metric_and_writes_nothing(tmp_path):
-    from service.cli import main
+    from cli.main import main
 
     out = tmp_path / "o.json"
     with pytest.raises(SystemExit) as e:

@@ -87,7 +87,7 @@ def test_a_trial_that_died_running_gets_its_archive_linked_and_recovered_at_rest
 def test_eval_json_is_strict_json_with_null_for_no_value(tmp_path, monkeypatch):
     """``g1reach eval --json``: a metric without a value (NaN) is written as null."""
     import training.evaluation as ev
-    from service.cli import main
+    from cli.main import main
 
     real = ev.evaluate
 
@@ -134,7 +134,7 @@ def test_results_commands_never_overwrite_committed_results_by_default(repo_with
                                                                        command, module, fn, folder):
     import importlib
 
-    from service.cli import main
+    from cli.main import main
 
     calls = []
 

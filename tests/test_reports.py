@@ -104,7 +104,7 @@ def test_load_trial_archive_matches_the_raw_messages(trials):
 
 
 def test_trial_report_writes_pngs_and_summary(trials, tmp_path):
-    from service.cli import main
+    from cli.main import main
 
     archives, recs, _ = trials
     path = archives / f"{recs[1]['id']}.mcap"
@@ -174,7 +174,7 @@ def test_campaign_report_from_archive_directory(trials, tmp_path):
 
 
 def test_campaign_report_from_trials_json(trials, tmp_path):
-    from service.cli import main
+    from cli.main import main
 
     archives, recs, listed = trials
     src = tmp_path / "trials.json"
@@ -240,7 +240,7 @@ class PowerSensingBackend:
 
 
 def test_load_mcap_trials_for_identification(trials, tmp_path, capsys):
-    from service.cli import _POWER_TRIAL_LOADERS
+    from cli.power import POWER_TRIAL_LOADERS
 
     recs, _ = _run_trials(tmp_path / "runs", _bodies(2, seed=11), backend=PowerSensingBackend())
     archives = tmp_path / "runs" / "archives"
@@ -258,9 +258,9 @@ def test_load_mcap_trials_for_identification(trials, tmp_path, capsys):
         assert tr.n_joints == 7 and 1 < tr.t_power_s.size <= s.n_ticks // POWER_HOLD_PERIODS + 2
         assert np.all(np.diff(tr.t_power_s[1:]) >= POWER_HOLD_PERIODS * s.dt_s - 1e-9)  # held values deduplicated
         assert np.all(tr.power_w > 0)
-    assert _POWER_TRIAL_LOADERS["mcap"] == "analysis.power_data:load_mcap_trials"
+    assert POWER_TRIAL_LOADERS["mcap"] == "analysis.power_data:load_mcap_trials"
     # wired into `g1reach power identify`: two short trials are far too little data for 27 parameters
-    from service.cli import main
+    from cli.main import main
 
     with pytest.warns(ArchiveWithoutPowerWarning):
         rc = main(["power", "identify", str(archives), "--format", "mcap", "--out", str(tmp_path / "p.toml")])
@@ -295,7 +295,7 @@ def http_service(tmp_path):
 
 @pytest.mark.timeout(180)
 def test_run_campaign_against_a_live_server(http_service, tmp_path):
-    from service.cli import main
+    from cli.main import main
 
     url, m = http_service
     out = tmp_path / "campaign"

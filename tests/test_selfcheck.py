@@ -167,12 +167,12 @@ assert "torch" not in sys.modules and "stable_baselines3" not in sys.modules, "t
                        timeout=300, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "STATUS succeeded npz_float64_vs_card_reference" in p.stdout
-    p = subprocess.run([sys.executable, "-m", "service.cli", "eval", "--controller", "policy", "--episodes", "3",
+    p = subprocess.run([sys.executable, "-m", "cli.main", "eval", "--controller", "policy", "--episodes", "3",
                         "--json", str(tmp_path / "e.json")], env=env, capture_output=True, text=True, timeout=300,
                        cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads((tmp_path / "e.json").read_text())["episodes"] == 3
-    p = subprocess.run([sys.executable, "-m", "service.cli", "train", "--out", str(tmp_path / "t")], env=env,
+    p = subprocess.run([sys.executable, "-m", "cli.main", "train", "--out", str(tmp_path / "t")], env=env,
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]

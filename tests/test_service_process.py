@@ -29,7 +29,7 @@ def _free_port() -> int:
 
 def _start(cwd: Path, port: int) -> subprocess.Popen:
     env = {**os.environ, "G1REACH_RERUN": "false", "G1REACH_PORT": str(port), "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--backend", "mujoco"], cwd=cwd, env=env,
+    return subprocess.Popen([sys.executable, "-m", "cli.main", "serve", "--backend", "mujoco"], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 

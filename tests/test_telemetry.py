@@ -285,7 +285,7 @@ def test_recover_truncated_file(archive, tmp_path):
 
 
 def test_cli_archive_recover(archive, tmp_path, capsys):
-    from service.cli import main
+    from cli.main import main
 
     path, _, _ = archive
     cut = tmp_path / "cut.mcap"

@@ -1,7 +1,7 @@
 """The service over real Zenoh sessions on loopback, as TWO PROCESSES (issue 6 acceptance).
 
-``python -m service.cli sim`` (the MuJoCo robot emulator, unitree_hg over Zenoh) listens
-on a free loopback port; ``python -m service.cli serve --backend zenoh`` connects to it
+``python -m cli.main sim`` (the MuJoCo robot emulator, unitree_hg over Zenoh) listens
+on a free loopback port; ``python -m cli.main serve --backend zenoh`` connects to it
 (``G1REACH_ZENOH_CONNECT``, a JSON list: pydantic-settings parses complex fields from
 the environment as JSON) and serves HTTP on another free port. The tests drive the
 service over HTTP only and observe the emulator through its counters, printed as JSON
@@ -95,12 +95,12 @@ def _stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
 
 
 class EmulatorProcess:
-    """``python -m service.cli sim`` on ``endpoint``; a thread collects its counters."""
+    """``python -m cli.main sim`` on ``endpoint``; a thread collects its counters."""
 
     def __init__(self, endpoint: str, cwd: Path, extra_args: tuple[str, ...] = ()) -> None:
         self.endpoint = endpoint
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "sim", "--zenoh-listen", endpoint, "--q0", *map(str, Q0_RAD),
+            [sys.executable, "-m", "cli.main", "sim", "--zenoh-listen", endpoint, "--q0", *map(str, Q0_RAD),
              "--print-every", str(PRINT_EVERY_S), *extra_args],
             cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
             preexec_fn=raise_priority)
@@ -201,7 +201,7 @@ class Stack:
 
     def _serve(self, env: dict[str, str]) -> subprocess.Popen:
         return subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--backend", "zenoh", "--port", str(self.port)],
+            [sys.executable, "-m", "cli.main", "serve", "--backend", "zenoh", "--port", str(self.port)],
             cwd=self.cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=raise_priority)
 
     def restart_service(self, **env: str) -> None:
