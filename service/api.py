@@ -41,7 +41,7 @@ from service.docs import mount_offline_docs
 from service.metrics import render_metrics
 from arm.collision import CollisionModelError
 from service.scene import MAX_OBSTACLES, SceneError, parse_obstacles
-from service.settings import _is_loopback
+from service.settings import is_loopback
 from service.store import TERMINAL
 from service.trials import Conflict, Forbidden, Gone, NotFound, ReachRequest, ServiceError, TrialManager
 
@@ -236,7 +236,7 @@ def create_app(manager: TrialManager, close_manager_on_shutdown: bool = False) -
         if client_token is not None and not _matches(credentials, client_token, operator_token):
             raise Unauthorized("unauthorized", "a valid bearer token is required")
 
-    off_loopback = not _is_loopback(settings.host)
+    off_loopback = not is_loopback(settings.host)
 
     async def require_reader(credentials: Credentials) -> None:
         """Off loopback the read endpoints need the client or the operator token."""

@@ -1,7 +1,7 @@
 """What a reach request is, and the backend a service runs on (``service.trials`` uses both).
 
 :class:`ReachRequest` is a validated ``POST /reach`` (the HTTP schema is
-``service.api.ReachBody``); ``_Job`` is an admitted one waiting for, or owning, the
+``service.api.ReachBody``); ``Job`` is an admitted one waiting for, or owning, the
 control thread; :func:`build_backend` makes the backend the settings name.
 """
 
@@ -46,7 +46,7 @@ class ReachRequest:
 
 
 @dataclass
-class _Job:
+class Job:
     trial_id: str
     request: ReachRequest
     target: ReachTarget

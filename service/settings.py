@@ -36,7 +36,7 @@ def _is_secret(annotation) -> bool:
     return annotation is SecretStr or SecretStr in typing.get_args(annotation)
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
     try:
@@ -164,7 +164,7 @@ class ServiceSettings(BaseSettings):
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> "ServiceSettings":
         token, operator = self.secret("token"), self.secret("operator_token")
-        if not _is_loopback(self.host) and not token:
+        if not is_loopback(self.host) and not token:
             raise UnsafeSettingsError("host", f"binding to {self.host} (not loopback) needs a token")
         if token is not None and len(token) < MIN_TOKEN_CHARS:
             raise UnsafeSettingsError("token", f"a bearer token must have at least {MIN_TOKEN_CHARS} characters")

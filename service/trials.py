@@ -52,7 +52,7 @@ from service.errors import (  # noqa: F401 - re-exported for the API
     Conflict, Forbidden, Gone, InsufficientStorage, NotFound, QueueFull, ServiceError, Unavailable)
 from service.recording import LatenessHistogram, NullTelemetry, Recorder, TrialEvents
 from service.retention import RetentionPolicy, prune_archives
-from service.requests import ReachRequest, _Job, build_backend  # noqa: F401 - ReachRequest re-exported for the API
+from service.requests import ReachRequest, Job, build_backend  # noqa: F401 - ReachRequest re-exported for the API
 from service.scene import Scene, SceneError, parse_obstacles
 from service.settings import ServiceSettings, health_limits, thermal_params
 from service.store import TERMINAL, TrialRecord, TrialStore
@@ -184,13 +184,13 @@ class TrialManager:
             self.telemetry = NullTelemetry()
         self.events = TrialEvents()
         self.records = Recorder()
-        self.queue: queue.Queue[_Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
-        self._jobs: dict[str, _Job] = {}
+        self.queue: queue.Queue[Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
+        self._jobs: dict[str, Job] = {}
         self._jobs_lock = threading.Lock()
         self._submit_lock = threading.RLock()
         self._admissions_in_flight = 0  # submit() calls between their reservation and their answer [-]
         self._admitting = 0  # of those, reaches that will take a queue slot when admitted [-]
-        self.running: _Job | None = None
+        self.running: Job | None = None
         self._stop = threading.Event()
         self._closed = False
         self._worker: threading.Thread | None = None
@@ -500,7 +500,7 @@ class TrialManager:
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size, retry_after_s=self._retry_after_s())
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
-            job = _Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory), controller, fault_generation=generation)
+            job = Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory), controller, fault_generation=generation)
             with self._jobs_lock:
                 self._jobs[rec.id] = job
             if req.preempt:
@@ -671,7 +671,7 @@ class TrialManager:
         last = self.latch.last
         return last.reason if last is not None else "unknown"
 
-    def _abort_job(self, job: _Job, reason: str, event_reason: str) -> None:
+    def _abort_job(self, job: Job, reason: str, event_reason: str) -> None:
         """A queued job that never runs: cancelled, forgotten, its record aborted (recorder thread)."""
         with self._jobs_lock:
             self._jobs.pop(job.trial_id, None)
@@ -892,7 +892,7 @@ class TrialManager:
     def _on_reach_end(self, reach: Reach, run: TrialRun) -> None:
         """Control thread, at the trial's last tick (after its command): the outcome to
         telemetry (ordered before the next trial) and everything else to the recorder."""
-        job: _Job = reach.payload
+        job: Job = reach.payload
         tid, archive = job.trial_id, job.archive
         try:
             out = run.outcome()
@@ -973,7 +973,7 @@ class TrialManager:
             if n:
                 log.info("records_pruned", extra={"rows": n})
 
-    def _trial_meta(self, job: _Job, archive: Path | None) -> dict:
+    def _trial_meta(self, job: Job, archive: Path | None) -> dict:
         a = self.actor
         return {
             "trial_id": job.trial_id, "archive_path": str(archive) if archive else None,

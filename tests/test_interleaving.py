@@ -318,7 +318,7 @@ def test_the_invariants_catch_a_reach_admitted_before_a_fault(manager):
     before a fault, queued after its purge, no fault generation to tell) starts after the
     reset, and is caught."""
     from policy_runtime.controllers import ReachTarget
-    from service.requests import _Job
+    from service.requests import Job
 
     m = manager
     inv = Invariants(m)
@@ -328,7 +328,7 @@ def test_the_invariants_catch_a_reach_admitted_before_a_fault(manager):
     m.stop()
     m.reset()
     rec = m.store.create("queued", {"position_m": req.position_m}, "minjerk")
-    m.queue.put_nowait(_Job(rec.id, req, ReachTarget(p, R, q_ik, None), "minjerk",
+    m.queue.put_nowait(Job(rec.id, req, ReachTarget(p, R, q_ik, None), "minjerk",
                             fault_generation=m.latch.generation))
     Scheduler(m, inv, seed=0).tick(3)
     assert inv.started == 1 and inv.violations and "started after a fault" in inv.violations[0], \
