@@ -15,7 +15,7 @@
   (sec:hardware: envelope targets, position-IK residual < 2 cm, batches of targets)
   against a running service over HTTP, resumable, then reports it.
 * :func:`analysis.power_data.load_mcap_trials` turns archives with measured power into
-  :class:`power.identify.TrialData` for ``g1reach power identify --format mcap``.
+  :class:`power.trial_data.TrialData` for ``g1reach power identify --format mcap``.
 
 Figures use matplotlib's object API with the Agg canvas (no pyplot, no global backend
 switch, safe in threads). Layer 3: imports ``arm``, ``safety``, ``power`` and

@@ -1,4 +1,4 @@
-"""Archives with measured power as :class:`power.identify.TrialData` for ``g1reach power identify --format mcap``."""
+"""Archives with measured power as :class:`power.trial_data.TrialData` for ``g1reach power identify --format mcap``."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ from analysis.errors import ArchiveWithoutPowerWarning
 from analysis.mcap_reader import load_trial_archive
 
 if TYPE_CHECKING:
-    from power.identify import TrialData
+    from power.trial_data import TrialData
 
 
 # ------------------------------------------------------------------ identification
 def load_mcap_trials(directory: str | Path, dedup_repeats: bool = True) -> list["TrialData"]:
-    """Trial archives of a directory as :class:`power.identify.TrialData` (``--format mcap``).
+    """Trial archives of a directory as :class:`power.trial_data.TrialData` (``--format mcap``).
 
     Torques and velocities come from ``/joint_state``; the measured power from
     ``/power.measured_w``. Archives whose measured power is null throughout (backends
@@ -27,15 +27,16 @@ def load_mcap_trials(directory: str | Path, dedup_repeats: bool = True) -> list[
     Power samples: ticks with a measured value. With ``dedup_repeats`` a value equal to the
     previous tick's is taken as the same sensor sample held by the backend (the G1 reports
     power at 1 Hz, joint state at 100 Hz here), so a sample is stamped at the tick where it
-    first appears and covers the window preceding it (power.identify.window_average);
+    first appears and covers the window preceding it (power.regressor.window_average);
     ``window_s`` is left to the median sample spacing.
 
     Raises:
         FileNotFoundError: ``directory`` is not a directory.
-        power.identify.TooFewTrials: no archive, or none with measured power.
+        power.identify_errors.TooFewTrials: no archive, or none with measured power.
         TrialArchiveReadError, TrialArchiveContentError: an unreadable archive.
     """
-    from power.identify import TooFewTrials, TrialData
+    from power.identify_errors import TooFewTrials
+    from power.trial_data import TrialData
 
     d = Path(directory)
     if not d.is_dir():

@@ -6,15 +6,16 @@ import argparse
 from pathlib import Path
 
 # Trial loaders for `g1reach power identify`: format -> "module:function" taking a path and
-# returning list[power.identify.TrialData]; add a loader here (e.g. MCAP archives).
-POWER_TRIAL_LOADERS = {"npz": "power.identify:load_npz_trials", "mcap": "analysis.power_data:load_mcap_trials"}
+# returning list[power.trial_data.TrialData]; add a loader here (e.g. MCAP archives).
+POWER_TRIAL_LOADERS = {"npz": "power.trial_data:load_npz_trials", "mcap": "analysis.power_data:load_mcap_trials"}
 
 
 def _cmd_power_identify(args: argparse.Namespace) -> int:
     import importlib
 
     from arm import load_arm_model
-    from power.identify import identify, parse_pairs
+    from power.identify import identify
+    from power.regressor import parse_pairs
 
     module, func = POWER_TRIAL_LOADERS[args.format].split(":")
     trials = getattr(importlib.import_module(module), func)(Path(args.trials))
@@ -49,7 +50,8 @@ def _cmd_power_synth(args: argparse.Namespace) -> int:
 
     from arm import load_arm_model
     from power import load_power_params
-    from power.identify import save_npz_trial, synthesize_trials
+    from power.synthetic import synthesize_trials
+    from power.trial_data import save_npz_trial
 
     out = Path(args.out)
     if out.is_dir() and any(out.glob("*.npz")):
@@ -69,7 +71,7 @@ def add_power(sub) -> None:
     pw = sub.add_parser("power", help="identify the power model (eq:power) from measured trials")
     pwsub = pw.add_subparsers(dest="power_command", required=True)
     pi = pwsub.add_parser("identify", help="fit eq:power to trials; print the fit and write a parameter file")
-    pi.add_argument("trials", help="directory of trial files (.npz: power.identify.load_npz_trial; mcap: archives)")
+    pi.add_argument("trials", help="directory of trial files (.npz: power.trial_data.load_npz_trial; mcap: archives)")
     pi.add_argument("--format", choices=sorted(POWER_TRIAL_LOADERS), default="npz", help="trial input format")
     pi.add_argument("--pairs", default="paper", help="pair terms e_ij: paper, all, none, or i-j,i-j (e.g. 0-3,1-3)")
     pi.add_argument("--nonneg", action="store_true", help="non-negative least squares")

@@ -1,4 +1,4 @@
-"""Identification of eq:power (power/identify.py) on synthetic trials with known parameters.
+"""Identification of eq:power (power/identify.py and the modules it fits with) on synthetic trials with known parameters.
 
 How much data is needed (1 Hz power, 1 W noise, the paper's 27-parameter model with a_i
 fixed): the copper terms b_i of the shoulders/elbow come out within ~1 % from half an
@@ -11,26 +11,11 @@ import numpy as np
 import pytest
 
 from power import PowerModel, load_power_params
-from power.identify import (
-    PAPER_PAIRS,
-    IdentificationError,
-    InvalidPairs,
-    NotEnoughData,
-    RankDeficient,
-    TooFewTrials,
-    TrialData,
-    TrialDataError,
-    build_regressor,
-    identify,
-    load_npz_trials,
-    parse_pairs,
-    regressor_names,
-    resolve_pairs,
-    save_npz_trial,
-    synthesize_trials,
-    window_average,
-    window_trial,
-)
+from power.identify import identify
+from power.identify_errors import IdentificationError, InvalidPairs, NotEnoughData, RankDeficient, TooFewTrials, TrialDataError
+from power.regressor import PAPER_PAIRS, build_regressor, parse_pairs, regressor_names, resolve_pairs, window_average
+from power.synthetic import synthesize_trials
+from power.trial_data import TrialData, load_npz_trials, save_npz_trial, window_trial
 from power.model import load_power_params as load_params_file
 
 PAPER = load_power_params()
