@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         record_path = Path(tmp) / "records.jsonl"
         emulator = subprocess.Popen(
-            [sys.executable, "-m", "sim_backend.robot_emulator", "--zenoh-listen", endpoint,
+            [sys.executable, "-m", "sim_backend.emulator_cli", "--zenoh-listen", endpoint,
              "--record-out", str(record_path)],
             cwd=ROOT, stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(ROOT)})
         try:

@@ -6,7 +6,7 @@ import argparse
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from sim_backend.robot_emulator import main as sim_main
+    from sim_backend.emulator_cli import main as sim_main
 
     return sim_main(args.sim_args)
 

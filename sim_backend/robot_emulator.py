@@ -49,81 +49,44 @@ For latency measurements (``benchmarks/bench_robot_link.py``), ``record_commands
 keeps (``LowCmd_.reserve[0]``, receive time, apply time) of the last accepted commands;
 times are ``time.monotonic_ns()`` (system-wide CLOCK_MONOTONIC, comparable across
 processes on one machine). Apply time = start of the first step that uses the command.
+
+The settings and constants are in :mod:`sim_backend.emulator_config`; ``g1reach sim`` is
+:mod:`sim_backend.emulator_cli`.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
-import signal
-import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
 
+from hw_interface import JointCommand
 from power.model import PowerModel, load_power_params
 from power.thermal import ThermalModel, ThermalParams
 from robot_link import bms_codec as bms
 from robot_link import hg_codec as hg
 from robot_link.health import WAIST_MOTOR_INDICES
-from robot_link.transport import BytesPublisher, LinkConfig, TransportError, open_session
+from robot_link.transport import BytesPublisher, open_session
+from sim_backend.emulator_config import (
+    ARM_MOTORS,
+    BATTERY_CAPACITY_WH,
+    BATTERY_VOLTAGE_V,
+    BMS_PERIOD_S,
+    CONTROL_PERIOD_NS,
+    MAX_LAG_S,
+    N_ARM,
+    STEP_PERIOD_S,
+    TICK_PER_STEP_MS,
+    EmulatorConfig,
+)
 from sim_backend.mujoco_backend import MujocoBackend
-from sim_backend.plant import PlantNoise, PlantSpec, load_plant
-from hw_interface import BackendError, JointCommand
+from sim_backend.plant import PlantNoise, PlantSpec
 
-#: Period of a physics step and of the LowState_ stream [s]: the MJCF timestep (0.002 s,
-#: arm/models/g1_left_arm.xml) = the robot's ~500 Hz state rate (reference README).
-STEP_PERIOD_S = 0.002
-#: The service's control period in ns, the unit of a plant's ``command_delay_ticks`` (10 ms).
-CONTROL_PERIOD_NS = 10_000_000
-#: ``tick`` advance per step [ms] (tick counts milliseconds, reference README).
-TICK_PER_STEP_MS = 2
-#: Stiff hold of the emulated built-in controller (chosen, not identified): 150 N m/rad
-#: gives < 0.03 rad of gravity sag on the shoulder; with 2 N m s/rad it is well damped and
-#: stable at the 2 ms step (k_d dt / I < 1 for the wrist's ~0.005 kg m^2).
-BUILTIN_HOLD_KP_NM_PER_RAD = 150.0
-BUILTIN_HOLD_KD_NM_S_PER_RAD = 2.0
-#: After falling this far behind its deadlines (CPU starvation) the emulator restarts its
-#: schedule instead of bursting steps to catch up [s] (chosen: 10 steps).
-MAX_LAG_S = 0.020
-#: Default listen locator: loopback, zenoh's default port 7447.
-DEFAULT_LISTEN_ENDPOINT = "tcp/127.0.0.1:7447"
-#: Records kept for ``--record-out`` (chosen: 10 minutes of 100 Hz commands).
-CLI_RECORD_COMMANDS = 60_000
-#: Period of the emulated BmsState_ [s] (reference README: probes saw ~20 Hz).
-BMS_PERIOD_S = 0.05
-#: Emulated pack voltage [V] (an assumption of the emulator, not a G1 fact: a 12-cell
-#: lithium pack at 4.2 V per cell).
-BATTERY_VOLTAGE_V = 50.4
-#: Emulated pack capacity [Wh] (assumption, 9 Ah at the voltage above).
-BATTERY_CAPACITY_WH = 453.6
-#: Default state of charge at start [%] (assumption: a charged robot).
-DEFAULT_SOC_PCT = 90.0
-#: MotorState_.mode written for the arm motors (1 = enabled, as commanded by the SDK).
 _ARM_MOTOR_MODE = 1
-
-_ARM = list(hg.LEFT_ARM_MOTOR_INDICES)
-_N = len(_ARM)
-
-
-class EmulatorError(BackendError):
-    """Base class of the emulator's errors."""
-
-
-class EmulatorConfigError(EmulatorError, ValueError):
-    """An emulator setting is invalid.
-
-    Attributes:
-        setting: its name; value: the rejected value; reason: why.
-    """
-
-    def __init__(self, setting: str, value: object, reason: str) -> None:
-        self.setting, self.value, self.reason = setting, value, reason
-        super().__init__(f"{setting}={value!r}: {reason}")
 
 
 class StopEvent(Protocol):
@@ -131,92 +94,6 @@ class StopEvent(Protocol):
 
     def is_set(self) -> bool: ...
 
-
-@dataclass(frozen=True)
-class EmulatorConfig:
-    """Settings of :class:`RobotEmulator`.
-
-    Attributes:
-        link: Zenoh session (default: peer listening on :data:`DEFAULT_LISTEN_ENDPOINT`).
-        key_prefix: zenoh-bridge-dds partition/scope prefixed to the topics, or None.
-        q0_rad: initial pose [rad], (7,); default zeros (arm hanging).
-        model_path: MJCF file; default the embedded arm model.
-        builtin_kp_nm_per_rad, builtin_kd_nm_s_per_rad: built-in hold gains.
-        mode_machine: LowState_.mode_machine (5 = 29-DOF, reference README).
-        record_commands: keep timing records of the last N accepted commands (0: none).
-        plant: how the emulated robot differs from the controller's model
-            (``sim_backend.plant``); a randomised plant is realised once (episode 0).
-            Payload, masses, passive joint terms and the torque scale act in the physics;
-            the realised driver gains scale the commanded kp, kd; a command is applied
-            ``command_delay_ticks`` x 10 ms after it arrived; the noise is on the published
-            LowState_ q and dq (the drivers use the true state).
-        winding_c: initial winding temperature per arm joint [degC], (joint index, value)
-            pairs; the others start at ambient, every casing at its steady share of the
-            winding's rise.
-        motorstate_events: (joint index, bits, at_s): from ``at_s`` of simulated time on,
-            that motor reports ``motorstate`` = bits.
-        soc_pct: state of charge at start [%]; standby_w: power of the rest of the robot [W].
-        waist_rad: waist yaw, roll, pitch the robot reports [rad].
-        pelvis_rpy_rad: roll, pitch, yaw of the pelvis IMU [rad].
-        thermal: thermal model parameters (default: the service's defaults on the shipped
-            power parameters' copper coefficients).
-    """
-
-    link: LinkConfig = field(default_factory=lambda: LinkConfig(mode="peer",
-                                                                 listen_endpoints=(DEFAULT_LISTEN_ENDPOINT,)))
-    key_prefix: str | None = None
-    q0_rad: tuple[float, ...] | None = None
-    model_path: str | None = None
-    builtin_kp_nm_per_rad: float = BUILTIN_HOLD_KP_NM_PER_RAD
-    builtin_kd_nm_s_per_rad: float = BUILTIN_HOLD_KD_NM_S_PER_RAD
-    mode_machine: int = hg.MODE_MACHINE_29DOF
-    record_commands: int = 0
-    plant: PlantSpec | None = None
-    winding_c: tuple[tuple[int, float], ...] = ()
-    motorstate_events: tuple[tuple[int, int, float], ...] = ()
-    soc_pct: float = DEFAULT_SOC_PCT
-    standby_w: float = 0.0
-    waist_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    pelvis_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    thermal: ThermalParams | None = None
-
-    def __post_init__(self) -> None:
-        if self.q0_rad is not None:
-            q0 = np.asarray(self.q0_rad, dtype=float)
-            if q0.shape != (_N,) or not np.all(np.isfinite(q0)):
-                raise EmulatorConfigError("q0_rad", self.q0_rad, f"need {_N} finite joint positions")
-            object.__setattr__(self, "q0_rad", tuple(float(v) for v in q0))
-        for name in ("builtin_kp_nm_per_rad", "builtin_kd_nm_s_per_rad"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise EmulatorConfigError(name, v, "need a finite gain >= 0")
-        if not (0 <= int(self.mode_machine) <= 255):
-            raise EmulatorConfigError("mode_machine", self.mode_machine, "uint8")
-        if self.record_commands < 0:
-            raise EmulatorConfigError("record_commands", self.record_commands, "need >= 0")
-        for i, c in self.winding_c:
-            if not (0 <= int(i) < _N and np.isfinite(c) and -40.0 <= c <= 200.0):
-                raise EmulatorConfigError("winding_c", (i, c), f"need a joint index < {_N} and -40..200 degC")
-        for i, bits, at_s in self.motorstate_events:
-            if not (0 <= int(i) < _N and 0 <= int(bits) <= 0xFFFFFFFF and np.isfinite(at_s) and at_s >= 0):
-                raise EmulatorConfigError("motorstate_events", (i, bits, at_s),
-                                          f"need a joint index < {_N}, a uint32 and a time >= 0 s")
-        if not (0.0 <= self.soc_pct <= 100.0):
-            raise EmulatorConfigError("soc_pct", self.soc_pct, "need a percentage")
-        if not (np.isfinite(self.standby_w) and self.standby_w >= 0):
-            raise EmulatorConfigError("standby_w", self.standby_w, "need a finite power >= 0 W")
-        for name in ("waist_rad", "pelvis_rpy_rad"):
-            v = np.asarray(getattr(self, name), float)
-            if v.shape != (3,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > np.pi):
-                raise EmulatorConfigError(name, getattr(self, name), "need 3 finite angles in [-pi, pi] rad")
-        if self.key_prefix is not None:
-            try:
-                hg.key_expr(hg.TOPIC_LOWSTATE, scope=self.key_prefix)
-            except hg.KeyExprError as exc:
-                raise EmulatorConfigError("key_prefix", self.key_prefix, str(exc)) from exc
-
-    def key(self, topic: str) -> str:
-        return hg.key_expr(topic, scope=self.key_prefix)
 
 
 @dataclass(frozen=True)
@@ -258,7 +135,7 @@ class RobotEmulator:
 
     def __init__(self, config: EmulatorConfig = EmulatorConfig()) -> None:
         self.config = config
-        q0 = np.zeros(_N) if config.q0_rad is None else np.asarray(config.q0_rad, float)
+        q0 = np.zeros(N_ARM) if config.q0_rad is None else np.asarray(config.q0_rad, float)
         self.plant = (config.plant or PlantSpec()).sample_episode(0)
         mechanical = PlantSpec(**{k: getattr(self.plant, k) for k in (
             "payload_kg", "payload_com_m", "payload_radius_m", "link_mass_scale", "damping_scale",
@@ -269,8 +146,8 @@ class RobotEmulator:
         self._noise = PlantNoise(self.plant.q_noise_rad, self.plant.dq_noise_rad_s, np.random.default_rng(
             [config.plant.randomize.seed if config.plant and config.plant.randomize else 0, 0, 1])) \
             if (self.plant.q_noise_rad > 0 or self.plant.dq_noise_rad_s > 0) else None
-        self.kp_b = np.full(_N, config.builtin_kp_nm_per_rad)
-        self.kd_b = np.full(_N, config.builtin_kd_nm_s_per_rad)
+        self.kp_b = np.full(N_ARM, config.builtin_kp_nm_per_rad)
+        self.kd_b = np.full(N_ARM, config.builtin_kd_nm_s_per_rad)
         self.q_hold_rad = self.sim.read_state().q_rad.copy()
         self.ready = threading.Event()  # set once the subscriptions are declared
         self._lock = threading.Lock()
@@ -284,7 +161,7 @@ class RobotEmulator:
         self._recording = config.record_commands > 0
         # LowState_ template: constant fields written once, per-step fields in place.
         motor_mode = np.zeros(hg.NUM_MOTORS, np.uint8)
-        motor_mode[_ARM] = _ARM_MOTOR_MODE
+        motor_mode[ARM_MOTORS] = _ARM_MOTOR_MODE
         self._payload = bytearray(hg.encode_low_state(hg.LowState(mode_machine=config.mode_machine,
                                                                    motor_mode=motor_mode)))
         body = np.frombuffer(self._payload, np.uint8)[hg.HEADER_SIZE_BYTES:].view(hg.LOW_STATE_CDR_DTYPE)
@@ -300,9 +177,9 @@ class RobotEmulator:
         for i, c in config.winding_c:
             self.thermal.winding_c[int(i)] = float(c)
         self.thermal.casing_c = p.ambient_c + p.casing_fraction * (self.thermal.winding_c - p.ambient_c)
-        self._absolute_power = PowerModel(params, np.zeros(_N))  # the arm's electrical power, no baseline
+        self._absolute_power = PowerModel(params, np.zeros(N_ARM))  # the arm's electrical power, no baseline
         self._events = sorted(config.motorstate_events, key=lambda e: e[2])
-        self._motorstate = np.zeros(_N, np.uint32)
+        self._motorstate = np.zeros(N_ARM, np.uint32)
         self._soc_pct = float(config.soc_pct)
         self._bms_energy_j = 0.0  # arm energy since the last BmsState_ [J]
         self._bms_steps = 0
@@ -326,12 +203,12 @@ class RobotEmulator:
             weight = float(cmd.q_rad[hg.ARM_SDK_WEIGHT_INDEX])
         else:
             weight = 1.0
-        arrays = [cmd.q_rad[_ARM], cmd.dq_rad_s[_ARM], cmd.tau_nm[_ARM], cmd.kp_nm_per_rad[_ARM],
-                  cmd.kd_nm_s_per_rad[_ARM]]
+        arrays = [cmd.q_rad[ARM_MOTORS], cmd.dq_rad_s[ARM_MOTORS], cmd.tau_nm[ARM_MOTORS], cmd.kp_nm_per_rad[ARM_MOTORS],
+                  cmd.kd_nm_s_per_rad[ARM_MOTORS]]
         if not (np.isfinite(weight) and all(np.all(np.isfinite(a)) for a in arrays)):
             self._count("received", "non_finite")
             return
-        arm = _ArmCommand(*(a.astype(np.float64) for a in arrays), enabled=cmd.motor_mode[_ARM] != 0,
+        arm = _ArmCommand(*(a.astype(np.float64) for a in arrays), enabled=cmd.motor_mode[ARM_MOTORS] != 0,
                           weight=min(max(weight, 0.0), 1.0), marker=int(cmd.reserve[0]), received_ns=now_ns)
         with self._lock:
             self._counts["received"] += 1
@@ -383,7 +260,7 @@ class RobotEmulator:
             tau += w * np.where(cmd.enabled, tau_cmd, 0.0)
         # Pure feed-forward command: MujocoBackend clips it to the actuator limits and
         # integrates one substep (n_substeps = 1 at dt_s = STEP_PERIOD_S).
-        zero = np.zeros(_N)
+        zero = np.zeros(N_ARM)
         self.sim.write_command(JointCommand(q, zero, zero, zero, tau))
         self._steps += 1
         self._health_step(self.sim.last_tau_applied_nm, dq)
@@ -414,12 +291,12 @@ class RobotEmulator:
         self._body["tick"] = (self._steps * TICK_PER_STEP_MS) & 0xFFFFFFFF
         m = self._motor
         q, dq = (s.q_rad, s.dq_rad_s) if self._noise is None else self._noise.apply(s.q_rad, s.dq_rad_s)
-        m["q"][_ARM] = q
-        m["dq"][_ARM] = dq
-        m["tau_est"][_ARM] = self.sim.last_tau_applied_nm
-        m["temperature"][_ARM, 0] = np.rint(self.thermal.casing_c)
-        m["temperature"][_ARM, 1] = np.rint(self.thermal.winding_c)
-        m["motorstate"][_ARM] = self._motorstate
+        m["q"][ARM_MOTORS] = q
+        m["dq"][ARM_MOTORS] = dq
+        m["tau_est"][ARM_MOTORS] = self.sim.last_tau_applied_nm
+        m["temperature"][ARM_MOTORS, 0] = np.rint(self.thermal.casing_c)
+        m["temperature"][ARM_MOTORS, 1] = np.rint(self.thermal.winding_c)
+        m["motorstate"][ARM_MOTORS] = self._motorstate
         return bytes(self._payload)
 
     def take_bms_payload(self) -> bytes | None:
@@ -513,119 +390,3 @@ def _quat_wxyz_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
                      cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
 
-
-# --------------------------------------------------------------------------------------
-# CLI: g1reach sim
-# --------------------------------------------------------------------------------------
-
-
-def _joint_index(name: str) -> int:
-    from arm.model import JOINT_NAMES
-
-    if name not in JOINT_NAMES:
-        raise argparse.ArgumentTypeError(f"unknown joint {name!r}; one of {', '.join(JOINT_NAMES)}")
-    return JOINT_NAMES.index(name)
-
-
-def _joint_value(text: str) -> tuple[int, float]:
-    """``JOINT=CELSIUS`` -> (joint index, value)."""
-    name, sep, value = text.partition("=")
-    if not sep:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected JOINT=CELSIUS")
-    try:
-        return _joint_index(name), float(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
-
-
-def _motorstate_event(text: str) -> tuple[int, int, float]:
-    """``JOINT=BITS@SECONDS`` -> (joint index, bits, seconds); BITS decimal or 0x-hex."""
-    name, sep, rest = text.partition("=")
-    bits, at, seconds = rest.partition("@")
-    if not sep or not at:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected JOINT=BITS@SECONDS")
-    try:
-        return _joint_index(name), int(bits, 0), float(seconds)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="g1reach sim",
-                                description="MuJoCo G1 left arm speaking unitree_hg over Zenoh (robot emulator)")
-    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
-                   help=f"locator to listen on (repeatable; default {DEFAULT_LISTEN_ENDPOINT})")
-    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="locator to connect to (repeatable), e.g. a zenoh router")
-    p.add_argument("--key-prefix", default=None, help="bridge partition/scope prefixed to rt/... keys")
-    p.add_argument("--q0", type=float, nargs=_N, default=None, metavar="RAD", help="initial pose, 7 joint angles [rad]")
-    p.add_argument("--print-every", type=float, default=None, metavar="SECONDS", help="print the counters periodically")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS", help="stop after this long")
-    p.add_argument("--record-out", default=None, metavar="PATH",
-                   help="on exit, write the timing records of the accepted commands here (JSON lines: "
-                        "marker, received_ns, applied_ns; time.monotonic_ns)")
-    p.add_argument("--temperature-c", action="append", default=[], metavar="JOINT=CELSIUS", type=_joint_value,
-                   help="initial winding temperature of one arm joint (MJCF joint name, e.g. "
-                        "left_shoulder_pitch_joint=100); repeatable")
-    p.add_argument("--motorstate", action="append", default=[], metavar="JOINT=BITS@SECONDS", type=_motorstate_event,
-                   help="that motor reports motorstate BITS (decimal or 0x-hex) from SECONDS after start; repeatable")
-    p.add_argument("--mode-machine", type=int, default=hg.MODE_MACHINE_29DOF, metavar="N",
-                   help="LowState_.mode_machine (4 = 23-DoF, 5 = 29-DoF, 6 = 27-DoF; default 5)")
-    p.add_argument("--soc", type=float, default=DEFAULT_SOC_PCT, metavar="PERCENT", help="battery state of charge at start [%%]")
-    p.add_argument("--standby-w", type=float, default=0.0, metavar="WATTS",
-                   help="power the rest of the robot draws from the battery [W] (default 0: the battery shows the arm alone)")
-    p.add_argument("--waist-rad", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("YAW", "ROLL", "PITCH"),
-                   help="waist joint angles the robot reports [rad]")
-    p.add_argument("--pelvis-rpy-rad", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("ROLL", "PITCH", "YAW"),
-                   help="pelvis IMU orientation [rad]")
-    p.add_argument("--ambient-c", type=float, default=None, metavar="CELSIUS",
-                   help="ambient temperature of the thermal model [degC] (default 25, power.thermal)")
-    p.add_argument("--plant", default=None, metavar="FILE",
-                   help="plant specification TOML: how the emulated robot differs from the controller's model")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the emulator until SIGINT/SIGTERM (or ``--duration``); print the counters."""
-    args = build_parser().parse_args(argv)
-    listen = tuple(args.zenoh_listen) if args.zenoh_listen else (DEFAULT_LISTEN_ENDPOINT,)
-    try:
-        config = EmulatorConfig(link=LinkConfig(mode="peer", listen_endpoints=listen,
-                                                connect_endpoints=tuple(args.zenoh_connect)),
-                                key_prefix=args.key_prefix, q0_rad=None if args.q0 is None else tuple(args.q0),
-                                record_commands=CLI_RECORD_COMMANDS if args.record_out else 0,
-                                plant=load_plant(args.plant) if args.plant else None,
-                                winding_c=tuple(args.temperature_c), motorstate_events=tuple(args.motorstate),
-                                mode_machine=args.mode_machine, soc_pct=args.soc, standby_w=args.standby_w,
-                                waist_rad=tuple(args.waist_rad), pelvis_rpy_rad=tuple(args.pelvis_rpy_rad),
-                                thermal=None if args.ambient_c is None else ThermalParams(
-                                    tuple(float(v) for v in load_power_params().b), ambient_c=args.ambient_c))
-        emulator = RobotEmulator(config)
-    except (TransportError, BackendError, ValueError, FileNotFoundError) as exc:
-        print(f"g1reach sim: error: {exc}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    if args.duration is not None:
-        timer = threading.Timer(args.duration, stop.set)
-        timer.daemon = True
-        timer.start()
-    print(f"g1reach sim: listening on {list(listen)}, connecting to {list(args.zenoh_connect)}, "
-          f"key prefix {args.key_prefix!r}", flush=True)
-    try:
-        final = emulator.run(stop, args.print_every,
-                             lambda s: print(json.dumps({**s, "health": emulator.health()}), flush=True))
-    except TransportError as exc:
-        print(f"g1reach sim: error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(final), flush=True)
-    if args.record_out:
-        with open(args.record_out, "w", encoding="utf-8") as f:
-            for r in emulator.command_records():
-                f.write(json.dumps({"marker": r.marker, "received_ns": r.received_ns, "applied_ns": r.applied_ns}) + "\n")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

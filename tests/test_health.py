@@ -305,7 +305,8 @@ def test_manager_does_not_engage_another_robot_type():
 
 
 def test_emulator_plays_temperatures_motor_errors_and_the_battery():
-    from sim_backend.robot_emulator import BMS_PERIOD_S, STEP_PERIOD_S, EmulatorConfig, RobotEmulator
+    from sim_backend.emulator_config import BMS_PERIOD_S, STEP_PERIOD_S, EmulatorConfig
+    from sim_backend.robot_emulator import RobotEmulator
 
     emu = RobotEmulator(EmulatorConfig(q0_rad=(0.2, 0.3, 0.0, 0.8, 0.0, 0.0, 0.0), winding_c=((0, 100.0),),
                                        motorstate_events=((3, 0x200, 0.1),), soc_pct=10.0, standby_w=20.0,

@@ -157,7 +157,9 @@ def test_emulator_plays_the_plant(tmp_path):
     import time
 
     from robot_link import hg_codec as hg
-    from sim_backend.robot_emulator import EmulatorConfig, RobotEmulator, build_parser
+    from sim_backend.emulator_cli import build_parser
+    from sim_backend.emulator_config import EmulatorConfig
+    from sim_backend.robot_emulator import RobotEmulator
 
     f = tmp_path / "plant.toml"
     f.write_text("payload_kg = 0.4\ncommand_delay_ticks = 3\nkp_scale = 0.8\nq_noise_rad = 0.002\n")

@@ -28,7 +28,8 @@ from robot_link.link_config import RobotLinkConfig  # noqa: E402
 from robot_link import transport as tr  # noqa: E402
 from safety.guards import STALE_STATE_MAX_AGE_S  # noqa: E402
 from safety.pipeline import FaultLatch, SafetyPipeline  # noqa: E402
-from sim_backend.robot_emulator import EmulatorConfig, RobotEmulator  # noqa: E402
+from sim_backend.emulator_config import EmulatorConfig  # noqa: E402
+from sim_backend.robot_emulator import RobotEmulator  # noqa: E402
 from hw_interface import JointCommand, JointState  # noqa: E402
 from tests.realtime_helpers import PauseWitness, raise_priority  # noqa: E402
 
