@@ -39,7 +39,7 @@ CAMPAIGN_IK_RESTARTS = 30
 #: run_campaign: targets the service rejects at admission are redrawn at most this often [attempts].
 CAMPAIGN_MAX_ADMISSION_ATTEMPTS = 5
 #: run_campaign: HTTP timeouts [s]: connect, and read (a ?wait=true reach holds up to the
-#: trial timeout, <= 30 s by service.api.ReachBody, plus the service's 30 s margin).
+#: trial timeout, <= 30 s by service.schemas.ReachBody, plus the service's 30 s margin).
 HTTP_CONNECT_TIMEOUT_S = 10.0
 HTTP_READ_TIMEOUT_S = 90.0
 #: run_campaign: how long to poll a trial that ?wait=true returned unfinished [s].

@@ -1,7 +1,7 @@
 """What a reach request is, and the backend a service runs on (``service.trials`` uses both).
 
 :class:`ReachRequest` is a validated ``POST /reach`` (the HTTP schema is
-``service.api.ReachBody``); ``Job`` is an admitted one waiting for, or owning, the
+``service.schemas.ReachBody``); ``Job`` is an admitted one waiting for, or owning, the
 control thread; :func:`build_backend` makes the backend the settings name.
 """
 
@@ -22,7 +22,7 @@ from service.settings import ServiceSettings
 
 @dataclass(frozen=True)
 class ReachRequest:
-    """A validated reach request (see ``service.api.ReachBody`` for the HTTP schema)."""
+    """A validated reach request (see ``service.schemas.ReachBody`` for the HTTP schema)."""
 
     position_m: list[float]
     orientation_wxyz: list[float]

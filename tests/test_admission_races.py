@@ -227,10 +227,10 @@ def test_dry_runs_beyond_the_admission_bound_are_refused_with_retry_after(make_m
     """Dry runs take no queue slot, but admissions in progress are bounded (queue_size + 1
     + ADMISSIONS_EXTRA_IN_FLIGHT): beyond it, 429 admission_busy at once, over HTTP with a
     Retry-After header."""
-    import service.trials
+    import service.admission_queue
 
     m = make_manager(queue_size=1)
-    limit = 1 + 1 + getattr(service.trials, "ADMISSIONS_EXTRA_IN_FLIGHT", 3)  # 3: the documented default
+    limit = 1 + 1 + getattr(service.admission_queue, "ADMISSIONS_EXTRA_IN_FLIGHT", 3)  # 3: the documented default
     gate = threading.Event()
     m._admission = hooked = HookedAdmission(m._admission, before=lambda: gate.wait(30))
     threads, out = _submit_all(m, [reach_request(dry_run=True) for _ in range(limit + 3)])
