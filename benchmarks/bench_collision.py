@@ -45,6 +45,7 @@ def _loop_compute(proximity: bool, ticks: int = 1000) -> dict:
     from policy_runtime.actor import load_actor
     from policy_runtime.controllers import PolicyController, ReachTarget
     from policy_runtime.energy import build_power_model
+    from policy_runtime.driver import run_reach
     from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock
     from safety.pipeline import FaultLatch, SafetyPipeline
     from sim_backend.mujoco_backend import MujocoBackend

@@ -11,6 +11,7 @@ def run(max_ticks: int = 1000, realtime: bool = True, controller: str = "policy"
     from policy_runtime.actor import load_actor
     from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
     from policy_runtime.energy import build_power_model
+    from policy_runtime.driver import run_reach
     from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
     from safety.pipeline import FaultLatch, SafetyPipeline
     from sim_backend.mujoco_backend import MujocoBackend

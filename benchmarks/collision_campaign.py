@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> Path:
     from policy_runtime.actor import load_actor
     from policy_runtime.controllers import MinJerkController, PolicyController, ReachTarget
     from policy_runtime.energy import build_power_model
+    from policy_runtime.driver import run_reach
     from policy_runtime.loop import ControlLoop, SimulatedClock
     from safety.admission import AdmissionLimits
     from safety.pipeline import FaultLatch, SafetyPipeline
