@@ -6,6 +6,10 @@ The arm belongs to one thread, the controller manager's
 never blocked by HTTP handling, telemetry or disk. HTTP handlers only enqueue, set flags
 and read cached state; telemetry is a non-blocking hand-off; SQLite writes, archive-close
 waits and events run on the recorder thread (:class:`service.recording.Recorder`).
+
+:class:`TrialManager` runs what :func:`service.composition.compose` built; its admission and
+queue are :class:`service.admission_queue.AdmissionQueue`, its records
+:class:`service.trial_records.TrialRecords` (mixins on the manager's state).
 """
 
 from __future__ import annotations
