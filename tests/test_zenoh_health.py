@@ -108,10 +108,19 @@ def test_hot_shoulder_refuses_reaches_before_any_motion(tmp_path):
         q0 = np.asarray(state["q_rad"])
         ready = stack.get("/ready")
         assert ready.status_code == 503 and ready.json()["health"]["error"] == "motor_hot"
+        fault = stack.get("/state").json()["fault"]
+        if fault is not None:
+            # a real 30 ms stale-state trip while released (this VM paused a process at start-up:
+            # about 1 run in 10, on 6eabacd too): checked against the link's counted gap, reset
+            assert fault == "stale_state", fault
+            stack.expect_stream_gap("a stale-state fault while released", "late")
+            stack.wait_state_fresh(15.0)
+            stack.reset()
+            print("hot shoulder: a stale-state trip while released was reset")
         r = stack.post("/reach", json=_reach_body(q0 + REACH_OFFSET_RAD))
         assert r.status_code == 409, r.text
         body = r.json()
-        assert body["error"] == "motor_hot" and body["joint"] == "left_shoulder_pitch_joint"
+        assert body["error"] == "motor_hot" and body["joint"] == "left_shoulder_pitch_joint", (body, stack.get("/state").json().get("fault"))
         assert 90.0 <= body["temperature_c"] <= 100.0 and body["limit_c"] == 90.0 and body["source"] == "measured"
         assert body["cooled_in_s"] is None or body["cooled_in_s"] > 0
         assert stack.get("/trials").json() == []  # no trial, nothing queued
