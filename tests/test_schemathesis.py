@@ -85,6 +85,16 @@ def test_api_never_answers_5xx_and_every_error_is_the_one_body(case):
 class APIWorkflow(schema.as_state_machine()):
     """Sequences along the OpenAPI links; some reaches target a reachable pose."""
 
+    def setup(self) -> None:
+        """Each scenario starts from a clean service (the fuzzing before, or the scenario
+        before, may have stopped it, released it or filled its scene): reset, engaged, an
+        empty scene, as an operator would leave it."""
+        if MANAGER.latch.active:
+            MANAGER.reset(by="operator")
+        MANAGER.scene.replace([])
+        if not MANAGER.engage_wanted:
+            MANAGER.request_engage()
+
     def before_call(self, case) -> None:
         if case.method == "POST" and case.path == "/reach" and isinstance(case.body, dict) \
                 and hash(repr(sorted(case.body))) % 2 == 0:
