@@ -122,11 +122,8 @@ class SimulatedSession:
         in the queue)."""
         run = TrialRun(self.loop, controller, target, self.loop.clock.now())
         fault = self.loop.latch.fault
-        run.status, run.reason = "aborted", fault.reason
-        run.events.append({"tick": 0, **fault.details, "reason": fault.reason})
-        run.end = "safe_stop"
-        run.done = True
-        run.final_position_error_m = run.final_orientation_error_rad = float("nan")
+        run.interrupt(fault.reason)  # aborted at tick 0, nothing observed (the fault is latched already)
+        run.events[-1] = {"tick": 0, **fault.details, "reason": fault.reason}
         return run.outcome()
 
     def hold(self, ticks: int):

@@ -98,3 +98,14 @@ def child_pids(pid: int) -> list[int]:
         if int(fields[1]) == pid:
             out.append(int(stat.parent.name))
     return out
+
+
+def wait_until(predicate, timeout_s: float = 5.0, poll_s: float = 0.005) -> bool:
+    """Poll ``predicate()`` every ``poll_s`` [s] until it holds (True) or ``timeout_s`` [s]
+    has passed (False): the tests' wait for a state another thread produces."""
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(poll_s)
+    return True

@@ -27,6 +27,7 @@ from service.admission_worker import admission_job  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import QueueFull, ReachRequest, TrialManager  # noqa: E402
+from tests.realtime_helpers import wait_until  # noqa: E402
 
 ARM = load_arm_model()
 Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
@@ -81,13 +82,6 @@ def make_manager(tmp_path):
         m.close()
 
 
-def _until(cond, timeout_s: float = 5.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 # ---------------------------------------------------------------------------- item 1
@@ -147,10 +141,10 @@ def test_a_fault_latched_while_queued_behind_a_trial_aborts_it_and_reset_starts_
     c = TestClient(create_app(m))
     first = c.post("/reach", json=reach_body(q=Q_FAR, timeout_s=5))
     assert first.status_code == 202, first.text
-    assert _until(lambda: m.running is not None)
+    assert wait_until(lambda: m.running is not None)
     waiting = [c.post("/reach", json=reach_body(q=q)).json()["trial_id"] for q in (Q_REACHABLE, Q_REACHABLE + 0.05)]
     c.post("/stop")
-    assert _until(lambda: m.running is None)
+    assert wait_until(lambda: m.running is None)
     assert c.post("/reset").status_code == 200
     started = m.counters["trials_started"]
     time.sleep(0.3)  # 30 control periods
@@ -168,7 +162,7 @@ def test_a_full_queue_refuses_at_once_without_admission_work(make_manager):
     m._admission = hooked = HookedAdmission(m._admission)
     c = TestClient(create_app(m))
     assert c.post("/reach", json=reach_body(q=Q_FAR, timeout_s=5)).status_code == 202
-    assert _until(lambda: m.running is not None)
+    assert wait_until(lambda: m.running is not None)
     assert hooked.calls == 1
     r = c.post("/reach", json=reach_body())
     assert r.status_code == 429 and r.json()["error"] == "queue_full", r.text
@@ -211,7 +205,7 @@ def test_concurrent_reaches_beyond_the_queue_are_refused_while_admissions_are_he
     m._admission = hooked = HookedAdmission(m._admission, before=lambda: gate.wait(30))
     threads, out = _submit_all(m, [reach_request(q=Q_REACHABLE + 0.01 * i) for i in range(12)])
     try:
-        assert _until(lambda: sum(o is not None for o in out) >= 10, REFUSAL_LATENCY_LIMIT_S + 3), out
+        assert wait_until(lambda: sum(o is not None for o in out) >= 10, REFUSAL_LATENCY_LIMIT_S + 3), out
         refused = [o for o in out if o is not None]
         assert len(refused) == 10 and all(o[0] == "queue_full" and o[1] >= 1 for o in refused), out
         assert max(o[2] for o in refused) < REFUSAL_LATENCY_LIMIT_S, out
@@ -235,7 +229,7 @@ def test_dry_runs_beyond_the_admission_bound_are_refused_with_retry_after(make_m
     m._admission = hooked = HookedAdmission(m._admission, before=lambda: gate.wait(30))
     threads, out = _submit_all(m, [reach_request(dry_run=True) for _ in range(limit + 3)])
     try:
-        assert _until(lambda: sum(o is not None for o in out) >= 3, REFUSAL_LATENCY_LIMIT_S + 3), out
+        assert wait_until(lambda: sum(o is not None for o in out) >= 3, REFUSAL_LATENCY_LIMIT_S + 3), out
         refused = [o for o in out if o is not None]
         assert len(refused) == 3 and all(o[0] == "admission_busy" for o in refused), out
         r = TestClient(create_app(m)).post("/reach", json=reach_body(dry_run=True))

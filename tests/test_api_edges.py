@@ -25,6 +25,7 @@ from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
+from tests.realtime_helpers import wait_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ARM = load_arm_model()
@@ -69,13 +70,6 @@ def service(tmp_path, request):
     m.close()
 
 
-def _until(pred, timeout_s: float = 5.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 # ------------------------------------------------------------------ 3. secrets
@@ -187,7 +181,7 @@ def test_rerun_listens_on_the_service_host_only(tmp_path, process):
                                    telemetry_process=process, rerun=True, rerun_grpc_port=port))
     m.start()
     try:
-        assert _until(lambda: bool(_listeners(port)), 10), "no rerun listener"
+        assert wait_until(lambda: bool(_listeners(port)), 10), "no rerun listener"
         assert _listeners(port) == [f"127.0.0.1:{port}"], _listeners(port)
         assert m.telemetry.rerun_url == f"rerun+http://127.0.0.1:{port}/proxy"
     finally:
@@ -229,7 +223,7 @@ def test_operator_can_stop_engage_needs_operator_and_is_refused_during_a_trial(s
     assert c.post("/engage", headers=_auth(OPERATOR)).status_code == 200
     tid = c.post("/reach", json=reachable_body(q=Q_FAR, controller="minjerk", timeout_s=5),
                  headers=_auth(CLIENT)).json()["trial_id"]
-    assert _until(lambda: m.running is not None)
+    assert wait_until(lambda: m.running is not None)
     r = c.post("/engage", headers=_auth(OPERATOR))
     assert r.status_code == 409 and r.json()["error"] == "trial_running" and r.json()["trial_id"] == tid
     assert m.wait(tid, 10).status == "succeeded"

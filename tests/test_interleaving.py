@@ -47,6 +47,7 @@ from service.scene import parse_obstacles  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.store import TERMINAL  # noqa: E402
 from service.trials import ReachRequest, ServiceError, TrialManager  # noqa: E402
+from tests.realtime_helpers import wait_until  # noqa: E402
 
 ARM = load_arm_model()
 #: Sequences of the scheduler part [-] (the issue: >= 1000 in CI within a minute).
@@ -422,9 +423,9 @@ def test_http_clients_interleaving_keep_the_safety_invariants(tmp_path):
                 f.result(timeout=120)
         with httpx.Client(base_url=url, timeout=30) as c:
             c.post("/stop")
-            assert _until(lambda: m.running is None and m.controller.state.value == "faulted")
+            assert wait_until(lambda: m.running is None and m.controller.state.value == "faulted")
             assert c.post("/reset").status_code == 200
-        assert _until(lambda: m.controller.state.value == "holding")
+        assert wait_until(lambda: m.controller.state.value == "holding")
         inv.check_records()
     finally:
         server.should_exit = True
@@ -436,10 +437,3 @@ def test_http_clients_interleaving_keep_the_safety_invariants(tmp_path):
     assert inv.started > 0 and inv.latched_writes > 0 and statuses.get(409, 0) > 0
 
 
-def _until(cond, timeout_s: float = 5.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.005)
-    return True

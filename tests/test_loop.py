@@ -346,3 +346,19 @@ def test_a_late_wake_past_the_stale_moment_checks_it_at_once(arm, target):
     assert out.reason == "stale_state" and out.ticks == 12
     assert out.safety_events[0]["trigger"] == "deadline"
     assert out.safety_events[0]["age_s"] == pytest.approx(0.031, abs=1e-9)
+
+
+def test_a_trip_at_the_engage_tick_ends_the_reach_unstarted(arm, target):
+    """The session's first tick (the engagement) reads and checks the state before any reach:
+    a stream that is already bad trips there, and the reach ends aborted with that reason,
+    no tick run, the fault latched (what the service records for a reach a fault stops in
+    the queue)."""
+    q0, tgt = target
+    be = FaultyBackend(KinematicBackend(), at=0, corrupt=CORRUPTIONS["joint_limit"])
+    be.reset(q0)
+    loop = _loop(arm, be)
+    out = run_reach(loop, MinJerkController(2.5, 0.01), tgt)
+    assert (out.status, out.ticks) == ("aborted", 0)
+    assert out.reason == loop.latch.reason == "joint_limit"
+    assert out.safety_events and out.safety_events[0]["reason"] == out.reason
+    assert be.commands == []  # nothing was commanded

@@ -15,6 +15,7 @@ from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import UnsafeSettingsError, load_settings  # noqa: E402
 from service.trials import ReachRequest, TrialManager  # noqa: E402
+from tests.realtime_helpers import wait_until  # noqa: E402
 
 ARM = load_arm_model()
 Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
@@ -451,13 +452,6 @@ class BlendBackend:
         self.inner.close()
 
 
-def _until(predicate, timeout_s: float = 5.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_fault(tmp_path):
@@ -468,12 +462,12 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
     closed = False
     try:
         worker = "g1reach-control"
-        assert _until(lambda: m.controller_state() == "holding", 5.0), m.state()
+        assert wait_until(lambda: m.controller_state() == "holding", 5.0), m.state()
         # the ramp was ticks of the control thread: 100 commands over 1 s, weight rising by 0.01
         weights = [w for w, _ in be.blends]
         assert {t for _, t in be.blends} == {worker} and be.ramps() == ["in"]
         assert len(weights) == 100 and np.allclose(np.diff(weights), 0.01) and weights[-1] == 1.0
-        assert _until(lambda: be.writes > 110)  # idle holds after the ramp-in, at weight 1
+        assert wait_until(lambda: be.writes > 110)  # idle holds after the ramp-in, at weight 1
         assert m.readiness()["ready"]
         be.age_s = 0.5  # a live backend's own state age decides /ready's state_fresh
         assert not m.readiness()["checks"]["state_fresh"]
@@ -483,7 +477,7 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
 
         m.stop()  # a fault never releases: the damped hold of the captured pose goes on
         writes = be.writes
-        assert _until(lambda: be.writes > writes + 5)
+        assert wait_until(lambda: be.writes > writes + 5)
         assert be.ramps() == ["in"] and be.arm_sdk_weight == 1.0 and m.controller.state.value == "faulted"
         be.age_s = 1.0  # the robot went quiet: nothing is sent into the silence
         time.sleep(0.05)
@@ -493,7 +487,7 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
         be.age_s = 0.0
 
         m.reset()  # from this (the HTTP) thread: the worker holds again at its next tick
-        assert _until(lambda: be.writes > writes + 5)
+        assert wait_until(lambda: be.writes > writes + 5)
         assert be.ramps() == ["in"] and be.arm_sdk_weight == 1.0 and m.controller_state() == "holding"
 
         body = reachable_body()
@@ -503,7 +497,7 @@ def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_faul
         assert be.ramps() == ["in"]  # engaged throughout: no ramp around a trial
 
         assert m.request_release()["controller_state"] == "releasing"  # explicit, by an operator
-        assert _until(lambda: m.controller_state() == "released")
+        assert wait_until(lambda: m.controller_state() == "released")
         assert be.ramps() == ["in", "out"] and be.arm_sdk_weight == 0.0
         assert {t for _, t in be.blends} == {worker}
         n = len(be.blends)
@@ -523,16 +517,16 @@ def test_blend_fault_during_the_ramp_holds_at_the_weight_sent_and_reset_ramps_on
                                    auto_engage=True), backend=be)
     m.start()
     try:
-        assert _until(lambda: be.arm_sdk_weight >= 0.3)
+        assert wait_until(lambda: be.arm_sdk_weight >= 0.3)
         m.stop()
-        assert _until(lambda: m.controller.state.value == "faulted")
+        assert wait_until(lambda: m.controller.state.value == "faulted")
         w_fault = be.arm_sdk_weight
         assert 0.3 <= w_fault < 1.0
         n = len(be.blends)
-        assert _until(lambda: len(be.blends) > n + 10)  # the fault hold goes on, at that weight
+        assert wait_until(lambda: len(be.blends) > n + 10)  # the fault hold goes on, at that weight
         assert {w for w, _ in be.blends[n:]} == {w_fault}
         m.reset()
-        assert _until(lambda: m.controller_state() == "holding")
+        assert wait_until(lambda: m.controller_state() == "holding")
         resumed = [w for w, _ in be.blends[n:] if w != w_fault]
         assert resumed and abs(resumed[0] - (w_fault + 0.01)) < 1e-9  # one ramp step on, not from 0
         assert be.ramps() == ["in"]
@@ -601,7 +595,7 @@ def test_a_silent_stream_trips_the_idle_hold_30_ms_after_its_last_sample(tmp_pat
                                            rerun=False), backend=be)
             m.start()
             try:
-                assert _until(lambda: m.counters["idle_ticks"] > 20)
+                assert wait_until(lambda: m.counters["idle_ticks"] > 20)
                 assert m.readiness()["checks"]["no_fault"]
                 # silence 3 ms after an idle tick's read: a check at the idle ticks would
                 # trip only 37..39 ms after the last sample (its age is ~27 ms at the 3rd tick)
@@ -610,7 +604,7 @@ def test_a_silent_stream_trips_the_idle_hold_30_ms_after_its_last_sample(tmp_pat
                     time.sleep(0.0002)
                 time.sleep(max(0.0, be.last_read_s + 0.003 - time.monotonic()))
                 last_sample_s = be.silence()
-                assert _until(lambda: m.latch.active, 2.0)
+                assert wait_until(lambda: m.latch.active, 2.0)
                 fault = m.latch.fault
                 time.sleep(0.02)  # the safe stop follows the latch
                 n_commands = be.commands_after_silence  # the holds until the trip, the safe stop
