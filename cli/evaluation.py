@@ -102,7 +102,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     if args.backend != "mujoco" and (args.plant or args.paper):
         raise SystemExit("g1reach eval: --plant and --paper need --backend mujoco")
-    if args.backend == "kinematic" and "optimal" in (args.controller, args.compare):
+    if args.backend == "kinematic" and ({"optimal", "min_energy"} & {args.controller, args.compare}):
         raise SystemExit("g1reach eval: the optimal controller runs in the loop (--backend mujoco or kinematic-loop); "
                          "g1reach oracle compares it in the kinematic environment")
     if args.backend == "kinematic":
@@ -183,9 +183,9 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
 def add_eval(sub) -> None:
     """``eval``."""
     ev = sub.add_parser("eval", help="evaluate a controller (paper tab:sim_results metrics)")
-    ev.add_argument("--controller", choices=["minjerk", "policy", "optimal"], default="policy",
+    ev.add_argument("--controller", choices=["minjerk", "policy", "optimal", "min_energy"], default="policy",
                     help="optimal: the energy oracle's plan tracked by the loop (--backend mujoco or kinematic-loop)")
-    ev.add_argument("--compare", choices=["minjerk", "policy", "optimal"], default=None,
+    ev.add_argument("--compare", choices=["minjerk", "policy", "optimal", "min_energy"], default=None,
                     help="second controller, same targets")
     ev.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
     ev.add_argument("--backend", choices=["kinematic", "mujoco", "kinematic-loop"], default="kinematic",
@@ -241,7 +241,7 @@ def add_robustness(sub) -> None:
     rb.add_argument("--seed", type=int, default=2026, help="target and plant seed")
     rb.add_argument("--hold-s", type=float, default=10.0, help="hold after each reach [s]")
     rb.add_argument("--conditions", nargs="*", default=None, help="subset of the conditions (default: all)")
-    rb.add_argument("--controller", choices=["policy", "minjerk", "optimal"], default="policy")
+    rb.add_argument("--controller", choices=["policy", "minjerk", "optimal", "min_energy"], default="policy")
     rb.add_argument("--policy", default=None)
     rb.add_argument("--workers", type=int, default=2, help="processes")
     rb.add_argument("--out", default=None, help="folder to write (default results/robustness, refused while it "

@@ -63,7 +63,7 @@ def add_campaign(sub) -> None:
     cp.add_argument("--targets", type=int, default=10, help="targets per batch (paper: 10)")
     cp.add_argument("--seed", type=int, default=0)
     cp.add_argument("--token", default=None, help="the service's bearer token")
-    cp.add_argument("--controller", choices=["policy", "minjerk", "optimal"], default=None, help="default: the service's")
+    cp.add_argument("--controller", choices=["policy", "minjerk", "optimal", "min_energy"], default=None, help="default: the service's")
     cp.add_argument("--reference", default=None, help="reference energy distribution (JSON) for the report")
     cp.add_argument("--out", required=True, help="campaign directory (resumed when it exists)")
     cp.set_defaults(func=_cmd_campaign)

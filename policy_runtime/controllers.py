@@ -21,6 +21,7 @@ from policy_runtime.trajectory import PiecewiseQuadratic
 
 if TYPE_CHECKING:
     from policy_runtime.actor import FrozenActor
+    from policy_runtime.energy_plan.spline import SplineTrajectory
 
 
 @dataclass(frozen=True)
@@ -33,12 +34,15 @@ class ReachTarget:
         q_ik_rad: admission IK solution for the pose [rad], (7,), or None.
         trajectory: the energy oracle's plan from the admission state to ``q_ik_rad`` at
             rest (the ``optimal`` controller's), or None.
+        energy_plan: the minimum-energy plan (the ``min_energy`` controller's,
+            :mod:`policy_runtime.energy_plan`), or None.
     """
 
     p_target_m: np.ndarray
     R_target: np.ndarray
     q_ik_rad: np.ndarray | None = None
     trajectory: "PiecewiseQuadratic | None" = None
+    energy_plan: "SplineTrajectory | None" = None
 
 
 @dataclass(frozen=True)
@@ -212,4 +216,89 @@ class OptimalController:
         return ControlOutput(self.plan.position(t), self.plan.velocity(t))
 
 
-CONTROLLER_NAMES = ("policy", "minjerk", "optimal")
+#: The ``min_energy`` controller follows its plan from a start that differs from the
+#: plan's by at most this [rad] per joint, blending the difference out (chosen: a preempted
+#: reach is planned from the state measured at admission, ~0.1-0.2 s before it starts; at
+#: 1.5 rad/s that is 0.15-0.3 rad) ...
+BLEND_MAX_OFFSET_RAD = 0.3
+#: ... and this [rad/s] (the speed limit: any measured start speed blends).
+BLEND_MAX_SPEED_OFFSET_RAD_S = 2.5
+#: Time over which a start offset is blended out [s] (chosen: 0.4 s, 40 ticks; the plan's
+#: duration when shorter).
+BLEND_TIME_S = 0.4
+
+
+def _blend(offset_rad: np.ndarray, offset_rad_s: np.ndarray, t_s: float, T_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A quintic c(t) from (c, c', c'') = (offset, speed offset, 0) at 0 to rest at ``T_s``:
+    the correction added to a plan whose start differs from the measured state [rad], [rad/s]."""
+    if t_s >= T_s:
+        return np.zeros_like(offset_rad), np.zeros_like(offset_rad)
+    s = t_s / T_s
+    # Hermite quintic basis: h0 (value 1 at 0), h1 (slope 1 at 0, in s), all else 0
+    h0 = 1 - 10 * s ** 3 + 15 * s ** 4 - 6 * s ** 5
+    h1 = s - 6 * s ** 3 + 8 * s ** 4 - 3 * s ** 5
+    dh0 = (-30 * s ** 2 + 60 * s ** 3 - 30 * s ** 4) / T_s
+    dh1 = (1 - 18 * s ** 2 + 32 * s ** 3 - 15 * s ** 4) / T_s
+    v1 = offset_rad_s * T_s
+    return offset_rad * h0 + v1 * h1, offset_rad * dh0 + v1 * dh1
+
+
+class MinEnergyController:
+    """Tracks the minimum-energy plan (:mod:`policy_runtime.energy_plan`, planned at admission
+    from the measured state to the IK goal at rest): q_target = q((k+1) dt) + c, dq_cmd =
+    dq/dt((k+1) dt) + c', with c a quintic that blends out (over :data:`BLEND_TIME_S`) the
+    difference between the measured start and the plan's (a preempted reach, planned while
+    the arm still moved); then the goal at rest.
+
+    Without a plan, or from a start too far from the plan's, it runs min-jerk from the
+    measured state and says why in :attr:`fallback`.
+    """
+
+    name = "min_energy"
+
+    def __init__(self, dq_max_rad_s: float, dt_s: float) -> None:
+        self.dt_s = dt_s
+        self._minjerk = MinJerkController(dq_max_rad_s, dt_s)
+        self.plan: "SplineTrajectory | None" = None
+        self.fallback: str | None = None
+        self._offset = (np.zeros(7), np.zeros(7))
+        self._blend_s = BLEND_TIME_S
+
+    def start(self, tick: TickInput, target: ReachTarget) -> None:
+        if target.q_ik_rad is None:
+            raise ControllerInputError("the min_energy controller needs the admission IK solution as its goal")
+        plan, self.plan, self.fallback = target.energy_plan, None, None
+        if plan is None:
+            self.fallback = "no plan"
+        elif not np.allclose(plan.q_goal_rad, target.q_ik_rad, atol=1e-6):
+            self.fallback = "the plan does not end at the IK goal"
+        else:
+            dq_plan0 = plan.velocity(np.array(0.0))
+            off_q = tick.q_rad - plan.q_start_rad
+            off_v = tick.dq_rad_s - dq_plan0
+            moved, dv = float(np.max(np.abs(off_q))), float(np.max(np.abs(off_v)))
+            if moved > BLEND_MAX_OFFSET_RAD:
+                self.fallback = f"the arm is {moved:.4f} rad from the plan's start"
+            elif dv > BLEND_MAX_SPEED_OFFSET_RAD_S:
+                self.fallback = f"the arm moves {dv:.3f} rad/s off the plan's start speed"
+            else:
+                self.plan = plan
+                self._offset = (off_q, off_v)
+                self._blend_s = min(BLEND_TIME_S, plan.duration_s)
+        if self.plan is None:
+            self._minjerk.start(tick, target)
+
+    @property
+    def planned_duration_s(self) -> float:
+        return self.plan.duration_s if self.plan is not None else self._minjerk.planned_duration_s
+
+    def act(self, tick: TickInput) -> ControlOutput:
+        if self.plan is None:
+            return self._minjerk.act(tick)
+        t = (tick.step_index + 1) * self.dt_s
+        q, dq = self.plan.position(np.array(t)), self.plan.velocity(np.array(t))
+        c, dc = _blend(self._offset[0], self._offset[1], t, self._blend_s)
+        return ControlOutput(q + c, dq + dc)
+
+
+CONTROLLER_NAMES = ("policy", "minjerk", "optimal", "min_energy")

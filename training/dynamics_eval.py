@@ -123,13 +123,24 @@ def _row(o, hold: HoldResult | None, plant) -> dict:
     return row
 
 
+def _clearances(arm):
+    """The clearances admission asks of a path (``safety.admission``), for the planner."""
+    from arm.collision import CollisionModel
+    from policy_runtime.energy_plan.planner import Clearances
+    from safety.admission import AdmissionLimits
+
+    lim = AdmissionLimits()
+    return Clearances(CollisionModel(arm), lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+
+
 def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: str = "mujoco",
                       policy_path: str | Path | None = None, kp: float = 50.0, kd: float = 1.5,
                       arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
                       gravity_feedforward: bool | None = None, paper: bool = False, plant: PlantSpec | None = None,
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
                       loop_overrides: dict | None = None, collisions: bool = True,
-                      oracle_options=None, ik_goals: np.ndarray | None = None, keep_traces: bool = False) -> dict:
+                      oracle_options=None, ik_goals: np.ndarray | None = None, keep_traces: bool = False,
+                      max_duration_s: float | None = None) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -146,11 +157,18 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     ``optimal``: the energy oracle's plan to the IK solution at rest (``policy_runtime.oracle``),
     solved per episode with ``oracle_options`` (default: 20 intervals, compiled and cached
     in ``DEFAULT_COMPILE_DIR``), min-jerk where it has none; rows say which.
+    ``min_energy``: the default controller's plan (``policy_runtime.energy_plan``) from the
+    start at rest to the IK solution, settled within ``max_duration_s`` [s] (None: the
+    service's default), clear of the body with the admission margins when ``collisions``.
     ``ik_goals`` (n, 7) [rad]: the goal of every target instead of this function's IK (e.g.
     the service's admission solutions). ``keep_traces``: ``metrics["traces"]`` holds every
     episode's per-tick trace (numpy arrays, :attr:`TrialOutcome.trace`; not JSON).
     """
     arm = arm or load_arm_model()
+    if max_duration_s is None:
+        from policy_runtime.energy_plan.planner import DEFAULT_MAX_DURATION_S
+
+        max_duration_s = DEFAULT_MAX_DURATION_S
     backend = make_backend(backend_name, plant, collisions)
     cfg = loop_config(kp, kd, paper, gravity_feedforward, **(loop_overrides or {}))
     loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=collisions), FaultLatch(),
@@ -171,6 +189,14 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         actor = None
         planner = OptimalPlanner(arm, loop.power, oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
         controller = OptimalController(arm.dq_max_rad_s[0], loop.config.dt_s)
+    elif controller_name == "min_energy":
+        from policy_runtime.controllers import MinEnergyController
+        from policy_runtime.energy_plan.planner import MinEnergyPlanner
+
+        actor = None
+        planner = MinEnergyPlanner(arm, loop.power)
+        clearances = _clearances(arm) if collisions else None
+        controller = MinEnergyController(arm.dq_max_rad_s[0], loop.config.dt_s)
     else:
         raise ValueError(f"unknown controller {controller_name!r}")
     n = len(targets)
@@ -192,8 +218,11 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
             q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
                               seed=episode_offset + i, options=IKOptions()).q_rad
         plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
+        eplan = (planner.plan(targets.q_init_rad[i], np.zeros(len(q_goal)), q_goal, max_duration_s, clearances)
+                 if controller_name == "min_energy" else None)
         target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
-                             None if plan is None else plan.trajectory)
+                             None if plan is None else plan.trajectory,
+                             None if eplan is None else eplan.trajectory)
         session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
         o = session.reach(controller, target)
         hold = run_hold(session, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
@@ -201,6 +230,9 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
             loop.latch.reset()
         outs.append(o)
         rows.append(_row(o, hold, backend.plant if simulated and plant is not None else None))
+        if eplan is not None:
+            rows[-1]["min_energy"] = {**eplan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
+                                      "controller_fallback": controller.fallback}
         if plan is not None:
             rows[-1]["optimal"] = {**plan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
                                    "controller_fallback": controller.fallback}
@@ -215,6 +247,15 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                     "gravity_feedforward": loop.config.gravity_feedforward, "paper_loop": paper,
                     "settle": dataclasses.asdict(loop.config.settle), "integral": dataclasses.asdict(loop.config.integral),
                     "plant": plant.to_dict() if plant is not None else PlantSpec().to_dict()})
+    if controller_name == "min_energy":
+        mp = [r["min_energy"] for r in rows]
+        metrics["min_energy"] = {"planned": int(sum(x["ran"] == "plan" for x in mp)), "episodes": n,
+                                 "max_duration_s": max_duration_s,
+                                 "fallbacks": {k: int(sum((x["failure"] or x["controller_fallback"]) == k for x in mp))
+                                               for k in {x["failure"] or x["controller_fallback"] for x in mp} - {None}},
+                                 "solve_s": summary_stats([x["solve_s"] for x in mp]),
+                                 "detours": int(sum(bool(x["detour"]) for x in mp)),
+                                 "planned_duration_s": summary_stats([x["duration_s"] for x in mp if x["duration_s"] is not None])}
     if controller_name == "optimal":
         opt = [r["optimal"] for r in rows]
         metrics["optimal"] = {"planned": int(sum(x["ran"] == "plan" for x in opt)), "episodes": n,

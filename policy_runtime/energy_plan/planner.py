@@ -1,0 +1,304 @@
+"""The default controller's planner: a minimum-energy reach in tens of milliseconds.
+
+:class:`MinEnergyPlanner` solves :class:`~policy_runtime.energy_plan.problem.MinEnergyProblem`
+with SciPy's SLSQP (sequential quadratic programming; the objective's and the torque and
+clearance rows' gradients analytic, the speed rows linear) from the measured state
+(position and velocity: also from motion, after a preempt) to the IK goal at rest, the
+duration free up to the request's cap. It starts from the min-jerk-shaped spline at a
+duration guess; where that start crosses the body or the scene, from detours through
+via-points pushed away from the closest pair, and keeps the best solution that satisfies
+every row. No plan: a stated reason (:class:`EnergyPlan.failure`), never an exception.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from arm import ArmModel
+from arm.collision import CollisionModel
+from policy_runtime.energy_plan.problem import Boundary, MinEnergyProblem, ks_max
+from policy_runtime.energy_plan.spline import FIXED_PER_END, SplineBasis, SplineTrajectory
+from power import PowerModel
+
+
+#: Time from the plan's end to the settle detector's verdict [s]: its 20-tick dwell
+#: (``policy_runtime.settle``: 0.2 s) plus the loop's tracking lag at the end of a plan
+#: (measured on the nominal MuJoCo plant: ~0.1 s, ``benchmarks/bench_energy_plan.py``).
+#: A request's ``max_duration_s`` (to settled) leaves the plan this much less.
+SETTLE_ALLOWANCE_S = 0.3
+#: The default ``max_duration_s`` of a reach, to settled [s]: chosen from the energy-duration
+#: curve of this planner (README, *Energy against time*): on the oracle's 200 targets the
+#: mean energy at a 3.3 s plan cap is within 0.5 % of the uncapped optimum, while at 2.3 s
+#: it is ~1 % above, at 1.7 s 3 %; the paper's episodes last 3 s (300 steps).
+DEFAULT_MAX_DURATION_S = 3.6
+
+
+class PlanOptionsError(ValueError):
+    """An option of :class:`PlanOptions` is out of range. Attributes: field, value, why."""
+
+    def __init__(self, field: str, value, why: str) -> None:
+        self.field, self.value, self.why = field, value, why
+        super().__init__(f"{field} = {value!r}: {why}")
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Attributes:
+    n_ctrl: control points per joint [-] (chosen by measurement, ``benchmarks/bench_energy_plan.py``).
+    intervals: Simpson intervals of the energy and of the torque and clearance rows [-] (even).
+    duration_min_s: shortest plan [s].
+    limit_margin: fraction of the speed and torque limits kept free [-] (3 %, as the oracle:
+        the 100 Hz tracking of the continuous plan differs by ~1 %).
+    joint_margin_rad: kept from each joint limit [rad].
+    abs_smoothing_rad_s: eps of the smoothed |dq| [rad/s] (the oracle's 0.02).
+    clearance_extra_m: the plan keeps the admission margin plus this [m] at its nodes (the
+        100 Hz path between nodes and the tracking lag of the loop come closer).
+    max_iter: SLSQP iterations per start [-]. ftol_j: SLSQP's objective tolerance [J].
+    max_starts: starts tried when the first ends infeasible (detours around the body) [-].
+    """
+
+    n_ctrl: int = 16
+    intervals: int = 20
+    duration_min_s: float = 0.3
+    limit_margin: float = 0.03
+    joint_margin_rad: float = 1e-3
+    abs_smoothing_rad_s: float = 0.02
+    clearance_extra_m: float = 0.005
+    max_iter: int = 40
+    ftol_j: float = 1e-3
+    max_starts: int = 4
+
+    def __post_init__(self) -> None:
+        if self.n_ctrl < 2 * FIXED_PER_END + 1:
+            raise PlanOptionsError("n_ctrl", self.n_ctrl, f"needs >= {2 * FIXED_PER_END + 1}")
+        if self.intervals < 2 or self.intervals % 2:
+            raise PlanOptionsError("intervals", self.intervals, "an even number >= 2")
+        if not (math.isfinite(self.duration_min_s) and self.duration_min_s > 0):
+            raise PlanOptionsError("duration_min_s", self.duration_min_s, "a positive number of seconds")
+        if not (0 <= self.limit_margin < 0.5):
+            raise PlanOptionsError("limit_margin", self.limit_margin, "a fraction in [0, 0.5)")
+        if self.max_iter < 1 or self.max_starts < 1:
+            raise PlanOptionsError("max_iter/max_starts", (self.max_iter, self.max_starts), "need >= 1")
+
+
+@dataclass(frozen=True)
+class Clearances:
+    """What the plan must keep from the body and the scene: the collision model, d_min [m]
+    and the runtime guard's margin [m] and lookahead [s] (``safety.proximity``)."""
+
+    collision: CollisionModel
+    clearance_m: float
+    guard_margin_m: float
+    guard_lookahead_s: float
+
+
+@dataclass(frozen=True)
+class EnergyPlan:
+    """A plan, or why there is none.
+
+    Attributes:
+        trajectory: the spline (None: see ``failure``).
+        energy_j: the plan's absolute arm energy by the power model [J] (nan without a plan).
+        duration_s: planned duration [s] (nan without a plan).
+        solve_s: wall time of the planning [s]; iterations: SLSQP iterations, all starts.
+        starts: starts tried; status: SLSQP's message of the kept start.
+        min_clearance_m: the plan's smallest node clearance [m] (inf without a collision model).
+        detour: the kept start went around the body (not the straight start).
+        failure: why there is no plan (None with one).
+    """
+
+    trajectory: SplineTrajectory | None
+    energy_j: float
+    duration_s: float
+    solve_s: float
+    iterations: int
+    starts: int
+    status: str
+    min_clearance_m: float = math.inf
+    detour: bool = False
+    failure: str | None = None
+    max_duration_s: float = math.nan
+
+    def report(self) -> dict:
+        """The admission report's ``plan`` entry (JSON-ready)."""
+        def num(v):
+            return float(v) if math.isfinite(v) else None
+
+        return {"planner": "min_energy (quintic B-spline, SLSQP)", "energy_j": num(self.energy_j),
+                "duration_s": num(self.duration_s), "max_duration_s": num(self.max_duration_s),
+                "solve_s": self.solve_s, "iterations": self.iterations, "starts": self.starts,
+                "status": self.status, "min_clearance_m": num(self.min_clearance_m), "detour": self.detour,
+                "failure": self.failure}
+
+
+GUESS_FACTOR = 2.0
+#: Largest row violation a kept plan may have (rows in their own units: fractions of the
+#: torque limit, seconds of duration, metres of clearance) (chosen: 2e-4: 0.2 mm of
+#: clearance, far inside the plan's extra 5 mm; SLSQP stops within ~1e-5 of an active row).
+FEASIBILITY_TOL = 2e-4
+#: Sharpness of the Kreisselmeier-Steinhauser aggregate of the torque rows [-] (chosen:
+#: 100; with 2 x 21 entries per joint the aggregate exceeds the largest |tau| / tau_lim by
+#: at most log(42) / 100 = 0.037: conservative, on top of the 3 % margin; the speed rows
+#: stay linear and exact: aggregated, SLSQP crept along them and ran out of iterations).
+KS_RHO = 100.0
+
+
+
+def _min_jerk_profile(s: np.ndarray) -> np.ndarray:
+    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+class MinEnergyPlanner:
+    """Plans reaches for one arm and power model (thread-unsafe: one per thread or process).
+
+    Args:
+        arm, power: the arm model and the identified power model.
+        options: :class:`PlanOptions`.
+    """
+
+    def __init__(self, arm: ArmModel, power: PowerModel, options: PlanOptions = PlanOptions()) -> None:
+        self.arm, self.power, self.options = arm, power, options
+        o = options
+        self.basis = SplineBasis(o.n_ctrl, np.linspace(0.0, 1.0, o.intervals + 1))
+        _ = self.basis.B, self.basis.start_map, self.basis.end_map  # built once
+        # Greville abscissae of the free control points: where each one "sits" in s
+        u, p = self.basis.knots, 5
+        grev = np.array([u[i + 1:i + p + 1].mean() for i in range(o.n_ctrl)])
+        self._greville_free = grev[FIXED_PER_END:o.n_ctrl - FIXED_PER_END]
+
+    def duration_guess_s(self, q0_rad: np.ndarray, q_goal_rad: np.ndarray, max_duration_s: float) -> float:
+        """Start duration [s]: 1.5x the min-jerk duration at the speed limit, within [min, cap]
+        (measured: the optimum sits at 1.2-2.5x it, closer to the cap the longer the reach)."""
+        from policy_runtime.minjerk import plan_min_jerk
+
+        T_mj = float(plan_min_jerk(q0_rad, q_goal_rad, float(self.arm.dq_max_rad_s[0])).duration_s[0])
+        return float(np.clip(GUESS_FACTOR * max(T_mj, self.options.duration_min_s), self.options.duration_min_s, max_duration_s))
+
+    def _straight_start(self, b: Boundary) -> np.ndarray:
+        s = _min_jerk_profile(self._greville_free)[:, None]
+        return b.q0_rad[None, :] + s * (b.q_goal_rad - b.q0_rad)[None, :]
+
+    def _detour_starts(self, problem: MinEnergyProblem, b: Boundary, T: float) -> list[np.ndarray]:
+        """Starts through a via-point pushed away from the straight start's deepest contact:
+        the mid configuration moved along the clearance gradient (and the same with the elbow
+        raised more), 0.2 and 0.4 rad."""
+        X0 = self._straight_start(b)
+        ev = problem.evaluate(problem.pack(X0, T))
+        m = int(np.argmin(ev.clear_d))
+        _, g, _ = problem._closest(ev.q[m])
+        norm = float(np.linalg.norm(g))
+        if not math.isfinite(norm) or norm < 1e-9:
+            return []
+        direction = g / norm
+        bump = np.sin(np.pi * self._greville_free)[:, None]
+        lo, hi = self.arm.q_min_rad + self.options.joint_margin_rad, self.arm.q_max_rad - self.options.joint_margin_rad
+        return [np.clip(X0 + a * bump * direction[None, :], lo, hi) for a in (0.3, 0.6, 1.0)]
+
+    def plan(self, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_goal_rad: np.ndarray,
+             max_duration_s: float = DEFAULT_MAX_DURATION_S, clearances: Clearances | None = None) -> EnergyPlan:
+        """Plan from the measured q0 [rad], dq0 [rad/s] to ``q_goal_rad`` at rest, settled within
+        ``max_duration_s`` [s] (the plan itself lasts at most that less :data:`SETTLE_ALLOWANCE_S`),
+        clear of ``clearances`` (None: no collision rows)."""
+        return self.plan_within(q0_rad, dq0_rad_s, q_goal_rad, max_duration_s - SETTLE_ALLOWANCE_S, clearances,
+                                max_duration_s)
+
+    def plan_within(self, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_goal_rad: np.ndarray, max_plan_s: float,
+                    clearances: Clearances | None = None, max_duration_s: float = math.nan) -> EnergyPlan:
+        """:meth:`plan` with a cap on the plan's own duration ``max_plan_s`` [s] (the oracle's
+        comparison: the same cap on the same motion)."""
+        t_start = time.perf_counter()
+        o, arm = self.options, self.arm
+        if not math.isfinite(max_duration_s):
+            max_duration_s = max_plan_s + SETTLE_ALLOWANCE_S
+        q0, dq0, qg = (np.asarray(v, float) for v in (q0_rad, dq0_rad_s, q_goal_rad))
+        if not (math.isfinite(max_plan_s) and max_plan_s >= o.duration_min_s):
+            return EnergyPlan(None, math.nan, math.nan, 0.0, 0, 0, "not run",
+                              failure=f"max_duration_s {max_duration_s!r} leaves the plan {max_plan_s:.3f} s, below "
+                                      f"the shortest plan {o.duration_min_s} s", max_duration_s=max_duration_s)
+        b = Boundary(q0, dq0, qg)
+        kw = {}
+        if clearances is not None:
+            kw = dict(collision=clearances.collision, clearance_m=clearances.clearance_m + o.clearance_extra_m,
+                      guard_margin_m=clearances.guard_margin_m + o.clearance_extra_m,
+                      guard_lookahead_s=clearances.guard_lookahead_s)
+        problem = MinEnergyProblem(arm, self.power, self.basis, b, o.abs_smoothing_rad_s, **kw)
+        tau_lim = arm.torque_limit_nm * (1.0 - o.limit_margin)
+        v_lim = arm.dq_max_rad_s * (1.0 - o.limit_margin)
+        G, h = problem.speed_map()
+        R = G.shape[0] // problem.n
+        has_clear = clearances is not None and len(clearances.collision.pair_names) > 0
+
+        # the speed limit for every t, linear in z: v T -+ D >= 0 (D: the derivative's control points)
+        GR = G / np.tile(v_lim, R)[:, None]
+        hR = h / np.tile(v_lim, R)
+        A = np.vstack([-GR, GR])
+        A[:, -1] += 1.0
+        c_lin = np.concatenate([-hR, hR])
+
+        def limit_terms(z):
+            """Per joint: KS of +-tau / tau_lim - 1 over the nodes [-] (<= 0 within the
+            limits); the speed rows (T - |D| / v [s], >= 0)."""
+            ev = problem.evaluate(z)
+            r_t = np.concatenate([ev.tau / tau_lim, -ev.tau / tau_lim]) - 1.0
+            ks_t, w_t = ks_max(r_t, KS_RHO)
+            M1 = ev.tau.shape[0]
+            jt = np.einsum("mi,mik->ik", w_t[:M1] - w_t[M1:], ev.tau_jac / tau_lim[None, :, None])
+            return ev, np.concatenate([-ks_t, A @ z + c_lin]), np.vstack([-jt, A])
+
+        def rows(z):
+            ev, c, _ = limit_terms(z)
+            out = [c]
+            if has_clear:
+                out += [ev.clear_d - problem.clearance_m, ev.approach - problem.guard_margin_m]
+            return np.concatenate(out)
+
+        def rows_jac(z):
+            ev, _, J = limit_terms(z)
+            out = [J]
+            if has_clear:
+                out += [ev.clear_jac, ev.approach_jac]
+            return np.vstack(out)
+
+        lo = np.tile(arm.q_min_rad + o.joint_margin_rad, problem.n_free)
+        hi = np.tile(arm.q_max_rad - o.joint_margin_rad, problem.n_free)
+        bounds = list(zip(np.append(lo, o.duration_min_s), np.append(hi, max_plan_s)))
+        T0 = self.duration_guess_s(q0, qg, max_plan_s)
+        starts = [(self._straight_start(b), False)]
+        best, iterations, tried, best_violation, best_status = None, 0, 0, math.inf, "not run"
+        k = 0
+        while k < len(starts) and tried < o.max_starts:
+            X0, detour = starts[k]
+            k += 1
+            z0 = np.clip(problem.pack(X0, T0), [lo_ for lo_, _ in bounds], [hi_ for _, hi_ in bounds])
+            res = minimize(lambda z: (problem.evaluate(z).energy_j, problem.evaluate(z).grad), z0, jac=True,
+                           method="SLSQP", bounds=bounds,
+                           constraints=[{"type": "ineq", "fun": rows, "jac": rows_jac}],
+                           options={"maxiter": o.max_iter, "ftol": o.ftol_j})
+            tried += 1
+            iterations += int(res.nit)
+            z = np.asarray(res.x, float)
+            violation = float(max(0.0, -np.min(rows(z))))
+            ev = problem.evaluate(z)
+            feasible = violation <= FEASIBILITY_TOL and np.all(np.isfinite(z))
+            if feasible and (best is None or ev.energy_j < best[1].energy_j):
+                best, best_status, best_violation = (z, ev, detour), str(res.message), 0.0
+            elif best is None and violation < best_violation:
+                best_violation, best_status = violation, str(res.message)
+            if best is None and has_clear and k == 1:  # the straight start stayed in contact: go around
+                starts += [(X, True) for X in self._detour_starts(problem, b, T0)]
+        solve_s = time.perf_counter() - t_start
+        if best is None:
+            return EnergyPlan(None, math.nan, math.nan, solve_s, iterations, tried, best_status,
+                              failure=f"no plan satisfies every limit and clearance after {tried} starts "
+                                      f"(smallest violation {best_violation:.4g}; {best_status})",
+                              max_duration_s=max_duration_s)
+        z, ev, detour = best
+        P, _ = problem.control_points(z)
+        traj = SplineTrajectory(P, float(z[-1]))
+        return EnergyPlan(traj, ev.energy_j, float(z[-1]), solve_s, iterations, tried, best_status,
+                          float(np.min(ev.clear_d)), detour, None, max_duration_s)

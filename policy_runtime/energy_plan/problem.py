@@ -1,0 +1,275 @@
+"""The minimum-energy reach as a small nonlinear program on the spline's control points.
+
+Decision variables z = (X, T): the free (interior) control points X [rad], (n_free, n), of
+:mod:`policy_runtime.energy_plan.spline` and the duration T [s]. At M + 1 nodes s_m of
+normalised time (Simpson's rule, M even), with q = B0 P, dq = B1 P / T, ddq = B2 P / T^2:
+
+- objective: E(z) = T sum_m w_m P(tau_m, dq_m) [J], P the identified power model's absolute
+  power (paper eq:power, all five terms, no eq:delta_tau baseline; |x| smoothed as
+  sqrt(x^2 + eps^2) - eps, exact at rest), tau_m = RNEA(q_m, dq_m, ddq_m) of the arm model
+  (Pinocchio, the same model as ``ArmModel.rnea``);
+- torque limits at the nodes: |tau_m| <= (1 - margin) tau_max;
+- speed limits on the derivative's control points (convex hull: a bound for every t):
+  |D P| <= (1 - margin) dq_max T, linear in z;
+- joint limits as bounds on X (convex hull again);
+- clearance at the nodes (with a collision model): the closest pair d_m >= d_min, and the
+  runtime guard's approach rule d_m + L grad d_m . dq_m >= d_guard (``safety.proximity``:
+  a closing speed v predicts d - v L), grad d from the witness points of the closest pair.
+
+The gradients are analytic: Pinocchio's RNEA derivatives and the witness points' Jacobians
+(``tests/test_energy_plan.py`` checks them by finite differences).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from arm import ArmModel
+from arm.collision import CollisionModel
+from policy_runtime.energy_plan.spline import FIXED_PER_END, SplineBasis, boundary_points
+from power import PowerModel
+from safety.admission import PATH_START_SLACK_M
+
+
+def simpson_weights(intervals: int) -> np.ndarray:
+    """Composite Simpson weights on [0, 1] for ``intervals`` (even) intervals [-], sum 1."""
+    if intervals < 2 or intervals % 2:
+        raise ValueError(f"Simpson's rule needs an even number of intervals >= 2, got {intervals}")
+    w = np.ones(intervals + 1)
+    w[1:-1:2], w[2:-1:2] = 4.0, 2.0
+    return w / (3.0 * intervals)
+
+
+def _smooth_abs(x: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sqrt(x^2 + eps^2) - eps, its derivative)."""
+    r = np.sqrt(x * x + eps * eps)
+    return r - eps, x / r
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """The reach's ends: start q0 [rad], dq0 [rad/s] (measured; ddq0 = 0), goal at rest [rad]."""
+
+    q0_rad: np.ndarray
+    dq0_rad_s: np.ndarray
+    q_goal_rad: np.ndarray
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Everything at one z (cached by the problem). Shapes: M1 = M + 1 nodes, n joints, F free points.
+
+    Attributes: q, dq, ddq (M1, n); tau (M1, n); energy_j; grad (F n + 1,);
+    tau_jac (M1, n, F n + 1): d tau / d z; clear_d (M1,) closest distances [m] (inf without a
+    collision model); clear_jac (M1, F n + 1); approach (M1,) d + L grad d . dq [m]; approach_jac.
+    """
+
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    tau: np.ndarray
+    energy_j: float
+    grad: np.ndarray
+    tau_jac: np.ndarray
+    clear_d: np.ndarray
+    clear_jac: np.ndarray
+    approach: np.ndarray
+    approach_jac: np.ndarray
+    pairs: np.ndarray
+
+
+class MinEnergyProblem:
+    """One reach's program (boundary, duration bounds, scene): built per plan, cheap.
+
+    Args:
+        arm, power: the arm and the identified power model.
+        basis: the spline basis at the nodes.
+        boundary: :class:`Boundary`.
+        abs_smoothing_rad_s: eps of the smoothed |dq| [rad/s].
+        collision: the body and the scene (None: no clearance rows).
+        clearance_m: d_min [m]; guard_margin_m, guard_lookahead_s: the approach rule's [m], [s].
+        activation_m: nodes whose closest pair is farther than this get no gradient (their
+            rows are inactive by a wide margin) [m].
+    """
+
+    def __init__(self, arm: ArmModel, power: PowerModel, basis: SplineBasis, boundary: Boundary,
+                 abs_smoothing_rad_s: float, collision: CollisionModel | None = None, clearance_m: float = 0.0,
+                 guard_margin_m: float = 0.0, guard_lookahead_s: float = 0.0, activation_m: float = 0.1) -> None:
+        self.arm, self.power, self.basis, self.boundary = arm, power, basis, boundary
+        self.n = len(arm.joint_names)
+        self.n_free = basis.n_ctrl - 2 * FIXED_PER_END
+        self.eps = float(abs_smoothing_rad_s)
+        self.collision = collision
+        self.clearance_m, self.guard_margin_m, self.guard_lookahead_s = clearance_m, guard_margin_m, guard_lookahead_s
+        self.activation_m = activation_m
+        self.start_distance_m = np.inf
+        if collision is not None and len(collision.pair_names):
+            # as admission's path check: an arm that starts closer than the margin may come no
+            # closer than its start (less 1 mm, ``safety.admission.PATH_START_SLACK_M``)
+            # (and one whose goal is closer, which admission has refused already, no closer than it)
+            self.start_distance_m = float(np.min(collision.distances(boundary.q0_rad)))
+            end_m = min(self.start_distance_m, float(np.min(collision.distances(boundary.q_goal_rad))))
+            self.clearance_m = min(clearance_m, end_m - PATH_START_SLACK_M)
+            self.guard_margin_m = min(guard_margin_m, end_m - PATH_START_SLACK_M)
+        self.w = simpson_weights(len(basis.s) - 1)
+        p = power.params
+        self._a, self._b, self._c, self._d = (np.asarray(v, float) for v in (p.a, p.b, p.c, p.d))
+        e = np.asarray(p.e, float)
+        self._e_sym = e + e.T
+        self._e = e
+        self._model, self._data = arm.model, arm.model.createData()
+        B0, B1, B2 = basis.B
+        f = slice(FIXED_PER_END, basis.n_ctrl - FIXED_PER_END)
+        self._Bf = (B0[:, f], B1[:, f], B2[:, f])
+        self._Bs = (B0[:, :FIXED_PER_END], B1[:, :FIXED_PER_END], B2[:, :FIXED_PER_END])
+        self._B = (B0, B1, B2)
+        self._cache: tuple[bytes, Evaluation] | None = None
+        self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))[None]
+        if collision is not None:
+            self._cmodel, self._cdata = collision.model, collision.model.createData()
+
+    # -------------------------------------------------------------- variables
+    @property
+    def size(self) -> int:
+        return self.n_free * self.n + 1
+
+    def control_points(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P (n_ctrl, n) [rad], dP/dT (n_ctrl, n)) at z."""
+        T = float(z[-1])
+        X = z[:-1].reshape(self.n_free, self.n)
+        b = self.boundary
+        start, end = boundary_points(self.basis, b.q0_rad, b.dq0_rad_s, b.q_goal_rad, T)
+        dstart = self.basis.start_map[:, 1:2] * b.dq0_rad_s[None, :]  # d start / dT
+        P = np.vstack([start, X, end])
+        dP = np.zeros_like(P)
+        dP[:FIXED_PER_END] = dstart
+        return P, dP
+
+    def pack(self, X: np.ndarray, duration_s: float) -> np.ndarray:
+        return np.concatenate([np.asarray(X, float).ravel(), [float(duration_s)]])
+
+    # -------------------------------------------------------------- evaluation
+    def evaluate(self, z: np.ndarray) -> Evaluation:
+        key = np.asarray(z, float).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        ev = self._evaluate(np.asarray(z, float))
+        self._cache = (key, ev)
+        return ev
+
+    def _evaluate(self, z: np.ndarray) -> Evaluation:
+        n, F, T = self.n, self.n_free, float(z[-1])
+        P, dP = self.control_points(z)
+        B0, B1, B2 = self._B
+        Q0, Q1, Q2 = B0 @ P, B1 @ P, B2 @ P
+        q, dq, ddq = Q0, Q1 / T, Q2 / T ** 2
+        # d/dT of q, dq, ddq (the start's control points move with T when dq0 != 0)
+        q_T = B0 @ dP
+        dq_T = (B1 @ dP) / T - Q1 / T ** 2
+        ddq_T = (B2 @ dP) / T ** 2 - 2.0 * Q2 / T ** 3
+        M1 = len(self.w)
+        tau = np.empty((M1, n))
+        Jq, Jv, Ja = np.empty((M1, n, n)), np.empty((M1, n, n)), np.empty((M1, n, n))
+        model, data = self._model, self._data
+        for m in range(M1):
+            pin.computeRNEADerivatives(model, data, q[m], dq[m], ddq[m])  # also data.tau (the RNEA)
+            tau[m], Jq[m], Jv[m], Ja[m] = data.tau, data.dtau_dq, data.dtau_dv, data.M
+        # the mass matrix is guaranteed in its upper triangle only (Pinocchio's convention)
+        Ja = np.where(self._upper, Ja, Ja.transpose(0, 2, 1))
+        # power and its partials
+        a, b, c, d = self._a, self._b, self._c, self._d
+        psi, dpsi = _smooth_abs(dq, self.eps)
+        pair = np.einsum("mi,ij,mj->m", psi, self._e, psi)
+        power_w = (a * tau * dq + b * tau * tau + c * psi + d * dq * dq).sum(axis=1) + pair
+        g_tau = a * dq + 2.0 * b * tau
+        g_v = a * tau + c * dpsi + 2.0 * d * dq + dpsi * (psi @ self._e_sym)
+        w = self.w
+        energy = T * float(w @ power_w)
+        GQ = np.einsum("mij,mi->mj", Jq, g_tau)
+        GV = np.einsum("mij,mi->mj", Jv, g_tau) + g_v
+        GA = np.einsum("mij,mi->mj", Ja, g_tau)
+        B0f, B1f, B2f = self._Bf
+        gX = T * (B0f.T @ (w[:, None] * GQ)) + B1f.T @ (w[:, None] * GV) + (B2f.T @ (w[:, None] * GA)) / T
+        gT = float(w @ power_w) + T * float(np.sum(w[:, None] * (GQ * q_T + GV * dq_T + GA * ddq_T)))
+        grad = np.concatenate([gX.ravel(), [gT]])
+        # torque Jacobian d tau[m, i] / d z
+        tau_jac = np.empty((M1, n, F * n + 1))
+        tau_jac[:, :, :-1] = (np.einsum("mij,mk->mikj", Jq, B0f) + np.einsum("mij,mk->mikj", Jv, B1f) / T
+                              + np.einsum("mij,mk->mikj", Ja, B2f) / T ** 2).reshape(M1, n, F * n)
+        tau_jac[:, :, -1] = (np.einsum("mij,mj->mi", Jq, q_T) + np.einsum("mij,mj->mi", Jv, dq_T)
+                             + np.einsum("mij,mj->mi", Ja, ddq_T))
+        clear_d = np.full(M1, np.inf)
+        clear_jac = np.zeros((M1, F * n + 1))
+        approach = np.full(M1, np.inf)
+        approach_jac = np.zeros((M1, F * n + 1))
+        pairs = np.full(M1, -1)
+        if self.collision is not None and len(self.collision.pair_names):
+            L = self.guard_lookahead_s
+            for m in range(M1):
+                dist, grad_q, k = self._closest(q[m])
+                clear_d[m], pairs[m] = dist, k
+                if dist > self.activation_m:
+                    approach[m] = dist
+                    continue
+                rate = float(grad_q @ dq[m])  # d(distance)/dt [m/s]
+                approach[m] = dist + L * rate
+                jx = (B0f[m][:, None] * grad_q[None, :]).ravel()
+                clear_jac[m, :-1] = jx
+                clear_jac[m, -1] = float(grad_q @ q_T[m])
+                approach_jac[m, :-1] = jx + L * (B1f[m][:, None] * grad_q[None, :]).ravel() / T
+                approach_jac[m, -1] = clear_jac[m, -1] + L * float(grad_q @ dq_T[m])
+        return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs)
+
+    def _closest(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
+        """Closest pair's signed distance [m], its gradient in the left arm's joints [m/rad]
+        (7,) (the witness points' Jacobians along the pair's normal), and the pair index."""
+        col = self.collision
+        model, data = self._cmodel, self._cdata
+        qf = col._set_q(q_left_rad, None)
+        k = int(pin.computeDistances(model, data, col.geometry, col.geometry_data, qf))  # the closest pair
+        res = col.geometry_data.distanceResults[k]
+        cp = col.geometry.collisionPairs[k]
+        normal = np.asarray(res.normal, float)
+        p1, p2 = np.asarray(res.getNearestPoint1(), float), np.asarray(res.getNearestPoint2(), float)
+        pin.computeJointJacobians(model, data, qf)
+        grad = np.zeros(model.nv)
+        for gid, point, sign in ((cp.first, p1, -1.0), (cp.second, p2, 1.0)):
+            jid = col.geometry.geometryObjects[gid].parentJoint
+            if jid == 0:
+                continue
+            J = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            r = point - data.oMi[jid].translation
+            # linear velocity of the witness point: v_o + w x r = J_lin - [r]x J_ang
+            rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+            grad += sign * (normal @ (J[:3] - rx @ J[3:]))
+        return float(res.min_distance), grad[:self.n], k
+
+    # -------------------------------------------------------------- for the solver
+    def speed_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """(G, h): the derivative's control points (d/ds, in [rad]) as G z + h, (R n,) with
+        R = n_ctrl - 1 (row r n + i: point r of joint i); dq(t) lies in their hull / T."""
+        n, F = self.n, self.n_free
+        Dm = self.basis.derivative_map
+        Df = Dm[:, FIXED_PER_END:self.basis.n_ctrl - FIXED_PER_END]
+        bd = self.boundary
+        start0, end = boundary_points(self.basis, bd.q0_rad, np.zeros_like(bd.q0_rad), bd.q_goal_rad, 1.0)
+        dstart = self.basis.start_map[:, 1:2] * bd.dq0_rad_s[None, :]
+        h = (Dm[:, :FIXED_PER_END] @ start0 + Dm[:, -FIXED_PER_END:] @ end).reshape(-1)
+        R = Dm.shape[0]
+        G = np.zeros((R * n, F * n + 1))
+        G[:, :-1] = np.einsum("rk,ij->rikj", Df, np.eye(n)).reshape(R * n, F * n)
+        G[:, -1] = (Dm[:, :FIXED_PER_END] @ dstart).reshape(-1)
+        return G, h
+
+
+def ks_max(r: np.ndarray, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Kreisselmeier-Steinhauser aggregate of ``r`` (M, n) over its first axis: a smooth upper
+    bound of the column maxima, exceeding them by at most log(M) / rho; returns (ks (n,),
+    weights (M, n): d ks / d r)."""
+    top = r.max(axis=0)
+    e = np.exp(rho * (r - top))
+    total = e.sum(axis=0)
+    return top + np.log(total) / rho, e / total
