@@ -66,12 +66,15 @@ class TickInput:
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """Attributes: q_target_rad, dq_cmd_rad_s (7,); observation and action when a policy ran."""
+    """Attributes: q_target_rad, dq_cmd_rad_s (7,); observation and action when a policy ran;
+    tau_ff_nm (7,) [N m]: the controller's own feed-forward, added to the loop's (gravity and
+    integral), or None."""
 
     q_target_rad: np.ndarray
     dq_cmd_rad_s: np.ndarray
     observation: np.ndarray | None = None
     action: np.ndarray | None = None
+    tau_ff_nm: np.ndarray | None = None
 
 
 class Controller(Protocol):
@@ -250,14 +253,20 @@ class MinEnergyController:
     difference between the measured start and the plan's (a preempted reach, planned while
     the arm still moved); then the goal at rest.
 
+    With an arm model it also feeds forward the plan's inertial torque, RNEA(q, dq, ddq) -
+    RNEA(q, 0, 0) at the reference (the loop adds gravity at the measured state): the plan is
+    tracked as planned, not with the PD law's lag (measured on the nominal MuJoCo plant:
+    ``benchmarks/bench_energy_plan.py``).
+
     Without a plan, or from a start too far from the plan's, it runs min-jerk from the
     measured state and says why in :attr:`fallback`.
     """
 
     name = "min_energy"
 
-    def __init__(self, dq_max_rad_s: float, dt_s: float) -> None:
+    def __init__(self, dq_max_rad_s: float, dt_s: float, arm=None) -> None:
         self.dt_s = dt_s
+        self.arm = None if arm is None else arm.copy()  # its own Pinocchio data: the control thread's
         self._minjerk = MinJerkController(dq_max_rad_s, dt_s)
         self.plan: "SplineTrajectory | None" = None
         self.fallback: str | None = None
@@ -298,7 +307,11 @@ class MinEnergyController:
         t = (tick.step_index + 1) * self.dt_s
         q, dq = self.plan.position(np.array(t)), self.plan.velocity(np.array(t))
         c, dc = _blend(self._offset[0], self._offset[1], t, self._blend_s)
-        return ControlOutput(q + c, dq + dc)
+        tau_ff = None
+        if self.arm is not None and t < self.plan.duration_s:
+            ddq = self.plan.acceleration(np.array(t))
+            tau_ff = self.arm.rnea(q, dq, ddq) - self.arm.rnea(q, np.zeros_like(dq), np.zeros_like(dq))
+        return ControlOutput(q + c, dq + dc, tau_ff_nm=tau_ff)
 
 
 CONTROLLER_NAMES = ("policy", "minjerk", "optimal", "min_energy")

@@ -283,8 +283,11 @@ class TrialRun:
                 loop.safety.check_action(out.action)
             self.q_ref, self.dq_ref = out.q_target_rad, out.dq_cmd_rad_s
             loop.integrator.update(self.q_ref, self.dq_ref, state.q_rad, state.dq_rad_s, dt, loop.last_clamped)
+            tau_ff = loop.tau_ff(state.q_rad)
+            if out.tau_ff_nm is not None:  # the controller's own (a plan's inertial torque)
+                tau_ff = tau_ff + out.tau_ff_nm
             shaped = loop.safety.shape_command(state.q_rad, state.dq_rad_s, out.q_target_rad,  # safety
-                                               out.dq_cmd_rad_s, loop.kp, loop.kd, loop.tau_ff(state.q_rad))
+                                               out.dq_cmd_rad_s, loop.kp, loop.kd, tau_ff)
             loop.last_clamped = shaped.clamped
         except Exception as exc:  # noqa: BLE001 - a trip, a backend error or a bug: fail() says which
             self.fail(exc)

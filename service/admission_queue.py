@@ -20,6 +20,7 @@ import numpy as np
 from arm.collision import CollisionModelError
 from power.metrics import energy_metrics
 from policy_runtime.controllers import ReachTarget
+from policy_runtime.energy_plan.spline import SplineTrajectory
 from policy_runtime.trajectory import PiecewiseQuadratic
 from policy_runtime.loop import LoopConfig
 from safety.admission import AdmissionError
@@ -133,6 +134,37 @@ class AdmissionQueue:
                 self._admitting += 1
             self._admissions_in_flight += 1
 
+    def _expected_start(self, req: ReachRequest, controller: str) -> tuple[np.ndarray, np.ndarray]:
+        """Where the reach will start [rad], [rad/s]: a min_energy reach queued behind others
+        starts where the last of them ends (its IK goal, at rest); otherwise (and for the
+        other controllers, whose paths are checked from the measured state as before) the
+        measured state now, moving as measured (a preempt)."""
+        latest = self.controller.latest
+        q_now = np.asarray(latest.q_rad if latest is not None else self.arm.q_centre_rad, dtype=float)
+        dq_now = np.asarray(latest.dq_rad_s, dtype=float) if latest is not None else np.zeros(len(q_now))
+        if controller != "min_energy":
+            return q_now, np.zeros(len(q_now))
+        if not req.preempt:
+            with self._jobs_lock:
+                pending = [j for j in self._jobs.values() if not j.cancel.is_set()]
+            if pending and pending[-1].target.q_ik_rad is not None:
+                return np.asarray(pending[-1].target.q_ik_rad, dtype=float), np.zeros(len(q_now))
+        return q_now, dq_now
+
+    def _refuse_too_long(self, req: ReachRequest, controller: str, report: dict) -> None:
+        """A min-jerk reach whose planned path with its settling lasts longer than the request's
+        ``max_duration_s`` is refused (422 ``duration_infeasible``): min-jerk has one duration."""
+        from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
+
+        path = report.get("planned_path")
+        if req.max_duration_s is None or controller != "minjerk" or not path:
+            return
+        need_s = float(path["duration_s"]) + SETTLE_ALLOWANCE_S
+        if need_s > req.max_duration_s:
+            raise AdmissionError("duration_infeasible", f"min-jerk needs {need_s:.2f} s to settle, more than "
+                                 f"max_duration_s {req.max_duration_s} s", needed_s=need_s,
+                                 max_duration_s=req.max_duration_s, controller=controller)
+
     def _queue_occupancy(self) -> tuple[int, int]:
         """(admitted jobs waiting, how many may wait): ``queue_size`` behind a running
         trial, one more when none runs (it starts at the next tick)."""
@@ -143,13 +175,14 @@ class AdmissionQueue:
 
     def _admit_and_enqueue(self, req: ReachRequest, idempotency_key: str | None, controller: str, request_doc: dict,
                            extra: list, obstacles: list[dict], config: LoopConfig, generation: int) -> tuple[dict, bool]:
-        latest = self.controller.latest
-        q_now = latest.q_rad if latest is not None else self.arm.q_centre_rad
+        q_now, dq_now = self._expected_start(req, controller)
+        max_duration_s = req.max_duration_s or self.settings.default_max_duration_s
         try:
             winding_c, casing_c, _ = self.health.temperatures()
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
                                          np.asarray(q_now), controller, config, obstacles, winding_c.tolist(),
-                                         casing_c.tolist()).result(timeout=ADMISSION_TIMEOUT_S)
+                                         casing_c.tolist(), dq_now.tolist(), max_duration_s
+                                         ).result(timeout=ADMISSION_TIMEOUT_S)
         except BrokenProcessPool as exc:
             self._admission = self._new_admission_pool()
             raise Unavailable("admission_unavailable", "the admission worker died; it was restarted, retry") from exc
@@ -174,7 +207,12 @@ class AdmissionQueue:
                     values["trial_id"] = rec.id
                 raise AdmissionError(body["error"], body["message"], **values)
             _, report, p_t, R_t, q_ik, plan = out
-            trajectory = None if plan is None else PiecewiseQuadratic.from_dict(plan)
+            trajectory = energy_plan = None
+            if plan is not None and plan.get("kind") == "quintic_bspline":
+                energy_plan = SplineTrajectory.from_dict(plan)
+            elif plan is not None:
+                trajectory = PiecewiseQuadratic.from_dict(plan)
+            self._refuse_too_long(req, controller, report)
             pred = report.get("predicted_minjerk")
             if pred and pred.get("energy_j") is not None:  # the three metrics (power.metrics)
                 pred["energy"] = energy_metrics(pred["energy_j"], pred["duration_s"], self.power.baseline_w,
@@ -194,7 +232,8 @@ class AdmissionQueue:
                 raise QueueFull("queue_full", "a trial is running and the queue is full; retry later",
                                 queue_size=self.settings.queue_size, retry_after_s=self._retry_after_s())
             rec = self.store.create("queued", request_doc, controller, idempotency_key, admission=report)
-            job = Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory), controller, fault_generation=generation)
+            job = Job(rec.id, req, ReachTarget(p_t, R_t, q_ik, trajectory, energy_plan), controller,
+                      fault_generation=generation)
             with self._jobs_lock:
                 self._jobs[rec.id] = job
             if req.preempt:

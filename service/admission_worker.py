@@ -18,7 +18,8 @@ import numpy as np
 
 from arm import load_arm_model
 from arm.collision import CollisionModel, CollisionModelError, primitive_from_dict
-from policy_runtime.controllers import MinJerkController, OptimalController, PolicyController, ReachTarget
+from policy_runtime.controllers import (MinEnergyController, MinJerkController, OptimalController, PolicyController,
+                                       ReachTarget)
 from policy_runtime.energy import build_power_model, predict_min_jerk
 from policy_runtime.loop import LoopConfig
 from policy_runtime.rollout import planned_path
@@ -64,7 +65,16 @@ def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s:
     hand_prim = primitive_from_dict(hand) if hand is not None else None
     _W.update(arm=arm, power=build_power_model(arm, power_params_path), limits=limits, dt_s=dt_s, actor=actor,
               collision=CollisionModel(arm, hand=hand_prim), scene_key="[]", thermal=thermal,
-              optimal_options=dict(optimal or {}), planner=None)
+              optimal_options=dict(optimal or {}), planner=None, energy_planner=None)
+
+
+def _energy_planner():
+    """The min_energy controller's planner (SciPy SLSQP on Pinocchio's dynamics), built once."""
+    if _W["energy_planner"] is None:
+        from policy_runtime.energy_plan.planner import MinEnergyPlanner
+
+        _W["energy_planner"] = MinEnergyPlanner(_W["arm"], _W["power"])
+    return _W["energy_planner"]
 
 
 def _planner():
@@ -103,8 +113,17 @@ def _collision_for(obstacles: list[dict]) -> CollisionModel:
 
 def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: str | None = None,
                   config: LoopConfig | None = None, obstacles: list[dict] | None = None,
-                  winding_c: list[float] | None = None, casing_c: list[float] | None = None) -> tuple:
+                  winding_c: list[float] | None = None, casing_c: list[float] | None = None,
+                  dq_now_rad_s: list[float] | None = None, max_duration_s: float | None = None) -> tuple:
     """('ok', report, p, R, q_ik, plan) or ('rejected', error dict): plain data, picklable.
+
+    ``min_energy``: the minimum-energy plan (``policy_runtime.energy_plan``) from ``q_now_rad``
+    moving at ``dq_now_rad_s`` (the reach's expected start) to the IK solution at rest,
+    settled within ``max_duration_s`` [s], clear of the body and the scene by the admission
+    margins, is solved in the path check; ``plan`` is then its ``SplineTrajectory.to_dict()``.
+    A target whose plan cannot be found, or whose plan's rollout is not clear, is checked on
+    min-jerk's path instead (the report's ``min_energy.fallback`` says why) and refused only if
+    that is not clear either (with the planner's reason in ``min_energy``).
 
     ``controller`` (``policy``, ``minjerk`` or ``optimal``) and ``config``: the reach's; for
     ``optimal`` the energy oracle's plan from ``q_now_rad`` (at rest) to the IK solution is
@@ -116,6 +135,13 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
     arm = _W["arm"]
     _W.pop("last_plan", None)  # nothing of an earlier, rejected admission
     _W.pop("last_optimal", None)
+    _W.pop("last_energy", None)
+    _W.pop("energy_fallback", None)
+    dq_now = np.zeros(len(q_now_rad)) if dq_now_rad_s is None else np.asarray(dq_now_rad_s, dtype=float)
+    if max_duration_s is None:
+        from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
+
+        max_duration_s = DEFAULT_MAX_DURATION_S
     try:
         collision = _collision_for(list(obstacles or []))
     except CollisionModelError as exc:
@@ -129,9 +155,22 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
             R = quat_wxyz_to_matrix(np.asarray(quat, float) / np.linalg.norm(quat))
             if controller == "policy" and _W["actor"] is None:
                 raise RuntimeError("a policy reach, but the worker has no actor")
-            trajectory = None
+            trajectory = energy_traj = None
             if controller == "policy":
                 ctl = PolicyController(_W["actor"])
+            elif controller == "min_energy" and _W.get("energy_fallback") is None:
+                from policy_runtime.energy_plan.planner import Clearances
+
+                lim = _W["limits"]
+                clear = Clearances(collision, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+                eplan = _energy_planner().plan(q_now, dq_now, q_ik, max_duration_s, clear)
+                _W["last_energy"] = eplan
+                if eplan.trajectory is None:
+                    _W["energy_fallback"] = f"no plan: {eplan.failure}"
+                    ctl = MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
+                else:
+                    energy_traj = eplan.trajectory
+                    ctl = MinEnergyController(float(arm.dq_max_rad_s[0]), config.dt_s, arm)
             elif controller == "optimal":
                 opt = _W.get("last_optimal")  # set: the plan collided, this is the min-jerk retry
                 if opt is None:
@@ -141,13 +180,26 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
                 ctl = OptimalController(float(arm.dq_max_rad_s[0]), config.dt_s)
             else:
                 ctl = MinJerkController(float(arm.dq_max_rad_s[0]), config.dt_s)
-            plan = planned_path(arm, _W["power"], ctl, ReachTarget(p, R, q_ik, trajectory), config, q_now)
+            plan = planned_path(arm, _W["power"], ctl, ReachTarget(p, R, q_ik, trajectory, energy_traj), config, q_now)
             _W["last_plan"] = plan
             return plan.q_rad, plan.dt_s
     try:
         adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision, path=path)
     except AdmissionError as exc:
         opt = _W.get("last_optimal")
+        eplan = _W.get("last_energy")
+        if (exc.error in COLLISION_ERRORS and eplan is not None and eplan.trajectory is not None
+                and _W.get("energy_fallback") is None):
+            # the plan's 100 Hz rollout came closer than its nodes: check (and run) min-jerk's path
+            _W["energy_fallback"] = f"the plan's rollout is not clear ({exc.error}: {exc.message})"
+            try:
+                adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision,
+                            path=path)
+            except AdmissionError as exc2:
+                return ("rejected", {**exc2.to_dict(), "min_energy": _energy_report()})
+            return _admitted(adm, controller, collision, winding_c, casing_c, q_now_rad)
+        if exc.error in COLLISION_ERRORS and eplan is not None:  # neither the plan nor min-jerk: say both
+            return ("rejected", {**exc.to_dict(), "min_energy": _energy_report()})
         if exc.error not in COLLISION_ERRORS or opt is None or opt.trajectory is None:
             return ("rejected", exc.to_dict())
         # the oracle knows no collision model: a plan that touches the body or the scene is
@@ -158,6 +210,20 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
             adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision, path=path)
         except AdmissionError as exc2:
             return ("rejected", exc2.to_dict())
+    return _admitted(adm, controller, collision, winding_c, casing_c, q_now_rad)
+
+
+def _energy_report() -> dict | None:
+    """The report's ``min_energy``: the plan's numbers, whether it runs, and why not."""
+    eplan = _W.get("last_energy")
+    if eplan is None:
+        return None
+    fallback = _W.get("energy_fallback")
+    return {**eplan.report(), "ran": "minjerk" if fallback else "plan", "fallback": fallback}
+
+
+def _admitted(adm, controller, collision, winding_c, casing_c, q_now_rad) -> tuple:
+    arm = _W["arm"]
     report = adm.to_dict()
     plan = _W.pop("last_plan", None)
     opt = _W.pop("last_optimal", None)
@@ -171,4 +237,11 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
             report["thermal"] = predict_temperatures(_W["thermal"], winding_c, casing_c, plan.tau_nm, plan.dt_s)
     report["predicted_minjerk"] = predict_min_jerk(arm, _W["power"], q_now_rad, adm.ik.q_rad, _W["dt_s"])
     trajectory = None if opt is None or opt.trajectory is None else opt.trajectory.to_dict()
+    eplan, fallback = _W.pop("last_energy", None), _W.pop("energy_fallback", None)
+    if eplan is not None:
+        _W["last_energy"], _W["energy_fallback"] = eplan, fallback
+        report["min_energy"] = _energy_report()
+        _W.pop("last_energy"), _W.pop("energy_fallback")
+        if fallback is None and eplan.trajectory is not None:
+            trajectory = eplan.trajectory.to_dict()
     return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad, trajectory)

@@ -39,6 +39,7 @@ class ReachRequest:
     preempt: bool = False
     obstacles: tuple = ()  # scene primitives' JSON (with optional ttl_s), put into the scene when admitted
     purpose: str = "client"  # "cool_down": the service's own reach to its cool-down pose (service.cooling)
+    max_duration_s: float | None = None  # to settled [s]; None: the setting default_max_duration_s
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)

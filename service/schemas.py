@@ -108,9 +108,14 @@ class ReachBody(BaseModel):
     orientation: Annotated[list[Annotated[float, Field(ge=-2.0, le=2.0)]],
                            Field(min_length=4, max_length=4, description="unit quaternion (w, x, y, z), EE frame -> `frame`")]
     frame: str = Field("pelvis", max_length=64, description="frame of the pose (pelvis: x forward, y left, z up)")
-    controller: Literal["policy", "minjerk", "optimal"] | None = Field(
-        None, description="default: the service setting; optimal: the energy oracle's plan, solved at admission "
-                           "within optimal_budget_s (min-jerk when there is none, said in the record)")
+    controller: Literal["policy", "minjerk", "optimal", "min_energy"] | None = Field(
+        None, description="default: the service setting (min_energy); min_energy: the minimum-energy plan from the "
+                           "measured state, around the body and the scene, settled within max_duration_s; policy: "
+                           "the shipped actor; minjerk: the textbook baseline; optimal: the energy oracle's plan, "
+                           "solved at admission within optimal_budget_s (min-jerk when there is none, said in the record)")
+    max_duration_s: float | None = Field(None, ge=0.5, le=30, description="longest reach to settled [s] (default: the "
+                                         "setting default_max_duration_s, 3.6): min_energy plans within it; a minjerk "
+                                         "or optimal reach whose plan is longer is refused (duration_infeasible)")
     position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="success tolerance [m] (default 0.04)")
     orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="success tolerance [rad] (default 0.15)")
     timeout_s: float | None = Field(None, ge=CONTROL_PERIOD_S, le=30, description="timeout of the first entry into the tolerance [s] (default 3; at least one control tick, 0.01 s)")

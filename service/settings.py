@@ -14,6 +14,7 @@ import typing
 from pathlib import Path
 from typing import Literal
 
+from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
@@ -75,7 +76,8 @@ class ServiceSettings(BaseSettings):
     sim_power_sensor: bool = Field(False, description="MuJoCo: report a synthetic measured power (1 Hz, 1.07 W noise) as an identification test source")
     # --- control
     policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")
-    default_controller: Literal["policy", "minjerk", "optimal"] = Field("policy", description="controller when a request names none")
+    default_controller: Literal["policy", "minjerk", "optimal", "min_energy"] = Field("min_energy", description="controller when a request names none (min_energy: the minimum-energy plan, policy_runtime.energy_plan; README, Energy against time)")
+    default_max_duration_s: float = Field(DEFAULT_MAX_DURATION_S, ge=0.5, le=30, description="a reach's longest duration to settled when the request names none [s] (chosen from the energy-duration curve: policy_runtime.energy_plan.planner.DEFAULT_MAX_DURATION_S)")
     optimal_budget_s: float = Field(5.0, gt=0, le=25, description="the optimal controller's planning budget at admission [s]: IPOPT's wall-time cap; without a plan in time the reach runs min-jerk and says so (chosen: the oracle's solves take 0.8-12 s at 20 intervals on this 2-core VM, median ~3 s; below the 30 s admission timeout)")
     optimal_intervals: int = Field(12, ge=4, le=60, description="shooting intervals of the optimal controller's plan [-] (policy_runtime.oracle; fewer: faster, coarser)")
     oracle_compile_dir: Path | None = Field(None, description="compile the optimal planner's functions once and keep them here (a C compiler, ~3 min the first time; ~5x faster solves); none: CasADi's virtual machine")

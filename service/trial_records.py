@@ -15,7 +15,7 @@ from pathlib import Path
 from arm.kinematics import matrix_to_quat_wxyz
 from hw_interface import BatteryBackend
 from power.metrics import energy_metrics
-from policy_runtime.controllers import OptimalController
+from policy_runtime.controllers import MinEnergyController, OptimalController
 from policy_runtime.manager import Reach
 from policy_runtime.trial import TrialRun
 from service import health as health_view
@@ -100,6 +100,10 @@ class TrialRecords:
             if isinstance(reach.controller, OptimalController):  # did the plan run, or min-jerk, and why
                 result["optimal"] = {"ran": "minjerk" if reach.controller.fallback else "plan",
                                      "fallback": reach.controller.fallback}
+            if isinstance(reach.controller, MinEnergyController):
+                result["min_energy"] = {"ran": "minjerk" if reach.controller.fallback else "plan",
+                                        "fallback": reach.controller.fallback}
+            result["duration"] = self._durations(job, reach, result)
             dt, baseline, standby = self.base_config.dt_s, self.power.baseline_w, self.settings.standby_power_w
             result["energy"] = energy_metrics(out.energy_j, out.ticks * dt, baseline, standby).to_dict()
             result["energy_model_absolute_j"] = result["energy"]["absolute_j"]
@@ -133,6 +137,22 @@ class TrialRecords:
             self.running = None
             with self._jobs_lock:
                 self._jobs.pop(tid, None)
+
+    def _durations(self, job: Job, reach: Reach, result: dict) -> dict:
+        """Planned against actual [s]: the request's cap (to settled), the controller's planned
+        motion and settle (where it has a plan), the first entry and the settle as they happened."""
+        from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
+
+        planned = getattr(reach.controller, "planned_duration_s", None)
+        try:
+            planned = None if planned is None else float(planned)
+        except (TypeError, AttributeError):  # a controller that has not started
+            planned = None
+        first, settled = result.get("first_entry") or {}, result.get("settled") or {}
+        return {"max_duration_s": job.request.max_duration_s or self.settings.default_max_duration_s,
+                "planned_motion_s": planned,
+                "planned_settled_s": None if planned is None else planned + SETTLE_ALLOWANCE_S,
+                "actual_first_entry_s": first.get("duration_s"), "actual_settled_s": settled.get("duration_s")}
 
     def _record_end(self, tid: str, status: str, reason: str, energy_j: float, result: dict, archive: Path | None,
                     closed_event: threading.Event | None, telemetry_errors: list[str]) -> None:

@@ -28,7 +28,7 @@ import numpy as np
 
 from arm.kinematics import matrix_to_quat_wxyz
 from hw_interface import Backend, BackendError, BlendBackend, StreamingBackend
-from policy_runtime.controllers import MinJerkController, OptimalController, PolicyController
+from policy_runtime.controllers import MinEnergyController, MinJerkController, OptimalController, PolicyController
 from policy_runtime.loop import LoopConfig
 from policy_runtime.manager import BRAKE_TIMEOUT_S, RAMP_S, ControllerManager, Reach, Transition
 from policy_runtime.settle import SettleConfig
@@ -486,6 +486,8 @@ class TrialManager(AdmissionQueue, TrialRecords):
             controller = PolicyController(self.numpy_actor)
         elif job.controller == "optimal":
             controller = OptimalController(float(self.arm.dq_max_rad_s[0]), dt)
+        elif job.controller == "min_energy":
+            controller = MinEnergyController(float(self.arm.dq_max_rad_s[0]), dt, self.arm)
         else:
             controller = MinJerkController(float(self.arm.dq_max_rad_s[0]), dt)
         job.archive = s.runs_dir / "archives" / f"{job.trial_id}.mcap" if s.telemetry else None

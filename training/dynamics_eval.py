@@ -196,7 +196,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         actor = None
         planner = MinEnergyPlanner(arm, loop.power)
         clearances = _clearances(arm) if collisions else None
-        controller = MinEnergyController(arm.dq_max_rad_s[0], loop.config.dt_s)
+        controller = MinEnergyController(arm.dq_max_rad_s[0], loop.config.dt_s, arm)
     else:
         raise ValueError(f"unknown controller {controller_name!r}")
     n = len(targets)
