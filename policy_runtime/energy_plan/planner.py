@@ -16,17 +16,23 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import logging
+
 import numpy as np
-from scipy.optimize import minimize
 
 from arm import ArmModel
 from arm.collision import CollisionModel
 from policy_runtime.energy_plan.problem import Boundary, MinEnergyProblem, ks_max
+from policy_runtime.energy_plan.sqp import solve_sqp
+from policy_runtime.energy_plan.warm_start import WarmStartError, WarmStartLibrary, load_library
 from policy_runtime.energy_plan.spline import FIXED_PER_END, SplineBasis, SplineTrajectory
 from power import PowerModel
 from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S, SETTLE_ALLOWANCE_S  # noqa: F401 (re-exported)
 
 
+
+
+log = logging.getLogger("g1reach.energy_plan")
 
 
 class PlanOptionsError(ValueError):
@@ -60,7 +66,7 @@ class PlanOptions:
     joint_margin_rad: float = 1e-3
     abs_smoothing_rad_s: float = 0.02
     clearance_extra_m: float = 0.005
-    max_iter: int = 40
+    max_iter: int = 12
     ftol_j: float = 1e-3
     max_starts: int = 4
 
@@ -128,6 +134,9 @@ class EnergyPlan:
 
 
 GUESS_FACTOR = 2.0
+#: The duration's trust radius relative to the control points' [s/rad] (chosen: 0.3 by
+#: measurement: the torque responds to T as 1 / T^2, the model's steps in T overshoot).
+T_TRUST_SCALE = 0.3
 #: Largest row violation a kept plan may have (rows in their own units: fractions of the
 #: torque limit, seconds of duration, metres of clearance) (chosen: 2e-4: 0.2 mm of
 #: clearance, far inside the plan's extra 5 mm; SLSQP stops within ~1e-5 of an active row).
@@ -152,8 +161,18 @@ class MinEnergyPlanner:
         options: :class:`PlanOptions`.
     """
 
-    def __init__(self, arm: ArmModel, power: PowerModel, options: PlanOptions = PlanOptions()) -> None:
+    def __init__(self, arm: ArmModel, power: PowerModel, options: PlanOptions = PlanOptions(),
+                 library: "WarmStartLibrary | None | str" = "default") -> None:
+        """``library``: amortised warm starts (:mod:`.warm_start`); "default": the shipped one
+        when it matches ``options`` (else none, logged), None: none."""
         self.arm, self.power, self.options = arm, power, options
+        if library == "default":
+            try:
+                library = load_library(n_ctrl=options.n_ctrl)
+            except WarmStartError as exc:
+                log.warning("energy_plan_library_unavailable", extra={"error": str(exc)})
+                library = None
+        self.library = library
         o = options
         self.basis = SplineBasis(o.n_ctrl, np.linspace(0.0, 1.0, o.intervals + 1))
         _ = self.basis.B, self.basis.start_map, self.basis.end_map  # built once
@@ -257,31 +276,51 @@ class MinEnergyPlanner:
 
         lo = np.tile(arm.q_min_rad + o.joint_margin_rad, problem.n_free)
         hi = np.tile(arm.q_max_rad - o.joint_margin_rad, problem.n_free)
-        bounds = list(zip(np.append(lo, o.duration_min_s), np.append(hi, max_plan_s)))
         T0 = self.duration_guess_s(q0, qg, max_plan_s)
-        starts = [(self._straight_start(b), False)]
+        zlo, zhi = np.append(lo, o.duration_min_s), np.append(hi, max_plan_s)
+        n_limit_rows = problem.n + A.shape[0]
+        soft = np.zeros(n_limit_rows + (2 * len(self.basis.s) if has_clear else 0), dtype=bool)
+        soft[n_limit_rows:] = True  # clearance rows: soft in the QP (a start in contact moves out)
+
+        scale = np.ones(problem.size)
+        scale[-1] = T_TRUST_SCALE
+
+        def objective(z):
+            ev = problem.evaluate(z)
+            return ev.energy_j, ev.grad, ev.hessian
+
+        def both_rows(z):
+            return rows(z), rows_jac(z)
+
+        straight = self._straight_start(b)
+        starts = [(straight, T0, False)]
+        if self.library is not None:  # the nearest solved reaches' shape and duration first
+            dX, T_lib, _ = self.library.guess(q0, qg)
+            X_lib = np.clip(straight + dX, lo.reshape(-1, problem.n), hi.reshape(-1, problem.n))
+            starts.insert(0, (X_lib, float(np.clip(T_lib, o.duration_min_s, max_plan_s)), False))
         best, iterations, tried, best_violation, best_status = None, 0, 0, math.inf, "not run"
+        went_around = False
         k = 0
         while k < len(starts) and tried < o.max_starts:
-            X0, detour = starts[k]
+            X0, T_start, detour = starts[k]
             k += 1
-            z0 = np.clip(problem.pack(X0, T0), [lo_ for lo_, _ in bounds], [hi_ for _, hi_ in bounds])
-            res = minimize(lambda z: (problem.evaluate(z).energy_j, problem.evaluate(z).grad), z0, jac=True,
-                           method="SLSQP", bounds=bounds,
-                           constraints=[{"type": "ineq", "fun": rows, "jac": rows_jac}],
-                           options={"maxiter": o.max_iter, "ftol": o.ftol_j})
+            z0 = np.clip(problem.pack(X0, T_start), zlo, zhi)
+            res = solve_sqp(objective, both_rows, z0, zlo, zhi, soft, max_iter=o.max_iter, scale=scale)
             tried += 1
-            iterations += int(res.nit)
-            z = np.asarray(res.x, float)
+            iterations += int(res.iterations)
+            z = np.asarray(res.z, float)
             violation = float(max(0.0, -np.min(rows(z))))
             ev = problem.evaluate(z)
             feasible = violation <= FEASIBILITY_TOL and np.all(np.isfinite(z))
             if feasible and (best is None or ev.energy_j < best[1].energy_j):
-                best, best_status, best_violation = (z, ev, detour), str(res.message), 0.0
+                best, best_status, best_violation = (z, ev, detour), res.status, 0.0
             elif best is None and violation < best_violation:
-                best_violation, best_status = violation, str(res.message)
-            if best is None and has_clear and k == 1:  # the straight start stayed in contact: go around
-                starts += [(X, True) for X in self._detour_starts(problem, b, T0)]
+                best_violation, best_status = violation, res.status
+            if feasible:  # within the admission budget: the first feasible plan is kept
+                break
+            if best is None and has_clear and k == len(starts) and not went_around:  # in contact: go around
+                went_around = True
+                starts += [(X, T0, True) for X in self._detour_starts(problem, b, T0)]
         solve_s = time.perf_counter() - t_start
         if best is None:
             return EnergyPlan(None, math.nan, math.nan, solve_s, iterations, tried, best_status,

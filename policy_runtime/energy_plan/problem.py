@@ -63,7 +63,8 @@ class Evaluation:
     """Everything at one z (cached by the problem). Shapes: M1 = M + 1 nodes, n joints, F free points.
 
     Attributes: q, dq, ddq (M1, n); tau (M1, n); energy_j; grad (F n + 1,);
-    tau_jac (M1, n, F n + 1): d tau / d z; clear_d (M1,) closest distances [m] (inf without a
+    tau_jac (M1, n, F n + 1): d tau / d z; hessian (F n + 1, F n + 1): the Gauss-Newton
+    curvature of the energy (below); clear_d (M1,) closest distances [m] (inf without a
     collision model); clear_jac (M1, F n + 1); approach (M1,) d + L grad d . dq [m]; approach_jac.
     """
 
@@ -79,6 +80,7 @@ class Evaluation:
     approach: np.ndarray
     approach_jac: np.ndarray
     pairs: np.ndarray
+    hessian: np.ndarray | None = None
 
 
 class MinEnergyProblem:
@@ -201,6 +203,19 @@ class MinEnergyProblem:
                               + np.einsum("mij,mk->mikj", Ja, B2f) / T ** 2).reshape(M1, n, F * n)
         tau_jac[:, :, -1] = (np.einsum("mij,mj->mi", Jq, q_T) + np.einsum("mij,mj->mi", Jv, dq_T)
                              + np.einsum("mij,mj->mi", Ja, ddq_T))
+        # Gauss-Newton curvature: E is T sum_m w_m [b tau^2 + d dq^2 + c psi(dq) + pairs] plus
+        # the mechanical term, whose integral is the change of the arm's energy (constant
+        # between fixed ends when a = 1): curvature T w (2 b) along d tau / dz and T w (2 d +
+        # c psi'' + psi'' (E psi)) along d dq / dz (the pair terms' cross curvature dropped)
+        r = np.sqrt(dq * dq + self.eps * self.eps)
+        d2psi = self.eps ** 2 / r ** 3
+        v_jac = np.zeros((M1, n, F * n + 1))
+        v_jac[:, :, :-1] = np.einsum("mk,ij->mikj", B1f / T, np.eye(n)).reshape(M1, n, F * n)
+        v_jac[:, :, -1] = dq_T
+        w_tau = T * w[:, None] * 2.0 * b
+        w_v = T * w[:, None] * (2.0 * d + c * d2psi + d2psi * (psi @ self._e_sym))
+        hessian = (np.einsum("mi,mia,mib->ab", w_tau, tau_jac, tau_jac)
+                   + np.einsum("mi,mia,mib->ab", w_v, v_jac, v_jac))
         clear_d = np.full(M1, np.inf)
         clear_jac = np.zeros((M1, F * n + 1))
         approach = np.full(M1, np.inf)
@@ -221,7 +236,8 @@ class MinEnergyProblem:
                 clear_jac[m, -1] = float(grad_q @ q_T[m])
                 approach_jac[m, :-1] = jx + L * (B1f[m][:, None] * grad_q[None, :]).ravel() / T
                 approach_jac[m, -1] = clear_jac[m, -1] + L * float(grad_q @ dq_T[m])
-        return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs)
+        return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs,
+                          hessian)
 
     def _closest(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
         """Closest pair's signed distance [m], its gradient in the left arm's joints [m/rad]

@@ -1,0 +1,121 @@
+"""``g1reach plan-library``: build the min_energy planner's warm-start library
+(:mod:`policy_runtime.energy_plan.warm_start`) by solving reaches to convergence.
+
+Reaches as the service sees them: goals are admitted-style envelope IK solutions
+(``training.targets.sample_envelope_targets``: the apple-picking box, position IK from a
+random start), starts are the home pose (the arm's joint-range centre), another such goal
+(a reach after a reach) or a random initial state (the paper's), in equal parts; every plan
+is solved from rest without a collision model (the clearance rows are added per reach at
+admission) with the planner's options and ``max_iter`` raised to converge. Progress is
+shown; the partial result is checkpointed every ``checkpoint_every`` plans and a run resumes
+from it; an existing library is never overwritten unless asked.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from arm import load_arm_model
+from policy_runtime.energy import build_power_model
+from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S, SETTLE_ALLOWANCE_S
+from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
+from policy_runtime.energy_plan.warm_start import save_library
+from training.targets import sample_envelope_targets
+
+#: SQP iterations per library plan [-] (chosen: 80, past where the energy stops changing by
+#: 1e-3 J on the reaches measured while building the first library).
+LIBRARY_MAX_ITER = 80
+
+_P: dict = {}
+
+
+def _init(options: PlanOptions) -> None:
+    arm = load_arm_model()
+    _P["planner"] = MinEnergyPlanner(arm, build_power_model(arm), replace(options, max_iter=LIBRARY_MAX_ITER),
+                                     library=None)
+
+
+def _solve(item):
+    i, q0, q1 = item
+    pl = _P["planner"]
+    p = pl.plan_within(q0, np.zeros(7), q1, DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S)
+    if p.trajectory is None:
+        return i, None
+    X = p.trajectory.ctrl_rad[3:-3]
+    from policy_runtime.energy_plan.problem import Boundary
+
+    dX = X - pl._straight_start(Boundary(q0, np.zeros(7), q1))
+    return i, (dX, p.duration_s, p.energy_j)
+
+
+def pairs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(q0 (n, 7), q1 (n, 7)) [rad]: see the module docstring."""
+    arm = load_arm_model()
+    ts, _ = sample_envelope_targets(arm, n, seed)
+    rng = np.random.default_rng(seed + 1)
+    q1 = ts.q_goal_rad
+    kind = np.arange(n) % 3
+    q0 = np.where((kind == 0)[:, None], arm.q_centre_rad[None, :],
+                  np.where((kind == 1)[:, None], q1[rng.permutation(n)], ts.q_init_rad))
+    return q0, q1
+
+
+def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanOptions = PlanOptions(),
+                  checkpoint_every: int = 100, overwrite: bool = False) -> dict:
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists: pass overwrite to replace it")
+    q0, q1 = pairs(n, seed)
+    part = Path(str(out) + ".partial.npz")
+    done: dict[int, tuple] = {}
+    if part.exists():
+        with np.load(part, allow_pickle=False) as z:
+            for i, dX, T, E in zip(z["index"], z["dX"], z["T"], z["E"]):
+                done[int(i)] = (dX, float(T), float(E))
+    todo = [(i, q0[i], q1[i]) for i in range(n) if i not in done]
+
+    def checkpoint():
+        idx = np.array(sorted(done), dtype=int)
+        np.savez(part, index=idx, dX=np.array([done[i][0] for i in idx]).reshape(len(idx), -1, 7),
+                 T=np.array([done[i][1] for i in idx]), E=np.array([done[i][2] for i in idx]))
+
+    failed = 0
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init, initargs=(options,)) as pool:
+        for k, (i, r) in enumerate(tqdm(pool.imap_unordered(_solve, todo), total=len(todo), desc="plan library")):
+            if r is None:
+                failed += 1
+                continue
+            done[i] = r
+            if (k + 1) % checkpoint_every == 0:
+                checkpoint()
+    checkpoint()
+    idx = np.array(sorted(done), dtype=int)
+    card = {"n_ctrl": options.n_ctrl, "options": asdict(options), "library_max_iter": LIBRARY_MAX_ITER,
+            "reaches": int(len(idx)), "failed": failed, "seed": seed,
+            "max_plan_s": DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S,
+            "source": "training/energy_plan_library.py (envelope goals; starts: home, another goal, random)",
+            "energy_j_mean": float(np.mean([done[i][2] for i in idx]))}
+    save_library(out, q0[idx], q1[idx], np.array([done[i][0] for i in idx]), np.array([done[i][1] for i in idx]),
+                 card)
+    part.unlink(missing_ok=True)
+    return card
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="policy_runtime/models/energy_plan_library.npz")
+    ap.add_argument("--n", type=int, default=3000)
+    ap.add_argument("--seed", type=int, default=2027)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--overwrite", action="store_true")
+    a = ap.parse_args()
+    print(json.dumps(build_library(Path(a.out), a.n, a.seed, a.workers, overwrite=a.overwrite), indent=2))
