@@ -7,8 +7,9 @@ Primitives (``arm/models/g1_body_collision.json``, derived from the Menagerie G1
   thighs, shins, feet);
 - the **right arm**, a 7-joint chain placed at its measured pose where the robot reports
   it (:meth:`CollisionModel.clearance` ``q_right_rad``), else at a default pose;
-- the **left arm**'s own links (shoulder yaw, elbow, wrist, hand capsules), with a
-  configurable hand/gripper volume on the wrist yaw link in place of the bare hand;
+- the **left arm**'s own links (shoulder yaw, elbow and wrist capsules, and the hand: the
+  smallest box holding the G1's rubber hand mesh, + 2 mm), with a configurable
+  hand/gripper volume on the wrist yaw link in place of the bare hand;
 - **obstacles** of the scene (the harvesting stack's branches, trunk, bin), in the pelvis
   frame.
 
@@ -128,7 +129,7 @@ class Capsule:
 @dataclass(frozen=True)
 class Box:
     """A box: centre [m], half extents along its axes [m], orientation (w, x, y, z) of
-    its axes in the pelvis frame."""
+    its axes in the pelvis frame (in its link's frame for an arm primitive)."""
 
     name: str
     center_m: tuple[float, float, float]
@@ -276,7 +277,7 @@ class CollisionModel:
         body: the body collision file (default: the embedded one).
         obstacles: scene primitives in the pelvis frame.
         hand: the hand/gripper volume on ``left_wrist_yaw_link`` (its frame) in place of the
-            source model's bare-hand capsule; None keeps that capsule.
+            bare hand's box (the body file's ``left_hand_collision``); None keeps that box.
         cull_distance_m: pairs that can never come closer than this are skipped [m].
     """
 

@@ -104,7 +104,7 @@ class ServiceSettings(BaseSettings):
     collision_margin_m: float = Field(0.015, ge=0, le=0.2, description="admission: clearance of the IK solution and of every step of the planned path from the body and the scene [m] (guard margin + 10 mm of tracking error)")
     guard_margin_m: float = Field(0.005, ge=0, le=0.2, description="runtime proximity guard: safe stop when the arm closes in below this distance [m]")
     guard_lookahead_s: float = Field(0.1, ge=0, le=1.0, description="runtime proximity guard: prediction horizon at the measured joint speeds [s] (the safe stop's braking time)")
-    hand_volume: dict | None = Field(None, description="hand/gripper volume on left_wrist_yaw_link, in its frame, as a scene primitive's JSON (e.g. {\"name\": \"gripper\", \"type\": \"capsule\", \"from_m\": [0.07, 0, 0], \"to_m\": [0.2, 0, 0], \"radius_m\": 0.05}); default: the G1 rubber hand's capsule")
+    hand_volume: dict | None = Field(None, description="hand/gripper volume on left_wrist_yaw_link, in its frame, as a scene primitive's JSON (e.g. {\"name\": \"gripper\", \"type\": \"capsule\", \"from_m\": [0.07, 0, 0], \"to_m\": [0.2, 0, 0], \"radius_m\": 0.05}); default: the smallest box holding the G1's rubber hand mesh, + 2 mm (arm/models/g1_body_collision.json, scripts/derive_g1_collision.py)")
     # --- robot health (safety.health, power.thermal; defaults justified in safety.health)
     winding_warn_c: float = Field(90.0, gt=0, le=150, description="refuse new reaches (409 motor_hot) when a winding is this hot [degC] (NVIDIA's G1 deployment warns at 90)")
     winding_stop_c: float = Field(110.0, gt=0, le=150, description="safe stop and latch motor_overheat at this winding temperature [degC] (10 K below the SDK's 120 degC termination)")

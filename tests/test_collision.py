@@ -64,32 +64,34 @@ def test_the_body_file_carries_its_provenance_and_every_body_of_the_g1():
 
 
 def test_a_sphere_beside_the_hand_is_at_its_analytic_distance(cm):
-    """Signed distance against the closed form: a ball at distance h from the hand capsule's
-    axis (beside its middle) is h - r_hand - r_ball away, negative when they overlap."""
+    """Signed distance against the closed form: a ball centred h in front of the middle of one
+    of the hand box's faces is h - r_ball away, negative when they overlap (the
+    hand is the box bounding the G1's rubber hand, tests/test_hand_volume.py)."""
     q = Q_REACHABLE
     M = dict(cm.placements(q))["left_hand_collision"]
     hand = next(p for link, p in cm.body.left_arm if p.name == "left_hand_collision")
-    a, b = np.array(hand.from_m), np.array(hand.to_m)
+    assert isinstance(hand, Box)
     T = ARM.copy()
     import pinocchio as pin
 
     pin.forwardKinematics(T.model, T.data, q)
     pin.updateFramePlacements(T.model, T.data)
     oMl = T.data.oMf[T.model.getFrameId("left_wrist_yaw_link")]
-    a_w, b_w = oMl.act(a), oMl.act(b)
-    axis = (b_w - a_w) / np.linalg.norm(b_w - a_w)
-    normal = np.cross(axis, [0.0, 0.0, 1.0])
-    normal /= np.linalg.norm(normal)
-    mid = 0.5 * (a_w + b_w)
-    assert np.allclose(M.translation, mid, atol=1e-9)
-    for h, r in ((0.20, 0.03), (0.08, 0.02), (0.04, 0.02)):
-        ball = Sphere("ball", mid + h * normal, r)
-        c = cm.with_obstacles([ball]).clearance(q)
-        d = cm.with_obstacles([ball]).distances(q)
-        names = cm.with_obstacles([ball]).pair_names
-        k = names.index(("left_hand_collision", "ball"))
-        assert d[k] == pytest.approx(h - hand.radius_m - r, abs=1e-6)
-        assert c.distance_m <= d[k] + 1e-12
+    centre = oMl.act(np.array(hand.center_m))
+    assert np.allclose(M.translation, centre, atol=1e-9)
+    R_box = oMl.rotation @ pin.Quaternion(*hand.orientation_wxyz).toRotationMatrix()
+    assert np.allclose(M.rotation, R_box, atol=1e-9)
+    for axis in (1, 2):  # the palm's face, the fingers' edge
+        normal = R_box[:, axis]
+        face = centre + hand.half_extents_m[axis] * normal
+        for h, r in ((0.17, 0.03), (0.05, 0.02), (0.01, 0.02)):
+            ball = Sphere("ball", face + h * normal, r)
+            c = cm.with_obstacles([ball]).clearance(q)
+            d = cm.with_obstacles([ball]).distances(q)
+            names = cm.with_obstacles([ball]).pair_names
+            k = names.index(("left_hand_collision", "ball"))
+            assert d[k] == pytest.approx(h - r, abs=1e-6), (axis, h, r)
+            assert c.distance_m <= d[k] + 1e-12
 
 
 def test_primitives_refuse_bad_values_with_their_field():
