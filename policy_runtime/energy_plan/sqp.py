@@ -29,11 +29,34 @@ _HARD, _SOFT = 0, 8
 _DAQP_OK = (1, 2)
 
 
+class QPSolverCheckError(RuntimeError):
+    """The QP solver's answer to a problem with a known solution is wrong. Attributes: got, expected."""
+
+    def __init__(self, got, expected) -> None:
+        self.got, self.expected = got, expected
+        super().__init__(f"daqp returned {got} for a QP whose solution is {expected}: a broken build; "
+                         "reinstall the pinned daqp (pyproject.toml)")
+
+
+def check_qp_solver() -> None:
+    """Import-time check of the new dependency: min (x - 1)^2 + (y - 2)^2 s.t. x + y <= 1
+    has the solution (0, 1) (KKT by hand), to rounding (1e-9, DAQP's default tolerances
+    are 1e-6 on feasibility; this problem is solved exactly in one active-set step)."""
+    x, _, flag, _ = daqp.solve(2.0 * np.eye(2), np.array([-2.0, -4.0]), np.array([[1.0, 1.0]]), np.array([1.0]),
+                               np.array([-1e30]), np.zeros(1, dtype=np.int32))
+    if flag not in _DAQP_OK or not np.allclose(x, [0.0, 1.0], atol=1e-9):
+        raise QPSolverCheckError(np.asarray(x).tolist(), [0.0, 1.0])
+
+
+check_qp_solver()
+
+
 @dataclass(frozen=True)
 class SQPResult:
     """Attributes: z (the last accepted iterate), energy_j, violation (largest row violation,
-    in the rows' own units), iterations, status (``converged``, ``iteration_limit``,
-    ``qp_failed``, ``stalled``)."""
+    in the rows' own units), iterations, status (``converged``: a feasible step below the
+    tolerances, or a feasible point where the trust radius collapsed; ``iteration_limit``;
+    ``qp_failed``; ``stalled``: the radius collapsed at an infeasible point)."""
 
     z: np.ndarray
     energy_j: float
@@ -112,8 +135,8 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
                 delta = min(2.0 * delta, 4.0 * delta0)
         else:
             delta *= 0.3
-            if delta < step_tol:
-                status = "stalled"
+            if delta < step_tol:  # no step of any size lowers the merit: a stationary point of it
+                status = "converged" if (float(max(0.0, -np.min(c))) if len(c) else 0.0) <= feasibility_tol else "stalled"
                 break
     violation = float(max(0.0, -np.min(c))) if len(c) else 0.0
     return SQPResult(z, float(E), violation, it, status)

@@ -1,0 +1,213 @@
+"""The min_energy planner (issue 26): the spline's ends, the analytic gradients against
+finite differences, limits and clearance at 100 Hz, plans from motion, stated failures,
+the SQP and the warm-start library, and the controller's start blending."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from arm import load_arm_model
+from arm.collision import CollisionModel
+from policy_runtime.controllers import BLEND_MAX_OFFSET_RAD, MinEnergyController, ReachTarget, TickInput
+from policy_runtime.energy import build_power_model
+from policy_runtime.energy_plan.planner import Clearances, MinEnergyPlanner, PlanOptions
+from policy_runtime.energy_plan.problem import Boundary, MinEnergyProblem
+from policy_runtime.energy_plan.spline import SplineBasis, SplineError, SplineTrajectory
+from policy_runtime.energy_plan.sqp import solve_sqp
+from policy_runtime.energy_plan.warm_start import WarmStartError, load_library, save_library
+from policy_runtime.minjerk import plan_min_jerk
+from safety.admission import AdmissionLimits
+
+ARM = load_arm_model()
+POWER = build_power_model(ARM)
+DT_S = 0.01
+#: A reach in front of the body, clear of it (the tick benchmark's goal) from the joint centre.
+Q_GOAL_RAD = np.array([-0.8, 0.3, 0.0, 0.45, 0.0, 0.0, 0.0])
+PLANNER = MinEnergyPlanner(ARM, POWER, library=None)
+
+
+def _absolute_j(tau: np.ndarray, dq: np.ndarray) -> float:
+    """Absolute arm energy [J] of a 100 Hz series (power.metrics: net + the eq:delta_tau baseline)."""
+    return float(np.sum(POWER.power_w(tau, dq) + POWER.baseline_w) * DT_S)
+
+
+def test_the_spline_meets_its_boundary_state_also_from_motion():
+    dq0 = np.array([0.4, -0.2, 0.1, 0.3, 0.0, -0.1, 0.05])
+    plan = PLANNER.plan(ARM.q_centre_rad, dq0, Q_GOAL_RAD, 3.6)
+    assert plan.failure is None, plan.failure
+    tr = plan.trajectory
+    np.testing.assert_allclose(tr.position(0.0), ARM.q_centre_rad, atol=1e-12)
+    np.testing.assert_allclose(tr.velocity(0.0), dq0, atol=1e-9)
+    np.testing.assert_allclose(tr.acceleration(0.0), 0.0, atol=1e-8)
+    T = tr.duration_s
+    np.testing.assert_allclose(tr.position(T - 1e-9), Q_GOAL_RAD, atol=1e-8)
+    np.testing.assert_allclose(tr.velocity(T - 1e-9), 0.0, atol=1e-6)
+    np.testing.assert_allclose(tr.position(T + 1.0), Q_GOAL_RAD, atol=1e-12)  # stays at the goal
+    assert 0 < T <= 3.6 - 0.3 + 1e-9  # the cap less the settle allowance
+
+
+def test_gradients_match_central_differences():
+    """Energy gradient, torque Jacobian and clearance Jacobian against central differences
+    (h = 1e-6: truncation ~h^2 |f'''| and rounding ~1e-16 |f| / h, both below 1e-7 of the
+    largest entry here); the approach row's Jacobian is Gauss-Newton (the distance's own
+    curvature dropped) and within 10 %."""
+    rng = np.random.default_rng(3)
+    b = Boundary(np.full(7, 0.1), rng.normal(0, 0.3, 7), np.full(7, 0.1) + rng.normal(0, 0.5, 7))
+    pr = MinEnergyProblem(ARM, POWER, PLANNER.basis, b, 0.02, collision=CollisionModel(ARM), clearance_m=0.02,
+                          guard_margin_m=0.01, guard_lookahead_s=0.1, activation_m=10.0)
+    z = pr.pack(PLANNER._straight_start(b) + rng.normal(0, 0.05, (pr.n_free, 7)), 1.7)
+    ev = pr.evaluate(z)
+    h = 1e-6
+    fd = {k: [] for k in ("E", "tau", "clear", "approach")}
+    for i in range(len(z)):
+        zp, zm = z.copy(), z.copy()
+        zp[i] += h
+        zm[i] -= h
+        ep, em = pr._evaluate(zp), pr._evaluate(zm)
+        fd["E"].append((ep.energy_j - em.energy_j) / (2 * h))
+        fd["tau"].append((ep.tau - em.tau) / (2 * h))
+        fd["clear"].append((ep.clear_d - em.clear_d) / (2 * h))
+        fd["approach"].append((ep.approach - em.approach) / (2 * h))
+    g = np.array(fd["E"])
+    assert np.max(np.abs(g - ev.grad)) < 1e-6 * np.max(np.abs(g))
+    tj = np.moveaxis(np.array(fd["tau"]), 0, -1)
+    assert np.max(np.abs(tj - ev.tau_jac)) < 1e-6 * np.max(np.abs(tj))
+    cj = np.array(fd["clear"]).T
+    assert np.max(np.abs(cj - ev.clear_jac)) < 1e-6 * np.max(np.abs(cj))
+    aj = np.array(fd["approach"]).T
+    assert np.max(np.abs(aj - ev.approach_jac)) < 0.1 * np.max(np.abs(aj))
+    # the torques are the arm model's RNEA
+    for m in (0, 7, len(ev.tau) - 1):
+        np.testing.assert_allclose(ev.tau[m], ARM.rnea(ev.q[m], ev.dq[m], ev.ddq[m]), atol=1e-12)
+
+
+def test_a_plan_keeps_every_limit_on_the_100_hz_grid_and_spends_less_than_min_jerk():
+    q0 = ARM.q_centre_rad
+    plan = PLANNER.plan(q0, np.zeros(7), Q_GOAL_RAD, 3.6)
+    assert plan.failure is None, plan.failure
+    t = np.arange(0.0, plan.duration_s, DT_S)
+    q, dq, ddq = plan.trajectory.position(t), plan.trajectory.velocity(t), plan.trajectory.acceleration(t)
+    tau = ARM.rnea_batch(q, dq, ddq)
+    assert np.all(np.abs(dq) <= ARM.dq_max_rad_s)
+    assert np.all(np.abs(tau) <= ARM.torque_limit_nm)
+    assert np.all(q >= ARM.q_min_rad) and np.all(q <= ARM.q_max_rad)
+    # min-jerk at the speed limit, the same power model on the same grid
+    mj = plan_min_jerk(q0, Q_GOAL_RAD, float(ARM.dq_max_rad_s[0]))
+    tm = np.arange(0.0, float(mj.duration_s[0]), DT_S)
+    qm = np.stack([mj.position(x)[0] for x in tm])
+    dqm = np.stack([mj.velocity(x)[0] for x in tm])
+    ddqm = np.gradient(dqm, DT_S, axis=0)
+    e_mj = _absolute_j(ARM.rnea_batch(qm, dqm, ddqm), dqm)
+    e_plan = _absolute_j(tau, dq)
+    assert e_plan < e_mj
+    assert e_plan == pytest.approx(plan.energy_j, rel=0.03)  # Simpson on 20 intervals vs the 100 Hz sum
+
+
+def test_a_path_through_the_body_goes_around_it():
+    """Between two poses clear of the body whose straight (min-jerk-shaped) path passes
+    10 cm through it (found by a seeded search), the plan keeps the admission margin at
+    every 100 Hz step."""
+    col = CollisionModel(ARM)
+    lim = AdmissionLimits()
+    q0 = np.array([-0.42, 0.74, -0.31, 0.6, 0.0, 0.0, 0.0])
+    q1 = np.array([0.54, 0.76, -0.91, 0.6, 0.0, 0.0, 0.0])
+    clear = Clearances(col, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+    assert col.clearance(q0).distance_m > lim.collision_margin_m and col.clearance(q1).distance_m > lim.collision_margin_m
+    straight = PLANNER.plan(q0, np.zeros(7), q1, 3.6)
+    d_straight = min(col.clearance(q).distance_m for q in straight.trajectory.sample(DT_S))
+    plan = PLANNER.plan(q0, np.zeros(7), q1, 3.6, clear)
+    assert plan.failure is None, plan.failure
+    d = min(col.clearance(q).distance_m for q in plan.trajectory.sample(DT_S))
+    assert d_straight < -0.05 and d >= lim.collision_margin_m
+
+
+def test_an_impossible_cap_is_a_stated_failure_not_an_exception():
+    p = PLANNER.plan(ARM.q_centre_rad, np.zeros(7), Q_GOAL_RAD, 0.2)
+    assert p.trajectory is None and "below the shortest plan" in p.failure
+    far = np.clip(ARM.q_centre_rad + 2.0, ARM.q_min_rad, ARM.q_max_rad)
+    p = PLANNER.plan(ARM.q_min_rad + 0.05, np.zeros(7), far, 0.8)  # too far for 0.5 s at 2.5 rad/s
+    assert p.trajectory is None and p.failure.startswith("no plan satisfies")
+
+
+def test_the_sqp_solves_a_constrained_problem_to_its_known_optimum():
+    """min (x - 2)^2 + (y - 1)^2 s.t. x^2 + y^2 <= 1: the optimum is (2, 1) / sqrt(5)."""
+    def objective(z):
+        return float((z[0] - 2) ** 2 + (z[1] - 1) ** 2), np.array([2 * (z[0] - 2), 2 * (z[1] - 1)]), 2 * np.eye(2)
+
+    def rows(z):
+        return np.array([1 - z @ z]), np.array([[-2 * z[0], -2 * z[1]]])
+
+    r = solve_sqp(objective, rows, np.zeros(2), np.full(2, -5.0), np.full(2, 5.0), np.zeros(1, bool), max_iter=100,
+                  step_tol=1e-9, decrease_tol_j=1e-12)
+    assert r.status == "converged"
+    np.testing.assert_allclose(r.z, np.array([2.0, 1.0]) / np.sqrt(5.0), atol=1e-5)
+    assert r.violation <= 2e-4
+
+
+def test_the_warm_start_library_is_checked_and_speeds_the_plan(tmp_path):
+    q0s = np.stack([ARM.q_centre_rad] * 3)
+    q1s = np.stack([Q_GOAL_RAD, Q_GOAL_RAD + 0.1, Q_GOAL_RAD - 0.1])
+    slow = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=80), library=None)
+    plans = [slow.plan(q0s[i], np.zeros(7), q1s[i], 3.6) for i in range(3)]
+    dX = np.array([p.trajectory.ctrl_rad[3:-3] - slow._straight_start(Boundary(q0s[i], np.zeros(7), q1s[i]))
+                   for i, p in enumerate(plans)])
+    path = tmp_path / "lib.npz"
+    save_library(path, q0s, q1s, dX, [p.duration_s for p in plans], {"n_ctrl": 16})
+    lib = load_library(path, n_ctrl=16)
+    assert len(lib) == 3
+    fast = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=6), library=lib)
+    cold = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=6), library=None)
+    q_goal = Q_GOAL_RAD + 0.05
+    e_fast = fast.plan(ARM.q_centre_rad, np.zeros(7), q_goal, 3.6).energy_j
+    e_cold = cold.plan(ARM.q_centre_rad, np.zeros(7), q_goal, 3.6).energy_j
+    e_conv = slow.plan(ARM.q_centre_rad, np.zeros(7), q_goal, 3.6).energy_j
+    assert e_fast - e_conv < e_cold - e_conv  # six iterations from the neighbours get closer
+    with pytest.raises(WarmStartError, match="n_ctrl"):
+        load_library(path, n_ctrl=12)
+    card = json.loads((tmp_path / "lib.npz.json").read_text())
+    card["sha256"] = "0" * 64
+    (tmp_path / "lib.npz.json").write_text(json.dumps(card))
+    with pytest.raises(WarmStartError, match="sha256"):
+        load_library(path)
+
+
+def _tick(q, dq=None, k=0):
+    p, R = ARM.fk(q)
+    return TickInput(np.asarray(q, float), np.zeros(7) if dq is None else np.asarray(dq, float), p, R, np.zeros(3), k)
+
+
+def test_the_controller_blends_a_start_offset_out_and_falls_back_beyond_it():
+    plan = PLANNER.plan(ARM.q_centre_rad, np.zeros(7), Q_GOAL_RAD, 3.6).trajectory
+    p, R = ARM.fk(Q_GOAL_RAD)
+    target = ReachTarget(p, R, Q_GOAL_RAD, None, plan)
+    off = np.full(7, 0.05)
+    c = MinEnergyController(2.5, DT_S, ARM)
+    c.start(_tick(ARM.q_centre_rad + off), target)
+    assert c.fallback is None
+    first = c.act(_tick(ARM.q_centre_rad + off, k=0))
+    assert np.max(np.abs(first.q_target_rad - (ARM.q_centre_rad + off))) < 0.01  # starts where the arm is
+    k_late = int(plan.duration_s / DT_S) - 1
+    late = c.act(_tick(Q_GOAL_RAD, k=k_late))
+    np.testing.assert_allclose(late.q_target_rad, plan.position((k_late + 1) * DT_S), atol=1e-12)  # offset gone
+    assert first.tau_ff_nm is not None and np.all(np.isfinite(first.tau_ff_nm))
+    far = MinEnergyController(2.5, DT_S, ARM)
+    far.start(_tick(ARM.q_centre_rad + 2 * BLEND_MAX_OFFSET_RAD), target)
+    assert far.plan is None and "from the plan's start" in far.fallback
+    none = MinEnergyController(2.5, DT_S)
+    none.start(_tick(ARM.q_centre_rad), ReachTarget(p, R, Q_GOAL_RAD))
+    assert none.fallback == "no plan"
+
+
+def test_a_malformed_trajectory_is_refused():
+    with pytest.raises(SplineError):
+        SplineTrajectory(np.zeros((4, 7)), 1.0)
+    with pytest.raises(SplineError):
+        SplineTrajectory(np.zeros((16, 7)), -1.0)
+    with pytest.raises(SplineError):
+        SplineTrajectory.from_dict({"kind": "other"})
+    assert SplineTrajectory.from_dict(SplineTrajectory(np.ones((16, 7)), 2.0).to_dict()).duration_s == 2.0
+    with pytest.raises(SplineError):
+        SplineBasis(6, np.linspace(0, 1, 5)).knots
