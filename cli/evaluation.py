@@ -72,9 +72,10 @@ def print_metrics(metrics: list[dict]) -> None:
 def _cmd_oracle(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from training.oracle.campaign import run_oracle
     from policy_runtime.oracle.problem import OracleOptions, OracleOptionsError
 
+    if args.max_duration is not None and not args.settled:
+        raise SystemExit("g1reach oracle: --max-duration needs --settled")
     try:
         options = OracleOptions(intervals=args.intervals, metric=args.metric, standby_w=args.standby_w,
                                 compile_dir=None if args.no_compile else args.compile_dir)
@@ -82,6 +83,12 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
         raise SystemExit(f"g1reach oracle: {exc}")
     if args.episodes < 1 or args.workers < 1:
         raise SystemExit("g1reach oracle: --episodes and --workers must be >= 1")
+    if Path(args.json).exists() and not args.overwrite:
+        raise SystemExit(f"g1reach oracle: {args.json} exists (never overwritten by default: --overwrite to replace it)")
+    if args.settled:
+        return _cmd_oracle_settled(args, options)
+    from training.oracle.campaign import run_oracle
+
     out = run_oracle(args.episodes, args.seed, Path(args.json), options, args.policy, args.workers)
     for end in ("region", "settled"):
         s = out["summary"][end]
@@ -95,6 +102,44 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
         from training.oracle.report import plot_oracle
 
         plot_oracle(out, Path(args.plot))
+    print(f"written {args.json}")
+    return 0
+
+
+def _cmd_oracle_settled(args: argparse.Namespace, options) -> int:
+    """``oracle --settled``: min_energy and min-jerk against the oracle at one cap to settled."""
+    from pathlib import Path
+
+    from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
+    from policy_runtime.oracle.problem import OracleOptionsError
+    from training.oracle.settled_cap import CheckpointMismatch, run_settled_cap
+
+    S = DEFAULT_MAX_DURATION_S if args.max_duration is None else args.max_duration
+    try:
+        out = run_settled_cap(args.episodes, args.seed, S, Path(args.json), options, args.policy, args.workers,
+                              overwrite=args.overwrite)
+    except (OracleOptionsError, CheckpointMismatch, FileExistsError) as exc:
+        raise SystemExit(f"g1reach oracle: {exc}")
+    s, c = out["summary"], out["config"]
+
+    def line(name, st, fmt=".3f"):
+        return (f"{name}: mean {st['mean']:{fmt}} median {st['median']:{fmt}} p90 {st['p90']:{fmt}} (n={st['n']})"
+                if st["n"] else f"{name}: none")
+
+    print(f"settled within {S:g} s (plan and oracle capped at {c['plan_cap_s']:g} s), {args.episodes} targets, "
+          f"seed {args.seed}")
+    print(f"absolute energy [J]: oracle {s['energy_abs_oracle_j']['mean']:.2f}, min_energy "
+          f"{s['energy_abs_min_energy_j']['mean']:.2f}, min-jerk {s['energy_abs_minjerk_j']['mean']:.2f}")
+    for name in ("ratio_min_energy_to_oracle", "ratio_minjerk_to_oracle", "ratio_min_energy_to_oracle_genuine",
+                 "duration_oracle_s", "duration_min_energy_s", "duration_minjerk_s", "plan_solve_s", "solve_s"):
+        print("  " + line(name, s[name]))
+    print(f"oracle fallbacks {s['oracle_fallbacks_n']} {s['oracle_fallbacks']}; min_energy fallbacks "
+          f"{s['min_energy_fallbacks_n']} {s['min_energy_fallbacks']}; at the cap: oracle {s['oracle_at_duration_cap']}, "
+          f"min_energy {s['min_energy_at_duration_cap']}")
+    if args.plot:
+        from training.oracle.report import plot_settled_cap
+
+        plot_settled_cap(out, Path(args.plot))
     print(f"written {args.json}")
     return 0
 
@@ -230,6 +275,13 @@ def add_oracle(sub) -> None:
                          "condition the first time)")
     oc.add_argument("--no-compile", action="store_true", help="CasADi's virtual machine instead (slower solves)")
     oc.add_argument("--plot", default=None, help="also write the figure (PNG) here")
+    oc.add_argument("--settled", action="store_true",
+                    help="only the settled end condition, capped: the default controller min_energy and min-jerk "
+                         "against the oracle (training.oracle.settled_cap); no actor episode runs")
+    oc.add_argument("--max-duration", type=float, default=None, metavar="S",
+                    help="--settled: the request's max_duration_s to settled [s] (default: the service's); the "
+                         "oracle and the plan are capped at S less the settle allowance (0.3 s)")
+    oc.add_argument("--overwrite", action="store_true", help="replace an existing --json (refused by default)")
     oc.set_defaults(func=_cmd_oracle)
 
 
