@@ -448,6 +448,12 @@ class CollisionModel:
     def copy(self) -> "CollisionModel":
         return self.with_obstacles(self.obstacles)
 
+    def configuration(self, q_left_rad: np.ndarray, q_right_rad: np.ndarray | None = None) -> np.ndarray:
+        """The model's full configuration [rad] (14,) with the left arm at ``q_left_rad`` and the
+        right arm at ``q_right_rad`` (None: its last given pose); the model's own buffer, valid
+        until the next query (e.g. for Pinocchio's Jacobians of the witness points)."""
+        return self._set_q(q_left_rad, q_right_rad)
+
     def _set_q(self, q_left_rad: np.ndarray, q_right_rad: np.ndarray | None) -> np.ndarray:
         q = self._q
         q[:7] = q_left_rad

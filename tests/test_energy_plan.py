@@ -58,7 +58,7 @@ def test_gradients_match_central_differences():
     b = Boundary(np.full(7, 0.1), rng.normal(0, 0.3, 7), np.full(7, 0.1) + rng.normal(0, 0.5, 7))
     pr = MinEnergyProblem(ARM, POWER, PLANNER.basis, b, 0.02, collision=CollisionModel(ARM), clearance_m=0.02,
                           guard_margin_m=0.01, guard_lookahead_s=0.1, activation_m=10.0)
-    z = pr.pack(PLANNER._straight_start(b) + rng.normal(0, 0.05, (pr.n_free, 7)), 1.7)
+    z = pr.pack(PLANNER.straight_start(b) + rng.normal(0, 0.05, (pr.n_free, 7)), 1.7)
     ev = pr.evaluate(z)
     h = 1e-6
     fd = {k: [] for k in ("E", "tau", "clear", "approach")}
@@ -152,7 +152,7 @@ def test_the_warm_start_library_is_checked_and_speeds_the_plan(tmp_path):
     q1s = np.stack([Q_GOAL_RAD, Q_GOAL_RAD + 0.1, Q_GOAL_RAD - 0.1])
     slow = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=80), library=None)
     plans = [slow.plan(q0s[i], np.zeros(7), q1s[i], 3.6) for i in range(3)]
-    dX = np.array([p.trajectory.ctrl_rad[3:-3] - slow._straight_start(Boundary(q0s[i], np.zeros(7), q1s[i]))
+    dX = np.array([p.trajectory.ctrl_rad[3:-3] - slow.straight_start(Boundary(q0s[i], np.zeros(7), q1s[i]))
                    for i, p in enumerate(plans)])
     path = tmp_path / "lib.npz"
     save_library(path, q0s, q1s, dX, [p.duration_s for p in plans], {"n_ctrl": 16})

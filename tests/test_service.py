@@ -80,7 +80,7 @@ def test_archive_is_readable_with_every_channel(service, tmp_path):
     from mcap.reader import make_reader
 
     m, c = service
-    rec = c.post("/reach?wait=true", json=reachable_body()).json()
+    rec = c.post("/reach?wait=true", json=reachable_body(controller="policy")).json()
     assert rec["status"] == "succeeded"
     m.telemetry.wait_idle()
     r = c.get(f"/trials/{rec['id']}/archive")

@@ -50,7 +50,7 @@ def _solve(item):
     X = p.trajectory.ctrl_rad[3:-3]
     from policy_runtime.energy_plan.problem import Boundary
 
-    dX = X - pl._straight_start(Boundary(q0, np.zeros(7), q1))
+    dX = X - pl.straight_start(Boundary(q0, np.zeros(7), q1))
     return i, (dX, p.duration_s, p.energy_j)
 
 

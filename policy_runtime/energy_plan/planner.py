@@ -189,7 +189,7 @@ class MinEnergyPlanner:
         T_mj = float(plan_min_jerk(q0_rad, q_goal_rad, float(self.arm.dq_max_rad_s[0])).duration_s[0])
         return float(np.clip(GUESS_FACTOR * max(T_mj, self.options.duration_min_s), self.options.duration_min_s, max_duration_s))
 
-    def _straight_start(self, b: Boundary) -> np.ndarray:
+    def straight_start(self, b: Boundary) -> np.ndarray:
         s = _min_jerk_profile(self._greville_free)[:, None]
         return b.q0_rad[None, :] + s * (b.q_goal_rad - b.q0_rad)[None, :]
 
@@ -197,10 +197,10 @@ class MinEnergyPlanner:
         """Starts through a via-point pushed away from the straight start's deepest contact:
         the mid configuration moved along the clearance gradient (and the same with the elbow
         raised more), 0.2 and 0.4 rad."""
-        X0 = self._straight_start(b)
+        X0 = self.straight_start(b)
         ev = problem.evaluate(problem.pack(X0, T))
         m = int(np.argmin(ev.clear_d))
-        _, g, _ = problem._closest(ev.q[m])
+        _, g, _ = problem.closest_pair(ev.q[m])
         norm = float(np.linalg.norm(g))
         if not math.isfinite(norm) or norm < 1e-9:
             return []
@@ -292,7 +292,7 @@ class MinEnergyPlanner:
         def both_rows(z):
             return rows(z), rows_jac(z)
 
-        straight = self._straight_start(b)
+        straight = self.straight_start(b)
         starts = [(straight, T0, False)]
         if self.library is not None:  # the nearest solved reaches' shape and duration first
             dX, T_lib, _ = self.library.guess(q0, qg)

@@ -224,7 +224,7 @@ class MinEnergyProblem:
         if self.collision is not None and len(self.collision.pair_names):
             L = self.guard_lookahead_s
             for m in range(M1):
-                dist, grad_q, k = self._closest(q[m])
+                dist, grad_q, k = self.closest_pair(q[m])
                 clear_d[m], pairs[m] = dist, k
                 if dist > self.activation_m:
                     approach[m] = dist
@@ -239,12 +239,12 @@ class MinEnergyProblem:
         return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs,
                           hessian)
 
-    def _closest(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
+    def closest_pair(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
         """Closest pair's signed distance [m], its gradient in the left arm's joints [m/rad]
         (7,) (the witness points' Jacobians along the pair's normal), and the pair index."""
         col = self.collision
         model, data = self._cmodel, self._cdata
-        qf = col._set_q(q_left_rad, None)
+        qf = col.configuration(q_left_rad)
         k = int(pin.computeDistances(model, data, col.geometry, col.geometry_data, qf))  # the closest pair
         res = col.geometry_data.distanceResults[k]
         cp = col.geometry.collisionPairs[k]
