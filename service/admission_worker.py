@@ -236,6 +236,7 @@ def _admitted(adm, controller, collision, winding_c, casing_c, q_now_rad) -> tup
         if _W.get("thermal") is not None and winding_c is not None and plan.tau_nm is not None:
             report["thermal"] = predict_temperatures(_W["thermal"], winding_c, casing_c, plan.tau_nm, plan.dt_s)
     report["predicted_minjerk"] = predict_min_jerk(arm, _W["power"], q_now_rad, adm.ik.q_rad, _W["dt_s"])
+    report["start_q_rad"] = [float(v) for v in q_now_rad]  # where the path was planned from
     trajectory = None if opt is None or opt.trajectory is None else opt.trajectory.to_dict()
     eplan, fallback = _W.pop("last_energy", None), _W.pop("energy_fallback", None)
     if eplan is not None:

@@ -54,7 +54,8 @@ class PlanOptions:
     joint_margin_rad: kept from each joint limit [rad].
     abs_smoothing_rad_s: eps of the smoothed |dq| [rad/s] (the oracle's 0.02).
     clearance_extra_m: the plan keeps the admission margin plus this [m] at its nodes (the
-        100 Hz path between nodes and the tracking lag of the loop come closer).
+        100 Hz path between nodes and the tracking lag of the loop come closer: with 5 mm, 1
+        of 6 service reaches' rollouts came 0.5 mm inside the margin, measured).
     max_iter: SLSQP iterations per start [-]. ftol_j: SLSQP's objective tolerance [J].
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
     """
@@ -65,7 +66,7 @@ class PlanOptions:
     limit_margin: float = 0.03
     joint_margin_rad: float = 1e-3
     abs_smoothing_rad_s: float = 0.02
-    clearance_extra_m: float = 0.005
+    clearance_extra_m: float = 0.008
     max_iter: int = 12
     ftol_j: float = 1e-3
     max_starts: int = 4

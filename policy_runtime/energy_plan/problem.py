@@ -224,11 +224,12 @@ class MinEnergyProblem:
         if self.collision is not None and len(self.collision.pair_names):
             L = self.guard_lookahead_s
             for m in range(M1):
-                dist, grad_q, k = self.closest_pair(q[m])
+                dist, k = self.closest_distance(q[m])
                 clear_d[m], pairs[m] = dist, k
-                if dist > self.activation_m:
+                if dist > self.activation_m:  # inactive by a wide margin: no gradient needed
                     approach[m] = dist
                     continue
+                grad_q = self.distance_gradient(q[m], k)
                 rate = float(grad_q @ dq[m])  # d(distance)/dt [m/s]
                 approach[m] = dist + L * rate
                 jx = (B0f[m][:, None] * grad_q[None, :]).ravel()
@@ -239,18 +240,24 @@ class MinEnergyProblem:
         return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs,
                           hessian)
 
-    def closest_pair(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
-        """Closest pair's signed distance [m], its gradient in the left arm's joints [m/rad]
-        (7,) (the witness points' Jacobians along the pair's normal), and the pair index."""
+    def closest_distance(self, q_left_rad: np.ndarray) -> tuple[float, int]:
+        """The closest pair's signed distance [m] and index at ``q_left_rad`` [rad] (7,)."""
+        col = self.collision
+        qf = col.configuration(q_left_rad)
+        k = int(pin.computeDistances(self._cmodel, self._cdata, col.geometry, col.geometry_data, qf))
+        return float(col.geometry_data.distanceResults[k].min_distance), k
+
+    def distance_gradient(self, q_left_rad: np.ndarray, k: int) -> np.ndarray:
+        """Gradient of pair ``k``'s distance in the left arm's joints [m/rad] (7,), from the
+        witness points of the last :meth:`closest_distance` at the same configuration: the
+        points' Jacobians along the pair's normal."""
         col = self.collision
         model, data = self._cmodel, self._cdata
-        qf = col.configuration(q_left_rad)
-        k = int(pin.computeDistances(model, data, col.geometry, col.geometry_data, qf))  # the closest pair
         res = col.geometry_data.distanceResults[k]
         cp = col.geometry.collisionPairs[k]
         normal = np.asarray(res.normal, float)
         p1, p2 = np.asarray(res.getNearestPoint1(), float), np.asarray(res.getNearestPoint2(), float)
-        pin.computeJointJacobians(model, data, qf)
+        pin.computeJointJacobians(model, data, col.configuration(q_left_rad))
         grad = np.zeros(model.nv)
         for gid, point, sign in ((cp.first, p1, -1.0), (cp.second, p2, 1.0)):
             jid = col.geometry.geometryObjects[gid].parentJoint
@@ -261,7 +268,12 @@ class MinEnergyProblem:
             # linear velocity of the witness point: v_o + w x r = J_lin - [r]x J_ang
             rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
             grad += sign * (normal @ (J[:3] - rx @ J[3:]))
-        return float(res.min_distance), grad[:self.n], k
+        return grad[:self.n]
+
+    def closest_pair(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
+        """(distance [m], gradient [m/rad] (7,), pair index) of the closest pair."""
+        d, k = self.closest_distance(q_left_rad)
+        return d, self.distance_gradient(q_left_rad, k), k
 
     # -------------------------------------------------------------- for the solver
     def speed_map(self) -> tuple[np.ndarray, np.ndarray]:
