@@ -1,9 +1,8 @@
 """``g1reach plan-library``: build the min_energy planner's warm-start library
 (:mod:`policy_runtime.energy_plan.warm_start`) by solving reaches to convergence.
 
-Reaches as the service sees them: goals are admitted-style envelope IK solutions
-(``training.targets.sample_envelope_targets``: the apple-picking box, position IK from a
-random start), starts are the home pose (the arm's joint-range centre), another such goal
+Reaches as the service sees them: goals are arm configurations with the hand in the
+apple-picking box (``safety.envelope.WorkspaceBox``) clear of the body, starts are the home pose (the arm's joint-range centre), another such goal
 (a reach after a reach) or a random initial state (the paper's), in equal parts; every plan
 is solved from rest without a collision model (the clearance rows are added per reach at
 admission) with the planner's options and ``max_iter`` raised to converge. Progress is
@@ -26,7 +25,6 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S, SETTLE_ALLOWANCE_S
 from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
 from policy_runtime.energy_plan.warm_start import save_library
-from training.targets import sample_envelope_targets
 
 #: SQP iterations per library plan [-] (chosen: 80, past where the energy stops changing by
 #: 1e-3 J on the reaches measured while building the first library).
@@ -55,14 +53,28 @@ def _solve(item):
 
 
 def pairs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(q0 (n, 7), q1 (n, 7)) [rad]: see the module docstring."""
+    """(q0 (n, 7), q1 (n, 7)) [rad]: see the module docstring. Goals are drawn uniformly in
+    the joint limits and kept where the hand lies in the apple-picking box and the arm is
+    clear of the body by the admission margin (FK and the collision model: no IK, so a
+    thousand goals take seconds, not the 30-restart IK's minutes)."""
+    from arm.collision import CollisionModel
+    from safety.admission import COLLISION_MARGIN_M
+    from safety.envelope import WorkspaceBox
+    from training.targets import sample_initial_states
+
     arm = load_arm_model()
-    ts, _ = sample_envelope_targets(arm, n, seed)
-    rng = np.random.default_rng(seed + 1)
-    q1 = ts.q_goal_rad
+    col, box = CollisionModel(arm), WorkspaceBox()
+    rng = np.random.default_rng(seed)
+    goals: list[np.ndarray] = []
+    while len(goals) < n:
+        q = rng.uniform(arm.q_min_rad, arm.q_max_rad)
+        p, _ = arm.fk(q)
+        if box.contains(p) and col.clearance(q).distance_m >= COLLISION_MARGIN_M:
+            goals.append(q)
+    q1 = np.array(goals)
     kind = np.arange(n) % 3
     q0 = np.where((kind == 0)[:, None], arm.q_centre_rad[None, :],
-                  np.where((kind == 1)[:, None], q1[rng.permutation(n)], ts.q_init_rad))
+                  np.where((kind == 1)[:, None], q1[rng.permutation(n)], sample_initial_states(arm, n, rng)))
     return q0, q1
 
 

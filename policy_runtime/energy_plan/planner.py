@@ -1,8 +1,8 @@
 """The default controller's planner: a minimum-energy reach in tens of milliseconds.
 
 :class:`MinEnergyPlanner` solves :class:`~policy_runtime.energy_plan.problem.MinEnergyProblem`
-with SciPy's SLSQP (sequential quadratic programming; the objective's and the torque and
-clearance rows' gradients analytic, the speed rows linear) from the measured state
+with a trust-region SQP on the Gauss-Newton curvature (:mod:`.sqp`; the objective's and the
+torque and clearance rows' gradients analytic, the speed rows linear) from the measured state
 (position and velocity: also from motion, after a preempt) to the IK goal at rest, the
 duration free up to the request's cap. It starts from the min-jerk-shaped spline at a
 duration guess; where that start crosses the body or the scene, from detours through
@@ -56,7 +56,7 @@ class PlanOptions:
     clearance_extra_m: the plan keeps the admission margin plus this [m] at its nodes (the
         100 Hz path between nodes and the tracking lag of the loop come closer: with 5 mm, 1
         of 6 service reaches' rollouts came 0.5 mm inside the margin, measured).
-    max_iter: SLSQP iterations per start [-]. ftol_j: SLSQP's objective tolerance [J].
+    max_iter: SQP iterations per start [-] (chosen: 12 by measurement, ``benchmarks/bench_energy_plan.py``).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
     """
 
@@ -68,7 +68,6 @@ class PlanOptions:
     abs_smoothing_rad_s: float = 0.02
     clearance_extra_m: float = 0.008
     max_iter: int = 12
-    ftol_j: float = 1e-3
     max_starts: int = 4
 
     def __post_init__(self) -> None:
@@ -103,8 +102,8 @@ class EnergyPlan:
         trajectory: the spline (None: see ``failure``).
         energy_j: the plan's absolute arm energy by the power model [J] (nan without a plan).
         duration_s: planned duration [s] (nan without a plan).
-        solve_s: wall time of the planning [s]; iterations: SLSQP iterations, all starts.
-        starts: starts tried; status: SLSQP's message of the kept start.
+        solve_s: wall time of the planning [s]; iterations: SQP iterations, all starts.
+        starts: starts tried; status: the SQP's status of the kept start.
         min_clearance_m: the plan's smallest node clearance [m] (inf without a collision model).
         detour: the kept start went around the body (not the straight start).
         failure: why there is no plan (None with one).
@@ -127,7 +126,7 @@ class EnergyPlan:
         def num(v):
             return float(v) if math.isfinite(v) else None
 
-        return {"planner": "min_energy (quintic B-spline, SLSQP)", "energy_j": num(self.energy_j),
+        return {"planner": "min_energy (quintic B-spline, Gauss-Newton SQP)", "energy_j": num(self.energy_j),
                 "duration_s": num(self.duration_s), "max_duration_s": num(self.max_duration_s),
                 "solve_s": self.solve_s, "iterations": self.iterations, "starts": self.starts,
                 "status": self.status, "min_clearance_m": num(self.min_clearance_m), "detour": self.detour,
@@ -140,12 +139,12 @@ GUESS_FACTOR = 2.0
 T_TRUST_SCALE = 0.3
 #: Largest row violation a kept plan may have (rows in their own units: fractions of the
 #: torque limit, seconds of duration, metres of clearance) (chosen: 2e-4: 0.2 mm of
-#: clearance, far inside the plan's extra 5 mm; SLSQP stops within ~1e-5 of an active row).
+#: clearance, far inside the plan's extra 8 mm; the SQP's QP meets a linearised row exactly).
 FEASIBILITY_TOL = 2e-4
 #: Sharpness of the Kreisselmeier-Steinhauser aggregate of the torque rows [-] (chosen:
 #: 100; with 2 x 21 entries per joint the aggregate exceeds the largest |tau| / tau_lim by
 #: at most log(42) / 100 = 0.037: conservative, on top of the 3 % margin; the speed rows
-#: stay linear and exact: aggregated, SLSQP crept along them and ran out of iterations).
+#: stay linear and exact: aggregated, SciPy's SLSQP crept along them and ran out of iterations).
 KS_RHO = 100.0
 
 
@@ -299,6 +298,7 @@ class MinEnergyPlanner:
             dX, T_lib, _ = self.library.guess(q0, qg)
             X_lib = np.clip(straight + dX, lo.reshape(-1, problem.n), hi.reshape(-1, problem.n))
             starts.insert(0, (X_lib, float(np.clip(T_lib, o.duration_min_s, max_plan_s)), False))
+        straight_j = problem.evaluate(np.clip(problem.pack(straight, T0), zlo, zhi)).energy_j
         best, iterations, tried, best_violation, best_status = None, 0, 0, math.inf, "not run"
         went_around = False
         k = 0
@@ -317,8 +317,10 @@ class MinEnergyPlanner:
                 best, best_status, best_violation = (z, ev, detour), res.status, 0.0
             elif best is None and violation < best_violation:
                 best_violation, best_status = violation, res.status
-            if feasible:  # within the admission budget: the first feasible plan is kept
-                break
+            if feasible and not (k == 1 and self.library is not None and ev.energy_j > straight_j):
+                break  # within the admission budget: the first feasible plan is kept ...
+            # ... unless the library's start led somewhere worse than the straight start itself
+            # (another basin: 2 of 40 held-out reaches, 2.3x and 4.3x the converged energy)
             if best is None and has_clear and k == len(starts) and not went_around:  # in contact: go around
                 went_around = True
                 starts += [(X, T0, True) for X in self._detour_starts(problem, b, T0)]
