@@ -1,6 +1,6 @@
-"""Admission latency of the ``optimal`` controller against ``policy`` and ``minjerk``, side
-by side on the same targets (issue 15): the optimal controller's plan is solved in the
-admission worker (IPOPT, ``optimal_budget_s``), the others only roll out.
+"""Admission latency of the controllers side by side on the same targets (issues 15, 26):
+``min_energy`` (the default: its plan in the admission worker, tens of ms) and ``optimal``
+(IPOPT, ``optimal_budget_s``) plan, ``policy`` and ``minjerk`` only roll out.
 
 In-process service (``TrialManager`` + the FastAPI app, MuJoCo backend, lock-step), dry-run
 ``POST /reach`` to ``--targets`` reachable envelope targets (the apple-picking box of
@@ -27,7 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-CONTROLLERS = ("policy", "minjerk", "optimal")
+CONTROLLERS = ("policy", "minjerk", "optimal", "min_energy")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-s", type=float, default=None, help="optimal_budget_s (default: the setting's)")
     ap.add_argument("--compile-dir", default=None)
     ap.add_argument("--out", type=Path, default=REPO / "results" / "oracle")
+    ap.add_argument("--controllers", nargs="*", default=list(CONTROLLERS), choices=CONTROLLERS,
+                    help="controllers to time, interleaved target by target (default: all)")
     args = ap.parse_args(argv)
+    controllers = tuple(args.controllers)
 
     import warnings
 
@@ -62,13 +65,13 @@ def main(argv: list[str] | None = None) -> int:
         m.start()
         try:
             client = TestClient(create_app(m))
-            lat = {c: [] for c in CONTROLLERS}
-            status = {c: {} for c in CONTROLLERS}
+            lat = {c: [] for c in controllers}
+            status = {c: {} for c in controllers}
             fallbacks, solve_s = {}, []
             for j in range(len(targets)):
                 body = {"position": targets.p_target_m[j].tolist(),
                         "orientation": matrix_to_quat_wxyz(targets.R_target[j]).tolist(), "dry_run": True}
-                for c in CONTROLLERS:
+                for c in controllers:
                     t0 = time.perf_counter()
                     r = client.post("/reach", json={**body, "controller": c})
                     lat[c].append(time.perf_counter() - t0)
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                         solve_s.append(opt["solve_s"])
                         fb = opt["fallback"] or "planned"
                         fallbacks[fb] = fallbacks.get(fb, 0) + 1
-                print(f"target {j + 1}/{len(targets)}: " + ", ".join(f"{c} {lat[c][-1]:.2f} s" for c in CONTROLLERS),
+                print(f"target {j + 1}/{len(targets)}: " + ", ".join(f"{c} {lat[c][-1]:.2f} s" for c in controllers),
                       flush=True)
             settings = {k: getattr(m.settings, k) for k in ("optimal_intervals", "optimal_budget_s")}
             settings["oracle_compile_dir"] = str(m.settings.oracle_compile_dir)
@@ -88,16 +91,19 @@ def main(argv: list[str] | None = None) -> int:
 
     def st(x):
         x = np.asarray(x, float)
-        return {"median_s": float(np.median(x)), "p90_s": float(np.percentile(x, 90)), "max_s": float(x.max()),
-                "n": int(x.size)}
+        if not x.size:
+            return {"n": 0}
+        return {"median_s": float(np.median(x)), "p90_s": float(np.percentile(x, 90)),
+                "p95_s": float(np.percentile(x, 95)), "max_s": float(x.max()), "n": int(x.size)}
 
     out = {"targets": args.targets, "seed": args.seed, "settings": settings, "cpus": os.cpu_count(),
-           "latency": {c: st(lat[c]) for c in CONTROLLERS}, "status": status, "optimal_outcome": fallbacks,
+           "latency": {c: st(lat[c]) for c in controllers}, "status": status, "optimal_outcome": fallbacks,
            "optimal_solve_s": st([s for s in solve_s if s == s])}
     print(f"\n# dry-run admission latency, {args.targets} envelope targets, this machine ({os.cpu_count()} CPUs)")
-    for c in CONTROLLERS:
+    for c in controllers:
         s = out["latency"][c]
-        print(f"{c:8s} median {s['median_s']:.3f} s  p90 {s['p90_s']:.3f} s  max {s['max_s']:.3f} s  {status[c]}")
+        print(f"{c:10s} median {s['median_s']:.3f} s  p90 {s['p90_s']:.3f} s  p95 {s['p95_s']:.3f} s  "
+              f"max {s['max_s']:.3f} s  {status[c]}")
     print(f"optimal plans: {fallbacks}")
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"admission_{time.strftime('%Y%m%d-%H%M%S')}.json"
