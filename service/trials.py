@@ -506,7 +506,9 @@ class TrialManager(AdmissionQueue, TrialRecords):
         s, dt = self.settings, self.base_config.dt_s
         return dataclasses.replace(
             self.base_config,
-            max_ticks=int(round((req.timeout_s or s.default_timeout_s) / dt)),
+            # without a timeout of its own, a reach may take its whole duration cap to arrive
+            max_ticks=int(round((req.timeout_s or max(s.default_timeout_s, req.max_duration_s
+                                                      or s.default_max_duration_s)) / dt)),
             success_position_m=req.position_tolerance_m or s.default_position_tolerance_m,
             success_orientation_rad=req.orientation_tolerance_rad or s.default_orientation_tolerance_rad,
             settle=SettleConfig(

@@ -10,6 +10,7 @@ torque-clamp fraction.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,6 +172,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         max_duration_s = DEFAULT_MAX_DURATION_S
     backend = make_backend(backend_name, plant, collisions)
     cfg = loop_config(kp, kd, paper, gravity_feedforward, **(loop_overrides or {}))
+    if controller_name == "min_energy":  # the first entry may come as late as the cap allows
+        cfg = dataclasses.replace(cfg, max_ticks=max(cfg.max_ticks, int(math.ceil(max_duration_s / cfg.dt_s))))
     loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=collisions), FaultLatch(),
                        build_power_model(arm), cfg, SimulatedClock())
     if controller_name == "policy":

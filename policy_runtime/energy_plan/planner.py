@@ -138,9 +138,12 @@ GUESS_FACTOR = 2.0
 #: measurement: the torque responds to T as 1 / T^2, the model's steps in T overshoot).
 T_TRUST_SCALE = 0.3
 #: Largest row violation a kept plan may have (rows in their own units: fractions of the
-#: torque limit, seconds of duration, metres of clearance) (chosen: 2e-4: 0.2 mm of
-#: clearance, far inside the plan's extra 8 mm; the SQP's QP meets a linearised row exactly).
-FEASIBILITY_TOL = 2e-4
+#: torque limit, seconds of duration, metres of clearance) (chosen: 1e-3: 1 mm of clearance
+#: inside the plan's extra 8 mm, 0.1 % of a torque limit inside its 3 % margin, 1 ms of
+#: duration; the admission's 100 Hz rollout check stays the arbiter of the path. At 2e-4 a
+#: detour's per-pair approach rows, whose closest pair switches between iterations, ended
+#: 0.36 mm short after 12 iterations, measured on tests/test_energy_plan.py's torso path).
+FEASIBILITY_TOL = 1e-3
 #: Sharpness of the Kreisselmeier-Steinhauser aggregate of the torque rows [-] (chosen:
 #: 100; with 2 x 21 entries per joint the aggregate exceeds the largest |tau| / tau_lim by
 #: at most log(42) / 100 = 0.037: conservative, on top of the 3 % margin; the speed rows

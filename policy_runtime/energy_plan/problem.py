@@ -34,6 +34,13 @@ from power import PowerModel
 from safety.admission import PATH_START_SLACK_M
 
 
+#: Nodes whose closest pair is farther than this get no clearance gradient [m] (chosen:
+#: 0.06 m: the rows bind below the 15 + 8 mm clearance, and the approach row d + L v >= 13 mm
+#: binds below 13 mm + 0.1 s x the closing speed, i.e. within 6 cm for closing speeds up to
+#: 0.47 m/s, above the ~0.3 m/s of the plans near the body measured here).
+ACTIVATION_M = 0.06
+
+
 def simpson_weights(intervals: int) -> np.ndarray:
     """Composite Simpson weights on [0, 1] for ``intervals`` (even) intervals [-], sum 1."""
     if intervals < 2 or intervals % 2:
@@ -99,7 +106,7 @@ class MinEnergyProblem:
 
     def __init__(self, arm: ArmModel, power: PowerModel, basis: SplineBasis, boundary: Boundary,
                  abs_smoothing_rad_s: float, collision: CollisionModel | None = None, clearance_m: float = 0.0,
-                 guard_margin_m: float = 0.0, guard_lookahead_s: float = 0.0, activation_m: float = 0.1) -> None:
+                 guard_margin_m: float = 0.0, guard_lookahead_s: float = 0.0, activation_m: float = ACTIVATION_M) -> None:
         self.arm, self.power, self.basis, self.boundary = arm, power, basis, boundary
         self.n = len(arm.joint_names)
         self.n_free = basis.n_ctrl - 2 * FIXED_PER_END
@@ -130,6 +137,7 @@ class MinEnergyProblem:
         self._B = (B0, B1, B2)
         self._cache: tuple[bytes, Evaluation] | None = None
         self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))[None]
+        self._eye = np.eye(self.n)
         if collision is not None:
             self._cmodel, self._cdata = collision.model, collision.model.createData()
 
@@ -199,8 +207,9 @@ class MinEnergyProblem:
         grad = np.concatenate([gX.ravel(), [gT]])
         # torque Jacobian d tau[m, i] / d z
         tau_jac = np.empty((M1, n, F * n + 1))
-        tau_jac[:, :, :-1] = (np.einsum("mij,mk->mikj", Jq, B0f) + np.einsum("mij,mk->mikj", Jv, B1f) / T
-                              + np.einsum("mij,mk->mikj", Ja, B2f) / T ** 2).reshape(M1, n, F * n)
+        # d tau[m, i] / d X[k, j] = Jq[m, i, j] B0f[m, k] + Jv B1f / T + Ja B2f / T^2 (broadcast products)
+        tau_jac[:, :, :-1] = (Jq[:, :, None, :] * B0f[:, None, :, None] + Jv[:, :, None, :] * (B1f / T)[:, None, :, None]
+                              + Ja[:, :, None, :] * (B2f / T ** 2)[:, None, :, None]).reshape(M1, n, F * n)
         tau_jac[:, :, -1] = (np.einsum("mij,mj->mi", Jq, q_T) + np.einsum("mij,mj->mi", Jv, dq_T)
                              + np.einsum("mij,mj->mi", Ja, ddq_T))
         # Gauss-Newton curvature: E is T sum_m w_m [b tau^2 + d dq^2 + c psi(dq) + pairs] plus
@@ -210,12 +219,12 @@ class MinEnergyProblem:
         r = np.sqrt(dq * dq + self.eps * self.eps)
         d2psi = self.eps ** 2 / r ** 3
         v_jac = np.zeros((M1, n, F * n + 1))
-        v_jac[:, :, :-1] = np.einsum("mk,ij->mikj", B1f / T, np.eye(n)).reshape(M1, n, F * n)
+        v_jac[:, :, :-1] = ((B1f / T)[:, None, :, None] * self._eye[None, :, None, :]).reshape(M1, n, F * n)
         v_jac[:, :, -1] = dq_T
-        w_tau = T * w[:, None] * 2.0 * b
-        w_v = T * w[:, None] * (2.0 * d + c * d2psi + d2psi * (psi @ self._e_sym))
-        hessian = (np.einsum("mi,mia,mib->ab", w_tau, tau_jac, tau_jac)
-                   + np.einsum("mi,mia,mib->ab", w_v, v_jac, v_jac))
+        w_tau = (T * w[:, None] * 2.0 * b).reshape(-1)
+        w_v = (T * w[:, None] * (2.0 * d + c * d2psi + d2psi * (psi @ self._e_sym))).reshape(-1)
+        Jt, Jvv = tau_jac.reshape(M1 * n, -1), v_jac.reshape(M1 * n, -1)
+        hessian = Jt.T @ (w_tau[:, None] * Jt) + Jvv.T @ (w_v[:, None] * Jvv)
         clear_d = np.full(M1, np.inf)
         clear_jac = np.zeros((M1, F * n + 1))
         approach = np.full(M1, np.inf)
@@ -229,14 +238,22 @@ class MinEnergyProblem:
                 if dist > self.activation_m:  # inactive by a wide margin: no gradient needed
                     approach[m] = dist
                     continue
-                grad_q = self.distance_gradient(q[m], k)
-                rate = float(grad_q @ dq[m])  # d(distance)/dt [m/s]
-                approach[m] = dist + L * rate
-                jx = (B0f[m][:, None] * grad_q[None, :]).ravel()
-                clear_jac[m, :-1] = jx
+                # every pair within reach: the guard's approach rule holds per pair
+                # (``safety.admission.check_path``), the closest is not always the fastest closing
+                D = self._pair_distances()
+                near = np.flatnonzero(D <= self.activation_m)
+                J = self._witness_jacobians(q[m])
+                grads = {int(j): self._pair_gradient(int(j), J) for j in near}
+                grad_q = grads[k]
+                pred = {j: float(D[j] + L * (g @ dq[m])) for j, g in grads.items()}
+                ja = min(pred, key=pred.get)
+                approach[m] = pred[ja]
+                ga = grads[ja]
+                clear_jac[m, :-1] = (B0f[m][:, None] * grad_q[None, :]).ravel()
                 clear_jac[m, -1] = float(grad_q @ q_T[m])
-                approach_jac[m, :-1] = jx + L * (B1f[m][:, None] * grad_q[None, :]).ravel() / T
-                approach_jac[m, -1] = clear_jac[m, -1] + L * float(grad_q @ dq_T[m])
+                approach_jac[m, :-1] = ((B0f[m][:, None] * ga[None, :]).ravel()
+                                        + L * (B1f[m][:, None] * ga[None, :]).ravel() / T)
+                approach_jac[m, -1] = float(ga @ q_T[m]) + L * float(ga @ dq_T[m])
         return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs,
                           hessian)
 
@@ -247,28 +264,44 @@ class MinEnergyProblem:
         k = int(pin.computeDistances(self._cmodel, self._cdata, col.geometry, col.geometry_data, qf))
         return float(col.geometry_data.distanceResults[k].min_distance), k
 
-    def distance_gradient(self, q_left_rad: np.ndarray, k: int) -> np.ndarray:
-        """Gradient of pair ``k``'s distance in the left arm's joints [m/rad] (7,), from the
-        witness points of the last :meth:`closest_distance` at the same configuration: the
-        points' Jacobians along the pair's normal."""
+    def _pair_distances(self) -> np.ndarray:
+        """Every pair's signed distance [m] of the last :meth:`closest_distance`."""
+        res = self.collision.geometry_data.distanceResults
+        return np.fromiter((r.min_distance for r in res), float, len(res))
+
+    def _witness_jacobians(self, q_left_rad: np.ndarray) -> dict:
+        """Joint Jacobians of the collision model at ``q_left_rad`` (per parent joint, lazily)."""
+        pin.computeJointJacobians(self._cmodel, self._cdata, self.collision.configuration(q_left_rad))
+        return {}
+
+    def _pair_gradient(self, k: int, cache: dict) -> np.ndarray:
+        """Gradient of pair ``k``'s distance in the left arm's joints [m/rad] (7,) from its
+        witness points (after :meth:`closest_distance` and :meth:`_witness_jacobians` at the
+        same configuration): the points' Jacobians along the pair's normal."""
         col = self.collision
         model, data = self._cmodel, self._cdata
         res = col.geometry_data.distanceResults[k]
         cp = col.geometry.collisionPairs[k]
         normal = np.asarray(res.normal, float)
         p1, p2 = np.asarray(res.getNearestPoint1(), float), np.asarray(res.getNearestPoint2(), float)
-        pin.computeJointJacobians(model, data, col.configuration(q_left_rad))
         grad = np.zeros(model.nv)
         for gid, point, sign in ((cp.first, p1, -1.0), (cp.second, p2, 1.0)):
             jid = col.geometry.geometryObjects[gid].parentJoint
             if jid == 0:
                 continue
-            J = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            if jid not in cache:
+                cache[jid] = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            J = cache[jid]
             r = point - data.oMi[jid].translation
             # linear velocity of the witness point: v_o + w x r = J_lin - [r]x J_ang
             rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
             grad += sign * (normal @ (J[:3] - rx @ J[3:]))
         return grad[:self.n]
+
+    def distance_gradient(self, q_left_rad: np.ndarray, k: int) -> np.ndarray:
+        """Gradient of pair ``k``'s distance [m/rad] (7,) at ``q_left_rad`` (after
+        :meth:`closest_distance` there)."""
+        return self._pair_gradient(k, self._witness_jacobians(q_left_rad))
 
     def closest_pair(self, q_left_rad: np.ndarray) -> tuple[float, np.ndarray, int]:
         """(distance [m], gradient [m/rad] (7,), pair index) of the closest pair."""
