@@ -53,8 +53,8 @@ def test_reports_the_ratio_per_target_and_in_the_summary(full):
 def test_a_resumed_run_gives_the_same_json(full, tmp_path):
     path, out = full
     lines = (path.parent / "a.json.partial.jsonl").read_text().splitlines()
-    assert len(lines) == 2
-    # stopped after the first target, the second's line cut by the kill
+    assert [json.loads(x)["kind"] for x in lines] == ["oracle", "oracle", "plan", "plan"]
+    # stopped after the first target's solve, the second's line cut by the kill
     (tmp_path / "b.json.partial.jsonl").write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
     resumed = run_settled_cap(2, 7, S, tmp_path / "b.json", OPTIONS, progress=False)
     assert strip_timings(json.loads(json.dumps(resumed))) == strip_timings(json.loads(json.dumps(out)))
@@ -84,12 +84,30 @@ def test_an_existing_json_is_not_overwritten_and_another_cap_is_not_mixed_in(ful
         run_settled_cap(2, 7, 2.0, path, OPTIONS, progress=False, overwrite=True)
     with pytest.raises(SystemExit, match="another run"):
         main(argv[:2] + ["--max-duration", "2.0"] + argv[4:] + ["--overwrite"])
-    assert len((tmp_path / "c.json.partial.jsonl").read_text().splitlines()) == 2
+    assert len((tmp_path / "c.json.partial.jsonl").read_text().splitlines()) == 4
     assert path.read_bytes() == before
     # --overwrite: allowed, everything from the checkpoint
     assert main(argv + ["--overwrite"]) == 0
-    assert len((tmp_path / "c.json.partial.jsonl").read_text().splitlines()) == 2
+    assert len((tmp_path / "c.json.partial.jsonl").read_text().splitlines()) == 4
     assert strip_timings(json.loads(path.read_text())) == strip_timings(json.loads(before))
+
+
+def test_another_planner_plans_again_and_keeps_the_oracle_solves(full, tmp_path, monkeypatch):
+    import training.oracle.settled_cap as sc
+
+    src, out = full
+    path = tmp_path / "e.json"
+    shutil.copy(str(src) + ".partial.jsonl", str(path) + ".partial.jsonl")
+    monkeypatch.setattr(sc, "_PLANNER_SOURCE", ["another planner"])
+    again = run_settled_cap(2, 7, S, path, OPTIONS, progress=False)
+    kinds = [json.loads(x)["kind"] for x in (tmp_path / "e.json.partial.jsonl").read_text().splitlines()]
+    assert kinds == ["oracle", "oracle", "plan", "plan", "plan", "plan"]  # no oracle solve again
+    assert again["config"]["plans_superseded_in_checkpoint"] == 2
+    assert again["config"]["planner"]["source_sha256"] == "another planner"
+    assert again["targets"][0]["oracle"]["solve_s"] == out["targets"][0]["oracle"]["solve_s"]
+    # the same planner code underneath: the same plans
+    assert [r["energy_abs_min_energy_j"] for r in again["targets"]] == [r["energy_abs_min_energy_j"]
+                                                                         for r in out["targets"]]
 
 
 def test_max_duration_needs_settled_and_room_for_the_plan(tmp_path):

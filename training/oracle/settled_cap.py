@@ -19,9 +19,12 @@ with :func:`training.oracle.campaign.replay` (one step holding the end), so ever
 is the kinematic environment's exact accounting. Energies are absolute arm energy to
 the end of the motion (the arm is at rest there in the kinematic environment).
 
-Solves and plans are checkpointed one line per target (``<json>.partial.jsonl``), each
-line carrying the run's key (S, seed, N, the solver's and planner's options): a run
-resumes where it stopped, and a checkpoint of another key is refused, never mixed in.
+Solves and plans are checkpointed one line per target and kind (``<json>.partial.jsonl``):
+a run resumes where it stopped. Each line carries its key: an oracle solve of another S,
+seed, N or solver option is refused (never mixed in); a plan by another planner (its
+options, warm-start library or source changed) at the same S, seed and N is superseded and
+planned again (tens of milliseconds), the oracle's solves kept. The planner is the one this
+process imported (:func:`planner_source_sha256`): the JSON's ``config.planner`` names it.
 """
 
 from __future__ import annotations
@@ -66,40 +69,51 @@ def plan_cap_s(max_duration_s: float) -> float:
     return float(max_duration_s) - SETTLE_ALLOWANCE_S
 
 
-# ----------------------------------------------------------------- solving (workers)
+# ----------------------------------------------------------------- solving
 _WORKER: dict = {}
-
-
-def _planner(arm, power):
-    from policy_runtime.energy_plan.planner import MinEnergyPlanner
-
-    return MinEnergyPlanner(arm, power)  # the service's: the default options and warm-start library
+#: The planner's source hash, taken once per process when the planner is first imported
+#: (the code that runs: a file edited afterwards is not what this process plans with).
+_PLANNER_SOURCE: list = []
 
 
 def planner_source_sha256() -> str:
-    """The planner's source (the package :mod:`policy_runtime.energy_plan`): kept with every
-    checkpointed plan, so that plans of different code in one dataset show (the JSON's
-    ``config.planner_source_sha256`` lists each one found)."""
-    import policy_runtime.energy_plan as pkg
+    """sha256 (16 hex) of the planner package's source (:mod:`policy_runtime.energy_plan`)
+    as this process imported it."""
+    if not _PLANNER_SOURCE:
+        import policy_runtime.energy_plan as pkg
 
-    h = hashlib.sha256()
-    for f in sorted(Path(pkg.__file__).parent.glob("*.py")):
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()[:16]
+        h = hashlib.sha256()
+        for f in sorted(Path(pkg.__file__).parent.glob("*.py")):
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+        import policy_runtime.energy_plan.planner  # noqa: F401  (imported now, right after the hash)
+
+        _PLANNER_SOURCE.append(h.hexdigest()[:16])
+    return _PLANNER_SOURCE[0]
+
+
+def default_planner(arm, power):
+    """The service's planner (default options and warm-start library) and its identity:
+    options, the library's sha256 (None: none loaded) and the source hash."""
+    source = planner_source_sha256()
+    from policy_runtime.energy_plan.planner import MinEnergyPlanner
+
+    pl = MinEnergyPlanner(arm, power)
+    lib = None if pl.library is None else {k: pl.library.card.get(k) for k in ("sha256", "format")}
+    return pl, json.loads(json.dumps({"options": dataclasses.asdict(pl.options), "warm_start_library": lib,
+                                      "source_sha256": source}))
 
 
 def _init_worker(options: OracleOptions) -> None:
     arm = load_arm_model()
     power = build_power_model(arm)
-    _WORKER.update(options=options, problem=OracleProblem(arm, power, EndCondition.SETTLED, options),
-                   planner=_planner(arm, power), planner_source=planner_source_sha256())
+    _WORKER.update(options=options, problem=OracleProblem(arm, power, EndCondition.SETTLED, options))
 
 
 def _solve_one(item: tuple) -> dict:
-    """The capped oracle and the min_energy plan for one target (in a worker), JSON-ready."""
-    j, q0, q_ik, max_duration_s, key = item
+    """The capped oracle for one target (in a worker), JSON-ready."""
+    j, q0, q_ik, key = item
     o: OracleOptions = _WORKER["options"]
-    out = {"key": key, "index": int(j), "planner_source_sha256": _WORKER["planner_source"]}
+    out = {"kind": "oracle", "key": key, "index": int(j)}
     try:
         sol = _WORKER["problem"].solve(q0, min_jerk_guess(q0, q_ik, o.intervals, float(o.mdp.dq_max_rad_s)),
                                        q_end_rad=q_ik)
@@ -109,8 +123,14 @@ def _solve_one(item: tuple) -> dict:
     except Exception as exc:  # a solver crash is a failed solve: min-jerk stands in, the reason is kept
         out["settled"] = {"status": f"error: {type(exc).__name__}: {exc}", "solved": False, "iterations": 0,
                           "solve_s": float("nan"), "objective_j": float("nan"), "trajectory": None}
+    return out
+
+
+def _plan_one(planner, j: int, q0: np.ndarray, q_ik: np.ndarray, max_duration_s: float, key: dict) -> dict:
+    """The min_energy plan for one target, JSON-ready."""
+    out = {"kind": "plan", "key": key, "index": int(j)}
     try:
-        p = _WORKER["planner"].plan(q0, np.zeros_like(q0), q_ik, max_duration_s)
+        p = planner.plan(q0, np.zeros_like(q0), q_ik, max_duration_s)
         out["min_energy"] = {"failure": p.failure, "status": p.status, "iterations": p.iterations, "starts": p.starts,
                              "solve_s": p.solve_s, "energy_j": p.energy_j, "duration_s": p.duration_s,
                              "trajectory": None if p.trajectory is None else p.trajectory.to_dict()}
@@ -121,30 +141,44 @@ def _solve_one(item: tuple) -> dict:
     return out
 
 
-def _load_checkpoint(path: Path, key: dict) -> dict[int, dict]:
-    done: dict[int, dict] = {}
+def load_checkpoint(path: Path, oracle_key: dict, plan_key: dict) -> tuple[dict[int, dict], dict[int, dict], int]:
+    """(oracle solves, plans, plans superseded) of ``path`` by target index. A solve of another
+    oracle key (another S, seed, N or solver option) is refused; a plan of the same S, seed
+    and N by another planner (options, library, source) is superseded: planned again."""
+    solves: dict[int, dict] = {}
+    plans: dict[int, dict] = {}
+    stale = 0
     if not path.exists():
-        return done
+        return solves, plans, stale
+    runs = {k: v for k, v in oracle_key.items() if k in plan_key}
     for line in path.read_text().splitlines():
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
             continue  # a line cut by a kill: solved again
-        if rec.get("key") != key:
-            raise CheckpointMismatch(path, rec.get("key"), key)
-        done[int(rec["index"])] = rec
-    return done
+        key = rec.get("key")
+        if rec.get("kind") == "oracle" and key == oracle_key:
+            solves[int(rec["index"])] = rec
+        elif rec.get("kind") == "plan" and key == plan_key:
+            plans[int(rec["index"])] = rec
+        elif rec.get("kind") == "plan" and isinstance(key, dict) and {k: key.get(k) for k in runs} == runs:
+            stale += 1
+        else:
+            raise CheckpointMismatch(path, key, oracle_key if rec.get("kind") != "plan" else plan_key)
+    return solves, plans, stale
 
 
-def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, key: dict, workers: int,
-              progress: bool = True) -> dict[int, dict]:
-    """Solve every item not yet in ``checkpoint`` (JSON lines of this ``key``), appending as they finish."""
-    done = _load_checkpoint(checkpoint, key)
-    todo = [it for it in items if int(it[0]) not in done]
+def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, oracle_key: dict, plan_key: dict,
+              planner, workers: int, progress: bool = True) -> tuple[dict[int, dict], dict[int, dict], int]:
+    """Solve and plan every target (``items``: index, q0, q_ik, max_duration_s) not yet in
+    ``checkpoint`` (JSON lines), appending as they finish: the oracle in ``workers``
+    processes, the plans (tens of milliseconds each) here, one after another."""
+    solves, plans, stale = load_checkpoint(checkpoint, oracle_key, plan_key)
+    todo = [it[:3] + (oracle_key,) for it in items if int(it[0]) not in solves]
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="oracle + min_energy", disable=not progress)
     with checkpoint.open("a") as fh:
         pool = None
+        bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="oracle", disable=not progress)
         if not todo:
             results = iter(())
         elif workers <= 1:
@@ -157,13 +191,19 @@ def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, key:
             for rec in results:
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
-                done[rec["index"]] = rec
+                solves[rec["index"]] = rec
                 bar.update(1)
         finally:
             if pool is not None:
                 pool.terminate()
             bar.close()
-    return done
+        for j, q0, q_ik, S in items:
+            if int(j) not in plans:
+                rec = _plan_one(planner, int(j), q0, q_ik, S, plan_key)
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                plans[int(j)] = rec
+    return solves, plans, stale
 
 
 # ----------------------------------------------------------------- the campaign
@@ -178,12 +218,6 @@ def goal_configurations(targets, arm, power, seed: int, policy_path=None) -> tup
     env = BatchedReachEnv(len(targets), env_config_from_card(actor.card), seed=seed, arm=arm, power_model=power)
     env.reset(targets)
     return env.q_ik.copy(), {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
-
-
-def _planner_identity(arm, power) -> dict:
-    pl = _planner(arm, power)
-    lib = None if pl.library is None else {k: pl.library.card.get(k) for k in ("sha256", "format")}
-    return {"options": dataclasses.asdict(pl.options), "warm_start_library": lib}
 
 
 def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: Path,
@@ -210,18 +244,20 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
     dt, dq_max = options.mdp.dt_s, float(options.mdp.dq_max_rad_s)
     baseline = power.baseline_w
     q_ik, policy = goal_configurations(targets, arm, power, seed, policy_path)
-    planner_id = _planner_identity(arm, power)
+    planner, planner_id = default_planner(arm, power)
     o = options
-    key = {"mode": "settled_cap", "max_duration_s": float(max_duration_s), "plan_cap_s": cap, "episodes": episodes,
-           "seed": seed, "metric": o.metric, "standby_w": o.standby_w, "intervals": o.intervals,
-           "limit_margin": o.limit_margin, "duration_min_s": o.duration_min_s, "max_iter": o.max_iter,
-           "hessian": o.hessian, "max_wall_time_s": o.max_wall_time_s, "policy_sha256": policy["sha256"],
-           "planner": planner_id}
-    key = json.loads(json.dumps(key))  # as it reads back from the checkpoint
+    run = {"max_duration_s": float(max_duration_s), "episodes": episodes, "seed": seed,
+           "policy_sha256": policy["sha256"]}
+    oracle_key = json.loads(json.dumps({  # as it reads back from the checkpoint
+        "mode": "settled_cap", **run, "plan_cap_s": cap, "metric": o.metric, "standby_w": o.standby_w,
+        "intervals": o.intervals, "limit_margin": o.limit_margin, "duration_min_s": o.duration_min_s,
+        "max_iter": o.max_iter, "hessian": o.hessian, "max_wall_time_s": o.max_wall_time_s}))
+    plan_key = json.loads(json.dumps({**run, "planner": planner_id}))
 
-    items = [(j, targets.q_init_rad[j], q_ik[j], float(max_duration_s), key) for j in range(episodes)]
+    items = [(j, targets.q_init_rad[j], q_ik[j], float(max_duration_s)) for j in range(episodes)]
     t0 = time.monotonic()
-    solved = solve_all(items, options, Path(str(json_path) + ".partial.jsonl"), key, workers, progress)
+    solves, plans, stale = solve_all(items, options, Path(str(json_path) + ".partial.jsonl"), oracle_key, plan_key,
+                                     planner, workers, progress)
     wall_s = time.monotonic() - t0
 
     mj_tabs = [_plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max) for j in range(episodes)]
@@ -233,8 +269,8 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
 
     from policy_runtime.energy_plan.spline import SplineTrajectory
 
-    or_recs = [solved[j]["settled"] for j in range(episodes)]
-    me_recs = [solved[j]["min_energy"] for j in range(episodes)]
+    or_recs = [solves[j]["settled"] for j in range(episodes)]
+    me_recs = [plans[j]["min_energy"] for j in range(episodes)]
     or_tabs = [mj_tabs[j] if r["trajectory"] is None else table(Trajectory.from_dict(r["trajectory"]), j)
                for j, r in enumerate(or_recs)]
     me_tabs = [mj_tabs[j] if r["trajectory"] is None else table(SplineTrajectory.from_dict(r["trajectory"]), j)
@@ -291,11 +327,11 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
                "terms_abs_minjerk_j": _abs_terms(mj.terms_j, mj.steps, baseline, dt, j)}
         rows.append(row)
 
-    def count(reasons):
+    def count(reasons):  # by reason, without the per-target numbers in parentheses
         out = {}
         for r in reasons:
             if r:
-                k = r.split(" (")[0] if not r.startswith(("solver", "no plan")) else r
+                k = r.split(" (")[0]
                 out[k] = out.get(k, 0) + 1
         return out
 
@@ -332,10 +368,9 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
             k: _stats([r["terms_abs_min_energy_j"][k] - r["terms_abs_oracle_j"][k] for r in rows])["mean"]
             for k in TERM_NAMES},
     }
-    sources = sorted({solved[j].get("planner_source_sha256") or "unrecorded" for j in range(episodes)})
-    out = {"config": {**key, "baseline_w": baseline, "settle_allowance_s": SETTLE_ALLOWANCE_S, "policy": policy,
-                      "planner_source_sha256": sources,
-                      "workers": workers, "solve_wall_s_this_run": wall_s},
+    out = {"config": {**oracle_key, "planner": planner_id, "baseline_w": baseline,
+                      "settle_allowance_s": SETTLE_ALLOWANCE_S, "policy": policy, "workers": workers,
+                      "plans_superseded_in_checkpoint": stale, "solve_wall_s_this_run": wall_s},
            "summary": summary, "targets": rows}
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(out, indent=1))
