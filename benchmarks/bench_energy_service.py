@@ -41,7 +41,7 @@ sys.path.insert(0, str(REPO))
 def _settled(rec: dict) -> dict:
     res = rec.get("result") or {}
     s = res.get("settled") or {}
-    return {"status": rec["status"], "reason": rec.get("reason"),
+    return {"status": rec["status"], "reason": rec.get("reason") or rec.get("error"),
             "energy_abs_j": (s.get("energy") or {}).get("absolute_j"), "settled_s": s.get("duration_s"),
             "duration": res.get("duration"), "min_energy": res.get("min_energy"),
             "drift_m": (res.get("hold") or {}).get("drift_m") if isinstance(res.get("hold"), dict) else None}
@@ -53,6 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--plant", default=None, help="plant TOML (default: the nominal MuJoCo plant)")
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--baseline", default="minjerk", choices=["minjerk", "optimal", "policy"],
+                    help="the controller the default is compared with (optimal: the IPOPT oracle's plan, solved "
+                         "at admission with --optimal-budget-s and 20 compiled intervals)")
+    ap.add_argument("--optimal-budget-s", type=float, default=25.0)
+    ap.add_argument("--skip-cap-run", action="store_true", help="no run at the baseline's duration")
     args = ap.parse_args(argv)
 
     import warnings
@@ -79,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     p_home, R_home = arm.fk(arm.q_centre_rad)
     home = {"position": p_home.tolist(), "orientation": matrix_to_quat_wxyz(R_home).tolist(), "controller": "minjerk"}
     extra = {"plant_path": args.plant} if args.plant else {}
+    if args.baseline == "optimal":
+        from policy_runtime.oracle.problem import DEFAULT_COMPILE_DIR
+
+        extra.update(optimal_budget_s=args.optimal_budget_s, optimal_intervals=20,
+                     oracle_compile_dir=str(Path(DEFAULT_COMPILE_DIR).expanduser()))
     with tempfile.TemporaryDirectory() as tmp:
         m = TrialManager(load_settings(runs_dir=Path(tmp) / "runs", realtime=False, telemetry=False, rerun=False,
                                        **extra))
@@ -91,7 +101,11 @@ def main(argv: list[str] | None = None) -> int:
                 if r.status_code != 200:
                     return {"status": "rejected", "http": r.status_code, "error": r.json().get("error"),
                             "body": r.json()}
-                return r.json()
+                rec = r.json()
+                if rec.get("status") != "succeeded" and (client.get("/state").json() or {}).get("fault"):
+                    client.post("/reset")  # a guard trip latched a fault: the next reach starts clean
+                    client.post("/engage")
+                return rec
 
             def go_home() -> None:
                 rec = reach(home)
@@ -108,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                 go_home()
                 line = {"index": j, "position_m": body["position"], "orientation_wxyz": body["orientation"]}
                 lat = {}
-                for c in ("policy", "minjerk", None):
+                for c in ("policy", "minjerk", None) if args.baseline != "optimal" else (None,):
                     t0 = time.perf_counter()
                     r = client.post("/reach", json={**body, "dry_run": True, **({"controller": c} if c else {})})
                     lat[c or "default"] = time.perf_counter() - t0
@@ -129,9 +143,13 @@ def main(argv: list[str] | None = None) -> int:
                 line["q_ik_rad"] = adm.get("ik_solution_rad")
                 line["plan"] = adm.get("min_energy")
                 go_home()
-                line["minjerk"] = _settled(reach({**body, "controller": "minjerk"}))
+                rec_b = reach({**body, "controller": args.baseline})
+                line["minjerk"] = _settled(rec_b)  # the baseline's (min-jerk unless --baseline)
+                line["baseline"] = args.baseline
+                if args.baseline == "optimal":
+                    line["optimal"] = (rec_b.get("admission") or {}).get("optimal")
                 mj_s = line["minjerk"]["settled_s"]
-                if mj_s is not None:
+                if mj_s is not None and not args.skip_cap_run:
                     go_home()
                     line["default_at_minjerk_duration"] = _settled(reach({**body, "max_duration_s": max(0.5, mj_s)}))
                 done[j] = line
@@ -145,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             m.close()
     summary = summarise([done[j] for j in sorted(done)])
     summary.update({"targets": args.targets, "seed": args.seed, "plant": args.plant or "nominal",
+                    "baseline": args.baseline,
                     "cpus": os.cpu_count(), "cpu": _cpu_name()})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(summary, indent=2) + "\n")
@@ -194,7 +213,7 @@ def summarise(lines: list[dict]) -> dict:
         "settled_s_default": st([ln["default"]["settled_s"] for ln in adm]),
         "settled_s_minjerk": st([ln["minjerk"]["settled_s"] for ln in adm]),
         "planned_settled_s_default": st([(ln["default"]["duration"] or {}).get("planned_settled_s") for ln in adm]),
-        "admission_s": {c: st([ln["admission_s"][c] for ln in lines]) for c in ("policy", "minjerk", "default")},
+        "admission_s": {c: st([ln["admission_s"].get(c) for ln in lines]) for c in ("policy", "minjerk", "default")},
         "plan_solve_s": st([(ln.get("plan") or {}).get("solve_s") for ln in adm]),
         "fallbacks": fallbacks,
     }

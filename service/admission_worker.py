@@ -68,13 +68,23 @@ def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s:
               optimal_options=dict(optimal or {}), planner=None, energy_planner=None)
 
 
-def _energy_planner():
-    """The min_energy controller's planner (SciPy SLSQP on Pinocchio's dynamics), built once."""
-    if _W["energy_planner"] is None:
-        from policy_runtime.energy_plan.planner import MinEnergyPlanner
+#: The stricter plan's extra clearance at its nodes [m], tried once when the plan's 100 Hz
+#: rollout is not clear (chosen: 25 mm, three times the default 8 mm: the rollouts refused
+#: in the service campaign passed 38-61 mm from the hip closing at the guard's approach rule
+#: between the nodes; ``results/energy_service/nominal_n200.json``).
+STRICT_CLEARANCE_EXTRA_M = 0.025
 
-        _W["energy_planner"] = MinEnergyPlanner(_W["arm"], _W["power"])
-    return _W["energy_planner"]
+
+def _energy_planner(strict: bool = False):
+    """The min_energy controller's planner (the Gauss-Newton SQP on Pinocchio's dynamics),
+    built once; ``strict``: the same with :data:`STRICT_CLEARANCE_EXTRA_M`."""
+    key = "energy_planner_strict" if strict else "energy_planner"
+    if _W.get(key) is None:
+        from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
+
+        options = PlanOptions(clearance_extra_m=STRICT_CLEARANCE_EXTRA_M) if strict else PlanOptions()
+        _W[key] = MinEnergyPlanner(_W["arm"], _W["power"], options)
+    return _W[key]
 
 
 def _planner():
@@ -137,6 +147,7 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
     _W.pop("last_optimal", None)
     _W.pop("last_energy", None)
     _W.pop("energy_fallback", None)
+    _W.pop("energy_strict", None)
     dq_now = np.zeros(len(q_now_rad)) if dq_now_rad_s is None else np.asarray(dq_now_rad_s, dtype=float)
     if max_duration_s is None:
         from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
@@ -163,7 +174,8 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
 
                 lim = _W["limits"]
                 clear = Clearances(collision, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
-                eplan = _energy_planner().plan(q_now, dq_now, q_ik, max_duration_s, clear)
+                eplan = _energy_planner(_W.get("energy_strict", False)).plan(q_now, dq_now, q_ik, max_duration_s,
+                                                                             clear)
                 _W["last_energy"] = eplan
                 if eplan.trajectory is None:
                     _W["energy_fallback"] = f"no plan: {eplan.failure}"
@@ -190,7 +202,17 @@ def admission_job(position_m, orientation_wxyz, frame, q_now_rad, controller: st
         eplan = _W.get("last_energy")
         if (exc.error in COLLISION_ERRORS and eplan is not None and eplan.trajectory is not None
                 and _W.get("energy_fallback") is None):
-            # the plan's 100 Hz rollout came closer than its nodes: check (and run) min-jerk's path
+            # the plan's 100 Hz rollout came closer than its nodes: once more with a wider berth ...
+            _W["energy_strict"] = True
+            try:
+                adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision,
+                            path=path)
+                return _admitted(adm, controller, collision, winding_c, casing_c, q_now_rad)
+            except AdmissionError as exc_strict:
+                if exc_strict.error not in COLLISION_ERRORS:
+                    return ("rejected", {**exc_strict.to_dict(), "min_energy": _energy_report()})
+                exc = exc_strict
+            # ... then check (and run) min-jerk's path
             _W["energy_fallback"] = f"the plan's rollout is not clear ({exc.error}: {exc.message})"
             try:
                 adm = admit(arm, position_m, orientation_wxyz, frame, q_now, _W["limits"], collision=collision,
