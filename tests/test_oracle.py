@@ -14,7 +14,7 @@ from arm import load_arm_model
 from policy_runtime.energy import build_power_model
 from training.env import ReachEnvConfig
 from training.evaluation import MinJerkBatchController, run_kinematic_episodes
-from training.oracle.campaign import _plan_table, replay, run_oracle
+from training.oracle.campaign import plan_table, replay, run_oracle
 from policy_runtime.oracle.dynamics import symbolic_arm
 from policy_runtime.oracle.problem import EndCondition, OracleOptions, OracleOptionsError, OracleProblem, min_jerk_guess
 from training.targets import sample_target_set
@@ -81,7 +81,7 @@ def test_replay_of_min_jerk_is_the_environments_own_episode(arm, power):
     episodes exactly: same steps, same success, same energy by term."""
     targets = sample_target_set(arm, 6, 11)
     _, mj = run_kinematic_episodes(MinJerkBatchController(), targets, ReachEnvConfig(), arm, progress=False, seed=11)
-    tabs = [_plan_table(targets.q_init_rad[j], targets.q_goal_rad[j], 0.01, 2.5) for j in range(6)]
+    tabs = [plan_table(targets.q_init_rad[j], targets.q_goal_rad[j], 0.01, 2.5) for j in range(6)]
     rp = replay(arm, power, targets, tabs, stop_at_success=True, hold_at_end=False)
     np.testing.assert_array_equal(rp.steps, mj.steps)
     np.testing.assert_array_equal(rp.success, mj.success)
@@ -115,7 +115,7 @@ def test_settled_solve_ends_at_rest_at_the_goal_within_limits_and_below_min_jerk
     tab = tr.sample(0.01)
     tab[0] = q0
     rp = replay(arm, power, targets, [tab], stop_at_success=False, hold_at_end=True)
-    mj = replay(arm, power, targets, [_plan_table(q0, q1, 0.01, 2.5)], stop_at_success=False, hold_at_end=True)
+    mj = replay(arm, power, targets, [plan_table(q0, q1, 0.01, 2.5)], stop_at_success=False, hold_at_end=True)
     assert rp.tau_ratio[0] <= 1.0 and rp.speed_ratio[0] <= 1.0
     e_abs = rp.net_j[0] + power.baseline_w * rp.steps[0] * 0.01
     e_mj = mj.net_j[0] + power.baseline_w * mj.steps[0] * 0.01

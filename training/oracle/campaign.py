@@ -116,7 +116,7 @@ def replay(arm: ArmModel, power: PowerModel, targets: TargetSet, tables: list[np
     return Replay(net, terms, steps, success, tau_ratio, speed_ratio)
 
 
-def _plan_table(q0: np.ndarray, q1: np.ndarray, dt_s: float, dq_max: float) -> np.ndarray:
+def plan_table(q0: np.ndarray, q1: np.ndarray, dt_s: float, dq_max: float) -> np.ndarray:
     """Min-jerk from q0 to q1 at rest, on the control grid (K + 1, 7), K = ceil(T / dt)."""
     plan = plan_min_jerk(q0, q1, dq_max)
     T = float(plan.duration_s[0])
@@ -220,20 +220,20 @@ def actor_until_settled(actor, targets: TargetSet, arm: ArmModel, power: PowerMo
 
 
 # ----------------------------------------------------------------- the campaign
-def _metric(net_j, steps, baseline_w: float, options: OracleOptions, dt_s: float):
+def metric_of(net_j, steps, baseline_w: float, options: OracleOptions, dt_s: float):
     """The chosen metric [J] from net energies and step counts."""
     dur = np.asarray(steps, float) * dt_s
     return np.asarray(net_j, float) + (baseline_w + (options.standby_w if options.metric == "battery" else 0.0)) * dur
 
 
-def _abs_terms(terms: dict, steps, baseline_w: float, dt_s: float, j: int) -> dict:
+def abs_terms(terms: dict, steps, baseline_w: float, dt_s: float, j: int) -> dict:
     """One target's five terms [J] in the absolute metric (copper without the baseline)."""
     out = {k: float(v[j]) for k, v in terms.items()}
     out["copper"] += baseline_w * float(steps[j]) * dt_s
     return out
 
 
-def _stats(x) -> dict:
+def stats_of(x) -> dict:
     x = np.asarray([v for v in x if v is not None and math.isfinite(v)], float)
     if x.size == 0:
         return {"n": 0, "mean": None, "median": None, "p90": None, "min": None, "max": None}
@@ -261,7 +261,7 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
     _, mj = run_kinematic_episodes(MinJerkBatchController(), targets, ReachEnvConfig(), arm, progress=False, seed=seed)
     pol_settled = actor_until_settled(actor, targets, arm, power, seed)
     q_ik = pol_settled["q_ik_rad"]
-    mj_settled = replay(arm, power, targets, [_plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max)
+    mj_settled = replay(arm, power, targets, [plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max)
                                               for j in range(episodes)], stop_at_success=False, hold_at_end=True)
 
     items = [(j, targets.q_init_rad[j], targets.q_goal_rad[j], q_ik[j], targets.p_target_m[j], targets.R_target[j])
@@ -282,8 +282,8 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
             tabs.append(tab if tr is not None else fallback_tables[j]); recs.append(rec)
         return tabs, recs
 
-    mj_region_tabs = [_plan_table(targets.q_init_rad[j], targets.q_goal_rad[j], dt, dq_max) for j in range(episodes)]
-    mj_settled_tabs = [_plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max) for j in range(episodes)]
+    mj_region_tabs = [plan_table(targets.q_init_rad[j], targets.q_goal_rad[j], dt, dq_max) for j in range(episodes)]
+    mj_settled_tabs = [plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max) for j in range(episodes)]
     reg_tabs, reg_recs = oracle_tables(EndCondition.REGION, mj_region_tabs)
     set_tabs, set_recs = oracle_tables(EndCondition.SETTLED, mj_settled_tabs)
     reg = replay(arm, power, targets, reg_tabs, stop_at_success=True, hold_at_end=False)
@@ -303,8 +303,8 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
                  {"net_j": mj_settled.net_j, "steps": mj_settled.steps, "terms_j": mj_settled.terms_j,
                   "ok": np.ones(episodes, bool)})):
             rec = recs[j]
-            e_mj = float(_metric(minjerk["net_j"][j], minjerk["steps"][j], baseline, options, dt))
-            e_or = float(_metric(rp.net_j[j], rp.steps[j], baseline, options, dt))
+            e_mj = float(metric_of(minjerk["net_j"][j], minjerk["steps"][j], baseline, options, dt))
+            e_or = float(metric_of(rp.net_j[j], rp.steps[j], baseline, options, dt))
             reached = bool(rp.success[j]) if end is EndCondition.REGION else True
             within = rp.tau_ratio[j] <= LIMIT_RATIO_MAX and rp.speed_ratio[j] <= LIMIT_RATIO_MAX
             if rec["trajectory"] is None or not rec["solved"]:
@@ -322,10 +322,10 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
                                              else (rp.net_j, rp.steps, rp.terms_j))
             pol_ok = bool(policy["ok"][j])
             d = {
-                "energy_abs_oracle_j": float(_metric(src_net[j], src_steps[j], baseline, _ABS, dt)),
-                "energy_abs_policy_j": float(_metric(policy["net_j"][j], policy["steps"][j], baseline, _ABS, dt))
+                "energy_abs_oracle_j": float(metric_of(src_net[j], src_steps[j], baseline, ABS_OPTIONS, dt)),
+                "energy_abs_policy_j": float(metric_of(policy["net_j"][j], policy["steps"][j], baseline, ABS_OPTIONS, dt))
                 if pol_ok else None,
-                "energy_abs_minjerk_j": float(_metric(minjerk["net_j"][j], minjerk["steps"][j], baseline, _ABS, dt)),
+                "energy_abs_minjerk_j": float(metric_of(minjerk["net_j"][j], minjerk["steps"][j], baseline, ABS_OPTIONS, dt)),
                 "energy_net_oracle_j": float(src_net[j]),
                 "energy_net_policy_j": float(policy["net_j"][j]) if pol_ok else None,
                 "energy_net_minjerk_j": float(minjerk["net_j"][j]),
@@ -337,9 +337,9 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
                 "solver_objective_j": rec["objective_j"],
                 "solved_replay_j": e_or if rec["trajectory"] is not None else None,
                 "fallback": why,
-                "terms_abs_oracle_j": _abs_terms(src_terms, src_steps, baseline, dt, j),
-                "terms_abs_policy_j": _abs_terms(policy["terms_j"], policy["steps"], baseline, dt, j) if pol_ok else None,
-                "terms_abs_minjerk_j": _abs_terms(minjerk["terms_j"], minjerk["steps"], baseline, dt, j),
+                "terms_abs_oracle_j": abs_terms(src_terms, src_steps, baseline, dt, j),
+                "terms_abs_policy_j": abs_terms(policy["terms_j"], policy["steps"], baseline, dt, j) if pol_ok else None,
+                "terms_abs_minjerk_j": abs_terms(minjerk["terms_j"], minjerk["steps"], baseline, dt, j),
             }
             row[end.value] = d
         row.update({k: row["region"][k] for k in _TOP_KEYS})  # the spec's keys: the region variant
@@ -350,34 +350,34 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
         ratio = [x["energy_abs_policy_j"] / x["energy_abs_oracle_j"] for x in r
                  if x["energy_abs_policy_j"] is not None and x["energy_abs_oracle_j"] > 0]
         ratio_mj = [x["energy_abs_minjerk_j"] / x["energy_abs_oracle_j"] for x in r if x["energy_abs_oracle_j"] > 0]
-        e_metric_mj = [float(_metric(x["energy_net_minjerk_j"], round(x["duration_minjerk_s"] / dt), baseline, options, dt))
+        e_metric_mj = [float(metric_of(x["energy_net_minjerk_j"], round(x["duration_minjerk_s"] / dt), baseline, options, dt))
                        for x in r]
         fb = {}
         for x in r:
             if x["fallback"]:
                 key = x["fallback"].split(" (")[0] if not x["fallback"].startswith("solver") else x["fallback"]
                 fb[key] = fb.get(key, 0) + 1
-        gap = {k: _stats([x["terms_abs_policy_j"][k] - x["terms_abs_oracle_j"][k] for x in r
+        gap = {k: stats_of([x["terms_abs_policy_j"][k] - x["terms_abs_oracle_j"][k] for x in r
                           if x["terms_abs_policy_j"] is not None])["mean"] for k in TERM_NAMES}
         return {
-            "ratio_policy_to_oracle": _stats(ratio), "ratio_minjerk_to_oracle": _stats(ratio_mj),
+            "ratio_policy_to_oracle": stats_of(ratio), "ratio_minjerk_to_oracle": stats_of(ratio_mj),
             "oracle_at_or_below_minjerk_pct": 100.0 * float(np.mean(
                 [x["energy_metric_oracle_j"] <= m + 1e-9 for x, m in zip(r, e_metric_mj)])),
             "solved_below_minjerk_pct": 100.0 * float(np.mean([x["fallback"] is None for x in r])),
             "fallbacks": fb,
-            "energy_abs_oracle_j": _stats([x["energy_abs_oracle_j"] for x in r]),
-            "energy_abs_policy_j": _stats([x["energy_abs_policy_j"] for x in r]),
-            "energy_abs_minjerk_j": _stats([x["energy_abs_minjerk_j"] for x in r]),
-            "energy_net_oracle_j": _stats([x["energy_net_oracle_j"] for x in r]),
-            "energy_net_policy_j": _stats([x["energy_net_policy_j"] for x in r]),
-            "energy_net_minjerk_j": _stats([x["energy_net_minjerk_j"] for x in r]),
-            "duration_oracle_s": _stats([x["duration_oracle_s"] for x in r]),
-            "duration_policy_s": _stats([x["duration_policy_s"] for x in r]),
-            "duration_minjerk_s": _stats([x["duration_minjerk_s"] for x in r]),
+            "energy_abs_oracle_j": stats_of([x["energy_abs_oracle_j"] for x in r]),
+            "energy_abs_policy_j": stats_of([x["energy_abs_policy_j"] for x in r]),
+            "energy_abs_minjerk_j": stats_of([x["energy_abs_minjerk_j"] for x in r]),
+            "energy_net_oracle_j": stats_of([x["energy_net_oracle_j"] for x in r]),
+            "energy_net_policy_j": stats_of([x["energy_net_policy_j"] for x in r]),
+            "energy_net_minjerk_j": stats_of([x["energy_net_minjerk_j"] for x in r]),
+            "duration_oracle_s": stats_of([x["duration_oracle_s"] for x in r]),
+            "duration_policy_s": stats_of([x["duration_policy_s"] for x in r]),
+            "duration_minjerk_s": stats_of([x["duration_minjerk_s"] for x in r]),
             "oracle_at_duration_cap": int(sum(x["fallback"] is None and
                                               x["duration_oracle_s"] >= options.duration_max_s - 1.5 * dt for x in r)),
             "policy_not_settled": int(sum(x["energy_abs_policy_j"] is None for x in r)),
-            "solve_s": _stats([x["solve_s"] for x in r]),
+            "solve_s": stats_of([x["solve_s"] for x in r]),
             "gap_policy_minus_oracle_by_term_j": gap,
         }
 
@@ -398,7 +398,7 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
 
 
 #: The absolute metric (for the abs_* fields, whatever the chosen metric).
-_ABS = OracleOptions()
+ABS_OPTIONS = OracleOptions()
 #: Per-target keys the issue names, copied to the top level of each target from "region".
 _TOP_KEYS = ("energy_abs_oracle_j", "energy_abs_policy_j", "energy_abs_minjerk_j", "energy_net_oracle_j",
              "energy_net_policy_j", "energy_net_minjerk_j", "duration_oracle_s", "duration_policy_s",

@@ -46,7 +46,7 @@ from policy_runtime.oracle.problem import (EndCondition, OracleOptions, OracleOp
                                            min_jerk_guess)
 from power import TERM_NAMES
 from training.env import BatchedReachEnv
-from training.oracle.campaign import LIMIT_RATIO_MAX, _ABS, _abs_terms, _metric, _plan_table, _stats, replay
+from training.oracle.campaign import LIMIT_RATIO_MAX, ABS_OPTIONS, abs_terms, metric_of, plan_table, stats_of, replay
 from training.targets import sample_target_set
 
 #: Keys of a result that are wall-clock timings (differ between two runs of the same key).
@@ -260,7 +260,7 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
                                      planner, workers, progress)
     wall_s = time.monotonic() - t0
 
-    mj_tabs = [_plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max) for j in range(episodes)]
+    mj_tabs = [plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max) for j in range(episodes)]
 
     def table(tr, j):
         tab = tr.sample(dt)
@@ -280,13 +280,13 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
     me = replay(arm, power, targets, me_tabs, stop_at_success=False, hold_at_end=True)
 
     def absolute(rp, j):
-        return float(_metric(rp.net_j[j], rp.steps[j], baseline, _ABS, dt))
+        return float(metric_of(rp.net_j[j], rp.steps[j], baseline, ABS_OPTIONS, dt))
 
     rows = []
     for j in range(episodes):
         rec, prec = or_recs[j], me_recs[j]
-        e_mj = float(_metric(mj.net_j[j], mj.steps[j], baseline, options, dt))
-        e_or = float(_metric(ora.net_j[j], ora.steps[j], baseline, options, dt))
+        e_mj = float(metric_of(mj.net_j[j], mj.steps[j], baseline, options, dt))
+        e_or = float(metric_of(ora.net_j[j], ora.steps[j], baseline, options, dt))
         within = ora.tau_ratio[j] <= LIMIT_RATIO_MAX and ora.speed_ratio[j] <= LIMIT_RATIO_MAX
         if rec["trajectory"] is None or not rec["solved"]:
             why = f"solver: {rec['status']}"
@@ -322,9 +322,9 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
                               "replay_tau_ratio": float(me.tau_ratio[j]),
                               "replay_speed_ratio": float(me.speed_ratio[j]),
                               "fallback": me_fb},
-               "terms_abs_oracle_j": _abs_terms(src.terms_j, src.steps, baseline, dt, j),
-               "terms_abs_min_energy_j": _abs_terms(me.terms_j, me.steps, baseline, dt, j),
-               "terms_abs_minjerk_j": _abs_terms(mj.terms_j, mj.steps, baseline, dt, j)}
+               "terms_abs_oracle_j": abs_terms(src.terms_j, src.steps, baseline, dt, j),
+               "terms_abs_min_energy_j": abs_terms(me.terms_j, me.steps, baseline, dt, j),
+               "terms_abs_minjerk_j": abs_terms(mj.terms_j, mj.steps, baseline, dt, j)}
         rows.append(row)
 
     def count(reasons):  # by reason, without the per-target numbers in parentheses
@@ -337,17 +337,17 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
 
     genuine = [r for r in rows if r["oracle"]["fallback"] is None and r["min_energy"]["fallback"] is None]
     summary = {
-        "ratio_min_energy_to_oracle": _stats([r["ratio_min_energy_to_oracle"] for r in rows]),
-        "ratio_minjerk_to_oracle": _stats([r["ratio_minjerk_to_oracle"] for r in rows]),
+        "ratio_min_energy_to_oracle": stats_of([r["ratio_min_energy_to_oracle"] for r in rows]),
+        "ratio_minjerk_to_oracle": stats_of([r["ratio_minjerk_to_oracle"] for r in rows]),
         # the same ratios on the targets where neither the oracle nor the plan fell back to min-jerk
-        "ratio_min_energy_to_oracle_genuine": _stats([r["ratio_min_energy_to_oracle"] for r in genuine]),
-        "ratio_minjerk_to_oracle_genuine": _stats([r["ratio_minjerk_to_oracle"] for r in genuine]),
-        "energy_abs_oracle_j": _stats([r["energy_abs_oracle_j"] for r in rows]),
-        "energy_abs_min_energy_j": _stats([r["energy_abs_min_energy_j"] for r in rows]),
-        "energy_abs_minjerk_j": _stats([r["energy_abs_minjerk_j"] for r in rows]),
-        "duration_oracle_s": _stats([r["duration_oracle_s"] for r in rows]),
-        "duration_min_energy_s": _stats([r["duration_min_energy_s"] for r in rows]),
-        "duration_minjerk_s": _stats([r["duration_minjerk_s"] for r in rows]),
+        "ratio_min_energy_to_oracle_genuine": stats_of([r["ratio_min_energy_to_oracle"] for r in genuine]),
+        "ratio_minjerk_to_oracle_genuine": stats_of([r["ratio_minjerk_to_oracle"] for r in genuine]),
+        "energy_abs_oracle_j": stats_of([r["energy_abs_oracle_j"] for r in rows]),
+        "energy_abs_min_energy_j": stats_of([r["energy_abs_min_energy_j"] for r in rows]),
+        "energy_abs_minjerk_j": stats_of([r["energy_abs_minjerk_j"] for r in rows]),
+        "duration_oracle_s": stats_of([r["duration_oracle_s"] for r in rows]),
+        "duration_min_energy_s": stats_of([r["duration_min_energy_s"] for r in rows]),
+        "duration_minjerk_s": stats_of([r["duration_minjerk_s"] for r in rows]),
         "oracle_fallbacks": count(r["oracle"]["fallback"] for r in rows),
         "oracle_fallbacks_n": sum(r["oracle"]["fallback"] is not None for r in rows),
         "min_energy_fallbacks": count(r["min_energy"]["fallback"] for r in rows),
@@ -361,11 +361,11 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
                                       for r in rows),
         "min_energy_at_duration_cap": sum(r["min_energy"]["planned_duration_s"] is not None
                                           and r["min_energy"]["planned_duration_s"] >= cap - 1e-6 for r in rows),
-        "solve_s": _stats([r["oracle"]["solve_s"] for r in rows]),
-        "plan_solve_s": _stats([r["min_energy"]["plan_solve_s"] for r in rows]),
-        "plan_iterations": _stats([r["min_energy"]["iterations"] for r in rows]),
+        "solve_s": stats_of([r["oracle"]["solve_s"] for r in rows]),
+        "plan_solve_s": stats_of([r["min_energy"]["plan_solve_s"] for r in rows]),
+        "plan_iterations": stats_of([r["min_energy"]["iterations"] for r in rows]),
         "gap_min_energy_minus_oracle_by_term_j": {
-            k: _stats([r["terms_abs_min_energy_j"][k] - r["terms_abs_oracle_j"][k] for r in rows])["mean"]
+            k: stats_of([r["terms_abs_min_energy_j"][k] - r["terms_abs_oracle_j"][k] for r in rows])["mean"]
             for k in TERM_NAMES},
     }
     out = {"config": {**oracle_key, "planner": planner_id, "baseline_w": baseline,
