@@ -61,7 +61,7 @@ class PlanOptions:
     """
 
     n_ctrl: int = 16
-    intervals: int = 16
+    intervals: int = 20
     duration_min_s: float = 0.3
     limit_margin: float = 0.03
     joint_margin_rad: float = 1e-3
