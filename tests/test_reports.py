@@ -81,6 +81,7 @@ def trials(tmp_path_factory):
     """Three real trials through the in-process service (MuJoCo backend): two policy, one min-jerk."""
     runs = tmp_path_factory.mktemp("runs")
     bodies = _bodies(3, seed=7)
+    bodies[0]["controller"] = bodies[1]["controller"] = "policy"  # named: the default is min_energy now
     bodies[2]["controller"] = "minjerk"
     recs, listed = _run_trials(runs, bodies)
     assert all(r["status"] in ("succeeded", "failed") for r in recs), recs
