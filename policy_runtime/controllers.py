@@ -170,7 +170,46 @@ OPTIMAL_START_TOL_RAD = 0.01
 OPTIMAL_START_SPEED_RAD_S = 0.3
 
 
-class OptimalController:
+class _PlanFollower:
+    """A reach planned at admission (``plan_of(target)``), tracked from where the plan starts,
+    then the goal at rest; without a usable plan, min-jerk from the measured state, and
+    :attr:`fallback` says why. Subclasses say where the plan is, where it ends, whether the
+    measured start fits it (``accept``) and how it is sampled (``track``)."""
+
+    name = "plan"
+
+    def __init__(self, dq_max_rad_s: float, dt_s: float) -> None:
+        self.dt_s = dt_s
+        self._minjerk = MinJerkController(dq_max_rad_s, dt_s)
+        self.plan = None
+        self.fallback: str | None = None
+
+    def start(self, tick: TickInput, target: ReachTarget) -> None:
+        if target.q_ik_rad is None:
+            raise ControllerInputError(f"the {self.name} controller needs the admission IK solution as its goal")
+        plan, self.plan, self.fallback = self.plan_of(target), None, None
+        if plan is None:
+            self.fallback = "no plan"
+        elif not np.allclose(self.goal_of(plan), target.q_ik_rad, atol=1e-6):
+            self.fallback = "the plan does not end at the IK goal"
+        else:
+            self.fallback = self.accept(tick, plan)
+            if self.fallback is None:
+                self.plan = plan
+        if self.plan is None:
+            self._minjerk.start(tick, target)
+
+    @property
+    def planned_duration_s(self) -> float:
+        return self.plan.duration_s if self.plan is not None else self._minjerk.planned_duration_s
+
+    def act(self, tick: TickInput) -> ControlOutput:
+        if self.plan is None:
+            return self._minjerk.act(tick)
+        return self.track((tick.step_index + 1) * self.dt_s)
+
+
+class OptimalController(_PlanFollower):
     """Tracks the energy oracle's plan (``policy_runtime.oracle``: the minimum-energy reach to the
     IK goal at rest, solved at admission): q_target = q((k+1) dt), dq_cmd = dq/dt((k+1) dt),
     then the goal at rest.
@@ -182,40 +221,24 @@ class OptimalController:
 
     name = "optimal"
 
-    def __init__(self, dq_max_rad_s: float, dt_s: float) -> None:
-        self.dt_s = dt_s
-        self._minjerk = MinJerkController(dq_max_rad_s, dt_s)
-        self.plan: PiecewiseQuadratic | None = None
-        self.fallback: str | None = None
+    @staticmethod
+    def plan_of(target: ReachTarget):
+        return target.trajectory
 
-    def start(self, tick: TickInput, target: ReachTarget) -> None:
-        if target.q_ik_rad is None:
-            raise ControllerInputError("the optimal controller needs the admission IK solution as its goal")
-        traj, self.plan, self.fallback = target.trajectory, None, None
-        if traj is None:
-            self.fallback = "no plan"
-        elif not np.allclose(traj.q_rad[-1], target.q_ik_rad, atol=1e-6):
-            self.fallback = "the plan does not end at the IK goal"
-        else:
-            moved = float(np.max(np.abs(tick.q_rad - traj.q_rad[0])))
-            speed = float(np.max(np.abs(tick.dq_rad_s)))
-            if moved > OPTIMAL_START_TOL_RAD:
-                self.fallback = f"the arm is {moved:.4f} rad from the plan's start"
-            elif speed > OPTIMAL_START_SPEED_RAD_S:
-                self.fallback = f"the arm moves at {speed:.3f} rad/s, the plan starts at rest"
-            else:
-                self.plan = traj
-        if self.plan is None:
-            self._minjerk.start(tick, target)
+    @staticmethod
+    def goal_of(plan) -> np.ndarray:
+        return plan.q_rad[-1]
 
-    @property
-    def planned_duration_s(self) -> float:
-        return self.plan.duration_s if self.plan is not None else self._minjerk.planned_duration_s
+    def accept(self, tick: TickInput, plan) -> str | None:
+        moved = float(np.max(np.abs(tick.q_rad - plan.q_rad[0])))
+        speed = float(np.max(np.abs(tick.dq_rad_s)))
+        if moved > OPTIMAL_START_TOL_RAD:
+            return f"the arm is {moved:.4f} rad from the plan's start"
+        if speed > OPTIMAL_START_SPEED_RAD_S:
+            return f"the arm moves at {speed:.3f} rad/s, the plan starts at rest"
+        return None
 
-    def act(self, tick: TickInput) -> ControlOutput:
-        if self.plan is None:
-            return self._minjerk.act(tick)
-        t = (tick.step_index + 1) * self.dt_s
+    def track(self, t: float) -> ControlOutput:
         return ControlOutput(self.plan.position(t), self.plan.velocity(t))
 
 
@@ -246,7 +269,7 @@ def _blend(offset_rad: np.ndarray, offset_rad_s: np.ndarray, t_s: float, T_s: fl
     return offset_rad * h0 + v1 * h1, offset_rad * dh0 + v1 * dh1
 
 
-class MinEnergyController:
+class MinEnergyController(_PlanFollower):
     """Tracks the minimum-energy plan (:mod:`policy_runtime.energy_plan`, planned at admission
     from the measured state to the IK goal at rest): q_target = q((k+1) dt) + c, dq_cmd =
     dq/dt((k+1) dt) + c', with c a quintic that blends out (over :data:`BLEND_TIME_S`) the
@@ -265,52 +288,37 @@ class MinEnergyController:
     name = "min_energy"
 
     def __init__(self, dq_max_rad_s: float, dt_s: float, arm=None) -> None:
-        self.dt_s = dt_s
+        super().__init__(dq_max_rad_s, dt_s)
         self.arm = None if arm is None else arm.copy()  # its own Pinocchio data: the control thread's
-        self._minjerk = MinJerkController(dq_max_rad_s, dt_s)
-        self.plan: "SplineTrajectory | None" = None
-        self.fallback: str | None = None
         self._offset = (np.zeros(7), np.zeros(7))
         self._blend_s = BLEND_TIME_S
 
-    def start(self, tick: TickInput, target: ReachTarget) -> None:
-        if target.q_ik_rad is None:
-            raise ControllerInputError("the min_energy controller needs the admission IK solution as its goal")
-        plan, self.plan, self.fallback = target.energy_plan, None, None
-        if plan is None:
-            self.fallback = "no plan"
-        elif not np.allclose(plan.q_goal_rad, target.q_ik_rad, atol=1e-6):
-            self.fallback = "the plan does not end at the IK goal"
-        else:
-            dq_plan0 = plan.velocity(np.array(0.0))
-            off_q = tick.q_rad - plan.q_start_rad
-            off_v = tick.dq_rad_s - dq_plan0
-            moved, dv = float(np.max(np.abs(off_q))), float(np.max(np.abs(off_v)))
-            if moved > BLEND_MAX_OFFSET_RAD:
-                self.fallback = f"the arm is {moved:.4f} rad from the plan's start"
-            elif dv > BLEND_MAX_SPEED_OFFSET_RAD_S:
-                self.fallback = f"the arm moves {dv:.3f} rad/s off the plan's start speed"
-            else:
-                self.plan = plan
-                self._offset = (off_q, off_v)
-                self._blend_s = min(BLEND_TIME_S, plan.duration_s)
-        if self.plan is None:
-            self._minjerk.start(tick, target)
+    @staticmethod
+    def plan_of(target: ReachTarget):
+        return target.energy_plan
 
-    @property
-    def planned_duration_s(self) -> float:
-        return self.plan.duration_s if self.plan is not None else self._minjerk.planned_duration_s
+    @staticmethod
+    def goal_of(plan) -> np.ndarray:
+        return plan.q_goal_rad
 
-    def act(self, tick: TickInput) -> ControlOutput:
-        if self.plan is None:
-            return self._minjerk.act(tick)
-        t = (tick.step_index + 1) * self.dt_s
+    def accept(self, tick: TickInput, plan) -> str | None:
+        off_q = tick.q_rad - plan.q_start_rad
+        off_v = tick.dq_rad_s - plan.velocity(np.array(0.0))
+        moved, dv = float(np.max(np.abs(off_q))), float(np.max(np.abs(off_v)))
+        if moved > BLEND_MAX_OFFSET_RAD:
+            return f"the arm is {moved:.4f} rad from the plan's start"
+        if dv > BLEND_MAX_SPEED_OFFSET_RAD_S:
+            return f"the arm moves {dv:.3f} rad/s off the plan's start speed"
+        self._offset = (off_q, off_v)
+        self._blend_s = min(BLEND_TIME_S, plan.duration_s)
+        return None
+
+    def track(self, t: float) -> ControlOutput:
         q, dq = self.plan.position(np.array(t)), self.plan.velocity(np.array(t))
         c, dc = _blend(self._offset[0], self._offset[1], t, self._blend_s)
         tau_ff = None
-        if self.arm is not None and t < self.plan.duration_s:
-            ddq = self.plan.acceleration(np.array(t))
-            tau_ff = self.arm.rnea(q, dq, ddq) - self.arm.rnea(q, np.zeros_like(dq), np.zeros_like(dq))
+        if self.arm is not None and t < self.plan.duration_s:  # the plan's inertial torque
+            tau_ff = self.arm.rnea(q, dq, self.plan.acceleration(np.array(t))) - self.arm.gravity_torque(q)
         return ControlOutput(q + c, dq + dc, tau_ff_nm=tau_ff)
 
 

@@ -260,11 +260,9 @@ def _admitted(adm, controller, collision, winding_c, casing_c, q_now_rad) -> tup
     report["predicted_minjerk"] = predict_min_jerk(arm, _W["power"], q_now_rad, adm.ik.q_rad, _W["dt_s"])
     report["start_q_rad"] = [float(v) for v in q_now_rad]  # where the path was planned from
     trajectory = None if opt is None or opt.trajectory is None else opt.trajectory.to_dict()
-    eplan, fallback = _W.pop("last_energy", None), _W.pop("energy_fallback", None)
+    eplan, fallback = _W.get("last_energy"), _W.get("energy_fallback")  # this job's (reset at its start)
     if eplan is not None:
-        _W["last_energy"], _W["energy_fallback"] = eplan, fallback
         report["min_energy"] = _energy_report()
-        _W.pop("last_energy"), _W.pop("energy_fallback")
         if fallback is None and eplan.trajectory is not None:
             trajectory = eplan.trajectory.to_dict()
     return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad, trajectory)

@@ -169,24 +169,32 @@ def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, work
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="oracle solves", disable=not progress)
     with checkpoint.open("a") as fh:
-        if workers <= 1:
-            _init_worker(options)
-            results = map(_solve_one, todo)
-            pool = None
-        else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(options,))
-            results = pool.imap_unordered(_solve_one, todo)
         try:
-            for rec in results:
+            for rec in map_solves(_solve_one, todo, _init_worker, (options,), workers):
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 done[rec["index"]] = rec
                 bar.update(1)
         finally:
-            if pool is not None:
-                pool.terminate()
             bar.close()
     return done
+
+
+def map_solves(fn, todo: list, initializer, initargs: tuple, workers: int):
+    """``fn(item)`` for every item of ``todo``, as they finish: here after ``initializer``
+    with one worker, else in a pool of ``workers`` spawned processes (terminated when the
+    consumer stops, e.g. on Ctrl-C: the checkpoint keeps what finished)."""
+    if not todo:
+        return
+    if workers <= 1:
+        initializer(*initargs)
+        yield from map(fn, todo)
+        return
+    pool = mp.get_context("spawn").Pool(workers, initializer=initializer, initargs=initargs)
+    try:
+        yield from pool.imap_unordered(fn, todo)
+    finally:
+        pool.terminate()
 
 
 # ----------------------------------------------------------------- the actor, settled

@@ -32,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -46,7 +45,8 @@ from policy_runtime.oracle.problem import (EndCondition, OracleOptions, OracleOp
                                            min_jerk_guess)
 from power import TERM_NAMES
 from training.env import BatchedReachEnv
-from training.oracle.campaign import LIMIT_RATIO_MAX, ABS_OPTIONS, abs_terms, metric_of, plan_table, stats_of, replay
+from training.oracle.campaign import (ABS_OPTIONS, LIMIT_RATIO_MAX, abs_terms, map_solves, metric_of, plan_table, replay,
+                                     stats_of)
 from training.targets import sample_target_set
 
 #: Keys of a result that are wall-clock timings (differ between two runs of the same key).
@@ -177,25 +177,14 @@ def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, orac
     todo = [it[:3] + (oracle_key,) for it in items if int(it[0]) not in solves]
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     with checkpoint.open("a") as fh:
-        pool = None
         bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="oracle", disable=not progress)
-        if not todo:
-            results = iter(())
-        elif workers <= 1:
-            _init_worker(options)
-            results = map(_solve_one, todo)
-        else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(options,))
-            results = pool.imap_unordered(_solve_one, todo)
         try:
-            for rec in results:
+            for rec in map_solves(_solve_one, todo, _init_worker, (options,), workers):
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 solves[rec["index"]] = rec
                 bar.update(1)
         finally:
-            if pool is not None:
-                pool.terminate()
             bar.close()
         for j, q0, q_ik, S in items:
             if int(j) not in plans:
