@@ -1,7 +1,7 @@
 """``g1reach``: the command line of the product, at the top of the import graph.
 
 One module per command group (:mod:`cli.check`, :mod:`cli.evaluation`, :mod:`cli.train`,
-:mod:`cli.serve`, :mod:`cli.power`, :mod:`cli.sim`, :mod:`cli.archive`, :mod:`cli.report`);
+:mod:`cli.serve`, :mod:`cli.power`, :mod:`cli.sim`, :mod:`cli.archive` (with ``sync``), :mod:`cli.report`);
 each imports its heavy dependencies (the service, ``training``, ``analysis``, torch) inside
 the command, so ``g1reach --help`` and the service's commands never load the training
 companion.
@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     power.add_power(sub)
     sim.add_sim(sub)
     archive.add_archive(sub)
+    archive.add_sync(sub)
     report.add_report(sub)
     report.add_campaign(sub)
     return p

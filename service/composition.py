@@ -3,7 +3,8 @@
 :func:`compose` builds the arm model, the power model, the fault latch, the collision
 model, the safety pipeline (its health guard with the thermal model), the backend (with
 a simulated power sensor where asked), the control loop and its clock, the admission
-limits, the actor, the trial store and telemetry; :class:`service.trials.TrialManager`
+limits, the actor, the trial store, telemetry and the fleet archive's uploader (off by
+default); :class:`service.trials.TrialManager`
 receives the result and runs it (it attaches its own tick sink to the loop).
 """
 
@@ -27,6 +28,7 @@ from service.recording import NullTelemetry
 from service.requests import build_backend
 from service.settings import ServiceSettings, health_limits, thermal_params
 from service.store import TrialStore
+from service.sync import build_sync
 from telemetry.sink import TelemetrySink
 
 
@@ -51,6 +53,7 @@ class Composition:
     actor_error: str | None
     store: TrialStore
     telemetry: TelemetrySink
+    sync: Any = None  # service.sync.SyncSupervisor (not started) when sync_enabled, else None
 
 
 def load_service_actor(settings: ServiceSettings, arm) -> tuple[Any, str | None]:
@@ -115,4 +118,4 @@ def compose(settings: ServiceSettings, backend: Backend | None = None, telemetry
     store = TrialStore(settings.runs_dir / "trials.sqlite")
     telemetry = telemetry if telemetry is not None else build_telemetry(settings, arm, power)
     return Composition(settings, arm, power, latch, hand, collision, thermal, safety, backend, clock, base_config,
-                       loop, limits, actor, actor_error, store, telemetry)
+                       loop, limits, actor, actor_error, store, telemetry, build_sync(settings))

@@ -86,6 +86,17 @@ def render_metrics(m) -> str:
     for what in ("archives", "store", "free", "total"):
         g.labels(what).set(getattr(disk, what))
     total.add("g1reach_archives_pruned", "archives deleted by the retention policy", m.counters.get("archives_pruned", 0))
+    sync = getattr(m, "sync", None)
+    if sync is not None:  # the fleet archive's uploader (sync_enabled)
+        sc = sync.counters
+        total.add("g1reach_sync_uploaded", "archives uploaded to the fleet bucket and verified", sc["uploaded"])
+        total.add("g1reach_sync_failed", "archive uploads that failed verification or were refused", sc["failed"])
+        total.add("g1reach_sync_offline_passes", "upload passes ended by an unreachable store", sc["offline_passes"])
+        total.add("g1reach_sync_process_restarts", "uploader process restarts after it died", sc["restarts"])
+        unv = Gauge("g1reach_archives_unverified", "archives kept until their upload is verified (count, bytes)",
+                    ["what"], registry=reg)
+        unv.labels("count").set(m.counters.get("archives_unverified", 0))
+        unv.labels("bytes").set(m.counters.get("archives_unverified_bytes", 0))
     winding, casing, source = m.health.temperatures()
     temp = Gauge("g1reach_motor_temperature_celsius", "arm motor temperatures [degC]: what the guards use "
                  "(source measured or model), the thermal model's, and the robot's measurement",

@@ -11,6 +11,13 @@ Runs on the recorder thread after each trial (never on the control thread):
   (SQLite reuses their pages; the file stops growing).
 * **logs** go to stderr / journald, whose own limits (``SystemMaxUse``) bound them.
 
+With the fleet archive on (``sync_enabled``), an archive is deleted only once its upload is
+verified (size and sha256 in the bucket, :func:`telemetry.sync.verified_archive_ids`): the
+size and age limits pick among the verified ones, and unverified archives are kept even
+past them (:func:`unverified_backlog`: logged ``archive_budget_exceeded_unverified`` and
+counted in ``/metrics``); when they fill the disk, admission's ``disk_min_free_mb`` floor
+refuses new reaches (507 ``disk_full``), it never deletes them. Without sync, nothing changes.
+
 ``disk_status`` feeds ``/metrics`` and the admission check that refuses a reach while the
 free space is below ``disk_min_free_mb``.
 """
@@ -49,18 +56,7 @@ class Pruned:
     reason: str
 
 
-def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], now_s: float | None = None,
-                   headroom: bool = True) -> list[Pruned]:
-    """Delete archives past the age limit, then the oldest until the total fits the size
-    limit. ``keep``: trial ids whose archives are never deleted (the running trial's).
-
-    ``headroom``: leave room within the limit for the next trial's archive (as large as
-    the largest one there), so the directory stays under the limit while it is written
-    (pruning runs between trials; without it the 60-minute soak peaked 0.17 MB over a
-    200 MB budget)."""
-    if policy.archive_max_mb is None and policy.archive_max_age_days is None:
-        return []
-    now_s = time.time() if now_s is None else now_s
+def _archives_oldest_first(archive_dir: Path) -> list[tuple[float, int, Path]]:
     files = []
     for p in archive_dir.glob("*.mcap"):
         try:
@@ -69,11 +65,29 @@ def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], n
             continue
         files.append((st.st_mtime, st.st_size, p))
     files.sort()  # oldest first
+    return files
+
+
+def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], now_s: float | None = None,
+                   headroom: bool = True, deletable: set[str] | None = None) -> list[Pruned]:
+    """Delete archives past the age limit, then the oldest until the total fits the size
+    limit. ``keep``: trial ids whose archives are never deleted (the running trial's).
+    ``deletable``: when given (sync on), only these trial ids may be deleted (the verified
+    uploads); the others still count towards the size.
+
+    ``headroom``: leave room within the limit for the next trial's archive (as large as
+    the largest one there), so the directory stays under the limit while it is written
+    (pruning runs between trials; without it the 60-minute soak peaked 0.17 MB over a
+    200 MB budget)."""
+    if policy.archive_max_mb is None and policy.archive_max_age_days is None:
+        return []
+    now_s = time.time() if now_s is None else now_s
+    files = _archives_oldest_first(archive_dir)
     total = sum(f[1] for f in files)
     reserve = max((f[1] for f in files), default=0) if headroom else 0
     out: list[Pruned] = []
     for mtime, size, p in files:
-        if p.stem in keep:
+        if p.stem in keep or (deletable is not None and p.stem not in deletable):
             continue
         reason = None
         if policy.archive_max_age_days is not None and now_s - mtime > policy.archive_max_age_days * DAY_S:
@@ -89,6 +103,35 @@ def prune_archives(archive_dir: Path, policy: RetentionPolicy, keep: set[str], n
         total -= size
         out.append(Pruned(p.stem, p, size, reason))
     return out
+
+
+def prune_verified(archive_dir: Path, verified: set[str], keep: set[str]) -> list[Pruned]:
+    """Delete every verified archive (``sync_delete_after_verify``) but those in ``keep``."""
+    out = []
+    for _, size, p in _archives_oldest_first(archive_dir):
+        if p.stem in verified and p.stem not in keep:
+            p.unlink(missing_ok=True)
+            out.append(Pruned(p.stem, p, size, "uploaded"))
+    return out
+
+
+@dataclass(frozen=True)
+class Backlog:
+    """Archives retention may not delete yet (sync on, upload not verified): how many, their
+    size [bytes], and how far the archive folder is over ``archive_max_mb`` [bytes, >= 0]."""
+
+    unverified: int
+    unverified_bytes: int
+    over_budget_bytes: int
+
+
+def unverified_backlog(archive_dir: Path, policy: RetentionPolicy, verified: set[str]) -> Backlog:
+    """The archives not (yet) verified in the bucket, and the folder's excess over its budget."""
+    files = _archives_oldest_first(archive_dir)
+    waiting = [size for _, size, p in files if p.stem not in verified]
+    total = sum(size for _, size, _ in files)
+    over = 0 if policy.archive_max_mb is None else max(0, int(total - policy.archive_max_mb * 1e6))
+    return Backlog(len(waiting), sum(waiting), over)
 
 
 def directory_size_bytes(path: Path) -> int:

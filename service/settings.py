@@ -137,6 +137,19 @@ class ServiceSettings(BaseSettings):
     rerun: bool = Field(True, description="serve live telemetry to a rerun viewer over gRPC")
     rerun_grpc_port: int = Field(9876, ge=1, le=65535, description="rerun gRPC server port (on `host`; taken by another process: rerun off, said at start-up)")
     rerun_memory_limit_mb: float = Field(64.0, gt=0, le=4096, description="live rerun server's buffer for a late viewer [MiB]: a window of the most recent trials, oldest dropped first (process memory stays bounded)")
+    # --- the fleet archive (telemetry.sync, docs/fleet.md); credentials: boto3's own chain only
+    robot_id: str | None = Field(None, description="this robot's id in the fleet archive (bucket keys robots/<robot_id>/..., the archive's foxglove deviceId): 1-64 letters, digits, '.', '_', '-'; required by sync_enabled")
+    robot_name: str | None = Field(None, max_length=128, description="this robot's human name (the archive's foxglove deviceName); default: robot_id")
+    sync_enabled: bool = Field(False, description="upload every closed MCAP archive to sync_bucket_url in a background process (never on the control thread); local retention then deletes only archives whose upload is verified")
+    sync_bucket_url: str | None = Field(None, description="fleet archive, s3://<bucket>[/<prefix>]; required by sync_enabled")
+    sync_endpoint_url: str | None = Field(None, description="S3 endpoint of a non-AWS store (MinIO, Ceph, ...), e.g. http://nas:9000; default: boto3's (AWS_ENDPOINT_URL, the profile's, else AWS). Never credentials in it")
+    sync_profile: str | None = Field(None, description="named boto3 profile (~/.aws/config) whose credentials the uploader uses; default: boto3's chain (AWS_* environment, AWS_PROFILE, instance role). Credentials are never settings")
+    sync_region: str | None = Field(None, description="bucket region; default: the boto3 chain's, else us-east-1")
+    sync_interval_s: float = Field(10.0, gt=0, le=3600, description="pause between two scans of the archive folder for closed archives [s]")
+    sync_backoff_max_s: float = Field(300.0, gt=0, le=86_400, description="longest pause between retries while the store is unreachable [s] (the pause doubles from sync_interval_s)")
+    sync_multipart_threshold_bytes: int = Field(8 * 1024 * 1024, ge=5 * 1024 * 1024, description="archives at least this large are uploaded in parts [bytes] (boto3's TransferConfig default, 8 MiB; S3's smallest part is 5 MiB)")
+    sync_multipart_chunk_bytes: int = Field(8 * 1024 * 1024, ge=5 * 1024 * 1024, description="size of one part of a multipart upload [bytes] (boto3's default, 8 MiB)")
+    sync_delete_after_verify: bool = Field(False, description="delete a local archive as soon as its upload is verified (false: keep it until the size/age retention wants the room)")
 
     @field_validator("plant_path")
     @classmethod
@@ -183,10 +196,34 @@ class ServiceSettings(BaseSettings):
         for warn, stop in (("winding_warn_c", "winding_stop_c"), ("casing_warn_c", "casing_stop_c")):
             if getattr(self, warn) >= getattr(self, stop):
                 raise UnsafeSettingsError(warn, f"must be below {stop} ({getattr(self, warn)} >= {getattr(self, stop)})")
+        self._check_sync()
         lo, hi = self.envelope_lower_m, self.envelope_upper_m
         if not all(h > l for l, h in zip(lo, hi)):
             raise UnsafeSettingsError("envelope", f"upper {hi} must exceed lower {lo} on every axis")
         return self
+
+    def _check_sync(self) -> None:
+        """The fleet-archive settings: a valid robot id and bucket URL, no credentials in the endpoint."""
+        from urllib.parse import urlsplit
+
+        from telemetry.bucket import BucketError, BucketURL, check_robot_id
+
+        try:
+            if self.robot_id is not None:
+                check_robot_id(self.robot_id)
+            if self.sync_bucket_url is not None:
+                BucketURL.parse(self.sync_bucket_url)
+        except BucketError as exc:
+            raise UnsafeSettingsError(exc.field if exc.field != "bucket_url" else "sync_bucket_url", exc.why) from exc
+        if self.sync_endpoint_url is not None:
+            parts = urlsplit(self.sync_endpoint_url)
+            if parts.scheme not in ("http", "https") or not parts.hostname:
+                raise UnsafeSettingsError("sync_endpoint_url", "an http(s)://host[:port] URL")
+            if parts.username or parts.password:  # would reach the archive's settings record and the logs
+                raise UnsafeSettingsError("sync_endpoint_url", "credentials go through boto3's chain (AWS_* "
+                                          "environment, a profile), never in the URL")
+        if self.sync_enabled and (self.sync_bucket_url is None or self.robot_id is None):
+            raise UnsafeSettingsError("sync_enabled", "needs sync_bucket_url and robot_id")
 
     def secret(self, name: str) -> str | None:
         """The value of the secret setting ``name`` (``token``, ``operator_token``), or None."""

@@ -19,8 +19,9 @@ from policy_runtime.controllers import MinEnergyController, OptimalController
 from policy_runtime.manager import Reach
 from policy_runtime.trial import TrialRun
 from service import health as health_view
-from service.retention import RetentionPolicy, prune_archives
+from service.retention import RetentionPolicy, prune_archives, prune_verified, unverified_backlog
 from service.requests import Job
+from telemetry.sync import verified_archive_ids
 
 
 log = logging.getLogger("g1reach.trials")
@@ -170,16 +171,38 @@ class TrialRecords:
         self.events.forget()
         self._retain()
 
+    def start_sync(self) -> None:
+        """Start the fleet archive's uploader process (``sync_enabled``); after each of its
+        passes the recorder thread runs retention (the newly verified may go)."""
+        if self.sync is not None:
+            self.sync.on_pass = lambda report: self.records.post(self._retain)
+            self.sync.start()
+
     def _retain(self) -> None:
-        """Recorder thread, after each trial: prune archives and records (``service.retention``)."""
+        """Recorder thread, after each trial and each upload pass: prune archives and records
+        (``service.retention``); with sync on, only archives whose upload is verified."""
         s = self.settings
         job = self.running
         keep = {job.trial_id} if job is not None else set()
-        for p in prune_archives(s.runs_dir / "archives", RetentionPolicy(s.archive_max_mb, s.archive_max_age_days),
-                                keep):
+        archives = s.runs_dir / "archives"
+        policy = RetentionPolicy(s.archive_max_mb, s.archive_max_age_days)
+        verified = verified_archive_ids(archives) if s.sync_enabled else None
+        pruned = prune_archives(archives, policy, keep, deletable=verified)
+        if verified is not None and s.sync_delete_after_verify:
+            pruned += prune_verified(archives, verified - {p.trial_id for p in pruned}, keep)
+        for p in pruned:
             self.store.mark_archive_pruned(p.trial_id, p.reason)
             self._counters["archives_pruned"] = self._counters.get("archives_pruned", 0) + 1
             log.info("archive_pruned", extra={"trial_id": p.trial_id, "reason": p.reason, "size_bytes": p.size_bytes})
+        if verified is not None:
+            backlog = unverified_backlog(archives, policy, verified)
+            self._counters["archives_unverified"] = backlog.unverified
+            self._counters["archives_unverified_bytes"] = backlog.unverified_bytes
+            if backlog.over_budget_bytes > 0:  # never deleted unverified; the disk floor refuses reaches
+                log.warning("archive_budget_exceeded_unverified",
+                            extra={"over_budget_bytes": backlog.over_budget_bytes, "unverified": backlog.unverified,
+                                   "unverified_bytes": backlog.unverified_bytes,
+                                   "archive_max_mb": s.archive_max_mb, "disk_min_free_mb": s.disk_min_free_mb})
         if s.trials_max_rows is not None:
             n = self.store.prune_rows(s.trials_max_rows)
             if n:
@@ -198,4 +221,5 @@ class TrialRecords:
             "gains": {"kp_nm_per_rad": self.loop.config.kp_nm_per_rad, "kd_nm_s_per_rad": self.loop.config.kd_nm_s_per_rad},
             "settings": self.settings.public_dict(),  # no secret field
             "version": VERSION, "backend": self.backend.name,
+            "robot_id": self.settings.robot_id, "robot_name": self.settings.robot_name,  # the foxglove record
         }

@@ -103,6 +103,7 @@ class TrialManager(AdmissionQueue, TrialRecords):
         self.numpy_actor = self.actor
         self.store = parts.store
         self.telemetry = parts.telemetry
+        self.sync = parts.sync  # the fleet archive's uploader process, or None
         self.events = TrialEvents()
         self.records = Recorder()
         self.queue: queue.Queue[Job] = queue.Queue()  # bounded by submit(): queue_size waiting + 1 running
@@ -177,6 +178,7 @@ class TrialManager(AdmissionQueue, TrialRecords):
             self.controller.latest_wall_s = time.monotonic()
         except BackendError as exc:
             self.latch.latch("backend_error", {"message": str(exc)})
+        self.start_sync()
         if not control_thread:
             self.cooling = None  # its reaches wait for an idle arm that only the control thread reports
             return
@@ -236,6 +238,8 @@ class TrialManager(AdmissionQueue, TrialRecords):
             if self._worker.is_alive():
                 log.error("control_thread_join_timeout", extra={"waited_s": SHUTDOWN_JOIN_S,
                                                                 "state": self.controller.state.value})
+        if self.sync is not None:
+            self.sync.close()
         self.records.close(timeout_s=ARCHIVE_CLOSE_TIMEOUT_S + 5.0)  # the last trial's records
         self.telemetry.close()
         self.scene.close()

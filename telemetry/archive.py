@@ -71,6 +71,10 @@ TARGET_FRAME = "target"
 RECOVERY_RECORD_LIMIT_BYTES = 256 * 1024 * 1024
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
+#: Name of the metadata record with the robot (``deviceId``, ``deviceName``): Foxglove's
+#: convention for associating an MCAP recording with a device on import (docs.foxglove.dev,
+#: Devices / MCAP metadata).
+FOXGLOVE_METADATA_NAME = "foxglove"
 
 
 # ---------------------------------------------------------------------------- errors
@@ -206,6 +210,9 @@ class TrialMeta:
         start_time_ns: wall-clock trial start [ns since the Unix epoch]; base of every
             message's log time.
         extra: other JSON facts about the trial (e.g. backend name), metadata key ``extra``.
+        robot_id, robot_name: the robot that recorded it (settings ``robot_id``/``robot_name``),
+            written as the ``foxglove`` metadata record (:data:`FOXGLOVE_METADATA_NAME`); None:
+            no such record.
     """
 
     trial_id: str
@@ -223,6 +230,8 @@ class TrialMeta:
     software_version: str = field(default_factory=software_version)
     start_time_ns: int = field(default_factory=time.time_ns)
     extra: dict = field(default_factory=dict)
+    robot_id: str | None = None
+    robot_name: str | None = None
 
     def __post_init__(self) -> None:
         if not self.trial_id or any(c in self.trial_id for c in "/\\\0") or self.trial_id in (".", ".."):
@@ -283,14 +292,23 @@ class TrialMeta:
             kw["model_path"] = Path(d.pop("model_path"))
         if d.get("version"):
             kw["software_version"] = str(d.pop("version"))
-        for key in ("dt_s", "start_time_ns"):
+        for key in ("dt_s", "start_time_ns", "robot_id", "robot_name"):
             if d.get(key) is not None:
                 kw[key] = d.pop(key)
+        for key in ("robot_id", "robot_name"):  # None: no robot named, not an ``extra`` fact
+            d.pop(key, None)
         d.pop("model_sha256", None)  # recomputed from model_path
         return cls(trial_id, Path(archive) if archive else None, controller, tuple(p), tuple(q), kp, kd,
                    policy_sha256=d.pop("policy_sha256", None), policy_card=card, settings=settings,
                    extra=_scrub({k: v for k, v in d.items() if k not in ("dt_s", "start_time_ns", "model_path",
                                                                         "version")}), **kw)
+
+    def foxglove_record(self) -> dict[str, str] | None:
+        """The ``foxglove`` metadata record (``deviceId``, ``deviceName``: Foxglove's import
+        associates the recording with that device), or None without a robot id."""
+        if not self.robot_id:
+            return None
+        return {"deviceId": str(self.robot_id), "deviceName": str(self.robot_name or self.robot_id)}
 
     def metadata_record(self) -> dict[str, str]:
         """The ``trial`` metadata record (MCAP metadata values are strings; objects are JSON)."""
@@ -362,6 +380,9 @@ class TrialArchive:
                     fg_schema_ids[cls_name] = self._writer.register_schema(s.name, s.encoding, s.data)
                 self._channels[topic] = self._writer.register_channel(topic, "protobuf", fg_schema_ids[cls_name])
             self._writer.add_metadata("trial", meta.metadata_record())
+            device = meta.foxglove_record()
+            if device is not None:
+                self._writer.add_metadata(FOXGLOVE_METADATA_NAME, device)
             self._writer.add_attachment(meta.start_time_ns, meta.start_time_ns, meta.model_path.name,
                                         "application/xml" if meta.model_path.suffix.lower() in (".xml", ".urdf")
                                         else "application/octet-stream", meta.model_path.read_bytes())

@@ -144,3 +144,66 @@ class TelemetryRemoteCause(Exception):
     def __init__(self, type_name: str, message: str) -> None:
         self.type_name = type_name
         super().__init__(f"{type_name}: {message}")
+
+
+# ------------------------------------------------------------ archive sync (telemetry.sync)
+class SyncError(TelemetryError):
+    """Base of every archive-sync failure (:mod:`telemetry.sync`). None carries a credential."""
+
+
+class ArchiveNotClosedError(SyncError):
+    """An archive has no readable MCAP summary yet (being written, or cut by a crash:
+    ``g1reach archive recover``). Attributes: path, reason."""
+
+    def __init__(self, path: Path, reason: str) -> None:
+        self.path, self.reason = Path(path), reason
+        super().__init__(f"{self.path} is not a closed MCAP archive: {reason}")
+
+
+class SyncOfflineError(SyncError):
+    """The store did not answer (connection refused, DNS, timeout). Attributes: endpoint, operation, reason."""
+
+    def __init__(self, endpoint: str, operation: str, reason: str) -> None:
+        self.endpoint, self.operation, self.reason = endpoint, operation, reason
+        super().__init__(f"store {endpoint} unreachable during {operation}: {reason}")
+
+
+class SyncCredentialsError(SyncError):
+    """boto3's chain found no (or partial) credentials. Attributes: operation, reason (never a value)."""
+
+    def __init__(self, operation: str, reason: str) -> None:
+        self.operation, self.reason = operation, reason
+        super().__init__(f"no usable credentials for {operation}: {reason} (set AWS_ACCESS_KEY_ID/"
+                         "AWS_SECRET_ACCESS_KEY, AWS_PROFILE or the sync profile)")
+
+
+class SyncStoreError(SyncError):
+    """The store refused a request. Attributes: operation, key, code (S3 error code), status (HTTP)."""
+
+    def __init__(self, operation: str, key: str, code: str, status: int | None, message: str = "") -> None:
+        self.operation, self.key, self.code, self.status = operation, key, code, status
+        super().__init__(f"{operation} {key}: {code} (HTTP {status}) {message}".rstrip())
+
+
+class SyncVerifyError(SyncError):
+    """The object in the bucket still differs from the local file after every upload attempt.
+
+    Attributes: trial_id, key, local_size_bytes, local_sha256, remote_size_bytes, remote_sha256, attempts.
+    """
+
+    def __init__(self, trial_id: str, key: str, local_size_bytes: int, local_sha256: str,
+                 remote_size_bytes: int | None, remote_sha256: str | None, attempts: int) -> None:
+        self.trial_id, self.key, self.attempts = trial_id, key, attempts
+        self.local_size_bytes, self.local_sha256 = local_size_bytes, local_sha256
+        self.remote_size_bytes, self.remote_sha256 = remote_size_bytes, remote_sha256
+        super().__init__(f"trial {trial_id}: {key} differs from the local archive after {attempts} uploads "
+                         f"(local {local_size_bytes} B sha256 {local_sha256[:12]}, remote {remote_size_bytes} B "
+                         f"sha256 {(remote_sha256 or '-')[:12]})")
+
+
+class SyncRobotMismatchError(SyncError):
+    """An archive's ``foxglove`` record names another robot. Attributes: path, archive_robot_id, robot_id."""
+
+    def __init__(self, path: Path, archive_robot_id: str, robot_id: str) -> None:
+        self.path, self.archive_robot_id, self.robot_id = Path(path), archive_robot_id, robot_id
+        super().__init__(f"{self.path} was recorded by robot {archive_robot_id!r}, not {robot_id!r}: not uploaded")

@@ -52,7 +52,12 @@ def s3_server(monkeypatch):
     port = _free_port()
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
     server.start()
+    url = f"http://127.0.0.1:{port}"
+    # moto keeps its buckets in process-wide state, across servers: every test starts empty
+    import urllib.request
+
+    urllib.request.urlopen(urllib.request.Request(f"{url}/moto-api/reset", method="POST"), timeout=10).read()
     try:
-        yield S3Endpoint(f"http://127.0.0.1:{port}")
+        yield S3Endpoint(url)
     finally:
         server.stop()
