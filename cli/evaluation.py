@@ -7,6 +7,30 @@ import argparse
 
 from cli.common import results_out
 
+#: ``--ray``'s help (training.executors: Ray is imported only when it is given).
+RAY_HELP = ("run the episodes as Ray tasks on a cluster: auto (RAY_ADDRESS, else the cluster `ray start --head` "
+            "started on this machine) or the head's HOST:PORT; results as the serial run's; needs the ray extra "
+            "(pip install 'g1reach[ray]')")
+
+
+class campaign_errors:  # noqa: N801  (used as ``with campaign_errors("oracle"):``)
+    """A missing Ray, an unreachable cluster or a failed task as ``g1reach <command>: <why>``."""
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+
+    def __enter__(self) -> "campaign_errors":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc is None:
+            return False
+        from training.executors import CampaignTaskError, RayConnectError, RayNotInstalled, WorkersInvalid
+
+        if isinstance(exc, (RayNotInstalled, RayConnectError, CampaignTaskError, WorkersInvalid)):
+            raise SystemExit(f"g1reach {self.command}: {exc}") from exc
+        return False
+
 
 def print_metrics(metrics: list[dict]) -> None:
     from rich.console import Console
@@ -89,7 +113,9 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
         return _cmd_oracle_settled(args, options)
     from training.oracle.campaign import run_oracle
 
-    out = run_oracle(args.episodes, args.seed, Path(args.json), options, args.policy, args.workers)
+    with campaign_errors("oracle"):
+        out = run_oracle(args.episodes, args.seed, Path(args.json), options, args.policy, args.workers,
+                         ray_address=args.ray)
     for end in ("region", "settled"):
         s = out["summary"][end]
         r, m = s["ratio_policy_to_oracle"], s["ratio_minjerk_to_oracle"]
@@ -116,8 +142,9 @@ def _cmd_oracle_settled(args: argparse.Namespace, options) -> int:
 
     S = DEFAULT_MAX_DURATION_S if args.max_duration is None else args.max_duration
     try:
-        out = run_settled_cap(args.episodes, args.seed, S, Path(args.json), options, args.policy, args.workers,
-                              overwrite=args.overwrite)
+        with campaign_errors("oracle"):
+            out = run_settled_cap(args.episodes, args.seed, S, Path(args.json), options, args.policy, args.workers,
+                                  overwrite=args.overwrite, ray_address=args.ray)
     except (OracleOptionsError, CheckpointMismatch, FileExistsError) as exc:
         raise SystemExit(f"g1reach oracle: {exc}")
     s, c = out["summary"], out["config"]
@@ -150,6 +177,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.backend == "kinematic" and ({"optimal", "min_energy"} & {args.controller, args.compare}):
         raise SystemExit("g1reach eval: the optimal controller runs in the loop (--backend mujoco or kinematic-loop); "
                          "g1reach oracle compares it in the kinematic environment")
+    if args.backend == "kinematic" and (args.ray is not None or args.workers != 1):
+        raise SystemExit("g1reach eval: --ray and --workers fan out the loop's episodes (--backend mujoco or "
+                         "kinematic-loop); the kinematic environment runs every episode in one batch")
+    if args.workers < 1:
+        raise SystemExit("g1reach eval: --workers must be >= 1")
     if args.backend == "kinematic":
         from training.evaluation import evaluate, write_json
 
@@ -165,14 +197,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
             plant = load_plant(args.plant)
         backend = "kinematic" if args.backend == "kinematic-loop" else args.backend
-        runs = [evaluate_dynamics(args.controller, args.episodes, args.seed, args.policy, args.targets,
-                                  kp=args.kp, kd=args.kd, backend=backend, gravity_feedforward=args.gravity_ff,
-                                  paper=args.paper, plant=plant, collisions=args.collisions)]
-        if args.compare:
-            runs.append(evaluate_dynamics(args.compare, args.episodes, args.seed, args.policy, args.targets,
-                                          kp=args.kp, kd=args.kd, backend=backend,
-                                          gravity_feedforward=args.gravity_ff, paper=args.paper, plant=plant,
-                                          collisions=args.collisions))
+        kwargs = dict(kp=args.kp, kd=args.kd, backend=backend, gravity_feedforward=args.gravity_ff, paper=args.paper,
+                      plant=plant, collisions=args.collisions, workers=args.workers, ray_address=args.ray)
+        with campaign_errors("eval"):
+            runs = [evaluate_dynamics(args.controller, args.episodes, args.seed, args.policy, args.targets, **kwargs)]
+            if args.compare:
+                runs.append(evaluate_dynamics(args.compare, args.episodes, args.seed, args.policy, args.targets,
+                                              **kwargs))
     print_metrics(runs)
     if args.json:
         from training.evaluation import write_json
@@ -214,9 +245,10 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     from training.robustness import run_robustness
 
     args.out = results_out(args, "results/robustness")
-    r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
-                       controller=args.controller, policy_path=args.policy, workers=args.workers,
-                       collisions=args.collisions)
+    with campaign_errors("robustness"):
+        r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
+                           controller=args.controller, policy_path=args.policy, workers=args.workers,
+                           collisions=args.collisions, ray_address=args.ray)
     for row in r["rows"]:
         print(f"{row['condition']:16s} entry {row['entry_success_pct']:5.1f} %  settled {row['settled_success_pct']:5.1f} %  "
               f"within 1 cm/3 deg {row['settled_within_acceptance_pct']:5.1f} %  drift p95 {row['hold_drift_p95_mm']:5.2f} mm  "
@@ -253,6 +285,9 @@ def add_eval(sub) -> None:
     ev.add_argument("--collisions", action=argparse.BooleanOptionalAction, default=True,
                     help="MuJoCo: the G1's body collision geoms in the plant (contacts counted and reported) and the "
                          "runtime proximity guard (default: on; --no-collisions: the arm alone, as the paper's tables)")
+    ev.add_argument("--workers", type=int, default=1,
+                    help="loop backends: processes running the episodes (1: here)")
+    ev.add_argument("--ray", default=None, metavar="auto|ADDRESS", help="loop backends: " + RAY_HELP)
     ev.add_argument("--json", default=None, help="write the metrics as JSON here")
     ev.set_defaults(func=_cmd_eval)
 
@@ -268,7 +303,8 @@ def add_oracle(sub) -> None:
     oc.add_argument("--metric", choices=["absolute", "battery"], default="absolute")
     oc.add_argument("--standby-w", type=float, default=0.0, help="battery metric: rest-of-robot power [W]")
     oc.add_argument("--intervals", type=int, default=20, help="shooting intervals per reach")
-    oc.add_argument("--workers", type=int, default=1)
+    oc.add_argument("--workers", type=int, default=1, help="processes solving (1: here)")
+    oc.add_argument("--ray", default=None, metavar="auto|ADDRESS", help="solve as Ray tasks; " + RAY_HELP)
     oc.add_argument("--policy", default=None, help="policy artifact (.pt); default: the shipped policy")
     oc.add_argument("--compile-dir", default="~/.cache/g1reach/oracle",  # policy_runtime.oracle.problem.DEFAULT_COMPILE_DIR
                     help="compile the solver's functions once and keep them here (a C compiler; ~3 min per end "
@@ -295,7 +331,8 @@ def add_robustness(sub) -> None:
     rb.add_argument("--conditions", nargs="*", default=None, help="subset of the conditions (default: all)")
     rb.add_argument("--controller", choices=["policy", "minjerk", "optimal", "min_energy"], default="policy")
     rb.add_argument("--policy", default=None)
-    rb.add_argument("--workers", type=int, default=2, help="processes")
+    rb.add_argument("--workers", type=int, default=2, help="processes (1: here)")
+    rb.add_argument("--ray", default=None, metavar="auto|ADDRESS", help=RAY_HELP)
     rb.add_argument("--out", default=None, help="folder to write (default results/robustness, refused while it "
                     "holds committed results)")
     rb.add_argument("--force", action="store_true", help="write over committed results in the output folder")

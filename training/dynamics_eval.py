@@ -141,7 +141,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
                       loop_overrides: dict | None = None, collisions: bool = True,
                       oracle_options=None, ik_goals: np.ndarray | None = None, keep_traces: bool = False,
-                      max_duration_s: float | None = None) -> dict:
+                      max_duration_s: float | None = None, executor=None) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -164,14 +164,74 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     ``ik_goals`` (n, 7) [rad]: the goal of every target instead of this function's IK (e.g.
     the service's admission solutions). ``keep_traces``: ``metrics["traces"]`` holds every
     episode's per-tick trace (numpy arrays, :attr:`TrialOutcome.trace`; not JSON).
+    ``executor`` (``training.executors``): the episodes in chunks on it (a local pool, Ray
+    tasks); None: here. Every episode is seeded by its index, so the metrics are the same.
     """
-    arm = arm or load_arm_model()
     if max_duration_s is None:
         from policy_runtime.energy_plan.planner import DEFAULT_MAX_DURATION_S
 
         max_duration_s = DEFAULT_MAX_DURATION_S
+    spec = EpisodeSpec(controller_name, backend_name, None if policy_path is None else str(policy_path), kp, kd,
+                       oracle_goal, gravity_feedforward, paper, plant, hold_ticks, loop_overrides or {}, collisions,
+                       oracle_options, max_duration_s)
+    if executor is None:
+        chunk = run_episodes(spec, targets, episode_offset, ik_goals, arm, progress)
+    else:
+        chunk = _fan_out(executor, spec, targets, episode_offset, ik_goals, progress)
+    return _assemble(spec, chunk, len(targets), keep_rows, keep_traces)
+
+
+class EpisodeFailed(RuntimeError):
+    """An episode of a loop evaluation raised. Attributes: ``episode`` (its index in the
+    campaign, the seed of its IK and plant), ``error_type``, ``error_message``."""
+
+    def __init__(self, episode: int, error_type: str, error_message: str) -> None:
+        self.episode, self.error_type, self.error_message = episode, error_type, error_message
+        super().__init__(f"episode {episode}: {error_type}: {error_message}")
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Everything but the targets that an episode of :func:`run_loop_episodes` depends on
+    (picklable: it travels to pool processes and Ray workers)."""
+
+    controller: str
+    backend: str
+    policy_path: str | None
+    kp: float
+    kd: float
+    oracle_goal: bool
+    gravity_feedforward: bool | None
+    paper: bool
+    plant: PlantSpec | None
+    hold_ticks: int
+    loop_overrides: dict
+    collisions: bool
+    oracle_options: object
+    max_duration_s: float
+
+
+@dataclass
+class EpisodeChunk:
+    """The episodes of one run of :func:`run_episodes`, in target order."""
+
+    outs: list
+    rows: list
+    sat: list
+    dt_s: float
+    baseline_w: float
+    config: LoopConfig
+    policy: dict | None
+
+
+def run_episodes(spec: EpisodeSpec, targets: TargetSet, episode_offset: int = 0, ik_goals: np.ndarray | None = None,
+                 arm: ArmModel | None = None, progress: bool = False) -> EpisodeChunk:
+    """One loop trial (then the hold) per target, episodes ``episode_offset + i``."""
+    arm = arm or load_arm_model()
+    controller_name, backend_name, plant, collisions = spec.controller, spec.backend, spec.plant, spec.collisions
+    max_duration_s, hold_ticks = spec.max_duration_s, spec.hold_ticks
     backend = make_backend(backend_name, plant, collisions)
-    cfg = loop_config(kp, kd, paper, gravity_feedforward, **(loop_overrides or {}))
+    cfg = loop_config(spec.kp, spec.kd, spec.paper, spec.gravity_feedforward, **spec.loop_overrides)
     if controller_name == "min_energy":  # the first entry may come as late as the cap allows
         cfg = dataclasses.replace(cfg, max_ticks=max(cfg.max_ticks, int(math.ceil(max_duration_s / cfg.dt_s))))
     loop = ControlLoop(backend, arm, SafetyPipeline.for_arm(arm, proximity=collisions), FaultLatch(),
@@ -179,7 +239,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     if controller_name == "policy":
         from policy_runtime.actor import load_actor
 
-        actor = load_actor(policy_path, arm)
+        actor = load_actor(spec.policy_path, arm)
         controller = PolicyController(actor)
     elif controller_name == "minjerk":
         actor = None
@@ -190,7 +250,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         from policy_runtime.oracle.problem import DEFAULT_COMPILE_DIR, OracleOptions
 
         actor = None
-        planner = OptimalPlanner(arm, loop.power, oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
+        planner = OptimalPlanner(arm, loop.power, spec.oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
         controller = OptimalController(arm.dq_max_rad_s[0], loop.config.dt_s)
     elif controller_name == "min_energy":
         from policy_runtime.controllers import MinEnergyController
@@ -208,47 +268,98 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     sat = []
     simulated = isinstance(backend, SimulatedPlant)  # MuJoCo: plant, contacts, saturation
     for i in tqdm(range(n), desc=f"{backend_name} {controller_name}", disable=not progress, leave=False):
-        if simulated:
-            backend.seek_episode(episode_offset + i)
-        backend.reset(targets.q_init_rad[i])
-        loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
-        loop.q_hold_rad = None
-        if ik_goals is not None:
-            q_goal = np.asarray(ik_goals[i], dtype=float)
-        elif controller_name == "minjerk" and oracle_goal:
-            q_goal = targets.q_goal_rad[i]
-        else:
-            q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
-                              seed=episode_offset + i, options=IKOptions()).q_rad
-        plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
-        eplan = (planner.plan(targets.q_init_rad[i], np.zeros(len(q_goal)), q_goal, max_duration_s, clearances)
-                 if controller_name == "min_energy" else None)
-        target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
-                             None if plan is None else plan.trajectory,
-                             None if eplan is None else eplan.trajectory)
-        session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
-        o = session.reach(controller, target)
-        hold = run_hold(session, backend, arm, target, hold_ticks) if hold_ticks and o.status != "aborted" else None
-        if loop.latch.active:
-            loop.latch.reset()
-        outs.append(o)
-        rows.append(_row(o, hold, backend.plant if simulated and plant is not None else None))
-        if eplan is not None:
-            rows[-1]["min_energy"] = {**eplan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
-                                      "controller_fallback": controller.fallback}
-        if plan is not None:
-            rows[-1]["optimal"] = {**plan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
-                                   "controller_fallback": controller.fallback}
-        contacts = backend.contacts if simulated else None  # since this episode's reset
-        rows[-1]["contact_substeps"] = contacts["substeps"] if contacts is not None else None
-        rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
-        sat.append(float(backend.saturation_fraction) if simulated else float("nan"))
+        try:
+            _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated,
+                     planner if controller_name in ("optimal", "min_energy") else None,
+                     clearances if controller_name == "min_energy" else None, outs, rows, sat)
+        except Exception as exc:
+            backend.close()
+            raise EpisodeFailed(episode_offset + i, type(exc).__name__, str(exc)) from exc
     backend.close()
-    metrics = _metrics(outs, rows, sat, loop.config.dt_s, loop.power.baseline_w)
-    metrics["contacts"] = _contacts(rows, collisions and backend_name == "mujoco")
-    metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": kp, "kd": kd,
-                    "gravity_feedforward": loop.config.gravity_feedforward, "paper_loop": paper,
-                    "settle": dataclasses.asdict(loop.config.settle), "integral": dataclasses.asdict(loop.config.integral),
+    policy = None if actor is None else {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
+    return EpisodeChunk(outs, rows, sat, loop.config.dt_s, loop.power.baseline_w, loop.config, policy)
+
+
+def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated, planner,
+             clearances, outs, rows, sat) -> None:
+    controller_name, plant = spec.controller, spec.plant
+    if simulated:
+        backend.seek_episode(episode_offset + i)
+    backend.reset(targets.q_init_rad[i])
+    loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
+    loop.q_hold_rad = None
+    if ik_goals is not None:
+        q_goal = np.asarray(ik_goals[i], dtype=float)
+    elif controller_name == "minjerk" and spec.oracle_goal:
+        q_goal = targets.q_goal_rad[i]
+    else:
+        q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
+                          seed=episode_offset + i, options=IKOptions()).q_rad
+    plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
+    eplan = (planner.plan(targets.q_init_rad[i], np.zeros(len(q_goal)), q_goal, spec.max_duration_s, clearances)
+             if controller_name == "min_energy" else None)
+    target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
+                         None if plan is None else plan.trajectory,
+                         None if eplan is None else eplan.trajectory)
+    session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
+    o = session.reach(controller, target)
+    hold = (run_hold(session, backend, arm, target, spec.hold_ticks)
+            if spec.hold_ticks and o.status != "aborted" else None)
+    if loop.latch.active:
+        loop.latch.reset()
+    outs.append(o)
+    rows.append(_row(o, hold, backend.plant if simulated and plant is not None else None))
+    if eplan is not None:
+        rows[-1]["min_energy"] = {**eplan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
+                                  "controller_fallback": controller.fallback}
+    if plan is not None:
+        rows[-1]["optimal"] = {**plan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
+                               "controller_fallback": controller.fallback}
+    contacts = backend.contacts if simulated else None  # since this episode's reset
+    rows[-1]["contact_substeps"] = contacts["substeps"] if contacts is not None else None
+    rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
+    sat.append(float(backend.saturation_fraction) if simulated else float("nan"))
+
+
+@dataclass(frozen=True)
+class _ChunkJob:
+    spec: EpisodeSpec
+    targets: TargetSet
+    start: int
+    ik_goals: np.ndarray | None
+
+
+def _run_chunk(job: _ChunkJob) -> EpisodeChunk:
+    return run_episodes(job.spec, job.targets, job.start, job.ik_goals)
+
+
+def _fan_out(executor, spec: EpisodeSpec, targets: TargetSet, episode_offset: int, ik_goals, progress: bool) -> EpisodeChunk:
+    """The episodes in chunks on ``executor``, joined in episode order."""
+    from training.executors import ordered
+
+    n = len(targets)
+    size = max(1, math.ceil(n / max(1, 4 * executor.parallelism)))
+    jobs = [_ChunkJob(spec, targets.subset(np.arange(s, min(s + size, n))), episode_offset + s,
+                      None if ik_goals is None else np.asarray(ik_goals)[s:s + size]) for s in range(0, n, size)]
+    labels = [f"episodes {j.start}..{j.start + len(j.targets) - 1}" for j in jobs]
+    results = tqdm(executor.map_unordered(f"{spec.backend} {spec.controller}", _run_chunk, jobs, labels),
+                   total=len(jobs), desc=f"{spec.backend} {spec.controller}", disable=not progress, leave=False)
+    chunks = ordered(results, len(jobs))
+    first = chunks[0]
+    return EpisodeChunk([o for c in chunks for o in c.outs], [r for c in chunks for r in c.rows],
+                        [x for c in chunks for x in c.sat], first.dt_s, first.baseline_w, first.config, first.policy)
+
+
+def _assemble(spec: EpisodeSpec, chunk: EpisodeChunk, n: int, keep_rows: bool, keep_traces: bool) -> dict:
+    """The metrics dict of :func:`run_loop_episodes` from its episodes."""
+    controller_name, backend_name, plant = spec.controller, spec.backend, spec.plant
+    outs, rows, sat, config = chunk.outs, chunk.rows, chunk.sat, chunk.config
+    max_duration_s = spec.max_duration_s
+    metrics = _metrics(outs, rows, sat, chunk.dt_s, chunk.baseline_w)
+    metrics["contacts"] = _contacts(rows, spec.collisions and backend_name == "mujoco")
+    metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": spec.kp,
+                    "kd": spec.kd, "gravity_feedforward": config.gravity_feedforward, "paper_loop": spec.paper,
+                    "settle": dataclasses.asdict(config.settle), "integral": dataclasses.asdict(config.integral),
                     "plant": plant.to_dict() if plant is not None else PlantSpec().to_dict()})
     if controller_name == "min_energy":
         mp = [r["min_energy"] for r in rows]
@@ -270,9 +381,11 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         metrics["rows"] = rows
     if keep_traces:
         metrics["traces"] = [o.trace for o in outs]
-    if actor is not None:
-        metrics["policy"] = {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
+    if chunk.policy is not None:
+        metrics["policy"] = chunk.policy
     return metrics
+
+
 
 
 def _contacts(rows: list[dict], counted: bool) -> dict:
@@ -359,14 +472,24 @@ def _metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, base
 def evaluate_dynamics(controller_name: str, episodes: int, seed: int, policy_path: str | Path | None = None,
                       targets_kind: str = "joint", kp: float = 50.0, kd: float = 1.5, backend: str = "mujoco",
                       progress: bool = True, gravity_feedforward: bool | None = None, paper: bool = False,
-                      plant: PlantSpec | None = None, collisions: bool = True, oracle_options=None) -> dict:
+                      plant: PlantSpec | None = None, collisions: bool = True, oracle_options=None,
+                      workers: int = 1, ray_address: str | None = None) -> dict:
     """``g1reach eval --backend mujoco``: targets from ``seed``, PD gains kp [N m/rad], kd [N m s/rad];
-    ``collisions``: the G1's body in the plant and the proximity guard (see :func:`run_loop_episodes`)."""
+    ``collisions``: the G1's body in the plant and the proximity guard (see :func:`run_loop_episodes`).
+    ``workers`` > 1: the episodes in a local pool of processes; ``ray_address``: as Ray tasks
+    (``training.executors``); the metrics are the serial run's."""
+    from training.executors import make_executor
+
     arm = load_arm_model()
     targets, ik_res = make_targets(arm, targets_kind, episodes, seed)
-    m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress,
-                          gravity_feedforward=gravity_feedforward, paper=paper, plant=plant, collisions=collisions,
-                          oracle_options=oracle_options)
+    kwargs = dict(gravity_feedforward=gravity_feedforward, paper=paper, plant=plant, collisions=collisions,
+                  oracle_options=oracle_options)
+    if workers == 1 and ray_address is None:
+        m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress, **kwargs)
+    else:
+        with make_executor(workers, ray_address) as executor:
+            m = run_loop_episodes(controller_name, targets, backend, policy_path, kp, kd, arm, progress,
+                                  executor=executor, **kwargs)
     m.update(seed=seed, targets=targets_kind)
     if ik_res is not None:
         m["ik_residual_m"] = summary_stats(ik_res)

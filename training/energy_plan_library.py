@@ -13,7 +13,6 @@ from it; an existing library is never overwritten unless asked.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S, SETTLE_ALLOWANCE_S
 from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
 from policy_runtime.energy_plan.warm_start import save_library
+from training.executors import make_executor
 
 #: SQP iterations per library plan [-] (chosen: 80, past where the energy stops changing by
 #: 1e-3 J on the reaches measured while building the first library).
@@ -79,7 +79,9 @@ def pairs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanOptions = PlanOptions(),
-                  checkpoint_every: int = 100, overwrite: bool = False) -> dict:
+                  checkpoint_every: int = 100, overwrite: bool = False, ray_address: str | None = None) -> dict:
+    """Solve the ``n`` reaches of ``seed`` (in ``workers`` processes, 1: here, or as Ray tasks
+    on the cluster at ``ray_address``: ``training.executors``) and write the library."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists: pass overwrite to replace it")
@@ -98,9 +100,10 @@ def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanO
                  T=np.array([done[i][1] for i in idx]), E=np.array([done[i][2] for i in idx]))
 
     failed = 0
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_init, initargs=(options,)) as pool:
-        for k, (i, r) in enumerate(tqdm(pool.imap_unordered(_solve, todo), total=len(todo), desc="plan library")):
+    with make_executor(workers, ray_address) as executor:
+        results = executor.map_unordered("plan library", _solve, todo, [f"reach {it[0]}" for it in todo], _init,
+                                         (options,))
+        for k, (_, (i, r)) in enumerate(tqdm(results, total=len(todo), desc="plan library")):
             if r is None:
                 failed += 1
                 continue
@@ -128,6 +131,9 @@ if __name__ == "__main__":
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=2027)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                    help="solve as Ray tasks on this cluster (auto: the one `ray start --head` started)")
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args()
-    print(json.dumps(build_library(Path(a.out), a.n, a.seed, a.workers, overwrite=a.overwrite), indent=2))
+    print(json.dumps(build_library(Path(a.out), a.n, a.seed, a.workers, overwrite=a.overwrite, ray_address=a.ray),
+                     indent=2))

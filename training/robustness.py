@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from arm import load_arm_model
 from policy_runtime.settle import IntegralConfig
 from sim_backend.plant import PlantSpec, Randomization
 from training.dynamics_eval import run_loop_episodes
+from training.executors import make_executor
 from training.targets import TargetSet, sample_envelope_targets
 
 #: Acceptance bound of a settled reach (issue 10): 1 cm, 3 deg.
@@ -142,10 +142,13 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
 
 def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, hold_s: float = 10.0,
                    conditions: list[str] | None = None, controller: str = "policy", policy_path: str | None = None,
-                   workers: int = 2, progress: bool = True, collisions: bool = True) -> dict:
+                   workers: int = 2, progress: bool = True, collisions: bool = True,
+                   ray_address: str | None = None) -> dict:
     """Run (or resume) every condition; writes JSON per condition, the summary and the plot.
     ``collisions``: the G1's body in the plant and the proximity guard (as the service);
-    False: the arm alone (the paper's tables, and this table before the body model)."""
+    False: the arm alone (the paper's tables, and this table before the body model).
+    Episode chunks run in ``workers`` processes (1: here), or as Ray tasks on the cluster at
+    ``ray_address`` (``training.executors``); the result is the same either way."""
     from tqdm import tqdm
 
     out = Path(out_dir)
@@ -157,18 +160,20 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
         raise ValueError(f"unknown conditions {unknown}; known: {defaults + list(ABLATIONS)}")
     all_conditions = {c: _condition(c, seed) for c in names}
     hold_ticks = int(round(hold_s / 0.01))
-    chunk = max(1, math.ceil(episodes / max(1, 4 * workers)))
     todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller, collisions)]
     targets = reachable_targets(episodes, seed) if todo else None
-    jobs = [_Job(c, all_conditions[c][0], targets.subset(np.arange(s, min(s + chunk, episodes))), s, hold_ticks,
-                 controller, policy_path, all_conditions[c][1], collisions)
-            for c in todo for s in range(0, episodes, chunk)]
     rows: dict[str, dict[int, list]] = {}
-    if jobs:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(max(1, workers)) as pool:
-            for r in tqdm(pool.imap_unordered(_run_chunk, jobs), total=len(jobs), desc="robustness",
-                          disable=not progress):
+    if todo:
+        with make_executor(workers, ray_address) as executor:
+            # chunks: a few per process (the result does not depend on them: every episode is
+            # seeded by its index, ``episode_offset``)
+            chunk = max(1, math.ceil(episodes / max(1, 4 * executor.parallelism)))
+            jobs = [_Job(c, all_conditions[c][0], targets.subset(np.arange(s, min(s + chunk, episodes))), s,
+                         hold_ticks, controller, policy_path, all_conditions[c][1], collisions)
+                    for c in todo for s in range(0, episodes, chunk)]
+            labels = [f"condition {j.condition}, episodes {j.start}..{j.start + len(j.targets) - 1}" for j in jobs]
+            for _, r in tqdm(executor.map_unordered("robustness", _run_chunk, jobs, labels), total=len(jobs),
+                             desc="robustness", disable=not progress):
                 rows.setdefault(r["condition"], {})[r["start"]] = r["rows"]
                 got = rows[r["condition"]]
                 if sum(len(v) for v in got.values()) == episodes:

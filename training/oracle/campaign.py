@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.minjerk import plan_min_jerk
 from power import TERM_NAMES, PowerModel
 from training.env import BatchedReachEnv, ReachEnvConfig
+from training.executors import Executor, make_executor
 from training.evaluation import ActorBatchController, MinJerkBatchController, run_kinematic_episodes
 from policy_runtime.oracle.problem import EndCondition, OracleOptions, OracleProblem, Trajectory, min_jerk_guess
 from training.targets import TargetSet, sample_target_set
@@ -154,7 +154,7 @@ def _solve_one(item: tuple) -> dict:
     return out
 
 
-def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, workers: int,
+def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, executor: Executor,
               progress: bool = True) -> dict[int, dict]:
     """Solve every item not yet in ``checkpoint`` (JSON lines), appending as they finish."""
     done: dict[int, dict] = {}
@@ -168,9 +168,9 @@ def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, work
     todo = [it for it in items if int(it[0]) not in done]
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="oracle solves", disable=not progress)
-    with checkpoint.open("a") as fh:
+    with open_checkpoint(checkpoint) as fh:
         try:
-            for rec in map_solves(_solve_one, todo, _init_worker, (options,), workers):
+            for rec in map_solves(_solve_one, todo, _init_worker, (options,), executor):
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 done[rec["index"]] = rec
@@ -180,21 +180,27 @@ def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, work
     return done
 
 
-def map_solves(fn, todo: list, initializer, initargs: tuple, workers: int):
-    """``fn(item)`` for every item of ``todo``, as they finish: here after ``initializer``
-    with one worker, else in a pool of ``workers`` spawned processes (terminated when the
-    consumer stops, e.g. on Ctrl-C: the checkpoint keeps what finished)."""
-    if not todo:
-        return
-    if workers <= 1:
-        initializer(*initargs)
-        yield from map(fn, todo)
-        return
-    pool = mp.get_context("spawn").Pool(workers, initializer=initializer, initargs=initargs)
-    try:
-        yield from pool.imap_unordered(fn, todo)
-    finally:
-        pool.terminate()
+def open_checkpoint(path: Path):
+    """``path`` opened to append JSON lines; a last line cut by a kill is ended first, so
+    the next record starts a line of its own (the cut line stays unreadable: solved again)."""
+    if path.exists() and path.stat().st_size:
+        with path.open("rb") as fh:
+            fh.seek(-1, 2)
+            cut = fh.read(1) != b"\n"
+        if cut:
+            with path.open("a") as fh:
+                fh.write("\n")
+    return path.open("a")
+
+
+def map_solves(fn, todo: list, initializer, initargs: tuple, executor: Executor):
+    """``fn(item)`` for every item of ``todo`` (``item[0]``: the target's index), as they
+    finish, on ``executor`` (``training.executors``: here, a local pool of spawned
+    processes terminated when the consumer stops, e.g. on Ctrl-C, or Ray tasks cancelled
+    then; the checkpoint keeps what finished). A failure names its target."""
+    labels = [f"target {int(it[0])}" for it in todo]
+    for _, rec in executor.map_unordered("oracle", fn, todo, labels, initializer, initargs):
+        yield rec
 
 
 # ----------------------------------------------------------------- the actor, settled
@@ -250,8 +256,11 @@ def stats_of(x) -> dict:
 
 
 def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions = OracleOptions(),
-               policy_path: str | Path | None = None, workers: int = 1, progress: bool = True) -> dict:
-    """The whole campaign; writes ``json_path`` and returns its content (see the module doc)."""
+               policy_path: str | Path | None = None, workers: int = 1, progress: bool = True,
+               ray_address: str | None = None) -> dict:
+    """The whole campaign; writes ``json_path`` and returns its content (see the module doc).
+    The solves run in ``workers`` processes (1: here) or as Ray tasks on the cluster at
+    ``ray_address`` (``training.executors``); each is the same wherever it runs."""
     from policy_runtime.actor import load_actor
     from training.config import env_config_from_card
 
@@ -275,7 +284,8 @@ def run_oracle(episodes: int, seed: int, json_path: Path, options: OracleOptions
     items = [(j, targets.q_init_rad[j], targets.q_goal_rad[j], q_ik[j], targets.p_target_m[j], targets.R_target[j])
              for j in range(episodes)]
     t0 = time.monotonic()
-    solved = solve_all(items, options, Path(str(json_path) + ".partial.jsonl"), workers, progress)
+    with make_executor(workers, ray_address) as executor:
+        solved = solve_all(items, options, Path(str(json_path) + ".partial.jsonl"), executor, progress)
     wall_s = time.monotonic() - t0
 
     def oracle_tables(end: EndCondition, fallback_tables):

@@ -45,8 +45,9 @@ from policy_runtime.oracle.problem import (EndCondition, OracleOptions, OracleOp
                                            min_jerk_guess)
 from power import TERM_NAMES
 from training.env import BatchedReachEnv
-from training.oracle.campaign import (ABS_OPTIONS, LIMIT_RATIO_MAX, abs_terms, map_solves, metric_of, plan_table, replay,
-                                     stats_of)
+from training.oracle.campaign import (ABS_OPTIONS, LIMIT_RATIO_MAX, abs_terms, map_solves, metric_of, open_checkpoint,
+                                     plan_table, replay, stats_of)
+from training.executors import make_executor
 from training.targets import sample_target_set
 
 #: Keys of a result that are wall-clock timings (differ between two runs of the same key).
@@ -169,17 +170,17 @@ def load_checkpoint(path: Path, oracle_key: dict, plan_key: dict) -> tuple[dict[
 
 
 def solve_all(items: list[tuple], options: OracleOptions, checkpoint: Path, oracle_key: dict, plan_key: dict,
-              planner, workers: int, progress: bool = True) -> tuple[dict[int, dict], dict[int, dict], int]:
+              planner, executor, progress: bool = True) -> tuple[dict[int, dict], dict[int, dict], int]:
     """Solve and plan every target (``items``: index, q0, q_ik, max_duration_s) not yet in
-    ``checkpoint`` (JSON lines), appending as they finish: the oracle in ``workers``
-    processes, the plans (tens of milliseconds each) here, one after another."""
+    ``checkpoint`` (JSON lines), appending as they finish: the oracle on ``executor``
+    (``training.executors``), the plans (tens of milliseconds each) here, one after another."""
     solves, plans, stale = load_checkpoint(checkpoint, oracle_key, plan_key)
     todo = [it[:3] + (oracle_key,) for it in items if int(it[0]) not in solves]
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    with checkpoint.open("a") as fh:
+    with open_checkpoint(checkpoint) as fh:
         bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="oracle", disable=not progress)
         try:
-            for rec in map_solves(_solve_one, todo, _init_worker, (options,), workers):
+            for rec in map_solves(_solve_one, todo, _init_worker, (options,), executor):
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 solves[rec["index"]] = rec
@@ -211,7 +212,8 @@ def goal_configurations(targets, arm, power, seed: int, policy_path=None) -> tup
 
 def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: Path,
                     options: OracleOptions = OracleOptions(), policy_path: str | Path | None = None,
-                    workers: int = 1, progress: bool = True, overwrite: bool = False) -> dict:
+                    workers: int = 1, progress: bool = True, overwrite: bool = False,
+                    ray_address: str | None = None) -> dict:
     """The whole comparison at one cap; writes ``json_path`` (refused if it exists, unless
     ``overwrite``) and returns its content (see the module doc). ``options.duration_max_s``
     is replaced by :func:`plan_cap_s` of ``max_duration_s``."""
@@ -245,8 +247,9 @@ def run_settled_cap(episodes: int, seed: int, max_duration_s: float, json_path: 
 
     items = [(j, targets.q_init_rad[j], q_ik[j], float(max_duration_s)) for j in range(episodes)]
     t0 = time.monotonic()
-    solves, plans, stale = solve_all(items, options, Path(str(json_path) + ".partial.jsonl"), oracle_key, plan_key,
-                                     planner, workers, progress)
+    with make_executor(workers, ray_address) as executor:
+        solves, plans, stale = solve_all(items, options, Path(str(json_path) + ".partial.jsonl"), oracle_key,
+                                         plan_key, planner, executor, progress)
     wall_s = time.monotonic() - t0
 
     mj_tabs = [plan_table(targets.q_init_rad[j], q_ik[j], dt, dq_max) for j in range(episodes)]
