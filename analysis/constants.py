@@ -56,3 +56,6 @@ QUEUE_FULL_DELAY_S = 1.0
 CAMPAIGN_TRIALS_FILE = "campaign_trials.jsonl"
 CAMPAIGN_CONFIG_FILE = "campaign_config.json"
 CAMPAIGN_FORMAT = "g1reach.campaign/1"
+#: Upper percentile of the energy per reach in the robot comparison of a fleet report [%]
+#: (issue 28: "mean, median, p95").
+ROBOT_ENERGY_PERCENTILE = 95

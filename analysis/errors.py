@@ -142,3 +142,75 @@ class ArchiveWithoutPowerWarning(UserWarning):
         self.path, self.trial_id = Path(path), trial_id
         super().__init__(f"skipping {self.path} (trial {trial_id}): no measured power in /power.measured_w "
                          "(the backend does not measure power); it cannot be used for identification")
+
+
+# ------------------------------------------------------------------ fleet (bucket) sources
+class FleetError(ReportError):
+    """Base of every failure reading the fleet archive in a bucket (:mod:`analysis.fleet`).
+    No message carries a credential: endpoints are shown without user info."""
+
+
+class FleetFilterError(FleetError, ValueError):
+    """A filter option is invalid (a date that is not ISO, since after until, a filter for a
+    folder source). Attributes: name, value, requirement."""
+
+    def __init__(self, name: str, value: Any, requirement: str) -> None:
+        self.name, self.value, self.requirement = name, value, requirement
+        super().__init__(f"{name} = {value!r}: {requirement}")
+
+
+class UnknownRobotError(FleetError, ValueError):
+    """A requested robot has no index object under the bucket prefix. Attributes: robot_ids
+    (the unknown ones), known (the robots the bucket holds), url."""
+
+    def __init__(self, robot_ids: Sequence[str], known: Sequence[str], url: str) -> None:
+        self.robot_ids, self.known, self.url = list(robot_ids), list(known), url
+        super().__init__(f"{url} holds no archive of robot(s) {self.robot_ids}; robots there: "
+                         f"{self.known or 'none'}")
+
+
+class EmptySelectionError(FleetError, ValueError):
+    """The filters select no archive. Attributes: url, selection (the filters as a dict),
+    n_indexed (index objects read before filtering)."""
+
+    def __init__(self, url: str, selection: Mapping[str, Any], n_indexed: int) -> None:
+        self.url, self.selection, self.n_indexed = url, dict(selection), n_indexed
+        super().__init__(f"no archive in {url} matches {self.selection} ({n_indexed} indexed)")
+
+
+class FleetIndexError(FleetError, ValueError):
+    """An index object is malformed or disagrees with its key. Attributes: key, reason."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        self.key, self.reason = key, reason
+        super().__init__(f"index object {key}: {reason}")
+
+
+class ArchiveHashError(FleetError, ValueError):
+    """A downloaded archive's sha256 is not the one its object metadata (or its index entry)
+    states: a corrupted object. Attributes: key, expected_sha256, actual_sha256, against."""
+
+    def __init__(self, key: str, expected_sha256: str | None, actual_sha256: str, against: str) -> None:
+        self.key, self.expected_sha256, self.actual_sha256, self.against = key, expected_sha256, actual_sha256, against
+        stated = f"the {against}'s {expected_sha256}" if expected_sha256 else f"stated: the {against} has no sha256"
+        super().__init__(f"archive {key}: sha256 {actual_sha256} of the downloaded bytes is not {stated}; the object "
+                         "is corrupted or was not uploaded by g1reach (not used)")
+
+
+class BucketAccessError(FleetError, RuntimeError):
+    """The store refused or lacks what was asked (no such bucket or key, access denied, no
+    credentials). Attributes: url, key (None: the bucket), code (the S3 error code), hint."""
+
+    def __init__(self, url: str, key: str | None, code: str, hint: str = "") -> None:
+        self.url, self.key, self.code, self.hint = url, key, code, hint
+        where = f"{url} ({key})" if key else url
+        super().__init__(f"{where}: {code}" + (f"; {hint}" if hint else ""))
+
+
+class BucketUnreachableError(FleetError, RuntimeError):
+    """The store's endpoint does not answer. Attributes: endpoint (without user info), reason."""
+
+    def __init__(self, endpoint: str, reason: str) -> None:
+        self.endpoint, self.reason = endpoint, reason
+        super().__init__(f"cannot reach the object store at {endpoint}: {reason} (check --endpoint-url / "
+                         "AWS_ENDPOINT_URL and the network)")

@@ -153,3 +153,29 @@ def energy_percentile_figure(percentiles_j: Mapping[str, float | None], label: s
     ax.grid(axis="y", alpha=0.3)
     ax.set_title("Episode-energy percentiles", fontsize=10)
     return fig
+
+
+def robot_energy_figure(net_j: Mapping[str, Sequence[float]], absolute_j: Mapping[str, Sequence[float]]) -> Figure:
+    """Energy per reach by robot [J]: net and absolute side by side (boxes: IQR, mean triangle; points)."""
+    robots = list(net_j)
+    fig = Figure(figsize=(max(6.0, 1.6 * len(robots) + 2.0), 4.5), layout="constrained")
+    ax = fig.subplots()
+    rng = np.random.default_rng(JITTER_SEED)
+    for offset, data, color, label in ((-0.18, net_j, "tab:blue", "net"), (0.18, absolute_j, "tab:orange",
+                                                                           "absolute")):
+        vals = [finite_values(data.get(r, [])) for r in robots]
+        pos = np.arange(1, len(robots) + 1) + offset
+        keep = [k for k, v in enumerate(vals) if v.size]
+        if keep:
+            ax.boxplot([vals[k] for k in keep], positions=pos[keep], widths=0.3, showmeans=True,
+                       manage_ticks=False, meanprops={"marker": "^", "markerfacecolor": color,
+                                                      "markeredgecolor": color})
+        for k in keep:
+            ax.scatter(pos[k] + rng.uniform(-0.06, 0.06, vals[k].size), vals[k], s=12, alpha=0.7, color=color,
+                       zorder=3, label=label if k == keep[0] else None)
+    ax.set_xticks(np.arange(1, len(robots) + 1), robots)
+    ax.set_ylabel("energy per reach [J]")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title("Energy per reach by robot (net, absolute)", fontsize=10)
+    return fig

@@ -30,12 +30,21 @@ from analysis.figures import (
     energy_percentile_figure,
     error_boxplot_figure,
     joint_labels,
+    robot_energy_figure,
     save_figure,
     trajectory_figure,
 )
 from analysis.mcap_reader import TrialSeries, load_trial_archive, rows_array
 from analysis.sources import collect_entries, load_energy_reference
-from analysis.stats import as_float, finite_values, nan_stat, summary_stats, trial_metrics
+from analysis.stats import (
+    absolute_energy_j,
+    as_float,
+    finite_values,
+    nan_stat,
+    robot_comparison,
+    summary_stats,
+    trial_metrics,
+)
 
 
 # ----------------------------------------------------------------- one-trial report
@@ -160,6 +169,28 @@ def _html_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _robots_html(robots: Mapping[str, Any], figure_paths: Mapping[str, Path]) -> str:
+    """The robot comparison of a fleet report: energy per reach per robot, and the spread."""
+    esc, p = html.escape, f"p{robots['percentile']}"
+    rows = []
+    for name, r in [*robots["robots"].items(), ("all robots", robots["all"])]:
+        net, ab = r["energy_net_j"], r["energy_absolute_j"]
+        rows.append([esc(name), str(r["n_reaches"]), esc(", ".join(f"{k} {v}" for k, v in r["status_counts"].items())),
+                     esc(", ".join(f"{k} {v}" for k, v in r["controllers"].items()))]
+                    + [_fmt(st[k], 2) for st in (net, ab) for k in ("mean", "median", p)])
+    sp = robots["spread_of_robot_means"]
+    rows.append(["spread of the robots' means (std, range)", str(robots["n_robots"]), "", ""]
+                + [f"{_fmt(sp[m]['std'], 2)} [{_fmt(sp[m]['min'], 2)}, {_fmt(sp[m]['max'], 2)}]" if k == "mean" else ""
+                   for m in ("energy_net_j", "energy_absolute_j") for k in ("mean", "median", p)])
+    out = ["<h2>Robots compared (energy per reach)</h2><p class='note'>net: the report's energy (eq:power); "
+           "absolute: net + the idle baseline x duration (the result's energy.absolute_j).</p>",
+           _html_table(["Robot", "n", "Status", "Controllers", "Net mean (J)", "Net median (J)", f"Net {p} (J)",
+                        "Abs. mean (J)", "Abs. median (J)", f"Abs. {p} (J)"], rows)]
+    if "energy_per_robot" in figure_paths:
+        out.append(f"<img alt='energy per robot' src='{_b64_png(figure_paths['energy_per_robot'])}'>")
+    return "\n".join(out)
+
+
 def _render_html(data: dict, figure_paths: dict[str, Path]) -> str:
     esc = html.escape
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{esc(data['title'])}</title>"
@@ -199,6 +230,8 @@ def _render_html(data: dict, figure_paths: dict[str, Path]) -> str:
     parts.append(_html_table(["Energy term"] + terms, [
         ["Share (%)"] + [f"{_fmt(shares[t]['mean'], 1)} &plusmn; {_fmt(shares[t]['std'], 1)}" for t in terms],
         ["Mean energy (J)"] + [_fmt(data["energy_terms_mean_j"][t], 2) for t in terms]]))
+    if data.get("robots"):
+        parts.append(_robots_html(data["robots"], figure_paths))
     parts.append("<h2>Final end-effector error (fig:hw_ee_error)</h2>")
     if "ee_error" in figure_paths:
         parts.append(f"<img alt='final error box plot' src='{_b64_png(figure_paths['ee_error'])}'>")
@@ -233,7 +266,9 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
                     archives_dir: str | Path | None = None, statuses: Sequence[str] | None = None,
                     position_tolerance_m: float = POSITION_TOLERANCE_M,
                     orientation_tolerance_rad: float = ORIENTATION_TOLERANCE_RAD,
-                    title: str = "G1 left-arm reaching campaign", arm: ArmModel | None = None) -> CampaignReport:
+                    title: str = "G1 left-arm reaching campaign", arm: ArmModel | None = None,
+                    groups: Mapping[str, str] | None = None, fleet: Mapping[str, Any] | None = None,
+                    source_label: str | None = None) -> CampaignReport:
     """Campaign report: tab:hw_results, tab:hw_perjoint + energy-term shares, fig:hw_ee_error,
     fig:energy_distribution; writes ``ee_error.png``, ``energy_distribution.png``,
     ``campaign.json`` (every number) and a self-contained ``report.html`` to ``out_dir``.
@@ -249,6 +284,12 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
         reference: optional reference energy distribution (:func:`load_energy_reference`).
         statuses: keep only trials with these statuses (default: every trial with a result).
         position_tolerance_m, orientation_tolerance_rad: normalisation of fig:hw_ee_error.
+        groups: archive path (``str``) -> robot id: each trial gets ``robot_id`` and
+            ``energy_absolute_j``, ``data["robots"]`` compares the robots
+            (:func:`analysis.stats.robot_comparison`), with its HTML table and
+            ``energy_per_robot.png`` (a fleet report, :func:`analysis.fleet.fleet_report`).
+        fleet: stored as ``data["fleet"]`` (where a fleet report's archives came from).
+        source_label: the source's description (default: from the source).
     Raises:
         CampaignSourceError: no usable trial; FileNotFoundError: a missing source;
         ReferenceDistributionError: an unusable reference.
@@ -281,6 +322,9 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
             skipped.append({"trial_id": m["trial_id"], "reason": f"status {m['status']} not selected"})
             continue
         seen.add(m["trial_id"])
+        if groups is not None:
+            m["robot_id"] = groups.get(str(e.archive)) if e.archive is not None else None
+            m["energy_absolute_j"] = absolute_energy_j(series, e.record)
         m["batch"] = camp.get("batch")
         m["index"] = camp.get("index")
         trials.append(m)
@@ -319,10 +363,16 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
                                  out / "ee_error.png"),
                "energy_distribution": save_figure(energy_percentile_figure(pct, "campaign", ref),
                                             out / "energy_distribution.png")}
+    robots = robot_comparison(trials) if groups is not None else None
+    if robots is not None:
+        figures["energy_per_robot"] = save_figure(robot_energy_figure(
+            {r: [t["energy_j"] for t in trials if t.get("robot_id") == r] for r in robots["robots"]},
+            {r: [t["energy_absolute_j"] for t in trials if t.get("robot_id") == r] for r in robots["robots"]}),
+            out / "energy_per_robot.png")
     from telemetry.archive import software_version
 
     data = {
-        "format": "g1reach.campaign-report/1", "title": title, "source": description,
+        "format": "g1reach.campaign-report/1", "title": title, "source": source_label or description,
         "generated_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "software_version": software_version(),
         "n_trials": len(trials), "status_counts": status_counts, "n_within_tolerance": within,
         "tolerances": {"position_m": position_tolerance_m, "orientation_rad": orientation_tolerance_rad},
@@ -334,6 +384,10 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
                               "orientation": [None if v is None else v / orientation_tolerance_rad for v in oe]},
         "figures": {k: v.name for k, v in figures.items()}, "skipped": skipped, "trials": trials,
     }
+    if robots is not None:
+        data["robots"] = robots
+    if fleet is not None:
+        data["fleet"] = dict(fleet)
     data = json.loads(dumps_json(data))
     json_path = out / "campaign.json"
     json_path.write_text(json.dumps(data, indent=2))

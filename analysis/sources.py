@@ -80,8 +80,14 @@ def _record_entries(records: Sequence[Any], archives_dir: Path | None, source: A
 
 
 def collect_entries(source: Any, archives_dir: str | Path | None) -> tuple[list[Entry], list, str]:
-    """(entries, skipped, description) of a campaign source."""
+    """(entries, skipped, description) of a campaign source (a list of :class:`Path`: those
+    archive files, e.g. a fleet selection fetched from a bucket)."""
     adir = Path(archives_dir) if archives_dir is not None else None
+    if isinstance(source, (list, tuple)) and source and all(isinstance(p, Path) for p in source):
+        missing = [p for p in source if not p.is_file()]
+        if missing:
+            raise FileNotFoundError(f"archive not found: {missing[0]}")
+        return [Entry(p.stem, None, p) for p in source], [], f"{len(source)} archives"
     if isinstance(source, (list, tuple)):
         e, sk = _record_entries(source, adir, "records")
         return e, sk, f"{len(source)} trial records"

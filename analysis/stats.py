@@ -9,7 +9,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 
-from analysis.constants import STD_DDOF
+from analysis.constants import ROBOT_ENERGY_PERCENTILE, STD_DDOF
 from analysis.mcap_reader import TrialSeries
 
 
@@ -124,3 +124,45 @@ def trial_metrics(series: TrialSeries | None = None, record: Mapping[str, Any] |
     out["energy_per_joint_share_pct"] = ([None if v is None else 100.0 * v / e for v in out["energy_per_joint_j"]]
                                          if e and out["energy_per_joint_j"] else None)
     return out
+
+
+# ------------------------------------------------------------------ robots compared
+def absolute_energy_j(series: TrialSeries | None, record: Mapping[str, Any] | None = None) -> float | None:
+    """A trial's absolute energy [J] (net + the idle baseline x duration; the result's
+    ``energy.absolute_j``, power.metrics), from the archive's result, else the record's; None without one."""
+    res = (series.result if series is not None and series.result else (record or {}).get("result")) or {}
+    v = (res.get("energy") or {}).get("absolute_j") if isinstance(res.get("energy"), Mapping) else None
+    return as_float(v) if isinstance(v, (int, float)) else None
+
+
+def energy_per_reach(values: Iterable[Any]) -> dict:
+    """mean, median, p95 (:data:`ROBOT_ENERGY_PERCENTILE`), std, min, max, n of the finite
+    energies [J] (None when n = 0)."""
+    values = list(values)
+    s = summary_stats(values)
+    a = finite_values(values)
+    s[f"p{ROBOT_ENERGY_PERCENTILE}"] = float(np.percentile(a, ROBOT_ENERGY_PERCENTILE)) if a.size else None
+    return s
+
+
+def _robot_row(trials: list[dict]) -> dict:
+    status: dict[str, int] = {}
+    ctl: dict[str, int] = {}
+    for t in trials:
+        status[str(t["status"])] = status.get(str(t["status"]), 0) + 1
+        ctl[str(t.get("controller"))] = ctl.get(str(t.get("controller")), 0) + 1
+    return {"n_reaches": len(trials), "status_counts": status, "controllers": ctl,
+            "energy_net_j": energy_per_reach([t.get("energy_j") for t in trials]),
+            "energy_absolute_j": energy_per_reach([t.get("energy_absolute_j") for t in trials])}
+
+
+def robot_comparison(trials: list[dict], key: str = "robot_id") -> dict:
+    """The robots of a fleet report compared: per robot (``trials``' ``key``) the reaches, their
+    statuses and controllers, and the energy per reach, net (the report's ``energy_j``) and
+    absolute (``energy_absolute_j``), as :func:`energy_per_reach`; the same over all robots;
+    and the spread of the robots' mean energies (:func:`summary_stats` over the robots)."""
+    robots = sorted({str(t[key]) for t in trials if t.get(key) is not None})
+    per = {r: _robot_row([t for t in trials if str(t.get(key)) == r]) for r in robots}
+    spread = {m: summary_stats([per[r][m]["mean"] for r in robots]) for m in ("energy_net_j", "energy_absolute_j")}
+    return {"percentile": ROBOT_ENERGY_PERCENTILE, "n_robots": len(robots), "robots": per,
+            "all": _robot_row(trials), "spread_of_robot_means": spread}

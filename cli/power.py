@@ -5,9 +5,63 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cli.report import add_fleet_options
+
 # Trial loaders for `g1reach power identify`: format -> "module:function" taking a path and
 # returning list[power.trial_data.TrialData]; add a loader here (e.g. MCAP archives).
 POWER_TRIAL_LOADERS = {"npz": "power.trial_data:load_npz_trials", "mcap": "analysis.power_data:load_mcap_trials"}
+
+
+#: Default trial format of a folder source (an s3:// source is always MCAP archives).
+DEFAULT_TRIAL_FORMAT = "npz"
+
+
+def robots_json_path(out: Path) -> Path:
+    """Where a fleet identification writes its per-robot fits: beside ``out``, ``<stem>.robots.json``."""
+    return out.with_name(out.stem + ".robots.json")
+
+
+def _print_robot_fits(per_robot: dict) -> None:
+    """Per-robot parameters and their spread across robots, one row per parameter."""
+    robots = list(per_robot["robots"])
+    fitted = [r for r in robots if "parameters" in per_robot["robots"][r]]
+    for r in robots:
+        fit = per_robot["robots"][r]
+        if "error" in fit:
+            print(f"  robot {r}: {fit['n_trials']} trials, not identified ({fit['error']})")
+        else:
+            hold = "" if fit["holdout_r2"] is None else f", hold-out R^2 = {fit['holdout_r2']:.4f}"
+            print(f"  robot {r}: {fit['n_trials']} trials, {fit['n_windows']} windows, R^2 = {fit['r2']:.4f}, "
+                  f"RMSE = {fit['rmse_w']:.3f} W{hold}")
+    if not fitted:
+        return
+    print(f"  {'param':8s} " + " ".join(f"{r[:12]:>12s}" for r in fitted)
+          + f" {'mean':>10s} {'std':>9s} {'min':>9s} {'max':>9s}")
+    for name, st in per_robot["spread"].items():
+        vals = [per_robot["robots"][r]["parameters"].get(name) for r in fitted]
+        print(f"  {name:8s} " + " ".join(f"{'-' if v is None else f'{v:.4f}':>12s}" for v in vals)
+              + f" {st['mean']:10.4f} {st['std']:9.4f} {st['min']:9.4f} {st['max']:9.4f}")
+
+
+def _fleet_trials(args: argparse.Namespace):
+    """(trials, per-robot trials, provenance) of an s3:// source; None on a reported failure."""
+    from analysis.errors import FleetError, FleetFilterError
+    from analysis.fleet_power import load_fleet_trials
+    from cli.report import fleet_failure, fleet_selection
+    from telemetry.bucket import BucketError
+
+    try:
+        if args.format not in (None, "mcap"):
+            raise FleetFilterError("--format", args.format, "an s3:// source holds MCAP archives (--format mcap)")
+        ft = load_fleet_trials(args.trials, fleet_selection(args, args.trials), endpoint_url=args.endpoint_url,
+                               profile=args.profile, cache_dir=args.cache)
+    except (FleetError, BucketError) as exc:
+        fleet_failure("power identify", exc)
+        return None
+    print(f"{ft.provenance['n_selected']} of {ft.provenance['n_indexed']} indexed archives selected from "
+          f"{ft.provenance['bucket']}; {sum(len(v) for v in ft.by_robot.values())} with measured power "
+          f"({', '.join(f'{r} {len(v)}' for r, v in sorted(ft.by_robot.items()))})")
+    return ft
 
 
 def _cmd_power_identify(args: argparse.Namespace) -> int:
@@ -16,15 +70,33 @@ def _cmd_power_identify(args: argparse.Namespace) -> int:
     from arm import load_arm_model
     from power.identify import identify
     from power.regressor import parse_pairs
+    from telemetry.bucket import is_bucket_url
 
-    module, func = POWER_TRIAL_LOADERS[args.format].split(":")
-    trials = getattr(importlib.import_module(module), func)(Path(args.trials))
     out = Path(args.out)
+    fleet = None
+    if is_bucket_url(args.trials):
+        if (out.exists() or robots_json_path(out).exists()) and not args.force:
+            raise FileExistsError(f"{out} or {robots_json_path(out)} exists (use --force to overwrite)")
+        fleet = _fleet_trials(args)
+        if fleet is None:
+            return 2
+        trials = fleet.all_trials
+    else:
+        from analysis.errors import FleetError
+        from cli.report import fleet_failure, fleet_selection
+
+        try:
+            fleet_selection(args, args.trials)
+        except FleetError as exc:
+            return fleet_failure("power identify", exc)
+        module, func = POWER_TRIAL_LOADERS[args.format or DEFAULT_TRIAL_FORMAT].split(":")
+        trials = getattr(importlib.import_module(module), func)(Path(args.trials))
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists (use --force to overwrite)")
     arm = load_arm_model()
-    r = identify(trials, arm.tau0_nm(), pairs=parse_pairs(args.pairs), nonneg=args.nonneg,
-                 holdout_fraction=args.holdout, seed=args.seed, ridge=args.ridge, fix_a=args.fix_a)
+    fit_kw = dict(pairs=parse_pairs(args.pairs), nonneg=args.nonneg, holdout_fraction=args.holdout, seed=args.seed,
+                  ridge=args.ridge, fix_a=args.fix_a)
+    r = identify(trials, arm.tau0_nm(), **fit_kw)
     print(f"{r.n_trials} trials ({len(r.holdout_trial_ids)} held out), {r.n_windows} training windows, "
           f"{len(r.names)} parameters ({r.method}), condition number {r.condition_number:.3g}")
     print(f"R^2 = {r.r2:.4f}, RMSE = {r.rmse_w:.3f} W (training)")
@@ -37,12 +109,34 @@ def _cmd_power_identify(args: argparse.Namespace) -> int:
         idx = [int(v) for v in name[2:-1].split(",")]
         label = "/".join(short[i] for i in idx)
         print(f"  {name:8s} {label:32s} {value:9.4f} " + ("(held at bound 0)" if at_bound else f"± {se:.4f}"))
-    params = r.to_params(arm.joint_names, name=args.name or out.stem,
-                         meta={"source": f"g1reach power identify {args.trials}"})
+    source = f"g1reach power identify {args.trials}" + (f" ({fleet_text(args)})" if fleet is not None else "")
+    params = r.to_params(arm.joint_names, name=args.name or out.stem, meta={"source": source})
     out.parent.mkdir(parents=True, exist_ok=True)
+    if fleet is not None:
+        import json
+
+        from analysis.fleet_power import fit_summary, identify_by_robot
+        from telemetry.archive import dumps_json
+
+        per_robot = identify_by_robot(fleet.by_robot, arm.tau0_nm(), **fit_kw)
+        print(f"per robot ({per_robot['n_robots_identified']} of {len(per_robot['robots'])} identified; spread: "
+              "population std over the robots):")
+        _print_robot_fits(per_robot)
+        doc = {"format": "g1reach.fleet-power/1", "fleet": fleet.provenance, "all_robots": fit_summary(r),
+               "without_power": [list(x) for x in fleet.without_power], **per_robot}
+        robots_json_path(out).write_text(json.dumps(json.loads(dumps_json(doc)), indent=2))
+        print(f"wrote {robots_json_path(out)}")
     out.write_text(params.to_toml())
     print(f"wrote {out}")
     return 0
+
+
+def fleet_text(args: argparse.Namespace) -> str:
+    """The filters of a fleet identification in words (for the parameter file's source)."""
+    parts = [f"robot={','.join(args.robot)}" if args.robot else "", f"since={args.since}" if args.since else "",
+             f"until={args.until}" if args.until else "",
+             f"controller={','.join(args.controller)}" if args.controller else ""]
+    return " ".join(p for p in parts if p) or "every trial"
 
 
 def _cmd_power_synth(args: argparse.Namespace) -> int:
@@ -71,8 +165,10 @@ def add_power(sub) -> None:
     pw = sub.add_parser("power", help="identify the power model (eq:power) from measured trials")
     pwsub = pw.add_subparsers(dest="power_command", required=True)
     pi = pwsub.add_parser("identify", help="fit eq:power to trials; print the fit and write a parameter file")
-    pi.add_argument("trials", help="directory of trial files (.npz: power.trial_data.load_npz_trial; mcap: archives)")
-    pi.add_argument("--format", choices=sorted(POWER_TRIAL_LOADERS), default="npz", help="trial input format")
+    pi.add_argument("trials", help="directory of trial files (.npz: power.trial_data.load_npz_trial; mcap: archives), "
+                                   "or the fleet archive s3://bucket[/prefix] (MCAP; also fitted per robot)")
+    pi.add_argument("--format", choices=sorted(POWER_TRIAL_LOADERS), default=None,
+                    help=f"trial input format (default: {DEFAULT_TRIAL_FORMAT}; mcap for an s3:// source)")
     pi.add_argument("--pairs", default="paper", help="pair terms e_ij: paper, all, none, or i-j,i-j (e.g. 0-3,1-3)")
     pi.add_argument("--nonneg", action="store_true", help="non-negative least squares")
     pi.add_argument("--holdout", type=float, default=0.3, help="share of trials held out (split by trial); 0: none")
@@ -84,6 +180,7 @@ def add_power(sub) -> None:
     pi.add_argument("--name", default=None, help="parameter set name (default: the output file stem)")
     pi.add_argument("--out", required=True, help="parameter file to write (.toml)")
     pi.add_argument("--force", action="store_true", help="overwrite --out")
+    add_fleet_options(pi)
     pi.set_defaults(func=_cmd_power_identify)
     ps = pwsub.add_parser("synth", help="write synthetic .npz trials from a parameter file (demo)")
     ps.add_argument("--out", required=True, help="directory for the .npz trials")
