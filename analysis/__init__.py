@@ -16,6 +16,11 @@
   against a running service over HTTP, resumable, then reports it.
 * :func:`analysis.power_data.load_mcap_trials` turns archives with measured power into
   :class:`power.trial_data.TrialData` for ``g1reach power identify --format mcap``.
+* :mod:`analysis.fleet` reads the fleet archive in an S3 bucket (issue 28): trials selected
+  by robot, date and controller from the index objects, the selected archives fetched with
+  their sha256 checked, and :func:`analysis.fleet.fleet_report`: the campaign report of them
+  with the robots compared; :mod:`analysis.fleet_power` identifies eq:power from them, all
+  together and per robot, with each parameter's spread across the robots.
 
 Figures use matplotlib's object API with the Agg canvas (no pyplot, no global backend
 switch, safe in threads). Layer 3: imports ``arm``, ``safety``, ``power`` and

@@ -205,7 +205,9 @@ class FleetBucket:
 
                 if not isinstance(exc, BotoCoreError):
                     raise
-                raise BucketAccessError(str(self.url), None, type(exc).__name__, CREDENTIALS_HINT) from None
+                hint = (f"no profile {profile!r} in the AWS config" if type(exc).__name__ == "ProfileNotFound"
+                        else CREDENTIALS_HINT)
+                raise BucketAccessError(str(self.url), None, type(exc).__name__, hint) from None
         self.client = client
         self.endpoint = public_endpoint(getattr(getattr(self.client, "meta", None), "endpoint_url", None))
 
@@ -420,5 +422,7 @@ def fleet_report(url: str | BucketURL, out_dir: str | Path, selection: FleetSele
         groups = {str(f.path): f.entry.robot_id for f in fetched}
         c = campaign_report([f.path for f in fetched], out_dir, groups=groups,
                             fleet=provenance(bucket, sel, chosen, n_indexed),
-                            source_label=f"{bucket.url} ({sel})", **report_kw)
+                            source_label=f"{bucket.url} ({sel})",
+                            archive_labels={str(f.path): f"s3://{bucket.url.bucket}/{f.entry.key}" for f in fetched},
+                            **report_kw)
     return FleetReport(c, tuple(chosen))

@@ -268,7 +268,8 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
                     orientation_tolerance_rad: float = ORIENTATION_TOLERANCE_RAD,
                     title: str = "G1 left-arm reaching campaign", arm: ArmModel | None = None,
                     groups: Mapping[str, str] | None = None, fleet: Mapping[str, Any] | None = None,
-                    source_label: str | None = None) -> CampaignReport:
+                    source_label: str | None = None, archive_labels: Mapping[str, str] | None = None
+                    ) -> CampaignReport:
     """Campaign report: tab:hw_results, tab:hw_perjoint + energy-term shares, fig:hw_ee_error,
     fig:energy_distribution; writes ``ee_error.png``, ``energy_distribution.png``,
     ``campaign.json`` (every number) and a self-contained ``report.html`` to ``out_dir``.
@@ -290,6 +291,8 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
             ``energy_per_robot.png`` (a fleet report, :func:`analysis.fleet.fleet_report`).
         fleet: stored as ``data["fleet"]`` (where a fleet report's archives came from).
         source_label: the source's description (default: from the source).
+        archive_labels: archive path (``str``) -> how the trials name it (e.g. its ``s3://`` URL
+            when the file is a temporary download); default: the path.
     Raises:
         CampaignSourceError: no usable trial; FileNotFoundError: a missing source;
         ReferenceDistributionError: an unusable reference.
@@ -325,6 +328,8 @@ def campaign_report(source: str | Path | Sequence[Mapping[str, Any]], out_dir: s
         if groups is not None:
             m["robot_id"] = groups.get(str(e.archive)) if e.archive is not None else None
             m["energy_absolute_j"] = absolute_energy_j(series, e.record)
+        if archive_labels is not None and m.get("archive") in archive_labels:
+            m["archive"] = archive_labels[m["archive"]]
         m["batch"] = camp.get("batch")
         m["index"] = camp.get("index")
         trials.append(m)

@@ -221,6 +221,8 @@ def test_a_filtered_report_equals_the_folder_report(fleet, s3_server, tmp_path, 
     assert [t["energy_j"] for t in sorted(r.data["trials"], key=lambda t: t["trial_id"])] == \
         [t["energy_j"] for t in sorted(local.data["trials"], key=lambda t: t["trial_id"])]
     assert r.data["fleet"]["selection"] == selection.to_dict()
+    assert sorted(t["archive"] for t in r.data["trials"]) == sorted(
+        f"s3://{BUCKET}/{archive_key(url, a.robot, a.trial_id, a.start_ns)}" for a in fleet if a.trial_id in expected)
     assert {a["key"] for a in r.data["fleet"]["archives"]} == {archive_key(url, a.robot, a.trial_id, a.start_ns)
                                                                 for a in fleet if a.trial_id in expected}
 
