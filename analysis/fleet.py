@@ -420,6 +420,7 @@ def fleet_report(url: str | BucketURL, out_dir: str | Path, selection: FleetSele
     with cache_folder(cache_dir) as cache:
         fetched = bucket.fetch(chosen, cache)
         groups = {str(f.path): f.entry.robot_id for f in fetched}
+        fetched.sort(key=lambda f: (f.entry.trial_id, f.entry.robot_id))  # a folder's order: by file name
         c = campaign_report([f.path for f in fetched], out_dir, groups=groups,
                             fleet=provenance(bucket, sel, chosen, n_indexed),
                             source_label=f"{bucket.url} ({sel})",

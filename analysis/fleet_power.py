@@ -25,7 +25,8 @@ class FleetTrials:
     """The selected archives with measured power, as identification trials.
 
     Attributes:
-        by_robot: robot id -> its trials (robots whose archives all lack measured power are absent).
+        by_robot: robot id -> its trials by trial id (robots whose archives all lack measured
+            power are absent).
         provenance: bucket, endpoint, filters and every selected archive (:func:`analysis.fleet.provenance`).
         without_power: (robot id, trial id) of the selected archives without measured power (skipped).
     """
@@ -36,8 +37,9 @@ class FleetTrials:
 
     @property
     def all_trials(self) -> list["TrialData"]:
-        """Every robot's trials, by robot then start time (the selection's order)."""
-        return [tr for r in sorted(self.by_robot) for tr in self.by_robot[r]]
+        """Every robot's trials by trial id: the order of a folder holding those archives
+        (``<trial_id>.mcap``), so the hold-out split is the folder's."""
+        return sorted((tr for r in sorted(self.by_robot) for tr in self.by_robot[r]), key=lambda tr: tr.trial_id)
 
 
 def load_fleet_trials(url: str | BucketURL, selection: FleetSelection | None = None, *,
@@ -66,6 +68,8 @@ def load_fleet_trials(url: str | BucketURL, selection: FleetSelection | None = N
                 skipped.append((f.entry.robot_id, f.entry.trial_id))
             else:
                 by_robot.setdefault(f.entry.robot_id, []).append(tr)
+    for trials in by_robot.values():
+        trials.sort(key=lambda tr: tr.trial_id)  # a robot's folder order
     if not by_robot:
         raise TooFewTrials(0, 1, f"identification (none of the {len(chosen)} archives selected in {bucket.url} "
                                  "has measured power)")

@@ -59,8 +59,8 @@ FLEET = (
     ("g1-alpha", "a2", "2026-12-02T10:30:00", "policy", "succeeded"),
     ("g1-alpha", "a3", "2026-12-03T23:59:00", "min_energy", "failed"),
     ("g1-bravo", "b1", "2026-12-01T00:00:00", "minjerk", "succeeded"),
-    ("g1-bravo", "b2", "2026-12-02T08:00:00", "min_energy", "succeeded"),
-    ("g1-bravo", "b3", "2026-12-02T17:45:00", "min_energy", "succeeded"),
+    ("g1-bravo", "b2", "2026-12-02T17:45:00", "min_energy", "succeeded"),  # started after b3: the
+    ("g1-bravo", "b3", "2026-12-02T08:00:00", "min_energy", "succeeded"),  # folder's order is by name
     ("g1-charlie", "c1", "2026-12-03T06:00:00", "policy", "succeeded"),
     ("g1-charlie", "c2", "2026-12-03T07:00:00", "min_energy", "succeeded"),
 )
@@ -212,14 +212,17 @@ def test_filters_select_exactly_the_right_trials(fleet, s3_server):  # noqa: F81
 def test_a_filtered_report_equals_the_folder_report(fleet, s3_server, tmp_path, k):  # noqa: F811
     selection, expected = SELECTIONS[k]
     url = _fill(s3_server, fleet)
-    r = fleet_report(url, tmp_path / "bucket", selection, endpoint_url=s3_server.url).report
+    r = fleet_report(url, tmp_path / "bucket", selection, endpoint_url=s3_server.url, cache_dir=tmp_path / "c").report
     assert _ids(r) == sorted(expected)
+    # only what the filters select is downloaded
+    assert sorted(p.stem for p in (tmp_path / "c").rglob("*.mcap")) == sorted(expected)
     local = campaign_report(_folder(tmp_path, "local", [a for a in fleet if a.trial_id in expected]), tmp_path / "f")
     assert r.data["n_trials"] == local.data["n_trials"] == len(expected)
     assert r.data["table"] == local.data["table"] and r.data["energy_percentiles_j"] == local.data["energy_percentiles_j"]
     assert r.data["per_joint"] == local.data["per_joint"] and r.data["status_counts"] == local.data["status_counts"]
-    assert [t["energy_j"] for t in sorted(r.data["trials"], key=lambda t: t["trial_id"])] == \
-        [t["energy_j"] for t in sorted(local.data["trials"], key=lambda t: t["trial_id"])]
+    fleet_only = ("archive", "robot_id", "energy_absolute_j")
+    assert [{k: v for k, v in t.items() if k not in fleet_only} for t in r.data["trials"]] == \
+        [{k: v for k, v in t.items() if k != "archive"} for t in local.data["trials"]]  # same trials, same order
     assert r.data["fleet"]["selection"] == selection.to_dict()
     assert sorted(t["archive"] for t in r.data["trials"]) == sorted(
         f"s3://{BUCKET}/{archive_key(url, a.robot, a.trial_id, a.start_ns)}" for a in fleet if a.trial_id in expected)
@@ -311,7 +314,7 @@ def test_a_corrupted_object_is_refused_naming_its_key(fleet, s3_server, tmp_path
     from cli.main import main
 
     url = _fill(s3_server, fleet, corrupt="b2")
-    key = archive_key(url, "g1-bravo", "b2", _ns("2026-12-02T08:00:00"))
+    key = archive_key(url, "g1-bravo", "b2", _ns("2026-12-02T17:45:00"))
     with pytest.raises(ArchiveHashError) as err:
         fleet_report(url, tmp_path / "r", FleetSelection(robots=("g1-bravo",)), endpoint_url=s3_server.url,
                      cache_dir=tmp_path / "cache")
