@@ -169,6 +169,19 @@ def test_oracle_on_ray_and_resumed_on_ray_is_the_serial_json(cluster, tmp_path):
 
 
 @needs_ray
+def test_loop_evaluation_on_ray_is_the_serial_metrics(cluster):
+    """``g1reach eval --backend mujoco --ray``: the episodes in chunks as Ray tasks, the same
+    metrics dict (nothing in it is wall-clock: the loop runs on a simulated clock)."""
+    from training.dynamics_eval import evaluate_dynamics
+
+    kw = dict(targets_kind="envelope", progress=False)
+    serial = evaluate_dynamics("minjerk", 4, 5, **kw)
+    on_ray = evaluate_dynamics("minjerk", 4, 5, ray_address=cluster, **kw)
+    assert json.dumps(on_ray, sort_keys=True) == json.dumps(serial, sort_keys=True)
+    assert on_ray["episodes"] == 4
+
+
+@needs_ray
 def test_a_failing_ray_task_names_its_item(cluster):
     with make_executor(1, cluster) as ex:
         assert ex.parallelism == CLUSTER_CPUS
@@ -194,6 +207,14 @@ def test_a_failing_serial_task_names_its_item():
         list(SerialExecutor().map_unordered("demo", math.sqrt, [4.0, -1.0], ["target 0", "target 1"]))
     assert (e.value.task, e.value.error_type) == ("target 1", "ValueError")
     assert isinstance(e.value.__cause__, ValueError)
+
+
+def test_eval_refuses_ray_for_the_batched_kinematic_environment():
+    from cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--backend", "kinematic", "--episodes", "2", "--ray", "auto"])
+    assert "--backend mujoco" in str(e.value)
 
 
 def test_ray_flag_without_ray_says_how_to_install(monkeypatch, tmp_path):

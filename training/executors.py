@@ -68,7 +68,7 @@ class RayConnectError(ConnectionError):
         self.address, self.reason = address, reason
         hint = ("start one on this machine with `ray start --head` (or set RAY_ADDRESS)" if address == RAY_AUTO
                 else "give the head node's address as `ray start --head` printed it (HOST:PORT)")
-        super().__init__(f"--ray {address}: no Ray cluster to connect to ({reason}); {hint}")
+        super().__init__(f"--ray {address}: could not connect to a Ray cluster ({reason}); {hint}")
 
 
 class WorkersInvalid(ValueError):
