@@ -1,12 +1,15 @@
 """Campaigns on Ray (issue 28, deliverable 3): on a local two-CPU cluster started here
 (``ray start --head --num-cpus 2 --block``, stopped by its pid at the end), a small
-robustness campaign and a small oracle campaign give the serial run's JSON, a partial
-checkpoint is completed on Ray to the same JSON, and a failing task names its item.
+robustness campaign, a loop evaluation and the collision campaign's chains give the serial
+run's JSON, a partial checkpoint (robustness, oracle, collision) is completed on Ray to the
+same JSON, and a failing task names its item.
 Without the flag Ray is never imported, and ``--ray`` without Ray says how to install it.
 
 Compared: the robustness JSON (summary and every condition's per-episode rows) byte for
-byte, there is no wall-clock field in it; the oracle JSON without its wall-clock fields
-(``training.oracle.settled_cap.TIMING_KEYS``: ``solve_s``, ``solve_wall_s_this_run``).
+byte, and the loop evaluation's metrics whole (no wall-clock field in either: the loop
+runs on a simulated clock); the oracle JSON without its wall-clock fields
+(``training.oracle.settled_cap.TIMING_KEYS``: ``solve_s``, ``solve_wall_s_this_run``); the
+collision records without ``admission_s``.
 """
 
 from __future__ import annotations
@@ -149,23 +152,47 @@ def test_a_partial_robustness_run_is_completed_on_ray(cluster, serial_robustness
 
 
 @needs_ray
-def test_oracle_on_ray_and_resumed_on_ray_is_the_serial_json(cluster, tmp_path):
+def test_oracle_resumed_on_ray_is_the_serial_json(cluster, tmp_path):
+    """A stopped oracle run (one solve in its checkpoint and a line cut by the kill) is
+    finished on Ray (the other solve a Ray task) to the serial run's JSON."""
     from training.oracle.campaign import run_oracle
 
     serial = run_oracle(2, 7, tmp_path / "serial.json", ORACLE_OPTIONS, progress=False)
-    on_ray = run_oracle(2, 7, tmp_path / "ray.json", ORACLE_OPTIONS, progress=False, ray_address=cluster)
-    assert strip_timings(on_ray) == strip_timings(serial)
-    assert strip_timings(json.loads((tmp_path / "ray.json").read_text())) == \
-        strip_timings(json.loads((tmp_path / "serial.json").read_text()))
-    # a stopped run: one solve in the checkpoint and a line cut by the kill; Ray solves the rest
     lines = (tmp_path / "serial.json.partial.jsonl").read_text().splitlines()
     first = next(line for line in lines if json.loads(line)["index"] == 0)
     (tmp_path / "part.json.partial.jsonl").write_text(first + "\n" + lines[1][: len(lines[1]) // 2])
     resumed = run_oracle(2, 7, tmp_path / "part.json", ORACLE_OPTIONS, progress=False, ray_address=cluster)
     assert strip_timings(resumed) == strip_timings(serial)
+    assert strip_timings(json.loads((tmp_path / "part.json").read_text())) == \
+        strip_timings(json.loads((tmp_path / "serial.json").read_text()))
     got = (tmp_path / "part.json.partial.jsonl").read_text().splitlines()
     assert json.loads(got[0]) == json.loads(first)  # kept, not solved again
     assert [json.loads(x)["index"] for x in got[2:]] == [1]  # after the cut line, on a line of its own
+
+
+def _collision(out: Path, *extra: str) -> list[dict]:
+    """benchmarks/collision_campaign.py, 4 targets in 2 chains; its records without the wall-clock admission_s."""
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "collision_campaign.py"), "--n", "4", "--seed", "12",
+                        "--chains", "2", "--out", str(out), *extra], cwd=str(REPO), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    recs = [json.loads(line) for line in (out / "targets.jsonl").read_text().splitlines()]
+    for rec in recs:
+        rec.pop("admission_s")
+    return recs
+
+
+@needs_ray
+def test_collision_campaign_chains_on_ray_are_the_serial_records(cluster, tmp_path):
+    """``--chains 2``: the serial run's records; a run stopped after its first chain is
+    finished on Ray (the second chain a Ray task) to the same records, in target order."""
+    serial = _collision(tmp_path / "serial")
+    assert [r["i"] for r in serial] == [0, 1, 2, 3]
+    (tmp_path / "ray").mkdir()
+    lines = (tmp_path / "serial" / "targets.jsonl").read_text().splitlines()
+    (tmp_path / "ray" / "targets.jsonl").write_text("\n".join(lines[:2]) + "\n")
+    shutil.copy(tmp_path / "serial" / "config.json", tmp_path / "ray" / "config.json")
+    assert _collision(tmp_path / "ray", "--ray", cluster) == serial
 
 
 @needs_ray
