@@ -37,6 +37,18 @@ class IKOptions:
         orientation_tolerance_rad: early-exit orientation residual [rad] (pose mode).
         orientation_weight_m_per_rad: weight of the orientation error against the
             position error in the pose objective [m/rad].
+        stall_window: every this many iterations a random restart's cost (position
+            residual [m] + weight x orientation residual) must have fallen by
+            ``stall_progress`` or it is abandoned for the next one [iterations] (0: never;
+            every start runs its ``max_iterations``, the paper's solver). The first start
+            (the caller's guess: the arm's configuration, whose solution is the nearest
+            posture) always runs its ``max_iterations``. A start stuck at a joint limit or a
+            singularity otherwise burns 150 iterations: of 300 envelope targets (seed 2026),
+            38 never meet the 1 mm / 0.01 rad tolerance and ran all 31 starts (4650
+            iterations, p95 0.38 s); with 10 and 5 % the same 262 converge, the other 38 end
+            with the same residuals (median 10.0 mm both) and the p95 time is 0.05 s
+            (measured: ``benchmarks/bench_ik.py``).
+        stall_progress: the fraction of the cost a start must shed per window [-].
     """
 
     restarts: int = 30
@@ -47,6 +59,8 @@ class IKOptions:
     position_tolerance_m: float = 1e-3
     orientation_tolerance_rad: float = 1e-2
     orientation_weight_m_per_rad: float = 0.2
+    stall_window: int = 0
+    stall_progress: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -147,12 +161,18 @@ def solve_ik(
     for s in range(options.restarts + 1):
         q = starts[0] if s == 0 else rng.uniform(lo, hi)
         n_starts += 1
-        for _ in range(options.max_iterations):
+        window_cost = np.inf
+        for it in range(options.max_iterations):
             total_iters += 1
             pe, oe, e_p, e_o = _residuals(arm, q, p_t, R_t)
             done = pe < options.position_tolerance_m and (not use_rot or oe < options.orientation_tolerance_rad)
             if done:
                 break
+            if s > 0 and options.stall_window > 0 and it % options.stall_window == 0:  # restarts only
+                cost_now = pe + (w * oe if use_rot else 0.0)
+                if it > 0 and cost_now > (1.0 - options.stall_progress) * window_cost:
+                    break  # this start has stalled (at a joint limit, a singularity): the next one
+                window_cost = cost_now
             J = arm.jacobian(q)
             if use_rot:
                 J_task = np.vstack([J[:3], w * J[3:]])

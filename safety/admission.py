@@ -61,6 +61,12 @@ class AdmissionError(ValueError):
         return {"error": self.error, "message": self.message, **{k: safe(v) for k, v in self.values.items()}}
 
 
+#: Admission's IK abandons a start whose cost fell by less than 5 % over this many
+#: iterations [iterations] (``arm.ik.IKOptions.stall_window``: the same converged set and
+#: residuals on 300 envelope targets, p95 0.38 -> 0.05 s; ``benchmarks/bench_ik.py``).
+ADMISSION_IK_STALL_WINDOW = 10
+
+
 @dataclass(frozen=True)
 class AdmissionLimits:
     """Attributes:
@@ -68,7 +74,7 @@ class AdmissionLimits:
     ik_position_limit_m: largest full-pose IK position residual [m] (paper: 0.02).
     ik_orientation_limit_rad: largest full-pose IK orientation residual [rad].
     quaternion_norm_tolerance: accepted | ||q|| - 1 | [-].
-    ik_options: solver settings (30 restarts as in the paper).
+    ik_options: solver settings (30 restarts as in the paper; stalled starts abandoned).
     collision_margin_m: clearance from the body and the scene [m] (:data:`COLLISION_MARGIN_M`).
     guard_margin_m, guard_lookahead_s: the runtime guard's (a path it would trip on is refused).
     """
@@ -77,7 +83,7 @@ class AdmissionLimits:
     ik_position_limit_m: float = 0.02
     ik_orientation_limit_rad: float = 0.10
     quaternion_norm_tolerance: float = 0.01
-    ik_options: IKOptions = field(default_factory=IKOptions)
+    ik_options: IKOptions = field(default_factory=lambda: IKOptions(stall_window=ADMISSION_IK_STALL_WINDOW))
     collision_margin_m: float = COLLISION_MARGIN_M
     guard_margin_m: float = GUARD_MARGIN_M
     guard_lookahead_s: float = GUARD_LOOKAHEAD_S

@@ -21,7 +21,7 @@ from policy_runtime.energy import build_power_model
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
 from policy_runtime.selfcheck import SelfCheckError
 from policy_runtime.settle import IntegralConfig
-from safety.admission import AdmissionLimits
+from safety.admission import ADMISSION_IK_STALL_WINDOW, AdmissionLimits
 from safety.envelope import WorkspaceBox
 from safety.pipeline import FaultLatch, SafetyPipeline, default_health_guard
 from service.recording import NullTelemetry
@@ -110,7 +110,7 @@ def compose(settings: ServiceSettings, backend: Backend | None = None, telemetry
     limits = AdmissionLimits(
         WorkspaceBox(tuple(settings.envelope_lower_m), tuple(settings.envelope_upper_m), settings.envelope_min_x_m),
         settings.ik_position_limit_m, settings.ik_orientation_limit_rad, settings.quaternion_norm_tolerance,
-        IKOptions(restarts=settings.ik_restarts), settings.collision_margin_m, settings.guard_margin_m,
+        IKOptions(restarts=settings.ik_restarts, stall_window=ADMISSION_IK_STALL_WINDOW), settings.collision_margin_m, settings.guard_margin_m,
         settings.guard_lookahead_s)
     actor, actor_error = load_service_actor(settings, arm)
     settings.runs_dir.mkdir(parents=True, exist_ok=True)

@@ -136,6 +136,31 @@ def test_ik_is_deterministic_and_reports_unreachable(arm):
     assert arm.within_limits(a.q_rad)
 
 
+def test_ik_abandons_stalled_starts_without_losing_a_solution(arm, rng):
+    """Admission's IK (``stall_window``): a start that has stopped improving is dropped for
+    the next. A pose that no start meets to 1 mm (envelope target 0 of
+    ``sample_envelope_targets(arm, 20, 2026)``: 12.8 mm is the best any start gets) costs a
+    sixth of the iterations and ends as close; poses that converge give the same solution."""
+    from arm.ik import IKOptions
+
+    stall = IKOptions(stall_window=10)
+    p = np.array([0.2654557411316535, -0.07931344552581251, 0.11031935910176287])
+    R = np.array([[0.7698291814934088, 0.1903701840232143, 0.6091980173606594],
+                  [-0.5591176852830108, -0.25918048378411074, 0.787535961610138],
+                  [0.3078156027964765, -0.9468815500686474, -0.09308536305262709]])
+    paper = solve_ik(arm, p, R, q_init_rad=arm.q_centre_rad, seed=0)
+    fast = solve_ik(arm, p, R, q_init_rad=arm.q_centre_rad, seed=0, options=stall)
+    assert not paper.converged and not fast.converged
+    assert fast.iterations < paper.iterations / 5  # measured: 860 vs 4650
+    assert fast.position_residual_m < paper.position_residual_m + 1e-4  # 12.783 vs 12.782 mm
+    for k, q in enumerate(random_q(arm, rng, 10)):
+        pk, Rk = arm.fk(q)
+        a, b = solve_ik(arm, pk, Rk, seed=k), solve_ik(arm, pk, Rk, seed=k, options=stall)
+        assert b.converged == a.converged
+        if a.starts == 1:  # converged on the first start: the stall rule never fired
+            np.testing.assert_array_equal(a.q_rad, b.q_rad)
+
+
 @pytest.mark.parametrize("p,R", [([np.nan, 0, 0], None), ([0.1, 0.2], None), ([0.1, 0.2, 0.3], np.ones((3, 3)))])
 def test_ik_rejects_bad_input(arm, p, R):
     with pytest.raises(IKInputError):

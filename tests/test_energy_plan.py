@@ -11,7 +11,7 @@ import pytest
 
 from arm import load_arm_model
 from arm.collision import CollisionModel
-from policy_runtime.controllers import BLEND_MAX_OFFSET_RAD, MinEnergyController, ReachTarget, TickInput
+from policy_runtime.controllers import BLEND_MAX_OFFSET_RAD, BLEND_TIME_S, MinEnergyController, ReachTarget, TickInput
 from policy_runtime.energy import build_power_model
 from policy_runtime.energy_plan.planner import Clearances, MinEnergyPlanner, PlanOptions
 from policy_runtime.energy_plan.problem import Boundary, MinEnergyProblem
@@ -108,16 +108,16 @@ def test_a_plan_keeps_every_limit_on_the_100_hz_grid_and_spends_less_than_min_je
 
 def test_a_path_through_the_body_goes_around_it():
     """Between two poses clear of the body whose straight (min-jerk-shaped) path passes
-    10 cm through it (found by a seeded search), the plan keeps the admission margin at
+    7.6 cm through it (found by a seeded search), the plan keeps the admission margin at
     every 100 Hz step."""
     col = CollisionModel(ARM)
     lim = AdmissionLimits()
-    q0 = np.array([-0.42, 0.74, -0.31, 0.6, 0.0, 0.0, 0.0])
-    q1 = np.array([0.54, 0.76, -0.91, 0.6, 0.0, 0.0, 0.0])
+    q0 = np.array([-2.36, 0.46, -2.13, 1.61, 0.0, 0.0, 0.0])
+    q1 = np.array([1.37, 0.34, -2.36, -0.05, 0.0, 0.0, 0.0])
     clear = Clearances(col, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
     assert col.clearance(q0).distance_m > lim.collision_margin_m and col.clearance(q1).distance_m > lim.collision_margin_m
-    straight = PLANNER.plan(q0, np.zeros(7), q1, 3.6)
-    d_straight = min(col.clearance(q).distance_m for q in straight.trajectory.sample(DT_S))
+    mj = plan_min_jerk(q0, q1, float(ARM.dq_max_rad_s[0]))  # the straight path
+    d_straight = min(col.clearance(mj.position(t)[0]).distance_m for t in np.arange(0.0, float(mj.duration_s[0]), DT_S))
     plan = PLANNER.plan(q0, np.zeros(7), q1, 3.6, clear)
     assert plan.failure is None, plan.failure
     d = min(col.clearance(q).distance_m for q in plan.trajectory.sample(DT_S))
@@ -189,7 +189,8 @@ def test_the_controller_blends_a_start_offset_out_and_falls_back_beyond_it():
     assert c.fallback is None
     first = c.act(_tick(ARM.q_centre_rad + off, k=0))
     assert np.max(np.abs(first.q_target_rad - (ARM.q_centre_rad + off))) < 0.01  # starts where the arm is
-    k_late = int(plan.duration_s / DT_S) - 1
+    # the blend lasts BLEND_TIME_S, or the whole plan if that is shorter
+    k_late = int(np.ceil(min(BLEND_TIME_S, plan.duration_s) / DT_S))
     late = c.act(_tick(Q_GOAL_RAD, k=k_late))
     np.testing.assert_allclose(late.q_target_rad, plan.position((k_late + 1) * DT_S), atol=1e-12)  # offset gone
     assert first.tau_ff_nm is not None and np.all(np.isfinite(first.tau_ff_nm))
@@ -211,3 +212,44 @@ def test_a_malformed_trajectory_is_refused():
     assert SplineTrajectory.from_dict(SplineTrajectory(np.ones((16, 7)), 2.0).to_dict()).duration_s == 2.0
     with pytest.raises(SplineError):
         SplineBasis(6, np.linspace(0, 1, 5)).knots
+
+
+#: A short reach of the service benchmark (``results/energy_service/nominal_n200.json``,
+#: target 0: from home to the apple box, 0.65 rad at most): the least energy is to go fast
+#: (holding the arm against gravity costs ~5 W), which a start at the library's 1.5 s missed.
+Q_SHORT_START_RAD = np.array([-0.21, 0.2714, 0.1032, 0.5133, 0.1045, 0.0043, -0.059])
+Q_SHORT_GOAL_RAD = np.array([-0.1522, 0.1314, 0.0704, -0.1383, 0.1251, 0.2066, 0.1042])
+
+
+def test_the_objective_alone_equals_the_full_evaluation():
+    problem = MinEnergyProblem(ARM, POWER, PLANNER.basis, Boundary(Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD),
+                               0.02)
+    for T in (0.4, 1.0, 2.5):
+        z = problem.pack(PLANNER.straight_start(problem.boundary), T)
+        ev = problem.evaluate(z)
+        energy_j, tau_ratio = problem.evaluate_energy(z)
+        # the same sums in another order: agree to a few ulps of the ~10 J total
+        assert energy_j == pytest.approx(ev.energy_j, rel=1e-12)
+        assert tau_ratio == pytest.approx(float(np.max(np.abs(ev.tau) / ARM.torque_limit_nm)), rel=1e-12)
+
+
+def test_the_duration_scan_finds_the_fast_reach_the_iterations_alone_do_not():
+    """With the shipped library and the body's clearance, as in the service: the plan with
+    the duration scan spends no more than the straight spline at its fastest (the scan's
+    first grid point), and less than the plan without the scan, which stayed near its start's
+    long duration."""
+    coll = CollisionModel(ARM)
+    lim = AdmissionLimits()
+    clear = Clearances(coll, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+    scanned = MinEnergyPlanner(ARM, POWER).plan(Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD, 3.6, clear)
+    unscanned = MinEnergyPlanner(ARM, POWER, PlanOptions(duration_scan=0)).plan(
+        Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD, 3.6, clear)
+    assert scanned.failure is None and unscanned.failure is None
+    mj = plan_min_jerk(Q_SHORT_START_RAD, Q_SHORT_GOAL_RAD, float(ARM.dq_max_rad_s[0]))
+    problem = MinEnergyProblem(ARM, POWER, PLANNER.basis, Boundary(Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD),
+                               0.02)
+    straight_fast_j, _ = problem.evaluate_energy(problem.pack(PLANNER.straight_start(problem.boundary),
+                                                              float(mj.duration_s[0])))
+    assert scanned.energy_j <= straight_fast_j * (1 + 1e-9)
+    assert scanned.energy_j < 0.9 * unscanned.energy_j  # measured: 4.0 vs 5.1 J
+    assert scanned.duration_s < 0.5 * unscanned.duration_s  # 0.45 vs 1.54 s

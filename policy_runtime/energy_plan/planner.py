@@ -58,6 +58,14 @@ class PlanOptions:
         of 6 service reaches' rollouts came 0.5 mm inside the margin, measured).
     max_iter: SQP iterations per start [-] (chosen: 12 by measurement, ``benchmarks/bench_energy_plan.py``).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
+    duration_scan: durations tried per start before the SQP, on a geometric grid from the
+        shortest its speed rows allow to the cap, the least-energy one kept (the objective
+        alone, no clearances: 0.1 ms each) [-] (0: none, the start's own duration). The
+        SQP's trust region moves T slowly (0.15 s per step at first): started at the
+        library's 1.5 s, a short reach from home whose least energy is at 0.45 s (holding
+        the arm costs ~5 W) ended at 1.54 s and 5.1 J, above min-jerk's 4.4 J. Chosen: 8 by
+        measurement on 80 service reaches with the body's clearance (mean energy over the
+        converged plan's: 1.061 without, 1.021 with 8, 1.022 with 12).
     """
 
     n_ctrl: int = 16
@@ -69,6 +77,7 @@ class PlanOptions:
     clearance_extra_m: float = 0.008
     max_iter: int = 12
     max_starts: int = 4
+    duration_scan: int = 8
 
     def __post_init__(self) -> None:
         if self.n_ctrl < 2 * FIXED_PER_END + 1:
@@ -212,6 +221,24 @@ class MinEnergyPlanner:
         lo, hi = self.arm.q_min_rad + self.options.joint_margin_rad, self.arm.q_max_rad - self.options.joint_margin_rad
         return [np.clip(X0 + a * bump * direction[None, :], lo, hi) for a in (0.3, 0.6, 1.0)]
 
+    def _scan_duration(self, problem: MinEnergyProblem, X: np.ndarray, GR: np.ndarray, hR: np.ndarray,
+                       tau_lim: np.ndarray, max_plan_s: float) -> tuple[float, float]:
+        """(T [s], energy [J]) of the least-energy duration for the fixed shape ``X`` on a
+        geometric grid from the shortest duration its speed rows allow to ``max_plan_s``,
+        skipping durations that break a torque limit; (nan, inf) if none is within them."""
+        o = self.options
+        x = problem.pack(X, 0.0)
+        T_min = max(o.duration_min_s, float(np.max(np.abs(GR @ x + hR))))
+        if T_min > max_plan_s:
+            return math.nan, math.inf
+        best = (math.nan, math.inf)
+        for T in np.geomspace(T_min, max_plan_s, o.duration_scan):
+            x[-1] = T
+            ev = problem.evaluate_energy(x)
+            if ev[1] <= 1.0 - o.limit_margin and ev[0] < best[1]:
+                best = (float(T), float(ev[0]))
+        return best
+
     def plan(self, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_goal_rad: np.ndarray,
              max_duration_s: float = DEFAULT_MAX_DURATION_S, clearances: Clearances | None = None) -> EnergyPlan:
         """Plan from the measured q0 [rad], dq0 [rad/s] to ``q_goal_rad`` at rest, settled within
@@ -301,6 +328,16 @@ class MinEnergyPlanner:
             dX, T_lib, _ = self.library.guess(q0, qg)
             X_lib = np.clip(straight + dX, lo.reshape(-1, problem.n), hi.reshape(-1, problem.n))
             starts.insert(0, (X_lib, float(np.clip(T_lib, o.duration_min_s, max_plan_s)), False))
+        if o.duration_scan > 0:
+            scanned = []
+            for X, T_s, det in starts:
+                T_b, E_b = self._scan_duration(problem, X, GR, hR, tau_lim, max_plan_s)
+                scanned.append((E_b, (X, T_b if math.isfinite(E_b) else T_s, det)))
+            scanned.sort(key=lambda e: e[0])
+            starts = [s_ for _, s_ in scanned]
+        T_detour = T0  # around the body: the unhurried guess (the approach rule binds harder the faster)
+        if o.duration_scan > 0:
+            T0 = [T for X, T, _ in starts if X is straight][0]
         straight_j = problem.evaluate(np.clip(problem.pack(straight, T0), zlo, zhi)).energy_j
         best, iterations, tried, best_violation, best_status = None, 0, 0, math.inf, "not run"
         went_around = False
@@ -326,7 +363,7 @@ class MinEnergyPlanner:
             # (another basin: 2 of 40 held-out reaches, 2.3x and 4.3x the converged energy)
             if best is None and has_clear and k == len(starts) and not went_around:  # in contact: go around
                 went_around = True
-                starts += [(X, T0, True) for X in self._detour_starts(problem, b, T0)]
+                starts += [(X, T_detour, True) for X in self._detour_starts(problem, b, T_detour)]
         solve_s = time.perf_counter() - t_start
         if best is None:
             return EnergyPlan(None, math.nan, math.nan, solve_s, iterations, tried, best_status,

@@ -170,6 +170,22 @@ class MinEnergyProblem:
         self._cache = (key, ev)
         return ev
 
+    def evaluate_energy(self, z: np.ndarray) -> tuple[float, float]:
+        """(energy [J], largest |tau| / tau_limit [-] at the nodes) at z: the objective alone,
+        without derivatives or clearances (a few times cheaper than :meth:`evaluate`)."""
+        z = np.asarray(z, float)
+        T = float(z[-1])
+        P, _ = self.control_points(z)
+        B0, B1, B2 = self._B
+        q, dq, ddq = B0 @ P, (B1 @ P) / T, (B2 @ P) / T ** 2
+        model, data = self._model, self._data
+        tau = np.array([pin.rnea(model, data, q[m], dq[m], ddq[m]) for m in range(len(self.w))])
+        a, b, c, d = self._a, self._b, self._c, self._d
+        psi, _ = _smooth_abs(dq, self.eps)
+        power_w = (a * tau * dq + b * tau * tau + c * psi + d * dq * dq).sum(axis=1) + np.einsum(
+            "mi,ij,mj->m", psi, self._e, psi)
+        return T * float(self.w @ power_w), float(np.max(np.abs(tau) / self.arm.torque_limit_nm))
+
     def _evaluate(self, z: np.ndarray) -> Evaluation:
         n, F, T = self.n, self.n_free, float(z[-1])
         P, dP = self.control_points(z)
