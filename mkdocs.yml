@@ -36,5 +36,6 @@ nav:
   - Reproduction: reproduction.md
   - Training: training.md
   - Machines and install: machines.md
+  - Fleet archive: fleet.md
   - Benchmarks: benchmarks.md
   - Known limitations: limitations.md

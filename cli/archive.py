@@ -41,7 +41,7 @@ def _cmd_sync(args: argparse.Namespace) -> int:
     config = SyncConfig(bucket_url=args.bucket, robot_id=args.robot_id, archive_dir=folder,
                         state_path=Path(args.state) if args.state else None, endpoint_url=args.endpoint_url,
                         region=args.region, profile=args.profile, delete_after_verify=args.delete_after_verify,
-                        reverify=args.reverify)
+                        reverify=args.reverify, pass_max_files=None)  # the whole folder in one pass
     sync = ArchiveSync(config)  # BucketError (a ValueError) on a bad URL or robot id: main says so
 
     def progress(i: int, n: int, path: Path, outcome: str) -> None:

@@ -74,6 +74,10 @@ UPLOAD_ATTEMPTS = 3
 #: pass [s] (a day: no upload of a trial archive takes that long; AWS's own lifecycle rule,
 #: AbortIncompleteMultipartUpload, counts in days).
 STALE_MULTIPART_AGE_S = 86_400.0
+#: Most archives per pass [-] (chosen: ~5 s of uploads of service archives on a LAN store):
+#: the service runs retention after each pass, so a backlog frees its room as it goes
+#: instead of after the whole catch-up; the next pass follows at once while some are left.
+PASS_MAX_FILES = 50
 #: The MCAP magic that ends a closed file (the MCAP specification, "Magic").
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Content type of the archive objects (the MCAP specification's media type).
@@ -235,6 +239,7 @@ class SyncConfig:
     multipart_threshold_bytes, multipart_chunk_bytes: boto3's TransferConfig [bytes].
     delete_after_verify: delete each local file once its upload is verified.
     reverify: HEAD the files the state holds as verified too (a fresh check of the bucket).
+    pass_max_files: most archives per pass (None: all), :data:`PASS_MAX_FILES`.
     """
 
     bucket_url: str
@@ -250,13 +255,15 @@ class SyncConfig:
     multipart_chunk_bytes: int = MULTIPART_CHUNK_BYTES
     delete_after_verify: bool = False
     reverify: bool = False
+    pass_max_files: int | None = PASS_MAX_FILES
 
 
 @dataclass
 class SyncReport:
     """One pass: file names uploaded, found already verified in the bucket, deleted after
     verification, skipped as not closed, failed (name -> why); the offline error that ended
-    it early, and how many archives were left unverified."""
+    it early, and how many archives were left for the next pass (offline, stopped, or past
+    ``pass_max_files``)."""
 
     uploaded: list[str] = field(default_factory=list)
     present: list[str] = field(default_factory=list)
@@ -468,16 +475,20 @@ class ArchiveSync:
         t0 = time.monotonic()
         report = SyncReport()
         files = self.candidates()
+        cap = self.config.pass_max_files
+        if cap is not None and len(files) > cap:
+            files, report.left = files[:cap], len(files) - cap
         if not self._swept and files:
             try:
                 self._abort_pending(self.url.key("robots", self.robot_id) + "/", older_than_s=STALE_MULTIPART_AGE_S)
                 self._swept = True
             except SyncOfflineError as exc:
-                report.offline, report.left = str(exc), len(files)
+                report.offline = str(exc)
+                report.left += len(files)
                 return report
         for i, path in enumerate(files):
             if stop is not None and stop.is_set():
-                report.left = len(files) - i
+                report.left += len(files) - i
                 break
             outcome = "failed"
             try:
@@ -493,7 +504,8 @@ class ArchiveSync:
                 outcome = "not_closed"
                 report.not_closed.append(path.name)
             except SyncOfflineError as exc:
-                report.offline, report.left = str(exc), len(files) - i
+                report.offline = str(exc)
+                report.left += len(files) - i
                 log.warning("sync_offline", extra={"trial_id": path.stem, "endpoint": exc.endpoint,
                                                    "operation": exc.operation, "reason": exc.reason,
                                                    "archives_left": report.left})
@@ -538,4 +550,6 @@ def run_forever(config: SyncConfig, stop: threading.Event, on_pass: Callable[[Sy
         delay_s = min(delay_s * 2.0, config.backoff_max_s) if trouble else config.interval_s
         if on_pass is not None:
             on_pass(report)
+        if not trouble and report.left > 0:
+            continue  # a backlog: the next pass at once
         stop.wait(delay_s)
