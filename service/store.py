@@ -173,9 +173,10 @@ class TrialStore:
         return {"queued": counts.get("queued", 0), "running": counts.get("running", 0)}
 
     # ------------------------------------------------------------------ retention
-    def mark_archive_pruned(self, trial_id: str, reason: str) -> None:
-        """Record in the trial's result that its archive was deleted (``archive_pruned``)."""
-        doc = dumps_json({"reason": reason, "at_unix_s": time.time()})
+    def mark_archive_pruned(self, trial_id: str, reason: str, **where) -> None:
+        """Record in the trial's result that its archive was deleted (``archive_pruned``);
+        ``where``: where it lives on (``bucket_url``, ``bucket_key`` of a verified upload)."""
+        doc = dumps_json({"reason": reason, "at_unix_s": time.time(), **where})
         with self._lock:
             self._db.execute("UPDATE trials SET result_json = json_set(COALESCE(result_json, '{}'), "
                              "'$.archive_pruned', json(?)) WHERE id = ?", (doc, trial_id))

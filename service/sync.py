@@ -54,11 +54,11 @@ def uploader_main(config: SyncConfig, stop, conn, log_level: str = "INFO") -> No
     from service.logs import configure_logging
     from telemetry.sync import run_forever
 
+    listener = configure_logging(log_level)
     try:
         os.nice(UPLOADER_NICE)
     except OSError:  # not permitted: normal priority, said once
         log.warning("sync_nice_refused", extra={"nice": UPLOADER_NICE})
-    listener = configure_logging(log_level)
     try:
         run_forever(config, stop, on_pass=lambda report: conn.send(report.to_dict()))
     finally:

@@ -21,7 +21,7 @@ from policy_runtime.trial import TrialRun
 from service import health as health_view
 from service.retention import RetentionPolicy, prune_archives, prune_verified, unverified_backlog
 from service.requests import Job
-from telemetry.sync import verified_archive_ids
+from telemetry.sync import verified_archives
 
 
 log = logging.getLogger("g1reach.trials")
@@ -186,12 +186,14 @@ class TrialRecords:
         keep = {job.trial_id} if job is not None else set()
         archives = s.runs_dir / "archives"
         policy = RetentionPolicy(s.archive_max_mb, s.archive_max_age_days)
-        verified = verified_archive_ids(archives) if s.sync_enabled else None
+        keys = verified_archives(archives) if s.sync_enabled else None
+        verified = None if keys is None else set(keys)
         pruned = prune_archives(archives, policy, keep, deletable=verified)
         if verified is not None and s.sync_delete_after_verify:
             pruned += prune_verified(archives, verified - {p.trial_id for p in pruned}, keep)
         for p in pruned:
-            self.store.mark_archive_pruned(p.trial_id, p.reason)
+            where = {} if keys is None else {"bucket_url": s.sync_bucket_url, "bucket_key": keys[p.trial_id]}
+            self.store.mark_archive_pruned(p.trial_id, p.reason, **where)
             self._counters["archives_pruned"] = self._counters.get("archives_pruned", 0) + 1
             log.info("archive_pruned", extra={"trial_id": p.trial_id, "reason": p.reason, "size_bytes": p.size_bytes})
         if verified is not None:

@@ -219,12 +219,18 @@ class SyncState:
         os.replace(tmp, self.path)
 
 
-def verified_archive_ids(archive_dir: Path, state_path: Path | None = None) -> set[str]:
-    """Trial ids (file stems) of the archives in ``archive_dir`` whose upload is verified as
-    they are now: the only ones retention may delete while sync is on."""
+def verified_archives(archive_dir: Path, state_path: Path | None = None) -> dict[str, str]:
+    """{trial id (file stem): object key} of the archives in ``archive_dir`` whose upload is
+    verified as they are now: the only ones retention may delete while sync is on."""
     archive_dir = Path(archive_dir)
     state = SyncState(state_path or archive_dir / SYNC_STATE_FILE)
-    return {Path(name).stem for name in state.entries if state.verified(archive_dir / name)}
+    return {Path(name).stem: str(e.get("key")) for name, e in state.entries.items()
+            if state.verified(archive_dir / name)}
+
+
+def verified_archive_ids(archive_dir: Path, state_path: Path | None = None) -> set[str]:
+    """The trial ids of :func:`verified_archives`."""
+    return set(verified_archives(archive_dir, state_path))
 
 
 # ---------------------------------------------------------------------- the uploader

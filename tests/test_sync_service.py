@@ -73,10 +73,12 @@ def test_service_uploads_in_the_background_and_leaks_no_secret(s3_server, tmp_pa
             m.events.wait_end("never", 0.1)  # a short bounded wait on a condition, not a sleep
         result = m.get(tid).result
         assert result["archive_pruned"]["reason"] == "size"  # deleted: over the budget, and verified
+        assert result["archive_pruned"]["bucket_url"] == f"s3://{BUCKET}/f"  # where it lives on
         assert not list((runs / "archives").glob("*.mcap"))
         assert m.sync.counters["uploaded"] == 1
         cl, url = s3_server.client(), BucketURL.parse(f"s3://{BUCKET}/f")
         entry = IndexEntry.from_json(cl.get_object(Bucket=BUCKET, Key=index_key(url, ROBOT, tid))["Body"].read())
+        assert result["archive_pruned"]["bucket_key"] == entry.key
         body = cl.get_object(Bucket=BUCKET, Key=entry.key)["Body"].read()
         assert hashlib.sha256(body).hexdigest() == entry.sha256 and entry.controller == "minjerk"
         assert entry.outcome == "succeeded" and entry.channels["/joint_state"] > 10
