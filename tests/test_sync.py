@@ -275,3 +275,44 @@ def test_g1reach_sync_command(s3_server, arm, tmp_path, capsys):
     assert rc == 2 and "NoSuchBucket" in err and (tmp_path / "cli2.mcap").exists()
     assert main(["sync", str(tmp_path), "--bucket", "http://nope", "--robot-id", ROBOT]) == 2
     assert "s3://<bucket>" in capsys.readouterr().err
+
+
+def test_run_forever_reports_offline_and_takes_a_backlog_without_waiting(s3_server, arm, tmp_path):
+    import socket
+    import threading
+
+    from telemetry.sync import run_forever
+
+    s3_server.create_bucket(BUCKET)
+    for i in range(3):
+        write_archive(arm, tmp_path, f"b{i}", mtime_s=1_000 + i)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        dead = f"http://127.0.0.1:{s.getsockname()[1]}"
+    reports, stop = [], threading.Event()
+
+    def on_pass(report):
+        reports.append(report)
+        stop.set()
+
+    run_forever(SyncConfig(f"s3://{BUCKET}", ROBOT, tmp_path, endpoint_url=dead, region="us-east-1",
+                           interval_s=600.0), stop, on_pass)
+    assert reports[0].offline is not None and reports[0].left == 3
+    reports.clear()
+    stop.clear()
+
+    def until_done(report):
+        reports.append(report)
+        if report.left == 0:
+            stop.set()
+
+    # one archive per pass, 600 s between passes: a backlog must not wait for the interval
+    t = threading.Thread(target=run_forever, args=(SyncConfig(f"s3://{BUCKET}", ROBOT, tmp_path,
+                                                              endpoint_url=s3_server.url, region="us-east-1",
+                                                              interval_s=600.0, pass_max_files=1), stop, until_done))
+    t.start()
+    t.join(30.0)
+    stop.set()
+    assert not t.is_alive()
+    assert [r.uploaded for r in reports] == [["b0.mcap"], ["b1.mcap"], ["b2.mcap"]]
+    assert [r.left for r in reports] == [2, 1, 0]
