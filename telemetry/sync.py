@@ -423,8 +423,12 @@ class ArchiveSync:
         if summary.device_id is not None and summary.device_id != self.robot_id:
             raise SyncRobotMismatchError(path, summary.device_id, self.robot_id)
         sha256 = file_sha256(path)
-        key = archive_key(self.url, self.robot_id, summary.trial_id, summary.start_time_ns)
-        tid = summary.trial_id
+        # the file's stem names the object: a recovered copy (<id>.recovered.mcap) never
+        # takes the key of its original
+        tid = path.stem
+        if summary.trial_id != tid:
+            log.info("sync_trial_id_differs", extra={"trial_id": tid, "archive_trial_id": summary.trial_id})
+        key = archive_key(self.url, self.robot_id, tid, summary.start_time_ns)
         head = self._head(key)
         why = self._mismatch(head, st.st_size, sha256)
         outcome = "present"
