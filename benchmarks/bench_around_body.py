@@ -9,7 +9,13 @@ and with ``"minjerk"``; every target refused for its path by either is then requ
 the default controller (``POST /reach?wait=true``). Prints and writes how many of them are
 admitted and settled, and why the others are refused.
 
+``--start chain``: as the harvesting stack picks, from wherever the last reach ended
+instead of home: each drawn target the dry runs do not refuse is reached with min-jerk
+(the next start), so the starts spread over the box and paths cross the body more often
+(from home, 6 of 400 drawn targets were path-refused).
+
     .venv/bin/python benchmarks/bench_around_body.py --draw 400 --out results/energy_service/around_body.json
+        [--start home|chain]
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--draw", type=int, default=400)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--start", choices=["home", "chain"], default="home",
+                    help="home: every target from the home pose; chain: from where the last reach ended")
     args = ap.parse_args(argv)
 
     import warnings
@@ -65,6 +73,11 @@ def main(argv: list[str] | None = None) -> int:
                         refused[ctl] = {"error": r.json()["error"], "rule": r.json().get("rule"),
                                         "pair": r.json().get("pair")}
                 if not refused:
+                    if args.start == "chain":  # the next start: this target, reached by min-jerk
+                        rr = c.post("/reach?wait=true", json={**body, "controller": "minjerk"})
+                        if rr.status_code != 200 or rr.json().get("status") != "succeeded":
+                            c.post("/reset")
+                            c.post("/engage")
                     continue
                 r = c.post("/reach?wait=true", json=body)
                 rec = r.json()
@@ -80,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(row)
                 print(f"{j + 1}/{len(targets)}: refused before by {sorted(refused)} -> {row['status']} "
                       f"({row.get('ran') or row.get('error')})", flush=True)
+                if args.start == "chain" and r.status_code == 200 and row["status"] == "succeeded":
+                    continue  # the chain goes on from here
                 rr = c.post("/reach?wait=true", json=home)
                 if rr.status_code != 200 or rr.json().get("status") != "succeeded":
                     c.post("/reset")
@@ -90,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     n = len(rows)
     reached = sum(r["status"] == "succeeded" for r in rows)
     by_policy = [r for r in rows if "policy" in r["refused_before"]]
-    out = {"drawn": args.draw, "seed": args.seed, "refused_for_path_before": n,
+    out = {"drawn": args.draw, "seed": args.seed, "start": args.start, "refused_for_path_before": n,
            "refused_by_policy": len(by_policy), "refused_by_minjerk": sum("minjerk" in r["refused_before"] for r in rows),
            "admitted_and_settled": reached, "admitted_and_settled_pct": 100.0 * reached / max(1, n),
            "of_policy_refusals_settled_pct": 100.0 * sum(r["status"] == "succeeded" for r in by_policy) / max(1, len(by_policy)),

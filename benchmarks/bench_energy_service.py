@@ -113,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
                     client.post("/reset")
                     client.post("/engage")
                     reach(home)
+                if (client.get("/state").json() or {}).get("fault"):  # every reach measured starts clean
+                    client.post("/reset")
+                    client.post("/engage")
+                    reach(home)
 
             for j in range(len(targets)):
                 if j in done:

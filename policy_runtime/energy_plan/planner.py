@@ -58,14 +58,17 @@ class PlanOptions:
         of 6 service reaches' rollouts came 0.5 mm inside the margin, measured).
     max_iter: SQP iterations per start [-] (chosen: 12 by measurement, ``benchmarks/bench_energy_plan.py``).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
-    duration_scan: durations tried per start before the SQP, on a geometric grid from the
-        shortest its speed rows allow to the cap, the least-energy one kept (the objective
-        alone, no clearances: 0.1 ms each) [-] (0: none, the start's own duration). The
-        SQP's trust region moves T slowly (0.15 s per step at first): started at the
-        library's 1.5 s, a short reach from home whose least energy is at 0.45 s (holding
-        the arm costs ~5 W) ended at 1.54 s and 5.1 J, above min-jerk's 4.4 J. Chosen: 8 by
-        measurement on 80 service reaches with the body's clearance (mean energy over the
-        converged plan's: 1.061 without, 1.021 with 8, 1.022 with 12).
+    duration_scan: durations tried for the straight start before the SQP, on a geometric
+        grid from the shortest its speed rows allow to the cap, the least-energy one kept
+        (the objective alone, no clearances: 0.1 ms each) [-] (0: none, the 2x min-jerk
+        guess). The SQP's trust region moves T slowly (0.15 s per step at first): started
+        at the library's 1.5 s, a short reach from home whose least energy is at 0.45 s
+        (holding the arm costs ~5 W) ended at 1.54 s and 5.1 J, above min-jerk's 4.4 J;
+        the library's start keeps its own duration and the straight one runs as well when
+        the library's plan ends above the scanned start. Chosen: 8 by measurement (mean
+        energy over the best of the variants: 50 service reaches with the body's clearance
+        1.048 without, 1.021 with; 40 paper targets without clearance 1.041 without, 1.038
+        with; scanning the library's start as well: 1.016 and 1.071).
     """
 
     n_ctrl: int = 16
@@ -328,16 +331,12 @@ class MinEnergyPlanner:
             dX, T_lib, _ = self.library.guess(q0, qg)
             X_lib = np.clip(straight + dX, lo.reshape(-1, problem.n), hi.reshape(-1, problem.n))
             starts.insert(0, (X_lib, float(np.clip(T_lib, o.duration_min_s, max_plan_s)), False))
-        if o.duration_scan > 0:
-            scanned = []
-            for X, T_s, det in starts:
-                T_b, E_b = self._scan_duration(problem, X, GR, hR, tau_lim, max_plan_s)
-                scanned.append((E_b, (X, T_b if math.isfinite(E_b) else T_s, det)))
-            scanned.sort(key=lambda e: e[0])
-            starts = [s_ for _, s_ in scanned]
         T_detour = T0  # around the body: the unhurried guess (the approach rule binds harder the faster)
-        if o.duration_scan > 0:
-            T0 = [T for X, T, _ in starts if X is straight][0]
+        if o.duration_scan > 0:  # the straight start at its least-energy duration (the library's keeps its own)
+            T_scan, E_scan = self._scan_duration(problem, straight, GR, hR, tau_lim, max_plan_s)
+            if math.isfinite(E_scan):
+                T0 = T_scan
+                starts[-1] = (straight, T0, False)
         straight_j = problem.evaluate(np.clip(problem.pack(straight, T0), zlo, zhi)).energy_j
         best, iterations, tried, best_violation, best_status = None, 0, 0, math.inf, "not run"
         went_around = False
