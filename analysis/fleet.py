@@ -34,8 +34,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
-from urllib.parse import urlsplit, urlunsplit
 
+from arm.model import file_sha256
 from telemetry.bucket import (
     SHA256_METADATA_KEY,
     BucketError,
@@ -44,6 +44,7 @@ from telemetry.bucket import (
     check_robot_id,
     index_key,
     make_client,
+    public_endpoint,
 )
 from analysis.errors import (
     ArchiveHashError,
@@ -150,16 +151,6 @@ class FleetSelection:
         return " ".join(parts) or "every trial"
 
 
-def public_endpoint(endpoint_url: str | None) -> str:
-    """An endpoint URL fit to show: without user info, query or fragment."""
-    if not endpoint_url:
-        return "the default S3 endpoint"
-    p = urlsplit(str(endpoint_url))
-    host = p.hostname or ""
-    netloc = host + (f":{p.port}" if p.port else "")
-    return urlunsplit((p.scheme, netloc, p.path, "", ""))
-
-
 def utc_iso(ns: int) -> str:
     """``YYYY-MM-DDTHH:MM:SS.ffffffZ`` of a time [ns since the Unix epoch]."""
     return _dt.datetime.fromtimestamp(ns / NS_PER_S, tz=_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
@@ -172,14 +163,6 @@ class FetchedArchive:
 
     entry: IndexEntry
     path: Path
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(DOWNLOAD_CHUNK_BYTES), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 class FleetBucket:
@@ -244,22 +227,15 @@ class FleetBucket:
             raise BucketUnreachableError(self.endpoint, type(exc).__name__) from None
 
     def _list(self, prefix: str, delimiter: str | None = None) -> tuple[list[str], list[str]]:
-        """(keys, common prefixes) below ``prefix``, every page."""
-        keys: list[str] = []
-        prefixes: list[str] = []
-        token = None
-        while True:
-            kw: dict[str, Any] = {"Prefix": prefix, "MaxKeys": LIST_PAGE_KEYS}
-            if delimiter:
-                kw["Delimiter"] = delimiter
-            if token:
-                kw["ContinuationToken"] = token
-            page = self._call(self.client.list_objects_v2, None, **kw)
-            keys += [o["Key"] for o in page.get("Contents", [])]
-            prefixes += [p["Prefix"] for p in page.get("CommonPrefixes", [])]
-            if not page.get("IsTruncated"):
-                return keys, prefixes
-            token = page.get("NextContinuationToken")
+        """(keys, common prefixes) below ``prefix``, every page (boto3's paginator)."""
+        paginator = self.client.get_paginator("list_objects_v2")
+        kw: dict[str, Any] = {"Prefix": prefix, "PaginationConfig": {"PageSize": LIST_PAGE_KEYS}}
+        if delimiter:
+            kw["Delimiter"] = delimiter
+        pages = self._call(lambda **a: list(paginator.paginate(**a)), None, **kw)
+        keys = [o["Key"] for page in pages for o in page.get("Contents", [])]
+        prefixes = [p["Prefix"] for page in pages for p in page.get("CommonPrefixes", [])]
+        return keys, prefixes
 
     def _map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
         if len(items) <= 1:

@@ -40,8 +40,10 @@ def embedded_model_path() -> Path:
 
 
 def file_sha256(path: Path) -> str:
-    """sha256 of a file's bytes (hex)."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """sha256 of a file's bytes (hex), streamed (``hashlib.file_digest``: memory stays flat
+    for a large archive, and the GIL is released while it hashes)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 @dataclass

@@ -22,6 +22,7 @@ import math
 import re
 from dataclasses import asdict, dataclass, field
 from typing import Any
+from urllib.parse import urlsplit, urlunsplit
 
 #: The object metadata key holding the archive's sha256 (hex) (S3 sends it as ``x-amz-meta-sha256``).
 SHA256_METADATA_KEY = "sha256"
@@ -71,6 +72,31 @@ class BucketURL:
 def is_bucket_url(source: str) -> bool:
     """Whether ``source`` names a bucket (``s3://...``) rather than a local folder."""
     return str(source).startswith("s3://")
+
+
+def public_endpoint(endpoint_url: str | None) -> str:
+    """An endpoint URL fit to show: without user info, query or fragment."""
+    if not endpoint_url:
+        return "the default S3 endpoint"
+    p = urlsplit(str(endpoint_url))
+    host = p.hostname or ""
+    try:
+        port = p.port
+    except ValueError:  # a port that is not a number: shown without it
+        port = None
+    netloc = host + (f":{port}" if port else "")
+    return urlunsplit((p.scheme, netloc, p.path, "", ""))
+
+
+def check_endpoint_url(endpoint_url: str | None) -> str | None:
+    """``endpoint_url`` unless it carries user info (``http://KEY:SECRET@host``), which would
+    reach logs and error messages: :class:`BucketError`, its value shown without the user info."""
+    if endpoint_url is not None:
+        p = urlsplit(str(endpoint_url))
+        if p.username or p.password:
+            raise BucketError("endpoint_url", public_endpoint(endpoint_url), "credentials go through boto3's "
+                              "chain (AWS_* environment, a profile), never in the endpoint URL")
+    return endpoint_url
 
 
 def check_robot_id(robot_id: str) -> str:

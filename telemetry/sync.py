@@ -35,7 +35,6 @@ up in order. :func:`run_forever` repeats passes, the pause doubling from ``inter
 from __future__ import annotations
 
 import base64
-import hashlib
 import json
 import logging
 import math
@@ -49,9 +48,10 @@ from typing import Any, Callable
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from arm.model import file_sha256
 from telemetry.archive import FOXGLOVE_METADATA_NAME
-from telemetry.bucket import (SHA256_METADATA_KEY, BucketURL, IndexEntry, archive_key, check_robot_id, index_key,
-                              make_client)
+from telemetry.bucket import (SHA256_METADATA_KEY, BucketURL, IndexEntry, archive_key, check_endpoint_url,
+                              check_robot_id, index_key, make_client, public_endpoint)
 from telemetry.errors import (ArchiveNotClosedError, SyncCredentialsError, SyncError, SyncOfflineError,
                               SyncRobotMismatchError, SyncStoreError, SyncVerifyError)
 
@@ -61,8 +61,6 @@ log = logging.getLogger("g1reach.sync")
 SYNC_STATE_FILE = ".g1reach-sync.json"
 #: Version of the local state's JSON.
 SYNC_STATE_VERSION = 1
-#: Read size for hashing [bytes] (1 MiB: hashlib releases the GIL on blocks this large).
-HASH_BLOCK_BYTES = 1 << 20
 #: boto3's TransferConfig defaults [bytes]: multipart from 8 MiB, 8 MiB parts (S3's smallest
 #: part is 5 MiB, its largest count 10 000).
 MULTIPART_THRESHOLD_BYTES = 8 * 1024 * 1024
@@ -166,15 +164,6 @@ def read_archive_summary(path: Path) -> ArchiveSummary:
                           message_end_time_ns=int(stats.message_end_time),
                           controller=trial.get("controller") or "unknown", outcome=result.get("status") or None,
                           energy=_energy_of(result), channels=channels, device_id=device.get("deviceId") or None)
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 (hex) of a file, read in :data:`HASH_BLOCK_BYTES` blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(HASH_BLOCK_BYTES), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------- the local state
@@ -306,6 +295,7 @@ class ArchiveSync:
         self.config = config
         self.url = BucketURL.parse(config.bucket_url)
         self.robot_id = check_robot_id(config.robot_id)
+        check_endpoint_url(config.endpoint_url)
         self.archive_dir = Path(config.archive_dir)
         self.state = SyncState(config.state_path or self.archive_dir / SYNC_STATE_FILE)
         self._client = client
@@ -319,8 +309,9 @@ class ArchiveSync:
 
     @property
     def endpoint(self) -> str:
-        return str(getattr(getattr(self._client, "meta", None), "endpoint_url", None) or self.config.endpoint_url
-                   or "default")
+        """The store's endpoint fit to show (no user info: :func:`telemetry.bucket.public_endpoint`)."""
+        return public_endpoint(getattr(getattr(self._client, "meta", None), "endpoint_url", None)
+                               or self.config.endpoint_url)
 
     # ------------------------------------------------------------- store calls
     def _call(self, operation: str, key: str, fn: Callable, *args, **kwargs):
@@ -476,7 +467,8 @@ class ArchiveSync:
     def sync_once(self, progress: Callable[[int, int, Path, str], None] | None = None,
                   stop: threading.Event | None = None) -> SyncReport:
         """One pass over the folder (see the module docstring); ``progress(i, n, path, outcome)``
-        after each file (outcome: uploaded, present, not_closed, failed, offline).
+        after each file (outcome: uploaded, present, not_closed, failed, offline, gone: deleted
+        since the listing).
 
         Raises:
             SyncCredentialsError, SyncStoreError: nothing can be uploaded (no credentials, no
@@ -530,6 +522,12 @@ class ArchiveSync:
                     raise  # nothing else would go either
                 report.failed[path.name] = str(exc)
                 log.error("sync_failed", extra={"trial_id": path.stem, "error": str(exc), "code": exc.code})
+            except FileNotFoundError:  # deleted since the listing: nothing left to upload
+                outcome = "gone"
+                log.info("sync_archive_gone", extra={"trial_id": path.stem})
+            except OSError as exc:  # unreadable here (permissions, I/O error): this file only, not the pass
+                report.failed[path.name] = f"{type(exc).__name__}: {exc}"
+                log.error("sync_failed", extra={"trial_id": path.stem, "error": repr(exc)})
             if progress is not None:
                 progress(i, len(files), path, outcome)
         if report.deleted:

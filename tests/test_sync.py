@@ -316,3 +316,49 @@ def test_run_forever_reports_offline_and_takes_a_backlog_without_waiting(s3_serv
     assert not t.is_alive()
     assert [r.uploaded for r in reports] == [["b0.mcap"], ["b1.mcap"], ["b2.mcap"]]
     assert [r.left for r in reports] == [2, 1, 0]
+
+
+def test_a_vanished_or_unreadable_archive_fails_alone_not_the_pass(s3_server, arm, tmp_path, monkeypatch):
+    """A file deleted after the listing, or one that cannot be read, costs that file only:
+    the pass goes on (the uploader process does not die on an OSError)."""
+    import telemetry.sync as sync_mod
+
+    s3_server.create_bucket(BUCKET)
+    for i, name in enumerate(["first", "bad", "last"]):
+        write_archive(arm, tmp_path, name, mtime_s=1_000 + i)
+    sync = new_sync(s3_server, tmp_path)
+    listed = sync.candidates() + [tmp_path / "vanished.mcap"]  # listed, then deleted before its turn
+    monkeypatch.setattr(sync, "candidates", lambda: listed)
+    real_hash = sync_mod.file_sha256
+
+    def failing_hash(path):
+        if Path(path).stem == "bad":
+            raise OSError(5, "Input/output error", str(path))
+        return real_hash(path)
+
+    monkeypatch.setattr(sync_mod, "file_sha256", failing_hash)
+    outcomes = []
+    r = sync.sync_once(progress=lambda i, n, path, outcome: outcomes.append((path.stem, outcome)))
+    assert r.uploaded == ["first.mcap", "last.mcap"] and list(r.failed) == ["bad.mcap"]
+    assert "Input/output error" in r.failed["bad.mcap"]
+    assert outcomes == [("first", "uploaded"), ("bad", "failed"), ("last", "uploaded"), ("vanished", "gone")]
+    assert verified_archive_ids(tmp_path) == {"first", "last"} and (tmp_path / "bad.mcap").exists()
+
+
+def test_credentials_in_the_endpoint_url_are_refused_and_never_shown(arm, tmp_path, capsys):
+    """``--endpoint-url http://KEY:SECRET@host``: refused before any request (the archive
+    stays), and neither part of the user info reaches the error."""
+    from cli.main import main
+    from telemetry.bucket import BucketError
+
+    p = write_archive(arm, tmp_path, "kept")
+    url = "http://KEYID-XYZ:SECRET-XYZ@127.0.0.1:9"
+    with pytest.raises(BucketError) as err:
+        ArchiveSync(SyncConfig(f"s3://{BUCKET}", ROBOT, tmp_path, endpoint_url=url))
+    assert err.value.field == "endpoint_url" and err.value.value == "http://127.0.0.1:9"
+    assert main(["sync", str(tmp_path), "--bucket", f"s3://{BUCKET}", "--robot-id", ROBOT, "--endpoint-url", url,
+                 "--delete-after-verify"]) == 2
+    cap = capsys.readouterr()
+    assert "never in the endpoint URL" in cap.err and p.exists()
+    for secret in ("KEYID-XYZ", "SECRET-XYZ"):
+        assert secret not in cap.err + cap.out + str(err.value)
