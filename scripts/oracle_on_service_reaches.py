@@ -10,7 +10,9 @@ min_energy plan (with and without the body's clearance) and min-jerk, all replay
     .venv/bin/python scripts/oracle_on_service_reaches.py results/energy_service/nominal_n200.json \
         --n 40 --out results/energy_service/oracle_on_service_n40.json
 
-Resumable: one line per solved reach in ``<out>.partial.jsonl``.
+Resumable: one line per solved reach in ``<out>.partial.jsonl``. ``--replan``: the plans of
+the reaches already there made again by the planner this process imports (the oracle's
+solves kept), e.g. after a change of the planner.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--max-duration", type=float, default=3.6, help="max_duration_s [s] (to settled)")
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--replan", action="store_true", help="plan the checkpointed reaches again (oracle kept)")
     args = ap.parse_args(argv)
 
     import warnings
@@ -80,6 +83,22 @@ def main(argv: list[str] | None = None) -> int:
         tau = np.array([arm.rnea(q_tab[k], dq[k], ddq[k]) for k in range(len(q_tab))])
         return float((np.sum(power.power_w(tau, dq)) + power.baseline_w * len(q_tab)) * dt)
 
+    def replan(rec: dict, q0: np.ndarray, qg: np.ndarray) -> None:
+        for name, cl in (("min_energy_clear", clear), ("min_energy_free", None)):
+            p = planner.plan(q0, np.zeros(7), qg, args.max_duration, cl)
+            rec[name] = {"energy_j": p.energy_j, "duration_s": p.duration_s}
+            if p.trajectory is not None:
+                tab = np.clip(p.trajectory.sample(dt), arm.q_min_rad, arm.q_max_rad)
+                tab[0] = q0
+                rec[name]["energy_abs_replay_j"] = replay_energy(tab)
+                rec[name]["min_clearance_m"] = float(min(np.min(clear.collision.distances(q)) for q in tab))
+
+    if args.replan and done:
+        by_index = {int(r["index"]): r for r in rows}
+        for j, rec in done.items():
+            if j in by_index:
+                replan(rec, np.asarray(by_index[j]["q_start_rad"]), np.asarray(by_index[j]["q_ik_rad"]))
+        part.write_text("".join(json.dumps(done[j]) + "\n" for j in sorted(done)))
     with part.open("a") as fh:
         for r in rows:
             j = int(r["index"])
