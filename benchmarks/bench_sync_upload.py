@@ -15,9 +15,11 @@ between two poses, ``?wait=true``) through three phases:
 
 Every reach tick's lateness is recorded from the loop's sink (the control thread), so the
 phases' p50/p99/p99.9/max sit side by side. At the end: every archive the service wrote is in
-the bucket with the sha256 computed locally before upload (a GET of each object, hashed), every
-deletion by retention was of an archive the sync state held as verified at that moment, and the
-folder's size over time (under budget only once the backlog is verified). The moto server
+the bucket with the sha256 the benchmark computed itself before upload (the pre-generated files
+as written, each reach's archive as soon as it is closed; a GET of each object, hashed), every
+deletion by retention was of an archive the sync state held as verified at that moment (the
+state retention itself read), the folder's size over time (under budget only once the backlog
+is verified), and the sync state's size (it names only the folder's files: bounded). The moto server
 stands in for a remote store, so it runs niced (10) on the same cores.
 
     .venv/bin/python benchmarks/bench_sync_upload.py --archives 500 --out results/fleet/sync_upload_<date>.json
@@ -132,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     from service.settings import load_settings
     from service.trials import TrialManager
     from telemetry.bucket import BucketURL, make_client
-    from telemetry.sync import SYNC_STATE_FILE, SyncState
+    import service.trial_records as trial_records
+    from telemetry.sync import SYNC_STATE_FILE, SyncState, is_closed
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
@@ -178,16 +181,34 @@ def main(argv: list[str] | None = None) -> int:
             sink(rec)
 
         m.loop.sink = recording_sink
-        # every deletion by retention: was it verified in the sync state at that moment?
+        # every deletion by retention: was it verified in the sync state at that moment? (the
+        # state as retention read it, on the recorder thread, just before it deleted: the
+        # uploader's next pass drops the entries of deleted files, so a later read may miss it)
         pruned: list[dict] = []
         phase = ["A"]
+        seen_verified: set[str] = set()  # every file name the state ever held as verified
+        retention_read: list[set[str]] = [set()]
+        real_verified_archives = trial_records.verified_archives
+
+        def recording_verified_archives(archive_dir, state_path=None):
+            keys = real_verified_archives(archive_dir, state_path)
+            retention_read[0] = {f"{t}.mcap" for t in keys}
+            seen_verified.update(retention_read[0])
+            return keys
+
+        trial_records.verified_archives = recording_verified_archives
+
+        def state_now() -> SyncState:
+            st = SyncState(state_path)
+            seen_verified.update(st.entries)
+            return st
 
         class PruneCheck(logging.Handler):
             def emit(self, record: logging.LogRecord) -> None:
                 if record.getMessage() == "archive_pruned":
                     name = f"{record.trial_id}.mcap"
                     pruned.append({"trial_id": record.trial_id, "reason": record.reason, "phase": phase[0],
-                                   "verified": name in SyncState(state_path).entries})
+                                   "verified": name in retention_read[0]})
 
         trials_log = logging.getLogger("g1reach.trials")
         trials_log.addHandler(PruneCheck())
@@ -206,8 +227,14 @@ def main(argv: list[str] | None = None) -> int:
                         size += p.stat().st_size
                     except FileNotFoundError:
                         pass
+                try:
+                    state_bytes = state_path.stat().st_size
+                except FileNotFoundError:
+                    state_bytes = 0
+                entries = len(state_now().entries)
                 samples.append({"t_s": round(time.monotonic() - t0, 2), "archive_bytes": size, "files": len(files),
-                                "verified": len(SyncState(state_path).entries), "phase": phase[0]})
+                                "verified": len(seen_verified), "state_entries": entries,
+                                "state_bytes": state_bytes, "phase": phase[0]})
 
         threading.Thread(target=sample, daemon=True).start()
         c = TestClient(create_app(m))
@@ -221,6 +248,23 @@ def main(argv: list[str] | None = None) -> int:
         reach_ids: dict[str, list[str]] = {"A": [], "B": [], "A2": []}
         bounds: dict[str, list[int]] = {}
         outcomes: dict[str, int] = {}
+        pending_hash: list[str] = []  # reach archives not closed yet when their reach ended
+        hash_missed: list[str] = []  # gone before the benchmark could hash them (uploaded first)
+
+        def hash_closed() -> None:
+            """The local sha256 of each reach archive once closed (before retention may delete it:
+            only after its upload is verified, which takes a pass)."""
+            for name in list(pending_hash):
+                path = archives / name
+                if not path.exists():
+                    pending_hash.remove(name)
+                    hash_missed.append(name)
+                elif is_closed(path):
+                    try:
+                        local_sha[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+                    except FileNotFoundError:
+                        hash_missed.append(name)
+                    pending_hash.remove(name)
 
         def reach_until(name: str, done) -> None:
             phase[0] = name
@@ -232,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
                 outcomes[rec.get("status", "?")] = outcomes.get(rec.get("status", "?"), 0) + 1
                 if rec.get("id"):
                     reach_ids[name].append(rec["id"])
+                    pending_hash.append(f"{rec['id']}.mcap")
+                hash_closed()
                 if rec.get("status") != "succeeded" and c.get("/state").json().get("fault"):
                     c.post("/reset")
             bounds[name] = [start, n_lat[0]]
@@ -241,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
             ids = [t for v in reach_ids.values() for t in v]
             last = {f"{ids[-1]}.mcap"} if skip_last and ids else set()
             names = ({p.name for p in archives.glob("*.mcap")} | {f"{t}.mcap" for t in ids}) - last
-            return names <= set(SyncState(state_path).entries)
+            state_now()
+            return names <= seen_verified
 
         t_a = time.monotonic()
         reach_until("A", lambda: time.monotonic() - t_a >= args.phase_a_s)
@@ -270,8 +317,16 @@ def main(argv: list[str] | None = None) -> int:
                                       region="us-east-1", pass_max_files=None)).sync_once()
         m.records.post(m._retain)  # and retention once more: they may go now
         m.records.flush()
+        hash_closed()
         m.close()
+        trial_records.verified_archives = real_verified_archives
+        # retention deleted the last pass's files after it: the next pass drops their entries
+        left_before = len(set(SyncState(state_path).entries) - {p.name for p in archives.glob("*.mcap")})
+        ArchiveSync(SyncConfig(f"s3://{BUCKET}/bench", ROBOT, archives, endpoint_url=url, region="us-east-1",
+                               pass_max_files=None)).sync_once()
         state = SyncState(state_path)
+        state_bytes_end = state_path.stat().st_size if state_path.exists() else 0
+        files_end = {p.name for p in archives.glob("*.mcap")}
         # the bucket: every archive the service held, with the sha256 computed locally
         url_b = BucketURL.parse(f"s3://{BUCKET}/bench")
         objs = []
@@ -280,11 +335,10 @@ def main(argv: list[str] | None = None) -> int:
         by_name = {Path(o["Key"]).name: o["Key"] for o in objs}
         expected = set(local_sha) | {f"{t}.mcap" for ids in reach_ids.values() for t in ids}
         mismatched, missing = [], sorted(expected - set(by_name))
-        for name in sorted(expected & set(by_name)):
+        no_local_hash = sorted((expected & set(by_name)) - set(local_sha))
+        for name in sorted((expected & set(by_name)) & set(local_sha)):
             body = client.get_object(Bucket=BUCKET, Key=by_name[name])["Body"].read()
-            h = hashlib.sha256(body).hexdigest()
-            want = local_sha.get(name) or state.entries.get(name, {}).get("sha256")
-            if h != want:
+            if hashlib.sha256(body).hexdigest() != local_sha[name]:
                 mismatched.append(name)
         final_bytes = sum(p.stat().st_size for p in archives.glob("*.mcap"))
         under = [s for s in samples if s["archive_bytes"] <= budget_mb * 1e6]
@@ -304,7 +358,15 @@ def main(argv: list[str] | None = None) -> int:
                                                / catch_up_s, 2),
                        "uploader_counters": uploader.counters, "last_pass_after_a2": len(last.uploaded)},
             "bucket": {"objects": len(by_name), "expected": len(expected), "missing": missing,
-                       "hash_mismatch": mismatched},
+                       "hash_mismatch": mismatched, "hashed_locally": len(set(local_sha) & expected),
+                       "no_local_hash": no_local_hash},
+            "sync_state": {"entries_end": len(state.entries), "bytes_end": state_bytes_end,
+                           "entries_of_deleted_files_before_the_next_pass": left_before,
+                           "entries_not_in_folder_end": len(set(state.entries) - files_end),
+                           "files_end": len(files_end),
+                           "max_entries": max((s_["state_entries"] for s_ in samples), default=0),
+                           "max_bytes": max((s_["state_bytes"] for s_ in samples), default=0),
+                           "archives_verified_in_all": len(seen_verified)},
             "disk": {"budget_bytes": int(budget_mb * 1e6), "end_of_phase_a_bytes": over_a,
                      "max_bytes": max(s["archive_bytes"] for s in samples),
                      "first_under_budget_t_s": under[0]["t_s"] if under else None,
@@ -320,15 +382,16 @@ def main(argv: list[str] | None = None) -> int:
         result["verdict"] = {
             "p99_ratio_b_over_a": round(b["p99_ms"] / a["p99_ms"], 3) if a.get("p99_ms") and b.get("p99_ms")
             else None,
-            "every_archive_in_bucket_with_matching_hash": not missing and not mismatched,
+            "every_archive_in_bucket_with_matching_hash": not missing and not mismatched and not no_local_hash,
+            "state_holds_only_present_files": not (set(state.entries) - files_end),
             "deleted_only_after_verification": result["retention"]["pruned_unverified"] == 0,
             "under_budget_after_catch_up": result["disk"]["end_of_phase_b_under_budget"],
             "over_budget_until_uploader_started": over_a > budget_mb * 1e6 and result["retention"]["pruned_by_phase"]["A"] == 0,
             "under_budget_at_end": result["disk"]["final_under_budget"]}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))
-        print(json.dumps({k: result[k] for k in ("tick_lateness", "reaches", "upload", "bucket", "disk", "retention",
-                                                  "verdict")}, indent=1, default=str))
+        print(json.dumps({k: result[k] for k in ("tick_lateness", "reaches", "upload", "bucket", "sync_state", "disk",
+                                                  "retention", "verdict")}, indent=1, default=str))
         return 0
     finally:
         moto.terminate()

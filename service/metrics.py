@@ -86,6 +86,12 @@ def render_metrics(m) -> str:
     for what in ("archives", "store", "free", "total"):
         g.labels(what).set(getattr(disk, what))
     total.add("g1reach_archives_pruned", "archives deleted by the retention policy", m.counters.get("archives_pruned", 0))
+    total.add("g1reach_archives_quarantined", "archives start-up recovery could not read, moved to "
+              "archives/unrecoverable/", m.counters.get("archives_quarantined", 0))
+    unrec = Gauge("g1reach_archives_unrecoverable", "archives in archives/unrecoverable/: never uploaded, pruned "
+                  "by their own limits (count, bytes)", ["what"], registry=reg)
+    unrec.labels("count").set(m.counters.get("archives_unrecoverable", 0))
+    unrec.labels("bytes").set(m.counters.get("archives_unrecoverable_bytes", 0))
     sync = getattr(m, "sync", None)
     if sync is not None:  # the fleet archive's uploader (sync_enabled)
         sc = sync.counters

@@ -18,12 +18,22 @@ past them (:func:`unverified_backlog`: logged ``archive_budget_exceeded_unverifi
 counted in ``/metrics``); when they fill the disk, admission's ``disk_min_free_mb`` floor
 refuses new reaches (507 ``disk_full``), it never deletes them. Without sync, nothing changes.
 
+**Unrecoverable archives**: a trial archive that the start-up recovery cannot read at all
+(:func:`telemetry.recovery.recover_archive` raises) is moved to
+``runs/archives/unrecoverable/`` (:func:`quarantine_archive`), out of the folder that
+retention and the uploader list (``*.mcap`` of ``runs/archives/`` only): it is never
+uploaded and never counts as an unverified backlog. The quarantine has its own limits
+(:func:`quarantine_policy`): the age limit (``archive_max_age_days``, else
+:data:`UNRECOVERABLE_MAX_AGE_DAYS`) and a size limit of
+:data:`UNRECOVERABLE_BUDGET_FRACTION` of ``archive_max_mb``, oldest first, sync on or off.
+
 ``disk_status`` feeds ``/metrics`` and the admission check that refuses a reach while the
 free space is below ``disk_min_free_mb``.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -31,6 +41,15 @@ from pathlib import Path
 
 #: Seconds per day.
 DAY_S = 86_400.0
+#: The quarantine of unrecoverable archives, a sub-folder of ``runs/archives/``.
+UNRECOVERABLE_DIR_NAME = "unrecoverable"
+#: The quarantine's size limit as a fraction of ``archive_max_mb`` [-] (chosen: one cut file
+#: per crash; a tenth of the budget keeps the latest crashes' bytes for a look without eating
+#: the room of the archives that can be uploaded).
+UNRECOVERABLE_BUDGET_FRACTION = 0.1
+#: The quarantine's age limit when ``archive_max_age_days`` is unset [days] (chosen: a month
+#: to notice a crash and copy its file off the robot; without sync nothing is kept longer).
+UNRECOVERABLE_MAX_AGE_DAYS = 30.0
 
 
 @dataclass(frozen=True)
@@ -132,6 +151,50 @@ def unverified_backlog(archive_dir: Path, policy: RetentionPolicy, verified: set
     total = sum(size for _, size, _ in files)
     over = 0 if policy.archive_max_mb is None else max(0, int(total - policy.archive_max_mb * 1e6))
     return Backlog(len(waiting), sum(waiting), over)
+
+
+def quarantine_dir(archive_dir: Path) -> Path:
+    """The quarantine of ``archive_dir``'s unrecoverable archives (not created here)."""
+    return Path(archive_dir) / UNRECOVERABLE_DIR_NAME
+
+
+def quarantine_archive(path: Path) -> Path:
+    """Move an unrecoverable archive into its folder's quarantine (same file system: a rename,
+    its modification time kept for the age limit); returns the new path.
+
+    Raises:
+        OSError: the quarantine cannot be created or the file moved.
+    """
+    path = Path(path)
+    dest_dir = quarantine_dir(path.parent)
+    dest_dir.mkdir(exist_ok=True)
+    dest = dest_dir / path.name
+    os.replace(path, dest)
+    return dest
+
+
+def quarantine_policy(policy: RetentionPolicy) -> RetentionPolicy:
+    """The quarantine's limits: the archives' age limit (else :data:`UNRECOVERABLE_MAX_AGE_DAYS`)
+    and :data:`UNRECOVERABLE_BUDGET_FRACTION` of their size limit (None: unbounded by size)."""
+    age_days = policy.archive_max_age_days if policy.archive_max_age_days is not None else UNRECOVERABLE_MAX_AGE_DAYS
+    max_mb = None if policy.archive_max_mb is None else policy.archive_max_mb * UNRECOVERABLE_BUDGET_FRACTION
+    return RetentionPolicy(archive_max_mb=max_mb, archive_max_age_days=age_days)
+
+
+def prune_quarantine(archive_dir: Path, policy: RetentionPolicy, now_s: float | None = None) -> list[Pruned]:
+    """Apply :func:`quarantine_policy` to the quarantine (oldest first, no headroom: nothing is
+    written there between two prunes but a start-up's cut files)."""
+    q = quarantine_dir(archive_dir)
+    if not q.is_dir():
+        return []
+    return prune_archives(q, quarantine_policy(policy), keep=set(), now_s=now_s, headroom=False)
+
+
+def quarantine_status(archive_dir: Path) -> tuple[int, int]:
+    """(files, bytes) in the quarantine."""
+    q = quarantine_dir(archive_dir)
+    files = _archives_oldest_first(q) if q.is_dir() else []
+    return len(files), sum(f[1] for f in files)
 
 
 def directory_size_bytes(path: Path) -> int:

@@ -19,7 +19,8 @@ from policy_runtime.controllers import MinEnergyController, OptimalController
 from policy_runtime.manager import Reach
 from policy_runtime.trial import TrialRun
 from service import health as health_view
-from service.retention import RetentionPolicy, prune_archives, prune_verified, unverified_backlog
+from service.retention import (RetentionPolicy, prune_archives, prune_quarantine, prune_verified, quarantine_archive,
+                               quarantine_status, unverified_backlog)
 from service.requests import Job
 from telemetry.sync import verified_archives
 
@@ -69,8 +70,7 @@ class TrialRecords:
                 r = recover_archive(path, rewritten)
             except (ArchiveRecoveryError, OSError) as exc:
                 rewritten.unlink(missing_ok=True)
-                log.warning("archive_unrecoverable", extra={"trial_id": trial_id, "path": str(path),
-                                                            "error": str(exc)})
+                self._quarantine(trial_id, path, exc)
                 return
             os.replace(rewritten, path)
             recovered = {"intact": False, "data_complete": r.complete, "messages": r.messages,
@@ -81,6 +81,28 @@ class TrialRecords:
                           result={**((rec.result if rec else None) or {}), "archive_complete": True,
                                   "archive_path": str(path), "archive_recovered": recovered})
         log.warning("archive_linked_after_restart", extra={"trial_id": trial_id, **recovered})
+
+    def _quarantine(self, trial_id: str, path: Path, exc: Exception) -> None:
+        """Start-up: an archive recovery could not read is moved to ``runs/archives/unrecoverable/``
+        (never uploaded, never an unverified backlog; pruned by its own limits:
+        :func:`service.retention.quarantine_policy`), logged once, and named in the record."""
+        why = str(exc)
+        try:
+            size_bytes = path.stat().st_size
+            moved = quarantine_archive(path)
+        except OSError as move_exc:  # stays where it is: the uploader skips it as not closed
+            log.error("archive_unrecoverable", extra={"trial_id": trial_id, "path": str(path), "error": why,
+                                                      "quarantine_error": repr(move_exc)})
+            return
+        self._counters["archives_quarantined"] = self._counters.get("archives_quarantined", 0) + 1
+        self._counters["archives_unrecoverable"], self._counters["archives_unrecoverable_bytes"] = \
+            quarantine_status(path.parent)
+        log.error("archive_unrecoverable", extra={"trial_id": trial_id, "path": str(path), "error": why,
+                                                  "error_type": type(exc).__name__, "size_bytes": size_bytes,
+                                                  "quarantined_path": str(moved)})
+        rec = self.store.get(trial_id)
+        self.store.update(trial_id, result={**((rec.result if rec else None) or {}), "archive_unrecoverable": {
+            "error": why, "error_type": type(exc).__name__, "size_bytes": size_bytes, "quarantined_path": str(moved)}})
 
     def _on_reach_end(self, reach: Reach, run: TrialRun) -> None:
         """Control thread, at the trial's last tick (after its command): the outcome to
@@ -196,6 +218,12 @@ class TrialRecords:
             self.store.mark_archive_pruned(p.trial_id, p.reason, **where)
             self._counters["archives_pruned"] = self._counters.get("archives_pruned", 0) + 1
             log.info("archive_pruned", extra={"trial_id": p.trial_id, "reason": p.reason, "size_bytes": p.size_bytes})
+        for p in prune_quarantine(archives, policy):
+            log.info("archive_unrecoverable_pruned", extra={"trial_id": p.trial_id, "reason": p.reason,
+                                                            "size_bytes": p.size_bytes})
+        n_quarantined, quarantined_bytes = quarantine_status(archives)
+        self._counters["archives_unrecoverable"] = n_quarantined
+        self._counters["archives_unrecoverable_bytes"] = quarantined_bytes
         if verified is not None:
             backlog = unverified_backlog(archives, policy, verified)
             self._counters["archives_unverified"] = backlog.unverified

@@ -24,6 +24,8 @@ a running trial has neither, a crashed one needs ``g1reach archive recover``):
 5. the local state (``<folder>/.g1reach-sync.json``: file name, size, mtime, sha256, key,
    when verified), written atomically. Only a verified file may be deleted: by
    ``delete_after_verify`` here, or by the service's retention (:func:`verified_archive_ids`).
+   Each pass starts by dropping the entries of files no longer in the folder, so the state
+   holds at most the folder's files (a pruned trial's record keeps its bucket key).
 
 The store unreachable (:class:`SyncOfflineError`) ends the pass at once, files kept: the
 next pass starts again from the oldest unverified archive, so a robot back online catches
@@ -198,9 +200,14 @@ class SyncState:
         self.entries[Path(path).name] = {"size_bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": sha256,
                                          "key": key, "verified_unix_s": time.time()}
 
-    def forget_missing(self, folder: Path) -> None:
-        """Drop the entries of files no longer in ``folder`` (deleted after verification)."""
-        self.entries = {k: v for k, v in self.entries.items() if (folder / k).exists()}
+    def forget_missing(self, folder: Path) -> int:
+        """Drop the entries of files no longer in ``folder`` (deleted by retention or after
+        verification; their trial records keep ``bucket_url``/``bucket_key``): the state then
+        holds at most the folder's files. Returns how many were dropped."""
+        present = {p.name for p in Path(folder).glob("*.mcap")}  # one listing, not a stat per entry
+        before = len(self.entries)
+        self.entries = {k: v for k, v in self.entries.items() if k in present}
+        return before - len(self.entries)
 
     def save(self) -> None:
         tmp = self.path.with_name(self.path.name + f".{os.getpid()}.tmp")
@@ -476,6 +483,10 @@ class ArchiveSync:
         """
         t0 = time.monotonic()
         report = SyncReport()
+        # bounded state: the entries of files retention deleted since the last pass go (else
+        # ~230 B per archive for ever, rewritten after each upload and parsed after each trial)
+        if self.state.forget_missing(self.archive_dir):
+            self.state.save()
         files = self.candidates()
         cap = self.config.pass_max_files
         if cap is not None and len(files) > cap:

@@ -105,3 +105,27 @@ def test_admission_refuses_before_the_disk_is_full(tmp_path):
         assert c.post("/reach", json={**_body(), "dry_run": True}).status_code == 200
     finally:
         m.close()
+
+
+def test_the_quarantine_of_unrecoverable_archives_has_its_own_limits(tmp_path):
+    """``archives/unrecoverable/``: pruned by age (the archives' limit, else 30 days) and to a
+    tenth of ``archive_max_mb``, oldest first; the main folder's listing never sees it."""
+    from service.retention import (UNRECOVERABLE_BUDGET_FRACTION, UNRECOVERABLE_MAX_AGE_DAYS, prune_quarantine,
+                                   quarantine_archive, quarantine_policy, quarantine_status)
+
+    now_s = 1_000_000_000.0
+    for i, name in enumerate(["a", "b", "c", "d"]):  # 400 B each, a second apart
+        p = tmp_path / f"{name}.mcap"
+        p.write_bytes(b"x" * 400)
+        os.utime(p, (now_s - 10 + i, now_s - 10 + i))
+        assert quarantine_archive(p) == tmp_path / "unrecoverable" / f"{name}.mcap"
+    assert not list(tmp_path.glob("*.mcap")) and quarantine_status(tmp_path) == (4, 1600)
+    assert quarantine_policy(RetentionPolicy(None, None)).archive_max_age_days == UNRECOVERABLE_MAX_AGE_DAYS
+    policy = RetentionPolicy(archive_max_mb=0.01, archive_max_age_days=7)  # quarantine: 1000 B, 7 days
+    assert quarantine_policy(policy).archive_max_mb == pytest.approx(0.01 * UNRECOVERABLE_BUDGET_FRACTION)
+    pruned = prune_quarantine(tmp_path, policy, now_s=now_s)
+    assert [(p.trial_id, p.reason) for p in pruned] == [("a", "size"), ("b", "size")]  # 1600 -> 800 <= 1000
+    assert quarantine_status(tmp_path) == (2, 800)
+    assert [(p.trial_id, p.reason) for p in prune_quarantine(tmp_path, policy, now_s=now_s + 8 * 86_400)] == \
+        [("c", "age"), ("d", "age")]
+    assert prune_quarantine(tmp_path / "nowhere", policy) == []

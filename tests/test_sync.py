@@ -362,3 +362,46 @@ def test_credentials_in_the_endpoint_url_are_refused_and_never_shown(arm, tmp_pa
     assert "never in the endpoint URL" in cap.err and p.exists()
     for secret in ("KEYID-XYZ", "SECRET-XYZ"):
         assert secret not in cap.err + cap.out + str(err.value)
+
+
+#: Most bytes one state entry takes [B] (measured ~230: name, size, mtime, a 64-hex sha256,
+#: the key, when verified); the state's JSON wrapper adds less than 100.
+STATE_ENTRY_MAX_BYTES = 400
+
+
+def test_the_state_holds_only_present_files_while_retention_deletes(s3_server, arm, tmp_path):
+    """The service's uploader (no ``delete_after_verify``) with retention deleting behind it:
+    after many uploads the state names only the folder's files (bounded, not one entry per
+    archive ever), a present file is still known as verified, and retention deletes only
+    verified files (a cut archive is never verified, never deleted)."""
+    from telemetry.sync import SYNC_STATE_FILE
+
+    s3_server.create_bucket(BUCKET)
+    cut = write_archive(arm, tmp_path, "cut", mtime_s=500)
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 6 // 10])  # killed mid-write: never closed
+    sync = new_sync(s3_server, tmp_path)
+    rounds, per_round = 6, 3
+    pruned_ids: list[str] = []
+    for r in range(rounds):
+        names = [f"t{r}_{i}" for i in range(per_round)]
+        for i, name in enumerate(names):
+            write_archive(arm, tmp_path, name, mtime_s=1_000 + 10 * r + i)
+        report = sync.sync_once()
+        assert sorted(report.uploaded) == sorted(f"{n}.mcap" for n in names) and report.not_closed == ["cut.mcap"]
+        verified = verified_archive_ids(tmp_path)
+        assert set(names) <= verified and "cut" not in verified
+        # a budget of nothing: every verified archive goes but the newest (a running trial's keep)
+        pruned = prune_archives(tmp_path, RetentionPolicy(archive_max_mb=1e-9), keep={names[-1]},
+                                deletable=verified)
+        assert {p.trial_id for p in pruned} <= verified and cut.exists()
+        pruned_ids += [p.trial_id for p in pruned]
+    assert len(pruned_ids) == rounds * per_round - 1
+    sync.sync_once()  # the next pass starts by dropping the deleted files' entries
+    present = {p.name for p in tmp_path.glob("*.mcap")}
+    assert present == {"cut.mcap", f"t{rounds - 1}_{per_round - 1}.mcap"}
+    state = SyncState(tmp_path / SYNC_STATE_FILE)
+    assert set(state.entries) == {f"t{rounds - 1}_{per_round - 1}.mcap"}  # only present files, all verified
+    assert (tmp_path / SYNC_STATE_FILE).stat().st_size <= STATE_ENTRY_MAX_BYTES * len(present) + 100
+    assert verified_archive_ids(tmp_path) == {f"t{rounds - 1}_{per_round - 1}"}  # retention still knows it
+    for tid in pruned_ids:  # what was deleted lives on in the bucket (its record keeps the key)
+        assert sync.client.head_object(Bucket=BUCKET, Key=archive_key(sync.url, ROBOT, tid, START_NS))

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
+import os
 import time
 import warnings
 from pathlib import Path
@@ -98,3 +100,72 @@ def test_service_uploads_in_the_background_and_leaks_no_secret(s3_server, tmp_pa
         assert secret.encode() not in body and secret.encode() not in stored
         assert secret not in logs and not any(secret in r for r in responses)
         assert secret not in records["trial"]["settings"]
+
+
+def _closed_archive(path: Path, trial_id: str) -> None:
+    """A closed trial archive of this robot (``telemetry.archive``), as the service writes it."""
+    import dataclasses
+
+    from telemetry.archive import TrialArchive
+    from tests.telemetry_helpers import synthetic_meta, synthetic_record
+
+    arm = load_arm_model()
+    a = TrialArchive(dataclasses.replace(synthetic_meta(trial_id, path), robot_id=ROBOT, robot_name="Orchard 3"))
+    for k in range(20):
+        a.write_tick(synthetic_record(arm, k))
+    a.close({"status": "succeeded", "reason": "success", "ticks": 20, "energy": {"net_j": 1.0, "absolute_j": 2.0}})
+
+
+def test_an_unrecoverable_archive_is_quarantined_not_uploaded_and_blocks_no_retention(s3_server, tmp_path):
+    """A trial the last process died running, whose archive start-up recovery cannot read at
+    all: moved to ``archives/unrecoverable/`` (logged once with the trial id and why), never
+    uploaded, counted in /metrics, and not a backlog that keeps the other archives' retention
+    from deleting a verified upload."""
+    from service.store import TrialStore
+
+    s3_server.create_bucket(BUCKET)
+    runs = tmp_path / "runs"
+    archives = runs / "archives"
+    archives.mkdir(parents=True)
+    store = TrialStore(runs / "trials.sqlite")
+    cut, good = (store.create("running", {"position_m": [0, 0, 0]}, "minjerk").id for _ in range(2))
+    store.close()
+    (archives / f"{cut}.mcap").write_bytes(b"\x00not an mcap file, a disk gone bad\xff" * 50)  # 1.8 kB
+    _closed_archive(archives / f"{good}.mcap", good)
+    stream = io.StringIO()
+    listener = configure_logging("INFO", stream)
+    m = TrialManager(load_settings(runs_dir=runs, realtime=False, telemetry=False, rerun=False, backend="kinematic",
+                                   sync_enabled=True, sync_bucket_url=f"s3://{BUCKET}/q", robot_id=ROBOT,
+                                   sync_endpoint_url=s3_server.url, sync_region="us-east-1", sync_interval_s=0.2,
+                                   archive_max_mb=0.05))  # 50 kB: the good one (40 kB) + headroom is over it
+    m.start()
+    try:
+        quarantined = archives / "unrecoverable" / f"{cut}.mcap"
+        assert quarantined.is_file() and not (archives / f"{cut}.mcap").exists()
+        assert m.get(cut).result["archive_unrecoverable"]["quarantined_path"] == str(quarantined)
+        deadline = time.monotonic() + UPLOAD_DEADLINE_S
+        while time.monotonic() < deadline and "archive_pruned" not in (m.get(good).result or {}):
+            m.records.flush()
+            m.events.wait_end("never", 0.1)  # a short bounded wait on a condition, not a sleep
+        assert m.get(good).result["archive_pruned"]["reason"] == "size"  # verified, over budget: deleted
+        keys = [o["Key"] for o in s3_server.client().list_objects_v2(Bucket=BUCKET).get("Contents", [])]
+        assert any(good in k for k in keys) and not any(cut in k for k in keys)  # never uploaded
+        assert m.sync.counters["failed"] == 0
+        text = TestClient(create_app(m)).get("/metrics").text
+        assert 'g1reach_archives_unverified{what="count"} 0.0' in text
+        assert "g1reach_archives_quarantined_total 1.0" in text
+        assert 'g1reach_archives_unrecoverable{what="count"} 1.0' in text  # within its 5 kB (10 %)
+        old_s = time.time() - 31 * 86_400  # past the quarantine's age limit (30 days, none set)
+        os.utime(quarantined, (old_s, old_s))
+        m.records.post(m._retain)
+        m.records.flush()
+        assert not quarantined.exists()  # pruned by its own rule
+        assert 'g1reach_archives_unrecoverable{what="count"} 0.0' in TestClient(create_app(m)).get("/metrics").text
+    finally:
+        m.close()
+        listener.stop()
+    logs = [json.loads(line) for line in stream.getvalue().splitlines() if line.startswith("{")]
+    unrec = [r for r in logs if r.get("event") == "archive_unrecoverable"]
+    assert len(unrec) == 1 and unrec[0]["trial_id"] == cut and "not an MCAP file" in unrec[0]["error"]
+    assert [(r["trial_id"], r["reason"]) for r in logs if r.get("event") == "archive_unrecoverable_pruned"] == \
+        [(cut, "age")]
