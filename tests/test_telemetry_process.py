@@ -366,7 +366,9 @@ def test_a_killed_service_leaves_no_segment_and_its_child_closes_the_archive(tmp
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert not _shm_exists(name)
+    # whoever unlinks it (the child on its way out, or the killed parent's resource tracker,
+    # which notices the death through its pipe) does so asynchronously: within WAIT_S
+    assert _wait_until(lambda: not _shm_exists(name))
     with open(archive, "rb") as f:
         assert make_reader(f).get_summary() is not None  # closed properly, not truncated
 
