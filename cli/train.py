@@ -11,7 +11,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from training.config import load_config
     from training.sac import train
 
-    cfg = load_config(args.config, total_steps=args.steps)
+    cfg = load_config(args.config, total_steps=args.steps, learner=args.learner)
     state = train(cfg, args.out if not args.resume else args.resume, seed=args.seed, resume=bool(args.resume))
     print(json.dumps(state.__dict__, indent=2))
     return 0
@@ -45,6 +45,8 @@ def add_train(sub) -> None:
     tr.add_argument("--config", default=None, help="TOML overriding the paper's defaults")
     tr.add_argument("--steps", type=int, default=None, help="total environment steps")
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--learner", choices=("sb3", "sbx"), default=None,
+                    help="SAC implementation (default: the config's, sb3); a resumed run keeps its own")
     g = tr.add_mutually_exclusive_group(required=True)
     g.add_argument("--out", help="new run directory")
     g.add_argument("--resume", help="continue the run in this directory (with its replay buffer)")

@@ -1,21 +1,31 @@
 #!/usr/bin/env bash
 # The paper's exact SAC configuration (configs/paper21_gs4.toml), started or resumed with its
-# replay buffer in train_runs/paper21_gs4, in the background at nice 10 (one core; the run
-# checkpoints every 5e4 steps and on SIGTERM). Progress: train_runs/paper21_gs4/progress.csv.
-#   scripts/paper_gs4_run.sh          start or resume
-#   kill -TERM "$(cat train_runs/paper21_gs4.pid)"   stop (checkpoints first)
+# replay buffer, in the background at nice 19 (one core; the run checkpoints every 5e4 steps
+# and on SIGTERM). LEARNER picks the SAC implementation (issue 29): sb3 (Stable-Baselines3,
+# run train_runs/paper21_gs4) or sbx (sbx-rl on JAX, run train_runs/paper21_gs4_sbx, with the
+# interpreter SBX_PYTHON that has the [train] extra's sbx-rl; default .venv-sbx/bin/python).
+# Progress: <run>/status.json (steps, steps/s, ETA, last held-out evaluation; every 30 s) and
+# <run>/progress.csv (every held-out evaluation).
+#   scripts/paper_gs4_run.sh                 start or resume the SB3 run
+#   LEARNER=sbx scripts/paper_gs4_run.sh     start or resume the SBX run
+#   kill -TERM "$(cat train_runs/paper21_gs4_sbx.pid)"   stop (checkpoints first)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-run=train_runs/paper21_gs4
+learner=${LEARNER:-sb3}
+case $learner in
+    sb3) run=train_runs/paper21_gs4; py=(.venv/bin/g1reach) ;;
+    sbx) run=train_runs/paper21_gs4_sbx; py=("${SBX_PYTHON:-.venv-sbx/bin/python}" -m cli.main) ;;
+    *) echo "LEARNER must be sb3 or sbx, got $learner" >&2; exit 2 ;;
+esac
 mkdir -p train_runs
 if [[ -f $run.pid ]] && kill -0 "$(cat $run.pid)" 2>/dev/null; then
     echo "already running: pid $(cat $run.pid)"; exit 0
 fi
 if [[ -f $run/checkpoints/last.zip ]]; then
-    args=(--resume "$run")
+    args=(--resume "$run")   # the run keeps the learner it was started with
 else
-    rm -rf "$run"; args=(--config configs/paper21_gs4.toml --seed 1 --out "$run")
+    rm -rf "$run"; args=(--config configs/paper21_gs4.toml --learner "$learner" --seed 1 --out "$run")
 fi
-nohup nice -n 10 .venv/bin/g1reach train "${args[@]}" >>"$run.log" 2>&1 &
+PYTHONPATH=$PWD nohup nice -n 19 "${py[@]}" train "${args[@]}" >>"$run.log" 2>&1 &
 echo $! >"$run.pid"
-echo "started pid $! (${args[*]}), log $run.log"
+echo "started pid $! (${args[*]}), log $run.log, progress $run/status.json"

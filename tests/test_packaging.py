@@ -8,7 +8,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
-TRAINING_ONLY = ("torch", "stable-baselines3", "tensorboard")
+TRAINING_ONLY = ("torch", "stable-baselines3", "tensorboard", "sbx-rl", "jax", "jaxlib", "flax", "optax")
 
 
 def _tracked(pkg: str) -> list[str]:

@@ -36,7 +36,16 @@ class SACConfig:
     torch_threads: int = 1                   # ours: one torch thread per run on the 2-core machine
     zero_init_actor_mean: bool = False       # ours: start a residual actor at a_policy = 0 (mean head zeroed)
     actor_log_std_init: float | None = None  # ours: initial log std of the actor (log-std head zeroed, bias set)
+    #: ours (issue 29): "sb3" (Stable-Baselines3, torch) or "sbx" (sbx-rl, JAX; the same
+    #: algorithm and hyper-parameters, faster on 4 gradient steps per update)
+    learner: str = "sb3"
     env: ReachEnvConfig = field(default_factory=ReachEnvConfig)
+
+    def __post_init__(self) -> None:
+        from training.learners import LEARNERS
+
+        if self.learner not in LEARNERS:
+            raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)

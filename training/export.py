@@ -17,6 +17,7 @@ from policy_runtime.selfcheck import HINT_F32, U_FLOAT32, SelfCheckError, compar
 from policy_runtime.torch_actor import MLPActor, write_npz
 from training.config import config_from_dict, env_config_from_card  # noqa: F401 - env_config_from_card re-exported
 from training.env import build_specs
+from training.learners import load_sac, sbx_actor_state_dict
 
 
 def actor_state_dict(model: SAC) -> dict[str, torch.Tensor]:
@@ -35,10 +36,10 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
     ck = {"best": run_dir / "best" / "model.zip", "last": run_dir / "checkpoints" / "last.zip"}.get(checkpoint, Path(checkpoint))
     if not ck.is_file():
         raise FileNotFoundError(f"checkpoint not found: {ck}")
-    model = SAC.load(ck, device="cpu")
+    model = load_sac(cfg.learner, ck, env=None)
     arm = load_arm_model()
     obs_spec, act_spec = build_specs(arm, cfg.env)
-    sd = actor_state_dict(model)
+    sd = sbx_actor_state_dict(model) if cfg.learner == "sbx" else actor_state_dict(model)
     net = MLPActor(obs_spec.dim, list(cfg.net_arch))
     net.load_state_dict(sd)  # refuses a shape mismatch
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -57,7 +58,7 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
                    "dq_max_rad_s": arm.dq_max_rad_s.tolist(), "torque_limit_nm": arm.torque_limit_nm.tolist()},
         "model_file_sha256": arm.source_sha256,
         "training": {
-            "algorithm": "SAC (stable-baselines3)",
+            "algorithm": "SAC (sbx-rl, JAX)" if cfg.learner == "sbx" else "SAC (stable-baselines3)",
             "config": cfg.to_dict(),
             "seed": saved["seed"],
             "checkpoint": checkpoint,

@@ -1,9 +1,11 @@
-"""SAC training on the batched kinematic environment (SB3), resumable with its replay buffer.
+"""SAC training on the batched kinematic environment (SB3, or SBX with ``learner = "sbx"``;
+``training.learners``), resumable with its replay buffer.
 
 Run directory layout:
     config.json             the full SACConfig of the run
     state.json              steps done, wall-clock, best evaluation so far
     progress.csv            one row per held-out evaluation
+    status.json             steps, steps/s, ETA and the last held-out evaluation (every STATUS_EVERY_S)
     tb/                     TensorBoard logs (SB3 logger)
     checkpoints/last.zip    latest model (every checkpoint_every_steps)
     checkpoints/last_replay_buffer.pkl
@@ -23,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from tqdm import tqdm
@@ -31,14 +32,15 @@ from tqdm import tqdm
 from arm import load_arm_model
 from training.config import SACConfig, config_from_dict
 from training.evaluation import ActorBatchController, run_kinematic_episodes
+from training.learners import build_sac, load_sac
 from training.targets import sample_target_set
 from training.vec_env import ReachVecEnv
 
 
 class SB3ActorAdapter:
-    """Deterministic actions (tanh of the Gaussian mean) of an SB3 SAC model, batched."""
+    """Deterministic actions (tanh of the Gaussian mean) of an SB3 or SBX SAC model, batched."""
 
-    def __init__(self, model: SAC) -> None:
+    def __init__(self, model) -> None:
         self.model = model
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -69,6 +71,19 @@ SELECTION_ENERGY_KEY = {"net": "energy_success_j", "absolute": "energy_absolute_
                         "battery": "energy_battery_success_j"}
 
 
+def _last_progress_row(path: Path) -> dict | None:
+    """The last held-out evaluation of a run (``progress.csv``) as numbers, or None."""
+    if not path.exists():
+        return None
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: float(v) for k, v in rows[-1].items()} if rows else None
+
+
+#: how often a run rewrites its status.json (steps, rate, ETA, last evaluation) [s]
+STATUS_EVERY_S = 30.0
+
+
 class TrainCallback(BaseCallback):
     """Progress bar, periodic held-out evaluation keeping the best, periodic checkpoints."""
 
@@ -83,6 +98,8 @@ class TrainCallback(BaseCallback):
         self.next_ckpt = (state.steps // cfg.checkpoint_every_steps + 1) * cfg.checkpoint_every_steps
         self.bar = tqdm(total=total_steps, initial=state.steps, unit="step", desc="train", smoothing=0.05)
         self.stop_requested = False
+        self.last_eval: dict | None = _last_progress_row(run_dir / "progress.csv")
+        self._rate_mark = (time.time(), state.steps)  # (wall time [s], steps) of the last status
 
     def request_stop(self, signum: int, _frame) -> None:
         """SIGTERM / SIGINT: end ``learn`` after this step; ``_on_training_end`` checkpoints."""
@@ -101,7 +118,27 @@ class TrainCallback(BaseCallback):
         if steps >= self.next_ckpt:
             self.next_ckpt += self.cfg.checkpoint_every_steps
             self.checkpoint(steps, snapshot=True)
+        if time.time() - self._rate_mark[0] >= STATUS_EVERY_S:
+            self.write_status(steps)
         return not self.stop_requested
+
+    def write_status(self, steps: int) -> None:
+        """status.json: progress, the rate since the last status [env steps/s], the ETA at that
+        rate [s] and the last held-out evaluation of this process."""
+        now = time.time()
+        t_mark, s_mark = self._rate_mark
+        rate = (steps - s_mark) / (now - t_mark) if now > t_mark else 0.0
+        self._rate_mark = (now, steps)
+        status = {"steps": steps, "total_steps": self.total, "steps_per_s": round(rate, 1),
+                  "eta_s": round((self.total - steps) / rate) if rate > 0 else None,
+                  "wall_clock_s": round(self._wall(), 1), "learner": self.cfg.learner,
+                  "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                  # strict JSON: an energy with no success yet (inf in progress.csv) is null here
+                  "last_eval": None if self.last_eval is None else
+                  {k: (v if not isinstance(v, float) or np.isfinite(v) else None) for k, v in self.last_eval.items()}}
+        tmp = self.run_dir / "status.tmp"
+        tmp.write_text(json.dumps(status, indent=2))
+        tmp.replace(self.run_dir / "status.json")
 
     def evaluate(self, steps: int) -> dict:
         m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(self.model)), self.targets, self.cfg.env, self.arm,
@@ -120,6 +157,7 @@ class TrainCallback(BaseCallback):
                "final_position_error_m": m["final_position_error_m"]["mean"],
                "final_orientation_error_rad": m["final_orientation_error_rad"]["mean"],
                "duration_s": m["duration_s"]["mean"]}
+        self.last_eval = row
         path = self.run_dir / "progress.csv"
         new = not path.exists()
         with path.open("a", newline="") as f:
@@ -177,17 +215,11 @@ def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = Fal
     state = RunState.load(run_dir / "state.json") if resume else RunState()
     env = ReachVecEnv(cfg.n_envs, cfg.env, seed=seed + 17 * (state.steps // 1000 + 1))
     if resume:
-        model = SAC.load(run_dir / "checkpoints" / "last.zip", env=env, device="cpu")
+        model = load_sac(cfg.learner, run_dir / "checkpoints" / "last.zip", env)
         model.load_replay_buffer(run_dir / "checkpoints" / "last_replay_buffer.pkl")
         state.steps = model.num_timesteps
     else:
-        model = SAC(
-            "MlpPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
-            learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau_soft,
-            gamma=cfg.gamma, train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
-            ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)},
-            seed=seed, device="cpu", verbose=0,
-        )
+        model = build_sac(cfg, env, seed)
         if cfg.zero_init_actor_mean:
             with torch.no_grad():  # deterministic residual starts at exactly 0
                 model.policy.actor.mu.weight.zero_()

@@ -1,0 +1,108 @@
+"""The SAC learner behind ``training.sac``: Stable-Baselines3 (torch, the default) or SBX
+(``sbx-rl``, the JAX port of Stable Baselines with the same API; issue 29).
+
+Both take the same constructor arguments from :class:`training.config.SACConfig`, the same
+callbacks, ``save``/``load`` and ``save_replay_buffer``/``load_replay_buffer``; SBX runs the
+``gradient_steps`` updates of one ``train`` call as one compiled JAX loop, which is what makes
+it faster on the paper's 4 gradient steps per update (``benchmarks/bench_learner.py``).
+SBX is an optional training dependency (``pip install -e '.[train]'``) imported only here and
+only when asked for.
+"""
+
+from __future__ import annotations
+
+import os
+
+#: the learners ``SACConfig.learner`` may name
+LEARNERS = ("sb3", "sbx")
+
+SBX_MISSING = ("learner = 'sbx' needs sbx-rl (the JAX port of Stable Baselines; CPU JAX): "
+               "pip install -e '.[train]' or pip install 'sbx-rl==0.28.0'")
+
+
+def sbx_available() -> bool:
+    """Whether ``sbx-rl`` (and JAX) import here."""
+    try:
+        import sbx  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def limit_jax_threads(n_threads: int) -> None:
+    """Ask XLA's CPU backend for ``n_threads`` intra-op threads; only effective before JAX is
+    first imported (XLA reads ``XLA_FLAGS`` once). One thread is the run-per-core layout of
+    ``SACConfig.torch_threads``."""
+    if n_threads == 1:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_multi_thread_eigen" not in flags:
+            os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false"
+                                       " intra_op_parallelism_threads=1").strip()
+
+
+def sac_class(learner: str):
+    """The SAC class of ``learner`` ("sb3" or "sbx"); a clear ImportError when SBX is missing."""
+    if learner == "sb3":
+        from stable_baselines3 import SAC
+        return SAC
+    if learner == "sbx":
+        try:
+            from sbx import SAC
+        except ImportError as exc:
+            raise ImportError(SBX_MISSING) from exc
+        return SAC
+    raise ValueError(f"learner must be one of {LEARNERS}, got {learner!r}")
+
+
+def build_sac(cfg, env, seed: int):
+    """A new SAC model of ``cfg.learner`` with the config's hyper-parameters (tab:sac_hyperparams)."""
+    if cfg.learner == "sbx" and (cfg.zero_init_actor_mean or cfg.actor_log_std_init is not None):
+        raise ValueError("zero_init_actor_mean and actor_log_std_init reach into the torch actor: "
+                         "learner 'sbx' does not support them")
+    if cfg.learner == "sbx":
+        limit_jax_threads(cfg.torch_threads)
+    cls = sac_class(cfg.learner)
+    kwargs = dict(learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+                  learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau_soft,
+                  gamma=cfg.gamma, train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
+                  ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)},
+                  seed=seed, verbose=0)
+    if cfg.learner == "sb3":
+        kwargs["device"] = "cpu"
+    return cls("MlpPolicy", env, **kwargs)
+
+
+def load_sac(learner: str, path, env):
+    """A saved model of ``learner`` bound to ``env``."""
+    if learner == "sbx":
+        return sac_class("sbx").load(path, env=env)
+    return sac_class("sb3").load(path, env=env, device="cpu")
+
+
+def sbx_actor_state_dict(model) -> dict:
+    """An SBX SAC actor's deterministic path as :class:`policy_runtime.torch_actor.MLPActor`'s
+    state dict (``latent_pi.<2i>.*`` for the hidden layers, ``mu.*`` for the mean head): flax
+    ``Dense_<i>`` kernels are (in, out), torch weights (out, in). The log-std head
+    (``Dense_<L+1>``) is not part of the deterministic actor."""
+    import torch
+
+    params = model.policy.actor_state.params["params"] if "params" in model.policy.actor_state.params \
+        else model.policy.actor_state.params
+    hidden = len(model.policy.net_arch_pi) if hasattr(model.policy, "net_arch_pi") else None
+    dense = sorted((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+    hidden = len(dense) - 2 if hidden is None else hidden
+    if len(dense) != hidden + 2:
+        raise ValueError(f"unexpected SBX actor layout: {dense} for {hidden} hidden layers")
+    sd = {}
+    for i, name in enumerate(dense[:hidden + 1]):
+        prefix = f"latent_pi.{2 * i}" if i < hidden else "mu"
+        sd[f"{prefix}.weight"] = torch.tensor(np_array(params[name]["kernel"]).T.copy())
+        sd[f"{prefix}.bias"] = torch.tensor(np_array(params[name]["bias"]).copy())
+    return sd
+
+
+def np_array(x):
+    """A JAX array as a float32 numpy array."""
+    import numpy as np
+
+    return np.asarray(x, dtype=np.float32)
