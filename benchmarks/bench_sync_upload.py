@@ -20,7 +20,7 @@ as written, each reach's archive as soon as it is closed; a GET of each object, 
 deletion by retention was of an archive the sync state held as verified at that moment (the
 state retention itself read), the folder's size over time (under budget only once the backlog
 is verified), and the sync state's size (it names only the folder's files: bounded). The moto server
-stands in for a remote store, so it runs niced (10) on the same cores.
+stands in for a remote store, so it runs in SCHED_IDLE (``chrt --idle``) on the same cores.
 
     .venv/bin/python benchmarks/bench_sync_upload.py --archives 500 --out results/fleet/sync_upload_<date>.json
 """
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    moto = subprocess.Popen(["nice", "-n", "10", str(Path(sys.executable).parent / "moto_server"), "-H",
+    moto = subprocess.Popen(["chrt", "--idle", "0", str(Path(sys.executable).parent / "moto_server"), "-H",
                              "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     tmp = tempfile.TemporaryDirectory()
     try:
@@ -349,8 +349,8 @@ def main(argv: list[str] | None = None) -> int:
             "setup": {"archives_pregenerated": args.archives, "pregenerated_mb": round(pre_bytes / 1e6, 3),
                       "pregen_ticks": PREGEN_TICKS, "pregen_s": round(gen_s, 1), "archive_max_mb": budget_mb,
                       "phase_a_s": args.phase_a_s, "controller": "minjerk", "backend": "mujoco, real-time 100 Hz",
-                      "store": "moto_server (separate process, nice 10, same 2 cores)",
-                      "uploader": "service.sync process (nice 10), sync_interval_s 1.0"},
+                      "store": "moto_server (separate process, SCHED_IDLE, same 2 cores)",
+                      "uploader": "service.sync process (SCHED_IDLE), sync_interval_s 1.0"},
             "tick_lateness": {k: stats_ms(v) for k, v in lat_of.items()},
             "reaches": {k: len(v) for k, v in reach_ids.items()}, "outcomes": outcomes,
             "upload": {"catch_up_s": round(catch_up_s, 1),

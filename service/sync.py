@@ -26,9 +26,9 @@ from telemetry.sync import SYNC_STATE_FILE, SyncConfig
 
 log = logging.getLogger("g1reach.sync")
 
-#: Niceness increment of the uploader process [-] (nice(2): 0 normal .. 19 lowest): on a
-#: busy robot PC the control and telemetry processes get the CPU first; 10 is what
-#: background work such as logrotate and unattended-upgrades usually runs at.
+#: Niceness increment of the uploader process [-] (nice(2): 0 normal .. 19 lowest), where
+#: SCHED_IDLE is not available: 10 is what background work such as logrotate and
+#: unattended-upgrades usually runs at.
 UPLOADER_NICE = 10
 #: Longest wait for the uploader process to stop at shutdown [s] before it is terminated
 #: (a pass checks the stop between files; a file mid-upload is simply uploaded again).
@@ -48,17 +48,35 @@ def sync_config(settings) -> SyncConfig:
                       multipart_chunk_bytes=settings.sync_multipart_chunk_bytes)
 
 
+def lower_priority() -> str:
+    """Put this process (and the threads it starts after: boto3's transfer threads) in
+    Linux's SCHED_IDLE class: it runs only when no other task wants the CPU, and a waking
+    control or telemetry thread preempts it at once. A nice value is only a smaller share:
+    measured on this 2-core VM with the uploader at nice 10 (and the test store beside it),
+    the tick lateness p99 rose from 0.32 to 1.99 ms while it caught up
+    (``results/fleet/sync_upload_2026-12-21_bounded_state.json``). Falls back to nice
+    :data:`UPLOADER_NICE` where SCHED_IDLE is refused or missing. Returns the class used."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(UPLOADER_NICE)
+        return f"nice {UPLOADER_NICE}"
+    except OSError:  # not permitted: normal priority, said once
+        log.warning("sync_nice_refused", extra={"nice": UPLOADER_NICE})
+        return "normal"
+
+
 def uploader_main(config: SyncConfig, stop, conn, log_level: str = "INFO") -> None:
-    """The uploader process: niced, JSON logs on stderr, passes until ``stop``; each pass's
+    """The uploader process: SCHED_IDLE (else niced), JSON logs on stderr, passes until ``stop``; each pass's
     report goes to ``conn``."""
     from service.logs import configure_logging
     from telemetry.sync import run_forever
 
     listener = configure_logging(log_level)
-    try:
-        os.nice(UPLOADER_NICE)
-    except OSError:  # not permitted: normal priority, said once
-        log.warning("sync_nice_refused", extra={"nice": UPLOADER_NICE})
+    lower_priority()
     try:
         run_forever(config, stop, on_pass=lambda report: conn.send(report.to_dict()))
     finally:

@@ -169,3 +169,23 @@ def test_an_unrecoverable_archive_is_quarantined_not_uploaded_and_blocks_no_rete
     assert len(unrec) == 1 and unrec[0]["trial_id"] == cut and "not an MCAP file" in unrec[0]["error"]
     assert [(r["trial_id"], r["reason"]) for r in logs if r.get("event") == "archive_unrecoverable_pruned"] == \
         [(cut, "age")]
+
+
+def test_the_uploader_runs_in_the_idle_scheduling_class():
+    """The uploader never competes with a tick: in SCHED_IDLE a waking control or telemetry
+    thread preempts it at once (a nice value is only a smaller share); checked in a child
+    process, as the uploader lowers its own priority, and for a thread it starts after."""
+    import subprocess
+    import sys
+
+    code = ("import os, threading\n"
+            "from service.sync import lower_priority\n"
+            "used = lower_priority()\n"
+            "out = []\n"
+            "t = threading.Thread(target=lambda: out.append(os.sched_getscheduler(0)))\n"
+            "t.start(); t.join()\n"
+            "print(used, os.sched_getscheduler(0) == os.SCHED_IDLE, out[0] == os.SCHED_IDLE)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=str(Path(__file__).resolve().parents[1]))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["SCHED_IDLE", "True", "True"]
