@@ -26,6 +26,10 @@ if [[ -f $run/checkpoints/last.zip ]]; then
 else
     rm -rf "$run"; args=(--config configs/paper21_gs4.toml --learner "$learner" --seed 1 --out "$run")
 fi
-PYTHONPATH=$PWD nohup nice -n 19 "${py[@]}" train "${args[@]}" >>"$run.log" 2>&1 &
+# SCHED_IDLE where chrt is there: the run takes only CPU nothing else wants (a nice value is
+# only a smaller share; see service.sync.lower_priority), so benchmarks and tests beside it
+# keep their timing
+idle=(); command -v chrt >/dev/null && idle=(chrt --idle 0)
+PYTHONPATH=$PWD nohup "${idle[@]}" nice -n 19 "${py[@]}" train "${args[@]}" >>"$run.log" 2>&1 &
 echo $! >"$run.pid"
 echo "started pid $! (${args[*]}), log $run.log, progress $run/status.json"
