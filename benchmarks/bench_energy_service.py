@@ -168,10 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise([done[j] for j in sorted(done)])
     summary.update({"targets": args.targets, "seed": args.seed, "plant": args.plant or "nominal",
                     "baseline": args.baseline,
-                    "cpus": os.cpu_count(), "cpu": _cpu_name()})
+                    "cpus": os.cpu_count(), "cpu": _cpu_name(),
+                    "rows": [done[j] for j in sorted(done)]})  # per target (the partial file is only a checkpoint)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(summary, indent=2) + "\n")
-    print(json.dumps({k: v for k, v in summary.items() if k != "fallbacks"}, indent=2))
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("fallbacks", "rows")}, indent=2))
     return 0
 
 

@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("bench_json", type=Path, help="bench_energy_service.py's output (its .partial.jsonl is read)")
+    ap.add_argument("bench_json", type=Path, help="bench_energy_service.py's output (its rows; an older one's .partial.jsonl)")
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--max-duration", type=float, default=3.6, help="max_duration_s [s] (to settled)")
     ap.add_argument("--out", type=Path, required=True)
@@ -62,7 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     dt = 0.01
     dq_max = float(arm.dq_max_rad_s[0])
 
-    rows = [json.loads(line) for line in Path(str(args.bench_json) + ".partial.jsonl").read_text().splitlines()]
+    bench = json.loads(args.bench_json.read_text())
+    if "rows" in bench:  # the benchmark's per-target lines
+        rows = bench["rows"]
+    else:  # an older benchmark output: its checkpoint holds them
+        rows = [json.loads(line) for line in Path(str(args.bench_json) + ".partial.jsonl").read_text().splitlines()]
     rows = [r for r in rows if r.get("admitted") and r.get("q_start_rad") is not None][: args.n]
     part = Path(str(args.out) + ".partial.jsonl")
     done = {}

@@ -225,10 +225,11 @@ class MinEnergyPlanner:
         return [np.clip(X0 + a * bump * direction[None, :], lo, hi) for a in (0.3, 0.6, 1.0)]
 
     def _scan_duration(self, problem: MinEnergyProblem, X: np.ndarray, GR: np.ndarray, hR: np.ndarray,
-                       tau_lim: np.ndarray, max_plan_s: float) -> tuple[float, float]:
+                       max_plan_s: float) -> tuple[float, float]:
         """(T [s], energy [J]) of the least-energy duration for the fixed shape ``X`` on a
         geometric grid from the shortest duration its speed rows allow to ``max_plan_s``,
-        skipping durations that break a torque limit; (nan, inf) if none is within them."""
+        skipping durations that break a torque limit less its margin; (nan, inf) if none is
+        within them."""
         o = self.options
         x = problem.pack(X, 0.0)
         T_min = max(o.duration_min_s, float(np.max(np.abs(GR @ x + hR))))
@@ -333,7 +334,7 @@ class MinEnergyPlanner:
             starts.insert(0, (X_lib, float(np.clip(T_lib, o.duration_min_s, max_plan_s)), False))
         T_detour = T0  # around the body: the unhurried guess (the approach rule binds harder the faster)
         if o.duration_scan > 0:  # the straight start at its least-energy duration (the library's keeps its own)
-            T_scan, E_scan = self._scan_duration(problem, straight, GR, hR, tau_lim, max_plan_s)
+            T_scan, E_scan = self._scan_duration(problem, straight, GR, hR, max_plan_s)
             if math.isfinite(E_scan):
                 T0 = T_scan
                 starts[-1] = (straight, T0, False)

@@ -180,11 +180,15 @@ class MinEnergyProblem:
         q, dq, ddq = B0 @ P, (B1 @ P) / T, (B2 @ P) / T ** 2
         model, data = self._model, self._data
         tau = np.array([pin.rnea(model, data, q[m], dq[m], ddq[m]) for m in range(len(self.w))])
-        a, b, c, d = self._a, self._b, self._c, self._d
-        psi, _ = _smooth_abs(dq, self.eps)
-        power_w = (a * tau * dq + b * tau * tau + c * psi + d * dq * dq).sum(axis=1) + np.einsum(
-            "mi,ij,mj->m", psi, self._e, psi)
+        power_w = self._power_w(tau, dq, _smooth_abs(dq, self.eps)[0])
         return T * float(self.w @ power_w), float(np.max(np.abs(tau) / self.arm.torque_limit_nm))
+
+    def _power_w(self, tau: np.ndarray, dq: np.ndarray, psi: np.ndarray) -> np.ndarray:
+        """The absolute power [W] at every node from the torques [N m], speeds [rad/s] and
+        smoothed |speeds| ``psi`` [rad/s], (M + 1, n) each: eq:power's five terms."""
+        a, b, c, d = self._a, self._b, self._c, self._d
+        return ((a * tau * dq + b * tau * tau + c * psi + d * dq * dq).sum(axis=1)
+                + np.einsum("mi,ij,mj->m", psi, self._e, psi))
 
     def _evaluate(self, z: np.ndarray) -> Evaluation:
         n, F, T = self.n, self.n_free, float(z[-1])
@@ -208,8 +212,7 @@ class MinEnergyProblem:
         # power and its partials
         a, b, c, d = self._a, self._b, self._c, self._d
         psi, dpsi = _smooth_abs(dq, self.eps)
-        pair = np.einsum("mi,ij,mj->m", psi, self._e, psi)
-        power_w = (a * tau * dq + b * tau * tau + c * psi + d * dq * dq).sum(axis=1) + pair
+        power_w = self._power_w(tau, dq, psi)
         g_tau = a * dq + 2.0 * b * tau
         g_v = a * tau + c * dpsi + 2.0 * d * dq + dpsi * (psi @ self._e_sym)
         w = self.w
