@@ -2,10 +2,10 @@
 every admitted one executed in the MuJoCo plant with the G1's body geoms.
 
 For each target (``training.robustness.reachable_targets``: envelope points the arm can
-reach, with their orientation) the service's own admission job runs
-(``service.admission_worker``: target point, IK clear of the body, the chosen controller's
-rollout in the kinematic model checked at every step), from where the arm is. An admitted
-target is then reached in the MuJoCo plant (``sim_backend.mujoco_backend``, body collision
+reach, with their orientation) the service's own admission runs
+(``policy_runtime.admission.ReachAdmission``, as in the service's admission worker: target
+point, IK clear of the body, the chosen controller's rollout in the kinematic model checked
+at every step), from where the arm is. An admitted target is then reached in the MuJoCo plant (``sim_backend.mujoco_backend``, body collision
 geoms on, optionally a foreign ``--plant``) by the same loop, controller, safety pipeline
 (proximity guard included) and loop configuration as ``g1reach serve``'s defaults; the next
 target starts where this one ended. Recorded per target: the admission decision and its
@@ -68,8 +68,8 @@ def _context(controller: str, plant_path: str | None) -> dict:
     from arm.collision import CollisionModel
     from policy_runtime.actor import load_actor
     from policy_runtime.energy import build_power_model
+    from policy_runtime.admission import ReachAdmission
     from safety.admission import AdmissionLimits
-    from service import admission_worker as aw
     from service.settings import ServiceSettings
     from sim_backend.mujoco_backend import MujocoBackend
     from sim_backend.plant import load_plant
@@ -79,11 +79,11 @@ def _context(controller: str, plant_path: str | None) -> dict:
     actor = load_actor(None, arm)
     limits = AdmissionLimits(collision_margin_m=settings.collision_margin_m, guard_margin_m=settings.guard_margin_m,
                              guard_lookahead_s=settings.guard_lookahead_s)
-    aw.admission_init(None, None, limits, 0.01, None, actor, settings.hand_volume)
+    admission = ReachAdmission.load(None, None, limits, 0.01, actor, settings.hand_volume)
     plant = load_plant(plant_path) if plant_path else None
     return {"settings": settings, "arm": arm, "power": build_power_model(arm), "actor": actor,
             "config": _loop_config(settings), "cm": CollisionModel(arm), "be": MujocoBackend(plant=plant),
-            "controller": controller}
+            "controller": controller, "admission": admission}
 
 
 def _reach(ctx: dict, i: int, p: np.ndarray, R: np.ndarray) -> dict:
@@ -93,13 +93,12 @@ def _reach(ctx: dict, i: int, p: np.ndarray, R: np.ndarray) -> dict:
     from policy_runtime.driver import run_reach
     from policy_runtime.loop import ControlLoop, SimulatedClock
     from safety.pipeline import FaultLatch, SafetyPipeline
-    from service import admission_worker as aw
 
     settings, arm, be, cm, config = ctx["settings"], ctx["arm"], ctx["be"], ctx["cm"], ctx["config"]
     quat = matrix_to_quat_wxyz(R)
     q_now = be.read_state().q_rad.copy()
     t_adm = time.perf_counter()
-    res = aw.admission_job(p.tolist(), quat.tolist(), "pelvis", q_now, ctx["controller"], config, [])
+    res = ctx["admission"].job(p.tolist(), quat.tolist(), "pelvis", q_now, ctx["controller"], config, [])
     rec = {"i": i, "position_m": p.tolist(), "admission_s": time.perf_counter() - t_adm,
            "q_start_rad": q_now.tolist(), "q_end_rad": None}
     if res[0] == "rejected":

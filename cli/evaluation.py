@@ -248,8 +248,11 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     with campaign_errors("robustness"):
         r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
                            controller=args.controller, policy_path=args.policy, workers=args.workers,
-                           collisions=args.collisions, ray_address=args.ray)
+                           collisions=args.collisions, ray_address=args.ray, admission=args.admission)
     for row in r["rows"]:
+        if row.get("admission"):
+            a = row["admission"]
+            print(f"{row['condition']:16s} admitted {a['admitted']} of {a['targets']} (refused: {a['refused']})")
         print(f"{row['condition']:16s} entry {row['entry_success_pct']:5.1f} %  settled {row['settled_success_pct']:5.1f} %  "
               f"within 1 cm/3 deg {row['settled_within_acceptance_pct']:5.1f} %  drift p95 {row['hold_drift_p95_mm']:5.2f} mm  "
               f"E entry {row['entry_energy_j']:6.2f} J  settled {row['settled_energy_j']:6.2f} J")
@@ -339,6 +342,9 @@ def add_robustness(sub) -> None:
     rb.add_argument("--collisions", action=argparse.BooleanOptionalAction, default=True,
                     help="the G1's body in the plant and the proximity guard (default, as the service); "
                          "--no-collisions: the arm alone")
+    rb.add_argument("--admission", action=argparse.BooleanOptionalAction, default=None,
+                    help="every target first through the service's admission, from a start clear of the body "
+                         "(default: with --collisions); refused targets are counted by reason, not run")
     rb.set_defaults(func=_cmd_robustness)
 
 

@@ -253,3 +253,32 @@ def test_the_duration_scan_finds_the_fast_reach_the_iterations_alone_do_not():
     assert scanned.energy_j <= straight_fast_j * (1 + 1e-9)
     assert scanned.energy_j < 0.9 * unscanned.energy_j  # measured: 4.0 vs 5.1 J
     assert scanned.duration_s < 0.5 * unscanned.duration_s  # 0.45 vs 1.54 s
+
+
+#: A reach that swings the hand down past the left hip (issue 10's randomised plant, target
+#: 162 of seed 2026: the start, and admission's IK goal) [rad].
+Q_HIP_START_RAD = np.array([0.25, 0.89, 0.31, 0.619, -0.282, 0.195, -0.389])
+Q_HIP_GOAL_RAD = np.array([-1.068, -0.111, 0.029, 1.173, -0.661, 0.2, -0.139])
+
+
+def test_a_plan_past_the_hip_leaves_a_faster_plant_room_before_the_guard():
+    """The guard stops the arm where d - L x closing speed < its margin (L = 0.1 s). A foreign
+    plant closes in faster than the plan (on issue 10's randomised plant the hand reached
+    the hip at 1.06 m/s from 109 mm where the plan closed at 0.85 m/s, and the guard
+    stopped it): on its whole 100 Hz path the plan keeps d - k L closing >= the guard's
+    margin for the planner's k. Before, the approach rows were only evaluated within 6 cm
+    of the body, and this plan closed on the hip at 1.04 m/s from 123 mm (-34 mm at k L)."""
+    coll = CollisionModel(ARM)
+    lim = AdmissionLimits()
+    clear = Clearances(coll, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+    options = PlanOptions()
+    plan = MinEnergyPlanner(ARM, POWER, options).plan(Q_HIP_START_RAD, np.zeros(7), Q_HIP_GOAL_RAD, 3.6, clear)
+    assert plan.failure is None
+    tr = plan.trajectory
+    t = np.arange(0.0, tr.duration_s, DT_S)
+    q, dq = tr.position(t), tr.velocity(t)
+    h = 1e-5  # [s]: a forward difference of the distances along the motion (error ~h |d''| ~1e-5 m/s)
+    d = np.array([coll.distances(x) for x in q])
+    closing = np.array([(coll.distances(x) - coll.distances(x + h * v)) / h for x, v in zip(q, dq)])
+    predicted = d - options.approach_lookahead_factor * lim.guard_lookahead_s * np.maximum(closing, 0.0)
+    assert predicted.min() >= lim.guard_margin_m  # measured: 13.7 mm; the nodes keep 23 mm

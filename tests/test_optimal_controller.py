@@ -145,7 +145,7 @@ def test_a_plan_that_hits_the_body_is_dropped_and_the_reach_admitted_on_min_jerk
                                          np.vstack([a.ddq_rad_s2, b.ddq_rad_s2]), a.h_s)
             return OptimalPlan(through, "Solve_Succeeded", 0.1, 10, 1.0, None)
 
-    aw._W["planner"] = CollidingPlanner()
+    aw.worker_admission().optimal_planner = CollidingPlanner()
     p, R = ARM.fk(Q_GOAL_RAD)
     out = aw.admission_job(p.tolist(), matrix_to_quat_wxyz(R).tolist(), "pelvis", q_now, "optimal", LoopConfig(), [])
     assert out[0] == "ok", out
@@ -154,7 +154,7 @@ def test_a_plan_that_hits_the_body_is_dropped_and_the_reach_admitted_on_min_jerk
     assert report["optimal"]["fallback"].startswith("the plan collides (self_collision")
     assert report["planned_path"]["min_clearance_m"] > 0
     # a plan that stays clear is kept
-    aw._W["planner"] = type("Clear", (), {"plan": lambda self, q0, q1: OptimalPlan(
+    aw.worker_admission().optimal_planner = type("Clear", (), {"plan": lambda self, q0, q1: OptimalPlan(
         _plan(q0, q1), "Solve_Succeeded", 0.1, 10, 1.0, None)})()
     out = aw.admission_job(p.tolist(), matrix_to_quat_wxyz(R).tolist(), "pelvis", q_now, "optimal", LoopConfig(), [])
     assert out[0] == "ok" and out[5] is not None and out[1]["optimal"]["fallback"] is None

@@ -39,3 +39,62 @@ def test_conditions_and_summary():
     s = summarise("x", rows, nominal_energy_j=10.0)
     assert s["settled_success_pct"] == 100.0 and s["settled_within_acceptance_pct"] == 50.0
     assert s["entry_energy_vs_nominal"] == 1.1 and s["hold_drift_max_mm"] == 4.0
+
+
+def test_with_admission_a_refused_target_is_counted_and_not_run():
+    """Campaigns with the body run the service's admission first: a target inside the torso
+    is refused with its reason (as POST /reach would) and not run; the admitted one runs to
+    admission's IK goal on admission's plan; the metrics are over the admitted episodes."""
+    import numpy as np
+
+    from arm import load_arm_model
+    from arm.kinematics import matrix_to_quat_wxyz
+    from policy_runtime.admission import ReachAdmission
+    from policy_runtime.energy import build_power_model
+    from policy_runtime.loop import LoopConfig
+    from safety.admission import AdmissionLimits
+    from training.dynamics_eval import run_loop_episodes
+    from training.targets import TargetSet
+
+    arm = load_arm_model()
+    q0 = arm.q_centre_rad.copy()
+    q_goal = q0 + np.array([0.3, 0.1, 0.0, -0.3, 0.0, 0.1, 0.0])
+    p_goal, R_goal = arm.fk(q_goal)
+    p_torso = np.array([0.0, 0.0, 0.25])  # in the torso, the pelvis frame [m]
+    targets = TargetSet(np.array([q_goal, q_goal]), np.array([p_goal, p_torso]), np.array([R_goal, R_goal]),
+                        np.array([q0, q0]))
+    m = run_loop_episodes("min_energy", targets, "mujoco", hold_ticks=10, progress=False, keep_rows=True,
+                          collisions=True, admission=True)
+    assert m["admission"]["targets"] == 2 and m["admission"]["admitted"] == 1
+    assert m["admission"]["refused"] == {"self_collision": 1}
+    refused = m["admission"]["refused_episodes"][0]
+    assert refused["episode"] == 1 and refused["where"] == "target_point" and refused["pair"]
+    assert m["episodes"] == 1 and [r["episode"] for r in m["rows"]] == [0]
+    row = m["rows"][0]
+    assert row["reason"] == "success" and row["min_energy"]["ran"] == "plan"
+    # the plan it ran is admission's own (the same solve from the same state)
+    ref = ReachAdmission(arm, build_power_model(arm), AdmissionLimits(), 0.01).job(
+        p_goal.tolist(), matrix_to_quat_wxyz(R_goal).tolist(), "pelvis", q0, "min_energy", LoopConfig(), [])
+    assert ref[0] == "ok" and row["min_energy"]["duration_s"] == ref[1]["min_energy"]["duration_s"]
+
+
+def test_clear_starts_redraw_only_the_starts_inside_the_margin():
+    """The paper's start distribution puts some starts inside the G1's body; with the body a
+    campaign redraws those (the robot never stands in itself) and keeps the targets."""
+    import numpy as np
+
+    from arm import load_arm_model
+    from arm.collision import CollisionModel
+    from safety.admission import COLLISION_MARGIN_M
+    from training.robustness import reachable_targets
+
+    body = CollisionModel(load_arm_model())
+    a = reachable_targets(12, 2026)
+    b = reachable_targets(12, 2026, clear_starts=True)
+    before = np.array([body.clearance(q).distance_m for q in a.q_init_rad])
+    after = np.array([body.clearance(q).distance_m for q in b.q_init_rad])
+    inside = before < COLLISION_MARGIN_M
+    assert inside.any()  # the premise: this seed draws starts in the body
+    assert (after >= COLLISION_MARGIN_M).all()
+    np.testing.assert_array_equal(a.q_init_rad[~inside], b.q_init_rad[~inside])
+    np.testing.assert_array_equal(a.p_target_m, b.p_target_m)

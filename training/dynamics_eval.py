@@ -141,7 +141,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
                       loop_overrides: dict | None = None, collisions: bool = True,
                       oracle_options=None, ik_goals: np.ndarray | None = None, keep_traces: bool = False,
-                      max_duration_s: float | None = None, executor=None) -> dict:
+                      max_duration_s: float | None = None, executor=None, admission: bool = False) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -166,6 +166,12 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     episode's per-tick trace (numpy arrays, :attr:`TrialOutcome.trace`; not JSON).
     ``executor`` (``training.executors``): the episodes in chunks on it (a local pool, Ray
     tasks); None: here. Every episode is seeded by its index, so the metrics are the same.
+    ``admission``: every target first goes through the service's admission
+    (:class:`policy_runtime.admission.ReachAdmission`, the default limits, the body when
+    ``collisions``) from the start at rest, as ``POST /reach`` would: a refused target is not
+    run (``metrics["admission"]`` counts and lists them with their reason) and an admitted
+    one runs to admission's IK goal on admission's plan; the metrics are then over the
+    admitted episodes (every row says its ``episode``).
     """
     if max_duration_s is None:
         from policy_runtime.energy_plan.planner import DEFAULT_MAX_DURATION_S
@@ -173,7 +179,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         max_duration_s = DEFAULT_MAX_DURATION_S
     spec = EpisodeSpec(controller_name, backend_name, None if policy_path is None else str(policy_path), kp, kd,
                        oracle_goal, gravity_feedforward, paper, plant, hold_ticks, loop_overrides or {}, collisions,
-                       oracle_options, max_duration_s)
+                       oracle_options, max_duration_s, admission)
     if executor is None:
         chunk = run_episodes(spec, targets, episode_offset, ik_goals, arm, progress)
     else:
@@ -209,6 +215,7 @@ class EpisodeSpec:
     collisions: bool
     oracle_options: object
     max_duration_s: float
+    admission: bool = False
 
 
 @dataclass
@@ -222,6 +229,8 @@ class EpisodeChunk:
     baseline_w: float
     config: LoopConfig
     policy: dict | None
+    #: the targets admission refused: {"episode", "error", "message", ...} (``admission``)
+    refused: list = dataclasses.field(default_factory=list)
 
 
 def run_episodes(spec: EpisodeSpec, targets: TargetSet, episode_offset: int = 0, ik_goals: np.ndarray | None = None,
@@ -250,15 +259,16 @@ def run_episodes(spec: EpisodeSpec, targets: TargetSet, episode_offset: int = 0,
         from policy_runtime.oracle.problem import DEFAULT_COMPILE_DIR, OracleOptions
 
         actor = None
-        planner = OptimalPlanner(arm, loop.power, spec.oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
+        planner = None if spec.admission else OptimalPlanner(
+            arm, loop.power, spec.oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
         controller = OptimalController(arm.dq_max_rad_s[0], loop.config.dt_s)
     elif controller_name == "min_energy":
         from policy_runtime.controllers import MinEnergyController
         from policy_runtime.energy_plan.planner import MinEnergyPlanner
 
         actor = None
-        planner = MinEnergyPlanner(arm, loop.power)
-        clearances = _clearances(arm) if collisions else None
+        planner = None if spec.admission else MinEnergyPlanner(arm, loop.power)  # admission's plans it
+        clearances = _clearances(arm) if collisions and not spec.admission else None
         controller = MinEnergyController(arm.dq_max_rad_s[0], loop.config.dt_s, arm)
     else:
         raise ValueError(f"unknown controller {controller_name!r}")
@@ -267,40 +277,90 @@ def run_episodes(spec: EpisodeSpec, targets: TargetSet, episode_offset: int = 0,
     outs = []
     sat = []
     simulated = isinstance(backend, SimulatedPlant)  # MuJoCo: plant, contacts, saturation
+    refused: list[dict] = []
+    gate = _admission(spec, arm, loop, actor) if spec.admission else None
     for i in tqdm(range(n), desc=f"{backend_name} {controller_name}", disable=not progress, leave=False):
         try:
+            admitted = _admit(gate, spec, loop.config, targets, i, episode_offset, refused) if gate else None
+            if gate is not None and admitted is None:
+                continue
             _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated,
                      planner if controller_name in ("optimal", "min_energy") else None,
-                     clearances if controller_name == "min_energy" else None, outs, rows, sat)
+                     clearances if controller_name == "min_energy" else None, outs, rows, sat, admitted)
         except Exception as exc:
             backend.close()
             raise EpisodeFailed(episode_offset + i, type(exc).__name__, str(exc)) from exc
     backend.close()
     policy = None if actor is None else {"path": str(actor.path), "sha256": actor.sha256, "name": actor.name}
-    return EpisodeChunk(outs, rows, sat, loop.config.dt_s, loop.power.baseline_w, loop.config, policy)
+    return EpisodeChunk(outs, rows, sat, loop.config.dt_s, loop.power.baseline_w, loop.config, policy, refused)
+
+
+def _admission(spec: EpisodeSpec, arm: ArmModel, loop: ControlLoop, actor):
+    """The service's admission for these episodes (default limits; the body when ``collisions``)."""
+    from policy_runtime.admission import ReachAdmission
+    from safety.admission import AdmissionLimits
+
+    optimal = None
+    if spec.controller == "optimal":
+        from policy_runtime.oracle.problem import DEFAULT_COMPILE_DIR, OracleOptions
+
+        optimal = dataclasses.asdict(spec.oracle_options or OracleOptions(compile_dir=DEFAULT_COMPILE_DIR))
+    return ReachAdmission(arm, loop.power, AdmissionLimits(), loop.config.dt_s, actor, optimal=optimal,
+                          collisions=spec.collisions)
+
+
+def _admit(gate, spec: EpisodeSpec, config: LoopConfig, targets: TargetSet, i: int, episode_offset: int,
+           refused: list) -> tuple | None:
+    """Target i through admission from its start at rest: the admitted (report, ReachTarget),
+    or None (refused: appended to ``refused`` with its reason)."""
+    from arm.kinematics import matrix_to_quat_wxyz
+    from policy_runtime.energy_plan.spline import SplineTrajectory
+    from policy_runtime.trajectory import PiecewiseQuadratic
+
+    out = gate.job(targets.p_target_m[i].tolist(), matrix_to_quat_wxyz(targets.R_target[i]).tolist(), "pelvis",
+                   targets.q_init_rad[i], spec.controller, config, [],
+                   max_duration_s=spec.max_duration_s)
+    if out[0] == "rejected":
+        body = out[1]
+        refused.append({"episode": episode_offset + i, "error": body["error"], "message": body["message"],
+                        **{k: body[k] for k in ("pair", "distance_m", "where", "rule") if k in body}})
+        return None
+    _, report, p_t, R_t, q_ik, plan = out
+    trajectory = energy_plan = None
+    if plan is not None and plan.get("kind") == "quintic_bspline":
+        energy_plan = SplineTrajectory.from_dict(plan)
+    elif plan is not None:
+        trajectory = PiecewiseQuadratic.from_dict(plan)
+    return report, ReachTarget(p_t, R_t, q_ik, trajectory, energy_plan)
 
 
 def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated, planner,
-             clearances, outs, rows, sat) -> None:
+             clearances, outs, rows, sat, admitted: tuple | None = None) -> None:
     controller_name, plant = spec.controller, spec.plant
     if simulated:
         backend.seek_episode(episode_offset + i)
     backend.reset(targets.q_init_rad[i])
     loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
     loop.q_hold_rad = None
-    if ik_goals is not None:
+    if admitted is not None:
+        q_goal = admitted[1].q_ik_rad
+    elif ik_goals is not None:
         q_goal = np.asarray(ik_goals[i], dtype=float)
     elif controller_name == "minjerk" and spec.oracle_goal:
         q_goal = targets.q_goal_rad[i]
     else:
         q_goal = solve_ik(arm, targets.p_target_m[i], targets.R_target[i], q_init_rad=targets.q_init_rad[i],
                           seed=episode_offset + i, options=IKOptions()).q_rad
-    plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
-    eplan = (planner.plan(targets.q_init_rad[i], np.zeros(len(q_goal)), q_goal, spec.max_duration_s, clearances)
-             if controller_name == "min_energy" else None)
-    target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
-                         None if plan is None else plan.trajectory,
-                         None if eplan is None else eplan.trajectory)
+    if admitted is not None:  # admission planned it, as in the service
+        plan = eplan = None
+        target = admitted[1]
+    else:
+        plan = planner.plan(targets.q_init_rad[i], q_goal) if controller_name == "optimal" else None
+        eplan = (planner.plan(targets.q_init_rad[i], np.zeros(len(q_goal)), q_goal, spec.max_duration_s, clearances)
+                 if controller_name == "min_energy" else None)
+        target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
+                             None if plan is None else plan.trajectory,
+                             None if eplan is None else eplan.trajectory)
     session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
     o = session.reach(controller, target)
     hold = (run_hold(session, backend, arm, target, spec.hold_ticks)
@@ -309,6 +369,13 @@ def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, con
         loop.latch.reset()
     outs.append(o)
     rows.append(_row(o, hold, backend.plant if simulated and plant is not None else None))
+    rows[-1]["episode"] = episode_offset + i
+    if admitted is not None:
+        report = admitted[0]
+        for key in ("min_energy", "optimal"):
+            if report.get(key) is not None:
+                rows[-1][key] = {**report[key], "controller_fallback": controller.fallback}
+                rows[-1][key].setdefault("ran", "plan" if controller.fallback is None else "minjerk")
     if eplan is not None:
         rows[-1]["min_energy"] = {**eplan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
                                   "controller_fallback": controller.fallback}
@@ -347,7 +414,8 @@ def _fan_out(executor, spec: EpisodeSpec, targets: TargetSet, episode_offset: in
     chunks = ordered(results, len(jobs))
     first = chunks[0]
     return EpisodeChunk([o for c in chunks for o in c.outs], [r for c in chunks for r in c.rows],
-                        [x for c in chunks for x in c.sat], first.dt_s, first.baseline_w, first.config, first.policy)
+                        [x for c in chunks for x in c.sat], first.dt_s, first.baseline_w, first.config, first.policy,
+                        [x for c in chunks for x in c.refused])
 
 
 def _assemble(spec: EpisodeSpec, chunk: EpisodeChunk, n: int, keep_rows: bool, keep_traces: bool) -> dict:
@@ -357,6 +425,12 @@ def _assemble(spec: EpisodeSpec, chunk: EpisodeChunk, n: int, keep_rows: bool, k
     max_duration_s = spec.max_duration_s
     metrics = _metrics(outs, rows, sat, chunk.dt_s, chunk.baseline_w)
     metrics["contacts"] = _contacts(rows, spec.collisions and backend_name == "mujoco")
+    if spec.admission:  # the metrics are over the admitted episodes
+        n = len(rows)
+        metrics["admission"] = {"targets": n + len(chunk.refused), "admitted": n,
+                                "refused": {e: sum(r["error"] == e for r in chunk.refused)
+                                            for e in sorted({r["error"] for r in chunk.refused})},
+                                "refused_episodes": chunk.refused}
     metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": spec.kp,
                     "kd": spec.kd, "gravity_feedforward": config.gravity_feedforward, "paper_loop": spec.paper,
                     "settle": dataclasses.asdict(config.settle), "integral": dataclasses.asdict(config.integral),

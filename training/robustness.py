@@ -72,12 +72,36 @@ def _condition(name: str, seed: int) -> tuple[PlantSpec, dict]:
     return conditions(seed)[name], {}
 
 
-def reachable_targets(n: int, seed: int) -> TargetSet:
+#: Most redraws of one start configuration that is not clear of the body [-] (at the
+#: measured rate, ~10 % of the paper's starts within the margin, 50 redraws all but never fail).
+MAX_START_REDRAWS = 50
+
+
+def reachable_targets(n: int, seed: int, clear_starts: bool = False) -> TargetSet:
     """n reachable-envelope targets: envelope points whose position IK converged, with the
-    target position moved onto the reachable FK of the IK solution (a pose the arm can reach)."""
+    target position moved onto the reachable FK of the IK solution (a pose the arm can reach).
+
+    ``clear_starts``: a start configuration closer to the G1's body than admission's margin
+    (``safety.admission.COLLISION_MARGIN_M``) is drawn again from the same distribution
+    (seeded by the seed and its index): the robot never stands in its own body, since
+    every reach it made was admitted clear of it. The targets are the same either way."""
+    from arm.collision import CollisionModel
+    from safety.admission import COLLISION_MARGIN_M
+    from arm.sampling import sample_initial_states
+
     arm = load_arm_model()
     t, _ = sample_envelope_targets(arm, n, seed)
     t.p_target_m[:] = np.array([arm.fk(q)[0] for q in t.q_goal_rad])
+    if clear_starts:
+        body = CollisionModel(arm)
+        for i in range(n):
+            rng = np.random.default_rng([seed, i])
+            for _ in range(MAX_START_REDRAWS):
+                if body.clearance(t.q_init_rad[i]).distance_m >= COLLISION_MARGIN_M:
+                    break
+                t.q_init_rad[i] = sample_initial_states(arm, 1, rng)[0]
+            else:
+                raise RuntimeError(f"no start clear of the body for target {i} in {MAX_START_REDRAWS} draws")
     return t
 
 
@@ -92,17 +116,22 @@ class _Job:
     policy_path: str | None
     loop_overrides: dict
     collisions: bool
+    admission: bool
 
 
 def _run_chunk(job: _Job) -> dict:
     m = run_loop_episodes(job.controller, job.targets, "mujoco", job.policy_path, plant=job.plant, hold_ticks=job.hold_ticks,
                           progress=False, episode_offset=job.start, keep_rows=True, loop_overrides=job.loop_overrides,
-                          collisions=job.collisions)
-    return {"condition": job.condition, "start": job.start, "rows": m["rows"], "reasons": m["reasons"]}
+                          collisions=job.collisions, admission=job.admission)
+    refused = m["admission"]["refused_episodes"] if job.admission else []
+    return {"condition": job.condition, "start": job.start, "size": len(job.targets), "rows": m["rows"],
+            "refused": refused, "reasons": m["reasons"]}
 
 
-def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None = None) -> dict:
-    """The table row of one condition from its per-episode rows."""
+def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None = None,
+              refused: list[dict] | None = None) -> dict:
+    """The table row of one condition from its per-episode rows (the admitted ones when the
+    campaign ran admission; ``refused``: the refused targets, counted by reason)."""
     n = len(rows)
     entered = [r for r in rows if r["entered"]]
     settled = [r for r in rows if r["settled"]]
@@ -135,6 +164,9 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
         "episodes_with_contact": sum(1 for r in rows if (r.get("contact_substeps") or 0) > 0)
         if any("contact_substeps" in r for r in rows) else None,
     }
+    if refused is not None:
+        row["admission"] = {"targets": n + len(refused), "admitted": n,
+                            "refused": {e: sum(r["error"] == e for r in refused) for e in sorted({r["error"] for r in refused})}}
     if nominal_energy_j:
         row["entry_energy_vs_nominal"] = e_entry / nominal_energy_j
     return row
@@ -143,10 +175,13 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
 def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, hold_s: float = 10.0,
                    conditions: list[str] | None = None, controller: str = "policy", policy_path: str | None = None,
                    workers: int = 2, progress: bool = True, collisions: bool = True,
-                   ray_address: str | None = None) -> dict:
+                   ray_address: str | None = None, admission: bool | None = None) -> dict:
     """Run (or resume) every condition; writes JSON per condition, the summary and the plot.
     ``collisions``: the G1's body in the plant and the proximity guard (as the service);
     False: the arm alone (the paper's tables, and this table before the body model).
+    ``admission`` (default: ``collisions``): every target first through the service's
+    admission from a start clear of the body, as ``POST /reach`` would; a refused target
+    is counted by its reason and not run, and the table is over the admitted ones.
     Episode chunks run in ``workers`` processes (1: here), or as Ray tasks on the cluster at
     ``ray_address`` (``training.executors``); the result is the same either way."""
     from tqdm import tqdm
@@ -160,8 +195,9 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
         raise ValueError(f"unknown conditions {unknown}; known: {defaults + list(ABLATIONS)}")
     all_conditions = {c: _condition(c, seed) for c in names}
     hold_ticks = int(round(hold_s / 0.01))
-    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller, collisions)]
-    targets = reachable_targets(episodes, seed) if todo else None
+    admission = collisions if admission is None else admission
+    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller, collisions, admission)]
+    targets = reachable_targets(episodes, seed, clear_starts=admission and collisions) if todo else None
     rows: dict[str, dict[int, list]] = {}
     if todo:
         with make_executor(workers, ray_address) as executor:
@@ -169,17 +205,19 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
             # seeded by its index, ``episode_offset``)
             chunk = max(1, math.ceil(episodes / max(1, 4 * executor.parallelism)))
             jobs = [_Job(c, all_conditions[c][0], targets.subset(np.arange(s, min(s + chunk, episodes))), s,
-                         hold_ticks, controller, policy_path, all_conditions[c][1], collisions)
+                         hold_ticks, controller, policy_path, all_conditions[c][1], collisions, admission)
                     for c in todo for s in range(0, episodes, chunk)]
             labels = [f"condition {j.condition}, episodes {j.start}..{j.start + len(j.targets) - 1}" for j in jobs]
             for _, r in tqdm(executor.map_unordered("robustness", _run_chunk, jobs, labels), total=len(jobs),
                              desc="robustness", disable=not progress):
-                rows.setdefault(r["condition"], {})[r["start"]] = r["rows"]
+                rows.setdefault(r["condition"], {})[r["start"]] = r
                 got = rows[r["condition"]]
-                if sum(len(v) for v in got.values()) == episodes:
-                    ordered = [row for s in sorted(got) for row in got[s]]
+                if sum(v["size"] for v in got.values()) == episodes:
+                    ordered = [row for s in sorted(got) for row in got[s]["rows"]]
+                    refused = [x for s in sorted(got) for x in got[s]["refused"]]
                     doc = {"condition": r["condition"], "episodes": episodes, "seed": seed, "hold_ticks": hold_ticks,
-                           "controller": controller, "collisions": collisions,
+                           "controller": controller, "collisions": collisions, "admission": admission,
+                           "refused": refused,
                            "plant": all_conditions[r["condition"]][0].to_dict(),
                            "loop_overrides": {k: dataclasses.asdict(v) for k, v in
                                               all_conditions[r["condition"]][1].items()},
@@ -193,10 +231,11 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
             "entry_energy_j"]
     for c in names:
         doc = json.loads((out / "conditions" / f"{c}.json").read_text())
-        row = summarise(c, doc["rows"], nominal)
+        row = summarise(c, doc["rows"], nominal, doc.get("refused") if doc.get("admission") else None)
         row["plant"] = doc["plant"]
         table.append(row)
     result = {"episodes": episodes, "seed": seed, "hold_s": hold_s, "controller": controller, "collisions": collisions,
+              "admission": admission,
               "acceptance": {"position_m": ACCEPT_POSITION_M, "orientation_rad": ACCEPT_ORIENTATION_RAD},
               "rows": table}
     (out / "robustness.json").write_text(json.dumps(result, indent=2))
@@ -204,14 +243,16 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
     return result
 
 
-def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller: str, collisions: bool) -> bool:
+def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller: str, collisions: bool,
+          admission: bool) -> bool:
     p = out / "conditions" / f"{condition}.json"
     if not p.is_file():
         return False
     doc = json.loads(p.read_text())
     # a condition file from before the body model ran without it
     return (doc.get("episodes") == episodes and doc.get("hold_ticks") == hold_ticks
-            and doc.get("controller") == controller and doc.get("collisions", False) == collisions)
+            and doc.get("controller") == controller and doc.get("collisions", False) == collisions
+            and doc.get("admission", False) == admission)
 
 
 def plot_robustness(result: dict, path: Path) -> None:

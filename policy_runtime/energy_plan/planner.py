@@ -56,6 +56,21 @@ class PlanOptions:
     clearance_extra_m: the plan keeps the admission margin plus this [m] at its nodes (the
         100 Hz path between nodes and the tracking lag of the loop come closer: with 5 mm, 1
         of 6 service reaches' rollouts came 0.5 mm inside the margin, measured).
+    approach_allowance_m: kept above the runtime guard's margin in its approach rule
+        (d + k L grad d . dq >= guard margin + this + ``clearance_extra_m``) [m], for the
+        plant's tracking error and its velocity noise, which the guard's prediction multiplies
+        by its lookahead L. Chosen: 10 mm, what admission's margin allows the tracking above
+        the guard's (``safety.admission.COLLISION_MARGIN_M`` - ``safety.proximity.GUARD_MARGIN_M``).
+    approach_lookahead_factor: k, the plan's approach rule looks k times the guard's lookahead
+        ahead [-]: a foreign plant closes in faster than the plan by a fraction of its speed
+        (gains, payload, delay). Both chosen on issue 10's combined randomised plant with the
+        body (``g1reach robustness --controller min_energy --conditions combined --episodes
+        200``, every target through admission; 172-173 admitted): with 0 mm, k = 1 (and the
+        approach rows only within ``problem.ACTIVATION_M``) 29 reaches stopped for
+        ``collision_imminent`` with no contact, on plans at their clearance bound (the hand 43
+        mm from the hip closing at 0.42 m/s); 10 mm, k = 1: 9 (the hand at 109 mm closing at
+        1.06 m/s where the nominal plan closes at 0.85 m/s); 0 mm, k = 1.5: 7; 10 mm, k = 1.5:
+        none, 172 of 172 settled (min-jerk 169).
     max_iter: SQP iterations per start [-] (chosen: 12 by measurement, ``benchmarks/bench_energy_plan.py``).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
     duration_scan: durations tried for the straight start before the SQP, on a geometric
@@ -78,6 +93,8 @@ class PlanOptions:
     joint_margin_rad: float = 1e-3
     abs_smoothing_rad_s: float = 0.02
     clearance_extra_m: float = 0.008
+    approach_allowance_m: float = 0.010
+    approach_lookahead_factor: float = 1.5
     max_iter: int = 12
     max_starts: int = 4
     duration_scan: int = 8
@@ -268,8 +285,8 @@ class MinEnergyPlanner:
         kw = {}
         if clearances is not None:
             kw = dict(collision=clearances.collision, clearance_m=clearances.clearance_m + o.clearance_extra_m,
-                      guard_margin_m=clearances.guard_margin_m + o.clearance_extra_m,
-                      guard_lookahead_s=clearances.guard_lookahead_s)
+                      guard_margin_m=clearances.guard_margin_m + o.approach_allowance_m + o.clearance_extra_m,
+                      guard_lookahead_s=clearances.guard_lookahead_s * o.approach_lookahead_factor)
         problem = MinEnergyProblem(arm, self.power, self.basis, b, o.abs_smoothing_rad_s, **kw)
         tau_lim = arm.torque_limit_nm * (1.0 - o.limit_margin)
         v_lim = arm.dq_max_rad_s * (1.0 - o.limit_margin)

@@ -34,10 +34,13 @@ from power import PowerModel
 from safety.admission import PATH_START_SLACK_M
 
 
-#: Nodes whose closest pair is farther than this get no clearance gradient [m] (chosen:
-#: 0.06 m: the rows bind below the 15 + 8 mm clearance, and the approach row d + L v >= 13 mm
-#: binds below 13 mm + 0.1 s x the closing speed, i.e. within 6 cm for closing speeds up to
-#: 0.47 m/s, above the ~0.3 m/s of the plans near the body measured here).
+#: Pairs farther than this get no clearance gradient [m] (chosen: 0.06 m: the clearance
+#: rows bind below the 15 + 8 mm clearance). A pair's approach row is evaluated, in
+#: addition, wherever it could bind at the node's speed: within the guard's margin plus the
+#: lookahead times the fastest the pair can close at that joint speed
+#: (``CollisionModel.motion_bounds`` . |dq|). A fixed 6 cm (closing speeds up to 0.47 m/s)
+#: missed the hand closing on the hip at 0.6-1.1 m/s from 7-11 cm on issue 10's randomised
+#: plant (``g1reach robustness --controller min_energy --conditions combined``).
 ACTIVATION_M = 0.06
 
 
@@ -123,6 +126,8 @@ class MinEnergyProblem:
             end_m = min(self.start_distance_m, float(np.min(collision.distances(boundary.q_goal_rad))))
             self.clearance_m = min(clearance_m, end_m - PATH_START_SLACK_M)
             self.guard_margin_m = min(guard_margin_m, end_m - PATH_START_SLACK_M)
+            #: per pair and joint, the fastest the pair's distance changes [m/rad], (pairs, 7)
+            self._motion_bounds = collision.motion_bounds()
         self.w = simpson_weights(len(basis.s) - 1)
         p = power.params
         self._a, self._b, self._c, self._d = (np.asarray(v, float) for v in (p.a, p.b, p.c, p.d))
@@ -254,22 +259,25 @@ class MinEnergyProblem:
             for m in range(M1):
                 dist, k = self.closest_distance(q[m])
                 clear_d[m], pairs[m] = dist, k
-                if dist > self.activation_m:  # inactive by a wide margin: no gradient needed
+                # every pair within reach: the guard's approach rule holds per pair
+                # (``safety.admission.check_path``), the closest is not always the fastest closing;
+                # a pair can bind only within the margin plus L times its fastest closing
+                D = self._pair_distances()
+                reach = np.maximum(self.activation_m, self.guard_margin_m + L * (self._motion_bounds @ np.abs(dq[m])))
+                near = np.flatnonzero(D <= reach)
+                if not len(near):  # inactive by a wide margin: no gradient needed
                     approach[m] = dist
                     continue
-                # every pair within reach: the guard's approach rule holds per pair
-                # (``safety.admission.check_path``), the closest is not always the fastest closing
-                D = self._pair_distances()
-                near = np.flatnonzero(D <= self.activation_m)
                 J = self._witness_jacobians(q[m])
                 grads = {int(j): self._pair_gradient(int(j), J) for j in near}
-                grad_q = grads[k]
+                if dist <= self.activation_m:
+                    grad_q = grads[k]
+                    clear_jac[m, :-1] = (B0f[m][:, None] * grad_q[None, :]).ravel()
+                    clear_jac[m, -1] = float(grad_q @ q_T[m])
                 pred = {j: float(D[j] + L * (g @ dq[m])) for j, g in grads.items()}
                 ja = min(pred, key=pred.get)
                 approach[m] = pred[ja]
                 ga = grads[ja]
-                clear_jac[m, :-1] = (B0f[m][:, None] * grad_q[None, :]).ravel()
-                clear_jac[m, -1] = float(grad_q @ q_T[m])
                 approach_jac[m, :-1] = ((B0f[m][:, None] * ga[None, :]).ravel()
                                         + L * (B1f[m][:, None] * ga[None, :]).ravel() / T)
                 approach_jac[m, -1] = float(ga @ q_T[m]) + L * float(ga @ dq_T[m])
