@@ -42,6 +42,14 @@ from safety.admission import PATH_START_SLACK_M
 #: missed the hand closing on the hip at 0.6-1.1 m/s from 7-11 cm on issue 10's randomised
 #: plant (``g1reach robustness --controller min_energy --conditions combined``).
 ACTIVATION_M = 0.06
+#: Beyond ``ACTIVATION_M``, a pair's approach row gets its gradient only while its predicted
+#: distance is within this of the bound [m] (chosen: 2 cm, the most one SQP step moved a
+#: node's predicted distance on the service reaches, so a row that could bind after the
+#: step is linearised before it; farther ones carry their value without a gradient).
+APPROACH_BAND_M = 0.02
+#: Time step of the closing speed's forward difference [s] (0.1 ms: the arm moves < 0.3 mm,
+#: the distance's curvature makes an error below 1e-3 m/s).
+CLOSING_FD_STEP_S = 1e-4
 
 
 def simpson_weights(intervals: int) -> np.ndarray:
@@ -145,6 +153,9 @@ class MinEnergyProblem:
         self._eye = np.eye(self.n)
         if collision is not None:
             self._cmodel, self._cdata = collision.model, collision.model.createData()
+            # a second kinematic and geometry state for the closing speeds' forward difference,
+            # so the witness points at the node stay where they are
+            self._fd_data, self._fd_geometry_data = collision.model.createData(), pin.GeometryData(collision.geometry)
 
     # -------------------------------------------------------------- variables
     @property
@@ -256,17 +267,33 @@ class MinEnergyProblem:
         pairs = np.full(M1, -1)
         if self.collision is not None and len(self.collision.pair_names):
             L = self.guard_lookahead_s
+            # per node and pair: the farthest a pair can bind at the node's speed [m], (M1, pairs)
+            reach_all = self.guard_margin_m + L * (np.abs(dq) @ self._motion_bounds.T)
+            reach_max = np.maximum(self.activation_m, reach_all.max(axis=1))
             for m in range(M1):
                 dist, k = self.closest_distance(q[m])
                 clear_d[m], pairs[m] = dist, k
                 # every pair within reach: the guard's approach rule holds per pair
                 # (``safety.admission.check_path``), the closest is not always the fastest closing;
                 # a pair can bind only within the margin plus L times its fastest closing
-                D = self._pair_distances()
-                reach = np.maximum(self.activation_m, self.guard_margin_m + L * (self._motion_bounds @ np.abs(dq[m])))
-                near = np.flatnonzero(D <= reach)
-                if not len(near):  # inactive by a wide margin: no gradient needed
+                reach = reach_all[m]
+                if dist > reach_max[m]:  # no pair can bind: no gradient
                     approach[m] = dist
+                    continue
+                D = self._pair_distances()
+                base = D <= self.activation_m
+                extra = (D <= reach) & ~base
+                inactive_value = dist
+                if extra.any():
+                    # beyond the activation distance only the pairs whose predicted distance (their
+                    # closing speed by a forward difference along dq) is near the bound
+                    idx = np.flatnonzero(extra)
+                    pred_fd = D[idx] - L * np.maximum(self._closing_fd(D[idx], idx, q[m], dq[m]), 0.0)
+                    extra[idx[pred_fd > self.guard_margin_m + APPROACH_BAND_M]] = False
+                    inactive_value = min(dist, float(pred_fd.min()))
+                near = np.flatnonzero(base | extra)
+                if not len(near):  # inactive by a wide margin: no gradient needed
+                    approach[m] = inactive_value
                     continue
                 J = self._witness_jacobians(q[m])
                 grads = {int(j): self._pair_gradient(int(j), J) for j in near}
@@ -290,6 +317,18 @@ class MinEnergyProblem:
         qf = col.configuration(q_left_rad)
         k = int(pin.computeDistances(self._cmodel, self._cdata, col.geometry, col.geometry_data, qf))
         return float(col.geometry_data.distanceResults[k].min_distance), k
+
+    def _closing_fd(self, d_m: np.ndarray, pairs: np.ndarray, q_left_rad: np.ndarray,
+                    dq_left_rad_s: np.ndarray) -> np.ndarray:
+        """The closing speed [m/s] of the collision pairs ``pairs`` (indices; ``d_m`` [m] apart
+        at ``q_left_rad``) moving at ``dq_left_rad_s``, by a forward difference over
+        :data:`CLOSING_FD_STEP_S` (in a state of its own: the node's witness points stay)."""
+        col = self.collision
+        qf = col.configuration(q_left_rad + CLOSING_FD_STEP_S * dq_left_rad_s)
+        gd = self._fd_geometry_data
+        pin.updateGeometryPlacements(self._cmodel, self._fd_data, col.geometry, gd, qf)
+        d1 = np.fromiter((pin.computeDistance(col.geometry, gd, int(j)).min_distance for j in pairs), float, len(pairs))
+        return (d_m - d1) / CLOSING_FD_STEP_S
 
     def _pair_distances(self) -> np.ndarray:
         """Every pair's signed distance [m] of the last :meth:`closest_distance`."""
