@@ -1,0 +1,42 @@
+"""analysis.learning_curve: a run's evaluations read, drawn beside the paper's result, and
+committed outputs never overwritten by default."""
+
+import json
+
+import pytest
+
+from analysis.learning_curve import CurveError, main, read_curve
+
+HEADER = ("steps,wall_clock_s,success_rate,energy_success_j,energy_absolute_success_j,energy_all_j,"
+          "final_position_error_m,final_orientation_error_rad,duration_s\n")
+
+
+def _run(tmp_path, name, rows):
+    d = tmp_path / name
+    d.mkdir()
+    (d / "progress.csv").write_text(HEADER + "".join(rows))
+    return d
+
+
+def test_curves_are_read_drawn_and_not_overwritten(tmp_path):
+    a = _run(tmp_path, "gs4", ["100000,10,0.0,inf,inf,50,0.2,1.5,3.0\n", "200000,20,0.25,40.5,45.0,48,0.05,0.3,2.0\n"])
+    b = _run(tmp_path, "gs1", ["100000,12,0.1,30.0,33.0,45,0.1,0.9,2.5\n"])
+    c = read_curve(a)
+    assert c.steps == [100000, 200000] and c.success == [0.0, 0.25]
+    assert c.energy_success_j[0] != c.energy_success_j[0] and c.energy_success_j[1] == 40.5  # no success: NaN
+    out = tmp_path / "res" / "curve"
+    assert main([str(a), str(b), "--label", "SAC gs4", "--out", str(out)]) == 0
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert [r["label"] for r in doc["runs"]] == ["SAC gs4", "gs1"]
+    assert doc["runs"][0]["energy_success_j"] == [None, 40.5] and doc["paper"]["success"] == 0.699
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    before = out.with_suffix(".json").read_bytes()
+    assert main([str(b), "--out", str(out)]) == 2  # committed results stay
+    assert out.with_suffix(".json").read_bytes() == before
+    assert main([str(b), "--out", str(out), "--force"]) == 0
+
+
+def test_a_folder_without_evaluations_is_a_clear_error(tmp_path):
+    with pytest.raises(CurveError, match="no progress.csv"):
+        read_curve(tmp_path)
+    assert main([str(tmp_path), "--out", str(tmp_path / "x")]) == 2
