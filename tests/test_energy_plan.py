@@ -282,3 +282,35 @@ def test_a_plan_past_the_hip_leaves_a_faster_plant_room_before_the_guard():
     closing = np.array([(coll.distances(x) - coll.distances(x + h * v)) / h for x, v in zip(q, dq)])
     predicted = d - options.approach_lookahead_factor * lim.guard_lookahead_s * np.maximum(closing, 0.0)
     assert predicted.min() >= lim.guard_margin_m  # measured: 13.7 mm; the nodes keep 23 mm
+
+
+#: A reach that starts 15.6 mm from the left hip (issue 10's randomised plant, target 91 of
+#: 240, seed 2026: the start and admission's IK goal) [rad].
+Q_BESIDE_HIP_START_RAD = np.array([0.148, -0.0389, -0.2497, 0.8158, -0.1178, -0.2633, -0.4231])
+Q_BESIDE_HIP_GOAL_RAD = np.array([-2.0359, 0.7992, 0.7312, 1.2841, -0.9039, 0.0665, -1.2542])
+
+
+def test_a_reach_that_starts_beside_the_body_leaves_it_before_it_travels():
+    """A start closer than the plan's clearance (15 mm margin + 8 mm) may come no closer than
+    itself less 1 mm at first; after the first END_RAMP of the plan the full clearance holds
+    again. Before, the relaxed bound held for the whole plan: this one moved along the hip
+    at 15-17 mm, where a foreign plant's tracking error and speed noise made the guard stop it."""
+    from policy_runtime.energy_plan.problem import END_RAMP
+    from safety.admission import PATH_START_SLACK_M
+
+    coll = CollisionModel(ARM)
+    lim = AdmissionLimits()
+    clear = Clearances(coll, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+    options = PlanOptions()
+    plan = MinEnergyPlanner(ARM, POWER, options).plan(Q_BESIDE_HIP_START_RAD, np.zeros(7), Q_BESIDE_HIP_GOAL_RAD,
+                                                      3.6, clear)
+    assert plan.failure is None
+    tr = plan.trajectory
+    t = np.arange(0.0, tr.duration_s, DT_S)
+    d = np.array([coll.clearance(q).distance_m for q in tr.position(t)])
+    full_m = lim.collision_margin_m + options.clearance_extra_m
+    assert d[0] < full_m - 0.005  # the premise: it starts inside the plan's clearance
+    assert d.min() >= d[0] - PATH_START_SLACK_M - 1e-4  # 0.1 mm: between the nodes (measured 0)
+    # past the ramp the full clearance, less what the 100 Hz path loses between the nodes
+    # (measured: 23.0 mm, the bound; before: 17.3 mm)
+    assert d[t >= END_RAMP * tr.duration_s].min() >= full_m - 0.002

@@ -50,6 +50,12 @@ APPROACH_BAND_M = 0.02
 #: Time step of the closing speed's forward difference [s] (0.1 ms: the arm moves < 0.3 mm,
 #: the distance's curvature makes an error below 1e-3 m/s).
 CLOSING_FD_STEP_S = 1e-4
+#: A reach that starts (or ends) closer to the body than the plan's bounds may come no closer
+#: than that end less 1 mm, near that end: the bounds ease back to the full ones over this
+#: fraction of the plan [-] (chosen: a quarter; with the relaxed bound over the whole plan, 2
+#: of 208 reaches on issue 10's randomised plant that started 16 and 22 mm from the hip moved
+#: along it and the guard stopped them at 14 mm).
+END_RAMP = 0.25
 
 
 def simpson_weights(intervals: int) -> np.ndarray:
@@ -110,7 +116,9 @@ class MinEnergyProblem:
         boundary: :class:`Boundary`.
         abs_smoothing_rad_s: eps of the smoothed |dq| [rad/s].
         collision: the body and the scene (None: no clearance rows).
-        clearance_m: d_min [m]; guard_margin_m, guard_lookahead_s: the approach rule's [m], [s].
+        clearance_m: d_min [m]; guard_margin_m, guard_lookahead_s: the approach rule's [m], [s]
+            (``clearance_m`` and ``guard_margin_m`` then hold the bound of every node, eased
+            near an end that is closer than them: :data:`END_RAMP`).
         activation_m: nodes whose closest pair is farther than this get no gradient (their
             rows are inactive by a wide margin) [m].
     """
@@ -130,10 +138,12 @@ class MinEnergyProblem:
             # as admission's path check: an arm that starts closer than the margin may come no
             # closer than its start (less 1 mm, ``safety.admission.PATH_START_SLACK_M``)
             # (and one whose goal is closer, which admission has refused already, no closer than it)
+            # -- only near that end: the bound eases back to the full one over END_RAMP of the
+            # plan, so a reach that starts beside the body leaves it before it travels
             self.start_distance_m = float(np.min(collision.distances(boundary.q0_rad)))
-            end_m = min(self.start_distance_m, float(np.min(collision.distances(boundary.q_goal_rad))))
-            self.clearance_m = min(clearance_m, end_m - PATH_START_SLACK_M)
-            self.guard_margin_m = min(guard_margin_m, end_m - PATH_START_SLACK_M)
+            goal_m = float(np.min(collision.distances(boundary.q_goal_rad)))
+            self.clearance_m = self._eased(clearance_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
+            self.guard_margin_m = self._eased(guard_margin_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
             #: per pair and joint, the fastest the pair's distance changes [m/rad], (pairs, 7)
             self._motion_bounds = collision.motion_bounds()
         self.w = simpson_weights(len(basis.s) - 1)
@@ -268,7 +278,7 @@ class MinEnergyProblem:
         if self.collision is not None and len(self.collision.pair_names):
             L = self.guard_lookahead_s
             # per node and pair: the farthest a pair can bind at the node's speed [m], (M1, pairs)
-            reach_all = self.guard_margin_m + L * (np.abs(dq) @ self._motion_bounds.T)
+            reach_all = self.guard_margin_m[:, None] + L * (np.abs(dq) @ self._motion_bounds.T)
             reach_max = np.maximum(self.activation_m, reach_all.max(axis=1))
             for m in range(M1):
                 dist, k = self.closest_distance(q[m])
@@ -289,7 +299,7 @@ class MinEnergyProblem:
                     # closing speed by a forward difference along dq) is near the bound
                     idx = np.flatnonzero(extra)
                     pred_fd = D[idx] - L * np.maximum(self._closing_fd(D[idx], idx, q[m], dq[m]), 0.0)
-                    extra[idx[pred_fd > self.guard_margin_m + APPROACH_BAND_M]] = False
+                    extra[idx[pred_fd > self.guard_margin_m[m] + APPROACH_BAND_M]] = False
                     inactive_value = min(dist, float(pred_fd.min()))
                 near = np.flatnonzero(base | extra)
                 if not len(near):  # inactive by a wide margin: no gradient needed
@@ -310,6 +320,18 @@ class MinEnergyProblem:
                 approach_jac[m, -1] = float(ga @ q_T[m]) + L * float(ga @ dq_T[m])
         return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs,
                           hessian)
+
+    @staticmethod
+    def _eased(full_m: float, start_m: float, goal_m: float, s: np.ndarray) -> np.ndarray:
+        """The bound at every node (normalised times ``s``) [m]: ``full_m``, except near an end
+        closer than it (``start_m``, ``goal_m`` [m]), where it is that end's distance less
+        ``PATH_START_SLACK_M`` and rises to ``full_m`` as (s / END_RAMP)^2 (at rest there)."""
+        bound = np.full(len(s), float(full_m))
+        for end_m, x in ((start_m, s), (goal_m, 1.0 - s)):
+            low = end_m - PATH_START_SLACK_M
+            if low < full_m:
+                bound = np.minimum(bound, low + (full_m - low) * np.minimum(1.0, x / END_RAMP) ** 2)
+        return bound
 
     def closest_distance(self, q_left_rad: np.ndarray) -> tuple[float, int]:
         """The closest pair's signed distance [m] and index at ``q_left_rad`` [rad] (7,)."""
