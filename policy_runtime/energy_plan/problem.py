@@ -50,11 +50,13 @@ APPROACH_BAND_M = 0.02
 #: Time step of the closing speed's forward difference [s] (0.1 ms: the arm moves < 0.3 mm,
 #: the distance's curvature makes an error below 1e-3 m/s).
 CLOSING_FD_STEP_S = 1e-4
-#: A reach that starts (or ends) closer to the body than the plan's bounds may come no closer
-#: than that end less 1 mm, near that end: the bounds ease back to the full ones over this
-#: fraction of the plan [-] (chosen: a quarter; with the relaxed bound over the whole plan, 2
-#: of 208 reaches on issue 10's randomised plant that started 16 and 22 mm from the hip moved
-#: along it and the guard stopped them at 14 mm).
+#: A reach that starts closer to the body than the plan's bounds may come no closer than its
+#: start less 1 mm, at first: the bounds ease back to the full ones over this fraction of the
+#: plan [-] (chosen: a quarter. Measured on issue 10's randomised plant with the body, 240
+#: targets through admission, 208 admitted: with the relaxed bound over the whole plan 4
+#: stopped for ``collision_imminent``, two that started 16 and 22 mm from the hip and moved
+#: along it; eased at the start 3; eased at both ends 7, five of them plans found infeasible
+#: and run on min-jerk's path. A goal closer than the bounds keeps the relaxed bound.)
 END_RAMP = 0.25
 
 
@@ -138,8 +140,8 @@ class MinEnergyProblem:
             # as admission's path check: an arm that starts closer than the margin may come no
             # closer than its start (less 1 mm, ``safety.admission.PATH_START_SLACK_M``)
             # (and one whose goal is closer, which admission has refused already, no closer than it)
-            # -- only near that end: the bound eases back to the full one over END_RAMP of the
-            # plan, so a reach that starts beside the body leaves it before it travels
+            # -- at first: the bound eases back to the full one over END_RAMP of the plan, so a
+            # reach that starts beside the body leaves it before it travels
             self.start_distance_m = float(np.min(collision.distances(boundary.q0_rad)))
             goal_m = float(np.min(collision.distances(boundary.q_goal_rad)))
             self.clearance_m = self._eased(clearance_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
@@ -323,15 +325,15 @@ class MinEnergyProblem:
 
     @staticmethod
     def _eased(full_m: float, start_m: float, goal_m: float, s: np.ndarray) -> np.ndarray:
-        """The bound at every node (normalised times ``s``) [m]: ``full_m``, except near an end
-        closer than it (``start_m``, ``goal_m`` [m]), where it is that end's distance less
-        ``PATH_START_SLACK_M`` and rises to ``full_m`` as (s / END_RAMP)^2 (at rest there)."""
+        """The bound at every node (normalised times ``s``) [m]: ``full_m``, except after a start
+        closer than it (``start_m`` [m]), where it is the start's distance less
+        ``PATH_START_SLACK_M`` and rises to ``full_m`` as (s / END_RAMP)^2 (at rest there), and
+        everywhere no more than the goal's distance (``goal_m`` [m]) less the slack."""
+        low = start_m - PATH_START_SLACK_M
         bound = np.full(len(s), float(full_m))
-        for end_m, x in ((start_m, s), (goal_m, 1.0 - s)):
-            low = end_m - PATH_START_SLACK_M
-            if low < full_m:
-                bound = np.minimum(bound, low + (full_m - low) * np.minimum(1.0, x / END_RAMP) ** 2)
-        return bound
+        if low < full_m:
+            bound = np.minimum(bound, low + (full_m - low) * np.minimum(1.0, s / END_RAMP) ** 2)
+        return np.minimum(bound, goal_m - PATH_START_SLACK_M)
 
     def closest_distance(self, q_left_rad: np.ndarray) -> tuple[float, int]:
         """The closest pair's signed distance [m] and index at ``q_left_rad`` [rad] (7,)."""
