@@ -39,6 +39,15 @@ COLLISION_ERRORS = ("self_collision", "obstacle_collision")
 #: between the nodes; ``results/energy_service/nominal_n200.json``).
 STRICT_CLEARANCE_EXTRA_M = 0.025
 
+#: The min_energy plans tried in turn, each when the one before has no plan or its rollout
+#: is not clear, before min-jerk's path: the default (room for a foreign plant in the guard's
+#: approach rule: ``PlanOptions.approach_allowance_m`` and ``approach_lookahead_factor``),
+#: ``strict`` (the same, :data:`STRICT_CLEARANCE_EXTRA_M` wider at the nodes) and ``nominal``
+#: (the guard's own rule, no room: a reach close around the body that the room makes
+#: infeasible; measured: 2 of 6 targets refused for their straight path, reached around before
+#: the room was added, were refused with it: ``benchmarks/bench_around_body.py``).
+PLAN_VARIANTS = ("default", "strict", "nominal")
+
 
 def predict_temperatures(params, winding_c, casing_c, tau_nm: np.ndarray, dt_s: float) -> dict:
     """Winding and casing temperatures [degC] after a planned torque series (T, 7) [N m]
@@ -63,7 +72,7 @@ class _Attempt:
     last_optimal: object = None  # policy_runtime.oracle.planner.OptimalPlan
     last_energy: object = None  # policy_runtime.energy_plan.planner.EnergyPlan
     energy_fallback: str | None = None
-    energy_strict: bool = False
+    energy_variant: int = 0  # index into PLAN_VARIANTS
 
 
 class ReachAdmission:
@@ -93,7 +102,8 @@ class ReachAdmission:
         self.optimal_options = dict(optimal or {})
         #: the optimal controller's planner (CasADi, IPOPT), built at its first use
         self.optimal_planner = None
-        self._energy_planners: dict[bool, object] = {}
+        #: the min_energy planners by variant (:data:`PLAN_VARIANTS`), built at their first use
+        self.energy_planners: dict[str, object] = {}
 
     @classmethod
     def load(cls, model_path, power_params_path, limits: AdmissionLimits, dt_s: float, actor=None,
@@ -104,15 +114,16 @@ class ReachAdmission:
                    primitive_from_dict(hand) if hand is not None else None, thermal, optimal)
 
     # -- the planners --------------------------------------------------------------------
-    def energy_planner(self, strict: bool = False):
+    def energy_planner(self, variant: str = "default"):
         """The min_energy controller's planner (the Gauss-Newton SQP on Pinocchio's dynamics),
-        built once; ``strict``: the same with :data:`STRICT_CLEARANCE_EXTRA_M`."""
-        if strict not in self._energy_planners:
+        built once per variant of :data:`PLAN_VARIANTS`."""
+        if variant not in self.energy_planners:
             from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
 
-            options = PlanOptions(clearance_extra_m=STRICT_CLEARANCE_EXTRA_M) if strict else PlanOptions()
-            self._energy_planners[strict] = MinEnergyPlanner(self.arm, self.power, options)
-        return self._energy_planners[strict]
+            options = {"default": PlanOptions(), "strict": PlanOptions(clearance_extra_m=STRICT_CLEARANCE_EXTRA_M),
+                       "nominal": PlanOptions(approach_allowance_m=0.0, approach_lookahead_factor=1.0)}[variant]
+            self.energy_planners[variant] = MinEnergyPlanner(self.arm, self.power, options)
+        return self.energy_planners[variant]
 
     def _optimal(self):
         if self.optimal_planner is None:
@@ -185,14 +196,18 @@ class ReachAdmission:
             eplan = at.last_energy
             if (exc.error in COLLISION_ERRORS and eplan is not None and eplan.trajectory is not None
                     and at.energy_fallback is None):
-                # the plan's 100 Hz rollout came closer than its nodes: once more with a wider berth ...
-                at.energy_strict = True
-                try:
-                    return self._admitted(at, again(), controller, collision, winding_c, casing_c, q_now_rad)
-                except AdmissionError as exc_strict:
-                    if exc_strict.error not in COLLISION_ERRORS:
-                        return ("rejected", {**exc_strict.to_dict(), "min_energy": self._energy_report(at)})
-                    exc = exc_strict
+                # the plan's 100 Hz rollout came closer than its nodes: the next variants (a wider
+                # berth, then the guard's own rule) ...
+                while at.energy_fallback is None and at.energy_variant + 1 < len(PLAN_VARIANTS):
+                    at.energy_variant += 1
+                    try:
+                        return self._admitted(at, again(), controller, collision, winding_c, casing_c, q_now_rad)
+                    except AdmissionError as exc_next:
+                        if exc_next.error not in COLLISION_ERRORS:
+                            return ("rejected", {**exc_next.to_dict(), "min_energy": self._energy_report(at)})
+                        exc = exc_next
+                if at.energy_fallback is not None:  # the last variant had no plan: min-jerk's path ran, refused
+                    return ("rejected", {**exc.to_dict(), "min_energy": self._energy_report(at)})
                 # ... then check (and run) min-jerk's path
                 at.energy_fallback = f"the plan's rollout is not clear ({exc.error}: {exc.message})"
                 try:
@@ -233,7 +248,12 @@ class ReachAdmission:
             lim = self.limits
             clear = (None if collision is None else
                      Clearances(collision, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s))
-            eplan = self.energy_planner(at.energy_strict).plan(q_now, dq_now, q_ik, max_duration_s, clear)
+            eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik, max_duration_s,
+                                                                             clear)
+            while eplan.trajectory is None and clear is not None and at.energy_variant + 1 < len(PLAN_VARIANTS):
+                at.energy_variant += 1  # no plan: the next variant
+                eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik,
+                                                                                 max_duration_s, clear)
             at.last_energy = eplan
             if eplan.trajectory is None:
                 at.energy_fallback = f"no plan: {eplan.failure}"
@@ -260,7 +280,8 @@ class ReachAdmission:
         if at.last_energy is None:
             return None
         fallback = at.energy_fallback
-        return {**at.last_energy.report(), "ran": "minjerk" if fallback else "plan", "fallback": fallback}
+        return {**at.last_energy.report(), "ran": "minjerk" if fallback else "plan", "fallback": fallback,
+                "variant": PLAN_VARIANTS[at.energy_variant]}
 
     def _admitted(self, at: _Attempt, adm, controller, collision, winding_c, casing_c, q_now_rad) -> tuple:
         arm = self.arm

@@ -1,0 +1,60 @@
+"""policy_runtime.admission: the min_energy plan's variants are tried in turn (the default,
+with room for a foreign plant; a wider berth; the guard's own rule) before min-jerk's path."""
+
+import math
+
+import numpy as np
+
+from arm import load_arm_model
+from arm.kinematics import matrix_to_quat_wxyz
+from policy_runtime.admission import PLAN_VARIANTS, ReachAdmission
+from policy_runtime.energy import build_power_model
+from policy_runtime.energy_plan.planner import EnergyPlan
+from policy_runtime.loop import LoopConfig
+from safety.admission import AdmissionLimits
+
+ARM = load_arm_model()
+POWER = build_power_model(ARM)
+#: A reach in front of the body, clear of it, from the joint centre [rad].
+Q_GOAL_RAD = np.array([-0.8, 0.3, 0.0, 0.45, 0.0, 0.0, 0.0])
+
+
+class NoPlan:
+    """A planner that finds nothing (isolates admission's chain of variants)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def plan(self, *args, **kwargs) -> EnergyPlan:
+        self.calls += 1
+        return EnergyPlan(None, math.nan, math.nan, 0.0, 0, 0, "not run", failure="stub: no plan")
+
+
+def _job(gate: ReachAdmission) -> tuple:
+    p, R = ARM.fk(Q_GOAL_RAD)
+    return gate.job(p.tolist(), matrix_to_quat_wxyz(R).tolist(), "pelvis", ARM.q_centre_rad.copy(), "min_energy",
+                    LoopConfig(), [])
+
+
+def test_without_a_default_plan_the_next_variants_are_tried_before_min_jerk():
+    gate = ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01)
+    stubs = {v: NoPlan() for v in PLAN_VARIANTS[:-1]}
+    gate.energy_planners.update(stubs)  # the default and the wider berth find nothing
+    out = _job(gate)
+    assert out[0] == "ok", out
+    me = out[1]["min_energy"]
+    assert me["variant"] == "nominal" and me["ran"] == "plan" and me["fallback"] is None
+    assert out[5] is not None and out[5]["kind"] == "quintic_bspline"  # the nominal variant's plan runs
+    assert all(s.calls == 1 for s in stubs.values())
+
+
+def test_with_no_variant_planning_the_reach_runs_min_jerks_path_and_says_why():
+    gate = ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01)
+    gate.energy_planners.update({v: NoPlan() for v in PLAN_VARIANTS})
+    out = _job(gate)
+    assert out[0] == "ok", out
+    me = out[1]["min_energy"]
+    assert me["ran"] == "minjerk" and me["fallback"] == "no plan: stub: no plan" and out[5] is None
+    # the default plans where it can: no variant beyond it
+    out = _job(ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01))
+    assert out[1]["min_energy"]["variant"] == "default" and out[1]["min_energy"]["ran"] == "plan"
