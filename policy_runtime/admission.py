@@ -49,6 +49,22 @@ STRICT_CLEARANCE_EXTRA_M = 0.025
 PLAN_VARIANTS = ("default", "strict", "nominal")
 
 
+def plans_from_dict(plan: dict | None) -> tuple:
+    """The plan of an admitted job's ``plan`` dict as (the optimal controller's
+    ``PiecewiseQuadratic``, the min_energy controller's ``SplineTrajectory``), None for the
+    one it is not (both None without a plan): the ``ReachTarget``'s ``trajectory`` and
+    ``energy_plan``."""
+    if plan is None:
+        return None, None
+    if plan.get("kind") == "quintic_bspline":
+        from policy_runtime.energy_plan.spline import SplineTrajectory
+
+        return None, SplineTrajectory.from_dict(plan)
+    from policy_runtime.trajectory import PiecewiseQuadratic
+
+    return PiecewiseQuadratic.from_dict(plan), None
+
+
 def predict_temperatures(params, winding_c, casing_c, tau_nm: np.ndarray, dt_s: float) -> dict:
     """Winding and casing temperatures [degC] after a planned torque series (T, 7) [N m]
     sampled every ``dt_s`` [s], from ``winding_c`` / ``casing_c`` now (``power.thermal``)."""

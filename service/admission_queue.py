@@ -19,9 +19,8 @@ import numpy as np
 
 from arm.collision import CollisionModelError
 from power.metrics import energy_metrics
+from policy_runtime.admission import plans_from_dict
 from policy_runtime.controllers import ReachTarget
-from policy_runtime.energy_plan.spline import SplineTrajectory
-from policy_runtime.trajectory import PiecewiseQuadratic
 from policy_runtime.loop import LoopConfig
 from safety.admission import AdmissionError
 from service.admission_worker import admission_init, admission_job
@@ -207,11 +206,7 @@ class AdmissionQueue:
                     values["trial_id"] = rec.id
                 raise AdmissionError(body["error"], body["message"], **values)
             _, report, p_t, R_t, q_ik, plan = out
-            trajectory = energy_plan = None
-            if plan is not None and plan.get("kind") == "quintic_bspline":
-                energy_plan = SplineTrajectory.from_dict(plan)
-            elif plan is not None:
-                trajectory = PiecewiseQuadratic.from_dict(plan)
+            trajectory, energy_plan = plans_from_dict(plan)
             self._refuse_too_long(req, controller, report)
             pred = report.get("predicted_minjerk")
             if pred and pred.get("energy_j") is not None:  # the three metrics (power.metrics)

@@ -314,8 +314,7 @@ def _admit(gate, spec: EpisodeSpec, config: LoopConfig, targets: TargetSet, i: i
     """Target i through admission from its start at rest: the admitted (report, ReachTarget),
     or None (refused: appended to ``refused`` with its reason)."""
     from arm.kinematics import matrix_to_quat_wxyz
-    from policy_runtime.energy_plan.spline import SplineTrajectory
-    from policy_runtime.trajectory import PiecewiseQuadratic
+    from policy_runtime.admission import plans_from_dict
 
     out = gate.job(targets.p_target_m[i].tolist(), matrix_to_quat_wxyz(targets.R_target[i]).tolist(), "pelvis",
                    targets.q_init_rad[i], spec.controller, config, [],
@@ -326,12 +325,7 @@ def _admit(gate, spec: EpisodeSpec, config: LoopConfig, targets: TargetSet, i: i
                         **{k: body[k] for k in ("pair", "distance_m", "where", "rule") if k in body}})
         return None
     _, report, p_t, R_t, q_ik, plan = out
-    trajectory = energy_plan = None
-    if plan is not None and plan.get("kind") == "quintic_bspline":
-        energy_plan = SplineTrajectory.from_dict(plan)
-    elif plan is not None:
-        trajectory = PiecewiseQuadratic.from_dict(plan)
-    return report, ReachTarget(p_t, R_t, q_ik, trajectory, energy_plan)
+    return report, ReachTarget(p_t, R_t, q_ik, *plans_from_dict(plan))
 
 
 def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated, planner,
