@@ -41,7 +41,7 @@ MANAGER = TrialManager(load_settings(runs_dir=_runs, backend="kinematic", realti
 MANAGER.start()
 APP = create_app(MANAGER)
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
-CASES = {"n": 0, "negative": 0, "5xx": [], "stateful": {}}
+CASES = {"n": 0, "negative": 0, "5xx": [], "stateful": {}, "stateful_refusals": {}}
 
 _p, _R = load_arm_model().fk(np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0]))
 #: A target the arm reaches (the stateful runs put it into some reaches, so that links
@@ -108,6 +108,9 @@ class APIWorkflow(schema.as_state_machine()):
     def after_call(self, response, case) -> None:
         key = (case.method, case.path, response.status_code)
         CASES["stateful"][key] = CASES["stateful"].get(key, 0) + 1
+        if case.path == "/reach" and response.status_code == 409:  # why, for a failure's message
+            why = response.json().get("error")
+            CASES["stateful_refusals"][why] = CASES["stateful_refusals"].get(why, 0) + 1
 
     def validate_response(self, response, case, additional_checks=None, **kwargs) -> None:
         check_answer(response, case)
@@ -121,9 +124,10 @@ def test_stateful_sequences_follow_the_links_and_keep_the_promises():
     seen = CASES["stateful"]
     admitted = sum(n for (m, p, s), n in seen.items() if (m, p, s) == ("POST", "/reach", 202))
     followed = {(m, p) for (m, p, s), n in seen.items() if "{trial_id}" in p and s < 400}
-    assert admitted > 0, seen
+    why = {"calls": seen, "POST /reach 409 by error": CASES["stateful_refusals"]}
+    assert admitted > 0, why
     # a link from an admitted trial was followed to an existing trial (not a fuzzed id's 404)
-    assert ("GET", "/trials/{trial_id}") in followed, seen
+    assert ("GET", "/trials/{trial_id}") in followed, why
 
 
 def test_the_links_are_in_the_schema():
