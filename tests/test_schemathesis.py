@@ -17,6 +17,7 @@ G1REACH_FUZZ_SCENARIOS (default 40).
 import os
 import tempfile
 import warnings
+import zlib
 
 import hypothesis
 import numpy as np
@@ -96,8 +97,14 @@ class APIWorkflow(schema.as_state_machine()):
             MANAGER.request_engage()
 
     def before_call(self, case) -> None:
+        # which reaches become reachable ones: by a stable hash of the body (Python's hash() of
+        # a str changes with every process, and so did the scenario), and without a generated
+        # Idempotency-Key: the keys repeat across scenarios, and a key reused for another body
+        # is refused (409 idempotency_key_reused: 13 of a CI run's reaches, none admitted)
         if case.method == "POST" and case.path == "/reach" and isinstance(case.body, dict) \
-                and hash(repr(sorted(case.body))) % 2 == 0:
+                and zlib.crc32(repr(sorted(case.body)).encode()) % 2 == 0:
+            if case.headers:
+                case.headers = {k: v for k, v in case.headers.items() if k.lower() != "idempotency-key"}
             case.body = {**case.body, **REACHABLE, "dry_run": False, "obstacles": None, "preempt": False}
             case.body = {k: v for k, v in case.body.items() if v is not None}
             case.body.pop("frame", None)
