@@ -43,12 +43,14 @@ from safety.admission import PATH_START_SLACK_M
 #: plant (``g1reach robustness --controller min_energy --conditions combined``).
 ACTIVATION_M = 0.06
 #: Beyond ``ACTIVATION_M``, a pair's approach row gets its gradient only while its predicted
-#: distance is within this of the bound [m] (chosen: 2 cm, the most one SQP step moved a
-#: node's predicted distance on the service reaches, so a row that could bind after the
-#: step is linearised before it; farther ones carry their value without a gradient).
+#: distance is within this of the bound [m], so a row that could bind after the next SQP step
+#: is linearised before it; farther ones carry their value without a gradient (chosen: 2 cm;
+#: measured: the same plans, energy equal to 1e-9 J, as every pair within the motion bound on
+#: 21 envelope reaches from home, with 18k instead of 95k pair gradients).
 APPROACH_BAND_M = 0.02
-#: Time step of the closing speed's forward difference [s] (0.1 ms: the arm moves < 0.3 mm,
-#: the distance's curvature makes an error below 1e-3 m/s).
+#: Time step of the closing speed's forward difference [s] (0.1 ms: at the 2.5 rad/s speed
+#: limit the arm moves well under 1 mm, so the error from the distance's curvature is small
+#: against the 2 cm band it is compared with; estimated, not measured).
 CLOSING_FD_STEP_S = 1e-4
 #: A reach that starts closer to the body than the plan's bounds may come no closer than its
 #: start less 1 mm, at first: the bounds ease back to the full ones over this fraction of the
@@ -120,7 +122,7 @@ class MinEnergyProblem:
         collision: the body and the scene (None: no clearance rows).
         clearance_m: d_min [m]; guard_margin_m, guard_lookahead_s: the approach rule's [m], [s]
             (``clearance_m`` and ``guard_margin_m`` then hold the bound of every node, eased
-            near an end that is closer than them: :data:`END_RAMP`).
+            after a start that is closer than them: :data:`END_RAMP`).
         activation_m: nodes whose closest pair is farther than this get no gradient (their
             rows are inactive by a wide margin) [m].
     """
