@@ -251,8 +251,10 @@ def test_the_duration_scan_finds_the_fast_reach_the_iterations_alone_do_not():
     straight_fast_j, _ = problem.evaluate_energy(problem.pack(PLANNER.straight_start(problem.boundary),
                                                               float(mj.duration_s[0])))
     assert scanned.energy_j <= straight_fast_j * (1 + 1e-9)
-    assert scanned.energy_j < 0.9 * unscanned.energy_j  # measured: 4.0 vs 5.1 J
-    assert scanned.duration_s < 0.5 * unscanned.duration_s  # 0.45 vs 1.54 s
+    # measured: 4.0 vs 4.8 J and 0.45 vs 0.84 s (the library built without the body's rows,
+    # before 2026-12-21: 4.0 vs 5.1 J, 0.45 vs 1.54 s); margins far above any kernel's rounding
+    assert scanned.energy_j < 0.9 * unscanned.energy_j
+    assert scanned.duration_s < 0.75 * unscanned.duration_s
 
 
 #: A reach that swings the hand down past the left hip (issue 10's randomised plant, target

@@ -4,8 +4,9 @@
 Reaches as the service sees them: goals are arm configurations with the hand in the
 apple-picking box (``safety.envelope.WorkspaceBox``) clear of the body, starts are the home pose (the arm's joint-range centre), another such goal
 (a reach after a reach) or a random initial state (the paper's), in equal parts; every plan
-is solved from rest without a collision model (the clearance rows are added per reach at
-admission) with the planner's options and ``max_iter`` raised to converge. Progress is
+is solved from rest with the planner's options and ``max_iter`` raised to converge, with the
+clearance rows admission adds for the G1's body (``clearances``, the default; the scene's
+obstacles are added per reach at admission) or without a collision model. Progress is
 shown; the partial result is checkpointed every ``checkpoint_every`` plans and a run resumes
 from it; an existing library is never overwritten unless asked.
 """
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from arm import load_arm_model
 from policy_runtime.energy import build_power_model
 from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S, SETTLE_ALLOWANCE_S
-from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
+from policy_runtime.energy_plan.planner import Clearances, MinEnergyPlanner, PlanOptions
 from policy_runtime.energy_plan.warm_start import save_library
 from training.executors import make_executor
 
@@ -33,16 +34,27 @@ LIBRARY_MAX_ITER = 80
 _P: dict = {}
 
 
-def _init(options: PlanOptions) -> None:
+def body_clearances(arm) -> Clearances:
+    """What admission's plans keep from the G1's body (no scene): the default admission
+    limits' margin and the runtime guard's rule (``safety.admission.AdmissionLimits``)."""
+    from arm.collision import CollisionModel
+    from safety.admission import AdmissionLimits
+
+    lim = AdmissionLimits()
+    return Clearances(CollisionModel(arm), lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+
+
+def _init(options: PlanOptions, clearances: bool = False) -> None:
     arm = load_arm_model()
     _P["planner"] = MinEnergyPlanner(arm, build_power_model(arm), replace(options, max_iter=LIBRARY_MAX_ITER),
                                      library=None)
+    _P["clearances"] = body_clearances(arm) if clearances else None
 
 
 def _solve(item):
     i, q0, q1 = item
     pl = _P["planner"]
-    p = pl.plan_within(q0, np.zeros(7), q1, DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S)
+    p = pl.plan_within(q0, np.zeros(7), q1, DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S, _P["clearances"])
     if p.trajectory is None:
         return i, None
     X = p.trajectory.ctrl_rad[3:-3]
@@ -79,9 +91,12 @@ def pairs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanOptions = PlanOptions(),
-                  checkpoint_every: int = 100, overwrite: bool = False, ray_address: str | None = None) -> dict:
+                  checkpoint_every: int = 100, overwrite: bool = False, ray_address: str | None = None,
+                  clearances: bool = True) -> dict:
     """Solve the ``n`` reaches of ``seed`` (in ``workers`` processes, 1: here, or as Ray tasks
-    on the cluster at ``ray_address``: ``training.executors``) and write the library."""
+    on the cluster at ``ray_address``: ``training.executors``) and write the library;
+    ``clearances``: with the body's clearance rows (:func:`body_clearances`), else none. A
+    reach with no plan is left out (counted in the card's ``failed``)."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists: pass overwrite to replace it")
@@ -102,7 +117,7 @@ def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanO
     failed = 0
     with make_executor(workers, ray_address) as executor:
         results = executor.map_unordered("plan library", _solve, todo, [f"reach {it[0]}" for it in todo], _init,
-                                         (options,))
+                                         (options, clearances))
         for k, (_, (i, r)) in enumerate(tqdm(results, total=len(todo), desc="plan library")):
             if r is None:
                 failed += 1
@@ -114,6 +129,9 @@ def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanO
     idx = np.array(sorted(done), dtype=int)
     card = {"n_ctrl": options.n_ctrl, "options": asdict(options), "library_max_iter": LIBRARY_MAX_ITER,
             "reaches": int(len(idx)), "failed": failed, "seed": seed,
+            "clearances": (None if not clearances else
+                           {"collision_model": "arm.collision.CollisionModel (the G1 body, no scene)",
+                            "limits": "safety.admission.AdmissionLimits() defaults"}),
             "max_plan_s": DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S,
             "source": "training/energy_plan_library.py (envelope goals; starts: home, another goal, random)",
             "energy_j_mean": float(np.mean([done[i][2] for i in idx]))}
@@ -134,6 +152,8 @@ if __name__ == "__main__":
     ap.add_argument("--ray", default=None, metavar="auto|ADDRESS",
                     help="solve as Ray tasks on this cluster (auto: the one `ray start --head` started)")
     ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--no-clearances", dest="clearances", action="store_false",
+                    help="solve without the body's clearance rows (the library before 2026-12-21)")
     a = ap.parse_args()
-    print(json.dumps(build_library(Path(a.out), a.n, a.seed, a.workers, overwrite=a.overwrite, ray_address=a.ray),
-                     indent=2))
+    print(json.dumps(build_library(Path(a.out), a.n, a.seed, a.workers, overwrite=a.overwrite, ray_address=a.ray,
+                                   clearances=a.clearances), indent=2))

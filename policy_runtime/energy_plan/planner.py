@@ -355,7 +355,20 @@ class MinEnergyPlanner:
             if math.isfinite(E_scan):
                 T0 = T_scan
                 starts[-1] = (straight, T0, False)
-        straight_j = problem.evaluate(np.clip(problem.pack(straight, T0), zlo, zhi)).energy_j
+        z_straight = np.clip(problem.pack(straight, T0), zlo, zhi)
+        straight_j = problem.evaluate(z_straight).energy_j
+        library_first = self.library is not None
+        if library_first:
+            # the straight start first where it is at least as good where it starts: no more
+            # energy and no larger violation (measured, 200 service reaches from home with the
+            # body: p95 of admission 0.22 -> 0.21 s, the plans' mean energy 0.3 % lower; most
+            # are short reaches whose scanned duration beats the library's)
+            v_straight = float(max(0.0, -np.min(rows(z_straight))))
+            z_lib = np.clip(problem.pack(*starts[0][:2]), zlo, zhi)
+            v_lib = float(max(0.0, -np.min(rows(z_lib))))
+            if straight_j <= problem.evaluate(z_lib).energy_j and v_straight <= v_lib + FEASIBILITY_TOL:
+                starts.reverse()
+                library_first = False
         best, iterations, tried, best_violation, best_status = None, 0, 0, math.inf, "not run"
         went_around = False
         k = 0
@@ -374,7 +387,7 @@ class MinEnergyPlanner:
                 best, best_status, best_violation = (z, ev, detour), res.status, 0.0
             elif best is None and violation < best_violation:
                 best_violation, best_status = violation, res.status
-            if feasible and not (k == 1 and self.library is not None and ev.energy_j > straight_j):
+            if feasible and not (k == 1 and library_first and ev.energy_j > straight_j):
                 break  # within the admission budget: the first feasible plan is kept ...
             # ... unless the library's start led somewhere worse than the straight start itself
             # (another basin: 2 of 40 held-out reaches, 2.3x and 4.3x the converged energy)

@@ -60,6 +60,10 @@ CLOSING_FD_STEP_S = 1e-4
 #: along it; eased at the start 3; eased at both ends 7, five of them plans found infeasible
 #: and run on min-jerk's path. A goal closer than the bounds keeps the relaxed bound.)
 END_RAMP = 0.25
+#: A node's pair distances are all read again (and its reference renewed) where more than
+#: this fraction of the pairs could be within their bound [-] (chosen: a quarter; reading
+#: one back costs ~0.5 us, the bound's test of all 55 pairs ~3 us: measured, this 2-core Xeon).
+REREAD_FRACTION = 0.25
 
 
 def simpson_weights(intervals: int) -> np.ndarray:
@@ -170,6 +174,8 @@ class MinEnergyProblem:
             # a second kinematic and geometry state for the closing speeds' forward difference,
             # so the witness points at the node stay where they are
             self._fd_data, self._fd_geometry_data = collision.model.createData(), pin.GeometryData(collision.geometry)
+            #: per node, every pair's distance [m] at a reference configuration [rad] (``_pair_distances``)
+            self._distance_ref: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     # -------------------------------------------------------------- variables
     @property
@@ -294,7 +300,7 @@ class MinEnergyProblem:
                 if dist > reach_max[m]:  # no pair can bind: no gradient
                     approach[m] = dist
                     continue
-                D = self._pair_distances()
+                D = self._pair_distances(m, q[m], np.maximum(reach, self.activation_m))
                 base = D <= self.activation_m
                 extra = (D <= reach) & ~base
                 inactive_value = dist
@@ -356,10 +362,30 @@ class MinEnergyProblem:
         d1 = np.fromiter((pin.computeDistance(col.geometry, gd, int(j)).min_distance for j in pairs), float, len(pairs))
         return (d_m - d1) / CLOSING_FD_STEP_S
 
-    def _pair_distances(self) -> np.ndarray:
-        """Every pair's signed distance [m] of the last :meth:`closest_distance`."""
+    def _pair_distances(self, node: int, q_left_rad: np.ndarray, within_m: np.ndarray) -> np.ndarray:
+        """The signed distance [m] of every pair that may be within ``within_m`` [m] (per pair)
+        at ``q_left_rad`` (of the last :meth:`closest_distance`, there), inf for the others.
+
+        Reading a distance back from Pinocchio costs more than computing it (a Python object
+        per pair): only the pairs whose distance can be within their bound are read. A pair's
+        distance moves at most ``motion_bounds . |q - q_ref|`` from the one read at the node's
+        reference configuration (``CollisionModel.motion_bounds``: a Lipschitz bound, not an
+        estimate), so a pair whose lower bound is beyond ``within_m`` is farther, exactly as if
+        it had been read. Every pair is read, and the node's reference renewed, where more than
+        :data:`REREAD_FRACTION` of them would be."""
         res = self.collision.geometry_data.distanceResults
-        return np.fromiter((r.min_distance for r in res), float, len(res))
+        ref = self._distance_ref.get(node)
+        if ref is not None:
+            D_ref, q_ref = ref
+            near = np.flatnonzero(D_ref - self._motion_bounds @ np.abs(q_left_rad - q_ref) <= within_m)
+            if len(near) <= REREAD_FRACTION * len(res):
+                D = np.full(len(res), np.inf)
+                for j in near:
+                    D[j] = res[int(j)].min_distance
+                return D
+        D = np.fromiter((r.min_distance for r in res), float, len(res))
+        self._distance_ref[node] = (D, np.array(q_left_rad, float))
+        return D
 
     def _witness_jacobians(self, q_left_rad: np.ndarray) -> dict:
         """Joint Jacobians of the collision model at ``q_left_rad`` (per parent joint, lazily)."""
@@ -385,9 +411,9 @@ class MinEnergyProblem:
                 cache[jid] = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
             J = cache[jid]
             r = point - data.oMi[jid].translation
-            # linear velocity of the witness point: v_o + w x r = J_lin - [r]x J_ang
-            rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-            grad += sign * (normal @ (J[:3] - rx @ J[3:]))
+            # linear velocity of the witness point: v_o + w x r = J_lin - [r]x J_ang, along the
+            # normal: n . J_lin - n . (r x J_ang) = n . J_lin - (n x r) . J_ang
+            grad += sign * (normal @ J[:3] - np.cross(normal, r) @ J[3:])
         return grad[:self.n]
 
     def distance_gradient(self, q_left_rad: np.ndarray, k: int) -> np.ndarray:
