@@ -400,20 +400,21 @@ class MinEnergyProblem:
         model, data = self._cmodel, self._cdata
         res = col.geometry_data.distanceResults[k]
         cp = col.geometry.collisionPairs[k]
-        normal = np.asarray(res.normal, float)
-        p1, p2 = np.asarray(res.getNearestPoint1(), float), np.asarray(res.getNearestPoint2(), float)
+        n0, n1, n2 = (float(v) for v in res.normal)
         grad = np.zeros(model.nv)
-        for gid, point, sign in ((cp.first, p1, -1.0), (cp.second, p2, 1.0)):
+        for gid, point, sign in ((cp.first, res.getNearestPoint1(), -1.0), (cp.second, res.getNearestPoint2(), 1.0)):
             jid = col.geometry.geometryObjects[gid].parentJoint
             if jid == 0:
                 continue
             if jid not in cache:
                 cache[jid] = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            J = cache[jid]
-            r = point - data.oMi[jid].translation
+            o = data.oMi[jid].translation
+            r0, r1, r2 = float(point[0] - o[0]), float(point[1] - o[1]), float(point[2] - o[2])
             # linear velocity of the witness point: v_o + w x r = J_lin - [r]x J_ang, along the
-            # normal: n . J_lin - n . (r x J_ang) = n . J_lin - (n x r) . J_ang
-            grad += sign * (normal @ J[:3] - np.cross(normal, r) @ J[3:])
+            # normal: n . J_lin - n . (r x J_ang) = n . J_lin - (n x r) . J_ang (one product
+            # with the Jacobian's six rows; numpy's cross costs more than the rest together)
+            w = np.array([n0, n1, n2, n2 * r1 - n1 * r2, n0 * r2 - n2 * r0, n1 * r0 - n0 * r1])
+            grad += sign * (w @ cache[jid])
         return grad[:self.n]
 
     def distance_gradient(self, q_left_rad: np.ndarray, k: int) -> np.ndarray:
