@@ -248,7 +248,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     with campaign_errors("robustness"):
         r = run_robustness(args.out, args.episodes, args.seed, hold_s=args.hold_s, conditions=args.conditions,
                            controller=args.controller, policy_path=args.policy, workers=args.workers,
-                           collisions=args.collisions, ray_address=args.ray, admission=args.admission)
+                           collisions=args.collisions, ray_address=args.ray, admission=args.admission,
+                           pre_hold_s=args.pre_hold_s)
     for row in r["rows"]:
         if row.get("admission"):
             a = row["admission"]
@@ -345,6 +346,10 @@ def add_robustness(sub) -> None:
     rb.add_argument("--admission", action=argparse.BooleanOptionalAction, default=None,
                     help="every target first through the service's admission, from a start clear of the body "
                          "(default: with --collisions); refused targets are counted by reason, not run")
+    rb.add_argument("--pre-hold-s", type=float, default=None,
+                    help="with admission: hold each start this long first and admit from the state then measured, "
+                         "as the service admits to a holding arm (default 2.5 s, training.robustness.PRE_HOLD_S; "
+                         "0: admitted at rest, reached at once, as the runs before 2026-12-21)")
     rb.set_defaults(func=_cmd_robustness)
 
 

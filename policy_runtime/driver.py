@@ -102,7 +102,7 @@ class SimulatedSession:
         except SessionError:
             if not self.loop.latch.active:
                 raise
-            return self._unstarted(controller, target)  # the engage tick tripped (e.g. a pose inside the margin)
+            return self.unstarted(controller, target)  # the engage tick tripped (e.g. a pose inside the margin)
         self._ended = None
         self._pending = Reach(trial_id, controller, target, config or self.loop.config, cancel or threading.Event())
         ticks_left = 10 * (self._pending.config.max_ticks + self._pending.config.settle.timeout_ticks) + 10
@@ -113,13 +113,13 @@ class SimulatedSession:
             ticks_left -= 1
             if self._pending is not None and self.loop.latch.active:  # tripped before the reach's first tick
                 self._pending = None
-                return self._unstarted(controller, target)
+                return self.unstarted(controller, target)
         return self._ended[1].outcome()
 
-    def _unstarted(self, controller: Controller, target: ReachTarget) -> TrialOutcome:
-        """The outcome of a reach that a fault stopped before its first tick: aborted with
-        the fault's reason, no tick (what the service records for a reach a fault aborts
-        in the queue)."""
+    def unstarted(self, controller: Controller, target: ReachTarget) -> TrialOutcome:
+        """The outcome of a reach that a fault stopped before its first tick (the latch is
+        active): aborted with the fault's reason, no tick (what the service records for a
+        reach a fault aborts in the queue; a campaign's for a hold that tripped before it)."""
         run = TrialRun(self.loop, controller, target, self.loop.clock.now())
         fault = self.loop.latch.fault
         run.interrupt(fault.reason)  # aborted at tick 0, nothing observed (the fault is latched already)

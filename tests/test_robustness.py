@@ -98,3 +98,91 @@ def test_clear_starts_redraw_only_the_starts_inside_the_margin():
     assert (after >= COLLISION_MARGIN_M).all()
     np.testing.assert_array_equal(a.q_init_rad[~inside], b.q_init_rad[~inside])
     np.testing.assert_array_equal(a.p_target_m, b.p_target_m)
+
+
+def _spy_admission_starts(monkeypatch) -> list:
+    """The start (q [rad], dq [rad/s]) of every admission job, in order (a spy on the one
+    thing these tests isolate: where admission plans from)."""
+    import numpy as np
+
+    from policy_runtime.admission import ReachAdmission
+
+    starts, job = [], ReachAdmission.job
+
+    def spy(self, position_m, orientation_wxyz, frame, q_now_rad, *args, **kwargs):
+        starts.append((np.array(q_now_rad, float), np.array(kwargs.get("dq_now_rad_s") or np.zeros(7), float)))
+        return job(self, position_m, orientation_wxyz, frame, q_now_rad, *args, **kwargs)
+
+    monkeypatch.setattr(ReachAdmission, "job", spy)
+    return starts
+
+
+def test_with_a_pre_hold_the_reach_starts_from_a_held_arm_not_a_falling_one(monkeypatch):
+    """Through admission, a campaign holds each start first, as the service admits reaches to
+    an arm that holds: on a plant with a payload the model does not know, the integral learns
+    it during the hold, and the reach then follows its plan from the first tick, where without
+    the hold the hand falls behind the plan as it leaves. Admission plans from the state the
+    hold measured (not the start at rest)."""
+    import numpy as np
+
+    from arm import load_arm_model
+    from sim_backend.plant import PlantSpec
+    from training.dynamics_eval import run_loop_episodes
+    from training.targets import TargetSet
+
+    arm = load_arm_model()
+    q0 = arm.q_centre_rad.copy()
+    q_goal = q0 + np.array([0.3, 0.1, 0.0, -0.3, 0.0, 0.1, 0.0])
+    p_goal, R_goal = arm.fk(q_goal)
+    targets = TargetSet(q_goal[None], p_goal[None], R_goal[None], q0[None])
+    plant = PlantSpec(payload_kg=0.5, payload_com_m=(0.05, 0.0, 0.0))
+    starts = _spy_admission_starts(monkeypatch)
+
+    def lag_m(m) -> float:
+        """The hand's largest distance from the plan's reference in the reach's first 0.1 s [m]
+        (the plan barely moves yet: its speed and acceleration start at zero)."""
+        tr = m["traces"][0]
+        return max(float(np.linalg.norm(arm.fk(q)[0] - arm.fk(r)[0])) for q, r in zip(tr["q"][:10], tr["q_target"][:10]))
+
+    at_rest = run_loop_episodes("min_energy", targets, "mujoco", plant=plant, hold_ticks=10, progress=False,
+                                keep_rows=True, keep_traces=True, collisions=True, admission=True)
+    held = run_loop_episodes("min_energy", targets, "mujoco", plant=plant, hold_ticks=10, progress=False,
+                             keep_rows=True, keep_traces=True, collisions=True, admission=True, pre_hold_ticks=150)
+    assert len(starts) == 2
+    np.testing.assert_array_equal(starts[0][0], q0)
+    assert not np.array_equal(starts[1][0], q0)  # the held state, as measured
+    # measured: 6.6 mm at rest, 2.2 mm held (a factor 3 where 2 is asserted; MuJoCo on another
+    # CPU's kernels moves these by far less than a millimetre)
+    assert lag_m(held) < 0.5 * lag_m(at_rest)
+    for m in (at_rest, held):
+        row = m["rows"][0]
+        assert row["settled"] and "phase" not in row
+
+
+def test_a_trip_in_the_pre_hold_is_the_episodes_row_and_nothing_is_admitted(monkeypatch):
+    """A start the runtime guard trips on while it holds (7 mm from the body, a plant whose
+    speed noise reads as closing in) ends the episode before admission: its row is aborted,
+    with the guard's reason and ``phase: pre_hold``; no admission job ran."""
+    import numpy as np
+
+    from arm import load_arm_model
+    from arm.collision import CollisionModel
+    from sim_backend.plant import PlantSpec
+    from training.dynamics_eval import run_loop_episodes
+    from training.robustness import reachable_targets
+    from training.targets import TargetSet
+
+    arm = load_arm_model()
+    body = CollisionModel(arm)
+    draws = reachable_targets(40, 2026)
+    d = np.array([body.clearance(q).distance_m for q in draws.q_init_rad])
+    k = int(np.argmin(np.where(d > 0.0, d, np.inf)))
+    assert d[k] < 0.008  # the premise: the paper's starts include one this close (measured 6.6 mm)
+    targets = TargetSet(draws.q_goal_rad[k:k + 1], draws.p_target_m[k:k + 1], draws.R_target[k:k + 1],
+                        draws.q_init_rad[k:k + 1])
+    starts = _spy_admission_starts(monkeypatch)
+    m = run_loop_episodes("min_energy", targets, "mujoco", plant=PlantSpec(dq_noise_rad_s=0.05), hold_ticks=10,
+                          progress=False, keep_rows=True, collisions=True, admission=True, pre_hold_ticks=200)
+    assert starts == []
+    row = m["rows"][0]
+    assert row["status"] == "aborted" and row["reason"] == "collision_imminent" and row["phase"] == "pre_hold"

@@ -24,7 +24,7 @@ from policy_runtime.controllers import MinJerkController, PolicyController, Reac
 from power.metrics import energy_metric_arrays
 from policy_runtime.energy import build_power_model
 from arm.kinematics import orientation_error
-from policy_runtime.driver import SimulatedSession
+from policy_runtime.driver import SessionError, SimulatedSession
 from policy_runtime.loop import ControlLoop, LoopConfig, SimulatedClock
 from safety.pipeline import FaultLatch, SafetyPipeline
 from sim_backend.plant import PlantSpec
@@ -141,7 +141,8 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
                       hold_ticks: int = 0, episode_offset: int = 0, keep_rows: bool = False,
                       loop_overrides: dict | None = None, collisions: bool = True,
                       oracle_options=None, ik_goals: np.ndarray | None = None, keep_traces: bool = False,
-                      max_duration_s: float | None = None, executor=None, admission: bool = False) -> dict:
+                      max_duration_s: float | None = None, executor=None, admission: bool = False,
+                      pre_hold_ticks: int = 0) -> dict:
     """One loop trial per target (then ``hold_ticks`` of the service's hold); returns the metrics dict.
 
     The paper's tables (``success_rate``, ``energy_j``, durations, errors) are the first entry
@@ -172,6 +173,13 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
     run (``metrics["admission"]`` counts and lists them with their reason) and an admitted
     one runs to admission's IK goal on admission's plan; the metrics are then over the
     admitted episodes (every row says its ``episode``).
+    ``pre_hold_ticks`` (with ``admission``): the loop engages and holds the start for this
+    many ticks first, and admission plans from the state it then measures (position and
+    speed), as the service admits a reach to an arm that holds: the plant's sag under a
+    payload the model does not know is the hold's to correct (the integral), not the reach's
+    first tenth of a second. 0: admitted from the start at rest, the reach's first tick the
+    episode's first (the runs before 2026-12-21). A trip during that hold is the episode's
+    row, aborted, with ``"phase": "pre_hold"``.
     """
     if max_duration_s is None:
         from policy_runtime.energy_plan.planner import DEFAULT_MAX_DURATION_S
@@ -179,7 +187,7 @@ def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: st
         max_duration_s = DEFAULT_MAX_DURATION_S
     spec = EpisodeSpec(controller_name, backend_name, None if policy_path is None else str(policy_path), kp, kd,
                        oracle_goal, gravity_feedforward, paper, plant, hold_ticks, loop_overrides or {}, collisions,
-                       oracle_options, max_duration_s, admission)
+                       oracle_options, max_duration_s, admission, int(pre_hold_ticks) if admission else 0)
     if executor is None:
         chunk = run_episodes(spec, targets, episode_offset, ik_goals, arm, progress)
     else:
@@ -216,6 +224,7 @@ class EpisodeSpec:
     oracle_options: object
     max_duration_s: float
     admission: bool = False
+    pre_hold_ticks: int = 0
 
 
 @dataclass
@@ -281,12 +290,14 @@ def run_episodes(spec: EpisodeSpec, targets: TargetSet, episode_offset: int = 0,
     gate = _admission(spec, arm, loop, actor) if spec.admission else None
     for i in tqdm(range(n), desc=f"{backend_name} {controller_name}", disable=not progress, leave=False):
         try:
-            admitted = _admit(gate, spec, loop.config, targets, i, episode_offset, refused) if gate else None
-            if gate is not None and admitted is None:
-                continue
+            admit = None
+            if gate is not None:
+                def admit(q_start_rad, dq_start_rad_s, i=i):
+                    return _admit(gate, spec, loop.config, targets, i, episode_offset, refused, q_start_rad,
+                                  dq_start_rad_s)
             _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated,
                      planner if controller_name in ("optimal", "min_energy") else None,
-                     clearances if controller_name == "min_energy" else None, outs, rows, sat, admitted)
+                     clearances if controller_name == "min_energy" else None, outs, rows, sat, admit)
         except Exception as exc:
             backend.close()
             raise EpisodeFailed(episode_offset + i, type(exc).__name__, str(exc)) from exc
@@ -310,15 +321,15 @@ def _admission(spec: EpisodeSpec, arm: ArmModel, loop: ControlLoop, actor):
 
 
 def _admit(gate, spec: EpisodeSpec, config: LoopConfig, targets: TargetSet, i: int, episode_offset: int,
-           refused: list) -> tuple | None:
-    """Target i through admission from its start at rest: the admitted (report, ReachTarget),
-    or None (refused: appended to ``refused`` with its reason)."""
+           refused: list, q_start_rad: np.ndarray, dq_start_rad_s: np.ndarray) -> tuple | None:
+    """Target i through admission from the start q [rad], dq [rad/s]: the admitted (report,
+    ReachTarget), or None (refused: appended to ``refused`` with its reason)."""
     from arm.kinematics import matrix_to_quat_wxyz
     from policy_runtime.admission import plans_from_dict
 
     out = gate.job(targets.p_target_m[i].tolist(), matrix_to_quat_wxyz(targets.R_target[i]).tolist(), "pelvis",
-                   targets.q_init_rad[i], spec.controller, config, [],
-                   max_duration_s=spec.max_duration_s)
+                   np.asarray(q_start_rad, float).tolist(), spec.controller, config, [],
+                   dq_now_rad_s=np.asarray(dq_start_rad_s, float).tolist(), max_duration_s=spec.max_duration_s)
     if out[0] == "rejected":
         body = out[1]
         refused.append({"episode": episode_offset + i, "error": body["error"], "message": body["message"],
@@ -329,13 +340,40 @@ def _admit(gate, spec: EpisodeSpec, config: LoopConfig, targets: TargetSet, i: i
 
 
 def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, controller, simulated, planner,
-             clearances, outs, rows, sat, admitted: tuple | None = None) -> None:
+             clearances, outs, rows, sat, admit=None) -> None:
+    """Episode i: reset the plant at the start; with ``admit`` ((q, dq) -> admitted or None),
+    the target through admission (after the pre-hold, from the state it measures), then the
+    reach and the hold; appends its outcome and row (none for a refused target)."""
     controller_name, plant = spec.controller, spec.plant
     if simulated:
         backend.seek_episode(episode_offset + i)
     backend.reset(targets.q_init_rad[i])
     loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
     loop.q_hold_rad = None
+    session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
+    admitted = None
+    if admit is not None:
+        q_start, dq_start = targets.q_init_rad[i], np.zeros(len(targets.q_init_rad[i]))
+        if spec.pre_hold_ticks:
+            try:
+                session.engage()
+                for state in session.hold(spec.pre_hold_ticks):
+                    q_start, dq_start = state.q_rad, state.dq_rad_s
+            except SessionError:
+                if not loop.latch.active:
+                    raise
+            if loop.latch.active:  # the engage or the hold tripped: the episode's row, before any reach
+                o = session.unstarted(controller, ReachTarget(targets.p_target_m[i], targets.R_target[i],
+                                                               np.asarray(q_start, float)))
+                loop.latch.reset()
+                outs.append(o)
+                rows.append({**_row(o, None, backend.plant if simulated and plant is not None else None),
+                             "episode": episode_offset + i, "phase": "pre_hold"})
+                _contacts_and_saturation(rows[-1], sat, backend, simulated)
+                return
+        admitted = admit(q_start, dq_start)
+        if admitted is None:
+            return
     if admitted is not None:
         q_goal = admitted[1].q_ik_rad
     elif ik_goals is not None:
@@ -355,7 +393,6 @@ def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, con
         target = ReachTarget(targets.p_target_m[i], targets.R_target[i], q_goal,
                              None if plan is None else plan.trajectory,
                              None if eplan is None else eplan.trajectory)
-    session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
     o = session.reach(controller, target)
     hold = (run_hold(session, backend, arm, target, spec.hold_ticks)
             if spec.hold_ticks and o.status != "aborted" else None)
@@ -376,9 +413,14 @@ def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, con
     if plan is not None:
         rows[-1]["optimal"] = {**plan.report(), "ran": "plan" if controller.fallback is None else "minjerk",
                                "controller_fallback": controller.fallback}
-    contacts = backend.contacts if simulated else None  # since this episode's reset
-    rows[-1]["contact_substeps"] = contacts["substeps"] if contacts is not None else None
-    rows[-1]["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
+    _contacts_and_saturation(rows[-1], sat, backend, simulated)
+
+
+def _contacts_and_saturation(row: dict, sat: list, backend, simulated: bool) -> None:
+    """The episode's contacts (since its reset) into its row, its saturation into ``sat``."""
+    contacts = backend.contacts if simulated else None
+    row["contact_substeps"] = contacts["substeps"] if contacts is not None else None
+    row["contact_pairs"] = contacts["pairs"] if contacts is not None else {}
     sat.append(float(backend.saturation_fraction) if simulated else float("nan"))
 
 
@@ -424,13 +466,15 @@ def _assemble(spec: EpisodeSpec, chunk: EpisodeChunk, n: int, keep_rows: bool, k
         metrics["admission"] = {"targets": n + len(chunk.refused), "admitted": n,
                                 "refused": {e: sum(r["error"] == e for r in chunk.refused)
                                             for e in sorted({r["error"] for r in chunk.refused})},
-                                "refused_episodes": chunk.refused}
+                                "refused_episodes": chunk.refused,
+                                "pre_hold_ticks": spec.pre_hold_ticks,
+                                "pre_hold_trips": int(sum(r.get("phase") == "pre_hold" for r in rows))}
     metrics.update({"controller": controller_name, "backend": backend_name, "episodes": n, "kp": spec.kp,
                     "kd": spec.kd, "gravity_feedforward": config.gravity_feedforward, "paper_loop": spec.paper,
                     "settle": dataclasses.asdict(config.settle), "integral": dataclasses.asdict(config.integral),
                     "plant": plant.to_dict() if plant is not None else PlantSpec().to_dict()})
     if controller_name == "min_energy":
-        mp = [r["min_energy"] for r in rows]
+        mp = [r["min_energy"] for r in rows if "min_energy" in r]  # not a hold that tripped before admission
         metrics["min_energy"] = {"planned": int(sum(x["ran"] == "plan" for x in mp)), "episodes": n,
                                  "max_duration_s": max_duration_s,
                                  "fallbacks": {k: int(sum((x["failure"] or x["controller_fallback"]) == k for x in mp))
@@ -439,7 +483,7 @@ def _assemble(spec: EpisodeSpec, chunk: EpisodeChunk, n: int, keep_rows: bool, k
                                  "detours": int(sum(bool(x["detour"]) for x in mp)),
                                  "planned_duration_s": summary_stats([x["duration_s"] for x in mp if x["duration_s"] is not None])}
     if controller_name == "optimal":
-        opt = [r["optimal"] for r in rows]
+        opt = [r["optimal"] for r in rows if "optimal" in r]
         metrics["optimal"] = {"planned": int(sum(x["ran"] == "plan" for x in opt)), "episodes": n,
                               "fallbacks": {k: int(sum((x["fallback"] or x["controller_fallback"]) == k for x in opt))
                                             for k in {x["fallback"] or x["controller_fallback"] for x in opt} - {None}},

@@ -72,6 +72,16 @@ def _condition(name: str, seed: int) -> tuple[PlantSpec, dict]:
     return conditions(seed)[name], {}
 
 
+#: With admission, the loop holds each start this long before the target is admitted (from
+#: the state it then measures) and reached [s]: the service admits reaches to an arm that
+#: holds, and an episode's plant is new at its start (the integral has learnt nothing). Chosen
+#: by measurement: the combined plant's first 40 starts, engaged and held 3 s, sag up to 27 mm
+#: (p95 20 mm) under payloads the model does not know and come within 0.5 mm of where they end
+#: after a median 1.3 s, p95 2.3 s (this 2-core Xeon, 2026-12-21). Without it, 2 of 208 reaches
+#: through admission stopped for ``collision_imminent`` in their first 0.2 s, one of them a start
+#: 21 mm from the hip sagging 6 mm toward it.
+PRE_HOLD_S = 2.5
+
 #: Most redraws of one start configuration that is not clear of the body [-] (at the
 #: measured rate, ~10 % of the paper's starts within the margin, 50 redraws all but never fail).
 MAX_START_REDRAWS = 50
@@ -117,12 +127,13 @@ class _Job:
     loop_overrides: dict
     collisions: bool
     admission: bool
+    pre_hold_ticks: int = 0
 
 
 def _run_chunk(job: _Job) -> dict:
     m = run_loop_episodes(job.controller, job.targets, "mujoco", job.policy_path, plant=job.plant, hold_ticks=job.hold_ticks,
                           progress=False, episode_offset=job.start, keep_rows=True, loop_overrides=job.loop_overrides,
-                          collisions=job.collisions, admission=job.admission)
+                          collisions=job.collisions, admission=job.admission, pre_hold_ticks=job.pre_hold_ticks)
     refused = m["admission"]["refused_episodes"] if job.admission else []
     return {"condition": job.condition, "start": job.start, "size": len(job.targets), "rows": m["rows"],
             "refused": refused, "reasons": m["reasons"]}
@@ -166,7 +177,9 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
     }
     if refused is not None:
         row["admission"] = {"targets": n + len(refused), "admitted": n,
-                            "refused": {e: sum(r["error"] == e for r in refused) for e in sorted({r["error"] for r in refused})}}
+                            "refused": {e: sum(r["error"] == e for r in refused) for e in sorted({r["error"] for r in refused})},
+                            # admitted = held: a hold that tripped before admission is an admitted (failed) episode
+                            "pre_hold_trips": int(sum(r.get("phase") == "pre_hold" for r in rows))}
     if nominal_energy_j:
         row["entry_energy_vs_nominal"] = e_entry / nominal_energy_j
     return row
@@ -175,13 +188,17 @@ def summarise(condition: str, rows: list[dict], nominal_energy_j: float | None =
 def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, hold_s: float = 10.0,
                    conditions: list[str] | None = None, controller: str = "policy", policy_path: str | None = None,
                    workers: int = 2, progress: bool = True, collisions: bool = True,
-                   ray_address: str | None = None, admission: bool | None = None) -> dict:
+                   ray_address: str | None = None, admission: bool | None = None,
+                   pre_hold_s: float | None = None) -> dict:
     """Run (or resume) every condition; writes JSON per condition, the summary and the plot.
     ``collisions``: the G1's body in the plant and the proximity guard (as the service);
     False: the arm alone (the paper's tables, and this table before the body model).
     ``admission`` (default: ``collisions``): every target first through the service's
     admission from a start clear of the body, as ``POST /reach`` would; a refused target
     is counted by its reason and not run, and the table is over the admitted ones.
+    ``pre_hold_s`` (with admission; default :data:`PRE_HOLD_S`, 0 without admission): each
+    start is held this long first and admitted from the state then measured (0: from the start
+    at rest, the reach at the episode's first tick, as the runs before 2026-12-21).
     Episode chunks run in ``workers`` processes (1: here), or as Ray tasks on the cluster at
     ``ray_address`` (``training.executors``); the result is the same either way."""
     from tqdm import tqdm
@@ -196,7 +213,15 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
     all_conditions = {c: _condition(c, seed) for c in names}
     hold_ticks = int(round(hold_s / 0.01))
     admission = collisions if admission is None else admission
-    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller, collisions, admission)]
+    if pre_hold_s is None:
+        pre_hold_s = PRE_HOLD_S if admission else 0.0
+    if not (math.isfinite(pre_hold_s) and pre_hold_s >= 0):
+        raise ValueError(f"pre_hold_s must be a non-negative number of seconds, got {pre_hold_s!r}")
+    if pre_hold_s and not admission:
+        raise ValueError("pre_hold_s needs admission (the hold's measured state is what admission plans from)")
+    pre_hold_ticks = int(round(pre_hold_s / 0.01))
+    todo = [c for c in names if not _done(out, c, episodes, hold_ticks, controller, collisions, admission,
+                                          pre_hold_ticks)]
     targets = reachable_targets(episodes, seed, clear_starts=admission and collisions) if todo else None
     rows: dict[str, dict[int, list]] = {}
     if todo:
@@ -205,7 +230,8 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
             # seeded by its index, ``episode_offset``)
             chunk = max(1, math.ceil(episodes / max(1, 4 * executor.parallelism)))
             jobs = [_Job(c, all_conditions[c][0], targets.subset(np.arange(s, min(s + chunk, episodes))), s,
-                         hold_ticks, controller, policy_path, all_conditions[c][1], collisions, admission)
+                         hold_ticks, controller, policy_path, all_conditions[c][1], collisions, admission,
+                         pre_hold_ticks)
                     for c in todo for s in range(0, episodes, chunk)]
             labels = [f"condition {j.condition}, episodes {j.start}..{j.start + len(j.targets) - 1}" for j in jobs]
             for _, r in tqdm(executor.map_unordered("robustness", _run_chunk, jobs, labels), total=len(jobs),
@@ -217,7 +243,7 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
                     refused = [x for s in sorted(got) for x in got[s]["refused"]]
                     doc = {"condition": r["condition"], "episodes": episodes, "seed": seed, "hold_ticks": hold_ticks,
                            "controller": controller, "collisions": collisions, "admission": admission,
-                           "refused": refused,
+                           "pre_hold_ticks": pre_hold_ticks, "refused": refused,
                            "plant": all_conditions[r["condition"]][0].to_dict(),
                            "loop_overrides": {k: dataclasses.asdict(v) for k, v in
                                               all_conditions[r["condition"]][1].items()},
@@ -235,7 +261,7 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
         row["plant"] = doc["plant"]
         table.append(row)
     result = {"episodes": episodes, "seed": seed, "hold_s": hold_s, "controller": controller, "collisions": collisions,
-              "admission": admission,
+              "admission": admission, "pre_hold_s": pre_hold_ticks * 0.01,
               "acceptance": {"position_m": ACCEPT_POSITION_M, "orientation_rad": ACCEPT_ORIENTATION_RAD},
               "rows": table}
     (out / "robustness.json").write_text(json.dumps(result, indent=2))
@@ -244,7 +270,7 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
 
 
 def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller: str, collisions: bool,
-          admission: bool) -> bool:
+          admission: bool, pre_hold_ticks: int = 0) -> bool:
     p = out / "conditions" / f"{condition}.json"
     if not p.is_file():
         return False
@@ -252,7 +278,7 @@ def _done(out: Path, condition: str, episodes: int, hold_ticks: int, controller:
     # a condition file from before the body model ran without it
     return (doc.get("episodes") == episodes and doc.get("hold_ticks") == hold_ticks
             and doc.get("controller") == controller and doc.get("collisions", False) == collisions
-            and doc.get("admission", False) == admission)
+            and doc.get("admission", False) == admission and doc.get("pre_hold_ticks", 0) == pre_hold_ticks)
 
 
 def plot_robustness(result: dict, path: Path) -> None:
