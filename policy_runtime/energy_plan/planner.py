@@ -4,10 +4,11 @@
 with a trust-region SQP on the Gauss-Newton curvature (:mod:`.sqp`; the objective's and the
 torque and clearance rows' gradients analytic, the speed rows linear) from the measured state
 (position and velocity: also from motion, after a preempt) to the IK goal at rest, the
-duration free up to the request's cap. It starts from the min-jerk-shaped spline at a
-duration guess; where that start crosses the body or the scene, from detours through
-via-points pushed away from the closest pair, and keeps the best solution that satisfies
-every row. No plan: a stated reason (:class:`EnergyPlan.failure`), never an exception.
+duration free up to the request's cap. It starts from the nearest solved reaches of the
+warm-start library (:mod:`.warm_start`) or from the min-jerk-shaped spline at its least-energy
+duration, whichever is no worse where it starts; where those end infeasible, from detours
+through via-points pushed away from the closest pair, and keeps the best solution that
+satisfies every row. No plan: a stated reason (:class:`EnergyPlan.failure`), never an exception.
 """
 
 from __future__ import annotations
