@@ -316,3 +316,21 @@ def test_a_reach_that_starts_beside_the_body_leaves_it_before_it_travels():
     # past the ramp the full clearance, less what the 100 Hz path loses between the nodes
     # (measured: 23.0 mm, the bound; before: 17.3 mm)
     assert d[t >= END_RAMP * tr.duration_s].min() >= full_m - 0.002
+
+
+def test_plans_with_and_without_the_body_start_from_their_own_library():
+    """Two warm-start libraries are shipped: reaches solved around the G1's body for plans with
+    its clearance rows (the service's), and without them for the arm alone (the paper's tables,
+    the oracle); each is refused where the other is asked for, and the planner picks by the
+    plan's rows."""
+    from policy_runtime.energy_plan.warm_start import default_library_path
+
+    body, alone = load_library(with_body=True), load_library(with_body=False)
+    assert body.card["clearances"] is not None and alone.card["clearances"] is None
+    with pytest.raises(WarmStartError, match="without the body"):
+        load_library(default_library_path(with_body=False), with_body=True)
+    with pytest.raises(WarmStartError, match="with the body"):
+        load_library(default_library_path(with_body=True), with_body=False)
+    planner = MinEnergyPlanner(ARM, POWER)
+    assert planner.library_for(True).card["sha256"] == body.card["sha256"]
+    assert planner.library_for(False).card["sha256"] == alone.card["sha256"]

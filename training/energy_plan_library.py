@@ -145,7 +145,9 @@ if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="policy_runtime/models/energy_plan_library.npz")
+    ap.add_argument("--out", default=None, help="default: the shipped library's path "
+                    "(policy_runtime/models/energy_plan_library.npz, with --no-clearances "
+                    "energy_plan_library_arm_alone.npz)")
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=2027)
     ap.add_argument("--workers", type=int, default=1)
@@ -155,5 +157,8 @@ if __name__ == "__main__":
     ap.add_argument("--no-clearances", dest="clearances", action="store_false",
                     help="solve without the body's clearance rows (the library before 2026-12-21)")
     a = ap.parse_args()
+    if a.out is None:
+        a.out = ("policy_runtime/models/energy_plan_library.npz" if a.clearances else
+                 "policy_runtime/models/energy_plan_library_arm_alone.npz")
     print(json.dumps(build_library(Path(a.out), a.n, a.seed, a.workers, overwrite=a.overwrite, ray_address=a.ray,
                                    clearances=a.clearances), indent=2))

@@ -196,16 +196,21 @@ class MinEnergyPlanner:
 
     def __init__(self, arm: ArmModel, power: PowerModel, options: PlanOptions = PlanOptions(),
                  library: "WarmStartLibrary | None | str" = "default") -> None:
-        """``library``: amortised warm starts (:mod:`.warm_start`); "default": the shipped one
-        when it matches ``options`` (else none, logged), None: none."""
+        """``library``: amortised warm starts (:mod:`.warm_start`); "default": the shipped ones
+        when they match ``options`` (else none, logged), the body's for plans with clearance
+        rows and the arm-alone one for plans without; a library: that one for every plan;
+        None: none."""
         self.arm, self.power, self.options = arm, power, options
         if library == "default":
-            try:
-                library = load_library(n_ctrl=options.n_ctrl)
-            except WarmStartError as exc:
-                log.warning("energy_plan_library_unavailable", extra={"error": str(exc)})
-                library = None
-        self.library = library
+            self.libraries = {}
+            for with_body in (True, False):
+                try:
+                    self.libraries[with_body] = load_library(n_ctrl=options.n_ctrl, with_body=with_body)
+                except WarmStartError as exc:
+                    log.warning("energy_plan_library_unavailable", extra={"error": str(exc)})
+                    self.libraries[with_body] = None
+        else:
+            self.libraries = {True: library, False: library}
         o = options
         self.basis = SplineBasis(o.n_ctrl, np.linspace(0.0, 1.0, o.intervals + 1))
         _ = self.basis.B, self.basis.start_map, self.basis.end_map  # built once
@@ -213,6 +218,10 @@ class MinEnergyPlanner:
         u, p = self.basis.knots, 5
         grev = np.array([u[i + 1:i + p + 1].mean() for i in range(o.n_ctrl)])
         self._greville_free = grev[FIXED_PER_END:o.n_ctrl - FIXED_PER_END]
+
+    def library_for(self, with_body: bool) -> "WarmStartLibrary | None":
+        """The warm starts of plans with (``with_body``) or without the clearance rows."""
+        return self.libraries[bool(with_body)]
 
     def duration_guess_s(self, q0_rad: np.ndarray, q_goal_rad: np.ndarray, max_duration_s: float) -> float:
         """Start duration [s]: 1.5x the min-jerk duration at the speed limit, within [min, cap]
@@ -346,8 +355,9 @@ class MinEnergyPlanner:
 
         straight = self.straight_start(b)
         starts = [(straight, T0, False)]
-        if self.library is not None:  # the nearest solved reaches' shape and duration first
-            dX, T_lib, _ = self.library.guess(q0, qg)
+        library = self.library_for(clearances is not None)
+        if library is not None:  # the nearest solved reaches' shape and duration first
+            dX, T_lib, _ = library.guess(q0, qg)
             X_lib = np.clip(straight + dX, lo.reshape(-1, problem.n), hi.reshape(-1, problem.n))
             starts.insert(0, (X_lib, float(np.clip(T_lib, o.duration_min_s, max_plan_s)), False))
         T_detour = T0  # around the body: the unhurried guess (the approach rule binds harder the faster)
@@ -358,7 +368,7 @@ class MinEnergyPlanner:
                 starts[-1] = (straight, T0, False)
         z_straight = np.clip(problem.pack(straight, T0), zlo, zhi)
         straight_j = problem.evaluate(z_straight).energy_j
-        library_first = self.library is not None
+        library_first = library is not None
         if library_first:
             # the straight start first where it is at least as good where it starts: no more
             # energy and no larger violation (measured, 200 service reaches from home with the

@@ -8,7 +8,11 @@ plus their distance-weighted mean offset, and their mean duration within the cap
 planner then needs a few iterations instead of tens (``benchmarks/bench_energy_plan.py``).
 
 The file is plain ``.npz`` (``allow_pickle=False``) with a JSON card beside it naming the
-planner options it was built with; a library built for other options is refused.
+planner options it was built with; a library built for other options is refused. Two are
+shipped: one solved with the G1 body's clearance rows (for plans with them: the service's)
+and one without (the arm alone: the paper's tables, the oracle yardstick); a reach solved
+around the body is a poor start for one that may pass through it, and the other way round
+(measured: ``docs/energy.md``). The card's ``clearances`` says which a library is.
 """
 
 from __future__ import annotations
@@ -34,8 +38,10 @@ class WarmStartError(ValueError):
         super().__init__(f"{path}: {why}")
 
 
-def default_library_path() -> Path:
-    return Path(str(resources.files("policy_runtime") / "models" / "energy_plan_library.npz")).resolve()
+def default_library_path(with_body: bool = True) -> Path:
+    """The shipped library for plans with the body's clearance rows (``with_body``) or without."""
+    name = "energy_plan_library.npz" if with_body else "energy_plan_library_arm_alone.npz"
+    return Path(str(resources.files("policy_runtime") / "models" / name)).resolve()
 
 
 @dataclass(frozen=True)
@@ -72,10 +78,13 @@ def save_library(path: Path, q0_rad, q1_rad, dX_rad, duration_s, card: dict) -> 
     Path(str(path) + ".json").write_text(json.dumps({**card, "format": LIBRARY_FORMAT, "sha256": sha}, indent=2) + "\n")
 
 
-def load_library(path: Path | None = None, *, n_ctrl: int | None = None) -> WarmStartLibrary:
-    """Load and check a library (default: the shipped one). ``n_ctrl``: the planner's; refused
-    when the library was built with another."""
-    path = Path(path) if path is not None else default_library_path()
+def load_library(path: Path | None = None, *, n_ctrl: int | None = None,
+                 with_body: bool | None = None) -> WarmStartLibrary:
+    """Load and check a library (default: the shipped one for ``with_body``, the body's when
+    None). ``n_ctrl``: the planner's; refused when the library was built with another.
+    ``with_body``: refused when the library was (not) solved with the body's clearance rows
+    (its card's ``clearances``; None: not checked)."""
+    path = Path(path) if path is not None else default_library_path(with_body is not False)
     card_path = Path(str(path) + ".json")
     try:
         card = json.loads(card_path.read_text())
@@ -91,6 +100,9 @@ def load_library(path: Path | None = None, *, n_ctrl: int | None = None) -> Warm
                                z["duration_s"].astype(float), card)
     if n_ctrl is not None and card.get("n_ctrl") != n_ctrl:
         raise WarmStartError(path, f"built for n_ctrl {card.get('n_ctrl')}, the planner has {n_ctrl}")
+    if with_body is not None and (card.get("clearances") is not None) != with_body:
+        raise WarmStartError(path, f"solved {'without' if with_body else 'with'} the body's clearance rows, "
+                                   f"needed {'with' if with_body else 'without'} them")
     if not (lib.q0_rad.shape == lib.q1_rad.shape and lib.dX_rad.shape[0] == len(lib.duration_s) == len(lib.q0_rad)):
         raise WarmStartError(path, "inconsistent array shapes")
     return lib

@@ -99,7 +99,8 @@ def default_planner(arm, power):
     from policy_runtime.energy_plan.planner import MinEnergyPlanner
 
     pl = MinEnergyPlanner(arm, power)
-    lib = None if pl.library is None else {k: pl.library.card.get(k) for k in ("sha256", "format")}
+    library = pl.library_for(False)  # these plans have no clearance rows (the oracle has no collision model)
+    lib = None if library is None else {k: library.card.get(k) for k in ("sha256", "format")}
     return pl, json.loads(json.dumps({"options": dataclasses.asdict(pl.options), "warm_start_library": lib,
                                       "source_sha256": source}))
 
