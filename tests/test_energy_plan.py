@@ -337,23 +337,25 @@ def test_plans_with_and_without_the_body_start_from_their_own_library():
 
 
 def test_a_library_start_worse_where_it_starts_goes_after_the_straight_one(tmp_path):
-    """The planner runs the straight start first where it is no worse where it starts (no more
-    energy, no larger violation) than the library's: a library whose neighbours are far off
-    this reach gives the very plan of no library at all, from one start; one that is good
-    goes first."""
+    """With the body's clearance rows the planner runs the straight start first where it is
+    no worse where it starts (no more energy, no larger violation) than the library's: a
+    library whose neighbours are far off this reach gives the very plan of no library at
+    all, from one start; one that is good goes first."""
     q0, q_goal = ARM.q_centre_rad, Q_GOAL_RAD
+    lim = AdmissionLimits()
+    clear = Clearances(CollisionModel(ARM), lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
     straight = PLANNER.straight_start(Boundary(q0, np.zeros(7), q_goal))
     bad = np.full((1,) + straight.shape, 0.6)  # every free control point 0.6 rad off [rad]
     path = tmp_path / "far.npz"
     save_library(path, q0[None], q_goal[None], bad, [2.5], {"n_ctrl": 16})
-    far = MinEnergyPlanner(ARM, POWER, library=load_library(path, n_ctrl=16)).plan(q0, np.zeros(7), q_goal, 3.6)
-    cold = PLANNER.plan(q0, np.zeros(7), q_goal, 3.6)
+    far = MinEnergyPlanner(ARM, POWER, library=load_library(path, n_ctrl=16)).plan(q0, np.zeros(7), q_goal, 3.6, clear)
+    cold = PLANNER.plan(q0, np.zeros(7), q_goal, 3.6, clear)
     assert far.failure is None and far.starts == 1
     assert far.energy_j == cold.energy_j and far.duration_s == cold.duration_s
     # a library of this reach's own converged plan goes first and ends no higher than the straight start's plan
-    conv = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=80), library=None).plan(q0, np.zeros(7), q_goal, 3.6)
+    conv = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=80), library=None).plan(q0, np.zeros(7), q_goal, 3.6, clear)
     good = np.array([conv.trajectory.ctrl_rad[3:-3] - straight])
     path = tmp_path / "own.npz"
     save_library(path, q0[None], q_goal[None], good, [conv.duration_s], {"n_ctrl": 16})
-    own = MinEnergyPlanner(ARM, POWER, library=load_library(path, n_ctrl=16)).plan(q0, np.zeros(7), q_goal, 3.6)
+    own = MinEnergyPlanner(ARM, POWER, library=load_library(path, n_ctrl=16)).plan(q0, np.zeros(7), q_goal, 3.6, clear)
     assert own.starts == 1 and own.energy_j <= cold.energy_j

@@ -369,11 +369,14 @@ class MinEnergyPlanner:
         z_straight = np.clip(problem.pack(straight, T0), zlo, zhi)
         straight_j = problem.evaluate(z_straight).energy_j
         library_first = library is not None
-        if library_first:
-            # the straight start first where it is at least as good where it starts: no more
-            # energy and no larger violation (measured, 200 service reaches from home with the
-            # body: p95 of admission 0.22 -> 0.21 s, the plans' mean energy 0.3 % lower; most
-            # are short reaches whose scanned duration beats the library's)
+        if library_first and has_clear:
+            # with the clearance rows, the straight start first where it is at least as good
+            # where it starts: no more energy and no larger violation (measured, 200 service
+            # reaches from home with the body: p95 of admission 0.22 -> 0.21 s, the plans' mean
+            # energy 0.3 % lower; most are short reaches whose scanned duration beats the
+            # library's). Not without them: there the library's converged shapes end lower from
+            # their longer durations (200 paper targets, cap 3.6 s: 17.27 J with the rule,
+            # 17.15 J without; results/oracle/settled_cap3.6_seed2026_n200_v2.json)
             v_straight = float(max(0.0, -np.min(rows(z_straight))))
             z_lib = np.clip(problem.pack(*starts[0][:2]), zlo, zhi)
             v_lib = float(max(0.0, -np.min(rows(z_lib))))
