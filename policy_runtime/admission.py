@@ -47,6 +47,9 @@ STRICT_CLEARANCE_EXTRA_M = 0.025
 #: infeasible; measured: 2 of 6 targets refused for their straight path, reached around before
 #: the room was added, were refused with it: ``benchmarks/bench_around_body.py``).
 PLAN_VARIANTS = ("default", "strict", "nominal")
+#: The variants whose rows are only stricter than the one before them (a subset of its
+#: feasible plans): tried after a plan whose rollout was not clear, skipped after no plan.
+STRICTER_ONLY = ("strict",)
 
 
 def plans_from_dict(plan: dict | None) -> tuple:
@@ -267,7 +270,11 @@ class ReachAdmission:
             eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik, max_duration_s,
                                                                              clear)
             while eplan.trajectory is None and clear is not None and at.energy_variant + 1 < len(PLAN_VARIANTS):
-                at.energy_variant += 1  # no plan: the next variant
+                # no plan: the next variant that asks less (``strict`` only ever asks more: where
+                # the default has no plan it has none either, and its starts cost ~0.25 s)
+                at.energy_variant += 1
+                while PLAN_VARIANTS[at.energy_variant] in STRICTER_ONLY and at.energy_variant + 1 < len(PLAN_VARIANTS):
+                    at.energy_variant += 1
                 eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik,
                                                                                  max_duration_s, clear)
             at.last_energy = eplan

@@ -36,7 +36,9 @@ def _job(gate: ReachAdmission) -> tuple:
                     LoopConfig(), [])
 
 
-def test_without_a_default_plan_the_next_variants_are_tried_before_min_jerk():
+def test_without_a_default_plan_the_variant_that_asks_less_is_tried_before_min_jerk():
+    """No default plan: the wider berth (only stricter: no plan either) is skipped, the guard's
+    own rule is planned and runs."""
     gate = ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01)
     stubs = {v: NoPlan() for v in PLAN_VARIANTS[:-1]}
     gate.energy_planners.update(stubs)  # the default and the wider berth find nothing
@@ -45,7 +47,7 @@ def test_without_a_default_plan_the_next_variants_are_tried_before_min_jerk():
     me = out[1]["min_energy"]
     assert me["variant"] == "nominal" and me["ran"] == "plan" and me["fallback"] is None
     assert out[5] is not None and out[5]["kind"] == "quintic_bspline"  # the nominal variant's plan runs
-    assert all(s.calls == 1 for s in stubs.values())
+    assert stubs["default"].calls == 1 and stubs["strict"].calls == 0
 
 
 def test_with_no_variant_planning_the_reach_runs_min_jerks_path_and_says_why():
@@ -58,3 +60,24 @@ def test_with_no_variant_planning_the_reach_runs_min_jerks_path_and_says_why():
     # the default plans where it can: no variant beyond it
     out = _job(ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01))
     assert out[1]["min_energy"]["variant"] == "default" and out[1]["min_energy"]["ran"] == "plan"
+
+
+def test_a_plan_whose_rollout_is_not_clear_is_planned_again_with_the_wider_berth(monkeypatch):
+    """The default's 100 Hz rollout not clear (forced here: the path check refuses its first
+    path, isolating the chain): the wider berth, which asks only more, is planned next and runs."""
+    import safety.admission as sa
+
+    calls = []
+    check = sa.check_path
+
+    def first_refused(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise sa.AdmissionError("self_collision", "forced: the rollout passes between the nodes")
+        return check(*args, **kwargs)
+
+    monkeypatch.setattr(sa, "check_path", first_refused)
+    out = _job(ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01))
+    assert out[0] == "ok", out
+    me = out[1]["min_energy"]
+    assert me["variant"] == "strict" and me["ran"] == "plan" and len(calls) == 2
