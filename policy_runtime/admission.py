@@ -144,6 +144,15 @@ class ReachAdmission:
             self.energy_planners[variant] = MinEnergyPlanner(self.arm, self.power, options)
         return self.energy_planners[variant]
 
+    def warm_up(self) -> None:
+        """Build what the first reaches would otherwise build on their clock: every min_energy
+        variant's planner (the warm-start libraries loaded once) and the collision model's
+        queries (a service's admission worker calls this at its start)."""
+        for variant in PLAN_VARIANTS:
+            self.energy_planner(variant)
+        if self.collision is not None:
+            self.collision.distances(self.arm.q_centre_rad)
+
     def _optimal(self):
         if self.optimal_planner is None:
             from policy_runtime.oracle.planner import OptimalPlanner

@@ -13,6 +13,7 @@ satisfies every row. No plan: a stated reason (:class:`EnergyPlan.failure`), nev
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -182,6 +183,21 @@ KS_RHO = 100.0
 
 
 
+@functools.lru_cache(maxsize=4)
+def _shipped_libraries(n_ctrl: int) -> dict:
+    """The shipped warm-start libraries for plans with (True) and without (False) the body's
+    clearance rows, None where one does not load (logged); loaded once per process (a planner
+    per admission variant shares them; they are read-only)."""
+    out = {}
+    for with_body in (True, False):
+        try:
+            out[with_body] = load_library(n_ctrl=n_ctrl, with_body=with_body)
+        except WarmStartError as exc:
+            log.warning("energy_plan_library_unavailable", extra={"error": str(exc)})
+            out[with_body] = None
+    return out
+
+
 def _min_jerk_profile(s: np.ndarray) -> np.ndarray:
     return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
 
@@ -202,13 +218,7 @@ class MinEnergyPlanner:
         None: none."""
         self.arm, self.power, self.options = arm, power, options
         if library == "default":
-            self.libraries = {}
-            for with_body in (True, False):
-                try:
-                    self.libraries[with_body] = load_library(n_ctrl=options.n_ctrl, with_body=with_body)
-                except WarmStartError as exc:
-                    log.warning("energy_plan_library_unavailable", extra={"error": str(exc)})
-                    self.libraries[with_body] = None
+            self.libraries = _shipped_libraries(options.n_ctrl)
         else:
             self.libraries = {True: library, False: library}
         o = options
