@@ -137,13 +137,16 @@ def main(argv: list[str] | None = None) -> int:
             print(j, {k: round(v.get("energy_abs_replay_j", float("nan")), 2) for k, v in rec.items() if isinstance(v, dict)},
                   flush=True)
     recs = [done[int(r["index"])] for r in rows if int(r["index"]) in done]
-    ok = [d for d in recs if d["oracle"]["solved"] and "energy_abs_replay_j" in d["oracle"]]
+    compared = ("oracle", "min_energy_clear", "min_energy_free", "minjerk")
+    # the reaches where the oracle solved and every plan exists (a plan may have none: it says why)
+    ok = [d for d in recs if d["oracle"]["solved"] and all("energy_abs_replay_j" in d[k] for k in compared)]
 
     def mean(key, sub="energy_abs_replay_j"):
         return float(np.mean([d[key][sub] for d in ok]))
 
     summary = {"n": len(recs), "oracle_solved": len(ok), "max_duration_s": args.max_duration, "plan_cap_s": cap,
-               "mean_abs_j": {k: mean(k) for k in ("oracle", "min_energy_clear", "min_energy_free", "minjerk")},
+               "mean_abs_j": {k: mean(k) for k in compared},
+               "no_plan": {k: [int(d["index"]) for d in recs if "energy_abs_replay_j" not in d[k]] for k in compared},
                "note": "kinematic 100 Hz replay, absolute energy to the end of the motion (no settle tail); the oracle "
                        "has no collision model", "rows": recs}
     m = summary["mean_abs_j"]
