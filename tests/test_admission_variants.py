@@ -81,3 +81,14 @@ def test_a_plan_whose_rollout_is_not_clear_is_planned_again_with_the_wider_berth
     assert out[0] == "ok", out
     me = out[1]["min_energy"]
     assert me["variant"] == "strict" and me["ran"] == "plan" and len(calls) == 2
+
+
+def test_warm_up_builds_every_variant_sharing_one_set_of_libraries():
+    """The admission worker warms up at the service's start: every min_energy variant's planner
+    exists before the first reach, and they share the warm-start libraries (loaded once)."""
+    gate = ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01)
+    assert gate.energy_planners == {}
+    gate.warm_up()
+    assert set(gate.energy_planners) == set(PLAN_VARIANTS)
+    libs = [p.libraries for p in gate.energy_planners.values()]
+    assert all(lib is libs[0] for lib in libs) and libs[0][True] is not None and libs[0][False] is not None

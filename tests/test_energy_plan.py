@@ -359,3 +359,34 @@ def test_a_library_start_worse_where_it_starts_goes_after_the_straight_one(tmp_p
     save_library(path, q0[None], q_goal[None], good, [conv.duration_s], {"n_ctrl": 16})
     own = MinEnergyPlanner(ARM, POWER, library=load_library(path, n_ctrl=16)).plan(q0, np.zeros(7), q_goal, 3.6, clear)
     assert own.starts == 1 and own.energy_j <= cold.energy_j
+
+
+def test_the_screened_pair_distances_are_the_full_ones_wherever_a_pair_can_bind():
+    """A node's pair distances are read back only where the Lipschitz bound of the node's
+    reference configuration lets a pair come within its bound: every pair read equals the full
+    computation, and every pair left out (inf) is truly farther than its bound (a property of
+    ``CollisionModel.motion_bounds``, checked on random configurations near and far)."""
+    coll = CollisionModel(ARM)
+    lim = AdmissionLimits()
+    problem = MinEnergyProblem(ARM, POWER, PLANNER.basis, Boundary(ARM.q_centre_rad, np.zeros(7), Q_GOAL_RAD), 0.02,
+                               collision=coll, clearance_m=lim.collision_margin_m, guard_margin_m=lim.guard_margin_m,
+                               guard_lookahead_s=lim.guard_lookahead_s)
+    rng = np.random.default_rng(5)
+    within = np.full(len(coll.pair_names), 0.06)
+    screened = 0
+    for trial in range(40):
+        q_ref = rng.uniform(ARM.q_min_rad, ARM.q_max_rad)
+        problem._distance_ref.clear()
+        problem.closest_distance(q_ref)
+        problem._pair_distances(0, q_ref, within)  # the node's reference
+        q = np.clip(q_ref + rng.normal(0.0, 0.05 if trial % 2 else 0.3, 7), ARM.q_min_rad, ARM.q_max_rad)
+        problem.closest_distance(q)
+        D = problem._pair_distances(0, q, within)
+        full = coll.distances(q)
+        read = np.isfinite(D)
+        # the same narrow phase, whose GJK iterations start from the previous query's guess:
+        # equal to its tolerance (measured: up to 2.3e-7 m; 1e-6 m, far below any bound: mm)
+        np.testing.assert_allclose(D[read], full[read], rtol=0.0, atol=1e-6)
+        assert np.all(full[~read] > within[~read])
+        screened += int((~read).sum())
+    assert screened > 0  # the premise: the bound left pairs out
