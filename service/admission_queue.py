@@ -246,8 +246,14 @@ class AdmissionQueue:
                                                     "preempted": running.trial_id if running else None})
             else:
                 self.queue.put_nowait(job)
-            self.controller.wake()
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
+            now, fault = self.latch.snapshot()
+            if now != generation or fault is not None:
+                # a fault latched after the check above and before the job was in the queue:
+                # the fault's own sweep of the queue ran before it, so sweep again (the job
+                # would otherwise wait, queued, for a reset that then aborts it)
+                self._abort_queued(f"fault_latched:{self._fault_reason_since()}", "fault_latched")
+            self.controller.wake()
             return self._body(rec), True
 
     def _refuse_if_faulted_since(self, generation: int) -> None:

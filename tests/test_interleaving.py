@@ -336,6 +336,35 @@ def test_the_invariants_catch_a_reach_admitted_before_a_fault(manager):
         (inv.started, inv.violations, m.controller.state, m.latch.generation, inv.faults, inv.requested)
 
 
+def test_a_reach_enqueued_as_a_stop_latches_is_aborted_at_once_not_left_queued(manager):
+    """A stop that latches after a reach's admission checked the fault generation but before
+    the reach is in the queue: the fault's sweep of the queue has already run. The reach must
+    not wait, queued, for a reset (a ``?wait=true`` client would hang until the next reset:
+    a CI run's 30 s read timeout in the HTTP interleaving test below); it is aborted for the
+    fault at once, its end published, and it never starts."""
+    m = manager
+    inv = Invariants(m)
+    put = m.queue.put_nowait
+
+    def stop_then_put(job):  # the stop lands in the gap
+        m.stop()
+        put(job)
+
+    m.queue.put_nowait = stop_then_put
+    req = _request(random.Random(1))
+    inv.request(req)
+    out, created = m.submit(req)
+    assert created and out["status"] == "queued"
+    rec = m.wait(out["trial_id"], 2.0)  # the recorder thread writes the abort
+    assert rec.status == "aborted" and rec.reason.startswith("fault_latched"), (rec.status, rec.reason)
+    assert m.queue.qsize() == 0
+    m.queue.put_nowait = put
+    Scheduler(m, inv, seed=0).tick(3)
+    m.reset()
+    Scheduler(m, inv, seed=0).tick(3)
+    assert inv.started == 0 and not inv.violations
+
+
 def test_the_invariants_catch_an_arm_that_moves_while_faulted(manager):
     """The checker can fail: a fault hold that commands a joint speed moves the kinematic
     arm, and the first such tick is caught."""
