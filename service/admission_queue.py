@@ -247,12 +247,20 @@ class AdmissionQueue:
             else:
                 self.queue.put_nowait(job)
             self.events.publish(rec.id, {"event": "queued", "trial_id": rec.id})
-            now, fault = self.latch.snapshot()
-            if now != generation or fault is not None:
+            if self.latch.snapshot()[0] != generation:
                 # a fault latched after the check above and before the job was in the queue:
-                # the fault's own sweep of the queue ran before it, so sweep again (the job
-                # would otherwise wait, queued, for a reset that then aborts it)
-                self._abort_queued(f"fault_latched:{self._fault_reason_since()}", "fault_latched")
+                # the fault's sweep of the queue ran before it was there, and the job would wait,
+                # queued, for a reset that then aborts it: abort it now (only it: a reach
+                # admitted after a reset in the same gap is of the new generation and runs)
+                with self.queue.mutex:
+                    try:
+                        self.queue.queue.remove(job)
+                        self.queue.not_full.notify()
+                        removed = True
+                    except ValueError:  # the control thread took it: it aborts another generation's job
+                        removed = False
+                if removed:
+                    self._abort_job(job, f"fault_latched:{self._fault_reason_since()}", "fault_latched")
             self.controller.wake()
             return self._body(rec), True
 

@@ -365,6 +365,34 @@ def test_a_reach_enqueued_as_a_stop_latches_is_aborted_at_once_not_left_queued(m
     assert inv.started == 0 and not inv.violations
 
 
+def test_a_reach_enqueued_across_a_stop_and_reset_is_aborted_and_the_next_one_runs(manager):
+    """The same gap holding a stop and a reset (another reach cannot enter it: enqueueing
+    holds the submit lock): the reach admitted before the stop is aborted at once, though no
+    fault is latched any more; the next reach, admitted after the reset, runs."""
+    m = manager
+    inv = Invariants(m)
+    put = m.queue.put_nowait
+
+    def stop_reset_then_put(job):
+        m.stop()
+        m.reset()
+        put(job)
+
+    m.queue.put_nowait = stop_reset_then_put
+    rng = random.Random(2)
+    req_a = _request(rng)
+    inv.request(req_a)
+    out_a, _ = m.submit(req_a)
+    m.queue.put_nowait = put
+    assert m.wait(out_a["trial_id"], 2.0).status == "aborted" and m.queue.qsize() == 0
+    req_b = _request(rng)
+    inv.request(req_b)
+    out_b, _ = m.submit(req_b)
+    assert m.get(out_b["trial_id"]).status == "queued" and m.queue.qsize() == 1
+    Scheduler(m, inv, seed=0).tick(3)
+    assert inv.started == 1 and not inv.violations
+
+
 def test_the_invariants_catch_an_arm_that_moves_while_faulted(manager):
     """The checker can fail: a fault hold that commands a joint speed moves the kinematic
     arm, and the first such tick is caught."""
