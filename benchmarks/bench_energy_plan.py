@@ -57,8 +57,8 @@ def main(argv: list[str] | None = None) -> int:
                 "cold": (MinEnergyPlanner(arm, power, library=None), None),
                 "converged": (MinEnergyPlanner(arm, power, PlanOptions(max_iter=80), library=None), None)}
     if args.clearances:
-        variants["default_with_clearances"] = (MinEnergyPlanner(arm, power), Clearances(
-            CollisionModel(arm), lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s))
+        variants["default_with_clearances"] = (MinEnergyPlanner(arm, power),
+                                               Clearances.of_admission(CollisionModel(arm), lim))
     res: dict[str, dict] = {k: {"solve_s": [], "energy_j": [], "failed": 0} for k in variants}
     for i in range(args.n):  # interleaved: every variant sees the same machine load
         for name, (pl, cl) in variants.items():

@@ -273,9 +273,7 @@ class ReachAdmission:
         elif controller == "min_energy" and at.energy_fallback is None:
             from policy_runtime.energy_plan.planner import Clearances
 
-            lim = self.limits
-            clear = (None if collision is None else
-                     Clearances(collision, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s))
+            clear = None if collision is None else Clearances.of_admission(collision, self.limits)
             eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik, max_duration_s,
                                                                              clear)
             while eplan.trajectory is None and clear is not None and at.energy_variant + 1 < len(PLAN_VARIANTS):

@@ -110,7 +110,8 @@ def test_a_fault_latched_and_reset_during_admission_refuses_the_reach(make_manag
 def test_a_fault_between_admission_and_enqueue_aborts_the_queued_reach_at_its_start(make_manager):
     """The narrowest window: the fault latches (and is reset) after the reach passed every
     check and before it is in the queue, so the latch's queue purge cannot see it. It is
-    aborted when the control thread would start it; ?wait=true answers the final record."""
+    aborted as it enters the queue (its fault generation moved; the control thread's start
+    check is the backstop); ?wait=true answers the final record."""
     m = make_manager()
     put = m.queue.put_nowait
 

@@ -124,16 +124,6 @@ def _row(o, hold: HoldResult | None, plant) -> dict:
     return row
 
 
-def _clearances(arm):
-    """The clearances admission asks of a path (``safety.admission``), for the planner."""
-    from arm.collision import CollisionModel
-    from policy_runtime.energy_plan.planner import Clearances
-    from safety.admission import AdmissionLimits
-
-    lim = AdmissionLimits()
-    return Clearances(CollisionModel(arm), lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
-
-
 def run_loop_episodes(controller_name: str, targets: TargetSet, backend_name: str = "mujoco",
                       policy_path: str | Path | None = None, kp: float = 50.0, kd: float = 1.5,
                       arm: ArmModel | None = None, progress: bool = True, oracle_goal: bool = True,
@@ -277,7 +267,10 @@ def run_episodes(spec: EpisodeSpec, targets: TargetSet, episode_offset: int = 0,
 
         actor = None
         planner = None if spec.admission else MinEnergyPlanner(arm, loop.power)  # admission's plans it
-        clearances = _clearances(arm) if collisions and not spec.admission else None
+        from arm.collision import CollisionModel
+        from policy_runtime.energy_plan.planner import Clearances
+
+        clearances = Clearances.of_admission(CollisionModel(arm)) if collisions and not spec.admission else None
         controller = MinEnergyController(arm.dq_max_rad_s[0], loop.config.dt_s, arm)
     else:
         raise ValueError(f"unknown controller {controller_name!r}")

@@ -34,21 +34,14 @@ LIBRARY_MAX_ITER = 80
 _P: dict = {}
 
 
-def body_clearances(arm) -> Clearances:
-    """What admission's plans keep from the G1's body (no scene): the default admission
-    limits' margin and the runtime guard's rule (``safety.admission.AdmissionLimits``)."""
-    from arm.collision import CollisionModel
-    from safety.admission import AdmissionLimits
-
-    lim = AdmissionLimits()
-    return Clearances(CollisionModel(arm), lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
-
-
 def _init(options: PlanOptions, clearances: bool = False) -> None:
     arm = load_arm_model()
     _P["planner"] = MinEnergyPlanner(arm, build_power_model(arm), replace(options, max_iter=LIBRARY_MAX_ITER),
                                      library=None)
-    _P["clearances"] = body_clearances(arm) if clearances else None
+    from arm.collision import CollisionModel
+
+    # what admission's plans keep from the G1's body (no scene): the default limits
+    _P["clearances"] = Clearances.of_admission(CollisionModel(arm)) if clearances else None
 
 
 def _solve(item):
@@ -95,8 +88,9 @@ def build_library(out: Path, n: int, seed: int, workers: int = 1, options: PlanO
                   clearances: bool = True) -> dict:
     """Solve the ``n`` reaches of ``seed`` (in ``workers`` processes, 1: here, or as Ray tasks
     on the cluster at ``ray_address``: ``training.executors``) and write the library;
-    ``clearances``: with the body's clearance rows (:func:`body_clearances`), else none. A
-    reach with no plan is left out (counted in the card's ``failed``)."""
+    ``clearances``: with the body's clearance rows (``Clearances.of_admission``: the default
+    admission limits, no scene), else none. A reach with no plan is left out (counted in the
+    card's ``failed``)."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists: pass overwrite to replace it")

@@ -124,6 +124,17 @@ class Clearances:
     guard_margin_m: float
     guard_lookahead_s: float
 
+    @classmethod
+    def of_admission(cls, collision: CollisionModel, limits=None) -> "Clearances":
+        """What admission asks of a path with ``collision`` (the body and the scene): its
+        margin and the runtime guard's rule, from ``limits`` (``safety.admission.AdmissionLimits``;
+        None: the defaults)."""
+        if limits is None:
+            from safety.admission import AdmissionLimits
+
+            limits = AdmissionLimits()
+        return cls(collision, limits.collision_margin_m, limits.guard_margin_m, limits.guard_lookahead_s)
+
 
 @dataclass(frozen=True)
 class EnergyPlan:
@@ -365,7 +376,7 @@ class MinEnergyPlanner:
 
         straight = self.straight_start(b)
         starts = [(straight, T0, False)]
-        library = self.library_for(clearances is not None)
+        library = self.library_for(has_clear)
         if library is not None:  # the nearest solved reaches' shape and duration first
             dX, T_lib, _ = library.guess(q0, qg)
             X_lib = np.clip(straight + dX, lo.reshape(-1, problem.n), hi.reshape(-1, problem.n))
