@@ -100,6 +100,21 @@ def test_motor_error_stops_a_running_reach_within_20_ms_and_battery_energy_is_me
         assert 'g1reach_motorstate{joint="left_elbow_joint"} 512.0' in metrics
 
 
+def _reset_a_start_up_stale_trip(stack: Stack, label: str) -> None:
+    """A real 30 ms stale-state trip while the service starts (this VM pauses a process at
+    start-up: about 1 run in 10, on 6eabacd too) latches a fault that refuses every reach
+    before the check under test: checked against the link's counted gap, then reset. Any
+    other fault fails."""
+    fault = stack.get("/state").json()["fault"]
+    if fault is None:
+        return
+    assert fault == "stale_state", fault
+    stack.expect_stream_gap("a stale-state fault while released", "late")
+    stack.wait_state_fresh(15.0)
+    stack.reset()
+    print(f"{label}: a stale-state trip while released was reset")
+
+
 @pytest.mark.timeout(180)
 def test_hot_shoulder_refuses_reaches_before_any_motion(tmp_path):
     with contextlib.closing(_stack(tmp_path, "--temperature-c", "left_shoulder_pitch_joint=100")) as stack:
@@ -108,15 +123,7 @@ def test_hot_shoulder_refuses_reaches_before_any_motion(tmp_path):
         q0 = np.asarray(state["q_rad"])
         ready = stack.get("/ready")
         assert ready.status_code == 503 and ready.json()["health"]["error"] == "motor_hot"
-        fault = stack.get("/state").json()["fault"]
-        if fault is not None:
-            # a real 30 ms stale-state trip while released (this VM paused a process at start-up:
-            # about 1 run in 10, on 6eabacd too): checked against the link's counted gap, reset
-            assert fault == "stale_state", fault
-            stack.expect_stream_gap("a stale-state fault while released", "late")
-            stack.wait_state_fresh(15.0)
-            stack.reset()
-            print("hot shoulder: a stale-state trip while released was reset")
+        _reset_a_start_up_stale_trip(stack, "hot shoulder")
         r = stack.post("/reach", json=_reach_body(q0 + REACH_OFFSET_RAD))
         assert r.status_code == 409, r.text
         body = r.json()
@@ -157,6 +164,7 @@ def test_low_battery_refuses_reaches(tmp_path):
     with contextlib.closing(_stack(tmp_path, "--soc", "10")) as stack:
         state = _wait_state(stack, lambda s: "battery" in s)
         assert state["battery"]["soc_pct"] == 10.0 and state["battery"]["voltage_v"] == pytest.approx(50.4)
+        _reset_a_start_up_stale_trip(stack, "low battery")  # a CI run got fault_latched here
         r = stack.post("/reach", json=_reach_body(np.asarray(state["q_rad"]) + REACH_OFFSET_RAD))
         assert r.status_code == 409, r.text
         assert r.json()["error"] == "battery_low" and r.json()["soc_pct"] == 10.0 and r.json()["limit_pct"] == 25.0
