@@ -85,12 +85,18 @@ def print_metrics(metrics: list[dict]) -> None:
         jt = Table(title=f"Per joint: {m['controller']}")
         for col in ("joint", "|dq| mean", "|dq| max", "sat %", "|tau| mean", "|tau| max", "energy J"):
             jt.add_column(col, justify="right")
+        # a per-joint mean over no samples (no episode ticked) is None: printed as "-"
+        dq_mean, tau_mean = pj["dq_abs_mean_rad_s"] or [None] * 7, pj["tau_abs_mean_nm"] or [None] * 7
         for i, j in enumerate(pj["joint"]):
-            jt.add_row(j.replace("left_", "").replace("_joint", ""), f"{pj['dq_abs_mean_rad_s'][i]:.2f}",
+            jt.add_row(j.replace("left_", "").replace("_joint", ""), _fmt(dq_mean[i], 2),
                        f"{pj['dq_abs_max_rad_s'][i]:.2f}", f"{pj['saturation_pct'][i]:.1f}",
-                       f"{pj['tau_abs_mean_nm'][i]:.2f}", f"{pj['tau_abs_max_nm'][i]:.2f}",
+                       _fmt(tau_mean[i], 2), f"{pj['tau_abs_max_nm'][i]:.2f}",
                        f"{pj['energy_mean_j'][i]:.2f}")
         console.print(jt)
+
+
+def _fmt(v: float | None, digits: int) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
 
 
 def _cmd_oracle(args: argparse.Namespace) -> int:

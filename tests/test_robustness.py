@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from training.robustness import ABLATIONS, conditions, run_robustness, summarise
 
 
@@ -159,6 +161,7 @@ def test_with_a_pre_hold_the_reach_starts_from_a_held_arm_not_a_falling_one(monk
         assert row["settled"] and "phase" not in row
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_a_trip_in_the_pre_hold_is_the_episodes_row_and_nothing_is_admitted(monkeypatch):
     """A start the runtime guard trips on while it holds (7 mm from the body, a plant whose
     speed noise reads as closing in) ends the episode before admission: its row is aborted,
@@ -186,3 +189,6 @@ def test_a_trip_in_the_pre_hold_is_the_episodes_row_and_nothing_is_admitted(monk
     assert starts == []
     row = m["rows"][0]
     assert row["status"] == "aborted" and row["reason"] == "collision_imminent" and row["phase"] == "pre_hold"
+    # the episode never ticked its reach: its per-joint means are null, not numpy's NaN of an
+    # empty mean (a warning and a NaN in the campaign's JSON before)
+    assert m["per_joint"]["dq_abs_mean_rad_s"] is None and m["per_joint"]["tau_abs_mean_nm"] is None

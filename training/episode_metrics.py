@@ -73,10 +73,10 @@ def loop_metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, 
         "trial_energy_j": summary_stats([r["energy_j"] for r in rows]),
         "per_joint": {
             "joint": list(JOINT_NAMES),
-            "dq_abs_mean_rad_s": np.mean([np.abs(o.trace["dq"]).mean(axis=0) for o in traces], axis=0).tolist(),
+            "dq_abs_mean_rad_s": _per_joint_abs_mean(traces, "dq"),
             "dq_abs_max_rad_s": np.max([o.peak_velocity_rad_s for o in rows_out], axis=0).tolist(),
             "saturation_pct": [float("nan")] * 7,
-            "tau_abs_mean_nm": np.mean([np.abs(o.trace["tau"]).mean(axis=0) for o in traces], axis=0).tolist(),
+            "tau_abs_mean_nm": _per_joint_abs_mean(traces, "tau"),
             "tau_abs_max_nm": np.max([o.peak_torque_nm for o in rows_out], axis=0).tolist(),
             "energy_mean_j": np.mean([o.energy_per_joint_j for o in rows_out], axis=0).tolist(),
         },
@@ -91,3 +91,11 @@ def loop_metrics(rows_out: list, rows: list[dict], sat: list[float], dt: float, 
                      "final_orientation_error_rad": summary_stats([r["hold_final_orientation_error_rad"] for r in held]),
                      "trips": sum(r["hold_trip"] is not None for r in held)}
     return m
+
+
+def _per_joint_abs_mean(traces, key: str) -> list[float] | None:
+    """Per joint, the mean over episodes of each episode's mean |trace[key]| (the trace's unit);
+    an episode that never ticked (a trip before its reach) has no samples and is left out;
+    ``None`` where no episode has any."""
+    means = [np.abs(o.trace[key]).mean(axis=0) for o in traces if len(o.trace[key])]
+    return np.mean(means, axis=0).tolist() if means else None
