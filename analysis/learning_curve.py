@@ -43,8 +43,10 @@ class Curve:
 
 
 def read_curve(run_dir: Path, label: str | None = None) -> Curve:
-    """The evaluations of the run in ``run_dir`` (its ``progress.csv``, written by ``g1reach train``)."""
-    path = Path(run_dir) / "progress.csv"
+    """The evaluations of the run in ``run_dir`` (its ``progress.csv``, written by ``g1reach
+    train``), or of such a CSV file itself (a finished run's committed copy, e.g.
+    ``results/ablation/paper21_gs1_progress.csv``)."""
+    path = Path(run_dir) if Path(run_dir).is_file() else Path(run_dir) / "progress.csv"
     if not path.is_file():
         raise CurveError(path, "no progress.csv (not a training run, or no evaluation yet)")
     with path.open() as f:
@@ -57,7 +59,7 @@ def read_curve(run_dir: Path, label: str | None = None) -> Curve:
         x = float(v)
         return x if math.isfinite(x) else math.nan
 
-    return Curve(label or Path(run_dir).name, [int(float(r["steps"])) for r in rows],
+    return Curve(label or (path.stem if Path(run_dir).is_file() else Path(run_dir).name), [int(float(r["steps"])) for r in rows],
                  [num(r["success_rate"]) for r in rows], [num(r["energy_success_j"]) for r in rows],
                  [num(r["final_position_error_m"]) for r in rows])
 
@@ -100,7 +102,7 @@ def _json_safe(d: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", nargs="+", type=Path, help="run folders (each with progress.csv)")
+    ap.add_argument("runs", nargs="+", type=Path, help="run folders (each with progress.csv) or progress CSV files")
     ap.add_argument("--label", action="append", default=[], help="a label per run, in order (default: the folder name)")
     ap.add_argument("--out", type=Path, required=True, help="output stem: writes <out>.png and <out>.json")
     ap.add_argument("--force", action="store_true", help="write over existing outputs")

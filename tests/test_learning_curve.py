@@ -40,3 +40,12 @@ def test_a_folder_without_evaluations_is_a_clear_error(tmp_path):
     with pytest.raises(CurveError, match="no progress.csv"):
         read_curve(tmp_path)
     assert main([str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_a_committed_progress_csv_is_read_like_its_run(tmp_path):
+    run = _run(tmp_path, "gs1", ["100000,12,0.1,30.0,33.0,45,0.1,0.9,2.5\n", "150000,18,0.2,31.0,34.0,44,0.09,0.8,2.4\n"])
+    copy = tmp_path / "paper21_gs1_progress.csv"
+    copy.write_text((run / "progress.csv").read_text())
+    c, r = read_curve(copy), read_curve(run)
+    assert (c.steps, c.success, c.energy_success_j) == (r.steps, r.success, r.energy_success_j)
+    assert c.label == "paper21_gs1_progress" and r.label == "gs1"
