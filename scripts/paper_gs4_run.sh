@@ -9,22 +9,33 @@
 #   scripts/paper_gs4_run.sh                 start or resume the SB3 run
 #   LEARNER=sbx scripts/paper_gs4_run.sh     start or resume the SBX run
 #   kill -TERM "$(cat train_runs/paper21_gs4_sbx.pid)"   stop (checkpoints first)
+# The ablations of issue 29 run the same way in their own run folder (RUN), from their own
+# config (CONFIG) and seed (SEED); a resumed run keeps the config and seed it started with:
+#   LEARNER=sbx RUN=train_runs/paper21_gs4_sbx_seed2 SEED=2 scripts/paper_gs4_run.sh
+#   LEARNER=sbx RUN=train_runs/paper21_gs4_sbx_ent0.02 CONFIG=configs/paper21_gs4_ent0.02.toml scripts/paper_gs4_run.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 learner=${LEARNER:-sb3}
 case $learner in
-    sb3) run=train_runs/paper21_gs4; py=(.venv/bin/g1reach) ;;
-    sbx) run=train_runs/paper21_gs4_sbx; py=("${SBX_PYTHON:-.venv-sbx/bin/python}" -m cli.main) ;;
+    sb3) run=${RUN:-train_runs/paper21_gs4}; py=(.venv/bin/g1reach) ;;
+    sbx) run=${RUN:-train_runs/paper21_gs4_sbx}; py=("${SBX_PYTHON:-.venv-sbx/bin/python}" -m cli.main) ;;
     *) echo "LEARNER must be sb3 or sbx, got $learner" >&2; exit 2 ;;
 esac
-mkdir -p train_runs
+run=${run%/}
+config=${CONFIG:-configs/paper21_gs4.toml}
+seed=${SEED:-1}
+[[ -f $config ]] || { echo "no config $config" >&2; exit 2; }
+[[ $seed =~ ^[0-9]+$ ]] || { echo "SEED must be a non-negative integer, got $seed" >&2; exit 2; }
+mkdir -p "$(dirname "$run")"
 if [[ -f $run.pid ]] && kill -0 "$(cat $run.pid)" 2>/dev/null; then
     echo "already running: pid $(cat $run.pid)"; exit 0
 fi
 if [[ -f $run/checkpoints/last.zip ]]; then
     args=(--resume "$run")   # the run keeps the learner it was started with
 else
-    rm -rf "$run"; args=(--config configs/paper21_gs4.toml --learner "$learner" --seed 1 --out "$run")
+    [[ -e $run && -n $(ls -A "$run" 2>/dev/null) && ! -f $run/config.json ]] && {
+        echo "$run exists and is not a training run: not touched" >&2; exit 2; }
+    rm -rf "$run"; args=(--config "$config" --learner "$learner" --seed "$seed" --out "$run")
 fi
 # SCHED_IDLE where chrt is there: the run takes only CPU nothing else wants (a nice value is
 # only a smaller share; see service.sync.lower_priority), so benchmarks and tests beside it

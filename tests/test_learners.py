@@ -86,3 +86,36 @@ def test_sbx_refuses_the_torch_only_actor_options():
     cfg = load_config(None, learner="sbx", zero_init_actor_mean=True)
     with pytest.raises(ValueError, match="sbx"):
         build_sac(cfg, env=None, seed=0)
+
+
+def test_the_temperature_is_auto_or_a_positive_number_and_reaches_the_learner_as_it_takes_it():
+    assert SACConfig().ent_coef_value() == "auto"
+    assert SACConfig(ent_coef="auto_0.5").ent_coef_value() == "auto_0.5"
+    assert load_config("configs/paper21_gs4_ent0.02.toml").ent_coef_value() == 0.02
+    assert SACConfig(ent_coef="0.05").ent_coef_value() == 0.05  # a string from an older card or CLI
+    for bad in ("automatic", "auto_x", "auto_0", "-0.1", 0.0, "nan", float("inf")):
+        with pytest.raises(ValueError, match="ent_coef"):
+            SACConfig(ent_coef=bad)
+    cfg = load_config("configs/paper21_gs4_ent0.02.toml")
+    assert {k: v for k, v in cfg.to_dict().items() if k != "ent_coef"} == \
+        {k: v for k, v in load_config("configs/paper21_gs4.toml").to_dict().items() if k != "ent_coef"}
+
+
+def test_a_fixed_temperature_builds_an_sb3_sac_with_it():
+    from training.learners import build_sac
+    from training.vec_env import ReachVecEnv
+
+    cfg = load_config("configs/paper21_gs4_ent0.02.toml", net_arch=(16, 16), n_envs=1, buffer_size=100)
+    model = build_sac(cfg, ReachVecEnv(1, cfg.env, seed=0), seed=0)
+    assert model.ent_coef_optimizer is None and float(model.ent_coef_tensor) == pytest.approx(0.02)
+
+
+@needs_sbx
+def test_a_fixed_temperature_builds_an_sbx_sac_with_it():
+    from training.learners import build_sac
+    from training.vec_env import ReachVecEnv
+
+    cfg = load_config("configs/paper21_gs4_ent0.02.toml", learner="sbx", net_arch=(16, 16), n_envs=1, buffer_size=100)
+    model = build_sac(cfg, ReachVecEnv(1, cfg.env, seed=0), seed=0)
+    assert type(model.ent_coef).__name__ == "ConstantEntropyCoef"
+    assert float(model.ent_coef.apply({"params": model.ent_coef_state.params})) == pytest.approx(0.02)

@@ -26,7 +26,9 @@ class SACConfig:
     train_freq: int = 1
     gradient_steps: int = 4
     net_arch: tuple[int, ...] = (256, 256)
-    ent_coef: str = "auto"
+    #: temperature alpha_ent: "auto" (tab:sac_hyperparams, tuned toward entropy -dim(A), from 1),
+    #: "auto_<x>" (tuned, from x) or a fixed alpha_ent > 0 (a number, or its string) [-]
+    ent_coef: str | float = "auto"
     n_envs: int = 8                          # sec:training: 8 parallel environments
     total_steps: int = 5_000_000             # sec:lineage
     checkpoint_every_steps: int = 100_000    # sec:lineage: CheckpointCallback every 1e5
@@ -46,6 +48,20 @@ class SACConfig:
 
         if self.learner not in LEARNERS:
             raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")
+        self.ent_coef_value()  # refuses a malformed temperature before a run starts
+
+    def ent_coef_value(self) -> str | float:
+        """``ent_coef`` as both learners take it: "auto" / "auto_<x>" as is, a fixed temperature
+        as a float (SBX refuses its string). A ValueError for anything else."""
+        v = self.ent_coef
+        try:
+            x = float(v.split("_", 1)[1]) if isinstance(v, str) and v.startswith("auto_") else (
+                None if v == "auto" else float(v))
+        except (TypeError, ValueError):
+            x = float("nan")
+        if x is not None and not (x > 0.0 and x < float("inf")):
+            raise ValueError(f"ent_coef must be 'auto', 'auto_<x>' or a fixed temperature, x > 0, got {v!r}")
+        return v if isinstance(v, str) and v.startswith("auto") else float(v)
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -65,7 +65,7 @@ def build_sac(cfg, env, seed: int):
     kwargs = dict(learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
                   learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau_soft,
                   gamma=cfg.gamma, train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
-                  ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)},
+                  ent_coef=cfg.ent_coef_value(), policy_kwargs={"net_arch": list(cfg.net_arch)},
                   seed=seed, verbose=0)
     if cfg.learner == "sb3":
         kwargs["device"] = "cpu"
