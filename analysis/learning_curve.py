@@ -12,7 +12,7 @@ import csv
 import json
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 #: The paper's SAC after 5e6 steps with 4 gradient steps per update (tab:sim_results):
@@ -40,6 +40,10 @@ class Curve:
     success: list[float]
     energy_success_j: list[float]
     position_error_m: list[float]
+    #: SAC's temperature alpha_ent [-] against env steps, from the run's TensorBoard events
+    #: (``train/ent_coef``); empty where the run has none (a committed CSV)
+    ent_coef_steps: list[int] = field(default_factory=list)
+    ent_coef: list[float] = field(default_factory=list)
 
 
 def read_curve(run_dir: Path, label: str | None = None) -> Curve:
@@ -59,9 +63,32 @@ def read_curve(run_dir: Path, label: str | None = None) -> Curve:
         x = float(v)
         return x if math.isfinite(x) else math.nan
 
+    ent_steps, ent = read_tb_scalar(Path(run_dir) / "tb", "train/ent_coef") if Path(run_dir).is_dir() else ([], [])
     return Curve(label or (path.stem if Path(run_dir).is_file() else Path(run_dir).name), [int(float(r["steps"])) for r in rows],
                  [num(r["success_rate"]) for r in rows], [num(r["energy_success_j"]) for r in rows],
-                 [num(r["final_position_error_m"]) for r in rows])
+                 [num(r["final_position_error_m"]) for r in rows], ent_steps, ent)
+
+
+def read_tb_scalar(tb_dir: Path, tag: str) -> tuple[list[int], list[float]]:
+    """``tag``'s values against steps over every TensorBoard event file in ``tb_dir`` (one per
+    start or resume of the run). A resume starts from its last checkpoint, before the point
+    where the previous process was stopped: the later file's values replace the earlier
+    ones from its first step on."""
+    files = sorted(Path(tb_dir).glob("events.out.tfevents.*")) if Path(tb_dir).is_dir() else []
+    if not files:
+        return [], []
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    series: list[tuple[int, float]] = []
+    for f in files:  # the file name's timestamp orders the starts
+        ea = EventAccumulator(str(f), size_guidance={"scalars": 0})
+        ea.Reload()
+        if tag not in ea.Tags()["scalars"]:
+            continue
+        pts = [(int(e.step), float(e.value)) for e in ea.Scalars(tag)]
+        if pts:
+            series = [x for x in series if x[0] < pts[0][0]] + pts
+    return [x[0] for x in series], [x[1] for x in series]
 
 
 def plot_curves(curves: list[Curve], png: Path) -> None:
@@ -72,11 +99,17 @@ def plot_curves(curves: list[Curve], png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    with_ent = any(c.ent_coef for c in curves)
+    fig, ax = plt.subplots(1, 4 if with_ent else 3, figsize=(20 if with_ent else 15, 4.2))
     for c in curves:
         ax[0].plot(c.steps, [100 * s for s in c.success], marker=".", label=c.label)
         ax[1].plot(c.steps, c.energy_success_j, marker=".", label=c.label)
         ax[2].plot(c.steps, [1e3 * e for e in c.position_error_m], marker=".", label=c.label)
+        if with_ent:
+            ax[3].plot(c.ent_coef_steps, c.ent_coef, label=c.label)
+    if with_ent:
+        ax[3].set_ylabel("SAC temperature alpha_ent [-] (train/ent_coef)")
+        ax[3].set_yscale("log")
     ax[0].scatter([PAPER_SAC_STEPS], [100 * PAPER_SAC_SUCCESS], marker="*", s=150, color="k", label="paper (tab:sim_results)")
     ax[1].scatter([PAPER_SAC_STEPS], [PAPER_SAC_ENERGY_SUCCESS_J], marker="*", s=150, color="k", label="paper")
     ax[0].set_ylabel("held-out success [%]")

@@ -49,3 +49,27 @@ def test_a_committed_progress_csv_is_read_like_its_run(tmp_path):
     c, r = read_curve(copy), read_curve(run)
     assert (c.steps, c.success, c.energy_success_j) == (r.steps, r.success, r.energy_success_j)
     assert c.label == "paper21_gs1_progress" and r.label == "gs1"
+
+
+def test_the_temperature_is_read_across_resumes_from_the_runs_tensorboard_events(tmp_path):
+    """Two event files, as a run stopped at 300 steps and resumed from its checkpoint at 200:
+    the resumed process's values replace the first one's from 200 on."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run = _run(tmp_path, "gs4", ["100000,10,0.0,inf,inf,50,0.2,1.5,3.0\n"])
+    tb = run / "tb"
+    for name, steps, value in (("1797811486.a", range(0, 301, 50), 0.01), ("1797899999.b", range(200, 401, 50), 0.1)):
+        w = SummaryWriter(str(tmp_path / name))
+        for k in steps:
+            w.add_scalar("train/ent_coef", value * (1 + k / 1000), k)
+        w.close()
+        (f,) = (tmp_path / name).glob("events.out.tfevents.*")
+        tb.mkdir(exist_ok=True)
+        f.rename(tb / f"events.out.tfevents.{name}")
+    c = read_curve(run)
+    assert c.ent_coef_steps == [0, 50, 100, 150, 200, 250, 300, 350, 400]
+    assert c.ent_coef[:4] == pytest.approx([0.01 * (1 + k / 1000) for k in (0, 50, 100, 150)])
+    assert c.ent_coef[4:] == pytest.approx([0.1 * (1 + k / 1000) for k in (200, 250, 300, 350, 400)])
+    out = tmp_path / "curve"
+    assert main([str(run), "--out", str(out)]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["runs"][0]["ent_coef_steps"][-1] == 400
