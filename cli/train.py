@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -33,8 +34,12 @@ def _cmd_curves(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from training.export import export_run
 
-    card = export_run(args.run_dir, args.out, name=args.name, checkpoint=args.checkpoint,
-                      eval_episodes=args.eval_episodes, eval_seed=args.eval_seed)
+    try:
+        card = export_run(args.run_dir, args.out, name=args.name, checkpoint=args.checkpoint,
+                          eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, overwrite=args.force)
+    except FileExistsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out} and its card (sha256 {card['weights_sha256'][:12]})")
     return 0
 
@@ -72,4 +77,5 @@ def add_export(sub) -> None:
     ex.add_argument("--checkpoint", default="best", help="best, last, or a checkpoint .zip")
     ex.add_argument("--eval-episodes", type=int, default=1000)
     ex.add_argument("--eval-seed", type=int, default=2026, help="report seed (never a training/selection seed)")
+    ex.add_argument("--force", action="store_true", help="write over an artifact already at --out")
     ex.set_defaults(func=_cmd_export)

@@ -97,6 +97,18 @@ def test_exported_actor_reproduces_sb3_actions(exported):
     assert one.passed and actor.act(obs[0]).shape == (7,)
 
 
+def test_an_artifact_already_there_is_not_overwritten(exported, capsys):
+    from cli.main import main as cli_main
+
+    run, out, _ = exported
+    before = {p: p.read_bytes() for p in (out, out.with_suffix(".npz"), out.with_suffix(".json"))}
+    with pytest.raises(FileExistsError, match="not overwritten"):
+        export_run(run, out, eval_episodes=0)
+    assert cli_main(["export", str(run), "--out", str(out), "--eval-episodes", "0"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in before} == before
+
+
 def test_card_contents(exported):
     _, out, card = exported
     for key in ("observation", "action", "joint_order", "limits", "training", "evaluation", "weights_sha256",

@@ -27,9 +27,15 @@ def actor_state_dict(model: SAC) -> dict[str, torch.Tensor]:
 
 
 def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, checkpoint: str = "best",
-               eval_episodes: int = 1000, eval_seed: int = 2026) -> dict:
-    """Write ``out`` (.pt) and its card; evaluate on ``eval_episodes`` targets from ``eval_seed``."""
+               eval_episodes: int = 1000, eval_seed: int = 2026, overwrite: bool = False) -> dict:
+    """Write ``out`` (.pt), its ``.npz`` and its card; evaluate on ``eval_episodes`` targets from
+    ``eval_seed``. An artifact already there (a shipped, committed one) is a FileExistsError
+    and stays as it is, unless ``overwrite``."""
     run_dir, out = Path(run_dir), Path(out)
+    there = [p for p in (out, out.with_suffix(".npz"), card_path_for(out)) if p.exists()]
+    if there and not overwrite:
+        raise FileExistsError(f"{', '.join(map(str, there))} exists: an artifact is not overwritten "
+                              "(choose another --out, or --force)")
     saved = json.loads((run_dir / "config.json").read_text())
     cfg = config_from_dict(saved["config"])
     state = json.loads((run_dir / "state.json").read_text()) if (run_dir / "state.json").exists() else {}
