@@ -73,11 +73,17 @@ def read_tb_scalar(tb_dir: Path, tag: str) -> tuple[list[int], list[float]]:
     """``tag``'s values against steps over every TensorBoard event file in ``tb_dir`` (one per
     start or resume of the run). A resume starts from its last checkpoint, before the point
     where the previous process was stopped: the later file's values replace the earlier
-    ones from its first step on."""
+    ones from its first step on (what the earlier process logged between the resumed
+    checkpoint and that first step, a few hundred steps, stays)."""
     files = sorted(Path(tb_dir).glob("events.out.tfevents.*")) if Path(tb_dir).is_dir() else []
     if not files:
         return [], []
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    try:  # tensorboard comes with the [train] extra, not with the service
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    except ImportError:
+        print(f"warning: {tb_dir} has TensorBoard events but tensorboard is not installed "
+              "(pip install -e '.[train]'): no temperature curve", file=sys.stderr)
+        return [], []
 
     series: list[tuple[int, float]] = []
     for f in files:  # the file name's timestamp orders the starts

@@ -86,7 +86,8 @@ def print_metrics(metrics: list[dict]) -> None:
         for col in ("joint", "|dq| mean", "|dq| max", "sat %", "|tau| mean", "|tau| max", "energy J"):
             jt.add_column(col, justify="right")
         # a per-joint mean over no samples (no episode ticked) is None: printed as "-"
-        dq_mean, tau_mean = pj["dq_abs_mean_rad_s"] or [None] * 7, pj["tau_abs_mean_nm"] or [None] * 7
+        none = [None] * len(pj["joint"])
+        dq_mean, tau_mean = pj["dq_abs_mean_rad_s"] or none, pj["tau_abs_mean_nm"] or none
         for i, j in enumerate(pj["joint"]):
             jt.add_row(j.replace("left_", "").replace("_joint", ""), _fmt(dq_mean[i], 2),
                        f"{pj['dq_abs_max_rad_s'][i]:.2f}", f"{pj['saturation_pct'][i]:.1f}",

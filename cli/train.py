@@ -12,8 +12,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from training.config import load_config
     from training.sac import train
 
-    cfg = load_config(args.config, total_steps=args.steps, learner=args.learner)
-    state = train(cfg, args.out if not args.resume else args.resume, seed=args.seed, resume=bool(args.resume))
+    if args.resume:
+        given = [f for f, v in (("--config", args.config), ("--learner", args.learner), ("--seed", args.seed)) if v is not None]
+        if given:
+            print(f"error: a resumed run keeps the config, learner and seed it started with: drop {' '.join(given)}",
+                  file=sys.stderr)
+            return 2
+        cfg = None if args.steps is None else load_config(None, total_steps=args.steps)
+        try:
+            state = train(cfg, args.resume, resume=True)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+    else:
+        cfg = load_config(args.config, total_steps=args.steps, learner=args.learner)
+        state = train(cfg, args.out, seed=0 if args.seed is None else args.seed)
     print(json.dumps(state.__dict__, indent=2))
     return 0
 
@@ -49,7 +62,7 @@ def add_train(sub) -> None:
     tr = sub.add_parser("train", help="train the SAC actor (training companion)")
     tr.add_argument("--config", default=None, help="TOML overriding the paper's defaults")
     tr.add_argument("--steps", type=int, default=None, help="total environment steps")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=int, default=None, help="new runs only (default 0)")
     tr.add_argument("--learner", choices=("sb3", "sbx"), default=None,
                     help="SAC implementation (default: the config's, sb3); a resumed run keeps its own")
     g = tr.add_mutually_exclusive_group(required=True)

@@ -106,10 +106,12 @@ def importable(module: str) -> bool:
         return False
 
 
-def rounding_sigma(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray, unit_roundoff: float) -> np.ndarray:
+def rounding_sigma(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray, unit_roundoff: float,
+                   squash: bool = True) -> np.ndarray:
     """Standard deviation (N, act_dim) of the rounding error of the MLP's actions evaluated in
     a precision of ``unit_roundoff`` on observations ``obs`` (N, obs_dim), by the model of the
-    module docstring (computed in float64)."""
+    module docstring (computed in float64); ``squash=False``: of the last layer's linear
+    output, before the tanh."""
     u = float(unit_roundoff)
     h = np.asarray(obs, dtype=np.float64)
     var = np.zeros_like(h)
@@ -121,6 +123,8 @@ def rounding_sigma(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray,
         if k < len(layers) - 1:
             active = z > 0
             var, h = np.where(active, var, 0.0), np.where(active, z, 0.0)
+        elif not squash:
+            h = z
         else:
             h = np.tanh(z)
             var = (1.0 - h * h) ** 2 * var + (u * h) ** 2

@@ -21,21 +21,29 @@ case $learner in
     sbx) run=${RUN:-train_runs/paper21_gs4_sbx}; py=("${SBX_PYTHON:-.venv-sbx/bin/python}" -m cli.main) ;;
     *) echo "LEARNER must be sb3 or sbx, got $learner" >&2; exit 2 ;;
 esac
-run=${run%/}
+run=$(realpath -m --relative-to=. "$run")
 config=${CONFIG:-configs/paper21_gs4.toml}
 seed=${SEED:-1}
 [[ -f $config ]] || { echo "no config $config" >&2; exit 2; }
 [[ $seed =~ ^[0-9]+$ ]] || { echo "SEED must be a non-negative integer, got $seed" >&2; exit 2; }
 mkdir -p "$(dirname "$run")"
-if [[ -f $run.pid ]] && kill -0 "$(cat $run.pid)" 2>/dev/null; then
-    echo "already running: pid $(cat $run.pid)"; exit 0
+if [[ -f $run/config.json && ( -n ${CONFIG+x} || -n ${SEED+x} ) ]]; then
+    # a run keeps the learner, config and seed it was started with
+    echo "$run is a run already: it resumes with its own config and seed; unset CONFIG and SEED," \
+         "or name a new RUN for another config or seed" >&2; exit 2
+fi
+if [[ -f $run.pid ]] && kill -0 "$(cat "$run.pid")" 2>/dev/null; then
+    echo "already running: pid $(cat "$run.pid")"; exit 0
 fi
 if [[ -f $run/checkpoints/last.zip ]]; then
-    args=(--resume "$run")   # the run keeps the learner it was started with
+    args=(--resume "$run")
 else
-    [[ -e $run && -n $(ls -A "$run" 2>/dev/null) && ! -f $run/config.json ]] && {
-        echo "$run exists and is not a training run: not touched" >&2; exit 2; }
-    rm -rf "$run"; args=(--config "$config" --learner "$learner" --seed "$seed" --out "$run")
+    if [[ -e $run && -n $(ls -A "$run" 2>/dev/null) ]]; then
+        # a run that never checkpointed (or not a run at all): moved aside, never deleted
+        aside="$run.stale-$(date +%Y%m%d-%H%M%S)"
+        mv "$run" "$aside"; echo "moved $run (no checkpoint to resume) to $aside" >&2
+    fi
+    args=(--config "$config" --learner "$learner" --seed "$seed" --out "$run")
 fi
 # SCHED_IDLE where chrt is there: the run takes only CPU nothing else wants (a nice value is
 # only a smaller share; see service.sync.lower_priority), so benchmarks and tests beside it

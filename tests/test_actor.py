@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -75,7 +76,9 @@ def test_sigterm_mid_run_checkpoints_where_it_stopped_and_resumes(tmp_path, monk
     m = SAC.load(tmp_path / "run" / "checkpoints" / "last.zip")
     assert m.num_timesteps == state.steps
     monkeypatch.setattr(sac.TrainCallback, "_on_step", original)
-    state = train(cfg, tmp_path / "run", resume=True)
+    with pytest.raises(ValueError, match="not shrink"):  # a resume never cuts the run's budget
+        train(replace(cfg, total_steps=1000), tmp_path / "run", resume=True)
+    state = train(None, tmp_path / "run", resume=True)  # None: the budget the run was started with
     assert state.steps >= 2000
 
 
@@ -107,6 +110,9 @@ def test_an_artifact_already_there_is_not_overwritten(exported, capsys):
     assert cli_main(["export", str(run), "--out", str(out), "--eval-episodes", "0"]) == 2
     assert "--force" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in before} == before
+    # --force: the same run, the same weights (and the fixture's evaluation, for the tests after this one)
+    card = export_run(run, out, eval_episodes=10, eval_seed=99, overwrite=True)
+    assert card["weights_sha256"] == json.loads(before[out.with_suffix(".json")])["weights_sha256"]
 
 
 def test_card_contents(exported):

@@ -1,6 +1,8 @@
 """The SAC learner option (issue 29): ``learner = "sb3" | "sbx"`` builds, trains, checkpoints
 and resumes with its replay buffer; SBX (optional, the ``train`` extra) is skipped where absent."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -93,7 +95,7 @@ def test_the_temperature_is_auto_or_a_positive_number_and_reaches_the_learner_as
     assert SACConfig(ent_coef="auto_0.5").ent_coef_value() == "auto_0.5"
     assert load_config("configs/paper21_gs4_ent0.02.toml").ent_coef_value() == 0.02
     assert SACConfig(ent_coef="0.05").ent_coef_value() == 0.05  # a string from an older card or CLI
-    for bad in ("automatic", "auto_x", "auto_0", "-0.1", 0.0, "nan", float("inf")):
+    for bad in ("automatic", "auto_x", "auto_0", "-0.1", 0.0, "nan", float("inf"), True):
         with pytest.raises(ValueError, match="ent_coef"):
             SACConfig(ent_coef=bad)
     cfg = load_config("configs/paper21_gs4_ent0.02.toml")
@@ -119,3 +121,17 @@ def test_a_fixed_temperature_builds_an_sbx_sac_with_it():
     model = build_sac(cfg, ReachVecEnv(1, cfg.env, seed=0), seed=0)
     assert type(model.ent_coef).__name__ == "ConstantEntropyCoef"
     assert float(model.ent_coef.apply({"params": model.ent_coef_state.params})) == pytest.approx(0.02)
+
+
+def test_a_resume_keeps_its_config_and_seed_and_never_shrinks_its_budget(tmp_path, capsys):
+    from cli.main import main as cli_main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"seed": 3, "config": SACConfig(total_steps=1000).to_dict()}))
+    for extra in (["--config", "configs/paper21_gs4.toml"], ["--seed", "4"], ["--learner", "sbx"]):
+        assert cli_main(["train", "--resume", str(run), *extra]) == 2
+        assert "keeps the config, learner and seed" in capsys.readouterr().err
+    assert cli_main(["train", "--resume", str(run), "--steps", "500"]) == 2
+    assert "not shrink it to 500" in capsys.readouterr().err
+    assert not (run / "checkpoints").exists()  # nothing trained

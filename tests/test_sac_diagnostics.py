@@ -35,8 +35,10 @@ def _obs(n: int = 64) -> np.ndarray:
     return np.random.default_rng(0).normal(size=(n, 21)).astype(np.float32)
 
 
-def _check(name, a, b, layers, obs):
-    res = compare(name, a, b, rounding_sigma(layers, obs, U_FLOAT32), U_FLOAT32, name, "")
+def _check(name, a, b, layers, obs, squash=True):
+    """a (the learner's float32) against b (our float64) within float32's rounding of the
+    network (policy_runtime.selfcheck's model; ``squash=False``: a linear head's output)."""
+    res = compare(name, a, b, rounding_sigma(layers, obs, U_FLOAT32, squash=squash), U_FLOAT32, name, "")
     assert res.passed, res
 
 
@@ -55,9 +57,8 @@ def test_sb3_deterministic_actor_and_gaussian_match_the_learners_own():
     _check("deterministic", a_sb3, actor.act(obs), _layers(actor, actor.mu), obs)
     with torch.no_grad():
         mean, log_std, _ = model.policy.actor.get_action_dist_params(torch.as_tensor(obs))
-    # the tanh of both (monotone, so equal tanh means equal arguments) in rounding_sigma's model
-    _check("log_std", np.tanh(log_std.numpy()), np.tanh(actor.log_std(obs)), _layers(actor, actor.log_std_head), obs)
-    _check("mean", np.tanh(mean.numpy()), np.tanh(actor.mean(obs)), _layers(actor, actor.mu), obs)
+    _check("log_std", log_std.numpy(), actor.log_std(obs), _layers(actor, actor.log_std_head), obs, squash=False)
+    _check("mean", mean.numpy(), actor.mean(obs), _layers(actor, actor.mu), obs, squash=False)
 
 
 def test_the_stochastic_actor_samples_the_gaussian_before_its_tanh():
@@ -78,12 +79,16 @@ def test_the_stochastic_actor_samples_the_gaussian_before_its_tanh():
 
 @pytest.mark.skipif(not sbx_available(), reason="sbx-rl (JAX) is not installed: the optional learner of the "
                     "[train] extra (pip install 'sbx-rl==0.28.0')")
-def test_sbx_deterministic_actor_matches_its_predict():
+def test_sbx_deterministic_actor_and_gaussian_match_the_learners_own():
     model = _model("sbx")
     actor = gaussian_actor(model, "sbx")
     obs = _obs()
     a, _ = model.predict(obs, deterministic=True)
     _check("sbx deterministic", a, actor.act(obs), _layers(actor, actor.mu), obs)
+    dist = model.policy.actor_state.apply_fn(model.policy.actor_state.params, obs).distribution  # before the tanh
+    _check("sbx mean", np.asarray(dist.mean()), actor.mean(obs), _layers(actor, actor.mu), obs, squash=False)
+    _check("sbx log_std", np.log(np.asarray(dist.stddev())), actor.log_std(obs), _layers(actor, actor.log_std_head),
+           obs, squash=False)
 
 
 def test_failure_breakdown_partitions_the_failures():
@@ -113,16 +118,23 @@ def test_diagnose_a_checkpoint_and_the_cli_refuses_to_overwrite(tmp_path, capsys
 
     model, run = _model("sb3", tmp_path)
     d = diagnose(run, "last", episodes=6, seed=11, samples=1, progress=False)
-    # the deterministic evaluation is training's own held-out evaluation of that model
+    # the deterministic evaluation is training's own held-out evaluation of that model (SB3's
+    # float32 actions): the same episodes' final errors. Tolerance: float32 rounds an action
+    # by ~6e-8 of Delta q_max = 0.17 rad; 300 steps of it move the hand by < 1e-5 m and turn it
+    # by < 1e-5 rad, 1e-4 leaves 10x room for the dynamics' amplification
     cfg = load_config("configs/paper21_gs4.toml", learner="sb3", **SMALL)
     from arm import load_arm_model
 
     arm = load_arm_model()
-    m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(model)), sample_target_set(arm, 6, 11),
-                                  cfg.env, arm, False, 11)
+    m, stats = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(model)), sample_target_set(arm, 6, 11),
+                                      cfg.env, arm, False, 11)
     assert d["deterministic"]["success_rate"] == m["success_rate"]
     f = d["deterministic"]["failure"]
-    assert f["failures"] == round(6 * (1 - m["success_rate"]))
+    assert f["failures"] == int((~stats.success).sum())
+    fail = ~stats.success
+    assert f["final_position_error_m_median"] == pytest.approx(float(np.median(stats.final_pos_m[fail])), abs=1e-4)
+    assert f["final_orientation_error_rad_median"] == pytest.approx(float(np.median(stats.final_ori_rad[fail])),
+                                                                    abs=1e-4)
     assert len(d["stochastic"]) == 1 and 0.0 <= d["stochastic"][0]["success_rate"] <= 1.0
     out = tmp_path / "d.json"
     assert main([str(run), "--episodes", "4", "--samples", "0", "--out", str(out)]) == 0

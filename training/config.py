@@ -54,6 +54,8 @@ class SACConfig:
         """``ent_coef`` as both learners take it: "auto" / "auto_<x>" as is, a fixed temperature
         as a float (SBX refuses its string). A ValueError for anything else."""
         v = self.ent_coef
+        if isinstance(v, bool):  # TOML's true is no temperature (float(True) would be 1)
+            raise ValueError(f"ent_coef must be 'auto', 'auto_<x>' or a fixed temperature, x > 0, got {v!r}")
         try:
             x = float(v.split("_", 1)[1]) if isinstance(v, str) and v.startswith("auto_") else (
                 None if v == "auto" else float(v))

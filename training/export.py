@@ -13,11 +13,12 @@ from stable_baselines3 import SAC
 
 from arm import JOINT_NAMES, load_arm_model
 from policy_runtime.actor import CARD_FORMAT, card_path_for, load_actor, sha256_file
+from policy_runtime.artifact import npz_path_for
 from policy_runtime.selfcheck import HINT_F32, U_FLOAT32, SelfCheckError, compare, rounding_sigma
 from policy_runtime.torch_actor import MLPActor, write_npz
 from training.config import config_from_dict, env_config_from_card  # noqa: F401 - env_config_from_card re-exported
 from training.env import build_specs
-from training.learners import load_sac, sbx_actor_state_dict
+from training.learners import load_sac, resolve_checkpoint, sbx_actor_state_dict
 
 
 def actor_state_dict(model: SAC) -> dict[str, torch.Tensor]:
@@ -32,17 +33,14 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
     ``eval_seed``. An artifact already there (a shipped, committed one) is a FileExistsError
     and stays as it is, unless ``overwrite``."""
     run_dir, out = Path(run_dir), Path(out)
-    there = [p for p in (out, out.with_suffix(".npz"), card_path_for(out)) if p.exists()]
+    there = [p for p in (out, npz_path_for(out), card_path_for(out)) if p.exists()]
     if there and not overwrite:
         raise FileExistsError(f"{', '.join(map(str, there))} exists: an artifact is not overwritten "
                               "(choose another --out, or --force)")
     saved = json.loads((run_dir / "config.json").read_text())
     cfg = config_from_dict(saved["config"])
     state = json.loads((run_dir / "state.json").read_text()) if (run_dir / "state.json").exists() else {}
-    ck = {"best": run_dir / "best" / "model.zip", "last": run_dir / "checkpoints" / "last.zip"}.get(checkpoint, Path(checkpoint))
-    if not ck.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {ck}")
-    model = load_sac(cfg.learner, ck, env=None)
+    model = load_sac(cfg.learner, resolve_checkpoint(run_dir, checkpoint), env=None)
     arm = load_arm_model()
     obs_spec, act_spec = build_specs(arm, cfg.env)
     sd = sbx_actor_state_dict(model) if cfg.learner == "sbx" else actor_state_dict(model)

@@ -79,13 +79,24 @@ def load_sac(learner: str, path, env):
     return sac_class("sb3").load(path, env=env, device="cpu")
 
 
-def sbx_actor_state_dict(model) -> dict:
-    """An SBX SAC actor's deterministic path as :class:`policy_runtime.torch_actor.MLPActor`'s
-    state dict (``latent_pi.<2i>.*`` for the hidden layers, ``mu.*`` for the mean head): flax
-    ``Dense_<i>`` kernels are (in, out), torch weights (out, in). The log-std head
-    (``Dense_<L+1>``) is not part of the deterministic actor."""
-    import torch
+def resolve_checkpoint(run_dir, checkpoint: str):
+    """The model file of ``checkpoint`` in a run: "best" (the held-out selection), "last"
+    (where the run is) or a path; FileNotFoundError where there is none."""
+    from pathlib import Path
 
+    run_dir = Path(run_dir)
+    ck = {"best": run_dir / "best" / "model.zip", "last": run_dir / "checkpoints" / "last.zip"}.get(
+        checkpoint, Path(checkpoint))
+    if not ck.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {ck}")
+    return ck
+
+
+def sbx_actor_layers(model) -> list[tuple]:
+    """An SBX SAC actor's dense layers as float32 (kernel (in, out), bias) pairs, in order: the
+    hidden layers, the mean head, the log-std head (sbx 0.28's ``SquashedGaussianActor``:
+    ``Dense_0 .. Dense_<L-1>``, then ``Dense_<L>`` the mean, ``Dense_<L+1>`` the log std). A
+    ValueError for any other layout."""
     params = model.policy.actor_state.params["params"] if "params" in model.policy.actor_state.params \
         else model.policy.actor_state.params
     hidden = len(model.policy.net_arch_pi) if hasattr(model.policy, "net_arch_pi") else None
@@ -93,11 +104,22 @@ def sbx_actor_state_dict(model) -> dict:
     hidden = len(dense) - 2 if hidden is None else hidden
     if len(dense) != hidden + 2:
         raise ValueError(f"unexpected SBX actor layout: {dense} for {hidden} hidden layers")
+    return [(np_array(params[k]["kernel"]), np_array(params[k]["bias"])) for k in dense]
+
+
+def sbx_actor_state_dict(model) -> dict:
+    """An SBX SAC actor's deterministic path as :class:`policy_runtime.torch_actor.MLPActor`'s
+    state dict (``latent_pi.<2i>.*`` for the hidden layers, ``mu.*`` for the mean head): flax
+    kernels are (in, out), torch weights (out, in). The log-std head is not part of the
+    deterministic actor."""
+    import torch
+
+    layers = sbx_actor_layers(model)[:-1]
     sd = {}
-    for i, name in enumerate(dense[:hidden + 1]):
-        prefix = f"latent_pi.{2 * i}" if i < hidden else "mu"
-        sd[f"{prefix}.weight"] = torch.tensor(np_array(params[name]["kernel"]).T.copy())
-        sd[f"{prefix}.bias"] = torch.tensor(np_array(params[name]["bias"]).copy())
+    for i, (kernel, bias) in enumerate(layers):
+        prefix = f"latent_pi.{2 * i}" if i < len(layers) - 1 else "mu"
+        sd[f"{prefix}.weight"] = torch.tensor(kernel.T.copy())
+        sd[f"{prefix}.bias"] = torch.tensor(bias.copy())
     return sd
 
 

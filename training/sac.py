@@ -196,21 +196,30 @@ class TrainCallback(BaseCallback):
         self.bar.close()
 
 
-def train(cfg: SACConfig, run_dir: str | Path, seed: int = 0, resume: bool = False) -> RunState:
-    """Train (or resume) a run in ``run_dir`` until ``cfg.total_steps`` environment steps."""
+def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: bool = False) -> RunState:
+    """Train (or resume) a run in ``run_dir`` until ``cfg.total_steps`` environment steps.
+
+    A resumed run keeps the config and seed it started with; ``cfg`` then only gives its
+    step budget, which may extend the saved one, never shrink it (a ValueError); ``None``
+    keeps the saved budget."""
     run_dir = Path(run_dir)
-    torch.set_num_threads(cfg.torch_threads)
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         seed = saved["seed"]
         cfg_saved = config_from_dict(saved["config"])
-        # a resumed run may only extend its step budget
-        cfg = cfg_saved if cfg.total_steps == cfg_saved.total_steps else \
-            config_from_dict({**saved["config"], "total_steps": cfg.total_steps})
+        budget = cfg_saved.total_steps if cfg is None else cfg.total_steps
+        if budget < cfg_saved.total_steps:
+            raise ValueError(f"{run_dir} was started for {cfg_saved.total_steps} steps: a resume may extend "
+                             f"its budget, not shrink it to {budget}")
+        cfg = cfg_saved if budget == cfg_saved.total_steps else \
+            config_from_dict({**saved["config"], "total_steps": budget})
     else:
+        if cfg is None:
+            raise ValueError("a new run needs its config")
         if (run_dir / "checkpoints" / "last.zip").exists():
             raise FileExistsError(f"{run_dir} already holds a run; use --resume")
         run_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
     (run_dir / "config.json").write_text(json.dumps({"seed": seed, "config": cfg.to_dict()}, indent=2))
     state = RunState.load(run_dir / "state.json") if resume else RunState()
     env = ReachVecEnv(cfg.n_envs, cfg.env, seed=seed + 17 * (state.steps // 1000 + 1))

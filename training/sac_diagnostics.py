@@ -23,8 +23,8 @@ import numpy as np
 
 from training.config import config_from_dict
 from training.env import BatchedReachEnv, StepResult
-from training.evaluation import ActorBatchController, run_kinematic_episodes, strict_json_value
-from training.learners import load_sac, np_array
+from training.evaluation import ActorBatchController, run_kinematic_episodes, write_json
+from training.learners import load_sac, resolve_checkpoint, sbx_actor_layers
 
 #: a closest approach within this many tolerances (max of e_p/d_p and e_o/d_o) is a near miss [-]
 #: (ours: 1.25 = 5 cm / 0.19 rad, a miss a small correction would turn into a success)
@@ -76,11 +76,7 @@ class GaussianActor:
 def gaussian_actor(model, learner: str) -> GaussianActor:
     """The actor of an SB3 or SBX SAC ``model`` (its weights as float64 arrays, (in, out))."""
     if learner == "sbx":
-        params = model.policy.actor_state.params
-        params = params.get("params", params)
-        dense = sorted((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
-        layers = [(np_array(params[k]["kernel"]).astype(np.float64), np_array(params[k]["bias"]).astype(np.float64))
-                  for k in dense]
+        layers = [(k.astype(np.float64), b.astype(np.float64)) for k, b in sbx_actor_layers(model)]
         return GaussianActor(layers[:-2], layers[-2], layers[-1])
     actor = model.policy.actor
     lin = [m for m in actor.latent_pi if hasattr(m, "weight")]
@@ -159,9 +155,7 @@ def diagnose(run_dir: Path, checkpoint: str, episodes: int, seed: int, samples: 
 
     saved = json.loads((run_dir / "config.json").read_text())
     cfg = config_from_dict(saved["config"])
-    ck = {"best": run_dir / "best" / "model.zip", "last": run_dir / "checkpoints" / "last.zip"}.get(checkpoint, Path(checkpoint))
-    if not ck.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {ck}")
+    ck = resolve_checkpoint(run_dir, checkpoint)
     model = load_sac(cfg.learner, ck, env=None)
     actor = gaussian_actor(model, cfg.learner)
     arm = load_arm_model()
@@ -219,8 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(strict_json_value(d), indent=1))
+    write_json(d, args.out)
     det = d["deterministic"]
     print(f"{d['checkpoint_steps']} steps, {args.episodes} targets (seed {args.seed}): deterministic "
           f"{100 * det['success_rate']:.1f} % ({_j(det['energy_success_j'])} on successes); stochastic "
