@@ -115,6 +115,15 @@ def test_an_artifact_already_there_is_not_overwritten(exported, capsys):
     assert card["weights_sha256"] == json.loads(before[out.with_suffix(".json")])["weights_sha256"]
 
 
+def test_a_last_checkpoints_card_does_not_claim_the_selection(exported, tmp_path):
+    run, _, card = exported
+    assert card["training"]["checkpoint"] == "best" and "success_rate" in card["training"]["selection"]
+    last = export_run(run, tmp_path / "last.pt", checkpoint="last", eval_episodes=0)
+    sel = last["training"]["selection"]
+    assert "not the held-out selection" in sel["criterion"] and "success_rate" not in sel
+    assert sel["best_held_out"]["steps"] == json.loads((run / "best" / "eval.json").read_text())["steps"]
+
+
 def test_card_contents(exported):
     _, out, card = exported
     for key in ("observation", "action", "joint_order", "limits", "training", "evaluation", "weights_sha256",

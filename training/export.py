@@ -69,10 +69,19 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
             "checkpoint_steps": int(model.num_timesteps),
             "run_steps": state.get("steps"),
             "wall_clock_s": state.get("wall_clock_s"),
-            "selection": {"criterion": "held-out success rate, then energy on successes",
-                          "eval_seed": cfg.eval_seed, "episodes": cfg.eval_episodes,
-                          "success_rate": best_eval.get("success_rate"),
-                          "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")},
+            # what chose this checkpoint: the held-out selection ("best"), or the run's last
+            # checkpoint (the paper's protocol: the checkpoint at the step budget), beside which
+            # the selection's best is named, not claimed for these weights
+            "selection": ({"criterion": "held-out success rate, then energy on successes",
+                           "eval_seed": cfg.eval_seed, "episodes": cfg.eval_episodes,
+                           "success_rate": best_eval.get("success_rate"),
+                           "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")}
+                          if checkpoint == "best" else
+                          {"criterion": f"the checkpoint {checkpoint!r}, not the held-out selection",
+                           "best_held_out": {"steps": best_eval.get("steps"), "eval_seed": cfg.eval_seed,
+                                             "episodes": cfg.eval_episodes,
+                                             "success_rate": best_eval.get("success_rate"),
+                                             "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")}}),
         },
     }
     card_path_for(out).write_text(json.dumps(card, indent=2))
