@@ -15,6 +15,7 @@ from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
 from tests.service_helpers import Q_FAR, Q_REACHABLE, reachable_body, wait_settled  # noqa: E402
 
+
 @pytest.fixture()
 def service(tmp_path, request):
     opts = dict(runs_dir=tmp_path / "runs", realtime=False, telemetry=False, rerun=False)

@@ -80,8 +80,6 @@ class BlendBackend:
         self.inner.close()
 
 
-
-
 def test_blend_backend_is_engaged_by_the_worker_and_keeps_holding_through_a_fault(tmp_path):
     be = BlendBackend()
     m = TrialManager(load_settings(runs_dir=tmp_path / "runs", realtime=True, telemetry=False, rerun=False,
