@@ -6,11 +6,9 @@ import json
 import numpy as np
 import pytest
 
+from tests.learner_helpers import needs_sbx
 from training.config import SACConfig, config_from_dict, load_config
 from training.learners import SBX_MISSING, sac_class, sbx_available
-
-needs_sbx = pytest.mark.skipif(not sbx_available(), reason="sbx-rl (JAX) is not installed: "
-                               "the optional learner of the [train] extra (pip install 'sbx-rl==0.28.0')")
 
 
 def test_learner_is_validated_and_defaults_to_sb3():

@@ -9,7 +9,8 @@ import pytest
 
 from policy_runtime.selfcheck import U_FLOAT32, compare, rounding_sigma
 from training.config import load_config
-from training.learners import build_sac, sbx_available
+from tests.learner_helpers import needs_sbx
+from training.learners import build_sac
 from training.sac_diagnostics import (NEAR_MISS_TOLERANCES, diagnose, failure_breakdown, gaussian_actor,
                                       main, success_by_travel)
 from training.vec_env import ReachVecEnv
@@ -77,8 +78,7 @@ def test_the_stochastic_actor_samples_the_gaussian_before_its_tanh():
     assert np.array_equal(a1, a2) and not np.array_equal(a1, actor.act(obs[:8]))
 
 
-@pytest.mark.skipif(not sbx_available(), reason="sbx-rl (JAX) is not installed: the optional learner of the "
-                    "[train] extra (pip install 'sbx-rl==0.28.0')")
+@needs_sbx
 def test_sbx_deterministic_actor_and_gaussian_match_the_learners_own():
     model = _model("sbx")
     actor = gaussian_actor(model, "sbx")
