@@ -28,15 +28,13 @@ from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import QueueFull, ReachRequest, TrialManager  # noqa: E402
 from tests.realtime_helpers import wait_until  # noqa: E402
+from tests.service_helpers import Q_FAR, Q_REACHABLE, reachable_body  # noqa: E402
 
 ARM = load_arm_model()
-Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
-Q_FAR = np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0])  # ~1 s of min-jerk from q = 0
 
 
 def reach_body(q=Q_REACHABLE, **extra):
-    p, R = ARM.fk(q)
-    return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "controller": "minjerk", **extra}
+    return reachable_body(q, controller="minjerk", **extra)
 
 
 def reach_request(q=Q_REACHABLE, **extra) -> ReachRequest:

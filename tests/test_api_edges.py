@@ -14,30 +14,20 @@ import warnings
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 from fastapi.testclient import TestClient  # noqa: E402
 
-from arm import load_arm_model  # noqa: E402
-from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
 from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
 from tests.realtime_helpers import wait_until  # noqa: E402
+from tests.service_helpers import Q_FAR, reachable_body  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-ARM = load_arm_model()
-Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
-Q_FAR = np.array([-1.4, 0.2, 0.0, 0.3, 0.0, 0.0, 0.0])  # ~1 s of min-jerk from q = 0
 CLIENT, OPERATOR = "client-secret-value-7f3a9c1d", "operator-secret-value-2b8e4f60"
 ERROR_KEYS = {"error", "message"}
-
-
-def reachable_body(q=Q_REACHABLE, **extra):
-    p, R = ARM.fk(q)
-    return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), **extra}
 
 
 def _free_port() -> int:

@@ -28,10 +28,10 @@ from service.api import create_app  # noqa: E402
 from service.settings import load_settings  # noqa: E402
 from service.trials import TrialManager  # noqa: E402
 from sim_backend.mujoco_backend import MujocoBackend  # noqa: E402
+from tests.service_helpers import Q_REACHABLE  # noqa: E402
 
 ARM = load_arm_model()
 POWER = build_power_model(ARM)
-Q_REACHABLE = np.array([-0.6, 0.4, 0.1, 0.8, 0.2, 0.1, 0.0])
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,211 @@
+"""Every saved checkpoint of a SAC run evaluated on one fixed target set (issue 29): the
+deterministic actor's success and energy at each checkpoint, beside what training saw
+(SB3/SBX ``rollout/ep_rew_mean`` and ``rollout/success_rate`` of the stochastic actor, from the
+run's TensorBoard events), and the checkpoint each selection rule picks.
+
+Why: a run's own held-out evaluation is 200 targets every 1e5 steps (a binomial standard
+error of 3.5 points at 40 %); a sweep on 1000 targets every 5e4 steps (1.5 points) tells how
+much of a run's swing is the policy and what a selection rule is worth. Selection on the
+sweep's targets, then evaluated on the report targets (seed 2026) with ``training.sac_diagnostics``,
+is an honest selection: the sweep's seed must not be the report's (refused).
+
+    .venv-sbx/bin/python -m analysis.checkpoint_sweep train_runs/paper21_gs4_sbx \
+        --seed 2027 --episodes 1000 --from-steps 1000000 --out results/training/paper21_sac_gs4_sweep.csv
+
+Resumable: rows already in ``--out`` (same run, seed and episodes: its ``.json`` sidecar)
+are kept and skipped; a sidecar that disagrees is refused, never written over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import re
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from analysis.learning_curve import read_tb_scalar
+from training.config import config_from_dict
+from training.evaluation import ActorBatchController, run_kinematic_episodes
+from training.learners import load_sac
+from training.sac_diagnostics import gaussian_actor
+
+#: the report seed of tab:sim_results (``g1reach eval --seed 2026``, docs/reproduction.md): a
+#: sweep that selects on it would select on the test set
+REPORT_SEED = 2026
+COLUMNS = ("steps", "success_rate", "energy_success_j", "final_position_error_m", "final_orientation_error_rad",
+           "ep_rew_mean", "rollout_success_rate")
+_STEPS_RE = re.compile(r"steps_(\d+)\.zip$")
+
+
+class SweepError(ValueError):
+    """A sweep that cannot run as asked. Attributes: ``path``, ``reason``."""
+
+    def __init__(self, path: Path, reason: str) -> None:
+        self.path, self.reason = path, reason
+        super().__init__(f"{path}: {reason}")
+
+
+@dataclass(frozen=True)
+class SweepRow:
+    """One checkpoint: ``steps`` [env steps]; on the sweep's targets, deterministic:
+    ``success_rate`` [-], ``energy_success_j`` [J] (NaN where none succeeded), final errors,
+    means over episodes [m], [rad]; from training's log, the last value at or before
+    ``steps``: ``ep_rew_mean`` [-] (mean return of the last 100 training episodes) and
+    ``rollout_success_rate`` [-] (NaN where the run logged none)."""
+
+    steps: int
+    success_rate: float
+    energy_success_j: float
+    final_position_error_m: float
+    final_orientation_error_rad: float
+    ep_rew_mean: float
+    rollout_success_rate: float
+
+
+def checkpoints(run_dir: Path, from_steps: int = 0, to_steps: int | None = None,
+                every_steps: int | None = None) -> list[tuple[int, Path]]:
+    """The run's ``checkpoints/steps_<n>.zip`` within [from_steps, to_steps], sorted, those
+    at a multiple of ``every_steps`` where given."""
+    out = []
+    for p in (Path(run_dir) / "checkpoints").glob("steps_*.zip"):
+        m = _STEPS_RE.search(p.name)
+        if not m:
+            continue
+        n = int(m.group(1))
+        if n < from_steps or (to_steps is not None and n > to_steps) or (every_steps and n % every_steps):
+            continue
+        out.append((n, p))
+    return sorted(out)
+
+
+def value_at(steps: list[int], values: list[float], at_steps: int) -> float:
+    """The last logged value at or before ``at_steps`` (NaN where there is none)."""
+    i = int(np.searchsorted(np.asarray(steps), at_steps, side="right")) - 1
+    return float(values[i]) if steps and i >= 0 else math.nan
+
+
+def evaluate_checkpoint(path: Path, learner: str, env_config, targets, arm) -> dict:
+    """The deterministic actor of the checkpoint at ``path`` on ``targets`` (kinematic
+    environment ``env_config``, the run's own): ``run_kinematic_episodes``' metrics."""
+    model = load_sac(learner, path, env=None)
+    actor = gaussian_actor(model, learner)
+    metrics, _ = run_kinematic_episodes(ActorBatchController(actor, "deterministic"), targets, env_config, arm,
+                                        progress=False)
+    return metrics
+
+
+def read_rows(csv_path: Path) -> list[SweepRow]:
+    if not csv_path.is_file():
+        return []
+    with csv_path.open() as f:
+        return [SweepRow(int(r["steps"]), *(float(r[k]) for k in COLUMNS[1:])) for r in csv.DictReader(f)]
+
+
+def _sidecar(run_dir: Path, seed: int, episodes: int) -> dict:
+    return {"run": os.path.normpath(str(run_dir)), "seed": seed, "episodes": episodes, "policy": "deterministic",
+            "environment": "kinematic (the run's config)", "columns": list(COLUMNS)}
+
+
+def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: int = 0, to_steps: int | None = None,
+          every_steps: int | None = None, progress: bool = True) -> list[SweepRow]:
+    """Evaluate every checkpoint of the run not yet in ``out_csv`` and append its row (the
+    file is flushed after each, so a stopped sweep resumes where it was)."""
+    from arm import load_arm_model
+    from training.targets import sample_target_set
+
+    run_dir = Path(run_dir)
+    if seed == REPORT_SEED:
+        raise SweepError(out_csv, f"seed {seed} is the report seed: select on other targets, report on {REPORT_SEED}")
+    if episodes < 1:
+        raise SweepError(out_csv, f"episodes must be >= 1, got {episodes}")
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        raise SweepError(run_dir, "no config.json (not a training run)")
+    side = out_csv.with_suffix(".json")
+    meta = _sidecar(run_dir, seed, episodes)
+    if side.is_file():
+        old = json.loads(side.read_text())
+        if old != meta:
+            raise SweepError(side, f"made for {old}, asked {meta}: name another --out")
+    elif out_csv.exists():
+        raise SweepError(out_csv, "exists without its .json sidecar: not a sweep of this run")
+    cfg = config_from_dict(json.loads(cfg_path.read_text())["config"])
+    todo = checkpoints(run_dir, from_steps, to_steps, every_steps)
+    if not todo:
+        raise SweepError(run_dir, f"no checkpoints/steps_*.zip in [{from_steps}, {to_steps}]")
+    rows = read_rows(out_csv)
+    done = {r.steps for r in rows}
+    arm = load_arm_model()
+    targets = sample_target_set(arm, episodes, seed)
+    tb = run_dir / "tb"
+    rew = read_tb_scalar(tb, "rollout/ep_rew_mean")
+    succ = read_tb_scalar(tb, "rollout/success_rate")
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    side.write_text(json.dumps(meta, indent=1))
+    new_file = not out_csv.exists()
+    with out_csv.open("a", newline="") as f:
+        w = csv.writer(f)
+        if new_file:
+            w.writerow(COLUMNS)
+        for k, (n, path) in enumerate(todo):
+            if n in done:
+                continue
+            m = evaluate_checkpoint(path, cfg.learner, cfg.env, targets, arm)
+            e = m["energy_success_j"]["mean"]
+            row = SweepRow(n, m["success_rate"], math.nan if e is None else e, m["final_position_error_m"]["mean"],
+                           m["final_orientation_error_rad"]["mean"], value_at(*rew, n), value_at(*succ, n))
+            w.writerow([getattr(row, c) for c in COLUMNS])
+            f.flush()
+            rows.append(row)
+            if progress:
+                print(f"[{k + 1}/{len(todo)}] {n} steps: success {100 * row.success_rate:.1f} %, "
+                      f"ep_rew_mean {row.ep_rew_mean:.1f}", file=sys.stderr, flush=True)
+    return sorted(rows, key=lambda r: r.steps)
+
+
+def selections(rows: list[SweepRow]) -> dict:
+    """The checkpoint each rule picks: ``max_ep_rew_mean`` (the paper's rule for its lineage,
+    sec:lineage: highest mean training reward), ``max_sweep_success`` (the most successful
+    on the sweep's targets); and the spread of success over the rows."""
+    if not rows:
+        return {}
+    by_rew = [r for r in rows if math.isfinite(r.ep_rew_mean)]
+    s = np.array([r.success_rate for r in rows])
+    out = {"checkpoints": len(rows), "steps": [rows[0].steps, rows[-1].steps],
+           "success_mean": float(s.mean()), "success_std": float(s.std()), "success_min": float(s.min()),
+           "success_max": float(s.max()),
+           "max_sweep_success": asdict(max(rows, key=lambda r: (r.success_rate, -r.steps)))}
+    if by_rew:
+        out["max_ep_rew_mean"] = asdict(max(by_rew, key=lambda r: (r.ep_rew_mean, -r.steps)))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path, help="a training run folder (config.json, checkpoints/, tb/)")
+    ap.add_argument("--seed", type=int, required=True, help=f"targets (not the report seed {REPORT_SEED})")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--from-steps", type=int, default=0)
+    ap.add_argument("--to-steps", type=int, default=None)
+    ap.add_argument("--every-steps", type=int, default=None, help="only checkpoints at multiples of this [steps]")
+    ap.add_argument("--out", type=Path, required=True, help="CSV (resumed; its .json sidecar names the sweep)")
+    args = ap.parse_args(argv)
+    try:
+        rows = sweep(args.run, args.out, args.seed, args.episodes, args.from_steps, args.to_steps, args.every_steps)
+    except SweepError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sel = selections(rows)
+    print(json.dumps(sel, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
