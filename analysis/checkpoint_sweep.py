@@ -40,7 +40,7 @@ from training.sac_diagnostics import gaussian_actor
 #: sweep that selects on it would select on the test set
 REPORT_SEED = 2026
 COLUMNS = ("steps", "success_rate", "energy_success_j", "final_position_error_m", "final_orientation_error_rad",
-           "ep_rew_mean", "rollout_success_rate")
+           "return_mean", "ep_rew_mean", "rollout_success_rate")
 _STEPS_RE = re.compile(r"steps_(\d+)\.zip$")
 
 
@@ -56,7 +56,8 @@ class SweepError(ValueError):
 class SweepRow:
     """One checkpoint: ``steps`` [env steps]; on the sweep's targets, deterministic:
     ``success_rate`` [-], ``energy_success_j`` [J] (NaN where none succeeded), final errors,
-    means over episodes [m], [rad]; from training's log, the last value at or before
+    means over episodes [m], [rad], ``return_mean`` [-] (the undiscounted episode reward, the
+    quantity SB3's ``EvalCallback`` ranks by); from training's log, the last value at or before
     ``steps``: ``ep_rew_mean`` [-] (mean return of the last 100 training episodes) and
     ``rollout_success_rate`` [-] (NaN where the run logged none)."""
 
@@ -65,6 +66,7 @@ class SweepRow:
     energy_success_j: float
     final_position_error_m: float
     final_orientation_error_rad: float
+    return_mean: float
     ep_rew_mean: float
     rollout_success_rate: float
 
@@ -91,14 +93,34 @@ def value_at(steps: list[int], values: list[float], at_steps: int) -> float:
     return float(values[i]) if steps and i >= 0 else math.nan
 
 
+class ReturnRecorder:
+    """Wraps a batch controller; per episode, the sum of its rewards until it ends [-]."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.name = inner, inner.name
+        self.returns: np.ndarray | None = None
+        self.done: np.ndarray | None = None
+
+    def reset(self, env) -> None:
+        self.returns, self.done = np.zeros(env.n), np.zeros(env.n, bool)
+        self.inner.reset(env)
+
+    def step(self, env, obs: np.ndarray):
+        res = self.inner.step(env, obs)
+        act = ~self.done
+        self.returns[act] += res.reward[act]
+        self.done |= act & (res.terminated | res.truncated)
+        return res
+
+
 def evaluate_checkpoint(path: Path, learner: str, env_config, targets, arm) -> dict:
     """The deterministic actor of the checkpoint at ``path`` on ``targets`` (kinematic
-    environment ``env_config``, the run's own): ``run_kinematic_episodes``' metrics."""
+    environment ``env_config``, the run's own): ``run_kinematic_episodes``' metrics, with
+    ``return_mean`` (the mean episode return)."""
     model = load_sac(learner, path, env=None)
-    actor = gaussian_actor(model, learner)
-    metrics, _ = run_kinematic_episodes(ActorBatchController(actor, "deterministic"), targets, env_config, arm,
-                                        progress=False)
-    return metrics
+    rec = ReturnRecorder(ActorBatchController(gaussian_actor(model, learner), "deterministic"))
+    metrics, _ = run_kinematic_episodes(rec, targets, env_config, arm, progress=False)
+    return {**metrics, "return_mean": float(rec.returns.mean())}
 
 
 def read_rows(csv_path: Path) -> list[SweepRow]:
@@ -160,7 +182,8 @@ def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: in
             m = evaluate_checkpoint(path, cfg.learner, cfg.env, targets, arm)
             e = m["energy_success_j"]["mean"]
             row = SweepRow(n, m["success_rate"], math.nan if e is None else e, m["final_position_error_m"]["mean"],
-                           m["final_orientation_error_rad"]["mean"], value_at(*rew, n), value_at(*succ, n))
+                           m["final_orientation_error_rad"]["mean"], m["return_mean"], value_at(*rew, n),
+                           value_at(*succ, n))
             w.writerow([getattr(row, c) for c in COLUMNS])
             f.flush()
             rows.append(row)
@@ -171,9 +194,11 @@ def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: in
 
 
 def selections(rows: list[SweepRow]) -> dict:
-    """The checkpoint each rule picks: ``max_ep_rew_mean`` (the paper's rule for its lineage,
-    sec:lineage: highest mean training reward), ``max_sweep_success`` (the most successful
-    on the sweep's targets); and the spread of success over the rows."""
+    """The checkpoint each rule picks: ``max_return`` (the paper's rule, sec:lineage: SB3's
+    ``EvalCallback``, the highest mean reward of the deterministic policy on held-out
+    episodes, here the sweep's), ``max_sweep_success`` (the most successful on the sweep's
+    targets), ``max_ep_rew_mean`` (the highest mean return of training's own stochastic
+    episodes); and the spread of success over the rows."""
     if not rows:
         return {}
     by_rew = [r for r in rows if math.isfinite(r.ep_rew_mean)]
@@ -181,7 +206,8 @@ def selections(rows: list[SweepRow]) -> dict:
     out = {"checkpoints": len(rows), "steps": [rows[0].steps, rows[-1].steps],
            "success_mean": float(s.mean()), "success_std": float(s.std()), "success_min": float(s.min()),
            "success_max": float(s.max()),
-           "max_sweep_success": asdict(max(rows, key=lambda r: (r.success_rate, -r.steps)))}
+           "max_sweep_success": asdict(max(rows, key=lambda r: (r.success_rate, -r.steps))),
+           "max_return": asdict(max(rows, key=lambda r: (r.return_mean, -r.steps)))}
     if by_rew:
         out["max_ep_rew_mean"] = asdict(max(by_rew, key=lambda r: (r.ep_rew_mean, -r.steps)))
     return out

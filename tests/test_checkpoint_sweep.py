@@ -57,6 +57,7 @@ def test_checkpoints_in_range_and_on_a_grid(run):
 
 def test_a_row_is_the_checkpoints_own_evaluation_and_the_logged_reward(run, tmp_path):
     from arm import load_arm_model
+    from training.env import BatchedReachEnv
     from training.evaluation import ActorBatchController, run_kinematic_episodes
     from training.learners import load_sac
     from training.sac import SB3ActorAdapter
@@ -67,13 +68,25 @@ def test_a_row_is_the_checkpoints_own_evaluation_and_the_logged_reward(run, tmp_
     assert [r.steps for r in rows] == [48]
     arm = load_arm_model()
     model = load_sac("sb3", root / "checkpoints" / "steps_48.zip", env=None)
-    m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(model)), sample_target_set(arm, 5, 11),
-                                  cfg.env, arm, False)
+    targets = sample_target_set(arm, 5, 11)
+    m, _ = run_kinematic_episodes(ActorBatchController(SB3ActorAdapter(model)), targets, cfg.env, arm, False)
+    # the return, summed here from the environment's own rewards step by step until each ends
+    env = BatchedReachEnv(5, cfg.env, seed=0, arm=arm)
+    obs, ret, done = env.reset(targets), np.zeros(5), np.zeros(5, bool)
+    adapter = SB3ActorAdapter(model)
+    while not done.all():
+        res = env.step(adapter.act(obs))
+        ret[~done] += res.reward[~done]
+        done |= res.terminated | res.truncated
+        obs = res.obs
     # our float64 actor against SB3's float32 actions: float32 rounds an action by ~6e-8 of
     # Delta q_max = 0.17 rad, 300 steps move the hand < 1e-5 m / turn it < 1e-5 rad; 1e-4 is 10x room
     assert rows[0].success_rate == m["success_rate"]
     assert rows[0].final_position_error_m == pytest.approx(m["final_position_error_m"]["mean"], abs=1e-4)
     assert rows[0].final_orientation_error_rad == pytest.approx(m["final_orientation_error_rad"]["mean"], abs=1e-4)
+    # rewards are float64 sums of the same steps: the float32 action's rounding bound as above,
+    # carried by a per-step reward of O(1..700) over <= 300 steps: 1e-2 absolute is ample
+    assert rows[0].return_mean == pytest.approx(ret.mean(), abs=1e-2)
     assert (rows[0].ep_rew_mean, rows[0].rollout_success_rate) == (5.0, 0.25)  # logged at 40 <= 48
 
 
@@ -122,10 +135,11 @@ def test_refuses_the_report_seed_and_another_sweeps_file(run, tmp_path):
 
 def test_selections_pick_by_their_own_rule():
     nan = math.nan
-    rows = [SweepRow(100, 0.30, 40.0, 0.1, 0.5, 400.0, 0.5), SweepRow(200, 0.45, 42.0, 0.09, 0.4, 380.0, 0.5),
-            SweepRow(300, 0.35, 41.0, 0.1, 0.5, 450.0, 0.55), SweepRow(400, 0.45, 39.0, 0.1, 0.5, nan, nan)]
+    rows = [SweepRow(100, 0.30, 40.0, 0.1, 0.5, 250.0, 400.0, 0.5), SweepRow(200, 0.45, 42.0, 0.09, 0.4, 330.0, 380.0, 0.5),
+            SweepRow(300, 0.35, 41.0, 0.1, 0.5, 260.0, 450.0, 0.55), SweepRow(400, 0.45, 39.0, 0.1, 0.5, 340.0, nan, nan)]
     s = selections(rows)
     assert s["max_ep_rew_mean"]["steps"] == 300
+    assert s["max_return"]["steps"] == 400
     assert s["max_sweep_success"]["steps"] == 200  # a tie goes to the earlier checkpoint
     assert s["success_mean"] == pytest.approx(np.mean([0.30, 0.45, 0.35, 0.45]))
     assert (s["success_min"], s["success_max"], s["checkpoints"]) == (0.30, 0.45, 4)
