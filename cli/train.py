@@ -13,7 +13,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from training.sac import train
 
     if args.resume:
-        given = [f for f, v in (("--config", args.config), ("--learner", args.learner), ("--seed", args.seed)) if v is not None]
+        given = [f for f, v in (("--config", args.config), ("--learner", args.learner), ("--seed", args.seed),
+                                ("--init-from", args.init_from)) if v is not None]
         if given:
             print(f"error: a resumed run keeps the config, learner and seed it started with: drop {' '.join(given)}",
                   file=sys.stderr)
@@ -26,7 +27,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
             return 2
     else:
         cfg = load_config(args.config, total_steps=args.steps, learner=args.learner)
-        state = train(cfg, args.out, seed=0 if args.seed is None else args.seed)
+        try:
+            state = train(cfg, args.out, seed=0 if args.seed is None else args.seed, init_from=args.init_from)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     print(json.dumps(state.__dict__, indent=2))
     return 0
 
@@ -65,6 +70,9 @@ def add_train(sub) -> None:
     tr.add_argument("--seed", type=int, default=None, help="new runs only (default 0)")
     tr.add_argument("--learner", choices=("sb3", "sbx"), default=None,
                     help="SAC implementation (default: the config's, sb3); a resumed run keeps its own")
+    tr.add_argument("--init-from", default=None,
+                    help="new runs only: start from this run's last checkpoint and replay buffer, under the "
+                         "config's fixed temperature (everything else must be the source's; --steps: the total)")
     g = tr.add_mutually_exclusive_group(required=True)
     g.add_argument("--out", help="new run directory")
     g.add_argument("--resume", help="continue the run in this directory (with its replay buffer)")

@@ -13,6 +13,10 @@
 # config (CONFIG) and seed (SEED); a resumed run keeps the config and seed it started with:
 #   LEARNER=sbx RUN=train_runs/paper21_gs4_sbx_seed2 SEED=2 scripts/paper_gs4_run.sh
 #   LEARNER=sbx RUN=train_runs/paper21_gs4_sbx_ent0.02 CONFIG=configs/paper21_gs4_ent0.02.toml scripts/paper_gs4_run.sh
+# A run may start from another's last checkpoint and replay buffer (INIT_FROM) under the
+# config's fixed temperature, to STEPS in total (the entropy ablation at the plateau):
+#   LEARNER=sbx RUN=train_runs/paper21_gs4_sbx_5e6_ent0.02 INIT_FROM=train_runs/paper21_gs4_sbx \
+#       CONFIG=configs/paper21_gs4_ent0.02.toml STEPS=5500000 scripts/paper_gs4_run.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 learner=${LEARNER:-sb3}
@@ -27,9 +31,9 @@ seed=${SEED:-1}
 [[ -f $config ]] || { echo "no config $config" >&2; exit 2; }
 [[ $seed =~ ^[0-9]+$ ]] || { echo "SEED must be a non-negative integer, got $seed" >&2; exit 2; }
 mkdir -p "$(dirname "$run")"
-if [[ -f $run/config.json && ( -n ${CONFIG+x} || -n ${SEED+x} ) ]]; then
+if [[ -f $run/config.json && ( -n ${CONFIG+x} || -n ${SEED+x} || -n ${INIT_FROM+x} || -n ${STEPS+x} ) ]]; then
     # a run keeps the learner, config and seed it was started with
-    echo "$run is a run already: it resumes with its own config and seed; unset CONFIG and SEED," \
+    echo "$run is a run already: it resumes with its own config and seed; unset CONFIG, SEED, INIT_FROM and STEPS," \
          "or name a new RUN for another config or seed" >&2; exit 2
 fi
 if [[ -f $run.pid ]] && kill -0 "$(cat "$run.pid")" 2>/dev/null; then
@@ -44,6 +48,14 @@ else
         mv "$run" "$aside"; echo "moved $run (no checkpoint to resume) to $aside" >&2
     fi
     args=(--config "$config" --learner "$learner" --seed "$seed" --out "$run")
+    if [[ -n ${STEPS:-} ]]; then
+        [[ $STEPS =~ ^[0-9]+$ ]] || { echo "STEPS must be a number of environment steps, got $STEPS" >&2; exit 2; }
+        args+=(--steps "$STEPS")
+    fi
+    if [[ -n ${INIT_FROM:-} ]]; then
+        [[ -n ${STEPS:-} ]] || { echo "INIT_FROM needs STEPS, the total steps (beyond the source's)" >&2; exit 2; }
+        args+=(--init-from "$(realpath -m --relative-to=. "$INIT_FROM")")
+    fi
 fi
 # SCHED_IDLE where chrt is there: the run takes only CPU nothing else wants (a nice value is
 # only a smaller share; see service.sync.lower_priority), so benchmarks and tests beside it

@@ -72,6 +72,53 @@ def build_sac(cfg, env, seed: int):
     return cls("MlpPolicy", env, **kwargs)
 
 
+def set_fixed_temperature(model, learner: str, alpha: float) -> None:
+    """Hold SAC's temperature of a loaded ``model`` at ``alpha`` [-] from its next update on
+    (a run continued from another's checkpoint under another temperature, issue 29's
+    ablation). Both learners build a fixed temperature from their ``ent_coef`` setting when a
+    model is set up; this is that state set on a model that was tuning its own: SB3's
+    ``ent_coef_tensor`` without the log-temperature optimiser; SBX's ``ConstantEntropyCoef``
+    (its parameter gets no gradient). ``save``/``load`` keep it (both pickle the setting; SBX
+    also its state). A ValueError for alpha <= 0 or not finite."""
+    import math
+
+    if isinstance(alpha, bool) or not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha > 0):
+        raise ValueError(f"a fixed temperature must be a number > 0, got {alpha!r}")
+    alpha = float(alpha)
+    if learner == "sb3":
+        import torch
+
+        model.ent_coef = alpha
+        model.log_ent_coef = None
+        model.ent_coef_optimizer = None
+        model.ent_coef_tensor = torch.tensor(alpha, device=model.device)
+        return
+    if learner == "sbx":
+        import jax
+        import optax
+        from flax.training.train_state import TrainState
+        from sbx.sac.sac import ConstantEntropyCoef
+
+        model.ent_coef_init = alpha
+        model.ent_coef = ConstantEntropyCoef(alpha)
+        model.ent_coef_state = TrainState.create(apply_fn=model.ent_coef.apply,
+                                                 params=model.ent_coef.init(jax.random.PRNGKey(0))["params"],
+                                                 tx=optax.adam(learning_rate=model.lr_schedule(1)))
+        return
+    raise ValueError(f"learner must be one of {LEARNERS}, got {learner!r}")
+
+
+def temperature(model, learner: str) -> float:
+    """SAC's temperature alpha_ent [-] the model's next update uses."""
+    if learner == "sb3":
+        if model.log_ent_coef is not None:
+            import torch
+
+            return float(torch.exp(model.log_ent_coef.detach()).item())
+        return float(model.ent_coef_tensor.item())
+    return float(model.ent_coef_state.apply_fn({"params": model.ent_coef_state.params}))
+
+
 def load_sac(learner: str, path, env):
     """A saved model of ``learner`` bound to ``env``."""
     if learner == "sbx":

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from arm import load_arm_model
 from training.config import SACConfig, config_from_dict
 from training.evaluation import ActorBatchController, run_kinematic_episodes
-from training.learners import build_sac, load_sac
+from training.learners import build_sac, load_sac, set_fixed_temperature
 from training.targets import sample_target_set
 from training.vec_env import ReachVecEnv
 
@@ -196,13 +196,56 @@ class TrainCallback(BaseCallback):
         self.bar.close()
 
 
-def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: bool = False) -> RunState:
+#: what a run continued from another's checkpoint (``train(init_from=...)``) may set otherwise
+#: than its source: the temperature (the ablation) and the step budget; every other field is
+#: the source's, so the comparison is controlled
+FORK_MAY_CHANGE = ("ent_coef", "total_steps")
+
+
+def _fork_source(cfg: SACConfig, src: Path) -> dict:
+    """The checkpoint a new run starts from (``train(init_from=src)``), checked against ``cfg``:
+    ``{"run", "steps", "last_sha256"}``. A ValueError where the source is no finished
+    checkpoint of the same configuration, the temperature is not fixed, or the budget does
+    not go beyond the source's steps."""
+    import hashlib
+    from dataclasses import fields
+
+    last, buf = src / "checkpoints" / "last.zip", src / "checkpoints" / "last_replay_buffer.pkl"
+    if not ((src / "config.json").is_file() and last.is_file() and buf.is_file()):
+        raise ValueError(f"{src} is no run with a checkpoint and its replay buffer (config.json, "
+                         "checkpoints/last.zip, checkpoints/last_replay_buffer.pkl)")
+    src_cfg = config_from_dict(json.loads((src / "config.json").read_text())["config"])
+    differ = [f.name for f in fields(SACConfig) if f.name not in FORK_MAY_CHANGE
+              and getattr(cfg, f.name) != getattr(src_cfg, f.name)]
+    if differ:
+        raise ValueError(f"a run from {src}'s checkpoint may change only {FORK_MAY_CHANGE}; this config "
+                         f"also changes {differ}")
+    if isinstance(cfg.ent_coef_value(), str):
+        raise ValueError(f"a run from another's checkpoint holds a fixed temperature; ent_coef = {cfg.ent_coef!r}")
+    steps = RunState.load(src / "state.json").steps
+    if cfg.total_steps <= steps:
+        raise ValueError(f"{src} is at {steps} steps: total_steps {cfg.total_steps} leaves nothing to train")
+    return {"run": str(src), "steps": steps, "last_sha256": hashlib.sha256(last.read_bytes()).hexdigest()}
+
+
+def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: bool = False,
+          init_from: str | Path | None = None) -> RunState:
     """Train (or resume) a run in ``run_dir`` until ``cfg.total_steps`` environment steps.
 
     A resumed run keeps the config and seed it started with; ``cfg`` then only gives its
     step budget, which may extend the saved one, never shrink it (a ValueError); ``None``
-    keeps the saved budget."""
+    keeps the saved budget.
+
+    ``init_from`` (a new run only): start from that run's last checkpoint and replay buffer,
+    with its step count, under ``cfg``'s fixed temperature (``FORK_MAY_CHANGE``: nothing else
+    may differ); ``config.json`` names the source and its checkpoint's sha256. Resumed like any
+    run afterwards."""
     run_dir = Path(run_dir)
+    fork = None
+    if init_from is not None:
+        if resume or cfg is None:
+            raise ValueError("init_from starts a new run: it needs the new run's config and no resume")
+        fork = _fork_source(cfg, Path(init_from))
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         seed = saved["seed"]
@@ -220,13 +263,23 @@ def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: boo
             raise FileExistsError(f"{run_dir} already holds a run; use --resume")
         run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
-    (run_dir / "config.json").write_text(json.dumps({"seed": seed, "config": cfg.to_dict()}, indent=2))
+    saved_run = {"seed": seed, "config": cfg.to_dict()}
+    if fork is not None:
+        saved_run["init_from"] = fork
+    elif resume and "init_from" in saved:
+        saved_run["init_from"] = saved["init_from"]
+    (run_dir / "config.json").write_text(json.dumps(saved_run, indent=2))
     state = RunState.load(run_dir / "state.json") if resume else RunState()
+    if fork is not None:
+        state.steps = fork["steps"]
     env = ReachVecEnv(cfg.n_envs, cfg.env, seed=seed + 17 * (state.steps // 1000 + 1))
-    if resume:
-        model = load_sac(cfg.learner, run_dir / "checkpoints" / "last.zip", env)
-        model.load_replay_buffer(run_dir / "checkpoints" / "last_replay_buffer.pkl")
+    if resume or fork is not None:
+        src = run_dir if resume else Path(init_from)
+        model = load_sac(cfg.learner, src / "checkpoints" / "last.zip", env)
+        model.load_replay_buffer(src / "checkpoints" / "last_replay_buffer.pkl")
         state.steps = model.num_timesteps
+        if fork is not None:
+            set_fixed_temperature(model, cfg.learner, cfg.ent_coef_value())
     else:
         model = build_sac(cfg, env, seed)
         if cfg.zero_init_actor_mean:
