@@ -1,0 +1,147 @@
+"""Issue 26, a lever measured (not in the product): the 7-DOF arm reaches a 6-D pose with a
+one-parameter family of postures (its self-motion manifold); admission plans to the IK's
+posture nearest the start. How much would choosing the posture on that family save?
+
+For each service-benchmark reach whose plan ran (``results/energy_service/nominal_n200_v4.json``:
+home start, the IK's goal), walk the manifold from the IK's posture both ways (steps of
+``STEP_RAD`` along the Jacobian's null vector, each projected back onto the pose), keep the
+postures within the joint limits less ``LIMIT_MARGIN_RAD`` and clear of the body by the
+admission margin, plan to every ``--stride``-th with the default planner (the body's clearance
+rows, the default cap), and score plan energy + ``TAIL_S`` x the absolute holding power at
+the goal (what both controllers pay from the plan's end to settled). Planner energies, not
+service measurements: a lever's size, not a result.
+
+    .venv/bin/python scripts/goal_posture_lever.py --n 60 --stride 2 --out results/energy_service/goal_posture_lever_n60.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+#: manifold step [rad, joint-space norm] (chosen: 0.05, 1/40 of the ~2 rad the walk covers)
+STEP_RAD = 0.05
+#: steps each way [-] (ours: +-2 rad of joint-space travel)
+MAX_STEPS = 40
+#: joint-limit margin of a candidate posture [rad] (chosen: 0.02, the IK's bounds' scale)
+LIMIT_MARGIN_RAD = 0.02
+#: plan end to settled [s]: measured, the default's mean on the service benchmark
+#: (nominal_n200_v4 + seed2027_n60_v4, 213 reaches: 0.32 s; docs/energy.md)
+TAIL_S = 0.32
+#: projection tolerances onto the pose [m], [rad] (the IK's own: 1 mm / 0.01 rad, 5x tighter)
+PROJECT_TOL_M, PROJECT_TOL_RAD = 2e-4, 2e-3
+
+
+def main(argv: list[str] | None = None) -> int:
+    from arm import load_arm_model
+    from arm.collision import CollisionModel
+    from arm.kinematics import orientation_error, quat_wxyz_to_matrix
+    from policy_runtime.energy import build_power_model
+    from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
+    from policy_runtime.energy_plan.planner import Clearances, MinEnergyPlanner
+    from safety.admission import AdmissionLimits
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bench", type=Path, default=REPO / "results/energy_service/nominal_n200_v4.json")
+    ap.add_argument("--n", type=int, default=60)
+    ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    if args.out.exists():
+        print(f"error: {args.out} exists (results are not overwritten)", file=sys.stderr)
+        return 2
+    arm = load_arm_model()
+    power = build_power_model(arm)
+    cm, lim = CollisionModel(arm), AdmissionLimits()
+    clear = Clearances.of_admission(cm, lim)
+    planner = MinEnergyPlanner(arm, power)
+    b = power.params.b
+
+    def hold_w(q):  # absolute holding power [W]: sum b g(q)^2 (eq:power at rest)
+        g = arm.gravity_torque(q)
+        return float(np.sum(b * g * g))
+
+    def project(q, p_t, R_t):
+        for _ in range(20):
+            p, R = arm.fk(q)
+            e = np.concatenate([p_t - p, orientation_error(R_t, R)])
+            if np.linalg.norm(e[:3]) < PROJECT_TOL_M and np.linalg.norm(e[3:]) < PROJECT_TOL_RAD:
+                return q, True
+            J = arm.jacobian(q)
+            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
+        return q, False
+
+    def manifold(q_star, p_t, R_t):
+        out = [(0.0, q_star.copy())]
+        for sgn in (1, -1):
+            q, prev, s = q_star.copy(), None, 0.0
+            for _ in range(MAX_STEPS):
+                n = np.linalg.svd(arm.jacobian(q))[2][-1]
+                if prev is None:
+                    n = n * sgn * (1 if n[2] >= 0 else -1)
+                elif n @ prev < 0:
+                    n = -n
+                prev = n
+                q, ok = project(q + STEP_RAD * n, p_t, R_t)
+                s += sgn * STEP_RAD
+                if not ok or not arm.within_limits(q, LIMIT_MARGIN_RAD) or \
+                        cm.clearance(q).distance_m < lim.collision_margin_m:
+                    break
+                out.append((s, q.copy()))
+        return sorted(out, key=lambda x: x[0])
+
+    bench = json.loads(args.bench.read_text())
+    rows = [r for r in bench["rows"] if r.get("admitted") and (r["admission"].get("min_energy") or {}).get("ran") == "plan"]
+    out_rows = []
+    t0 = time.time()
+    for r in rows[:args.n]:
+        a = r["admission"]
+        q0, q_ik = np.array(a["start_q_rad"]), np.array(a["ik_solution_rad"])
+        p_t, R_t = np.array(r["position_m"]), quat_wxyz_to_matrix(np.array(r["orientation_wxyz"]))
+        base = planner.plan(q0, np.zeros(7), q_ik, DEFAULT_MAX_DURATION_S, clear)
+        if base.trajectory is None:
+            continue
+        cands = manifold(q_ik, p_t, R_t)
+        best = {"s_rad": 0.0, "plan_j": base.energy_j, "hold_w": hold_w(q_ik),
+                "score_j": base.energy_j + TAIL_S * hold_w(q_ik)}
+        base_score = best["score_j"]
+        plans = 0
+        for s, q in cands[::args.stride]:
+            if s == 0.0:
+                continue
+            ep = planner.plan(q0, np.zeros(7), q, DEFAULT_MAX_DURATION_S, clear)
+            plans += 1
+            if ep.trajectory is not None and ep.energy_j + TAIL_S * hold_w(q) < best["score_j"]:
+                best = {"s_rad": s, "plan_j": ep.energy_j, "hold_w": hold_w(q),
+                        "score_j": ep.energy_j + TAIL_S * hold_w(q)}
+        out_rows.append({"index": r["index"], "ik": {"plan_j": base.energy_j, "hold_w": hold_w(q_ik),
+                                                      "score_j": base_score},
+                         "best": best, "manifold_postures": len(cands), "plans": plans})
+        print(f"{len(out_rows):3d} {base_score:6.2f} -> {best['score_j']:6.2f} J ({best['score_j'] / base_score:.3f}) "
+              f"[{time.time() - t0:.0f} s]", file=sys.stderr, flush=True)
+    ik = np.array([x["ik"]["score_j"] for x in out_rows])
+    bst = np.array([x["best"]["score_j"] for x in out_rows])
+    ratio = bst / ik
+    summary = {"reaches": len(out_rows), "ratio_of_means": float(bst.mean() / ik.mean()),
+               "median_ratio": float(np.median(ratio)), "share_saving_5pct": float(np.mean(ratio <= 0.95)),
+               "share_no_saving": float(np.mean(ratio >= 0.9995)),
+               "hold_w_ik_mean": float(np.mean([x["ik"]["hold_w"] for x in out_rows])),
+               "hold_w_best_mean": float(np.mean([x["best"]["hold_w"] for x in out_rows])),
+               "tail_s": TAIL_S, "step_rad": STEP_RAD, "stride": args.stride, "bench": str(args.bench.relative_to(REPO)),
+               "plant": "planner energies (the arm model and the identified power model), no plant"}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"summary": summary, "rows": out_rows}, indent=1))
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
