@@ -97,9 +97,10 @@ def read_tb_scalar(tb_dir: Path, tag: str) -> tuple[list[int], list[float]]:
     return [x[0] for x in series], [x[1] for x in series]
 
 
-def plot_curves(curves: list[Curve], png: Path) -> None:
-    """Success, energy on successes and final position error against steps, the paper's
-    result marked."""
+def plot_curves(curves: list[Curve], png: Path, steps_from: int = 0, title: str | None = None) -> tuple[float, float]:
+    """Success, energy on successes and final position error against steps from
+    ``steps_from`` [env steps] to past the last evaluation (at least the paper's 5e6), the
+    paper's result marked. Returns the step axis' limits [env steps]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,14 +124,15 @@ def plot_curves(curves: list[Curve], png: Path) -> None:
     ax[2].set_ylabel("final position error, mean [mm]")
     for a in ax:
         a.set_xlabel("environment steps")
-        a.set_xlim(0, PAPER_SAC_STEPS * 1.04)
+        xlim = a.set_xlim(steps_from, max([PAPER_SAC_STEPS, *(s for c in curves for s in c.steps)]) * 1.02)
         a.grid(alpha=0.3)
         a.legend(fontsize=8)
-    fig.suptitle("Learning curves: held-out evaluations of each run")
+    fig.suptitle(title or "Learning curves: held-out evaluations of each run")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
     plt.close(fig)
+    return xlim
 
 
 def _json_safe(d: dict) -> dict:
@@ -145,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--label", action="append", default=[], help="a label per run, in order (default: the folder name)")
     ap.add_argument("--out", type=Path, required=True, help="output stem: writes <out>.png and <out>.json")
     ap.add_argument("--force", action="store_true", help="write over existing outputs")
+    ap.add_argument("--steps-from", type=int, default=0, help="left end of the step axis [env steps]")
+    ap.add_argument("--title", default=None)
     args = ap.parse_args(argv)
     png, js = args.out.with_suffix(".png"), args.out.with_suffix(".json")
     if not args.force and (png.exists() or js.exists()):
@@ -156,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     except CurveError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    plot_curves(curves, png)
+    plot_curves(curves, png, args.steps_from, args.title)
     js.write_text(json.dumps({"paper": {"steps": PAPER_SAC_STEPS, "success": PAPER_SAC_SUCCESS,
                                         "energy_success_j": PAPER_SAC_ENERGY_SUCCESS_J},
                               "runs": [_json_safe(c.__dict__) for c in curves]}, indent=1))

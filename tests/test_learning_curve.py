@@ -73,3 +73,15 @@ def test_the_temperature_is_read_across_resumes_from_the_runs_tensorboard_events
     out = tmp_path / "curve"
     assert main([str(run), "--out", str(out)]) == 0
     assert json.loads(out.with_suffix(".json").read_text())["runs"][0]["ent_coef_steps"][-1] == 400
+
+
+def test_the_step_axis_covers_a_run_past_the_papers_steps_from_where_asked(tmp_path):
+    from analysis.learning_curve import PAPER_SAC_STEPS, plot_curves
+
+    short = read_curve(_run(tmp_path, "a", ["100000,12,0.1,30.0,33.0,45,0.1,0.9,2.5\n"]))
+    fork = read_curve(_run(tmp_path, "b", ["5100000,12,0.3,30.0,33.0,45,0.1,0.9,2.5\n",
+                                           "5500000,18,0.3,31.0,34.0,44,0.09,0.8,2.4\n"]))
+    lo, hi = plot_curves([short], tmp_path / "a.png")
+    assert lo == 0 and hi >= PAPER_SAC_STEPS  # the paper's point stays on the axis
+    lo, hi = plot_curves([short, fork], tmp_path / "b.png", steps_from=4_000_000)
+    assert lo == 4_000_000 and hi >= 5_500_000
