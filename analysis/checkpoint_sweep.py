@@ -10,7 +10,7 @@ sweep's targets, then evaluated on the report targets (seed 2026) with ``trainin
 is an honest selection: the sweep's seed must not be the report's (refused).
 
     .venv-sbx/bin/python -m analysis.checkpoint_sweep train_runs/paper21_gs4_sbx \
-        --seed 2027 --episodes 1000 --from-steps 1000000 --out results/training/paper21_sac_gs4_sweep.csv
+        --seed 2027 --episodes 1000 --from-steps 500000 --out results/training/paper21_sac_gs4_sweep_seed2027.csv
 
 Resumable: rows already in ``--out`` (same run, seed and episodes: its ``.json`` sidecar)
 are kept and skipped; a sidecar that disagrees is refused, never written over.
@@ -81,7 +81,7 @@ def checkpoints(run_dir: Path, from_steps: int = 0, to_steps: int | None = None,
         if not m:
             continue
         n = int(m.group(1))
-        if n < from_steps or (to_steps is not None and n > to_steps) or (every_steps and n % every_steps):
+        if not _in_range(n, from_steps, to_steps, every_steps):
             continue
         out.append((n, p))
     return sorted(out)
@@ -113,26 +113,47 @@ class ReturnRecorder:
         return res
 
 
-def evaluate_checkpoint(path: Path, learner: str, env_config, targets, arm) -> dict:
+def evaluate_checkpoint(path: Path, learner: str, env_config, targets, arm, seed: int) -> dict:
     """The deterministic actor of the checkpoint at ``path`` on ``targets`` (kinematic
-    environment ``env_config``, the run's own): ``run_kinematic_episodes``' metrics, with
+    environment ``env_config``, the run's own, seeded with the targets' ``seed`` like
+    ``training.sac_diagnostics``): ``run_kinematic_episodes``' metrics, with
     ``return_mean`` (the mean episode return)."""
     model = load_sac(learner, path, env=None)
     rec = ReturnRecorder(ActorBatchController(gaussian_actor(model, learner), "deterministic"))
-    metrics, _ = run_kinematic_episodes(rec, targets, env_config, arm, progress=False)
+    metrics, _ = run_kinematic_episodes(rec, targets, env_config, arm, progress=False, seed=seed)
     return {**metrics, "return_mean": float(rec.returns.mean())}
 
 
 def read_rows(csv_path: Path) -> list[SweepRow]:
+    """The rows of a sweep's CSV; a SweepError for another header or a torn last line (a
+    sweep killed mid-write: remove that line to resume)."""
     if not csv_path.is_file():
         return []
-    with csv_path.open() as f:
-        return [SweepRow(int(r["steps"]), *(float(r[k]) for k in COLUMNS[1:])) for r in csv.DictReader(f)]
+    text = csv_path.read_text()
+    if text and not text.endswith("\n"):
+        raise SweepError(csv_path, "its last line is torn (a sweep stopped mid-write): remove it to resume")
+    reader = csv.DictReader(text.splitlines())
+    if reader.fieldnames is not None and tuple(reader.fieldnames) != COLUMNS:
+        raise SweepError(csv_path, f"its columns are {reader.fieldnames}, a sweep's are {list(COLUMNS)}")
+    try:
+        return [SweepRow(int(r["steps"]), *(float(r[k]) for k in COLUMNS[1:])) for r in reader]
+    except (TypeError, ValueError) as exc:
+        raise SweepError(csv_path, f"a row that is not a sweep's ({exc})") from exc
 
 
 def _sidecar(run_dir: Path, seed: int, episodes: int) -> dict:
-    return {"run": os.path.normpath(str(run_dir)), "seed": seed, "episodes": episodes, "policy": "deterministic",
+    """What names a sweep: the run (its path and the sha256 of its ``config.json``: a run made
+    again at the same path is another run), the targets, the policy, the columns."""
+    import hashlib
+
+    return {"run": os.path.normpath(str(run_dir)),
+            "run_config_sha256": hashlib.sha256((Path(run_dir) / "config.json").read_bytes()).hexdigest(),
+            "seed": seed, "episodes": episodes, "policy": "deterministic",
             "environment": "kinematic (the run's config)", "columns": list(COLUMNS)}
+
+
+def _in_range(n: int, from_steps: int, to_steps: int | None, every_steps: int | None) -> bool:
+    return n >= from_steps and (to_steps is None or n <= to_steps) and not (every_steps and n % every_steps)
 
 
 def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: int = 0, to_steps: int | None = None,
@@ -142,7 +163,9 @@ def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: in
     from arm import load_arm_model
     from training.targets import sample_target_set
 
-    run_dir = Path(run_dir)
+    run_dir, out_csv = Path(run_dir), Path(out_csv)
+    if out_csv.suffix != ".csv":
+        raise SweepError(out_csv, "the sweep's file is a .csv (its sidecar is the same name with .json)")
     if seed == REPORT_SEED:
         raise SweepError(out_csv, f"seed {seed} is the report seed: select on other targets, report on {REPORT_SEED}")
     if episodes < 1:
@@ -151,7 +174,7 @@ def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: in
     if not cfg_path.is_file():
         raise SweepError(run_dir, "no config.json (not a training run)")
     side = out_csv.with_suffix(".json")
-    meta = _sidecar(run_dir, seed, episodes)
+    meta = _sidecar(run_dir, seed, episodes)  # after the config.json check above
     if side.is_file():
         old = json.loads(side.read_text())
         if old != meta:
@@ -179,7 +202,7 @@ def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: in
         for k, (n, path) in enumerate(todo):
             if n in done:
                 continue
-            m = evaluate_checkpoint(path, cfg.learner, cfg.env, targets, arm)
+            m = evaluate_checkpoint(path, cfg.learner, cfg.env, targets, arm, seed)
             e = m["energy_success_j"]["mean"]
             row = SweepRow(n, m["success_rate"], math.nan if e is None else e, m["final_position_error_m"]["mean"],
                            m["final_orientation_error_rad"]["mean"], m["return_mean"], value_at(*rew, n),
@@ -190,7 +213,8 @@ def sweep(run_dir: Path, out_csv: Path, seed: int, episodes: int, from_steps: in
             if progress:
                 print(f"[{k + 1}/{len(todo)}] {n} steps: success {100 * row.success_rate:.1f} %, "
                       f"ep_rew_mean {row.ep_rew_mean:.1f}", file=sys.stderr, flush=True)
-    return sorted(rows, key=lambda r: r.steps)
+    # the asked range only: a file may hold more (another range swept into it before)
+    return sorted((r for r in rows if _in_range(r.steps, from_steps, to_steps, every_steps)), key=lambda r: r.steps)
 
 
 def selections(rows: list[SweepRow]) -> dict:

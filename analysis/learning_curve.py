@@ -155,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {png} or {js} exists (committed results are not overwritten; --force)", file=sys.stderr)
         return 2
     labels = args.label + [None] * (len(args.runs) - len(args.label))
+    if args.steps_from < 0:
+        print(f"error: --steps-from must be >= 0 env steps, got {args.steps_from}", file=sys.stderr)
+        return 2
     try:
         curves = [read_curve(r, lab) for r, lab in zip(args.runs, labels)]
     except CurveError as exc:

@@ -55,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=2)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    if args.n < 1 or args.stride < 1:
+        print(f"error: --n and --stride must be >= 1, got {args.n}, {args.stride}", file=sys.stderr)
+        return 2
+    if not args.bench.resolve().is_relative_to(REPO) or not args.bench.is_file():
+        print(f"error: --bench must be a service benchmark file in the repository, got {args.bench}", file=sys.stderr)
+        return 2
+    args.bench = args.bench.resolve()
     if args.out.exists():
         print(f"error: {args.out} exists (results are not overwritten)", file=sys.stderr)
         return 2

@@ -31,7 +31,7 @@ seed=${SEED:-1}
 [[ -f $config ]] || { echo "no config $config" >&2; exit 2; }
 [[ $seed =~ ^[0-9]+$ ]] || { echo "SEED must be a non-negative integer, got $seed" >&2; exit 2; }
 mkdir -p "$(dirname "$run")"
-if [[ -f $run/config.json && ( -n ${CONFIG+x} || -n ${SEED+x} || -n ${INIT_FROM+x} || -n ${STEPS+x} ) ]]; then
+if [[ -f $run/checkpoints/last.zip && ( -n ${CONFIG+x} || -n ${SEED+x} || -n ${INIT_FROM+x} || -n ${STEPS+x} ) ]]; then
     # a run keeps the learner, config and seed it was started with
     echo "$run is a run already: it resumes with its own config and seed; unset CONFIG, SEED, INIT_FROM and STEPS," \
          "or name a new RUN for another config or seed" >&2; exit 2
@@ -54,7 +54,11 @@ else
     fi
     if [[ -n ${INIT_FROM:-} ]]; then
         [[ -n ${STEPS:-} ]] || { echo "INIT_FROM needs STEPS, the total steps (beyond the source's)" >&2; exit 2; }
-        args+=(--init-from "$(realpath -m --relative-to=. "$INIT_FROM")")
+        src=$(realpath -m --relative-to=. "$INIT_FROM")
+        if [[ -f $src.pid ]] && kill -0 "$(cat "$src.pid")" 2>/dev/null; then
+            echo "$src is still training (pid $(cat "$src.pid")): fork a run that has stopped" >&2; exit 2
+        fi
+        args+=(--init-from "$src")
     fi
 fi
 # SCHED_IDLE where chrt is there: the run takes only CPU nothing else wants (a nice value is

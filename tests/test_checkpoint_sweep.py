@@ -79,6 +79,8 @@ def test_a_row_is_the_checkpoints_own_evaluation_and_the_logged_reward(run, tmp_
         ret[~done] += res.reward[~done]
         done |= res.terminated | res.truncated
         obs = res.obs
+    # (these tiny models succeed on none of the 5: the success check is structural; the final
+    # errors and the return below are what can differ)
     # our float64 actor against SB3's float32 actions: float32 rounds an action by ~6e-8 of
     # Delta q_max = 0.17 rad, 300 steps move the hand < 1e-5 m / turn it < 1e-5 rad; 1e-4 is 10x room
     assert rows[0].success_rate == m["success_rate"]
@@ -124,6 +126,8 @@ def test_refuses_the_report_seed_and_another_sweeps_file(run, tmp_path):
     with pytest.raises(SweepError, match="made for"):
         sweep(root, out, seed=11, episodes=4, progress=False)  # other targets: not the same sweep
     assert (out.read_text(), out.with_suffix(".json").read_text()) == before
+    with pytest.raises(SweepError, match=r"\.csv"):
+        sweep(root, tmp_path / "s_ent0.02", seed=11, episodes=3, progress=False)  # its sidecar would be s_ent0.json
     stray = tmp_path / "stray.csv"
     stray.write_text("a,b\n1,2\n")
     with pytest.raises(SweepError, match="sidecar"):
@@ -144,3 +148,28 @@ def test_selections_pick_by_their_own_rule():
     assert s["success_mean"] == pytest.approx(np.mean([0.30, 0.45, 0.35, 0.45]))
     assert (s["success_min"], s["success_max"], s["checkpoints"]) == (0.30, 0.45, 4)
     assert selections([]) == {}
+
+
+def test_a_sweep_returns_the_asked_range_and_refuses_a_torn_file_or_a_remade_run(run, tmp_path):
+    root, _ = run
+    out = tmp_path / "s.csv"
+    sweep(root, out, seed=11, episodes=3, progress=False)  # all three
+    assert [r.steps for r in sweep(root, out, seed=11, episodes=3, from_steps=40, progress=False)] == [48, 64]
+    good = out.read_text()
+    out.write_text(good + "80,0.1")  # killed mid-row
+    with pytest.raises(SweepError, match="torn"):
+        sweep(root, out, seed=11, episodes=3, progress=False)
+    assert out.read_text() == good + "80,0.1"
+    out.write_text(good.replace("return_mean", "return"))
+    with pytest.raises(SweepError, match="columns"):
+        sweep(root, out, seed=11, episodes=3, progress=False)
+    out.write_text(good)
+    cfg = root / "config.json"
+    before = cfg.read_text()
+    try:  # the same path made again with another config: its rows are not this run's
+        cfg.write_text(before.replace('"seed": 3', '"seed": 4'))
+        with pytest.raises(SweepError, match="made for"):
+            sweep(root, out, seed=11, episodes=3, progress=False)
+    finally:
+        cfg.write_text(before)
+    assert out.read_text() == good

@@ -64,18 +64,31 @@ def test_a_fixed_temperature_is_a_positive_number(alpha):
 
 
 def test_a_run_from_anothers_checkpoint_continues_its_steps_under_the_new_temperature(source, tmp_path):
+    _fork_and_resume("sb3", source, tmp_path)
+
+
+@needs_sbx
+def test_sbx_a_run_from_anothers_checkpoint_continues_under_the_new_temperature(tmp_path):
+    from training.sac import train
+
+    src = tmp_path / "source"
+    train(load_config("configs/paper21_gs4.toml", total_steps=64, learner="sbx", **TINY), src, seed=1)
+    _fork_and_resume("sbx", src, tmp_path)
+
+
+def _fork_and_resume(learner: str, source, tmp_path):
     from training.sac import train
 
     before = {p.name: _sha(p) for p in (source / "checkpoints").iterdir()}
-    cfg = load_config("configs/paper21_gs4_ent0.02.toml", total_steps=128, **TINY)
+    cfg = load_config("configs/paper21_gs4_ent0.02.toml", total_steps=128, learner=learner, **TINY)
     fork = tmp_path / "fork"
     state = train(cfg, fork, seed=5, init_from=source)
     saved = json.loads((fork / "config.json").read_text())
     assert saved["init_from"]["run"] == str(source) and saved["init_from"]["steps"] == 64
     assert saved["init_from"]["last_sha256"] == before["last.zip"]
     assert saved["config"]["ent_coef"] == 0.02 and state.steps >= 128
-    model = load_sac("sb3", fork / "checkpoints" / "last.zip", None)
-    assert model.num_timesteps >= 128 and temperature(model, "sb3") == pytest.approx(0.02)
+    model = load_sac(learner, fork / "checkpoints" / "last.zip", None)
+    assert model.num_timesteps >= 128 and temperature(model, learner) == pytest.approx(0.02)
     model.load_replay_buffer(fork / "checkpoints" / "last_replay_buffer.pkl")
     assert model.replay_buffer.size() * model.replay_buffer.n_envs >= 128  # the source's buffer, grown
     with open(fork / "progress.csv") as f:
@@ -84,8 +97,8 @@ def test_a_run_from_anothers_checkpoint_continues_its_steps_under_the_new_temper
     # resumed like any run: it keeps its source's record and its temperature
     state = train(load_config(None, total_steps=192), fork, resume=True)
     assert json.loads((fork / "config.json").read_text())["init_from"] == saved["init_from"]
-    model = load_sac("sb3", fork / "checkpoints" / "last.zip", None)
-    assert model.num_timesteps >= 192 and temperature(model, "sb3") == pytest.approx(0.02)
+    model = load_sac(learner, fork / "checkpoints" / "last.zip", None)
+    assert model.num_timesteps >= 192 and temperature(model, learner) == pytest.approx(0.02)
 
 
 def test_a_run_from_anothers_checkpoint_may_change_only_the_temperature_and_budget(source, tmp_path, capsys):
@@ -103,6 +116,19 @@ def test_a_run_from_anothers_checkpoint_may_change_only_the_temperature_and_budg
         assert not (tmp_path / f"f{k}").exists()  # refused before anything is written
     with pytest.raises(ValueError, match="no run with a checkpoint"):
         train(cases[0][0], tmp_path / "g", init_from=tmp_path)
+    partial = tmp_path / "partial"  # a run without its state.json: its steps are not known
+    (partial / "checkpoints").mkdir(parents=True)
+    for name in ("config.json",):
+        (partial / name).write_text((source / name).read_text())
+    for name in ("last.zip", "last_replay_buffer.pkl"):
+        (partial / "checkpoints" / name).write_bytes((source / "checkpoints" / name).read_bytes())
+    with pytest.raises(ValueError, match="state.json"):
+        train(cases[0][0], tmp_path / "g", init_from=partial)
+    # its state.json behind its checkpoint (a source still writing): refused at the load
+    (partial / "state.json").write_text(json.dumps({**json.loads((source / "state.json").read_text()), "steps": 32}))
+    ok = load_config("configs/paper21_gs4_ent0.02.toml", total_steps=128, **TINY)
+    with pytest.raises(ValueError, match="still training"):
+        train(ok, tmp_path / "g2", init_from=partial)
     with pytest.raises(ValueError, match="new run"):
         train(cases[0][0], source, resume=True, init_from=source)
     assert cli_main(["train", "--resume", str(source), "--init-from", str(source)]) == 2

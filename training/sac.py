@@ -202,7 +202,7 @@ class TrainCallback(BaseCallback):
 FORK_MAY_CHANGE = ("ent_coef", "total_steps")
 
 
-def _fork_source(cfg: SACConfig, src: Path) -> dict:
+def fork_source(cfg: SACConfig, src: Path) -> dict:
     """The checkpoint a new run starts from (``train(init_from=src)``), checked against ``cfg``:
     ``{"run", "steps", "last_sha256"}``. A ValueError where the source is no finished
     checkpoint of the same configuration, the temperature is not fixed, or the budget does
@@ -211,8 +211,8 @@ def _fork_source(cfg: SACConfig, src: Path) -> dict:
     from dataclasses import fields
 
     last, buf = src / "checkpoints" / "last.zip", src / "checkpoints" / "last_replay_buffer.pkl"
-    if not ((src / "config.json").is_file() and last.is_file() and buf.is_file()):
-        raise ValueError(f"{src} is no run with a checkpoint and its replay buffer (config.json, "
+    if not all(p.is_file() for p in (src / "config.json", src / "state.json", last, buf)):
+        raise ValueError(f"{src} is no run with a checkpoint and its replay buffer (config.json, state.json, "
                          "checkpoints/last.zip, checkpoints/last_replay_buffer.pkl)")
     src_cfg = config_from_dict(json.loads((src / "config.json").read_text())["config"])
     differ = [f.name for f in fields(SACConfig) if f.name not in FORK_MAY_CHANGE
@@ -245,7 +245,7 @@ def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: boo
     if init_from is not None:
         if resume or cfg is None:
             raise ValueError("init_from starts a new run: it needs the new run's config and no resume")
-        fork = _fork_source(cfg, Path(init_from))
+        fork = fork_source(cfg, Path(init_from))
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         seed = saved["seed"]
@@ -279,6 +279,9 @@ def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: boo
         model.load_replay_buffer(src / "checkpoints" / "last_replay_buffer.pkl")
         state.steps = model.num_timesteps
         if fork is not None:
+            if model.num_timesteps != fork["steps"]:  # the source moved on between the check and the load
+                raise ValueError(f"{src}'s checkpoint is at {model.num_timesteps} steps, its state.json said "
+                                 f"{fork['steps']}: is it still training? Fork a run that has stopped")
             set_fixed_temperature(model, cfg.learner, cfg.ent_coef_value())
     else:
         model = build_sac(cfg, env, seed)
