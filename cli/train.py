@@ -26,21 +26,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     else:
-        from pathlib import Path
-
-        from training.sac import fork_source
+        from training.sac import ForkError
 
         cfg = load_config(args.config, total_steps=args.steps, learner=args.learner)
-        if Path(args.out, "checkpoints", "last.zip").exists():
-            print(f"error: {args.out} already holds a run; use --resume", file=sys.stderr)
+        try:  # both raised before anything trains; any later error keeps its traceback
+            state = train(cfg, args.out, seed=0 if args.seed is None else args.seed, init_from=args.init_from)
+        except (ForkError, FileExistsError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
             return 2
-        if args.init_from is not None:
-            try:  # refused before anything is written or trained (an error later keeps its traceback)
-                fork_source(cfg, Path(args.init_from))
-            except ValueError as exc:
-                print(f"error: {exc}", file=sys.stderr)
-                return 2
-        state = train(cfg, args.out, seed=0 if args.seed is None else args.seed, init_from=args.init_from)
     print(json.dumps(state.__dict__, indent=2))
     return 0
 

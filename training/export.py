@@ -49,6 +49,9 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(sd, out)
     best_eval = json.loads((run_dir / "best" / "eval.json").read_text()) if (run_dir / "best" / "eval.json").exists() else {}
+    held_out = {"eval_seed": cfg.eval_seed, "episodes": cfg.eval_episodes,
+                "success_rate": best_eval.get("success_rate"),
+                "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")}
     card = {
         "format": CARD_FORMAT,
         "name": name or out.stem,
@@ -72,16 +75,10 @@ def export_run(run_dir: str | Path, out: str | Path, name: str | None = None, ch
             # what chose this checkpoint: the held-out selection ("best"), or the run's last
             # checkpoint (the paper's protocol: the checkpoint at the step budget), beside which
             # the selection's best is named, not claimed for these weights
-            "selection": ({"criterion": "held-out success rate, then energy on successes",
-                           "eval_seed": cfg.eval_seed, "episodes": cfg.eval_episodes,
-                           "success_rate": best_eval.get("success_rate"),
-                           "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")}
+            "selection": ({"criterion": "held-out success rate, then energy on successes", **held_out}
                           if checkpoint == "best" else
                           {"criterion": f"the checkpoint {checkpoint!r}, not the held-out selection",
-                           "best_held_out": {"steps": best_eval.get("steps"), "eval_seed": cfg.eval_seed,
-                                             "episodes": cfg.eval_episodes,
-                                             "success_rate": best_eval.get("success_rate"),
-                                             "energy_success_j": (best_eval.get("energy_success_j") or {}).get("mean")}}),
+                           "best_held_out": {"steps": best_eval.get("steps"), **held_out}}),
         },
     }
     card_path_for(out).write_text(json.dumps(card, indent=2))

@@ -202,6 +202,15 @@ class TrainCallback(BaseCallback):
 FORK_MAY_CHANGE = ("ent_coef", "total_steps")
 
 
+class ForkError(ValueError):
+    """A run that cannot start from the named run's checkpoint (``train(init_from=...)``);
+    raised before anything trains. Attributes: ``source``, ``reason``."""
+
+    def __init__(self, source: Path, reason: str) -> None:
+        self.source, self.reason = source, reason
+        super().__init__(reason)
+
+
 def fork_source(cfg: SACConfig, src: Path) -> dict:
     """The checkpoint a new run starts from (``train(init_from=src)``), checked against ``cfg``:
     ``{"run", "steps", "last_sha256"}``. A ValueError where the source is no finished
@@ -212,19 +221,19 @@ def fork_source(cfg: SACConfig, src: Path) -> dict:
 
     last, buf = src / "checkpoints" / "last.zip", src / "checkpoints" / "last_replay_buffer.pkl"
     if not all(p.is_file() for p in (src / "config.json", src / "state.json", last, buf)):
-        raise ValueError(f"{src} is no run with a checkpoint and its replay buffer (config.json, state.json, "
+        raise ForkError(src, f"{src} is no run with a checkpoint and its replay buffer (config.json, state.json, "
                          "checkpoints/last.zip, checkpoints/last_replay_buffer.pkl)")
     src_cfg = config_from_dict(json.loads((src / "config.json").read_text())["config"])
     differ = [f.name for f in fields(SACConfig) if f.name not in FORK_MAY_CHANGE
               and getattr(cfg, f.name) != getattr(src_cfg, f.name)]
     if differ:
-        raise ValueError(f"a run from {src}'s checkpoint may change only {FORK_MAY_CHANGE}; this config "
+        raise ForkError(src, f"a run from {src}'s checkpoint may change only {FORK_MAY_CHANGE}; this config "
                          f"also changes {differ}")
     if isinstance(cfg.ent_coef_value(), str):
-        raise ValueError(f"a run from another's checkpoint holds a fixed temperature; ent_coef = {cfg.ent_coef!r}")
+        raise ForkError(src, f"a run from another's checkpoint holds a fixed temperature; ent_coef = {cfg.ent_coef!r}")
     steps = RunState.load(src / "state.json").steps
     if cfg.total_steps <= steps:
-        raise ValueError(f"{src} is at {steps} steps: total_steps {cfg.total_steps} leaves nothing to train")
+        raise ForkError(src, f"{src} is at {steps} steps: total_steps {cfg.total_steps} leaves nothing to train")
     return {"run": str(src), "steps": steps, "last_sha256": hashlib.sha256(last.read_bytes()).hexdigest()}
 
 
@@ -280,7 +289,7 @@ def train(cfg: SACConfig | None, run_dir: str | Path, seed: int = 0, resume: boo
         state.steps = model.num_timesteps
         if fork is not None:
             if model.num_timesteps != fork["steps"]:  # the source moved on between the check and the load
-                raise ValueError(f"{src}'s checkpoint is at {model.num_timesteps} steps, its state.json said "
+                raise ForkError(src, f"{src}'s checkpoint is at {model.num_timesteps} steps, its state.json said "
                                  f"{fork['steps']}: is it still training? Fork a run that has stopped")
             set_fixed_temperature(model, cfg.learner, cfg.ent_coef_value())
     else:
