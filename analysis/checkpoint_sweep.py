@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import math
 import os
@@ -144,8 +145,6 @@ def read_rows(csv_path: Path) -> list[SweepRow]:
 def _sidecar(run_dir: Path, seed: int, episodes: int) -> dict:
     """What names a sweep: the run (its path and the sha256 of its ``config.json``: a run made
     again at the same path is another run), the targets, the policy, the columns."""
-    import hashlib
-
     return {"run": os.path.normpath(str(run_dir)),
             "run_config_sha256": hashlib.sha256((Path(run_dir) / "config.json").read_bytes()).hexdigest(),
             "seed": seed, "episodes": episodes, "policy": "deterministic",

@@ -213,7 +213,7 @@ class ForkError(ValueError):
 
 def fork_source(cfg: SACConfig, src: Path) -> dict:
     """The checkpoint a new run starts from (``train(init_from=src)``), checked against ``cfg``:
-    ``{"run", "steps", "last_sha256"}``. A ValueError where the source is no finished
+    ``{"run", "steps", "last_sha256"}``. A ForkError (a ValueError) where the source is no finished
     checkpoint of the same configuration, the temperature is not fixed, or the budget does
     not go beyond the source's steps."""
     import hashlib
