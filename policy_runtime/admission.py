@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,6 +93,7 @@ class _Attempt:
     last_energy: object = None  # policy_runtime.energy_plan.planner.EnergyPlan
     energy_fallback: str | None = None
     energy_variant: int = 0  # index into PLAN_VARIANTS
+    goal: object = None  # policy_runtime.energy_plan.goal_posture.GoalPosture: the plan's goal
 
 
 class ReachAdmission:
@@ -109,11 +111,14 @@ class ReachAdmission:
             OracleOptions`` fields; its planner is built at the first optimal reach).
         collisions: False: no body and no scene (the arm alone, as in the paper's tables):
             admission without its collision checks, and no obstacles accepted.
+        goal_posture: whether a min_energy reach ends in the cheapest posture of the pose's
+            self-motion (``policy_runtime.energy_plan.goal_posture``) rather than the IK's
+            (the posture nearest the start, which every other controller ends in).
     """
 
     def __init__(self, arm: ArmModel, power: PowerModel, limits: AdmissionLimits, dt_s: float, actor=None,
                  hand: Primitive | None = None, thermal=None, optimal: dict | None = None,
-                 collisions: bool = True) -> None:
+                 collisions: bool = True, goal_posture: bool = True) -> None:
         self.arm, self.power, self.limits, self.dt_s = arm, power, limits, dt_s
         self.actor, self.thermal = actor, thermal
         self.collision: CollisionModel | None = CollisionModel(arm, hand=hand) if collisions else None
@@ -123,14 +128,18 @@ class ReachAdmission:
         self.optimal_planner = None
         #: the min_energy planners by variant (:data:`PLAN_VARIANTS`), built at their first use
         self.energy_planners: dict[str, object] = {}
+        self.goal_posture = bool(goal_posture)
+        self._goal_estimator = None
 
     @classmethod
     def load(cls, model_path, power_params_path, limits: AdmissionLimits, dt_s: float, actor=None,
-             hand: dict | None = None, thermal=None, optimal: dict | None = None) -> "ReachAdmission":
+             hand: dict | None = None, thermal=None, optimal: dict | None = None,
+             goal_posture: bool = True) -> "ReachAdmission":
         """From files (None: the embedded defaults) and the hand volume's JSON."""
         arm = load_arm_model(model_path)
         return cls(arm, build_power_model(arm, power_params_path), limits, dt_s, actor,
-                   primitive_from_dict(hand) if hand is not None else None, thermal, optimal)
+                   primitive_from_dict(hand) if hand is not None else None, thermal, optimal,
+                   goal_posture=goal_posture)
 
     # -- the planners --------------------------------------------------------------------
     def energy_planner(self, variant: str = "default"):
@@ -150,6 +159,7 @@ class ReachAdmission:
         queries (a service's admission worker calls this at its start)."""
         for variant in PLAN_VARIANTS:
             self.energy_planner(variant)
+        self._estimator()
         if self.collision is not None:
             self.collision.distances(self.arm.q_centre_rad)
 
@@ -218,9 +228,25 @@ class ReachAdmission:
             return admit(self.arm, position_m, orientation_wxyz, frame, q_now, self.limits, collision=collision,
                          path=path)
 
-        try:
-            adm = again()
-        except AdmissionError as exc:
+        def first():
+            """(admitted, None) or (None, the AdmissionError); a plan to another posture than
+            the IK's that admission refuses is tried once more to the IK's posture (as without
+            the posture's choice) before the variants below."""
+            try:
+                return again(), None
+            except AdmissionError as exc:
+                if not (at.goal is not None and at.goal.moved and at.energy_fallback is None):
+                    return None, exc
+                at.goal = at.goal.as_ik(f"ik: the plan to the cheapest posture was refused ({exc.error}: "
+                                        f"{exc.message})")
+                at.energy_variant, at.last_energy = 0, None
+                try:
+                    return again(), None
+                except AdmissionError as exc2:
+                    return None, exc2
+
+        adm, exc = first()
+        if exc is not None:
             eplan = at.last_energy
             if (exc.error in COLLISION_ERRORS and eplan is not None and eplan.trajectory is not None
                     and at.energy_fallback is None):
@@ -274,16 +300,13 @@ class ReachAdmission:
             from policy_runtime.energy_plan.planner import Clearances
 
             clear = None if collision is None else Clearances.of_admission(collision, self.limits)
-            eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik, max_duration_s,
-                                                                             clear)
-            while eplan.trajectory is None and clear is not None and at.energy_variant + 1 < len(PLAN_VARIANTS):
-                # no plan: the next variant that asks less (``strict`` only ever asks more: where
-                # the default has no plan it has none either, and its starts cost ~0.25 s)
-                at.energy_variant += 1
-                while PLAN_VARIANTS[at.energy_variant] in STRICTER_ONLY and at.energy_variant + 1 < len(PLAN_VARIANTS):
-                    at.energy_variant += 1
-                eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_ik,
-                                                                                 max_duration_s, clear)
+            if at.goal is None:
+                at.goal = self._goal(collision, p, R, q_now, dq_now, q_ik, max_duration_s)
+            eplan = self._plan_variants(at, clear, q_now, dq_now, at.goal.q_rad, max_duration_s)
+            if eplan.trajectory is None and at.goal.moved:  # no plan to the cheapest posture: the IK's
+                at.goal = at.goal.as_ik(f"ik: no plan to the cheapest posture ({eplan.failure})")
+                at.energy_variant = 0
+                eplan = self._plan_variants(at, clear, q_now, dq_now, at.goal.q_rad, max_duration_s)
             at.last_energy = eplan
             if eplan.trajectory is None:
                 at.energy_fallback = f"no plan: {eplan.failure}"
@@ -291,6 +314,7 @@ class ReachAdmission:
             else:
                 energy_traj = eplan.trajectory
                 ctl = MinEnergyController(float(arm.dq_max_rad_s[0]), config.dt_s, arm)
+                q_ik = at.goal.q_rad  # the plan's goal: the rollout ends there
         elif controller == "optimal":
             opt = at.last_optimal  # set: the plan collided, this is the min-jerk retry
             if opt is None:
@@ -304,6 +328,51 @@ class ReachAdmission:
         at.last_plan = plan
         return plan.q_rad, plan.dt_s
 
+    def _goal(self, collision, p, R, q_now, dq_now, q_ik, max_duration_s):
+        """The min_energy plan's goal posture (``GoalPosture``): the cheapest of the pose's
+        self-motion clear of the body and the scene by the plan's clearance, or the IK's
+        (``goal_posture`` off: always)."""
+        from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
+        from policy_runtime.energy_plan.goal_posture import GoalPosture, choose_goal_posture, holding_power_w
+
+        planner = self._estimator()
+        q_ik = np.asarray(q_ik, float)
+        if not self.goal_posture:
+            hold = holding_power_w(self.arm, self.power, q_ik)
+            return GoalPosture(q_ik.copy(), q_ik, 0.0, math.nan, math.nan, hold, hold, 1, 0.0,
+                               "ik: the posture's choice is off (goal_posture)")
+        accept = None
+        if collision is not None:
+            clearance_m = self.limits.collision_margin_m + planner.options.clearance_extra_m
+
+            def accept(q):
+                return collision.clearance(q).distance_m >= clearance_m
+        return choose_goal_posture(planner, q_now, dq_now, q_ik, p, R, max_duration_s - SETTLE_ALLOWANCE_S, accept)
+
+    def _estimator(self):
+        """The planner whose straight-start estimates score goal postures (the default
+        variant's options; its own instance, built once)."""
+        if self._goal_estimator is None:
+            from policy_runtime.energy_plan.planner import MinEnergyPlanner
+
+            self._goal_estimator = MinEnergyPlanner(self.arm, self.power)
+        return self._goal_estimator
+
+    def _plan_variants(self, at: _Attempt, clear, q_now, dq_now, q_goal, max_duration_s):
+        """The min_energy plan to ``q_goal`` with the variant ``at`` holds, then the next ones
+        that ask less while there is none."""
+        eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_goal, max_duration_s,
+                                                                         clear)
+        while eplan.trajectory is None and clear is not None and at.energy_variant + 1 < len(PLAN_VARIANTS):
+            # no plan: the next variant that asks less (``strict`` only ever asks more: where
+            # the default has no plan it has none either, and its starts cost ~0.25 s)
+            at.energy_variant += 1
+            while PLAN_VARIANTS[at.energy_variant] in STRICTER_ONLY and at.energy_variant + 1 < len(PLAN_VARIANTS):
+                at.energy_variant += 1
+            eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_goal,
+                                                                             max_duration_s, clear)
+        return eplan
+
     @staticmethod
     def _energy_report(at: _Attempt) -> dict | None:
         """The report's ``min_energy``: the plan's numbers, whether it runs, and why not."""
@@ -311,7 +380,8 @@ class ReachAdmission:
             return None
         fallback = at.energy_fallback
         return {**at.last_energy.report(), "ran": "minjerk" if fallback else "plan", "fallback": fallback,
-                "variant": PLAN_VARIANTS[at.energy_variant]}
+                "variant": PLAN_VARIANTS[at.energy_variant],
+                "goal_posture": None if at.goal is None else at.goal.report()}
 
     def _admitted(self, at: _Attempt, adm, controller, collision, winding_c, casing_c, q_now_rad) -> tuple:
         arm = self.arm
@@ -330,8 +400,11 @@ class ReachAdmission:
         report["start_q_rad"] = [float(v) for v in q_now_rad]  # where the path was planned from
         trajectory = None if opt is None or opt.trajectory is None else opt.trajectory.to_dict()
         eplan, fallback = at.last_energy, at.energy_fallback
+        q_goal = adm.ik.q_rad
         if eplan is not None:
             report["min_energy"] = self._energy_report(at)
             if fallback is None and eplan.trajectory is not None:
                 trajectory = eplan.trajectory.to_dict()
-        return ("ok", report, adm.p_target_m, adm.R_target, adm.ik.q_rad, trajectory)
+                if at.goal is not None:  # the plan ends in the chosen posture: the reach's goal
+                    q_goal = np.asarray(at.goal.q_rad, float)
+        return ("ok", report, adm.p_target_m, adm.R_target, q_goal, trajectory)

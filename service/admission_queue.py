@@ -55,7 +55,7 @@ class AdmissionQueue:
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=admission_init,
             initargs=(self.settings.model_path, self.settings.power_params_path, self.limits, self.base_config.dt_s,
                       os.getpid(), self.numpy_actor, self.settings.hand_volume, self.thermal_params,
-                      self._optimal_options()))
+                      self._optimal_options(), self.settings.min_energy_goal_posture))
 
     def _optimal_options(self):
         """The optimal controller's planning options (built in the worker at its first use):

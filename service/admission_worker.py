@@ -40,14 +40,14 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def admission_init(model_path, power_params_path, limits: AdmissionLimits, dt_s: float,
                    parent_pid: int | None = None, actor=None, hand: dict | None = None, thermal=None,
-                   optimal: dict | None = None) -> None:
+                   optimal: dict | None = None, goal_posture: bool = True) -> None:
     """Worker initialiser: tie the worker's life to the service process (``parent_pid``),
     then build this process's :class:`ReachAdmission` (:meth:`ReachAdmission.load`: the
     arm, power and collision models, once) and warm it up (:meth:`ReachAdmission.warm_up`)."""
     if parent_pid is not None:
         _die_with_parent(parent_pid)
     _WORKER["admission"] = ReachAdmission.load(model_path, power_params_path, limits, dt_s, actor, hand, thermal,
-                                               optimal)
+                                               optimal, goal_posture)
     _WORKER["admission"].warm_up()  # the planners and libraries now, not on the first reaches' clock
 
 

@@ -77,6 +77,7 @@ class ServiceSettings(BaseSettings):
     # --- control
     policy_path: Path | None = Field(None, description="frozen actor (.pt with its .json card); default: the shipped policy")
     default_controller: Literal["policy", "minjerk", "optimal", "min_energy"] = Field("min_energy", description="controller when a request names none (min_energy: the minimum-energy plan, policy_runtime.energy_plan; README, Energy against time)")
+    min_energy_goal_posture: bool = Field(True, description="a min_energy reach ends in the cheapest posture of the target pose's self-motion (the motion to it plus 0.3 s of holding it, by the planner's estimate; policy_runtime.energy_plan.goal_posture) where it saves >= 2 %; false: the IK's posture nearest the start, as every other controller")
     default_max_duration_s: float = Field(DEFAULT_MAX_DURATION_S, ge=0.5, le=30, description="a reach's longest duration to settled when the request names none [s] (chosen from the energy-duration curve: policy_runtime.energy_plan.planner.DEFAULT_MAX_DURATION_S)")
     optimal_budget_s: float = Field(5.0, gt=0, le=25, description="the optimal controller's planning budget at admission [s]: IPOPT's wall-time cap; without a plan in time the reach runs min-jerk and says so (chosen: the oracle's solves take 0.8-12 s at 20 intervals on this 2-core VM, median ~3 s; below the 30 s admission timeout)")
     optimal_intervals: int = Field(12, ge=4, le=60, description="shooting intervals of the optimal controller's plan [-] (policy_runtime.oracle; fewer: faster, coarser)")

@@ -291,6 +291,25 @@ class MinEnergyPlanner:
                 best = (float(T), float(ev[0]))
         return best
 
+    def _speed_rows(self, problem: MinEnergyProblem) -> tuple[np.ndarray, np.ndarray]:
+        """(GR, hR): the derivative's control points over the speed limit less its margin,
+        GR z + hR [s] per joint and point (|GR z + hR| <= T is the speed limit for every t)."""
+        v_lim = self.arm.dq_max_rad_s * (1.0 - self.options.limit_margin)
+        G, h = problem.speed_map()
+        R = G.shape[0] // problem.n
+        return G / np.tile(v_lim, R)[:, None], h / np.tile(v_lim, R)
+
+    def straight_estimate(self, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_goal_rad: np.ndarray,
+                          max_plan_s: float) -> tuple[float, float]:
+        """(T [s], energy [J]) of the min-jerk-shaped straight start at its least-energy
+        duration within ``max_plan_s`` [s] (the duration scan of :meth:`plan`, no clearance
+        rows, no SQP: ~1 ms): a cheap estimate of what a plan to ``q_goal_rad`` costs, for
+        comparing goals; (nan, inf) where no duration keeps the limits."""
+        b = Boundary(*(np.asarray(v, float) for v in (q0_rad, dq0_rad_s, q_goal_rad)))
+        problem = MinEnergyProblem(self.arm, self.power, self.basis, b, self.options.abs_smoothing_rad_s)
+        GR, hR = self._speed_rows(problem)
+        return self._scan_duration(problem, self.straight_start(b), GR, hR, max_plan_s)
+
     def plan(self, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_goal_rad: np.ndarray,
              max_duration_s: float = DEFAULT_MAX_DURATION_S, clearances: Clearances | None = None) -> EnergyPlan:
         """Plan from the measured q0 [rad], dq0 [rad/s] to ``q_goal_rad`` at rest, settled within
@@ -320,14 +339,10 @@ class MinEnergyPlanner:
                       guard_lookahead_s=clearances.guard_lookahead_s * o.approach_lookahead_factor)
         problem = MinEnergyProblem(arm, self.power, self.basis, b, o.abs_smoothing_rad_s, **kw)
         tau_lim = arm.torque_limit_nm * (1.0 - o.limit_margin)
-        v_lim = arm.dq_max_rad_s * (1.0 - o.limit_margin)
-        G, h = problem.speed_map()
-        R = G.shape[0] // problem.n
         has_clear = clearances is not None and len(clearances.collision.pair_names) > 0
 
         # the speed limit for every t, linear in z: v T -+ D >= 0 (D: the derivative's control points)
-        GR = G / np.tile(v_lim, R)[:, None]
-        hR = h / np.tile(v_lim, R)
+        GR, hR = self._speed_rows(problem)
         A = np.vstack([-GR, GR])
         A[:, -1] += 1.0
         c_lin = np.concatenate([-hR, hR])
