@@ -31,10 +31,10 @@ class SelfMotionInputError(ValueError):
 @dataclass(frozen=True)
 class SelfMotionOptions:
     """Attributes:
-        step_rad: joint-space step along the manifold [rad] (chosen: 0.1, 1/20 of the travel:
-            on 60 service reaches from home the energy-chosen posture was as good as with
-            0.05 (-3.0 % vs -2.9 % of the plan-and-hold score), at half the walk; measured with
-            ``scripts/goal_posture_lever.py`` and the admission's choice).
+        step_rad: joint-space step along the manifold [rad] (chosen: 0.1, 1/20 of the travel,
+            twice the lever's 0.05: the goal posture's choice scores every posture of the walk,
+            ~1 ms each; walk and scoring together took p95 0.079 s on the lever's 60 reaches,
+            ``results/energy_service/goal_posture_lever_n60_v2.json``, this 2-core VM under load).
         max_travel_rad: the longest walk each way [rad] (chosen: 2.0; the lever's best
             postures lay within 2.0 of the IK's, ``results/energy_service/goal_posture_lever_n60.json``).
         project_tol_m, project_tol_rad: the projection's residuals [m], [rad] (0.2 mm and

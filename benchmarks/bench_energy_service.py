@@ -4,7 +4,9 @@ min-jerk, as the harvesting stack would compare them.
 In-process service (``TrialManager`` + the FastAPI app over the ASGI test client, MuJoCo
 backend, lock-step, collisions on, the G1's body in the plant), per admitted envelope target
 (the apple-picking box, ``sample_envelope_targets(seed)``), every reach from the same home
-pose (the arm's joint-range centre, reached first with min-jerk):
+posture (the arm's joint-range centre: its pose with that posture named, ``ik_seed_rad``,
+reached with the default controller, min-jerk where that is refused; each line keeps the
+largest joint difference from it, ``home_error_rad``):
 
 1. dry-run admission latency of ``policy``, ``minjerk`` and the default, side by side;
 2. ``POST /reach?wait=true`` with the default controller (its own default ``max_duration_s``);
@@ -19,7 +21,7 @@ IK goal of every default reach are kept, so the oracle can be solved on the same
 (``scripts/oracle_on_service_reaches.py``).
 
     .venv/bin/python benchmarks/bench_energy_service.py --targets 200 --out results/energy_service/nominal_n200.json
-        [--plant results/collision/foreign_plant.toml] [--seed 2026]
+        [--plant results/collision/foreign_plant.toml] [--seed 2026] [--no-goal-posture]
 """
 
 from __future__ import annotations
@@ -58,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
                          "at admission with --optimal-budget-s and 20 compiled intervals)")
     ap.add_argument("--optimal-budget-s", type=float, default=25.0)
     ap.add_argument("--skip-cap-run", action="store_true", help="no run at the baseline's duration")
+    ap.add_argument("--no-goal-posture", action="store_true",
+                    help="min_energy_goal_posture = false: the default ends in the IK's posture (the choice's effect)")
     args = ap.parse_args(argv)
 
     import warnings
@@ -82,8 +86,18 @@ def main(argv: list[str] | None = None) -> int:
     # more targets than needed: some are refused at admission (the summary counts them)
     targets, _ = sample_envelope_targets(arm, args.targets, args.seed)
     p_home, R_home = arm.fk(arm.q_centre_rad)
-    home = {"position": p_home.tolist(), "orientation": matrix_to_quat_wxyz(R_home).tolist(), "controller": "minjerk"}
+    # the home posture named (ik_seed_rad): a default reach ends in the cheapest posture of its
+    # pose's self-motion, and a pose reach home from there would end in the home pose's posture
+    # nearest it (measured: without the seed the home drifted up to 1 rad per joint over 170
+    # targets, and the reaches compared started from different homes)
+    # planned around the body (a min-jerk reach stopped by the guard left the arm by the hip,
+    # and min-jerk's straight path home from there tripped it again: the next measured reach
+    # found a fault latched); min-jerk where that is refused
+    home = {"position": p_home.tolist(), "orientation": matrix_to_quat_wxyz(R_home).tolist(),
+            "controller": "min_energy", "ik_seed_rad": arm.q_centre_rad.tolist()}
     extra = {"plant_path": args.plant} if args.plant else {}
+    if args.no_goal_posture:
+        extra["min_energy_goal_posture"] = False
     if args.baseline == "optimal":
         from policy_runtime.oracle.problem import DEFAULT_COMPILE_DIR
 
@@ -107,24 +121,28 @@ def main(argv: list[str] | None = None) -> int:
                     client.post("/engage")
                 return rec
 
-            def go_home() -> None:
+            def go_home() -> float:
+                """Home; the largest joint difference from the home posture then [rad]."""
                 rec = reach(home)
                 if rec.get("status") != "succeeded":
                     client.post("/reset")
                     client.post("/engage")
-                    reach(home)
+                    reach({**home, "controller": "minjerk"})
                 if (client.get("/state").json() or {}).get("fault"):  # every reach measured starts clean
                     client.post("/reset")
                     client.post("/engage")
                     reach(home)
+                q = np.asarray(client.get("/state").json()["q_rad"], float)
+                return float(np.max(np.abs(q - arm.q_centre_rad)))
 
             for j in range(len(targets)):
                 if j in done:
                     continue
                 body = {"position": targets.p_target_m[j].tolist(),
                         "orientation": matrix_to_quat_wxyz(targets.R_target[j]).tolist()}
-                go_home()
-                line = {"index": j, "position_m": body["position"], "orientation_wxyz": body["orientation"]}
+                home_err = go_home()
+                line = {"index": j, "position_m": body["position"], "orientation_wxyz": body["orientation"],
+                        "home_error_rad": home_err}
                 lat = {}
                 for c in ("policy", "minjerk", None) if args.baseline != "optimal" else (None,):
                     t0 = time.perf_counter()
@@ -146,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                 line["q_start_rad"] = adm.get("start_q_rad")
                 line["q_ik_rad"] = adm.get("ik_solution_rad")
                 line["plan"] = adm.get("min_energy")
-                go_home()
+                line["home_error_rad_baseline"] = go_home()
                 rec_b = reach({**body, "controller": args.baseline})
                 line["minjerk"] = _settled(rec_b)  # the baseline's (min-jerk unless --baseline)
                 line["baseline"] = args.baseline
@@ -167,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             m.close()
     summary = summarise([done[j] for j in sorted(done)])
     summary.update({"targets": args.targets, "seed": args.seed, "plant": args.plant or "nominal",
-                    "baseline": args.baseline,
+                    "baseline": args.baseline, "goal_posture": not args.no_goal_posture,
                     "cpus": os.cpu_count(), "cpu": _cpu_name(),
                     "rows": [done[j] for j in sorted(done)]})  # per target (the partial file is only a checkpoint)
     args.out.parent.mkdir(parents=True, exist_ok=True)

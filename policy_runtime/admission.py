@@ -189,7 +189,8 @@ class ReachAdmission:
     def job(self, position_m, orientation_wxyz, frame, q_now_rad, controller: str | None = None,
             config: LoopConfig | None = None, obstacles: list[dict] | None = None,
             winding_c: list[float] | None = None, casing_c: list[float] | None = None,
-            dq_now_rad_s: list[float] | None = None, max_duration_s: float | None = None) -> tuple:
+            dq_now_rad_s: list[float] | None = None, max_duration_s: float | None = None,
+            ik_seed_rad: list[float] | None = None) -> tuple:
         """('ok', report, p, R, q_ik, plan) or ('rejected', error dict): plain data, picklable.
 
         ``min_energy``: the minimum-energy plan (``policy_runtime.energy_plan``) from ``q_now_rad``
@@ -206,7 +207,9 @@ class ReachAdmission:
         report's ``optimal`` says how the solve went); its rollout in the kinematic model is
         the path checked for collisions (None: only the target).
         ``obstacles``: the scene (primitives' JSON). ``winding_c``, ``casing_c``: the motors'
-        temperatures now [degC] (7,): the report's ``thermal`` gives them after the planned path."""
+        temperatures now [degC] (7,): the report's ``thermal`` gives them after the planned path.
+        ``ik_seed_rad``: the IK's first guess [rad] (7,) (None: ``q_now_rad``): the goal is the
+        posture nearest it, and a min_energy reach keeps it (the caller named the posture)."""
         at = _Attempt()
         dq_now = np.zeros(len(q_now_rad)) if dq_now_rad_s is None else np.asarray(dq_now_rad_s, dtype=float)
         if max_duration_s is None:
@@ -222,11 +225,11 @@ class ReachAdmission:
         if controller is not None and config is not None:
             def path(q_ik):
                 return self._path(at, collision, position_m, orientation_wxyz, q_now, dq_now, q_ik, controller,
-                                  config, max_duration_s)
+                                  config, max_duration_s, ik_seed_rad is not None)
 
         def again():
             return admit(self.arm, position_m, orientation_wxyz, frame, q_now, self.limits, collision=collision,
-                         path=path)
+                         path=path, ik_seed_rad=ik_seed_rad)
 
         def first():
             """(admitted, None) or (None, the AdmissionError); a plan to another posture than
@@ -285,7 +288,7 @@ class ReachAdmission:
         return self._admitted(at, adm, controller, collision, winding_c, casing_c, q_now_rad)
 
     def _path(self, at: _Attempt, collision, position_m, orientation_wxyz, q_now, dq_now, q_ik, controller, config,
-              max_duration_s) -> tuple[np.ndarray, float]:
+              max_duration_s, seeded: bool = False) -> tuple[np.ndarray, float]:
         """The configurations [rad] of the chosen controller's path to ``q_ik`` and its tick [s]."""
         arm = self.arm
         p = np.asarray(position_m, float)
@@ -301,7 +304,7 @@ class ReachAdmission:
 
             clear = None if collision is None else Clearances.of_admission(collision, self.limits)
             if at.goal is None:
-                at.goal = self._goal(collision, p, R, q_now, dq_now, q_ik, max_duration_s)
+                at.goal = self._goal(collision, p, R, q_now, dq_now, q_ik, max_duration_s, seeded)
             eplan = self._plan_variants(at, clear, q_now, dq_now, at.goal.q_rad, max_duration_s)
             if eplan.trajectory is None and at.goal.moved:  # no plan to the cheapest posture: the IK's
                 at.goal = at.goal.as_ik(f"ik: no plan to the cheapest posture ({eplan.failure})")
@@ -328,18 +331,19 @@ class ReachAdmission:
         at.last_plan = plan
         return plan.q_rad, plan.dt_s
 
-    def _goal(self, collision, p, R, q_now, dq_now, q_ik, max_duration_s):
+    def _goal(self, collision, p, R, q_now, dq_now, q_ik, max_duration_s, seeded: bool = False):
         """The min_energy plan's goal posture (``GoalPosture``): the cheapest of the pose's
         self-motion clear of the body and the scene by the plan's clearance, or the IK's
-        (``goal_posture`` off: always)."""
+        (``goal_posture`` off, or a request that names its posture, ``seeded``: always)."""
         from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
         from policy_runtime.energy_plan.goal_posture import GoalPosture, choose_goal_posture, holding_power_w
 
         planner = self._estimator()
         q_ik = np.asarray(q_ik, float)
-        if not self.goal_posture:
+        if seeded or not self.goal_posture:
             hold = holding_power_w(self.arm, self.power, q_ik)
             return GoalPosture(q_ik.copy(), q_ik, 0.0, math.nan, math.nan, hold, hold, 1, 0.0,
+                               "ik: the request names the posture (ik_seed_rad)" if seeded else
                                "ik: the posture's choice is off (goal_posture)")
         accept = None
         if collision is not None:

@@ -149,13 +149,16 @@ def check_path(arm: ArmModel, collision: CollisionModel, q_path_rad: np.ndarray,
 
 def admit(arm: ArmModel, position_m, orientation_wxyz, frame: str, q_current_rad: np.ndarray,
           limits: AdmissionLimits = AdmissionLimits(), seed: int = 0, collision: CollisionModel | None = None,
-          path: Callable[[np.ndarray], tuple[np.ndarray, float]] | None = None) -> AdmittedTarget:
+          path: Callable[[np.ndarray], tuple[np.ndarray, float]] | None = None,
+          ik_seed_rad: np.ndarray | None = None) -> AdmittedTarget:
     """Run the admission checks; return the admitted target or raise :class:`AdmissionError`.
 
     Args:
         collision: the body and the scene (None: no collision checks).
         path: q_ik [rad] (7,) -> (the configurations of the path the controller will take
             from ``q_current_rad`` [rad] (N, 7), its tick period [s]); checked with ``collision``.
+        ik_seed_rad: the IK's first guess [rad] (7,), within the joint limits (None: ``q_current_rad``):
+            the goal is the posture nearest it.
     """
     try:
         p = np.asarray(position_m, dtype=float)
@@ -189,7 +192,14 @@ def admit(arm: ArmModel, position_m, orientation_wxyz, frame: str, q_current_rad
                              norm_m=float(np.linalg.norm(p)), limit_m=TRAINING_MIN_TARGET_NORM_M)
     R = quat_wxyz_to_matrix(quat)
     clear = None if collision is None else (lambda q: collision.clearance(q).distance_m >= margin)
-    sol = solve_ik(arm, p, R, IKMode.POSE, q_init_rad=q_current_rad, seed=seed, options=limits.ik_options,
+    if ik_seed_rad is not None:
+        seed_q = np.asarray(ik_seed_rad, dtype=float)
+        if seed_q.shape != arm.q_min_rad.shape or not np.all(np.isfinite(seed_q)) or not arm.within_limits(seed_q):
+            raise AdmissionError("malformed", f"ik_seed_rad must be {len(arm.q_min_rad)} finite joint angles [rad] within the "
+                                 "joint limits", field="ik_seed_rad",
+                                 q_min_rad=arm.q_min_rad.tolist(), q_max_rad=arm.q_max_rad.tolist())
+    sol = solve_ik(arm, p, R, IKMode.POSE, q_init_rad=q_current_rad if ik_seed_rad is None else seed_q, seed=seed,
+                   options=limits.ik_options,
                    accept=clear)
     if sol.position_residual_m > limits.ik_position_limit_m:
         raise AdmissionError("unreachable", "no joint configuration reaches the position",

@@ -9,7 +9,9 @@ postures within the joint limits less ``LIMIT_MARGIN_RAD`` and clear of the body
 admission margin, plan to every ``--stride``-th with the default planner (the body's clearance
 rows, the default cap), and score plan energy + ``TAIL_S`` x the absolute holding power at
 the goal (what both controllers pay from the plan's end to settled). Planner energies, not
-service measurements: a lever's size, not a result.
+service measurements: a lever's size, not a result. Each row also has the product's own choice
+(``policy_runtime.energy_plan.goal_posture.choose_goal_posture``, as admission runs it: one
+plan to the chosen posture, the IK's where that has none), scored the same way.
 
     .venv/bin/python scripts/goal_posture_lever.py --n 60 --stride 2 --out results/energy_service/goal_posture_lever_n60.json
 """
@@ -46,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     from arm.kinematics import orientation_error, quat_wxyz_to_matrix
     from policy_runtime.energy import build_power_model
     from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
+    from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
+    from policy_runtime.energy_plan.goal_posture import choose_goal_posture
     from policy_runtime.energy_plan.planner import Clearances, MinEnergyPlanner
     from safety.admission import AdmissionLimits
 
@@ -70,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     cm, lim = CollisionModel(arm), AdmissionLimits()
     clear = Clearances.of_admission(cm, lim)
     planner = MinEnergyPlanner(arm, power)
+    clear_goal_m = lim.collision_margin_m + planner.options.clearance_extra_m  # admission's goal rule
     b = power.params.b
 
     def hold_w(q):  # absolute holding power [W]: sum b g(q)^2 (eq:power at rest)
@@ -129,17 +134,33 @@ def main(argv: list[str] | None = None) -> int:
             if ep.trajectory is not None and ep.energy_j + TAIL_S * hold_w(q) < best["score_j"]:
                 best = {"s_rad": s, "plan_j": ep.energy_j, "hold_w": hold_w(q),
                         "score_j": ep.energy_j + TAIL_S * hold_w(q)}
+        choice = choose_goal_posture(planner, q0, np.zeros(7), q_ik, p_t, R_t,
+                                     DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S,
+                                     lambda q: cm.clearance(q).distance_m >= clear_goal_m)
+        chosen = {"s_rad": 0.0, "plan_j": base.energy_j, "hold_w": hold_w(q_ik), "score_j": base_score,
+                  "solve_s": choice.solve_s, "postures": choice.postures}
+        if choice.moved:
+            ep = planner.plan(q0, np.zeros(7), choice.q_rad, DEFAULT_MAX_DURATION_S, clear)
+            if ep.trajectory is not None:
+                chosen.update(s_rad=choice.self_motion_rad, plan_j=ep.energy_j, hold_w=hold_w(choice.q_rad),
+                              score_j=ep.energy_j + TAIL_S * hold_w(choice.q_rad))
         out_rows.append({"index": r["index"], "ik": {"plan_j": base.energy_j, "hold_w": hold_w(q_ik),
                                                       "score_j": base_score},
-                         "best": best, "manifold_postures": len(cands), "plans": plans})
-        print(f"{len(out_rows):3d} {base_score:6.2f} -> {best['score_j']:6.2f} J ({best['score_j'] / base_score:.3f}) "
+                         "best": best, "chosen": chosen, "manifold_postures": len(cands), "plans": plans})
+        print(f"{len(out_rows):3d} {base_score:6.2f} -> {best['score_j']:6.2f} J ({best['score_j'] / base_score:.3f}), "
+              f"chosen {chosen['score_j']:6.2f} J "
               f"[{time.time() - t0:.0f} s]", file=sys.stderr, flush=True)
     ik = np.array([x["ik"]["score_j"] for x in out_rows])
     bst = np.array([x["best"]["score_j"] for x in out_rows])
     ratio = bst / ik
+    cho = np.array([x["chosen"]["score_j"] for x in out_rows])
     summary = {"reaches": len(out_rows), "ratio_of_means": float(bst.mean() / ik.mean()),
                "median_ratio": float(np.median(ratio)), "share_saving_5pct": float(np.mean(ratio <= 0.95)),
                "share_no_saving": float(np.mean(ratio >= 0.9995)),
+               "chosen_ratio_of_means": float(cho.mean() / ik.mean()),
+               "chosen_moved": int(sum(x["chosen"]["s_rad"] != 0.0 for x in out_rows)),
+               "chosen_worse_than_ik": int(np.sum(cho > ik * (1 + 1e-9))),
+               "chosen_solve_s_p95": float(np.percentile([x["chosen"]["solve_s"] for x in out_rows], 95)),
                "hold_w_ik_mean": float(np.mean([x["ik"]["hold_w"] for x in out_rows])),
                "hold_w_best_mean": float(np.mean([x["best"]["hold_w"] for x in out_rows])),
                "tail_s": TAIL_S, "step_rad": STEP_RAD, "stride": args.stride, "bench": str(args.bench.relative_to(REPO)),

@@ -75,6 +75,9 @@ class AdmissionQueue:
         prev = self._idempotent(req, idempotency_key)
         if prev is not None:
             return self._body(prev), False
+        if req.ik_seed_rad is not None and not self.arm.within_limits(np.asarray(req.ik_seed_rad, dtype=float)):
+            raise ServiceError("malformed", "ik_seed_rad must be within the joint limits [rad]", field="ik_seed_rad",
+                               q_min_rad=self.arm.q_min_rad.tolist(), q_max_rad=self.arm.q_max_rad.tolist())
         controller = req.controller or self.settings.default_controller
         if controller == "policy" and self.actor is None:
             raise Unavailable("policy_unavailable", "no policy loaded", detail=self.actor_error)
@@ -180,7 +183,8 @@ class AdmissionQueue:
             winding_c, casing_c, _ = self.health.temperatures()
             out = self._admission.submit(admission_job, list(req.position_m), list(req.orientation_wxyz), req.frame,
                                          np.asarray(q_now), controller, config, obstacles, winding_c.tolist(),
-                                         casing_c.tolist(), dq_now.tolist(), max_duration_s
+                                         casing_c.tolist(), dq_now.tolist(), max_duration_s,
+                                         None if req.ik_seed_rad is None else list(req.ik_seed_rad)
                                          ).result(timeout=ADMISSION_TIMEOUT_S)
         except BrokenProcessPool as exc:
             self._admission = self._new_admission_pool()

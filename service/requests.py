@@ -40,6 +40,7 @@ class ReachRequest:
     obstacles: tuple = ()  # scene primitives' JSON (with optional ttl_s), put into the scene when admitted
     purpose: str = "client"  # "cool_down": the service's own reach to its cool-down pose (service.cooling)
     max_duration_s: float | None = None  # to settled [s]; None: the setting default_max_duration_s
+    ik_seed_rad: tuple | None = None  # the IK's first guess [rad] (7,); None: the arm's state at the start
 
     def fingerprint(self) -> str:
         d = dataclasses.asdict(self)

@@ -116,6 +116,10 @@ class ReachBody(BaseModel):
     max_duration_s: float | None = Field(None, ge=0.5, le=30, description="longest reach to settled [s] (default: the "
                                          "setting default_max_duration_s, 3.6): min_energy plans within it; a minjerk "
                                          "or optimal reach whose plan is longer is refused (duration_infeasible)")
+    ik_seed_rad: Annotated[list[Annotated[float, Field(ge=-6.3, le=6.3)]], Field(min_length=7, max_length=7)] | None = Field(
+        None, description="joint configuration [rad] (7, within the joint limits) the IK starts from: the reach ends in "
+                          "the posture nearest it (e.g. a home posture; default: the arm's configuration at the "
+                          "reach's start). A min_energy reach that names it keeps that posture (no goal-posture choice)")
     position_tolerance_m: float | None = Field(None, gt=0, le=0.2, description="success tolerance [m] (default 0.04)")
     orientation_tolerance_rad: float | None = Field(None, gt=0, le=1.0, description="success tolerance [rad] (default 0.15)")
     timeout_s: float | None = Field(None, ge=CONTROL_PERIOD_S, le=30, description="timeout of the first entry into the tolerance [s] (default 3; at least one control tick, 0.01 s)")

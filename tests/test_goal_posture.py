@@ -186,3 +186,18 @@ def test_other_controllers_end_in_the_ik_posture(ik_goal):
     gate = ReachAdmission(ARM, POWER, AdmissionLimits(), 0.01)
     out = gate.job(TARGET_P_M.tolist(), TARGET_WXYZ.tolist(), "pelvis", START_Q_RAD, "minjerk", LoopConfig(), [])
     assert out[0] == "ok" and np.allclose(out[4], out[1]["ik_solution_rad"]) and "min_energy" not in out[1]
+
+
+def test_admission_refuses_a_seed_beyond_the_joint_limits_and_follows_a_good_one():
+    from safety.admission import AdmissionError, admit
+
+    p, R = _pose(ARM.q_centre_rad)
+    from arm.kinematics import matrix_to_quat_wxyz
+
+    quat = matrix_to_quat_wxyz(R).tolist()
+    with pytest.raises(AdmissionError) as e:
+        admit(ARM, p.tolist(), quat, "pelvis", START_Q_RAD, ik_seed_rad=ARM.q_max_rad + 0.1)
+    assert e.value.error == "malformed" and e.value.values["field"] == "ik_seed_rad"
+    # seeded with the posture itself, the IK returns it (its first start has zero residual)
+    adm = admit(ARM, p.tolist(), quat, "pelvis", START_Q_RAD, ik_seed_rad=ARM.q_centre_rad)
+    assert np.allclose(adm.ik.q_rad, ARM.q_centre_rad, atol=1e-12)

@@ -91,3 +91,60 @@ def test_a_bad_cap_is_a_validation_error(client):
     for bad in (0.1, -1.0, 100.0, "fast"):
         r = client.post("/reach", json=_body(Q_GOAL_RAD, max_duration_s=bad))
         assert r.status_code == 422, (bad, r.text)
+
+
+#: Service benchmark reach 57 (tests/test_goal_posture.py): a pose whose cheapest posture is
+#: not the IK's from the home posture [m], [-].
+SWIVEL_P_M = [0.18616, 0.10425, 0.16178]
+SWIVEL_WXYZ = [0.87413, -0.31401, -0.36778, -0.04504]
+
+
+def _state_q(client) -> np.ndarray:
+    return np.asarray(client.get("/state").json()["q_rad"], float)
+
+
+@pytest.mark.timeout(240)
+def test_a_seeded_pose_reach_brings_the_arm_back_to_the_named_posture_after_a_swivelled_default_reach(client):
+    """The default ends in the cheapest posture of the pose's self-motion; a reach home that
+    names the home posture (ik_seed_rad) ends there, one that does not ends in the home
+    pose's posture nearest the swivelled one."""
+    home = _body(ARM.q_centre_rad, controller="minjerk", ik_seed_rad=ARM.q_centre_rad.tolist())
+    assert client.post("/reach?wait=true", json=home).json()["status"] == "succeeded"
+    r = client.post("/reach?wait=true", json={"position": SWIVEL_P_M, "orientation": SWIVEL_WXYZ})
+    rec = r.json()
+    assert r.status_code == 200 and rec["status"] == "succeeded", r.text
+    gp = rec["admission"]["min_energy"]["goal_posture"]
+    assert gp["why"] == "cheapest" and abs(gp["self_motion_rad"]) > 0.3
+    # the arm ends in the chosen posture, not the IK's: settled (5 mm, 1.5 deg at the hand) the
+    # joints are within 0.02 rad of it, the two postures farther apart than that
+    assert np.max(np.abs(_state_q(client) - np.asarray(gp["q_rad"]))) < 0.02
+    assert np.max(np.abs(np.asarray(gp["q_rad"]) - np.asarray(gp["ik_q_rad"]))) > 0.1
+    rec = client.post("/reach?wait=true", json=home).json()
+    assert rec["status"] == "succeeded"
+    assert np.allclose(rec["admission"]["ik_solution_rad"], ARM.q_centre_rad, atol=1e-6)  # the seed solves its pose
+    assert np.max(np.abs(_state_q(client) - ARM.q_centre_rad)) < 0.02
+    # without the seed, the home pose's posture nearest the swivelled one: not the home posture
+    client.post("/reach?wait=true", json={"position": SWIVEL_P_M, "orientation": SWIVEL_WXYZ})
+    unseeded = client.post("/reach", json={**home, "ik_seed_rad": None, "dry_run": True}).json()
+    assert np.max(np.abs(np.asarray(unseeded["admission"]["ik_solution_rad"]) - ARM.q_centre_rad)) > 0.1
+
+
+def test_a_default_reach_that_names_its_posture_keeps_it(client):
+    r = client.post("/reach", json={"position": SWIVEL_P_M, "orientation": SWIVEL_WXYZ, "dry_run": True,
+                                    "ik_seed_rad": ARM.q_centre_rad.tolist()})
+    assert r.status_code == 200, r.text
+    gp = r.json()["admission"]["min_energy"]["goal_posture"]
+    assert gp["why"] == "ik: the request names the posture (ik_seed_rad)" and gp["self_motion_rad"] == 0.0
+
+
+def test_a_bad_seed_is_refused_and_nothing_moves(client):
+    before = client.get("/trials").json()
+    q_before = _state_q(client)
+    beyond = ARM.q_max_rad + 0.1
+    for bad, status in ((beyond.tolist(), 422), ([0.0] * 6, 422), ([0.0] * 6 + ["x"], 422)):
+        r = client.post("/reach", json={**_body(Q_GOAL_RAD), "ik_seed_rad": bad})
+        assert r.status_code == status, (bad, r.text)
+    err = client.post("/reach", json={**_body(Q_GOAL_RAD), "ik_seed_rad": beyond.tolist()}).json()
+    assert err["error"] == "malformed" and err["field"] == "ik_seed_rad"
+    assert client.get("/trials").json() == before
+    assert np.allclose(_state_q(client), q_before, atol=1e-3)

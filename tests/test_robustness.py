@@ -139,6 +139,13 @@ def test_with_a_pre_hold_the_reach_starts_from_a_held_arm_not_a_falling_one(monk
     targets = TargetSet(q_goal[None], p_goal[None], R_goal[None], q0[None])
     plant = PlantSpec(payload_kg=0.5, payload_com_m=(0.05, 0.0, 0.0))
     starts = _spy_admission_starts(monkeypatch)
+    # both reaches to the IK's posture: the goal posture's choice may pick another posture from
+    # each start (a different reach), and this compares one reach held and not held
+    from functools import partialmethod
+
+    from policy_runtime.admission import ReachAdmission
+
+    monkeypatch.setattr(ReachAdmission, "__init__", partialmethod(ReachAdmission.__init__, goal_posture=False))
 
     def lag_m(m) -> float:
         """The hand's largest distance from the plan's reference in the reach's first 0.1 s [m]

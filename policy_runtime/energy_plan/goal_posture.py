@@ -9,10 +9,11 @@ the walk by the planner's cheap estimate (the straight start at its least-energy
 ``MinEnergyPlanner.straight_estimate``, ~1 ms) plus the absolute holding power there times
 ``tail_s``, and keeps the IK's posture unless another scores at least ``min_saving`` lower.
 
-Measured (``scripts/goal_posture_lever.py``: 60 service reaches from home, nominal model,
-the body's clearance rows; planner energies): planning to every second posture of a 0.05 rad
-walk and keeping the best saves 4.1 % of the plan-and-hold score (27 plans per reach); this
-choice, one plan, 2.6 %.
+Measured (``scripts/goal_posture_lever.py``, ``results/energy_service/goal_posture_lever_n60_v2.json``:
+60 service reaches from home, nominal model, the body's clearance rows; planner energies, plan
+plus 0.32 s of holding): planning to every second posture of a 0.05 rad walk and keeping the
+best saves 4.1 % (27 plans per reach); this choice, one plan, 2.5 % (22 of 60 moved, 2 of
+them slightly worse than the IK's once planned).
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ class GoalPostureOptions:
             default's measured mean is 0.32 s, ``docs/energy.md``).
         min_saving: another posture is chosen only where its score is this fraction below
             the IK's [-] (chosen: 0.02: the estimate's ranking is noise below it; on the 60
-            lever reaches 0 gave -2.4 % with 10 choices worse than the IK's once planned,
-            0.02 gave -2.6 % with 3).
+            lever reaches, a first version of this choice gave 10 postures worse than the
+            IK's once planned with 0 and 3 with 0.02, at a slightly larger saving).
         limit_margin_rad: a posture keeps this from every joint limit [rad] (0.02: the
             IK's bounds' scale; the planner's own margin is 1 mrad).
     """

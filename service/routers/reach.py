@@ -39,7 +39,8 @@ def post_reach(body: ReachBody, m: Manager, settings: Settings,
                        body.orientation_tolerance_rad, body.timeout_s, body.dry_run, body.settle,
                        body.settle_position_tolerance_m, body.settle_orientation_tolerance_rad,
                        body.settle_timeout_s, body.preempt, tuple(obstacle_dicts(body.obstacles or [])),
-                       max_duration_s=body.max_duration_s)
+                       max_duration_s=body.max_duration_s,
+                       ik_seed_rad=None if body.ik_seed_rad is None else tuple(body.ik_seed_rad))
     out, created = m.submit(req, idempotency_key)
     if body.dry_run:
         return StrictJSONResponse(out, status_code=200)
