@@ -305,10 +305,12 @@ class ReachAdmission:
             clear = None if collision is None else Clearances.of_admission(collision, self.limits)
             if at.goal is None:
                 at.goal = self._goal(collision, p, R, q_now, dq_now, q_ik, max_duration_s, seeded)
-            eplan = self._plan_variants(at, clear, q_now, dq_now, at.goal.q_rad, max_duration_s)
-            if eplan.trajectory is None and at.goal.moved:  # no plan to the cheapest posture: the IK's
-                at.goal = at.goal.as_ik(f"ik: no plan to the cheapest posture ({eplan.failure})")
-                at.energy_variant = 0
+            if at.goal.moved:  # the cheapest posture gets the variant's plan, not the chain below
+                eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, at.goal.q_rad,
+                                                                                 max_duration_s, clear)
+                if eplan.trajectory is None:  # none: the IK's posture, as without the choice
+                    at.goal = at.goal.as_ik(f"ik: no plan to the cheapest posture ({eplan.failure})")
+            if not at.goal.moved:
                 eplan = self._plan_variants(at, clear, q_now, dq_now, at.goal.q_rad, max_duration_s)
             at.last_energy = eplan
             if eplan.trajectory is None:

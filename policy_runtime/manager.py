@@ -62,6 +62,14 @@ BRAKE_TIMEOUT_S = 0.5
 #: Idle wait of a lock-step (simulated-clock) manager between requests [s]: a lock-step
 #: simulation only advances when commanded, so it does not tick while nothing happens.
 LOCKSTEP_IDLE_S = 0.05
+#: How long a lock-step manager goes on ticking a faulted arm before it goes quiet [s]: a
+#: real-time loop holds a faulted arm at every tick, so it comes to rest in the safe stop's
+#: hold; a lock-step simulation that stopped ticking at the trip froze the arm as it moved, and
+#: a reset met the same closing speed and tripped again (measured: a min-jerk reach stopped by
+#: the proximity guard 17 mm from the torso closing at 0.13 m/s re-tripped on every reset,
+#: ``benchmarks/bench_energy_service.py``, envelope target 62 of seed 2026). Chosen: 1 s, ~3x
+#: the hold's settling time at the deployed gains (k_p = 50 N m/rad).
+LOCKSTEP_FAULT_HOLD_S = 1.0
 
 
 class ArmState(str, enum.Enum):
@@ -157,6 +165,7 @@ class ControllerManager:
         self.ticks = 0
         self.ticks_by_state: dict[str, int] = {s.value: 0 for s in ArmState}
         self.transitions = 0
+        self._faulted_at_tick = 0  # the tick the arm last went faulted (LOCKSTEP_FAULT_HOLD_S)
         self.overruns = 0  # ticks that started more than one period late (the schedule skipped) [-]
         self.errors = 0  # exceptions inside a tick that were not trips (latched as internal_error) [-]
         self.lateness_s = 0.0  # of the latest tick [s]
@@ -248,7 +257,8 @@ class ControllerManager:
         if self.state is ArmState.RELEASED:
             return not self._release_wanted and not (self.engage_wanted and not self.latch.active)
         if self.state is ArmState.FAULTED:
-            return self.latch.active and not self._release_wanted
+            held_s = (self.ticks - self._faulted_at_tick) * self.loop.config.dt_s
+            return self.latch.active and not self._release_wanted and held_s >= LOCKSTEP_FAULT_HOLD_S
         return not self._release_wanted  # holding: a reach wakes it (wake())
 
     def _finished(self) -> bool:
@@ -330,6 +340,8 @@ class ControllerManager:
             return
         self.state = new
         self.transitions += 1
+        if new is ArmState.FAULTED:
+            self._faulted_at_tick = self.ticks
         if new is ArmState.HOLDING:
             self._wake.set()  # a lock-step manager looks for the next reach at once
         if self.on_transition is not None:

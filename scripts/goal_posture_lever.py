@@ -3,8 +3,9 @@ one-parameter family of postures (its self-motion manifold); admission plans to 
 posture nearest the start. How much would choosing the posture on that family save?
 
 For each service-benchmark reach whose plan ran (``results/energy_service/nominal_n200_v4.json``:
-home start, the IK's goal), walk the manifold from the IK's posture both ways (steps of
-``STEP_RAD`` along the Jacobian's null vector, each projected back onto the pose), keep the
+home start, the IK's goal), walk the manifold from the IK's posture both ways
+(``arm.self_motion``: steps of ``STEP_RAD`` along the Jacobian's null vector, each projected
+back onto the pose), keep the
 postures within the joint limits less ``LIMIT_MARGIN_RAD`` and clear of the body by the
 admission margin, plan to every ``--stride``-th with the default planner (the body's clearance
 rows, the default cap), and score plan energy + ``TAIL_S`` x the absolute holding power at
@@ -45,11 +46,12 @@ PROJECT_TOL_M, PROJECT_TOL_RAD = 2e-4, 2e-3
 def main(argv: list[str] | None = None) -> int:
     from arm import load_arm_model
     from arm.collision import CollisionModel
-    from arm.kinematics import orientation_error, quat_wxyz_to_matrix
+    from arm.kinematics import quat_wxyz_to_matrix
+    from arm.self_motion import SelfMotionOptions, self_motion_postures
     from policy_runtime.energy import build_power_model
     from policy_runtime.energy_plan import DEFAULT_MAX_DURATION_S
     from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
-    from policy_runtime.energy_plan.goal_posture import choose_goal_posture
+    from policy_runtime.energy_plan.goal_posture import GoalPostureOptions, choose_goal_posture
     from policy_runtime.energy_plan.planner import Clearances, MinEnergyPlanner
     from safety.admission import AdmissionLimits
 
@@ -57,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bench", type=Path, default=REPO / "results/energy_service/nominal_n200_v4.json")
     ap.add_argument("--n", type=int, default=60)
     ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--min-saving", type=float, default=None,
+                    help="the choice's margin (default: GoalPostureOptions.min_saving, 0.02)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     if args.n < 1 or args.stride < 1:
@@ -75,40 +79,19 @@ def main(argv: list[str] | None = None) -> int:
     clear = Clearances.of_admission(cm, lim)
     planner = MinEnergyPlanner(arm, power)
     clear_goal_m = lim.collision_margin_m + planner.options.clearance_extra_m  # admission's goal rule
+    choice_options = GoalPostureOptions() if args.min_saving is None else GoalPostureOptions(min_saving=args.min_saving)
     b = power.params.b
 
     def hold_w(q):  # absolute holding power [W]: sum b g(q)^2 (eq:power at rest)
         g = arm.gravity_torque(q)
         return float(np.sum(b * g * g))
 
-    def project(q, p_t, R_t):
-        for _ in range(20):
-            p, R = arm.fk(q)
-            e = np.concatenate([p_t - p, orientation_error(R_t, R)])
-            if np.linalg.norm(e[:3]) < PROJECT_TOL_M and np.linalg.norm(e[3:]) < PROJECT_TOL_RAD:
-                return q, True
-            J = arm.jacobian(q)
-            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
-        return q, False
+    walk_options = SelfMotionOptions(step_rad=STEP_RAD, max_travel_rad=MAX_STEPS * STEP_RAD,
+                                     project_tol_m=PROJECT_TOL_M, project_tol_rad=PROJECT_TOL_RAD)
 
     def manifold(q_star, p_t, R_t):
-        out = [(0.0, q_star.copy())]
-        for sgn in (1, -1):
-            q, prev, s = q_star.copy(), None, 0.0
-            for _ in range(MAX_STEPS):
-                n = np.linalg.svd(arm.jacobian(q))[2][-1]
-                if prev is None:
-                    n = n * sgn * (1 if n[2] >= 0 else -1)
-                elif n @ prev < 0:
-                    n = -n
-                prev = n
-                q, ok = project(q + STEP_RAD * n, p_t, R_t)
-                s += sgn * STEP_RAD
-                if not ok or not arm.within_limits(q, LIMIT_MARGIN_RAD) or \
-                        cm.clearance(q).distance_m < lim.collision_margin_m:
-                    break
-                out.append((s, q.copy()))
-        return sorted(out, key=lambda x: x[0])
+        return self_motion_postures(arm, q_star, p_t, R_t, lambda q: arm.within_limits(q, LIMIT_MARGIN_RAD) and
+                                    cm.clearance(q).distance_m >= lim.collision_margin_m, walk_options)
 
     bench = json.loads(args.bench.read_text())
     rows = [r for r in bench["rows"] if r.get("admitted") and (r["admission"].get("min_energy") or {}).get("ran") == "plan"]
@@ -136,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
                         "score_j": ep.energy_j + TAIL_S * hold_w(q)}
         choice = choose_goal_posture(planner, q0, np.zeros(7), q_ik, p_t, R_t,
                                      DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S,
-                                     lambda q: cm.clearance(q).distance_m >= clear_goal_m)
+                                     lambda q: cm.clearance(q).distance_m >= clear_goal_m, choice_options)
         chosen = {"s_rad": 0.0, "plan_j": base.energy_j, "hold_w": hold_w(q_ik), "score_j": base_score,
                   "solve_s": choice.solve_s, "postures": choice.postures}
         if choice.moved:
@@ -157,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"reaches": len(out_rows), "ratio_of_means": float(bst.mean() / ik.mean()),
                "median_ratio": float(np.median(ratio)), "share_saving_5pct": float(np.mean(ratio <= 0.95)),
                "share_no_saving": float(np.mean(ratio >= 0.9995)),
-               "chosen_ratio_of_means": float(cho.mean() / ik.mean()),
+               "chosen_ratio_of_means": float(cho.mean() / ik.mean()), "chosen_min_saving": choice_options.min_saving,
                "chosen_moved": int(sum(x["chosen"]["s_rad"] != 0.0 for x in out_rows)),
                "chosen_worse_than_ik": int(np.sum(cho > ik * (1 + 1e-9))),
                "chosen_solve_s_p95": float(np.percentile([x["chosen"]["solve_s"] for x in out_rows], 95)),
