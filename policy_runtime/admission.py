@@ -347,13 +347,11 @@ class ReachAdmission:
             return GoalPosture(q_ik.copy(), q_ik, 0.0, math.nan, math.nan, hold, hold, 1, 0.0,
                                "ik: the request names the posture (ik_seed_rad)" if seeded else
                                "ik: the posture's choice is off (goal_posture)")
-        accept = None
-        if collision is not None:
-            clearance_m = self.limits.collision_margin_m + planner.options.clearance_extra_m
-
-            def accept(q):
-                return collision.clearance(q).distance_m >= clearance_m
-        return choose_goal_posture(planner, q_now, dq_now, q_ik, p, R, max_duration_s - SETTLE_ALLOWANCE_S, accept)
+        if collision is None:
+            return choose_goal_posture(planner, q_now, dq_now, q_ik, p, R, max_duration_s - SETTLE_ALLOWANCE_S)
+        return choose_goal_posture(planner, q_now, dq_now, q_ik, p, R, max_duration_s - SETTLE_ALLOWANCE_S,
+                                   lambda q: collision.clearance(q).distance_m,
+                                   self.limits.collision_margin_m + planner.options.clearance_extra_m)
 
     def _estimator(self):
         """The planner whose straight-start estimates score goal postures (the default

@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
                         "score_j": ep.energy_j + TAIL_S * hold_w(q)}
         choice = choose_goal_posture(planner, q0, np.zeros(7), q_ik, p_t, R_t,
                                      DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S,
-                                     lambda q: cm.clearance(q).distance_m >= clear_goal_m, choice_options)
+                                     lambda q: cm.clearance(q).distance_m, clear_goal_m, choice_options)
         chosen = {"s_rad": 0.0, "plan_j": base.energy_j, "hold_w": hold_w(q_ik), "score_j": base_score,
                   "solve_s": choice.solve_s, "postures": choice.postures}
         if choice.moved:

@@ -109,7 +109,8 @@ def test_the_chosen_posture_is_cheaper_once_planned_and_held(ik_goal):
     clear = Clearances.of_admission(cm, lim)
     goal = choose_goal_posture(planner, START_Q_RAD, np.zeros(7), ik_goal, p, R,
                                DEFAULT_MAX_DURATION_S - SETTLE_ALLOWANCE_S,
-                               accept=lambda q: cm.clearance(q).distance_m >= lim.collision_margin_m + 0.008)
+                               clearance=lambda q: cm.clearance(q).distance_m,
+                               clearance_m=lim.collision_margin_m + 0.008)
     assert goal.moved and goal.why == "cheapest"
     assert goal.score_j < (1 - GoalPostureOptions().min_saving) * goal.ik_score_j
     plans = [planner.plan(START_Q_RAD, np.zeros(7), q, DEFAULT_MAX_DURATION_S, clear) for q in (ik_goal, goal.q_rad)]
@@ -201,3 +202,28 @@ def test_admission_refuses_a_seed_beyond_the_joint_limits_and_follows_a_good_one
     # seeded with the posture itself, the IK returns it (its first start has zero residual)
     adm = admit(ARM, p.tolist(), quat, "pelvis", START_Q_RAD, ik_seed_rad=ARM.q_centre_rad)
     assert np.allclose(adm.ik.q_rad, ARM.q_centre_rad, atol=1e-12)
+
+
+#: Service benchmark reach 74 (seed 2026, from home): the IK's posture puts the elbow 15.2 mm
+#: from the torso, inside the plan's 23 mm; every variant's plan to it came 0.1 mm inside the
+#: admission margin between its nodes, and min-jerk's path, run instead, was stopped by the
+#: proximity guard (measured, ``results/energy_service/nominal_n200_v5_ik_posture.json``).
+TIGHT_START_Q_RAD = np.array([-0.20865, 0.33323, -0.00113, 0.52421, -1e-05, -4e-05, -5e-05])
+TIGHT_P_M = [0.21139, 0.01536, 0.03903]
+TIGHT_WXYZ = [0.95028, -0.00485, 0.24037, -0.1979]
+
+
+def test_a_goal_by_the_body_moves_to_a_posture_that_keeps_the_plans_clearance_and_is_planned():
+    cm, lim = CollisionModel(ARM), AdmissionLimits()
+    clearance_m = lim.collision_margin_m + MinEnergyPlanner(ARM, POWER).options.clearance_extra_m
+    gate = ReachAdmission(ARM, POWER, lim, 0.01)
+    out = gate.job(TIGHT_P_M, TIGHT_WXYZ, "pelvis", TIGHT_START_Q_RAD, "min_energy", LoopConfig(), [])
+    assert out[0] == "ok", out
+    me = out[1]["min_energy"]
+    gp = me["goal_posture"]
+    assert cm.clearance(np.asarray(gp["ik_q_rad"])).distance_m < clearance_m  # the case
+    assert gp["why"].startswith("clear:") and me["ran"] == "plan" and me["fallback"] is None
+    assert cm.clearance(np.asarray(out[4])).distance_m >= clearance_m
+    off = ReachAdmission(ARM, POWER, lim, 0.01, goal_posture=False).job(
+        TIGHT_P_M, TIGHT_WXYZ, "pelvis", TIGHT_START_Q_RAD, "min_energy", LoopConfig(), [])
+    assert off[0] == "ok" and off[1]["min_energy"]["ran"] == "minjerk"  # without the choice: min-jerk's path

@@ -121,21 +121,38 @@ def holding_power_w(arm, power, q_rad: np.ndarray) -> float:
 
 def choose_goal_posture(planner, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_ik_rad: np.ndarray,
                         p_target_m: np.ndarray, R_target: np.ndarray, max_plan_s: float,
-                        accept: Callable[[np.ndarray], bool] | None = None,
+                        clearance: Callable[[np.ndarray], float] | None = None, clearance_m: float = 0.0,
                         options: GoalPostureOptions = GoalPostureOptions()) -> GoalPosture:
     """The goal posture of a reach from q0 [rad] moving at dq0 [rad/s] to the pose (p [m],
-    R pelvis <- EE) that ``q_ik_rad`` [rad] reaches, its plan at most ``max_plan_s`` [s] long:
-    the cheapest posture of the self-motion walk by estimate + tail x holding power, among
-    those within the joint limits less the margin that ``accept`` admits (e.g. clear of the
-    body; None: all), where it beats the IK's by ``min_saving``; else the IK's.
+    R pelvis <- EE) that ``q_ik_rad`` [rad] reaches, its plan at most ``max_plan_s`` [s] long,
+    among the postures of the self-motion walk within the joint limits less the margin:
+
+    - ``clearance`` (q -> distance from the body and the scene [m]; None: no collision model):
+      the walk goes on through postures at least as clear as ``clearance_m`` (the plan's
+      clearance) or, where the IK's posture is closer than that, as the IK's;
+    - where the IK's posture keeps ``clearance_m``: the cheapest by estimate + tail x holding
+      power where it beats the IK's by ``min_saving``, else the IK's;
+    - where it does not (a goal by the body, whose plan the clearance rows squeeze): the
+      cheapest of the postures that keep ``clearance_m``, else the IK's.
+
     ``planner``: a ``MinEnergyPlanner``."""
     t0 = time.perf_counter()
     arm, power = planner.arm, planner.power
     q_ik = np.asarray(q_ik_rad, float)
     margin = options.limit_margin_rad
+    ik_clear_m = math.inf if clearance is None else float(clearance(q_ik))
+    walk_clear_m = min(clearance_m, ik_clear_m)
+    tight = ik_clear_m < clearance_m
+    clear_of = {}
 
     def ok(q):
-        return arm.within_limits(q, margin) and (accept is None or accept(q))
+        if not arm.within_limits(q, margin):
+            return False
+        if clearance is None:
+            return True
+        d = float(clearance(q))
+        clear_of[q.tobytes()] = d
+        return d >= walk_clear_m
 
     walk = self_motion_postures(arm, q_ik, np.asarray(p_target_m, float), np.asarray(R_target, float), ok, options.walk)
 
@@ -146,11 +163,24 @@ def choose_goal_posture(planner, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_ik
 
     scored = [(s, q, *score(q)) for s, q in walk]
     _, _, ik_score, ik_hold = next(x for x in scored if x[0] == 0.0)
+
+    def ik(why):
+        return GoalPosture(q_ik.copy(), q_ik, 0.0, ik_score, ik_score, ik_hold, ik_hold, len(walk),
+                           time.perf_counter() - t0, why)
+
+    if tight:
+        clear = [x for x in scored if x[0] != 0.0 and clear_of.get(x[1].tobytes(), -math.inf) >= clearance_m]
+        if not clear:
+            return ik(f"ik: closer than the plan's clearance ({ik_clear_m * 1e3:.1f} < {clearance_m * 1e3:.1f} mm) "
+                      "and no posture of the self-motion keeps it")
+        s_best, q_best, best_score, best_hold = min(clear, key=lambda x: x[2])
+        return GoalPosture(q_best, q_ik, float(s_best), best_score, ik_score, best_hold, ik_hold, len(walk),
+                           time.perf_counter() - t0,
+                           f"clear: the IK's posture is closer than the plan's clearance ({ik_clear_m * 1e3:.1f} "
+                           f"< {clearance_m * 1e3:.1f} mm)")
     s_best, q_best, best_score, best_hold = min(scored, key=lambda x: x[2])
-    solve_s = time.perf_counter() - t0
     if s_best == 0.0 or not best_score < (1.0 - options.min_saving) * ik_score:
-        why = "ik: no posture of the self-motion is cheaper by the margin" if len(walk) > 1 else \
-            "ik: the self-motion leaves no room (joint limits, the body or a singularity)"
-        return GoalPosture(q_ik.copy(), q_ik, 0.0, ik_score, ik_score, ik_hold, ik_hold, len(walk), solve_s, why)
-    return GoalPosture(q_best, q_ik, float(s_best), best_score, ik_score, best_hold, ik_hold, len(walk), solve_s,
-                       "cheapest")
+        return ik("ik: no posture of the self-motion is cheaper by the margin" if len(walk) > 1 else
+                  "ik: the self-motion leaves no room (joint limits, the body or a singularity)")
+    return GoalPosture(q_best, q_ik, float(s_best), best_score, ik_score, best_hold, ik_hold, len(walk),
+                       time.perf_counter() - t0, "cheapest")
