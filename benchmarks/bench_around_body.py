@@ -3,7 +3,8 @@ because the controller's path crosses the body (``where: path``, rule ``clearanc
 ``approach``), reached by the default controller's plan that goes around.
 
 In-process service (``TrialManager`` + the FastAPI app, MuJoCo lock-step, collisions on);
-from the home pose (the joint-range centre, reached with min-jerk), per drawn envelope
+from the home posture (the joint-range centre, named with ``ik_seed_rad``, reached with
+min-jerk), per drawn envelope
 target: a dry-run admission with ``"controller": "policy"`` (the default until issue 26)
 and with ``"minjerk"``; every target refused for its path by either is then requested with
 the default controller (``POST /reach?wait=true``). Prints and writes how many of them are
@@ -55,7 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     arm = load_arm_model()
     targets, _ = sample_envelope_targets(arm, args.draw, args.seed)
     p_home, R_home = arm.fk(arm.q_centre_rad)
-    home = {"position": p_home.tolist(), "orientation": matrix_to_quat_wxyz(R_home).tolist(), "controller": "minjerk"}
+    # the home posture named (ik_seed_rad): a default reach ends in the cheapest posture of its
+    # pose's self-motion, from where a pose reach home ends in the home pose's nearest posture
+    home = {"position": p_home.tolist(), "orientation": matrix_to_quat_wxyz(R_home).tolist(), "controller": "minjerk",
+            "ik_seed_rad": arm.q_centre_rad.tolist()}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         m = TrialManager(load_settings(runs_dir=Path(tmp) / "runs", realtime=False, telemetry=False, rerun=False))

@@ -233,6 +233,20 @@ def test_the_objective_alone_equals_the_full_evaluation():
         assert tau_ratio == pytest.approx(float(np.max(np.abs(ev.tau) / ARM.torque_limit_nm)), rel=1e-12)
 
 
+@pytest.mark.parametrize("dq0", [np.zeros(7), np.array([0.3, -0.2, 0.1, 0.4, 0.0, -0.1, 0.2])])
+def test_the_energy_at_many_durations_equals_the_objective_at_each(dq0):
+    """At rest the inverse dynamics are split into their T^-2 and T^0 parts (one RNEA pass);
+    from motion the control points move with T and each duration is evaluated: both equal
+    :meth:`evaluate_energy` to rounding (the same products summed in another order)."""
+    problem = MinEnergyProblem(ARM, POWER, PLANNER.basis, Boundary(Q_SHORT_START_RAD, dq0, Q_SHORT_GOAL_RAD), 0.02)
+    X = PLANNER.straight_start(problem.boundary)
+    Ts = np.array([0.35, 0.8, 1.7, 3.3])
+    energy_j, tau_ratio = problem.energy_at_durations(X, Ts)
+    for T, e, r in zip(Ts, energy_j, tau_ratio):
+        e_ref, r_ref = problem.evaluate_energy(problem.pack(X, T))
+        assert e == pytest.approx(e_ref, rel=1e-12) and r == pytest.approx(r_ref, rel=1e-12)
+
+
 def test_the_duration_scan_finds_the_fast_reach_the_iterations_alone_do_not():
     """With the shipped library and the body's clearance, as in the service: the plan with
     the duration scan spends no more than the straight spline at its fastest (the scan's

@@ -283,13 +283,11 @@ class MinEnergyPlanner:
         T_min = max(o.duration_min_s, float(np.max(np.abs(GR @ x + hR))))
         if T_min > max_plan_s:
             return math.nan, math.inf
-        best = (math.nan, math.inf)
-        for T in np.geomspace(T_min, max_plan_s, o.duration_scan):
-            x[-1] = T
-            ev = problem.evaluate_energy(x)
-            if ev[1] <= 1.0 - o.limit_margin and ev[0] < best[1]:
-                best = (float(T), float(ev[0]))
-        return best
+        Ts = np.geomspace(T_min, max_plan_s, max(1, o.duration_scan))
+        energy_j, torque_ratio = problem.energy_at_durations(X, Ts)
+        energy_j = np.where(torque_ratio <= 1.0 - o.limit_margin, energy_j, np.inf)
+        k = int(np.argmin(energy_j))  # the first of equal ones, as the loop this replaced
+        return (float(Ts[k]), float(energy_j[k])) if math.isfinite(energy_j[k]) else (math.nan, math.inf)
 
     def _speed_rows(self, problem: MinEnergyProblem) -> tuple[np.ndarray, np.ndarray]:
         """(GR, hR): the derivative's control points over the speed limit less its margin,

@@ -219,6 +219,33 @@ class MinEnergyProblem:
         power_w = self._power_w(tau, dq, _smooth_abs(dq, self.eps)[0])
         return T * float(self.w @ power_w), float(np.max(np.abs(tau) / self.arm.torque_limit_nm))
 
+    def energy_at_durations(self, X: np.ndarray, durations_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate_energy` of the free control points ``X`` [rad] at every duration of
+        ``durations_s`` [s]: (energies [J], largest |tau| / tau_limit [-]), one each. Where
+        the reach starts at rest the control points do not depend on T, and the inverse
+        dynamics split exactly: with v = B1 P and a = B2 P, tau(T) = (RNEA(q, v, a) - g(q)) / T^2
+        + g(q) (the inertial term is linear in the acceleration a / T^2, the Coriolis and
+        centrifugal one quadratic in the speed v / T): one RNEA pass serves every duration.
+        From motion, one :meth:`evaluate_energy` per duration."""
+        Ts = np.asarray(durations_s, float)
+        b = self.boundary
+        if np.any(b.dq0_rad_s != 0.0):
+            out = [self.evaluate_energy(self.pack(X, T)) for T in Ts]
+            return np.array([e for e, _ in out]), np.array([r for _, r in out])
+        P, _ = self.control_points(self.pack(X, 1.0))
+        B0, B1, B2 = self._B
+        q, v, acc = B0 @ P, B1 @ P, B2 @ P
+        model, data = self._model, self._data
+        g = np.array([pin.computeGeneralizedGravity(model, data, q[m]) for m in range(len(self.w))])
+        inertial = np.array([pin.rnea(model, data, q[m], v[m], acc[m]) for m in range(len(self.w))]) - g
+        tau = inertial[None] / (Ts ** 2)[:, None, None] + g[None]  # (durations, nodes, joints)
+        dq = v[None] / Ts[:, None, None]
+        psi = _smooth_abs(dq, self.eps)[0]
+        a, b_, c, d = self._a, self._b, self._c, self._d
+        power_w = ((a * tau * dq + b_ * tau * tau + c * psi + d * dq * dq).sum(axis=2)
+                   + np.einsum("kmi,ij,kmj->km", psi, self._e, psi))
+        return Ts * (power_w @ self.w), np.max(np.abs(tau) / self.arm.torque_limit_nm, axis=(1, 2))
+
     def _power_w(self, tau: np.ndarray, dq: np.ndarray, psi: np.ndarray) -> np.ndarray:
         """The absolute power [W] at every node from the torques [N m], speeds [rad/s] and
         smoothed |speeds| ``psi`` [rad/s], (M + 1, n) each: eq:power's five terms."""
