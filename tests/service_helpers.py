@@ -1,7 +1,9 @@
 """What the service's end-to-end tests share: the arm, reachable joint targets and their pose
 bodies, and the wait for a lock-step manager's start-up ticks."""
 
+import contextlib
 import time
+import warnings
 
 import numpy as np
 
@@ -34,3 +36,22 @@ def wait_settled(m, timeout_s: float = 5.0) -> None:
             return
         last = now
         time.sleep(SETTLED_WINDOW_S)
+
+
+@contextlib.contextmanager
+def lockstep_client(runs_dir, **settings):
+    """A lock-step service (MuJoCo, simulated clock, no telemetry, no rerun) in-process, its
+    FastAPI app behind the ASGI test client; closed on exit."""
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    from fastapi.testclient import TestClient
+
+    from service.api import create_app
+    from service.settings import load_settings
+    from service.trials import TrialManager
+
+    m = TrialManager(load_settings(runs_dir=runs_dir, realtime=False, telemetry=False, rerun=False, **settings))
+    m.start()
+    try:
+        yield TestClient(create_app(m))
+    finally:
+        m.close()

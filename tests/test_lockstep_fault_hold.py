@@ -5,19 +5,12 @@ still-moving arm and trip again (policy_runtime.manager.LOCKSTEP_FAULT_HOLD_S)."
 from __future__ import annotations
 
 import time
-import warnings
-
 import numpy as np
 import pytest
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
-from fastapi.testclient import TestClient  # noqa: E402
-
-from arm import load_arm_model  # noqa: E402
-from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
-from service.api import create_app  # noqa: E402
-from service.settings import load_settings  # noqa: E402
-from service.trials import TrialManager  # noqa: E402
+from arm import load_arm_model
+from arm.kinematics import matrix_to_quat_wxyz
+from tests.service_helpers import lockstep_client
 
 ARM = load_arm_model()
 #: Envelope target 62 of seed 2026 (``benchmarks/bench_energy_service.py``) [m], [-]: min-jerk's
@@ -31,13 +24,8 @@ AT_REST_RAD_S = 0.05
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    m = TrialManager(load_settings(runs_dir=tmp_path_factory.mktemp("runs"), realtime=False, telemetry=False,
-                                   rerun=False))
-    m.start()
-    try:
-        yield TestClient(create_app(m))
-    finally:
-        m.close()
+    with lockstep_client(tmp_path_factory.mktemp("runs")) as c:
+        yield c
 
 
 @pytest.mark.timeout(240)

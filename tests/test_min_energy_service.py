@@ -4,19 +4,12 @@ reported planned against actual; a min-jerk reach that cannot meet the cap is re
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 
-warnings.filterwarnings("ignore", category=DeprecationWarning)
-from fastapi.testclient import TestClient  # noqa: E402
-
-from arm import load_arm_model  # noqa: E402
-from arm.kinematics import matrix_to_quat_wxyz  # noqa: E402
-from service.api import create_app  # noqa: E402
-from service.settings import load_settings  # noqa: E402
-from service.trials import TrialManager  # noqa: E402
+from arm import load_arm_model
+from arm.kinematics import matrix_to_quat_wxyz
+from tests.service_helpers import lockstep_client
 
 ARM = load_arm_model()
 Q_GOAL_RAD = np.array([-0.8, 0.3, 0.0, 0.45, 0.0, 0.0, 0.0])
@@ -30,13 +23,8 @@ def _body(q, **extra):
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    m = TrialManager(load_settings(runs_dir=tmp_path_factory.mktemp("runs"), realtime=False, telemetry=False,
-                                   rerun=False))
-    m.start()
-    try:
-        yield TestClient(create_app(m))
-    finally:
-        m.close()
+    with lockstep_client(tmp_path_factory.mktemp("runs")) as c:
+        yield c
 
 
 @pytest.mark.timeout(240)
