@@ -13,7 +13,9 @@ Measured (``scripts/goal_posture_lever.py``, ``results/energy_service/goal_postu
 60 service reaches from home, nominal model, the body's clearance rows; planner energies, plan
 plus 0.32 s of holding): planning to every second posture of a 0.05 rad walk and keeping the
 best saves 4.1 % (27 plans per reach); this choice, one plan, 2.5 % (22 of 60 moved, 2 of
-them slightly worse than the IK's once planned).
+them slightly worse than the IK's once planned; before the rule for goals by the body below).
+Through the service (``results/energy_service/nominal_n200_v5.json``, 169 reaches from home):
+3.0 % of the energy to settled against the same controller ending in the IK's posture.
 """
 
 from __future__ import annotations
@@ -46,8 +48,8 @@ class GoalPostureOptions:
             default's measured mean is 0.32 s, ``docs/energy.md``).
         min_saving: another posture is chosen only where its score is this fraction below
             the IK's [-] (chosen: 0.02: the estimate's ranking is noise below it; on the 60
-            lever reaches, a first version of this choice gave 10 postures worse than the
-            IK's once planned with 0 and 3 with 0.02, at a slightly larger saving).
+            lever reaches, planned, before the rule for goals by the body: 0 moved 39, 10 of them worse than the IK's, saving 2.3 %;
+            0.02 moved 22, 2 worse, saving 2.5 %; ``results/energy_service/goal_posture_lever_n60_v2*.json``).
         limit_margin_rad: a posture keeps this from every joint limit [rad] (0.02: the
             IK's bounds' scale; the planner's own margin is 1 mrad).
     """
