@@ -6,8 +6,10 @@ a reach depends on the posture it ends in twice: the motion to it, and the holdi
 (gravity's copper loss) from the plan's end until the settle detector's dwell is over
 (and on, while the hand holds the pose). :func:`choose_goal_posture` scores every posture of
 the walk by the planner's cheap estimate (the straight start at its least-energy duration,
-``MinEnergyPlanner.straight_estimate``, ~1 ms) plus the absolute holding power there times
-``tail_s``, and keeps the IK's posture unless another scores at least ``min_saving`` lower.
+``MinEnergyPlanner.straight_estimate``, under 1 ms) plus the absolute holding power there
+times ``tail_s``, and keeps the IK's posture unless another scores at least ``min_saving``
+lower; a goal closer to the body than the plan's clearance moves to the cheapest posture
+that keeps it.
 
 Measured (``scripts/goal_posture_lever.py``, ``results/energy_service/goal_posture_lever_n60_v2.json``:
 60 service reaches from home, nominal model, the body's clearance rows; planner energies, plan
