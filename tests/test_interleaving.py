@@ -77,7 +77,8 @@ Q_BY_POSITION = {tuple(np.round(p, 9)): q for q, p, _ in TARGETS}
 
 
 def stand_in_admission(position_m, orientation_wxyz, frame, q_now_rad, controller=None, config=None,
-                       obstacles=None, winding_c=None, casing_c=None, dq_now_rad_s=None, max_duration_s=None):
+                       obstacles=None, winding_c=None, casing_c=None, dq_now_rad_s=None, max_duration_s=None,
+                       ik_seed_rad=None):
     """The admission job's answer for one of :data:`TARGETS` (1 in 8: rejected)."""
     from arm.kinematics import quat_wxyz_to_matrix
 
