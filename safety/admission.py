@@ -147,6 +147,18 @@ def check_path(arm: ArmModel, collision: CollisionModel, q_path_rad: np.ndarray,
                                ee_position_m=p.tolist(), q_rad=np.asarray(q).tolist(), start_distance_m=d0)
 
 
+def check_ik_seed(arm: ArmModel, ik_seed_rad) -> np.ndarray:
+    """A request's IK seed as joint angles [rad] (7,); raises :class:`AdmissionError`
+    ``malformed`` (``field: ik_seed_rad``) unless it is that many finite angles within the
+    joint limits."""
+    seed_q = np.asarray(ik_seed_rad, dtype=float)
+    if seed_q.shape != arm.q_min_rad.shape or not np.all(np.isfinite(seed_q)) or not arm.within_limits(seed_q):
+        raise AdmissionError("malformed", f"ik_seed_rad must be {len(arm.q_min_rad)} finite joint angles [rad] within the "
+                             "joint limits", field="ik_seed_rad",
+                             q_min_rad=arm.q_min_rad.tolist(), q_max_rad=arm.q_max_rad.tolist())
+    return seed_q
+
+
 def admit(arm: ArmModel, position_m, orientation_wxyz, frame: str, q_current_rad: np.ndarray,
           limits: AdmissionLimits = AdmissionLimits(), seed: int = 0, collision: CollisionModel | None = None,
           path: Callable[[np.ndarray], tuple[np.ndarray, float]] | None = None,
@@ -192,13 +204,8 @@ def admit(arm: ArmModel, position_m, orientation_wxyz, frame: str, q_current_rad
                              norm_m=float(np.linalg.norm(p)), limit_m=TRAINING_MIN_TARGET_NORM_M)
     R = quat_wxyz_to_matrix(quat)
     clear = None if collision is None else (lambda q: collision.clearance(q).distance_m >= margin)
-    if ik_seed_rad is not None:
-        seed_q = np.asarray(ik_seed_rad, dtype=float)
-        if seed_q.shape != arm.q_min_rad.shape or not np.all(np.isfinite(seed_q)) or not arm.within_limits(seed_q):
-            raise AdmissionError("malformed", f"ik_seed_rad must be {len(arm.q_min_rad)} finite joint angles [rad] within the "
-                                 "joint limits", field="ik_seed_rad",
-                                 q_min_rad=arm.q_min_rad.tolist(), q_max_rad=arm.q_max_rad.tolist())
-    sol = solve_ik(arm, p, R, IKMode.POSE, q_init_rad=q_current_rad if ik_seed_rad is None else seed_q, seed=seed,
+    q_init = q_current_rad if ik_seed_rad is None else check_ik_seed(arm, ik_seed_rad)
+    sol = solve_ik(arm, p, R, IKMode.POSE, q_init_rad=q_init, seed=seed,
                    options=limits.ik_options,
                    accept=clear)
     if sol.position_residual_m > limits.ik_position_limit_m:

@@ -22,7 +22,7 @@ from power.metrics import energy_metrics
 from policy_runtime.admission import plans_from_dict
 from policy_runtime.controllers import ReachTarget
 from policy_runtime.loop import LoopConfig
-from safety.admission import AdmissionError
+from safety.admission import AdmissionError, check_ik_seed
 from service.admission_worker import admission_init, admission_job
 from service import health as health_view
 from service.errors import Conflict, InsufficientStorage, QueueFull, ServiceError, Unavailable
@@ -75,9 +75,8 @@ class AdmissionQueue:
         prev = self._idempotent(req, idempotency_key)
         if prev is not None:
             return self._body(prev), False
-        if req.ik_seed_rad is not None and not self.arm.within_limits(np.asarray(req.ik_seed_rad, dtype=float)):
-            raise ServiceError("malformed", "ik_seed_rad must be within the joint limits [rad]", field="ik_seed_rad",
-                               q_min_rad=self.arm.q_min_rad.tolist(), q_max_rad=self.arm.q_max_rad.tolist())
+        if req.ik_seed_rad is not None:
+            check_ik_seed(self.arm, req.ik_seed_rad)  # before any admission work or record
         controller = req.controller or self.settings.default_controller
         if controller == "policy" and self.actor is None:
             raise Unavailable("policy_unavailable", "no policy loaded", detail=self.actor_error)

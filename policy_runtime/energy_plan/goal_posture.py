@@ -147,16 +147,9 @@ def choose_goal_posture(planner, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_ik
     ik_clear_m = math.inf if clearance is None else float(clearance(q_ik))
     walk_clear_m = min(clearance_m, ik_clear_m)
     tight = ik_clear_m < clearance_m
-    clear_of = {}
 
     def ok(q):
-        if not arm.within_limits(q, margin):
-            return False
-        if clearance is None:
-            return True
-        d = float(clearance(q))
-        clear_of[q.tobytes()] = d
-        return d >= walk_clear_m
+        return arm.within_limits(q, margin) and (clearance is None or float(clearance(q)) >= walk_clear_m)
 
     walk = self_motion_postures(arm, q_ik, np.asarray(p_target_m, float), np.asarray(R_target, float), ok, options.walk)
 
@@ -173,7 +166,7 @@ def choose_goal_posture(planner, q0_rad: np.ndarray, dq0_rad_s: np.ndarray, q_ik
                            time.perf_counter() - t0, why)
 
     if tight:
-        clear = [x for x in scored if x[0] != 0.0 and clear_of.get(x[1].tobytes(), -math.inf) >= clearance_m]
+        clear = [x for x in scored if x[0] != 0.0 and float(clearance(x[1])) >= clearance_m]
         if not clear:
             return ik(f"ik: closer than the plan's clearance ({ik_clear_m * 1e3:.1f} < {clearance_m * 1e3:.1f} mm) "
                       "and no posture of the self-motion keeps it")
