@@ -32,6 +32,10 @@ EE_FRAME = "left_wrist_yaw_link"
 #: Joint speed limit [rad/s], every joint (paper tab:joint_limits).
 DQ_MAX_RAD_S = 2.5
 N_JOINTS = 7
+#: Smoothing speed of the joints' dry friction where a plan or a feed-forward models it [rad/s]:
+#: F tanh(dq / s), 76 % of F at s and 96 % at 2 s. Chosen 0.05 rad/s: the joint-speed sensor's
+#: noise (``policy_runtime.settle``, 0.05 rad/s white), below which a speed's sign is not known.
+FRICTION_SMOOTHING_RAD_S = 0.05
 
 
 def embedded_model_path() -> Path:
@@ -176,6 +180,32 @@ class ArmModel:
         for k in range(n):
             tau[k] = pin.rnea(model, data, q_rad[k], dq_rad_s[k], ddq_rad_s2[k])
         return tau
+
+    @property
+    def joint_damping_nm_s_per_rad(self) -> np.ndarray:
+        """The joints' viscous damping [N m s/rad], (7,): the model file's (the embedded MJCF:
+        0.05 each; zero where a model names none)."""
+        return np.asarray(self.model.damping, dtype=float)
+
+    @property
+    def joint_friction_nm(self) -> np.ndarray:
+        """The joints' dry friction [N m], (7,): the model file's (the embedded MJCF's
+        ``frictionloss``, 0.1 each; zero where a model names none)."""
+        return np.asarray(self.model.friction, dtype=float)
+
+    def friction_torque(self, dq_rad_s: np.ndarray,
+                        smoothing_rad_s: float = FRICTION_SMOOTHING_RAD_S) -> tuple[np.ndarray, np.ndarray]:
+        """The torque the joints' friction asks of the motors at speed dq, and its slope.
+
+        tau_f = D dq + F tanh(dq / s) [N m] and d tau_f / d dq = D + F (1 - tanh^2) / s
+        [N m s/rad], elementwise over ``dq_rad_s`` of shape (..., 7) [rad/s]. Rigid-body
+        RNEA (:meth:`rnea`) leaves it out; a plant with these joints needs it on top."""
+        dq = np.asarray(dq_rad_s, dtype=float)
+        if not smoothing_rad_s > 0:
+            raise ArmModelError(f"friction smoothing must be > 0 rad/s, got {smoothing_rad_s!r}")
+        t = np.tanh(dq / smoothing_rad_s)
+        D, F = self.joint_damping_nm_s_per_rad, self.joint_friction_nm
+        return D * dq + F * t, D + F * (1.0 - t * t) / smoothing_rad_s
 
     def gravity_torque(self, q_rad: np.ndarray) -> np.ndarray:
         """Static torque holding the arm at q [N m] (RNEA with zero velocity/acceleration)."""

@@ -276,10 +276,17 @@ class MinEnergyController(_PlanFollower):
     difference between the measured start and the plan's (a preempted reach, planned while
     the arm still moved); then the goal at rest.
 
-    With an arm model it also feeds forward the plan's inertial torque, RNEA(q, dq, ddq) -
-    RNEA(q, 0, 0) at the reference (the loop adds gravity at the measured state): the plan is
+    With an arm model it also feeds forward the plan's torque less gravity at the reference:
+    the inertial torque RNEA(q, dq, ddq) - RNEA(q, 0, 0) and the joints' friction
+    ``ArmModel.friction_torque(dq)`` (the loop adds gravity at the measured state): the plan is
     tracked as planned, not with the PD law's lag (measured on the nominal MuJoCo plant:
-    ``benchmarks/bench_energy_plan.py``).
+    ``benchmarks/bench_energy_plan.py``). The plan itself is planned on the rigid-body RNEA:
+    planned with the friction as well, its 12-iteration plans were 0.7 % cheaper on 20 reaches
+    and its converged ones 1 % dearer (the dry friction's steep slope at rest slows the SQP;
+    measured 2026-12-21), and the campaigns below moved by less than their noise. The
+    friction feed-forward, measured (``g1reach robustness``, 60 episodes of seed 2026 against
+    min-jerk on the same episodes): 0.793 -> 0.788 x min-jerk's energy to settled on the nominal
+    plant, 0.863 -> 0.844 x with 3 x the joints' damping and friction, settled 0.04 s sooner.
 
     Without a plan, or from a start too far from the plan's, it runs min-jerk from the
     measured state and says why in :attr:`fallback`.
@@ -318,7 +325,8 @@ class MinEnergyController(_PlanFollower):
         c, dc = _blend(self._offset[0], self._offset[1], t, self._blend_s)
         tau_ff = None
         if self.arm is not None and t < self.plan.duration_s:  # the plan's inertial torque
-            tau_ff = self.arm.rnea(q, dq, self.plan.acceleration(np.array(t))) - self.arm.gravity_torque(q)
+            tau_ff = (self.arm.rnea(q, dq, self.plan.acceleration(np.array(t))) - self.arm.gravity_torque(q)
+                      + self.arm.friction_torque(dq)[0])
         return ControlOutput(q + c, dq + dc, tau_ff_nm=tau_ff)
 
 

@@ -237,3 +237,24 @@ def test_link_poses_xyzw_are_the_link_poses_as_quaternions(arm, rng):
             np.testing.assert_allclose(p2, p, atol=1e-12)
             assert abs(np.linalg.norm(quat) - 1.0) < 1e-12
             np.testing.assert_allclose(quat_wxyz_to_matrix(np.r_[quat[3], quat[:3]]), R, atol=1e-12)
+
+
+def test_joint_friction_is_the_mjcf_s_and_its_slope_matches_central_differences():
+    """The Pinocchio model carries the MJCF's joint damping and friction loss (the same file
+    MuJoCo simulates); tau_f = D dq + F tanh(dq / s) and its slope by central differences
+    (h = 1e-7 rad/s: truncation h^2 |tau_f'''| <= h^2 2 F / s^3 = 1.6e-11 N m s/rad)."""
+    arm = load_arm_model()
+    m = mujoco.MjModel.from_xml_path(str(embedded_model_path()))
+    np.testing.assert_array_equal(arm.joint_damping_nm_s_per_rad, m.dof_damping)
+    np.testing.assert_array_equal(arm.joint_friction_nm, m.dof_frictionloss)
+    dq = np.array([-1.0, -0.04, -0.001, 0.0, 0.02, 0.3, 2.5])
+    tau, slope = arm.friction_torque(dq)
+    np.testing.assert_allclose(tau, m.dof_damping * dq + m.dof_frictionloss * np.tanh(dq / 0.05), rtol=0, atol=1e-15)
+    assert tau[3] == 0.0 and np.all(np.sign(tau) == np.sign(dq))
+    h = 1e-7
+    fd = (arm.friction_torque(dq + h)[0] - arm.friction_torque(dq - h)[0]) / (2 * h)
+    np.testing.assert_allclose(slope, fd, rtol=1e-6)
+    batch, _ = arm.friction_torque(np.stack([dq, -dq]))  # any leading shape
+    np.testing.assert_array_equal(batch, np.stack([tau, -tau]))
+    with pytest.raises(ArmModelError, match="smoothing"):
+        arm.friction_torque(dq, smoothing_rad_s=0.0)

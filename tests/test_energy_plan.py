@@ -202,6 +202,23 @@ def test_the_controller_blends_a_start_offset_out_and_falls_back_beyond_it():
     assert none.fallback == "no plan"
 
 
+def test_the_controller_feeds_forward_the_plan_s_torque_less_gravity():
+    """Mid-plan the feed-forward is RNEA(q, dq, ddq) - g(q) plus the joints' friction at the
+    reference speed (the loop adds gravity at the measured state). Exact: the same Pinocchio
+    calls and the same arithmetic (1e-12 N m)."""
+    plan = PLANNER.plan(ARM.q_centre_rad, np.zeros(7), Q_GOAL_RAD, 3.6).trajectory
+    p, R = ARM.fk(Q_GOAL_RAD)
+    c = MinEnergyController(2.5, DT_S, ARM)
+    c.start(_tick(ARM.q_centre_rad), ReachTarget(p, R, Q_GOAL_RAD, None, plan))
+    k = int(0.5 * plan.duration_s / DT_S)
+    out = c.act(_tick(plan.position(k * DT_S), plan.velocity(k * DT_S), k=k))
+    t = np.array((k + 1) * DT_S)
+    q, dq, ddq = plan.position(t), plan.velocity(t), plan.acceleration(t)
+    friction = ARM.friction_torque(dq)[0]
+    assert np.max(np.abs(friction)) > 0.05  # moving: the friction is in it
+    np.testing.assert_allclose(out.tau_ff_nm, ARM.rnea(q, dq, ddq) - ARM.gravity_torque(q) + friction, atol=1e-12)
+
+
 def test_a_malformed_trajectory_is_refused():
     with pytest.raises(SplineError):
         SplineTrajectory(np.zeros((4, 7)), 1.0)

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from training.robustness import ABLATIONS, conditions, run_robustness, summarise
+from training.robustness import ABLATIONS, COMBINED_RANGES, PLANT_ABLATIONS, conditions, run_robustness, summarise
 
 
 def test_small_run_writes_summary_and_resumes(tmp_path):
@@ -26,6 +26,26 @@ def test_small_run_writes_summary_and_resumes(tmp_path):
                        collisions=False)  # another campaign: the arm alone, run again
     assert json.loads((out / "conditions" / "delay.json").read_text())["collisions"] is False
     assert r["collisions"] is False
+
+
+def test_plant_ablations_take_one_cost_away(tmp_path):
+    free = PLANT_ABLATIONS["frictionless"](5)
+    assert free.damping_scale == 0.0 and free.frictionloss_scale == 0.0 and free.randomize is None
+    assert free.payload_kg == 0.0 and free.link_mass_scale == 1.0 and free.command_delay_ticks == 0
+    known = PLANT_ABLATIONS["combined_known_gravity"](5)
+    gone = {"payload_kg", "payload_com_radius_m", "link_mass_scale"}
+    assert set(COMBINED_RANGES) - set(known.randomize.ranges) == gone and known.randomize.seed == 5
+    assert all(known.randomize.ranges[k] == v for k, v in COMBINED_RANGES.items() if k not in gone)
+    drawn = [known.sample_episode(i) for i in range(20)]
+    assert all(p.payload_kg == 0.0 and p.link_mass_scale == 1.0 for p in drawn)
+    assert len({p.damping_scale for p in drawn}) == 20  # the other axes still vary
+    r = run_robustness(tmp_path / "rb", episodes=2, seed=3, hold_s=0.2, conditions=["frictionless"], workers=1,
+                       progress=False, collisions=False)
+    assert [row["condition"] for row in r["rows"]] == ["frictionless"] and r["rows"][0]["n"] == 2
+    doc = json.loads((tmp_path / "rb" / "conditions" / "frictionless.json").read_text())
+    assert doc["plant"]["damping_scale"] == 0.0 and doc["plant"]["frictionloss_scale"] == 0.0
+    with pytest.raises(ValueError, match="frictionless"):  # the known names are listed
+        run_robustness(tmp_path / "rb2", episodes=2, seed=3, conditions=["frictionles"], workers=1, progress=False)
 
 
 def test_conditions_and_summary():

@@ -65,7 +65,33 @@ def conditions(seed: int) -> dict[str, PlantSpec]:
 ABLATIONS = {"combined_no_integral": ("combined", {"integral": IntegralConfig(gain_nm_per_rad_s=0.0)})}
 
 
+def _without_gravity_error(seed: int) -> PlantSpec:
+    """The combined plant with gravity as the model knows it: no payload, link masses as modelled."""
+    ranges = {k: v for k, v in COMBINED_RANGES.items()
+              if k not in ("payload_kg", "payload_com_radius_m", "link_mass_scale")}
+    return PlantSpec(randomize=Randomization(ranges, seed))
+
+
+#: Plant ablations: a plant with one cost taken away, to attribute an energy ratio between
+#: controllers to what the plant makes both pay (not run by default; issue 26's attribution,
+#: ``analysis.controller_ratio``): ``frictionless`` is the nominal plant without the joints'
+#: viscous damping (0.05 N m s/rad) and dry friction (0.1 N m) of ``arm/models/g1_left_arm.xml``;
+#: ``combined_known_gravity`` the combined plant without the payload and link-mass ranges (the
+#: model's gravity exact; the other draws of an episode differ from ``combined``'s).
+PLANT_ABLATIONS = {
+    "frictionless": lambda seed: PlantSpec(damping_scale=0.0, frictionloss_scale=0.0),
+    "combined_known_gravity": _without_gravity_error,
+}
+
+
+def _known(seed: int) -> list[str]:
+    """Every condition name: the defaults, then the loop and the plant ablations."""
+    return list(conditions(seed)) + list(ABLATIONS) + list(PLANT_ABLATIONS)
+
+
 def _condition(name: str, seed: int) -> tuple[PlantSpec, dict]:
+    if name in PLANT_ABLATIONS:
+        return PLANT_ABLATIONS[name](seed), {}
     if name in ABLATIONS:
         base, overrides = ABLATIONS[name]
         return conditions(seed)[base], overrides
@@ -207,9 +233,10 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
     (out / "conditions").mkdir(parents=True, exist_ok=True)
     defaults = list(globals()["conditions"](seed))
     names = defaults if not conditions else conditions
-    unknown = [c for c in names if c not in defaults and c not in ABLATIONS]
+    known = _known(seed)
+    unknown = [c for c in names if c not in known]
     if unknown:
-        raise ValueError(f"unknown conditions {unknown}; known: {defaults + list(ABLATIONS)}")
+        raise ValueError(f"unknown conditions {unknown}; known: {known}")
     all_conditions = {c: _condition(c, seed) for c in names}
     hold_ticks = int(round(hold_s / 0.01))
     admission = collisions if admission is None else admission
@@ -251,7 +278,7 @@ def run_robustness(out_dir: str | Path, episodes: int = 200, seed: int = 2026, h
                     (out / "conditions" / f"{r['condition']}.json").write_text(json.dumps(doc))
     table = []
     nominal = None
-    names = [c for c in defaults + list(ABLATIONS) if (out / "conditions" / f"{c}.json").is_file()]
+    names = [c for c in known if (out / "conditions" / f"{c}.json").is_file()]
     if (out / "conditions" / "nominal.json").is_file():
         nominal = summarise("nominal", json.loads((out / "conditions" / "nominal.json").read_text())["rows"])[
             "entry_energy_j"]
