@@ -11,9 +11,12 @@ controller each) and compares, per condition both hold, the episodes where *both
 
 An ablation plant that takes one cost away from both (``training.robustness.PLANT_ABLATIONS``)
 shows what that cost does to the ratio: a cost both pay alike moves a ratio below 1 toward 1.
+With ``--service`` it splits the service benchmark's reaches at the end of the planned motion
+(:class:`ServiceSplit`).
 
     .venv/bin/python -m analysis.controller_ratio results/energy_service/attribution_n240_min_energy \\
         results/energy_service/attribution_n240_minjerk [--out FILE.json]
+    .venv/bin/python -m analysis.controller_ratio --service results/energy_service/nominal_n200_v6.json
 """
 
 from __future__ import annotations
@@ -120,6 +123,47 @@ def compare_campaigns(dir_a: Path, dir_b: Path, baseline_w: float) -> list[Condi
     return out
 
 
+@dataclass(frozen=True)
+class ServiceSplit:
+    """The service benchmark's reaches (``benchmarks/bench_energy_service.py``) where both
+    settled, split at the end of the planned motion: the motion as planned (the default's plan,
+    min-jerk's admission prediction: the model's absolute energy of the path) and the rest to
+    settled (measured less planned), means [J] and the time from the motion's end to settled [s]."""
+
+    n_both_settled: int
+    default_settled_j: float
+    minjerk_settled_j: float
+    default_motion_j: float
+    minjerk_motion_j: float
+    default_after_motion_j: float
+    minjerk_after_motion_j: float
+    default_after_motion_s: float
+    minjerk_after_motion_s: float
+    ratio_settled: float
+    ratio_motion: float
+
+
+def service_split(doc: dict) -> ServiceSplit:
+    """:class:`ServiceSplit` of a service benchmark's summary document (its ``rows``)."""
+    a, b, pa, pb, ta, tb = ([] for _ in range(6))
+    for r in doc["rows"]:
+        A, B = r.get("default") or {}, r.get("minjerk") or {}
+        if not (r.get("admitted") and A.get("status") == "succeeded" and B.get("status") == "succeeded"):
+            continue
+        pred = (r["admission"].get("predicted_minjerk") or {}).get("energy") or {}
+        if (r.get("plan") or {}).get("energy_j") is None or pred.get("absolute_j") is None:
+            continue
+        a.append(A["energy_abs_j"]), b.append(B["energy_abs_j"])
+        pa.append(r["plan"]["energy_j"]), pb.append(pred["absolute_j"])
+        ta.append(A["settled_s"] - A["duration"]["planned_motion_s"])
+        tb.append(B["settled_s"] - B["duration"]["planned_motion_s"])
+    if not a:
+        raise RatioInputError("service reaches both settled with a plan and a prediction (none)", 0, len(doc["rows"]))
+    m = {k: float(np.mean(v)) for k, v in (("a", a), ("b", b), ("pa", pa), ("pb", pb), ("ta", ta), ("tb", tb))}
+    return ServiceSplit(len(a), m["a"], m["b"], m["pa"], m["pb"], m["a"] - m["pa"], m["b"] - m["pb"], m["ta"], m["tb"],
+                        m["a"] / m["b"], m["pa"] / m["pb"])
+
+
 def markdown_table(rows: list[ConditionRatio], label_a: str, label_b: str) -> str:
     head = (f"| condition | both settled | {label_a} abs J | {label_b} abs J | ratio abs | ratio net | "
             f"{label_a} entry / after J | {label_b} entry / after J | settled s ({label_a} / {label_b}) |\n"
@@ -133,14 +177,29 @@ def markdown_table(rows: list[ConditionRatio], label_a: str, label_b: str) -> st
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("a", type=Path, help="robustness folder of controller A (the numerator)")
-    ap.add_argument("b", type=Path, help="robustness folder of controller B")
+    ap.add_argument("a", type=Path, help="robustness folder of controller A (the numerator); with --service, "
+                                         "the service benchmark's summary JSON")
+    ap.add_argument("b", type=Path, nargs="?", default=None, help="robustness folder of controller B")
+    ap.add_argument("--service", action="store_true", help="split a service benchmark's reaches at the motion's end")
     ap.add_argument("--out", type=Path, default=None, help="JSON to write (refused if it exists, unless --force)")
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
     if args.out is not None and args.out.exists() and not args.force:
         print(f"{args.out} exists (committed results are not overwritten; --force)", file=sys.stderr)
         return 2
+    if args.service:
+        try:
+            split = service_split(json.loads(args.a.read_text()))
+        except (RatioInputError, FileNotFoundError, KeyError) as e:
+            print(f"cannot split: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(asdict(split), indent=1))
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps({"service": str(args.a), **asdict(split)}, indent=1))
+        return 0
+    if args.b is None:
+        ap.error("two robustness folders are needed (or --service FILE)")
     from arm import load_arm_model
     from policy_runtime.energy import build_power_model
 

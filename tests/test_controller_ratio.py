@@ -54,3 +54,30 @@ def test_cli_writes_and_does_not_overwrite(tmp_path, capsys):
     assert "| nominal | 1 |" in capsys.readouterr().out
     before = out.read_text()
     assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 2 and out.read_text() == before
+
+
+def _svc_row(i, a_j, b_j, plan_j, pred_j, a_s=1.0, b_s=1.2, motion_a_s=0.7, motion_b_s=0.8, ok=True):
+    return {"index": i, "admitted": True, "plan": {"energy_j": plan_j},
+            "admission": {"predicted_minjerk": {"energy": {"absolute_j": pred_j}}},
+            "default": {"status": "succeeded", "energy_abs_j": a_j, "settled_s": a_s,
+                        "duration": {"planned_motion_s": motion_a_s}},
+            "minjerk": {"status": "succeeded" if ok else "failed", "energy_abs_j": b_j, "settled_s": b_s,
+                        "duration": {"planned_motion_s": motion_b_s}}}
+
+
+def test_service_split_at_the_motion_s_end(tmp_path, capsys):
+    doc = {"rows": [_svc_row(0, 10.0, 14.0, 8.0, 11.0), _svc_row(1, 6.0, 8.0, 5.0, 6.0, a_s=0.9),
+                    _svc_row(2, 1.0, 99.0, 1.0, 99.0, ok=False), {"index": 3, "admitted": False}]}
+    from analysis.controller_ratio import service_split
+
+    s = service_split(doc)
+    assert s.n_both_settled == 2
+    assert s.default_motion_j == pytest.approx(6.5) and s.minjerk_motion_j == pytest.approx(8.5)
+    assert s.default_after_motion_j == pytest.approx(1.5) and s.minjerk_after_motion_j == pytest.approx(2.5)
+    assert s.default_after_motion_s == pytest.approx(0.25) and s.minjerk_after_motion_s == pytest.approx(0.4)
+    assert s.ratio_settled == pytest.approx(8.0 / 11.0) and s.ratio_motion == pytest.approx(6.5 / 8.5)
+    with pytest.raises(RatioInputError, match="none"):
+        service_split({"rows": doc["rows"][2:]})
+    f = tmp_path / "svc.json"
+    f.write_text(json.dumps(doc))
+    assert main([str(f), "--service"]) == 0 and '"n_both_settled": 2' in capsys.readouterr().out
