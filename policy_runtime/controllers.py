@@ -283,10 +283,12 @@ class MinEnergyController(_PlanFollower):
     ``benchmarks/bench_energy_plan.py``). The plan itself is planned on the rigid-body RNEA:
     planned with the friction as well, its 12-iteration plans were 0.7 % cheaper on 20 reaches
     and its converged ones 1 % dearer (the dry friction's steep slope at rest slows the SQP;
-    measured 2026-12-21), and the campaigns below moved by less than their noise. The
-    friction feed-forward, measured (``g1reach robustness``, 60 episodes of seed 2026 against
-    min-jerk on the same episodes): 0.793 -> 0.788 x min-jerk's energy to settled on the nominal
-    plant, 0.863 -> 0.844 x with 3 x the joints' damping and friction, settled 0.04 s sooner.
+    measured 2026-12-21), and the campaigns moved by less than their noise. The friction
+    feed-forward, measured against min-jerk on the same episodes (``g1reach robustness``, 240
+    episodes of seed 2026 through admission, ``results/energy_service/attribution_n240_ratio*.json``):
+    0.780 -> 0.776 x min-jerk's energy to settled on the nominal plant, 0.853 -> 0.831 x with 3 x
+    the joints' damping and friction, 0.831 x on the combined randomised plant either way; through
+    the service, 0.766 -> 0.761 x (``results/energy_service/nominal_n200_v6.json``).
 
     Without a plan, or from a start too far from the plan's, it runs min-jerk from the
     measured state and says why in :attr:`fallback`.
@@ -324,7 +326,7 @@ class MinEnergyController(_PlanFollower):
         q, dq = self.plan.position(np.array(t)), self.plan.velocity(np.array(t))
         c, dc = _blend(self._offset[0], self._offset[1], t, self._blend_s)
         tau_ff = None
-        if self.arm is not None and t < self.plan.duration_s:  # the plan's inertial torque
+        if self.arm is not None and t < self.plan.duration_s:  # the plan's torque less gravity
             tau_ff = (self.arm.rnea(q, dq, self.plan.acceleration(np.array(t))) - self.arm.gravity_torque(q)
                       + self.arm.friction_torque(dq)[0])
         return ControlOutput(q + c, dq + dc, tau_ff_nm=tau_ff)
