@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from arm import load_arm_model
-from arm.kinematics import matrix_to_quat_wxyz
-from tests.service_helpers import lockstep_client
+from tests.service_helpers import lockstep_client, reachable_body
 
 ARM = load_arm_model()
 #: Envelope target 62 of seed 2026 (``benchmarks/bench_energy_service.py``) [m], [-]: min-jerk's
@@ -30,9 +29,7 @@ def client(tmp_path_factory):
 
 @pytest.mark.timeout(240)
 def test_after_a_guard_stop_the_arm_comes_to_rest_and_a_reset_holds(client):
-    p, R = ARM.fk(ARM.q_centre_rad)
-    home = {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), "controller": "minjerk",
-            "ik_seed_rad": ARM.q_centre_rad.tolist()}
+    home = reachable_body(ARM.q_centre_rad, controller="minjerk", ik_seed_rad=ARM.q_centre_rad.tolist())
     assert client.post("/reach?wait=true", json=home).json()["status"] == "succeeded"
     rec = client.post("/reach?wait=true", json={"position": TARGET_P_M, "orientation": TARGET_WXYZ,
                                                 "controller": "minjerk"}).json()

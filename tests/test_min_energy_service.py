@@ -8,17 +8,11 @@ import numpy as np
 import pytest
 
 from arm import load_arm_model
-from arm.kinematics import matrix_to_quat_wxyz
-from tests.service_helpers import lockstep_client
+from tests.service_helpers import lockstep_client, reachable_body
 
 ARM = load_arm_model()
 Q_GOAL_RAD = np.array([-0.8, 0.3, 0.0, 0.45, 0.0, 0.0, 0.0])
 Q_OTHER_RAD = np.array([-0.3, 0.5, 0.2, 0.9, 0.1, 0.0, 0.0])
-
-
-def _body(q, **extra):
-    p, R = ARM.fk(np.asarray(q, float))
-    return {"position": p.tolist(), "orientation": matrix_to_quat_wxyz(R).tolist(), **extra}
 
 
 @pytest.fixture(scope="module")
@@ -32,9 +26,9 @@ def test_the_default_reach_is_planned_settled_and_spends_less_than_min_jerk(clie
     """MuJoCo lock-step: the same reach there and back, default against min-jerk."""
     energy = {}
     for ctl in (None, "minjerk"):
-        r = client.post("/reach?wait=true", json=_body(Q_OTHER_RAD, controller="minjerk"))
+        r = client.post("/reach?wait=true", json=reachable_body(Q_OTHER_RAD, controller="minjerk"))
         assert r.status_code == 200 and r.json()["status"] == "succeeded", r.text
-        body = _body(Q_GOAL_RAD) if ctl is None else _body(Q_GOAL_RAD, controller=ctl)
+        body = reachable_body(Q_GOAL_RAD) if ctl is None else reachable_body(Q_GOAL_RAD, controller=ctl)
         r = client.post("/reach?wait=true", json=body)
         assert r.status_code == 200, r.text
         rec = r.json()
@@ -56,9 +50,9 @@ def test_the_default_reach_is_planned_settled_and_spends_less_than_min_jerk(clie
 
 @pytest.mark.timeout(240)
 def test_the_request_caps_the_duration(client):
-    r = client.post("/reach?wait=true", json=_body(Q_OTHER_RAD, controller="minjerk"))
+    r = client.post("/reach?wait=true", json=reachable_body(Q_OTHER_RAD, controller="minjerk"))
     assert r.status_code == 200, r.text
-    r = client.post("/reach?wait=true", json=_body(Q_GOAL_RAD, max_duration_s=1.2))
+    r = client.post("/reach?wait=true", json=reachable_body(Q_GOAL_RAD, max_duration_s=1.2))
     assert r.status_code == 200, r.text
     rec = r.json()
     assert rec["status"] == "succeeded"
@@ -68,7 +62,7 @@ def test_the_request_caps_the_duration(client):
 
 def test_min_jerk_that_cannot_meet_the_cap_is_refused_and_nothing_moves(client):
     before = client.get("/trials").json()
-    r = client.post("/reach", json=_body(Q_OTHER_RAD, controller="minjerk", max_duration_s=0.5))
+    r = client.post("/reach", json=reachable_body(Q_OTHER_RAD, controller="minjerk", max_duration_s=0.5))
     assert r.status_code == 422, r.text
     err = r.json()
     assert err["error"] == "duration_infeasible" and err["needed_s"] > 0.5
@@ -77,7 +71,7 @@ def test_min_jerk_that_cannot_meet_the_cap_is_refused_and_nothing_moves(client):
 
 def test_a_bad_cap_is_a_validation_error(client):
     for bad in (0.1, -1.0, 100.0, "fast"):
-        r = client.post("/reach", json=_body(Q_GOAL_RAD, max_duration_s=bad))
+        r = client.post("/reach", json=reachable_body(Q_GOAL_RAD, max_duration_s=bad))
         assert r.status_code == 422, (bad, r.text)
 
 
@@ -96,7 +90,7 @@ def test_a_seeded_pose_reach_brings_the_arm_back_to_the_named_posture_after_a_sw
     """The default ends in the cheapest posture of the pose's self-motion; a reach home that
     names the home posture (ik_seed_rad) ends there, one that does not ends in the home
     pose's posture nearest the swivelled one."""
-    home = _body(ARM.q_centre_rad, controller="minjerk", ik_seed_rad=ARM.q_centre_rad.tolist())
+    home = reachable_body(ARM.q_centre_rad, controller="minjerk", ik_seed_rad=ARM.q_centre_rad.tolist())
     assert client.post("/reach?wait=true", json=home).json()["status"] == "succeeded"
     r = client.post("/reach?wait=true", json={"position": SWIVEL_P_M, "orientation": SWIVEL_WXYZ})
     rec = r.json()
@@ -130,9 +124,9 @@ def test_a_bad_seed_is_refused_and_nothing_moves(client):
     q_before = _state_q(client)
     beyond = ARM.q_max_rad + 0.1
     for bad, status in ((beyond.tolist(), 422), ([0.0] * 6, 422), ([0.0] * 6 + ["x"], 422)):
-        r = client.post("/reach", json={**_body(Q_GOAL_RAD), "ik_seed_rad": bad})
+        r = client.post("/reach", json={**reachable_body(Q_GOAL_RAD), "ik_seed_rad": bad})
         assert r.status_code == status, (bad, r.text)
-    err = client.post("/reach", json={**_body(Q_GOAL_RAD), "ik_seed_rad": beyond.tolist()}).json()
+    err = client.post("/reach", json={**reachable_body(Q_GOAL_RAD), "ik_seed_rad": beyond.tolist()}).json()
     assert err["error"] == "malformed" and err["field"] == "ik_seed_rad"
     assert client.get("/trials").json() == before
     assert np.allclose(_state_q(client), q_before, atol=1e-3)
