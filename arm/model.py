@@ -36,6 +36,11 @@ N_JOINTS = 7
 #: F tanh(dq / s), 76 % of F at s and 96 % at 2 s. Chosen 0.05 rad/s: the joint-speed sensor's
 #: noise (``policy_runtime.settle``, 0.05 rad/s white), below which a speed's sign is not known.
 FRICTION_SMOOTHING_RAD_S = 0.05
+#: The parameters of :meth:`ArmModel.gravity_error_regressor`, in its column order: every link's
+#: mass and inertia x (1 + sigma) [-], and a point payload of mass m [kg] at c in the EE frame,
+#: as m [kg] and m c [kg m] (3).
+GRAVITY_ERROR_PARAMETERS: tuple[str, ...] = ("link_mass_error", "payload_kg", "payload_mx_kg_m",
+                                             "payload_my_kg_m", "payload_mz_kg_m")
 
 
 def embedded_model_path() -> Path:
@@ -210,6 +215,27 @@ class ArmModel:
     def gravity_torque(self, q_rad: np.ndarray) -> np.ndarray:
         """Static torque holding the arm at q [N m] (RNEA with zero velocity/acceleration)."""
         return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q_rad, float)).copy()
+
+    def gravity_error_regressor(self, q_rad: np.ndarray) -> np.ndarray:
+        """Y(q), shape (7, 5) [N m per parameter]: the static torque gravity adds at q per unit of
+        theta = (sigma [-], m [kg], m c [kg m] (3)) of :data:`GRAVITY_ERROR_PARAMETERS`, so that an arm
+        whose links weigh (1 + sigma) x the model's and whose hand carries a point mass m at c
+        (EE frame) needs ``gravity_torque(q) + Y(q) @ theta`` to hold still, exactly (gravity is
+        linear in the masses and first moments). Built on Pinocchio's joint torque regressor
+        (``computeJointTorqueRegressor`` at rest): the payload adds (m, m c) to the EE's parent
+        joint's inertial parameters, moved from the EE frame into that joint's."""
+        q = np.asarray(q_rad, float)
+        zero = np.zeros(self.model.nv)
+        reg = pin.computeJointTorqueRegressor(self.model, self.data, q, zero, zero)
+        frame = self.model.frames[self.ee_frame_id]
+        base = 10 * (frame.parentJoint - 1)  # (m, m c (3), I (6)) per joint, joint 1 first
+        col_m, col_mc = reg[:, base], reg[:, base + 1:base + 4]
+        M = frame.placement  # joint <- EE: the payload's first moment in the joint's frame is m t + R (m c)
+        Y = np.empty((self.model.nv, len(GRAVITY_ERROR_PARAMETERS)))
+        Y[:, 0] = pin.computeGeneralizedGravity(self.model, self.data, q)
+        Y[:, 1] = col_m + col_mc @ M.translation
+        Y[:, 2:5] = col_mc @ M.rotation
+        return Y
 
     def tau0_nm(self) -> np.ndarray:
         """The power model's static baseline torque tau_0 = RNEA(q=0, 0, 0) [N m] (eq:delta_tau)."""

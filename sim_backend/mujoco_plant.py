@@ -93,6 +93,10 @@ def plant_model(path: Path, plant: PlantSpec, body_collision: bool = False) -> m
         if ee is None:
             raise MujocoModelError(path, f"no body {EE_BODY!r} to carry the payload")
         inertia = 0.4 * plant.payload_kg * plant.payload_radius_m ** 2  # solid sphere [kg m^2]
-        ee.add_body(name=PAYLOAD_BODY, pos=list(plant.payload_com_m), mass=plant.payload_kg,
-                    inertia=[inertia] * 3)
+        # the body's origin at the centre of mass: ``ipos`` given as zero, since MuJoCo 4's
+        # ``add_body`` otherwise also puts the inertial frame at ``pos`` *within* the body, the
+        # centre of mass at 2 x payload_com_m (found 2026-12-21 by the gravity regressor's test;
+        # every foreign-plant result before then carried its payload that far out)
+        ee.add_body(name=PAYLOAD_BODY, pos=list(plant.payload_com_m), ipos=[0.0, 0.0, 0.0],
+                    mass=plant.payload_kg, inertia=[inertia] * 3)
     return spec.compile()

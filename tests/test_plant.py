@@ -177,3 +177,26 @@ def test_emulator_plays_the_plant(tmp_path):
     state = hg.decode_low_state(emu.step())
     q_pub = state.q_rad[list(hg.LEFT_ARM_MOTOR_INDICES)]
     assert 0 < np.abs(q_pub - emu.sim.true_state()[0]).max() < 0.01
+
+
+def test_gravity_error_regressor_is_the_plants_gravity_exactly():
+    """The model's gravity plus Y(q) theta is the MuJoCo plant's static torque, for a plant whose
+    links weigh 1.1 x and whose hand carries 0.3 kg off-centre (the payload is welded in the EE
+    frame, theta's frame). Tolerance 1e-9 N m: ~10 N m torques from two double-precision
+    recursions (~1e-15 relative each), with room for other CPUs' summation orders."""
+    from arm import load_arm_model
+
+    arm = load_arm_model()
+    com_m = (0.02, -0.01, 0.03)
+    plant = MujocoBackend(plant=PlantSpec(payload_kg=0.3, payload_com_m=com_m, link_mass_scale=1.1))
+    theta = np.r_[0.1, 0.3, 0.3 * np.asarray(com_m)]
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        q = rng.uniform(arm.q_min_rad, arm.q_max_rad)
+        plant.reset(q)
+        bias = np.zeros(plant.model.nv)
+        mujoco.mj_rne(plant.model, plant.data, 0, bias)  # at rest: gravity alone (no contact, no limit force)
+        tau_plant = bias[:7]
+        np.testing.assert_allclose(arm.gravity_torque(q) + arm.gravity_error_regressor(q) @ theta, tau_plant,
+                                   rtol=0, atol=1e-9)
+        assert np.max(np.abs(tau_plant - arm.gravity_torque(q))) > 0.1  # the plant does differ
