@@ -46,6 +46,7 @@ sys.path.insert(0, str(REPO))
 
 def _loop_config(settings):
     """The loop configuration of a default reach of ``g1reach serve`` (TrialManager's)."""
+    from policy_runtime.gravity_estimate import GravityEstimateConfig
     from policy_runtime.loop import LoopConfig
     from policy_runtime.settle import IntegralConfig, SettleConfig
 
@@ -53,6 +54,7 @@ def _loop_config(settings):
     return LoopConfig(kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
                       gravity_feedforward=settings.gravity_feedforward,
                       integral=IntegralConfig(gain_nm_per_rad_s=settings.integral_gain_nm_per_rad_s),
+                      gravity_estimate=GravityEstimateConfig(enabled=settings.gravity_estimate),
                       max_ticks=int(round(settings.default_timeout_s / dt)),
                       success_position_m=settings.default_position_tolerance_m,
                       success_orientation_rad=settings.default_orientation_tolerance_rad,

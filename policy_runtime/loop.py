@@ -36,6 +36,7 @@ from arm import ArmModel
 from arm.kinematics import orientation_error
 from hw_interface import Backend, BackendError, JointState
 from policy_runtime.controllers import Controller, ReachTarget, TickInput
+from policy_runtime.gravity_estimate import GravityEstimateConfig, GravityEstimator, still
 from policy_runtime.settle import IntegralConfig, JointIntegrator, SettleConfig
 from policy_runtime.tick_record import TickRecord, TickRow
 from power import PowerModel
@@ -101,6 +102,8 @@ class LoopConfig:
     settle: settling after the first entry (``SettleConfig(enabled=False)``: the paper's
         stop at first entry).
     integral: integral action on the joint error to the reference (gain 0: off).
+    gravity_estimate: the load estimate fitted at each reach's still start and fed forward
+        (``policy_runtime.gravity_estimate``; only with ``gravity_feedforward``).
     """
 
     dt_s: float = 0.01
@@ -112,13 +115,15 @@ class LoopConfig:
     success_orientation_rad: float = 0.15
     settle: SettleConfig = SettleConfig()
     integral: IntegralConfig = IntegralConfig()
+    gravity_estimate: GravityEstimateConfig = GravityEstimateConfig()
 
     @classmethod
     def paper(cls, **overrides) -> "LoopConfig":
         """The paper's loop (sec:mujoco_validation): no gravity feed-forward, no integral
-        action, the trial ends at the first entry into the success tolerance."""
+        action, no load estimate, the trial ends at the first entry into the success tolerance."""
         return cls(**{"gravity_feedforward": False, "settle": SettleConfig(enabled=False),
-                      "integral": IntegralConfig(gain_nm_per_rad_s=0.0), **overrides})
+                      "integral": IntegralConfig(gain_nm_per_rad_s=0.0),
+                      "gravity_estimate": GravityEstimateConfig(enabled=False), **overrides})
 
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and self.kp_nm_per_rad >= 0 and self.kd_nm_s_per_rad >= 0 and self.max_ticks > 0):
@@ -159,6 +164,7 @@ class ControlLoop:
         self.stop_event = threading.Event()  # POST /stop: trips every running trial
         self.sink_errors = 0  # telemetry hand-offs that raised [-]
         self.integrator = JointIntegrator(config.integral, self.safety.clamp.torque_limit_nm)
+        self.gravity_estimator = GravityEstimator(arm, config.gravity_estimate)
         self.q_hold_rad: np.ndarray | None = None  # the captured pose the hold holds [rad]
         self.last_clamped = np.zeros(n, dtype=bool)  # the last shaped command's clamped joints
 
@@ -168,11 +174,29 @@ class ControlLoop:
 
     @config.setter
     def config(self, config: LoopConfig) -> None:
-        """A new configuration keeps the integral state (the arm carries the same payload)."""
+        """A new configuration keeps the integral state and the load estimate (the arm carries
+        the same payload); an estimate switched off is dropped."""
         self._config = config
         if getattr(self, "integrator", None) is not None:
             self.integrator.config = config.integral
             self.integrator.limit_nm = config.integral.limit_fraction * self.safety.clamp.torque_limit_nm
+        est = getattr(self, "gravity_estimator", None)
+        if est is not None and est.config != config.gravity_estimate:
+            theta = est.theta.copy() if config.gravity_estimate.enabled else None
+            self.gravity_estimator = GravityEstimator(self.arm, config.gravity_estimate)
+            if theta is not None:
+                self.gravity_estimator.theta[:] = np.clip(theta, config.gravity_estimate.theta_min,
+                                                          config.gravity_estimate.theta_max)
+
+    def reset_plant_estimates(self) -> None:
+        """A new plant at rest (an evaluation episode): no integral torque, no load estimate."""
+        self.integrator.reset()
+        self.gravity_estimator.reset()
+
+    @property
+    def estimating_gravity(self) -> bool:
+        """The load estimate is fitted and fed forward (configured, with the gravity feed-forward)."""
+        return self.config.gravity_feedforward and self.config.gravity_estimate.enabled
 
     # ------------------------------------------------------------ helpers
     def observe(self, s: JointState, target: ReachTarget, k: int) -> TickInput:
@@ -209,9 +233,35 @@ class ControlLoop:
             self.safety.check_freshness(self.clock.now(), state.seq, state.stamp_s, self.received_s(state))
 
     def tau_ff(self, q_rad: np.ndarray) -> np.ndarray:
-        """Feed-forward [N m]: the model's gravity torque (when configured) plus the integral torque."""
-        g = self.arm.gravity_torque(q_rad) if self.config.gravity_feedforward else np.zeros(7)
+        """Feed-forward [N m]: the model's gravity torque and the load estimate's (when
+        configured) plus the integral torque."""
+        if not self.config.gravity_feedforward:
+            return self.integrator.tau_nm.copy()
+        g = self.arm.gravity_torque(q_rad)
+        if self.config.gravity_estimate.enabled and self.gravity_estimator.active:
+            g += self.gravity_estimator.torque_nm(q_rad)
         return g + self.integrator.tau_nm
+
+    def begin_reach(self, state: JointState) -> dict | None:
+        """At a reach's first tick, before its command: from a still arm, fit the load estimate
+        to the torque now holding it beyond the model's gravity (the estimate's, the integral's
+        and the PD law's kp (q_hold - q)) and rebase the integral onto the fit's residual beyond
+        the stiction band, so that the goal meets the load it will hold
+        (``policy_runtime.gravity_estimate``). From a moving arm (a preempt) the estimate stays as
+        it was. Returns the estimate in use (:meth:`GravityEstimator.to_dict` plus ``refit``),
+        or None when not estimating."""
+        if not self.estimating_gravity:
+            return None
+        est, integ = self.gravity_estimator, self.integrator
+        refit = still(integ.dq_filtered_rad_s, est.config)
+        if refit:
+            q = state.q_rad
+            z = integ.tau_nm + est.torque_nm(q)
+            if self.q_hold_rad is not None:
+                z = z + self.kp * (self.q_hold_rad - q)
+            residual = est.fit(q, z)
+            np.minimum(np.maximum(residual, -integ.limit_nm), integ.limit_nm, out=integ.tau_nm)
+        return {**est.to_dict(), "refit": refit}
 
     def safe_stop_command(self, state: JointState):
         """The safe stop at ``state``: hold its position with damping; that pose becomes the

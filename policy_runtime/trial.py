@@ -53,6 +53,9 @@ class TrialOutcome:
     settle_tolerance: the settle tolerances applied (``position_m``, ``orientation_rad``):
         the configured ones plus the IK residual of the admitted goal.
     ticks, duration_s, energy_j, energy_terms_j: the whole trial (through settling).
+    gravity_estimate: the load estimate the loop fed forward during the reach
+        (``policy_runtime.gravity_estimate``: sigma [-], payload [kg], first moment [kg m], the
+        fits made, and whether this reach's still start refitted it), or None when off.
     """
 
     status: str
@@ -76,6 +79,7 @@ class TrialOutcome:
     first_entry: dict | None = None
     settled: dict | None = None
     settle_tolerance: dict | None = None
+    gravity_estimate: dict | None = None
     trace: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -158,6 +162,7 @@ class TrialRun:
         self.end: str | None = None
         self.command = None
         self._observed = False
+        self.gravity_estimate: dict | None = None  # the load estimate fed forward (ControlLoop.begin_reach)
         self._pending = None  # (tick input, errors, output, shaped, t_wake_s, lateness_s) until record()
 
     # ------------------------------------------------------------ schedule
@@ -258,6 +263,7 @@ class TrialRun:
             ori_err = math.sqrt(float(e_o @ e_o))
             if k == 0:
                 self.detector.reset(state.dq_rad_s)
+                self.gravity_estimate = loop.begin_reach(state)
             sc = self.settle_cfg
             near = pos_err < sc.position_m and ori_err < sc.orientation_rad
             # the joint error to the reference, seen at the hand (only near the pose: a Jacobian)
@@ -402,6 +408,7 @@ class TrialRun:
             safety_events=self.events, first_entry=self.first_entry, settled=self.settled,
             settle_tolerance={"position_m": sc.position_m, "orientation_rad": sc.orientation_rad,
                               "enabled": sc.enabled},
+            gravity_estimate=self.gravity_estimate,
             trace={"q": rows["q_rad"].copy(), "dq": rows["dq_rad_s"].copy(), "tau": rows["tau_nm"].copy(),
                    "q_target": rows["q_target_rad"].copy(), "dq_cmd": rows["dq_cmd_rad_s"].copy(),
                    "power_w": power_w, "clamped": rows["clamped"].any(axis=1), "saturated": saturated,

@@ -18,6 +18,7 @@ from arm.collision import CollisionModel, primitive_from_dict
 from arm.ik import IKOptions
 from hw_interface import Backend, SimulatedPlant
 from policy_runtime.energy import build_power_model
+from policy_runtime.gravity_estimate import GravityEstimateConfig
 from policy_runtime.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
 from policy_runtime.selfcheck import SelfCheckError
 from policy_runtime.settle import IntegralConfig
@@ -105,7 +106,8 @@ def compose(settings: ServiceSettings, backend: Backend | None = None, telemetry
     base_config = LoopConfig(
         kp_nm_per_rad=settings.kp_nm_per_rad, kd_nm_s_per_rad=settings.kd_nm_s_per_rad,
         gravity_feedforward=settings.gravity_feedforward,
-        integral=IntegralConfig(gain_nm_per_rad_s=settings.integral_gain_nm_per_rad_s))
+        integral=IntegralConfig(gain_nm_per_rad_s=settings.integral_gain_nm_per_rad_s),
+        gravity_estimate=GravityEstimateConfig(enabled=settings.gravity_estimate))
     loop = ControlLoop(backend, arm, safety, latch, power, base_config, clock, sink=None)
     limits = AdmissionLimits(
         WorkspaceBox(tuple(settings.envelope_lower_m), tuple(settings.envelope_upper_m), settings.envelope_min_x_m),

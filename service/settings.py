@@ -93,6 +93,7 @@ class ServiceSettings(BaseSettings):
     settle_orientation_tolerance_rad: float = Field(0.02618, gt=0, le=1.0, description="settle orientation tolerance [rad] (1.5 deg)")
     settle_timeout_s: float = Field(3.0, gt=0, le=30, description="longest settle after the first entry [s]")
     integral_gain_nm_per_rad_s: float = Field(150.0, ge=0, le=1000, description="integral action on the joint error to the reference [N m/(rad s)] (0: off; paper: none)")
+    gravity_estimate: bool = Field(True, description="fit the carried load (link-mass error, payload and its offset) to the holding torque at each reach's still start and feed its gravity forward (policy_runtime.gravity_estimate; with gravity_feedforward; paper: none)")
     # --- admission
     envelope_lower_m: tuple[float, float, float] = Field((0.05, -0.15, -0.05), description="envelope box lower corner, pelvis frame [m]")
     envelope_upper_m: tuple[float, float, float] = Field((0.55, 0.55, 0.55), description="envelope box upper corner, pelvis frame [m]")

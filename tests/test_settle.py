@@ -151,8 +151,10 @@ def test_idle_hold_at_start_up_captures_the_first_pose_and_keeps_it_under_a_payl
 
 #: The foreign plant (``results/collision/foreign_plant.toml``, without its body geoms) and a
 #: pose where it holds on the edge: report-seed target 15 of 50 (seed 2026), its admission IK
-#: goal, arm out to the side with the wrist roll at its limit.
-FOREIGN = PlantSpec(payload_kg=0.5, payload_com_m=(0.05, 0.0, 0.0), link_mass_scale=1.15, damping_scale=3.0,
+#: goal, arm out to the side with the wrist roll at its limit. The payload 10 cm out: where
+#: the plant of that measurement carried it (until 2026-12-21 MuJoCo's add_body put the
+#: payload's centre at twice ``payload_com_m``), the edge this hold sits on.
+FOREIGN = PlantSpec(payload_kg=0.5, payload_com_m=(0.10, 0.0, 0.0), link_mass_scale=1.15, damping_scale=3.0,
                     frictionloss_scale=3.0, torque_scale=0.9, kp_scale=0.8, kd_scale=0.8, command_delay_ticks=2,
                     q_noise_rad=0.001, dq_noise_rad_s=0.05)
 Q_EDGE = np.array([-2.5609, 0.9059, -1.6785, 1.8894, 1.972, 0.3153, -0.5635])

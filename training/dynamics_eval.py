@@ -341,7 +341,7 @@ def _episode(i, spec, targets, episode_offset, ik_goals, arm, backend, loop, con
     if simulated:
         backend.seek_episode(episode_offset + i)
     backend.reset(targets.q_init_rad[i])
-    loop.integrator.reset()  # a new episode: a new plant at rest, nothing learnt yet
+    loop.reset_plant_estimates()  # a new episode: a new plant at rest, nothing learnt yet
     loop.q_hold_rad = None
     session = SimulatedSession(loop)  # each episode: a service that starts, engages and reaches
     admitted = None
