@@ -51,6 +51,17 @@ PLAN_VARIANTS = ("default", "strict", "nominal")
 #: The variants whose rows are only stricter than the one before them (a subset of its
 #: feasible plans): tried after a plan whose rollout was not clear, skipped after no plan.
 STRICTER_ONLY = ("strict",)
+#: The variants whose plan keeps no room for a foreign plant in the guard's approach rule: it
+#: is slowed along its path until the default's rule holds (``policy_runtime.energy_plan.room``).
+ROOM_BY_TIME = ("nominal",)
+
+
+def variant_options(variant: str):
+    """The ``PlanOptions`` of a min_energy plan variant of :data:`PLAN_VARIANTS`."""
+    from policy_runtime.energy_plan.planner import PlanOptions
+
+    return {"default": PlanOptions(), "strict": PlanOptions(clearance_extra_m=STRICT_CLEARANCE_EXTRA_M),
+            "nominal": PlanOptions(approach_allowance_m=0.0, approach_lookahead_factor=1.0)}[variant]
 
 
 def plans_from_dict(plan: dict | None) -> tuple:
@@ -146,11 +157,9 @@ class ReachAdmission:
         """The min_energy controller's planner (the Gauss-Newton SQP on Pinocchio's dynamics),
         built once per variant of :data:`PLAN_VARIANTS`."""
         if variant not in self.energy_planners:
-            from policy_runtime.energy_plan.planner import MinEnergyPlanner, PlanOptions
+            from policy_runtime.energy_plan.planner import MinEnergyPlanner
 
-            options = {"default": PlanOptions(), "strict": PlanOptions(clearance_extra_m=STRICT_CLEARANCE_EXTRA_M),
-                       "nominal": PlanOptions(approach_allowance_m=0.0, approach_lookahead_factor=1.0)}[variant]
-            self.energy_planners[variant] = MinEnergyPlanner(self.arm, self.power, options)
+            self.energy_planners[variant] = MinEnergyPlanner(self.arm, self.power, variant_options(variant))
         return self.energy_planners[variant]
 
     def warm_up(self) -> None:
@@ -375,6 +384,13 @@ class ReachAdmission:
                 at.energy_variant += 1
             eplan = self.energy_planner(PLAN_VARIANTS[at.energy_variant]).plan(q_now, dq_now, q_goal,
                                                                              max_duration_s, clear)
+        if PLAN_VARIANTS[at.energy_variant] in ROOM_BY_TIME and eplan.trajectory is not None and clear is not None:
+            from policy_runtime.energy_plan import SETTLE_ALLOWANCE_S
+            from policy_runtime.energy_plan.room import with_room
+
+            # no room for a foreign plant in space: slowed along its path, room in time
+            eplan = with_room(self.energy_planner(PLAN_VARIANTS[at.energy_variant]), eplan, q_now, dq_now, clear,
+                              variant_options(PLAN_VARIANTS[0]), max_duration_s - SETTLE_ALLOWANCE_S)
         return eplan
 
     @staticmethod

@@ -149,6 +149,8 @@ class EnergyPlan:
         min_clearance_m: the plan's smallest node clearance [m] (inf without a collision model).
         detour: the kept start went around the body (not the straight start).
         failure: why there is no plan (None with one).
+        stretch: the factor the plan was slowed by along its path for a foreign plant's room
+            in the guard's approach rule (``policy_runtime.energy_plan.room``; 1: as planned) [-].
     """
 
     trajectory: SplineTrajectory | None
@@ -162,6 +164,7 @@ class EnergyPlan:
     detour: bool = False
     failure: str | None = None
     max_duration_s: float = math.nan
+    stretch: float = 1.0
 
     def report(self) -> dict:
         """The admission report's ``plan`` entry (JSON-ready)."""
@@ -172,7 +175,7 @@ class EnergyPlan:
                 "duration_s": num(self.duration_s), "max_duration_s": num(self.max_duration_s),
                 "solve_s": self.solve_s, "iterations": self.iterations, "starts": self.starts,
                 "status": self.status, "min_clearance_m": num(self.min_clearance_m), "detour": self.detour,
-                "failure": self.failure}
+                "failure": self.failure, "stretch": self.stretch}
 
 
 GUESS_FACTOR = 2.0

@@ -150,8 +150,8 @@ class MinEnergyProblem:
             # reach that starts beside the body leaves it before it travels
             self.start_distance_m = float(np.min(collision.distances(boundary.q0_rad)))
             goal_m = float(np.min(collision.distances(boundary.q_goal_rad)))
-            self.clearance_m = self._eased(clearance_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
-            self.guard_margin_m = self._eased(guard_margin_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
+            self.clearance_m = self.eased_bound(clearance_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
+            self.guard_margin_m = self.eased_bound(guard_margin_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
             #: per pair and joint, the fastest the pair's distance changes [m/rad], (pairs, 7)
             self._motion_bounds = collision.motion_bounds()
         self.w = simpson_weights(len(basis.s) - 1)
@@ -359,7 +359,7 @@ class MinEnergyProblem:
                           hessian)
 
     @staticmethod
-    def _eased(full_m: float, start_m: float, goal_m: float, s: np.ndarray) -> np.ndarray:
+    def eased_bound(full_m: float, start_m: float, goal_m: float, s: np.ndarray) -> np.ndarray:
         """The bound at every node (normalised times ``s``) [m]: ``full_m``, except after a start
         closer than it (``start_m`` [m]), where it is the start's distance less
         ``PATH_START_SLACK_M`` and rises to ``full_m`` as (s / END_RAMP)^2 (at rest there), and
