@@ -41,6 +41,10 @@ FRICTION_SMOOTHING_RAD_S = 0.05
 #: as m [kg] and m c [kg m] (3).
 GRAVITY_ERROR_PARAMETERS: tuple[str, ...] = ("link_mass_error", "payload_kg", "payload_mx_kg_m",
                                              "payload_my_kg_m", "payload_mz_kg_m")
+#: Smallest payload :meth:`ArmModel.with_load` places [kg]: below, its centre m c / m is not
+#: known (chosen: 20 g, a tenth of a small apple; its torque at the 0.5 m reach is 0.1 N m,
+#: the joints' dry friction).
+MIN_PAYLOAD_KG = 0.02
 
 
 def embedded_model_path() -> Path:
@@ -236,6 +240,28 @@ class ArmModel:
         Y[:, 1] = col_m + col_mc @ M.translation
         Y[:, 2:5] = col_mc @ M.rotation
         return Y
+
+    def with_load(self, theta: np.ndarray, min_payload_kg: float = MIN_PAYLOAD_KG) -> "ArmModel":
+        """This arm carrying the load theta of :data:`GRAVITY_ERROR_PARAMETERS`: every link's mass
+        and inertia x (1 + sigma) and, when |m| >= ``min_payload_kg`` [kg], a point mass m at
+        c = (m c) / m in the EE frame; the same limits, its own Pinocchio model. Its gravity is
+        ``gravity_torque(q) + gravity_error_regressor(q) @ theta`` exactly (with the payload),
+        and its RNEA carries the load's inertia too. Raises :class:`ArmModelError` for a theta
+        that is not 5 finite numbers or a sigma <= -1."""
+        th = np.asarray(theta, float)
+        if th.shape != (len(GRAVITY_ERROR_PARAMETERS),) or not np.all(np.isfinite(th)) or th[0] <= -1.0:
+            raise ArmModelError(f"load theta must be 5 finite numbers with sigma > -1, got {theta!r}")
+        model = pin.Model(self.model)
+        for j in range(1, model.njoints):
+            inertia = model.inertias[j]
+            model.inertias[j] = pin.Inertia(inertia.mass * (1.0 + th[0]), inertia.lever, inertia.inertia * (1.0 + th[0]))
+        if abs(th[1]) >= min_payload_kg:
+            frame = model.frames[self.ee_frame_id]
+            c_joint = frame.placement.act(th[2:5] / th[1])  # the payload's centre in the parent joint's frame
+            j = frame.parentJoint
+            model.inertias[j] = model.inertias[j] + pin.Inertia(float(th[1]), c_joint, np.zeros((3, 3)))
+        return ArmModel(model, self.source_path, self.q_min_rad, self.q_max_rad, self.torque_limit_nm,
+                        self.armature_kgm2, self.dq_max_rad_s, self.joint_names, self.ee_frame)
 
     def tau0_nm(self) -> np.ndarray:
         """The power model's static baseline torque tau_0 = RNEA(q=0, 0, 0) [N m] (eq:delta_tau)."""

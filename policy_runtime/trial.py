@@ -282,6 +282,9 @@ class TrialRun:
                 self._finish()
                 return None
             if k == 0:
+                use_load = getattr(self.controller, "use_load", None)  # a controller with a model's feed-forward
+                if use_load is not None:
+                    use_load(loop.gravity_estimator.theta.copy() if self.gravity_estimate is not None else None)
                 self.controller.start(tick, self.target)
             out: ControlOutput = self.controller.act(tick)                        # act
             if out.observation is not None:

@@ -156,3 +156,30 @@ def test_the_service_setting_reaches_the_loop(tmp_path, on):
         assert parts.base_config.gravity_estimate.enabled is on and parts.loop.estimating_gravity is on
     finally:
         parts.store.close() if hasattr(parts.store, "close") else None
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_default_controller_feeds_the_plan_forward_on_the_arm_with_the_estimated_load(enabled):
+    from arm.model import GRAVITY_ERROR_PARAMETERS
+    from policy_runtime.controllers import MinEnergyController
+    from policy_runtime.energy_plan.planner import MinEnergyPlanner
+
+    loop, session, state = _held(LOADED, enabled)
+    plan = MinEnergyPlanner(ARM, loop.power, library=None).plan(state.q_rad, state.dq_rad_s, Q_GOAL, 3.6)
+    assert plan.trajectory is not None, plan.failure
+    p, R = ARM.fk(Q_GOAL)
+    ctl = MinEnergyController(float(ARM.dq_max_rad_s[0]), 0.01, ARM)
+    out = session.reach(ctl, ReachTarget(p, R, Q_GOAL.copy(), energy_plan=plan.trajectory))
+    assert out.status == "succeeded" and ctl.fallback is None, (out.reason, ctl.fallback)
+    if not enabled:
+        assert ctl.arm is ctl.nominal_arm and out.gravity_estimate is None
+        return
+    theta = np.array([out.gravity_estimate[k] for k in GRAVITY_ERROR_PARAMETERS])
+    assert ctl.arm is not ctl.nominal_arm
+    np.testing.assert_allclose(ctl.arm.gravity_torque(Q_GOAL),
+                               ARM.gravity_torque(Q_GOAL) + ARM.gravity_error_regressor(Q_GOAL) @ theta, atol=1e-12)
+    # the inertial torque it feeds forward is the loaded arm's: heavier than the model's
+    dq, ddq = np.full(7, 0.5), np.full(7, 3.0)
+    extra = (ctl.arm.rnea(Q_GOAL, dq, ddq) - ctl.arm.gravity_torque(Q_GOAL)) - \
+        (ARM.rnea(Q_GOAL, dq, ddq) - ARM.gravity_torque(Q_GOAL))
+    assert np.max(np.abs(extra)) > 0.05

@@ -200,3 +200,31 @@ def test_gravity_error_regressor_is_the_plants_gravity_exactly():
         np.testing.assert_allclose(arm.gravity_torque(q) + arm.gravity_error_regressor(q) @ theta, tau_plant,
                                    rtol=0, atol=1e-9)
         assert np.max(np.abs(tau_plant - arm.gravity_torque(q))) > 0.1  # the plant does differ
+
+
+def test_an_arm_with_the_load_is_the_loaded_plants_rigid_body_dynamics():
+    """ArmModel.with_load(theta) against MuJoCo's inverse dynamics of a plant with that load
+    (links 1.1 x, 0.3 kg off-centre, the payload's sphere shrunk to 1 um so that a point mass
+    is exact; armature, damping, friction, contacts and joint limits off: the rigid body only). Tolerance 1e-8 N m:
+    test_rnea_agrees_with_mujoco_inverse's for the nominal arm, torques ~10 N m."""
+    from arm import load_arm_model
+
+    arm = load_arm_model()
+    com_m = (0.02, -0.01, 0.03)
+    plant = MujocoBackend(plant=PlantSpec(payload_kg=0.3, payload_com_m=com_m, payload_radius_m=1e-6,
+                                          link_mass_scale=1.1))
+    plant.model.dof_armature[:] = plant.model.dof_damping[:] = plant.model.dof_frictionloss[:] = 0.0
+    plant.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT) | int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
+    loaded = arm.with_load(np.r_[0.1, 0.3, 0.3 * np.asarray(com_m)])
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        q = rng.uniform(arm.q_min_rad, arm.q_max_rad)
+        dq, ddq = rng.normal(0, 2, 7), rng.normal(0, 20, 7)
+        plant.reset(q)
+        plant.data.qvel[:], plant.data.qacc[:] = dq, ddq
+        mujoco.mj_inverse(plant.model, plant.data)
+        np.testing.assert_allclose(loaded.rnea(q, dq, ddq), plant.data.qfrc_inverse[:7], rtol=0, atol=1e-8)
+    with pytest.raises(Exception):
+        arm.with_load(np.r_[-1.0, 0, 0, 0, 0])  # links of no mass
+    with pytest.raises(Exception):
+        arm.with_load(np.full(4, 0.1))
