@@ -153,7 +153,8 @@ class TrialRecords:
             log.log(logging.INFO if out.status == "succeeded" else logging.WARNING, "trial_ended",
                     extra={"trial_id": tid, "status": out.status, "reason": reason, "ticks": out.ticks,
                            "energy_j": out.energy_j, "events": out.safety_events,
-                           "final_position_error_m": out.final_position_error_m})
+                           "final_position_error_m": out.final_position_error_m,
+                           "gravity_estimate": out.gravity_estimate})  # the load the loop assumed
             self.records.post(functools.partial(self._record_end, tid, out.status, reason, out.energy_j, result,
                                                 archive, closed_event, job.telemetry_errors))
         finally:
