@@ -148,7 +148,12 @@ def test_another_robot_type_is_not_ready_and_never_engaged(tmp_path):
         # /ready reads the latest sample; the manager records the blocked engage at its next
         # released tick (in CI /state was read before that tick: engage_blocked still None)
         state = _wait_state(stack, lambda s: s.get("engage_blocked") is not None, timeout_s=10.0)
-        # the manager sets it only while no fault is latched (a host pause can trip stale_state):
+        # the manager sets it only while no fault is latched: a host pause that tripped
+        # stale_state first (a fresh-clone CI run, 2026-12-21: 116 ms) is checked and reset, as
+        # the other health tests do, then the blocked engage is looked for again
+        if state.get("engage_blocked") is None and state.get("fault") is not None:
+            _reset_a_start_up_stale_trip(stack, "another robot type")
+            state = _wait_state(stack, lambda s: s.get("engage_blocked") is not None, timeout_s=10.0)
         # say which state it was in when it never came
         assert state.get("engage_blocked") is not None, state
         assert state["arm_state"] == "released" and state["engage_blocked"]["value"] == 4, state
