@@ -259,8 +259,7 @@ class ControlLoop:
             z = integ.tau_nm + est.torque_nm(q)
             if self.q_hold_rad is not None:
                 z = z + self.kp * (self.q_hold_rad - q)
-            residual = est.fit(q, z)
-            np.minimum(np.maximum(residual, -integ.limit_nm), integ.limit_nm, out=integ.tau_nm)
+            integ.rebase(est.fit(q, z))
         return {**est.to_dict(), "refit": refit}
 
     def safe_stop_command(self, state: JointState):

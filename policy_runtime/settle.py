@@ -148,8 +148,17 @@ class JointIntegrator:
         if clamped is not None and np.logical_or.reduce(clamped):
             # do not push a shaped joint further into its limit
             step = np.where(clamped & (np.sign(step) == np.sign(self.tau_nm)), 0.0, step)
+        self.tau_nm += step
+        return self._bound()
+
+    def rebase(self, tau_nm: np.ndarray) -> np.ndarray:
+        """Set the integral torque [N m], (n,) (within its bound): what the integral keeps once
+        another feed-forward took over the rest (``ControlLoop.begin_reach``)."""
+        self.tau_nm[:] = tau_nm
+        return self._bound()
+
+    def _bound(self) -> np.ndarray:
         tau = self.tau_nm
-        tau += step
         np.minimum(np.maximum(tau, -self.limit_nm, out=tau), self.limit_nm, out=tau)  # np.clip's values
         return tau
 
