@@ -264,16 +264,85 @@ def test_the_energy_at_many_durations_equals_the_objective_at_each(dq0):
         assert e == pytest.approx(e_ref, rel=1e-12) and r == pytest.approx(r_ref, rel=1e-12)
 
 
+def test_a_start_slower_than_the_estimate_s_rest_speed_is_estimated_at_rest():
+    """Below ``ESTIMATE_REST_SPEED_RAD_S`` the estimate is the at-rest one (the same split,
+    bit for bit); above it, each duration's own evaluation with the measured speed."""
+    from policy_runtime.energy_plan.problem import ESTIMATE_REST_SPEED_RAD_S
+
+    Ts = np.array([0.35, 0.8, 1.7, 3.3])
+    X = PLANNER.straight_start(Boundary(Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD))
+
+    def estimate(dq0):
+        problem = MinEnergyProblem(ARM, POWER, PLANNER.basis, Boundary(Q_SHORT_START_RAD, dq0, Q_SHORT_GOAL_RAD), 0.02)
+        return problem, problem.energy_at_durations(X, Ts)
+
+    _, (rest_j, rest_ratio) = estimate(np.zeros(7))
+    holding = np.array([0.004, -0.003, 0.002, 0.005, 0.0, -0.001, 0.002])  # rad/s: a holding arm's measured speed
+    problem, (slow_j, slow_ratio) = estimate(holding)
+    _, (noisy_j, _) = estimate(np.full(7, 0.9 * ESTIMATE_REST_SPEED_RAD_S))
+    np.testing.assert_array_equal(slow_j, rest_j)
+    np.testing.assert_array_equal(slow_ratio, rest_ratio)
+    # the plan itself keeps the measured speed: its evaluation differs from the at-rest estimate
+    # (the start's kinetic energy alone is ~1e-6 J here: only not bit for bit)
+    assert problem.evaluate_energy(problem.pack(X, Ts[1]))[0] != rest_j[1]
+    # below the threshold the estimate is at rest; above it the measured speed counts
+    moving = np.full(7, 1.5 * ESTIMATE_REST_SPEED_RAD_S)
+    problem, (moving_j, _) = estimate(moving)
+    np.testing.assert_array_equal(noisy_j, rest_j)
+    for T, e in zip(Ts, moving_j):
+        assert e == pytest.approx(problem.evaluate_energy(problem.pack(X, T))[0], rel=1e-12)
+    assert not np.array_equal(moving_j, rest_j)
+
+
+def test_the_mechanical_term_is_the_arm_s_energy_change_exactly():
+    """The objective takes the integral of tau . dq as E_goal - E_start (kinetic plus potential,
+    Pinocchio), which the plan's own torque and speed integrate to along the spline (trapezoid
+    at 20 000 points: its error ~ (T / N)^2 |d2/dt2 (tau . dq)| T / 12 ~ 1e-8 J here); the node
+    sum it replaces is off by more than that."""
+    import pinocchio as pin
+
+    import policy_runtime.energy_plan.problem as problem_module
+
+    dq0 = np.array([0.3, -0.2, 0.1, 0.4, 0.0, -0.1, 0.2])
+    b = Boundary(Q_SHORT_START_RAD, dq0, Q_SHORT_GOAL_RAD)
+    problem = MinEnergyProblem(ARM, POWER, PLANNER.basis, b, 0.02)
+    z = problem.pack(PLANNER.straight_start(b), 1.2)
+    P, _ = problem.control_points(z)
+    tr = SplineTrajectory(P, 1.2)
+    t = np.linspace(0.0, 1.2, 20001)
+    q, dq, ddq = tr.position(t), tr.velocity(t), tr.acceleration(t)
+    work_j = float(np.trapezoid(np.einsum("ki,ki->k", np.array([ARM.rnea(*x) for x in zip(q, dq, ddq)]), dq), t))
+    data = ARM.model.createData()
+    change_j = (pin.computePotentialEnergy(ARM.model, data, Q_SHORT_GOAL_RAD)
+                - pin.computePotentialEnergy(ARM.model, data, Q_SHORT_START_RAD)
+                - pin.computeKineticEnergy(ARM.model, data, Q_SHORT_START_RAD, dq0))
+    assert work_j == pytest.approx(change_j, abs=1e-6)
+    ev = problem.evaluate(z)
+    rest_j = 1.2 * float(problem.w @ problem._power_w(ev.tau, ev.dq, np.sqrt(ev.dq ** 2 + 0.02 ** 2) - 0.02,
+                                                     np.zeros(7)))
+    assert ev.energy_j == pytest.approx(rest_j + change_j, rel=1e-12)
+    nodes_j = 1.2 * float(problem.w @ np.einsum("mi,mi->m", ev.tau, ev.dq))
+    assert abs(nodes_j - change_j) > 1e-4  # what the exact term removes (the node sum's error)
+    try:  # the node sum where asked for
+        problem_module.EXACT_MECHANICAL = False
+        summed = MinEnergyProblem(ARM, POWER, PLANNER.basis, b, 0.02).evaluate(z).energy_j
+    finally:
+        problem_module.EXACT_MECHANICAL = True
+    assert summed == pytest.approx(rest_j + nodes_j, rel=1e-12)
+
+
 def test_the_duration_scan_finds_the_fast_reach_the_iterations_alone_do_not():
     """With the shipped library and the body's clearance, as in the service: the plan with
     the duration scan spends no more than the straight spline at its fastest (the scan's
     first grid point), and less than the plan without the scan, which stayed near its start's
-    long duration."""
+    long duration. On a budget of 12 iterations (the default's until 2026-12-22): with 24 the
+    SQP alone gets there as well (3.70 vs 3.69 J, measured), the scan then saves iterations."""
     coll = CollisionModel(ARM)
     lim = AdmissionLimits()
     clear = Clearances(coll, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
-    scanned = MinEnergyPlanner(ARM, POWER).plan(Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD, 3.6, clear)
-    unscanned = MinEnergyPlanner(ARM, POWER, PlanOptions(duration_scan=0)).plan(
+    scanned = MinEnergyPlanner(ARM, POWER, PlanOptions(max_iter=12)).plan(Q_SHORT_START_RAD, np.zeros(7),
+                                                                          Q_SHORT_GOAL_RAD, 3.6, clear)
+    unscanned = MinEnergyPlanner(ARM, POWER, PlanOptions(duration_scan=0, max_iter=12)).plan(
         Q_SHORT_START_RAD, np.zeros(7), Q_SHORT_GOAL_RAD, 3.6, clear)
     assert scanned.failure is None and unscanned.failure is None
     mj = plan_min_jerk(Q_SHORT_START_RAD, Q_SHORT_GOAL_RAD, float(ARM.dq_max_rad_s[0]))
@@ -389,7 +458,9 @@ def test_a_library_start_worse_where_it_starts_goes_after_the_straight_one(tmp_p
     path = tmp_path / "own.npz"
     save_library(path, q0[None], q_goal[None], good, [conv.duration_s], {"n_ctrl": 16})
     own = MinEnergyPlanner(ARM, POWER, library=load_library(path, n_ctrl=16)).plan(q0, np.zeros(7), q_goal, 3.6, clear)
-    assert own.starts == 1 and own.energy_j <= cold.energy_j
+    # no higher, to the SQP's decrease tolerance (1e-4 J: with 24 iterations both plans converge
+    # to the same optimum, 3e-9 J apart, the library's start stored in float32)
+    assert own.starts == 1 and own.energy_j <= cold.energy_j + 1e-4
 
 
 def test_the_screened_pair_distances_are_the_full_ones_wherever_a_pair_can_bind():

@@ -73,7 +73,18 @@ class PlanOptions:
         mm from the hip closing at 0.42 m/s); 10 mm, k = 1: 9 (the hand at 109 mm closing at
         1.06 m/s where the nominal plan closes at 0.85 m/s); 0 mm, k = 1.5: 7; 10 mm, k = 1.5:
         none, 172 of 172 settled (min-jerk 169).
-    max_iter: SQP iterations per start [-] (chosen: 12 by measurement, ``benchmarks/bench_energy_plan.py``).
+    max_iter: SQP iterations per start [-] (chosen: 24 by measurement on 200 envelope targets from
+        home with the body, ``ReachAdmission`` in-process, 169 admitted, this AMD EPYC VM,
+        2026-12-22: the plans' mean energy 12.63 / 12.51 / 12.49 / 12.47 / 12.46 J at 12 / 20 /
+        24 / 32 / 40 iterations, objective evaluations per admission p95 16 / 23 / 27 / 35 / 43,
+        where the planner before it (12 iterations; no exact mechanical term, no best feasible
+        iterate) needed 27; measured on the nominal MuJoCo plant on 26 reaches, the energy to
+        settled fell 1.8 % from that planner at 24 iterations; 12 was chosen when an iteration
+        cost twice its time now, ``benchmarks/bench_energy_plan.py``).
+    trust_radius0: the SQP's first trust radius [rad] (the duration's is ``T_TRUST_SCALE`` x it
+        [s]) (chosen: 0.15 by measurement: at 0.5 the first one or two steps of most plans were
+        refused; 27 service reaches from home with the body, 12 iterations: plan energy 2.7 %
+        above the converged at 0.5, 2.1 % at 0.15, 2.3 % at 0.05; 2026-12-22, this AMD EPYC VM).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
     duration_scan: durations tried for the straight start before the SQP, on a geometric
         grid from the shortest its speed rows allow to the cap, the least-energy one kept
@@ -97,7 +108,8 @@ class PlanOptions:
     clearance_extra_m: float = 0.008
     approach_allowance_m: float = 0.010
     approach_lookahead_factor: float = 1.5
-    max_iter: int = 12
+    max_iter: int = 24
+    trust_radius0: float = 0.15
     max_starts: int = 4
     duration_scan: int = 8
 
@@ -112,6 +124,8 @@ class PlanOptions:
             raise PlanOptionsError("limit_margin", self.limit_margin, "a fraction in [0, 0.5)")
         if self.max_iter < 1 or self.max_starts < 1:
             raise PlanOptionsError("max_iter/max_starts", (self.max_iter, self.max_starts), "need >= 1")
+        if not (math.isfinite(self.trust_radius0) and self.trust_radius0 > 0):
+            raise PlanOptionsError("trust_radius0", self.trust_radius0, "a positive number of radians")
 
 
 @dataclass(frozen=True)
@@ -427,7 +441,8 @@ class MinEnergyPlanner:
             X0, T_start, detour = starts[k]
             k += 1
             z0 = np.clip(problem.pack(X0, T_start), zlo, zhi)
-            res = solve_sqp(objective, both_rows, z0, zlo, zhi, soft, max_iter=o.max_iter, scale=scale)
+            res = solve_sqp(objective, both_rows, z0, zlo, zhi, soft, max_iter=o.max_iter, scale=scale,
+                            delta0=o.trust_radius0)
             tried += 1
             iterations += int(res.iterations)
             z = np.asarray(res.z, float)

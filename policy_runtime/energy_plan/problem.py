@@ -7,7 +7,8 @@ normalised time (Simpson's rule, M even), with q = B0 P, dq = B1 P / T, ddq = B2
 - objective: E(z) = T sum_m w_m P(tau_m, dq_m) [J], P the identified power model's absolute
   power (paper eq:power, all five terms, no eq:delta_tau baseline; |x| smoothed as
   sqrt(x^2 + eps^2) - eps, exact at rest), tau_m = RNEA(q_m, dq_m, ddq_m) of the arm model
-  (Pinocchio, the same model as ``ArmModel.rnea``);
+  (Pinocchio, the same model as ``ArmModel.rnea``), except the mechanical term tau . dq,
+  whose integral is exactly the arm's energy change between the ends (:data:`EXACT_MECHANICAL`);
 - torque limits at the nodes: |tau_m| <= (1 - margin) tau_max;
 - speed limits on the derivative's control points (convex hull: a bound for every t):
   |D P| <= (1 - margin) dq_max T, linear in z;
@@ -64,6 +65,30 @@ END_RAMP = 0.25
 #: this fraction of the pairs could be within their bound [-] (chosen: a quarter; reading
 #: one back costs ~0.5 us, the bound's test of all 55 pairs ~3 us: measured, this 2-core Xeon).
 REREAD_FRACTION = 0.25
+
+#: A start slower than this in every joint is taken at rest by the energy estimates of
+#: :meth:`MinEnergyProblem.energy_at_durations` [rad/s] (the duration scan and the goal
+#: posture's score; the plan starts at the measured speed). Chosen: the settle detector's
+#: still arm (``policy_runtime.settle.SETTLE_SPEED_RAD_S``, 0.05 rad/s), so a reach from a
+#: settled arm gets the at-rest split (a holding arm on MuJoCo measures 2-5 mrad/s, and any
+#: nonzero speed cost the service's goal choice 2.4x its time: 21 -> 50 ms per reach on 60
+#: envelope targets, 2026-12-22, this AMD EPYC VM). Measured on 60 envelope reaches from
+#: home (``straight_estimate`` at rest against the exact one, the start speed's largest
+#: joint at 0.05 rad/s): 0.11 % of the estimate in the median, 0.40 % p95, 0.71 % at most,
+#: against the 2 % margin by which goal postures are compared
+#: (``GoalPostureOptions.min_saving``).
+ESTIMATE_REST_SPEED_RAD_S = 0.05
+#: The objective's mechanical term a tau . dq (eq:power; a = 1 for every joint of the
+#: identified model) taken exactly: for a rigid body its integral is the arm's change of
+#: kinetic plus potential energy, E_goal - E_start (Pinocchio's ``computePotentialEnergy``,
+#: ``computeKineticEnergy``), a constant between the reach's fixed ends; integrated at the
+#: nodes with the other terms (Simpson's rule) it is not, and the SQP's Gauss-Newton curvature,
+#: which leaves it out, then models an objective that is not the one it steps on. Measured
+#: (27 service reaches from home on the nominal MuJoCo plant, 12 iterations, this AMD EPYC VM,
+#: 2026-12-22): energy to settled 17.485 -> 17.389 J, plan time 98 -> 73 ms; the integral of
+#: tau . dq along five plans at 20 000 points equals E_goal - E_start to 1e-6 J.
+#: Models with another a keep the node sum.
+EXACT_MECHANICAL = True
 
 
 def simpson_weights(intervals: int) -> np.ndarray:
@@ -154,6 +179,10 @@ class MinEnergyProblem:
             self.guard_margin_m = self.eased_bound(guard_margin_m, self.start_distance_m, goal_m, np.asarray(basis.s, float))
             #: per pair and joint, the fastest the pair's distance changes [m/rad], (pairs, 7)
             self._motion_bounds = collision.motion_bounds()
+            #: per pair, the parent joints of its two geometries (0: the fixed body)
+            objs = collision.geometry.geometryObjects
+            self._pair_joints = [(int(objs[cp.first].parentJoint), int(objs[cp.second].parentJoint))
+                                 for cp in collision.geometry.collisionPairs]
         self.w = simpson_weights(len(basis.s) - 1)
         p = power.params
         self._a, self._b, self._c, self._d = (np.asarray(v, float) for v in (p.a, p.b, p.c, p.d))
@@ -161,6 +190,17 @@ class MinEnergyProblem:
         self._e_sym = e + e.T
         self._e = e
         self._model, self._data = arm.model, arm.model.createData()
+        #: the mechanical term's integral, exactly (:data:`EXACT_MECHANICAL`): the arm's energy
+        #: change E_goal - E_start [J] (None: integrated at the nodes with the others)
+        self._mechanical_j = None
+        self._no_mechanical = np.zeros_like(self._a)
+        if EXACT_MECHANICAL and np.all(self._a == 1.0):
+            q0, dq0 = np.asarray(boundary.q0_rad, float), np.asarray(boundary.dq0_rad_s, float)
+            pe0 = pin.computePotentialEnergy(self._model, self._data, q0)
+            ke0 = pin.computeKineticEnergy(self._model, self._data, q0, dq0)
+            pe1 = pin.computePotentialEnergy(self._model, self._data, np.asarray(boundary.q_goal_rad, float))
+            self._mechanical_j = float(pe1 - pe0 - ke0)
+            self._start_kinetic_j = float(ke0)
         B0, B1, B2 = basis.B
         f = slice(FIXED_PER_END, basis.n_ctrl - FIXED_PER_END)
         self._Bf = (B0[:, f], B1[:, f], B2[:, f])
@@ -216,8 +256,12 @@ class MinEnergyProblem:
         q, dq, ddq = B0 @ P, (B1 @ P) / T, (B2 @ P) / T ** 2
         model, data = self._model, self._data
         tau = np.array([pin.rnea(model, data, q[m], dq[m], ddq[m]) for m in range(len(self.w))])
-        power_w = self._power_w(tau, dq, _smooth_abs(dq, self.eps)[0])
-        return T * float(self.w @ power_w), float(np.max(np.abs(tau) / self.arm.torque_limit_nm))
+        if self._mechanical_j is None:
+            energy_j = T * float(self.w @ self._power_w(tau, dq, _smooth_abs(dq, self.eps)[0]))
+        else:
+            energy_j = T * float(self.w @ self._power_w(tau, dq, _smooth_abs(dq, self.eps)[0], self._no_mechanical)) \
+                + self._mechanical_j
+        return energy_j, float(np.max(np.abs(tau) / self.arm.torque_limit_nm))
 
     def energy_at_durations(self, X: np.ndarray, durations_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`evaluate_energy` of the free control points ``X`` [rad] at every duration of
@@ -226,13 +270,18 @@ class MinEnergyProblem:
         dynamics split exactly: with v = B1 P and a = B2 P, tau(T) = (RNEA(q, v, a) - g(q)) / T^2
         + g(q) (the inertial term is linear in the acceleration a / T^2, the Coriolis and
         centrifugal one quadratic in the speed v / T): one RNEA pass serves every duration.
-        From motion, one :meth:`evaluate_energy` per duration."""
+        A start slower than :data:`ESTIMATE_REST_SPEED_RAD_S` is taken at rest here (an arm
+        holding still measures a few mrad/s); from motion, one :meth:`evaluate_energy` per
+        duration. This is an estimate (the duration scan's, the goal posture's score): the
+        plan itself starts at the measured speed."""
         Ts = np.asarray(durations_s, float)
         b = self.boundary
-        if np.any(b.dq0_rad_s != 0.0):
+        if np.max(np.abs(b.dq0_rad_s)) > ESTIMATE_REST_SPEED_RAD_S:
             out = [self.evaluate_energy(self.pack(X, T)) for T in Ts]
             return np.array([e for e, _ in out]), np.array([r for _, r in out])
-        P, _ = self.control_points(self.pack(X, 1.0))
+        # at rest, or as good as (ESTIMATE_REST_SPEED_RAD_S): the start's control points at dq0 = 0
+        start, end = boundary_points(self.basis, b.q0_rad, np.zeros_like(b.q0_rad), b.q_goal_rad, 1.0)
+        P = np.vstack([start, np.asarray(X, float), end])
         B0, B1, B2 = self._B
         q, v, acc = B0 @ P, B1 @ P, B2 @ P
         model, data = self._model, self._data
@@ -242,14 +291,21 @@ class MinEnergyProblem:
         dq = v[None] / Ts[:, None, None]
         psi = _smooth_abs(dq, self.eps)[0]
         a, b_, c, d = self._a, self._b, self._c, self._d
+        if self._mechanical_j is not None:
+            a = self._no_mechanical
         power_w = ((a * tau * dq + b_ * tau * tau + c * psi + d * dq * dq).sum(axis=2)
                    + np.einsum("kmi,ij,kmj->km", psi, self._e, psi))
-        return Ts * (power_w @ self.w), np.max(np.abs(tau) / self.arm.torque_limit_nm, axis=(1, 2))
+        # (taken at rest: the potential energy's change alone)
+        energy_j = Ts * (power_w @ self.w) + (0.0 if self._mechanical_j is None else
+                                              self._mechanical_j + self._start_kinetic_j)
+        return energy_j, np.max(np.abs(tau) / self.arm.torque_limit_nm, axis=(1, 2))
 
-    def _power_w(self, tau: np.ndarray, dq: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    def _power_w(self, tau: np.ndarray, dq: np.ndarray, psi: np.ndarray, a: np.ndarray | None = None) -> np.ndarray:
         """The absolute power [W] at every node from the torques [N m], speeds [rad/s] and
-        smoothed |speeds| ``psi`` [rad/s], (M + 1, n) each: eq:power's five terms."""
-        a, b, c, d = self._a, self._b, self._c, self._d
+        smoothed |speeds| ``psi`` [rad/s], (M + 1, n) each: eq:power's five terms (``a``: the
+        mechanical term's coefficients, None: the model's)."""
+        b, c, d = self._b, self._c, self._d
+        a = self._a if a is None else a
         return ((a * tau * dq + b * tau * tau + c * psi + d * dq * dq).sum(axis=1)
                 + np.einsum("mi,ij,mj->m", psi, self._e, psi))
 
@@ -275,11 +331,16 @@ class MinEnergyProblem:
         # power and its partials
         a, b, c, d = self._a, self._b, self._c, self._d
         psi, dpsi = _smooth_abs(dq, self.eps)
-        power_w = self._power_w(tau, dq, psi)
+        w = self.w
+        if self._mechanical_j is not None:  # the mechanical term exactly: the arm's energy change
+            a = self._no_mechanical
+            power_w = self._power_w(tau, dq, psi, a)
+            energy = T * float(w @ power_w) + self._mechanical_j
+        else:
+            power_w = self._power_w(tau, dq, psi)
+            energy = T * float(w @ power_w)
         g_tau = a * dq + 2.0 * b * tau
         g_v = a * tau + c * dpsi + 2.0 * d * dq + dpsi * (psi @ self._e_sym)
-        w = self.w
-        energy = T * float(w @ power_w)
         GQ = np.einsum("mij,mi->mj", Jq, g_tau)
         GV = np.einsum("mij,mi->mj", Jv, g_tau) + g_v
         GA = np.einsum("mij,mi->mj", Ja, g_tau)
@@ -296,7 +357,7 @@ class MinEnergyProblem:
                              + np.einsum("mij,mj->mi", Ja, ddq_T))
         # Gauss-Newton curvature: E is T sum_m w_m [b tau^2 + d dq^2 + c psi(dq) + pairs] plus
         # the mechanical term, whose integral is the change of the arm's energy (constant
-        # between fixed ends when a = 1): curvature T w (2 b) along d tau / dz and T w (2 d +
+        # between fixed ends when a = 1, and taken so: EXACT_MECHANICAL): curvature T w (2 b) along d tau / dz and T w (2 d +
         # c psi'' + psi'' (E psi)) along d dq / dz (the pair terms' cross curvature dropped)
         r = np.sqrt(dq * dq + self.eps * self.eps)
         d2psi = self.eps ** 2 / r ** 3
@@ -312,6 +373,9 @@ class MinEnergyProblem:
         approach = np.full(M1, np.inf)
         approach_jac = np.zeros((M1, F * n + 1))
         pairs = np.full(M1, -1)
+        # per node, the gradient [m/rad] of the clearance row's and of the approach row's pair
+        # (zero where the row has none): the rows' Jacobians are assembled after the nodes
+        g_clear, g_approach = np.zeros((M1, n)), np.zeros((M1, n))
         if self.collision is not None and len(self.collision.pair_names):
             L = self.guard_lookahead_s
             # per node and pair: the farthest a pair can bind at the node's speed [m], (M1, pairs)
@@ -345,16 +409,18 @@ class MinEnergyProblem:
                 J = self._witness_jacobians(q[m])
                 grads = {int(j): self._pair_gradient(int(j), J) for j in near}
                 if dist <= self.activation_m:
-                    grad_q = grads[k]
-                    clear_jac[m, :-1] = (B0f[m][:, None] * grad_q[None, :]).ravel()
-                    clear_jac[m, -1] = float(grad_q @ q_T[m])
+                    g_clear[m] = grads[k]
                 pred = {j: float(D[j] + L * (g @ dq[m])) for j, g in grads.items()}
                 ja = min(pred, key=pred.get)
                 approach[m] = pred[ja]
-                ga = grads[ja]
-                approach_jac[m, :-1] = ((B0f[m][:, None] * ga[None, :]).ravel()
-                                        + L * (B1f[m][:, None] * ga[None, :]).ravel() / T)
-                approach_jac[m, -1] = float(ga @ q_T[m]) + L * float(ga @ dq_T[m])
+                g_approach[m] = grads[ja]
+            # d row / d X[f, j] = B0f[m, f] g[m, j] (+ L B1f[m, f] / T g[m, j] for the approach's
+            # speed term); d row / dT through the start's T-dependence and the speed's 1 / T
+            clear_jac[:, :-1] = (B0f[:, :, None] * g_clear[:, None, :]).reshape(M1, F * n)
+            clear_jac[:, -1] = np.einsum("mj,mj->m", g_clear, q_T)
+            approach_jac[:, :-1] = ((B0f[:, :, None] * g_approach[:, None, :]).reshape(M1, F * n)
+                                    + L * (B1f[:, :, None] * g_approach[:, None, :]).reshape(M1, F * n) / T)
+            approach_jac[:, -1] = np.einsum("mj,mj->m", g_approach, q_T) + L * np.einsum("mj,mj->m", g_approach, dq_T)
         return Evaluation(q, dq, ddq, tau, energy, grad, tau_jac, clear_d, clear_jac, approach, approach_jac, pairs,
                           hessian)
 
@@ -423,14 +489,13 @@ class MinEnergyProblem:
         """Gradient of pair ``k``'s distance in the left arm's joints [m/rad] (7,) from its
         witness points (after :meth:`closest_distance` and :meth:`_witness_jacobians` at the
         same configuration): the points' Jacobians along the pair's normal."""
-        col = self.collision
         model, data = self._cmodel, self._cdata
-        res = col.geometry_data.distanceResults[k]
-        cp = col.geometry.collisionPairs[k]
+        res = self.collision.geometry_data.distanceResults[k]
         n0, n1, n2 = (float(v) for v in res.normal)
         grad = np.zeros(model.nv)
-        for gid, point, sign in ((cp.first, res.getNearestPoint1(), -1.0), (cp.second, res.getNearestPoint2(), 1.0)):
-            jid = col.geometry.geometryObjects[gid].parentJoint
+        j1, j2 = self._pair_joints[k]
+        for jid, point, sign in ((j1, res.getNearestPoint1() if j1 else None, -1.0),
+                                 (j2, res.getNearestPoint2() if j2 else None, 1.0)):
             if jid == 0:
                 continue
             if jid not in cache:

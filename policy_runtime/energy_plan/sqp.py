@@ -53,10 +53,12 @@ check_qp_solver()
 
 @dataclass(frozen=True)
 class SQPResult:
-    """Attributes: z (the last accepted iterate), energy_j, violation (largest row violation,
-    in the rows' own units), iterations, status (``converged``: a feasible step below the
-    tolerances, or a feasible point where the trust radius collapsed; ``iteration_limit``;
-    ``qp_failed``; ``stalled``: the radius collapsed at an infeasible point)."""
+    """Attributes: z (the last accepted iterate, or the best feasible one: ``status``), energy_j,
+    violation (largest row violation, in the rows' own units), iterations, status
+    (``converged``: a feasible step below the tolerances, or a feasible point where the trust
+    radius collapsed; ``iteration_limit``; ``qp_failed``; ``stalled``: the radius collapsed at
+    an infeasible point; ``best_feasible``: the last iterate is infeasible, and z is the
+    lowest-energy feasible iterate accepted before it)."""
 
     z: np.ndarray
     energy_j: float
@@ -69,7 +71,7 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
               rows: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], z0: np.ndarray,
               lo: np.ndarray, hi: np.ndarray, soft: np.ndarray, *, max_iter: int = 20,
               delta0: float = 0.5, step_tol: float = 1e-4, decrease_tol_j: float = 1e-4,
-              feasibility_tol: float = 2e-4, scale: np.ndarray | None = None) -> SQPResult:
+              feasibility_tol: float = 2e-4, scale: np.ndarray | None = None, trace: list | None = None) -> SQPResult:
     """Minimise ``objective`` (z -> energy [J], gradient, Gauss-Newton Hessian) subject to
     ``rows`` (z -> c, dc/dz; feasible where c >= 0) and bounds ``lo <= z <= hi``.
 
@@ -81,6 +83,9 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
         feasibility_tol: largest row violation that counts as feasible.
         scale: (n,) per-variable factor of the trust radius (None: 1), e.g. a smaller one
             for a duration, to which the torques respond as 1 / T^2.
+        trace: a list to append, per iteration, (iteration, merit's energy [J], the trial
+            point's [J], the row violation, the trust radius, the actual over the predicted
+            decrease) (None: no trace; ``scripts/`` diagnostics).
     """
     z = np.clip(np.asarray(z0, float), lo, hi)
     n = len(z)
@@ -96,6 +101,13 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
     def merit(E_, c_) -> float:
         return E_ + mu * float(np.sum(np.maximum(0.0, -c_)))
 
+    def violation_of(c_) -> float:
+        return float(max(0.0, -np.min(c_))) if len(c_) else 0.0
+
+    # the lowest-energy feasible iterate: the l1 merit may trade a violation of a soft row for
+    # energy, and a start that ends a few mm inside its clearance is then worth its best
+    # feasible iterate rather than nothing (measured: 2026-12-22, ``policy_runtime.energy_plan.planner``)
+    best = (float(E), z.copy(), violation_of(c)) if violation_of(c) <= feasibility_tol else None
     S = np.zeros((n, n))  # structured quasi-Newton correction: what Gauss-Newton misses (SR1)
     for it in range(1, max_iter + 1):
         H_reg = 0.5 * (H + H.T) + 1e-6 * (1.0 + np.abs(np.diag(H)).max()) * np.eye(n)
@@ -124,6 +136,8 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
         c_new, J_new = rows(z_new)
         actual = merit(E, c) - merit(E_new, c_new)
         ratio = actual / predicted if predicted > 0 else -1.0
+        if trace is not None:
+            trace.append((it, float(E), float(E_new), violation, float(delta), float(ratio)))
         if ratio > 0.1 and math.isfinite(E_new):
             step = z_new - z
             r = (g_new - g) - H_new @ step - S @ step  # secant residual of the correction
@@ -131,12 +145,16 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
             if abs(rs) > 1e-8 * np.linalg.norm(r) * np.linalg.norm(step):
                 S += np.outer(r, r) / rs
             z, E, g, H, c, J = z_new, E_new, g_new, H_new, c_new, J_new
+            if violation_of(c) <= feasibility_tol and (best is None or E < best[0]):
+                best = (float(E), z.copy(), violation_of(c))
             if ratio > 0.75 and np.max(np.abs(p) / scale) > 0.9 * delta:
                 delta = min(2.0 * delta, 4.0 * delta0)
         else:
             delta *= 0.3
             if delta < step_tol:  # no step of any size lowers the merit: a stationary point of it
-                status = "converged" if (float(max(0.0, -np.min(c))) if len(c) else 0.0) <= feasibility_tol else "stalled"
+                status = "converged" if violation_of(c) <= feasibility_tol else "stalled"
                 break
-    violation = float(max(0.0, -np.min(c))) if len(c) else 0.0
+    violation = violation_of(c)
+    if violation > feasibility_tol and best is not None:
+        return SQPResult(best[1], best[0], best[2], it, "best_feasible")
     return SQPResult(z, float(E), violation, it, status)
