@@ -331,6 +331,36 @@ def test_the_mechanical_term_is_the_arm_s_energy_change_exactly():
     assert summed == pytest.approx(rest_j + nodes_j, rel=1e-12)
 
 
+#: Envelope target 20 of seed 2026 (60 drawn) from home: its first start lowers its energy a
+#: few mm into a soft clearance row by its last iterate (measured 2026-12-22) [rad].
+Q_SOFT_ROW_GOAL_RAD = np.array([-0.388397, 0.358275, -0.29248, -0.225429, 0.49093, -0.618953, -0.448363])
+
+
+def test_a_start_that_ends_inside_a_soft_row_keeps_its_best_feasible_iterate():
+    """The SQP returns the lowest-energy feasible iterate when its last one is infeasible
+    (``best_feasible``): the plan comes from the first start, clear on the 100 Hz grid by
+    admission's own path check, instead of the next starts."""
+    from safety.admission import check_path
+
+    lim = AdmissionLimits()
+    coll = CollisionModel(ARM)
+    clear = Clearances(coll, lim.collision_margin_m, lim.guard_margin_m, lim.guard_lookahead_s)
+    plan = MinEnergyPlanner(ARM, POWER).plan(ARM.q_centre_rad, np.zeros(7), Q_SOFT_ROW_GOAL_RAD, 3.6, clear)
+    assert plan.failure is None
+    assert plan.status == "best_feasible" and plan.starts == 1
+    check_path(ARM, coll, plan.trajectory.sample(DT_S), DT_S, lim.collision_margin_m, lim.guard_margin_m,
+               lim.guard_lookahead_s)
+
+
+def test_plan_options_refuse_a_retry_budget_of_nothing():
+    from policy_runtime.energy_plan.planner import PlanOptionsError
+
+    with pytest.raises(PlanOptionsError):
+        PlanOptions(retry_max_iter=0)
+    with pytest.raises(PlanOptionsError):
+        PlanOptions(trust_radius0=0.0)
+
+
 def test_the_duration_scan_finds_the_fast_reach_the_iterations_alone_do_not():
     """With the shipped library and the body's clearance, as in the service: the plan with
     the duration scan spends no more than the straight spline at its fastest (the scan's

@@ -36,7 +36,8 @@ _P: dict = {}
 
 def _init(options: PlanOptions, clearances: bool = False) -> None:
     arm = load_arm_model()
-    _P["planner"] = MinEnergyPlanner(arm, build_power_model(arm), replace(options, max_iter=LIBRARY_MAX_ITER),
+    _P["planner"] = MinEnergyPlanner(arm, build_power_model(arm),
+                                     replace(options, max_iter=LIBRARY_MAX_ITER, retry_max_iter=LIBRARY_MAX_ITER),
                                      library=None)
     from arm.collision import CollisionModel
 

@@ -85,6 +85,10 @@ class PlanOptions:
         [s]) (chosen: 0.15 by measurement: at 0.5 the first one or two steps of most plans were
         refused; 27 service reaches from home with the body, 12 iterations: plan energy 2.7 %
         above the converged at 0.5, 2.1 % at 0.15, 2.3 % at 0.05; 2026-12-22, this AMD EPYC VM).
+    retry_max_iter: SQP iterations of every start after the first [-] (the straight start after
+        the library's, the detours around the body: most of them end infeasible, and a reach
+        that needs them would otherwise cost its starts times ``max_iter``; chosen: 12, the
+        budget before 2026-12-22; measured below).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
     duration_scan: durations tried for the straight start before the SQP, on a geometric
         grid from the shortest its speed rows allow to the cap, the least-energy one kept
@@ -110,6 +114,7 @@ class PlanOptions:
     approach_lookahead_factor: float = 1.5
     max_iter: int = 24
     trust_radius0: float = 0.15
+    retry_max_iter: int = 12
     max_starts: int = 4
     duration_scan: int = 8
 
@@ -122,8 +127,9 @@ class PlanOptions:
             raise PlanOptionsError("duration_min_s", self.duration_min_s, "a positive number of seconds")
         if not (0 <= self.limit_margin < 0.5):
             raise PlanOptionsError("limit_margin", self.limit_margin, "a fraction in [0, 0.5)")
-        if self.max_iter < 1 or self.max_starts < 1:
-            raise PlanOptionsError("max_iter/max_starts", (self.max_iter, self.max_starts), "need >= 1")
+        if self.max_iter < 1 or self.max_starts < 1 or self.retry_max_iter < 1:
+            raise PlanOptionsError("max_iter/retry_max_iter/max_starts",
+                                   (self.max_iter, self.retry_max_iter, self.max_starts), "need >= 1")
         if not (math.isfinite(self.trust_radius0) and self.trust_radius0 > 0):
             raise PlanOptionsError("trust_radius0", self.trust_radius0, "a positive number of radians")
 
@@ -441,8 +447,8 @@ class MinEnergyPlanner:
             X0, T_start, detour = starts[k]
             k += 1
             z0 = np.clip(problem.pack(X0, T_start), zlo, zhi)
-            res = solve_sqp(objective, both_rows, z0, zlo, zhi, soft, max_iter=o.max_iter, scale=scale,
-                            delta0=o.trust_radius0)
+            res = solve_sqp(objective, both_rows, z0, zlo, zhi, soft, max_iter=o.max_iter if tried == 0 else
+                            o.retry_max_iter, scale=scale, delta0=o.trust_radius0)
             tried += 1
             iterations += int(res.iterations)
             z = np.asarray(res.z, float)
