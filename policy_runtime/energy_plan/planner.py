@@ -79,8 +79,8 @@ class PlanOptions:
         24 / 32 / 40 iterations, objective evaluations per admission p95 16 / 23 / 27 / 35 / 43,
         where the planner before it (12 iterations; no exact mechanical term, no best feasible
         iterate) needed 27; measured on the nominal MuJoCo plant on 26 reaches, the energy to
-        settled fell 1.8 % from that planner at 24 iterations; 12 was chosen when an iteration
-        cost twice its time now, ``benchmarks/bench_energy_plan.py``).
+        settled fell 1.8 % from that planner at 24 iterations; docs/energy.md, *The planner's
+        objective taken exactly*).
     trust_radius0: the SQP's first trust radius [rad] (the duration's is ``T_TRUST_SCALE`` x it
         [s]) (chosen: 0.15 by measurement: at 0.5 the first one or two steps of most plans were
         refused; 27 service reaches from home with the body, 12 iterations: plan energy 2.7 %
@@ -88,7 +88,8 @@ class PlanOptions:
     retry_max_iter: SQP iterations of every start after the first [-] (the straight start after
         the library's, the detours around the body: most of them end infeasible, and a reach
         that needs them would otherwise cost its starts times ``max_iter``; chosen: 12, the
-        budget before 2026-12-22; measured below).
+        budget before 2026-12-22; measured in docs/energy.md: 60 envelope targets' evaluations p95
+        46 -> 33, the plans' mean energy +0.05 %).
     max_starts: starts tried when the first ends infeasible (detours around the body) [-].
     duration_scan: durations tried for the straight start before the SQP, on a geometric
         grid from the shortest its speed rows allow to the cap, the least-energy one kept

@@ -357,8 +357,9 @@ class MinEnergyProblem:
                              + np.einsum("mij,mj->mi", Ja, ddq_T))
         # Gauss-Newton curvature: E is T sum_m w_m [b tau^2 + d dq^2 + c psi(dq) + pairs] plus
         # the mechanical term, whose integral is the change of the arm's energy (constant
-        # between fixed ends when a = 1, and taken so: EXACT_MECHANICAL): curvature T w (2 b) along d tau / dz and T w (2 d +
-        # c psi'' + psi'' (E psi)) along d dq / dz (the pair terms' cross curvature dropped)
+        # between fixed ends when a = 1, and taken so: EXACT_MECHANICAL): curvature T w (2 b)
+        # along d tau / dz and T w (2 d + c psi'' + psi'' (E psi)) along d dq / dz (the pair
+        # terms' cross curvature dropped)
         r = np.sqrt(dq * dq + self.eps * self.eps)
         d2psi = self.eps ** 2 / r ** 3
         v_jac = np.zeros((M1, n, F * n + 1))

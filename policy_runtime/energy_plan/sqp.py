@@ -85,7 +85,7 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
             for a duration, to which the torques respond as 1 / T^2.
         trace: a list to append, per iteration, (iteration, merit's energy [J], the trial
             point's [J], the row violation, the trust radius, the actual over the predicted
-            decrease) (None: no trace; ``scripts/`` diagnostics).
+            decrease) (None: no trace; for diagnosing a plan's iterations).
     """
     z = np.clip(np.asarray(z0, float), lo, hi)
     n = len(z)
@@ -106,7 +106,7 @@ def solve_sqp(objective: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndar
 
     # the lowest-energy feasible iterate: the l1 merit may trade a violation of a soft row for
     # energy, and a start that ends a few mm inside its clearance is then worth its best
-    # feasible iterate rather than nothing (measured: 2026-12-22, ``policy_runtime.energy_plan.planner``)
+    # feasible iterate rather than nothing (measured: docs/energy.md, 2026-12-22)
     best = (float(E), z.copy(), violation_of(c)) if violation_of(c) <= feasibility_tol else None
     S = np.zeros((n, n))  # structured quasi-Newton correction: what Gauss-Newton misses (SR1)
     for it in range(1, max_iter + 1):
