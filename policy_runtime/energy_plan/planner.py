@@ -78,7 +78,7 @@ class PlanOptions:
         2026-12-22: the plans' mean energy 12.63 / 12.51 / 12.49 / 12.47 / 12.46 J at 12 / 20 /
         24 / 32 / 40 iterations, objective evaluations per admission p95 16 / 23 / 27 / 35 / 43,
         where the planner before it (12 iterations; no exact mechanical term, no best feasible
-        iterate) needed 27; measured on the nominal MuJoCo plant on 26 reaches, the energy to
+        iterate) needed 27 (``scripts/planner_budget.py``); measured on the nominal MuJoCo plant on 26 reaches, the energy to
         settled fell 1.8 % from that planner at 24 iterations; docs/energy.md, *The planner's
         objective taken exactly*).
     trust_radius0: the SQP's first trust radius [rad] (the duration's is ``T_TRUST_SCALE`` x it
