@@ -1,8 +1,9 @@
 """What the min_energy planner's iteration budget buys and costs, deterministically (issue 26).
 
-Each of ``--targets`` envelope targets (seed ``--seed``) goes through the service's admission
-(``policy_runtime.admission.ReachAdmission``, the default settings, the G1 body, in-process)
-from the home posture at rest, with every plan variant's ``PlanOptions`` given ``--max-iter``
+Each of ``--targets`` envelope targets (seed ``--seed``) goes through admission as the
+campaigns run it (``policy_runtime.admission.ReachAdmission`` in-process, the default
+settings' margins and hand, the G1 body, the default IK options, the loop configuration of
+``benchmarks/collision_campaign.py``) from the home posture at rest, with every plan variant's ``PlanOptions`` given ``--max-iter``
 and ``--retry-max-iter`` (the defaults: the shipped ones). Per target it records the outcome,
 the plan's energy (the planner's objective), its starts and iterations, the number of
 objective evaluations (``MinEnergyProblem._evaluate``, the cost that does not depend on the
