@@ -193,6 +193,7 @@ class MinEnergyProblem:
         #: the mechanical term's integral, exactly (:data:`EXACT_MECHANICAL`): the arm's energy
         #: change E_goal - E_start [J] (None: integrated at the nodes with the others)
         self._mechanical_j = None
+        self._start_kinetic_j = 0.0  # the start's kinetic energy [J] (taken at rest: energy_at_durations)
         self._no_mechanical = np.zeros_like(self._a)
         if EXACT_MECHANICAL and np.all(self._a == 1.0):
             q0, dq0 = np.asarray(boundary.q0_rad, float), np.asarray(boundary.dq0_rad_s, float)
